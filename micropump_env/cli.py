@@ -1,0 +1,95 @@
+"""The ``micropump`` console script. Every command has ``--help``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
+    from solvers.validation import duct_case, slit_case
+
+    slit = slit_case(N=args.N_slit, march=args.march)
+    duct = duct_case(N=args.N, elements=(1, args.elements[0], args.elements[1]),
+                     ratio=args.ratio, march=args.march)
+    out = {"slit_max_rel_error": slit["max_rel_error"],
+           "duct_max_rel_error": duct["max_rel_error"], "slit": slit, "duct": duct}
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+    else:
+        for case in (slit, duct):
+            print(f"{case['case']:5s} N={case['N']} elements={case['elements']:3d} "
+                  f"unknowns/component={case['unknowns_per_component']:6d}  "
+                  f"max rel error {case['max_rel_error']:.3e}  "
+                  f"divergence {case['divergence_rel']:.1e}  ({case['seconds']:.2f} s)")
+    return 0
+
+
+def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
+    from solvers.geometry import lobed_mesh
+    from solvers.plot import plot_mesh2d
+
+    cav = [tuple(c) for c in args.cavity] if args.cavity else [(args.L1 / 2, 2.25, 3.5),
+                                                               (args.L1 / 2, -2.25, 3.5)]
+    m = lobed_mesh(L1=args.L1, W2=args.W2, W3=args.W3, cavities=cav, N=args.N)
+    info = {"elements": m.n_elements, "elements_x1x2": m.mesh2d.E, "N": m.N,
+            "velocity_unknowns_per_component": m.n_velocity, "pressure_unknowns": m.n_pressure,
+            "volume": m.volume, "exact_volume": m.info["exact_area"] * args.W3,
+            "volume_rel_error": abs(m.volume / (m.info["exact_area"] * args.W3) - 1)}
+    if args.plot:
+        plot_mesh2d(m.mesh2d, args.plot, title=f"lobed channel: {m.mesh2d.E} curved elements "
+                    f"in x1-x2, N = {m.N}")
+        info["plot"] = args.plot
+    print(json.dumps(info, indent=2) if args.json else "\n".join(f"{k}: {v}"
+                                                                for k, v in info.items()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
+                                "simulation: solver validation, meshes (and, later, pumps).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    v = sub.add_parser("validate", help="verification runs against exact solutions")
+    vs = v.add_subparsers(dest="case", required=True)
+    vp = vs.add_parser("poiseuille", help="slit and 6 x 4 duct Poiseuille flow: max relative "
+                       "error against the exact (series) solution")
+    vp.add_argument("--json", action="store_true", help="print a JSON object")
+    vp.add_argument("--march", action="store_true",
+                    help="time-march to steady state instead of the steady Stokes solve")
+    vp.add_argument("--N", type=int, default=8, help="duct polynomial order (default 8)")
+    vp.add_argument("--N-slit", type=int, default=6, help="slit polynomial order (default 6)")
+    vp.add_argument("--elements", type=int, nargs=2, default=(7, 6), metavar=("K2", "K3"),
+                    help="duct elements across x2 and x3 (default 7 6)")
+    vp.add_argument("--ratio", type=float, default=0.25,
+                    help="geometric grading ratio toward the duct walls (default 0.25)")
+    vp.set_defaults(func=_cmd_validate_poiseuille)
+
+    m = sub.add_parser("mesh", help="build and draw meshes")
+    ms = m.add_subparsers(dest="kind", required=True)
+    ml = ms.add_parser("lobed", help="the gear pump's lobed channel (curved elements)")
+    ml.add_argument("--plot", metavar="FILE.png", help="draw elements and GLL points")
+    ml.add_argument("--N", type=int, default=6, help="polynomial order (default 6)")
+    ml.add_argument("--L1", type=float, default=19.0, help="channel length, um (default 19)")
+    ml.add_argument("--W2", type=float, default=6.0, help="channel width x2, um (default 6)")
+    ml.add_argument("--W3", type=float, default=4.0, help="channel depth x3, um (default 4)")
+    ml.add_argument("--cavity", type=float, nargs=3, action="append", metavar=("XC", "YC", "R"),
+                    help="a cylindrical cavity (repeatable); default two lobes of radius 3.5 "
+                    "centred at x2 = +-2.25 at mid-channel")
+    ml.add_argument("--json", action="store_true", help="print a JSON object")
+    ml.set_defaults(func=_cmd_mesh_lobed)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        print(f"micropump: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

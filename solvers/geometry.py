@@ -1,0 +1,142 @@
+"""The lobed channel of the gear pump: a channel ``L1 x W2 x W3`` (periodic in x1) united with
+cylindrical cavities of axis x3 that bulge out of its side walls, meshed with curved
+isoparametric elements (columns with straight x1 = const sides, walls following the arcs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import ExtrudedMesh, Mesh1D, graded_breakpoints, structured_mesh2d
+from .quadrature import element_basis
+
+
+@dataclass(frozen=True)
+class Cavity:
+    """A cylinder of radius ``R`` centred at ``(xc, yc)`` in the x1-x2 plane (axis x3)."""
+
+    xc: float
+    yc: float
+    R: float
+
+
+def _cavity_list(cavities: Sequence, W2: float, L1: float, x0: float) -> list[tuple[Cavity, int]]:
+    out = []
+    for k, c in enumerate(cavities):
+        c = c if isinstance(c, Cavity) else Cavity(*map(float, c))
+        if not (c.R > 0):
+            raise ValueError(f"cavities[{k}]: R={c.R!r} must be > 0")
+        # the wall the cylinder crosses: +1 upper (x2 = W2/2), -1 lower (x2 = -W2/2)
+        side = 1 if c.yc >= 0 else -1
+        d = side * (W2 / 2) - c.yc  # signed distance centre -> wall along +side
+        if not (abs(d) < c.R):
+            raise ValueError(f"cavities[{k}]: the circle (yc={c.yc}, R={c.R}) does not cross "
+                             f"the wall x2={side * W2 / 2}; need |W2/2 - |yc|| < R")
+        if side * c.yc - c.R <= -W2 / 2:
+            raise ValueError(f"cavities[{k}]: the circle reaches the opposite wall; need "
+                             f"R - |yc| < W2/2")
+        s = np.sqrt(c.R**2 - d**2)
+        if not (x0 < c.xc - s and c.xc + s < x0 + L1):
+            raise ValueError(f"cavities[{k}]: the lobe [{c.xc - s:.3f}, {c.xc + s:.3f}] must lie "
+                             f"inside ({x0}, {x0 + L1})")
+        out.append((c, side))
+    for side in (1, -1):
+        iv = sorted((c.xc - _half(c, side, W2), c.xc + _half(c, side, W2))
+                    for c, s in out if s == side)
+        for (_a0, a1), (b0, _b1) in zip(iv, iv[1:]):
+            if b0 < a1:
+                raise ValueError("cavities: two lobes on the same wall overlap in x1")
+    return out
+
+
+def _half(c: Cavity, side: int, W2: float) -> float:
+    d = W2 / 2 - side * c.yc
+    return float(np.sqrt(c.R**2 - d**2))
+
+
+def lobed_area(L1: float, W2: float, cavities: Sequence, x0: float = 0.0) -> float:
+    """Exact x1-x2 area of the channel united with its lobes (circular segments beyond the
+    walls), in square micrometres."""
+    return _area(L1, W2, _cavity_list(cavities, W2, L1, x0))
+
+
+def _area(L1: float, W2: float, cav: list[tuple[Cavity, int]]) -> float:
+    area = L1 * W2
+    for c, side in cav:
+        d = W2 / 2 - side * c.yc
+        area += c.R**2 * np.arccos(d / c.R) - d * np.sqrt(c.R**2 - d**2)
+    return float(area)
+
+
+def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
+               cavities: Sequence = ((9.5, 2.25, 3.5), (9.5, -2.25, 3.5)),
+               N: int = 6, h1: float = 2.0, lobe_columns: int = 4, layers: int = 4,
+               layers_x3: int = 2, ratio_x3: float = 1.0, x0: float = 0.0) -> ExtrudedMesh:
+    """Mesh of the gear-pump channel: ``L1 x W2 x W3`` (x1 periodic from ``x0``, walls at
+    ``x2 = +-W2/2`` and ``x3 = +-W3/2``) united with cylindrical ``cavities`` ``(xc, yc, R)``.
+
+    ``h1``: target column width outside the lobes; ``lobe_columns``: columns across each lobe;
+    ``layers``: elements across x2; ``layers_x3``, ``ratio_x3``: elements and grading in x3.
+    """
+    for name, v in (("L1", L1), ("W2", W2), ("W3", W3), ("h1", h1)):
+        if not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}={v!r}: must be > 0")
+    for name, v in (("lobe_columns", lobe_columns), ("layers", layers), ("layers_x3", layers_x3)):
+        if int(v) != v or v < 1:
+            raise ValueError(f"{name}={v!r}: must be an integer >= 1")
+    cav = _cavity_list(cavities, W2, L1, x0)
+    # column breakpoints: lobe ends (wall kinks) plus lobe_columns inside each lobe, uniform in
+    # the arc angle theta; nodes inside a lobe column are uniform in theta too (x1 = xc + R sin)
+    fixed = [x0, x0 + L1]
+    arcs = []
+    for c, side in cav:
+        s = _half(c, side, W2)
+        th = np.arcsin(s / c.R)
+        fixed += list(c.xc + c.R * np.sin(np.linspace(-th, th, int(lobe_columns) + 1)))
+        arcs.append((c.xc - s, c.xc + s, c))
+    fixed = np.unique(np.round(np.array(fixed), 12))
+    mid = 0.5 * (fixed[:-1] + fixed[1:])
+    bx = [fixed[0]]
+    for k in range(fixed.size - 1):
+        a, b = fixed[k], fixed[k + 1]
+        inside = any(lo < mid[k] < hi for lo, hi, _ in arcs)
+        n = 1 if inside else max(1, int(np.ceil((b - a) / h1 - 1e-9)))
+        bx += list(np.linspace(a, b, n + 1)[1:])
+    bx = np.array(bx)
+    zgll = element_basis(int(N))["z"]
+    x1n = [bx[:1]]
+    for a, b in zip(bx[:-1], bx[1:]):
+        t = (zgll[1:] + 1) / 2
+        arc = [c for lo, hi, c in arcs if lo < 0.5 * (a + b) < hi]
+        if arc:
+            c = arc[0]
+            ta, tb = np.arcsin((a - c.xc) / c.R), np.arcsin((b - c.xc) / c.R)
+            xs = c.xc + c.R * np.sin(ta + t * (tb - ta))
+            xs[-1] = b
+        else:
+            xs = a + t * (b - a)
+        x1n.append(xs)
+    x1n = np.concatenate(x1n)
+
+    def wall(x: np.ndarray, side: int) -> np.ndarray:
+        y = np.full_like(np.asarray(x, float), side * W2 / 2)
+        for c, s in cav:
+            if s == side:
+                r2 = c.R**2 - (x - c.xc) ** 2
+                bulge = c.yc + side * np.sqrt(np.maximum(r2, 0.0))
+                y = np.where(side * bulge > side * y, bulge, y)
+        return y
+
+    eta = np.linspace(0.0, 1.0, int(layers) + 1)
+    m2 = structured_mesh2d(bx, eta, N, lambda x: wall(x, -1), lambda x: wall(x, 1),
+                           periodic=(True, False), x1_nodes=x1n)
+    bz = graded_breakpoints(-W3 / 2, W3 / 2, int(layers_x3), ratio_x3)
+    mz = Mesh1D(bz, N, periodic=False)
+    info = {"kind": "lobed", "L1": L1, "W2": W2, "W3": W3,
+            "cavities": [(c.xc, c.yc, c.R) for c, _ in cav],
+            "exact_area": _area(L1, W2, cav)}
+    return ExtrudedMesh(m2, mz, info=info)
+

@@ -1,0 +1,231 @@
+"""Time integration of the incompressible Navier-Stokes equations on an extruded PN-PN-2 mesh.
+
+    du/dt + (u . grad) u = -grad p + nu lap u + f,   div u = 0      (rho = 1, so mu = nu)
+
+Schemes (``scheme=``):
+
+- ``"projection"``: BDF2/EXT2, convection explicit, viscosity implicit, incremental pressure
+  projection (Nek5000 PLAN3 style): H u* = rhs + D^T p^n; E dp = -(b0/dt) D u*;
+  u = u* + (dt/b0) B^-1 D^T dp. Splitting error grows with nu dt / h^2.
+- ``"coupled"``: the same BDF2/EXT2 step but the Stokes part solved exactly (Uzawa-PCG), no
+  splitting error; use it when nu dt / h^2 >> 1.
+- ``"quasi_steady"``: steady Stokes at every step (no inertia), for omega a^2 / nu << 1.
+
+Body forces: a constant vector ``forcing`` (a uniform pressure gradient, um/s^2), plus at each
+step an optional field at the element GLL quadrature points (``body_force``) or an already
+assembled load (``load``, the integral of f against every velocity basis function): the hook the
+FCM particles use.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .extrusion import cached
+from .mesh import ExtrudedMesh
+from .operators import Operators
+from .quadrature import element_basis
+from .stokes import StokesSolver
+
+BDF = {1: (1.0, (1.0,), (1.0,)), 2: (1.5, (2.0, -0.5), (2.0, -1.0))}
+SCHEMES = ("projection", "coupled", "quasi_steady")
+
+
+class CFLError(ValueError):
+    """The time step exceeds the convective stability limit."""
+
+
+class SimulationBlowUpError(FloatingPointError):
+    """The solution became non-finite."""
+
+
+def _operators(mesh_or_ops: ExtrudedMesh | Operators) -> Operators:
+    if isinstance(mesh_or_ops, Operators):
+        return mesh_or_ops
+    return _ops_cache(mesh_or_ops)
+
+
+_OPS: dict[int, Operators] = {}
+
+
+def _ops_cache(mesh: ExtrudedMesh) -> Operators:
+    key = id(mesh)
+    ops = _OPS.get(key)
+    if ops is None or ops.mesh is not mesh:
+        ops = Operators(mesh)
+        _OPS[key] = ops
+    return ops
+
+
+def _check_positive(name: str, value: float, unit: str) -> float:
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value!r}: must be a finite number > 0 ({unit})")
+    return float(value)
+
+
+class NavierStokes:
+    """BDF/EXT time stepper. ``u`` is (3, n2, nz) on the free velocity nodes (um/s), ``p`` is
+    on the Gauss points (um^2/s^2, rho = 1)."""
+
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
+                 forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
+        self.ops = _operators(mesh)
+        self.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
+        self.dt = _check_positive("dt", dt, "time step, s")
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
+        if order not in BDF:
+            raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
+        if not (0 < cfl_max <= 2.0):
+            raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
+        self.scheme, self.order = scheme, int(order)
+        self.convection = bool(convection) and scheme != "quasi_steady"
+        self.cfl_max = float(cfl_max)
+        self.forcing = np.asarray(forcing, dtype=float).reshape(3)
+        if not np.all(np.isfinite(self.forcing)):
+            raise ValueError("forcing: must be finite (um/s^2)")
+        ops = self.ops
+        m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+        # CFL in reference coordinates (Nek5000 style): dt * max(|u.grad r| + |u.grad s| +
+        # |u.grad t|) / dr_min, with the contravariant metric at every GLL point
+        z = element_basis(ops.N)["z"]
+        ext = (slice(None), slice(None), slice(None), None, None)
+        self._metric = tuple(a[ext] / m2.jac[ext] for a in (m2.ys, m2.xs, m2.yr, m2.xr))
+        self._dtdz = (1.0 / mz.jac)[None, None, None, :, None]
+        self._dr_min = float(z[1] - z[0])
+        self.t = 0.0
+        self.nstep = 0
+        self.u = ops.zeros_u()
+        self.p = ops.zeros_p()
+        self._u_hist: list[np.ndarray] = []
+        self._n_hist: list[np.ndarray] = []
+        self.cfl = 0.0
+        self._stokes: dict[float, StokesSolver] = {}
+
+    # -- state ------------------------------------------------------------------------------
+    def set_state(self, u: np.ndarray, p: np.ndarray | None = None, t: float = 0.0) -> None:
+        """Start from velocity u (3, n2, nz) and pressure p; the BDF history restarts."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != self.u.shape:
+            raise ValueError(f"u: shape {u.shape}, expected {self.u.shape}")
+        self.u = u.copy()
+        self.p = self.ops.zeros_p() if p is None else np.asarray(p, dtype=float).copy()
+        self.t = float(t)
+        self._u_hist, self._n_hist = [], []
+
+    def get_state(self) -> dict:
+        """A snapshot (copies) from which ``restore`` continues identically."""
+        return {"u": self.u.copy(), "p": self.p.copy(), "t": self.t, "nstep": self.nstep,
+                "u_hist": [a.copy() for a in self._u_hist],
+                "n_hist": [a.copy() for a in self._n_hist]}
+
+    def restore(self, state: dict) -> None:
+        self.u, self.p = state["u"].copy(), state["p"].copy()
+        self.t, self.nstep = float(state["t"]), int(state["nstep"])
+        self._u_hist = [a.copy() for a in state["u_hist"]]
+        self._n_hist = [a.copy() for a in state["n_hist"]]
+
+    # -- physics ----------------------------------------------------------------------------
+    def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
+        """Assembled -(u . grad) u and the CFL number dt * max |u_i| / h."""
+        ops = self.ops
+        ul = ops.to_local(u)
+        g = ops.gradient_local(ul)  # (3, 3, E2, a, b, Kz, c)
+        adv = np.einsum("jeabkc,ijeabkc->ieabkc", ul, g)
+        return -ops.assemble(adv), self._cfl_local(ul)
+
+    def _cfl_local(self, ul: np.ndarray) -> float:
+        ys, xs, yr, xr = self._metric
+        ur = ys * ul[0] - xs * ul[1]
+        us = -yr * ul[0] + xr * ul[1]
+        speed = np.abs(ur) + np.abs(us) + np.abs(ul[2] * self._dtdz)
+        return float(self.dt * speed.max() / self._dr_min)
+
+    def cfl_number(self, u: np.ndarray | None = None) -> float:
+        """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points."""
+        return self._cfl_local(self.ops.to_local(self.u if u is None else u))
+
+    def _stokes_solver(self, h2: float) -> StokesSolver:
+        s = self._stokes.get(h2)
+        if s is None:
+            s = StokesSolver(self.ops, self.nu, h2)
+            self._stokes[h2] = s
+        return s
+
+    def step(self, body_force: np.ndarray | None = None, load: np.ndarray | None = None
+             ) -> np.ndarray:
+        """Advance one time step. ``body_force``: (3, E2, N+1, N+1, Kz, N+1) at the GLL points
+        (um/s^2), ``load``: assembled (3, n2, nz). Both act at the new time level."""
+        ops = self.ops
+        F = ops.B[None] * self.forcing[:, None, None]
+        if body_force is not None:
+            F = F + ops.assemble(np.asarray(body_force, dtype=float))
+        if load is not None:
+            F = F + load
+        if not np.all(np.isfinite(F)):
+            raise ValueError(f"step {self.nstep + 1}: body force contains NaN or infinite values")
+        if self.scheme == "quasi_steady":
+            self.u, self.p = self._stokes_solver(0.0).solve(F, p0=self.p)
+            return self._finish()
+        k = min(self.order, len(self._u_hist) + 1)
+        b0, bs, es = BDF[k]
+        hist_u = [self.u] + self._u_hist[: k - 1]
+        rhs = F + ops.B[None] * (sum(b * h for b, h in zip(bs, hist_u)) / self.dt)
+        if self.convection:
+            Nc, self.cfl = self.convective_load(self.u)
+            if self.cfl > self.cfl_max:
+                dt_ok = self.dt * self.cfl_max / self.cfl
+                raise CFLError(
+                    f"dt={self.dt:.4g} exceeds the convective stability limit at step "
+                    f"{self.nstep + 1} (t={self.t:.4g}): CFL={self.cfl:.3g} > cfl_max="
+                    f"{self.cfl_max}; use dt <= {dt_ok:.3g}")
+            hist_n = [Nc] + self._n_hist[: k - 1]
+            rhs = rhs + sum(e * h for e, h in zip(es, hist_n))
+            self._n_hist = hist_n[: self.order - 1]
+        self._u_hist = hist_u[: self.order - 1]
+        h2 = b0 / self.dt
+        if self.scheme == "coupled":
+            self.u, self.p = self._stokes_solver(h2).solve(rhs, p0=self.p)
+        else:
+            H = cached("helmholtz", ops, self.nu, h2)
+            E = cached("pressure", ops)
+            us = H.solve(rhs + ops.divergence_T(self.p))
+            dp = E.solve(-h2 * ops.divergence(us))
+            self.u = us + ops.divergence_T(dp) / (h2 * ops.B[None])
+            self.p = self.p + dp
+        return self._finish()
+
+    def _finish(self) -> np.ndarray:
+        self.nstep += 1
+        self.t += self.dt
+        if not (np.all(np.isfinite(self.u)) and np.all(np.isfinite(self.p))):
+            raise SimulationBlowUpError(
+                f"the flow blew up at step {self.nstep} (t={self.t:.4g}): non-finite velocity "
+                f"or pressure (last CFL {self.cfl:.3g}); reduce dt or the forcing")
+        return self.u
+
+    def run(self, n_steps: int) -> np.ndarray:
+        for _ in range(int(n_steps)):
+            self.step()
+        return self.u
+
+    def flux(self) -> float:
+        """Q = (1/L1) int u1 dV (um^3/s)."""
+        return self.ops.flux_volume(self.u)
+
+
+def solve_stokes(mesh: ExtrudedMesh | Operators, nu: float,
+                 forcing: Sequence[float] = (0.0, 0.0, 0.0), body_force: np.ndarray | None = None,
+                 load: np.ndarray | None = None, rtol: float = 1e-12
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Steady Stokes: -nu lap u + grad p = f, div u = 0. Returns (u, p)."""
+    ops = _operators(mesh)
+    F = ops.B[None] * np.asarray(forcing, dtype=float).reshape(3)[:, None, None]
+    if body_force is not None:
+        F = F + ops.assemble(np.asarray(body_force, dtype=float))
+    if load is not None:
+        F = F + load
+    return StokesSolver(ops, nu, 0.0, rtol=rtol).solve(F)

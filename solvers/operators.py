@@ -1,0 +1,331 @@
+"""Assembled spectral-element operators on an extruded mesh (PN-PN-2).
+
+Velocity: continuous, GLL nodes of order N, free (non-wall) nodes only; a component is an array
+of shape ``(n2, nz)`` = (free x1-x2 nodes, free x3 nodes). Pressure: discontinuous, Lagrange basis
+on the (N-1)^3 Gauss points of each element, shape ``(np2, npz)``.
+
+Everything 3D is a Kronecker product of x1-x2 and x3 factors (the mesh is an extrusion):
+
+- mass        B = B2 (x) Bz                          (diagonal, GLL quadrature)
+- stiffness   A = A2 (x) Bz + B2 (x) Az
+- divergence  D = [D2x (x) Jz, D2y (x) Jz, J2 (x) Dz]  (weak: (q, div v))
+- pressure    E = D B^-1 D^T = E2 (x) Mz + M2 (x) Ez
+
+The divergence is integrated exactly (Gauss rules of ceil((3N-2)/2) points in x1-x2 and N in x3),
+so D^T 1 = 0 holds on curved elements too: a discretely divergence-free field carries exactly the
+same flux through every element-boundary cross-section, and constants are the exact null space of E.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import scipy.sparse as sp
+
+from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
+from .quadrature import element_basis, gauss, interpolation_matrix
+
+
+def _assemble(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int]
+              ) -> sp.csr_matrix:
+    rows, cols, vals = rows.ravel(), cols.ravel(), vals.ravel()
+    keep = (rows >= 0) & (cols >= 0)
+    return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=shape)
+
+
+def _gather(l2f: np.ndarray, n_free: int) -> sp.csr_matrix:
+    """Sparse (local nodes x free nodes) 0/1 matrix: local values = Q @ free values."""
+    l2f = l2f.ravel()
+    rows = np.arange(l2f.size)
+    keep = l2f >= 0
+    return sp.csr_matrix((np.ones(int(keep.sum())), (rows[keep], l2f[keep])),
+                         shape=(l2f.size, n_free))
+
+
+class Operators1D:
+    """x3 factors on the free nodes of a ``Mesh1D`` (small, dense)."""
+
+    def __init__(self, mz: Mesh1D) -> None:
+        N = mz.N
+        b = element_basis(N)
+        w, D = b["w"], b["D"]
+        zq, wq = gauss(N)  # exact for q (deg N-2) times v (deg N)
+        zp = b["zg"]
+        Iv = interpolation_matrix(b["z"], zq)
+        Ip = interpolation_matrix(zp, zq)
+        K, nf, npz = mz.K, mz.n_free, mz.K * (N - 1)
+        self.mesh = mz
+        self.Q = _gather(mz.l2f, nf)
+        jac = mz.jac
+        self.mass_local = (w[None, :] * jac[:, None])  # (K, N+1)
+        self.B = self.Q.T @ self.mass_local.ravel()
+        Ae = (D.T * w) @ D  # reference stiffness
+        Ae = Ae[None] / jac[:, None, None]
+        l2f = mz.l2f
+        r = np.repeat(l2f[:, :, None], N + 1, axis=2)
+        c = np.repeat(l2f[:, None, :], N + 1, axis=1)
+        self.A = _assemble(r, c, Ae, (nf, nf)).toarray()
+        Je = np.einsum("m,mp,ma->pa", wq, Ip, Iv)[None] * jac[:, None, None]
+        De = np.einsum("m,mp,ma->pa", wq, Ip, Iv @ D)[None].repeat(K, axis=0)
+        prow = (np.arange(K)[:, None] * (N - 1) + np.arange(N - 1)[None, :])
+        pr = np.repeat(prow[:, :, None], N + 1, axis=2)
+        pc = np.repeat(l2f[:, None, :], N - 1, axis=1)
+        self.J = _assemble(pr, pc, Je, (npz, nf)).toarray()
+        self.Dw = _assemble(pr, pc, De, (npz, nf)).toarray()
+        self.mass_p = (b["wg"][None, :] * jac[:, None]).ravel()  # Gauss-point pressure mass
+        Binv = 1.0 / self.B
+        self.Mp = (self.J * Binv) @ self.J.T
+        self.Ep = (self.Dw * Binv) @ self.Dw.T
+        self.deriv_local = D[None] / jac[:, None, None]  # d/dx3 on each element's nodes
+        self.n_free, self.n_p = nf, npz
+
+
+class Operators2D:
+    """x1-x2 factors on the free nodes of a ``Mesh2D`` (sparse)."""
+
+    def __init__(self, m2: Mesh2D) -> None:
+        N, E = m2.N, m2.E
+        b = element_basis(N)
+        w, D = b["w"], b["D"]
+        self.mesh = m2
+        nf = m2.n_free
+        self.Q = _gather(m2.l2f, nf)
+        self.B = self.Q.T @ m2.mass.ravel()
+        # stiffness: grad phi = (1/J)[ys d_r - yr d_s, -xs d_r + xr d_s]
+        W = w[:, None] * w[None, :]
+        J = m2.jac
+        grr = W * (m2.ys**2 + m2.xs**2) / J
+        gss = W * (m2.yr**2 + m2.xr**2) / J
+        grs = -W * (m2.ys * m2.yr + m2.xs * m2.xr) / J
+        n1 = N + 1
+        I1 = np.eye(n1)
+        Dr = np.einsum("ia,jb->ijab", D, I1).reshape(n1 * n1, n1 * n1)
+        Ds = np.einsum("ia,jb->ijab", I1, D).reshape(n1 * n1, n1 * n1)
+        g = lambda a: a.reshape(E, -1, 1)  # noqa: E731
+        DrT, DsT = Dr.T, Ds.T
+        Ae = (DrT @ (g(grr) * Dr) + DsT @ (g(gss) * Ds) + DrT @ (g(grs) * Ds)
+              + DsT @ (g(grs) * Dr))
+        l2f = m2.l2f.reshape(E, -1)
+        nl = n1 * n1
+        rows = np.repeat(l2f[:, :, None], nl, axis=2)
+        cols = np.repeat(l2f[:, None, :], nl, axis=1)
+        self.A = _assemble(rows, cols, Ae, (nf, nf))
+        # divergence factors, integrated exactly with M Gauss points per direction
+        M = int(np.ceil((3 * N - 2) / 2))
+        zq, wq = gauss(M)
+        Iv = interpolation_matrix(b["z"], zq)
+        Dv = Iv @ D
+        Ip = interpolation_matrix(b["zg"], zq)
+        at = lambda f: np.einsum("ma,nb,eab->emn", Iv, Iv, f)  # noqa: E731
+        xr, xs, yr, ys = at(m2.xr), at(m2.xs), at(m2.yr), at(m2.ys)
+        Wq = wq[:, None] * wq[None, :]
+        jq = (xr * ys - xs * yr) * Wq
+        opt = {"optimize": True}
+        D2x = (np.einsum("mp,nq,emn,ma,nb->epqab", Ip, Ip, ys * Wq, Dv, Iv, **opt)
+               - np.einsum("mp,nq,emn,ma,nb->epqab", Ip, Ip, yr * Wq, Iv, Dv, **opt))
+        D2y = (np.einsum("mp,nq,emn,ma,nb->epqab", Ip, Ip, xr * Wq, Iv, Dv, **opt)
+               - np.einsum("mp,nq,emn,ma,nb->epqab", Ip, Ip, xs * Wq, Dv, Iv, **opt))
+        J2 = np.einsum("mp,nq,emn,ma,nb->epqab", Ip, Ip, jq, Iv, Iv, **opt)
+        npl = (N - 1) ** 2
+        n_p = E * npl
+        prow = np.arange(n_p).reshape(E, npl)
+        pr = np.repeat(prow[:, :, None], nl, axis=2)
+        pc = np.repeat(l2f[:, None, :], npl, axis=1)
+        shape = (n_p, nf)
+        self.Dx = _assemble(pr, pc, D2x.reshape(E, npl, nl), shape)
+        self.Dy = _assemble(pr, pc, D2y.reshape(E, npl, nl), shape)
+        self.J = _assemble(pr, pc, J2.reshape(E, npl, nl), shape)
+        self.mass_p = m2.mass_g.ravel()  # Gauss-point pressure mass (diagonal approximation)
+        Binv = sp.diags(1.0 / self.B)
+        self.Ep = (self.Dx @ Binv @ self.Dx.T + self.Dy @ Binv @ self.Dy.T).tocsc()
+        self.Mp = (self.J @ Binv @ self.J.T).tocsc()
+        self.n_free, self.n_p = nf, n_p
+        # local derivative metric (at GLL points)
+        self.D = D
+
+
+def _fingerprint(mesh: ExtrudedMesh) -> str:
+    h = hashlib.sha1()
+    m2, mz = mesh.mesh2d, mesh.meshz
+    for arr in (m2.X, m2.Y, mz.breakpoints):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    h.update(repr((m2.N, m2.periodic, mz.periodic)).encode())
+    return h.hexdigest()
+
+
+class Operators:
+    """All 3D operators of an ``ExtrudedMesh``. Fields: velocity ``u`` of shape
+    ``(3, n2, nz)`` on free nodes, pressure ``p`` of shape ``(np2, npz)``."""
+
+    def __init__(self, mesh: ExtrudedMesh) -> None:
+        self.mesh = mesh
+        self.o2 = Operators2D(mesh.mesh2d)
+        self.oz = Operators1D(mesh.meshz)
+        self.key = _fingerprint(mesh)
+        self.N = mesh.N
+        self.shape_u = (self.o2.n_free, self.oz.n_free)
+        self.shape_p = (self.o2.n_p, self.oz.n_p)
+        self.B = np.outer(self.o2.B, self.oz.B)
+        self.mass_p = np.outer(self.o2.mass_p, self.oz.mass_p)
+        m2, _mz = mesh.mesh2d, mesh.meshz
+        self.fully_periodic = all(mesh.periodic)
+        self.mass_local = np.einsum("eab,kc->eabkc", m2.mass, self.oz.mass_local)
+
+    # -- basic algebra ---------------------------------------------------------------------
+    def zeros_u(self) -> np.ndarray:
+        return np.zeros((3, *self.shape_u))
+
+    def zeros_p(self) -> np.ndarray:
+        return np.zeros(self.shape_p)
+
+    def stiffness(self, u: np.ndarray) -> np.ndarray:
+        """A u for a scalar field ``(n2, nz)`` or a stack ``(..., n2, nz)``."""
+        o2, oz = self.o2, self.oz
+        flat = u.reshape(-1, *self.shape_u)
+        out = np.empty_like(flat)
+        for i, f in enumerate(flat):
+            out[i] = (o2.A @ f) * oz.B[None, :] + o2.B[:, None] * (f @ oz.A.T)
+        return out.reshape(u.shape)
+
+    def divergence(self, u: np.ndarray) -> np.ndarray:
+        """Weak divergence D u: ``(q_k, div u)`` for every pressure basis function."""
+        o2, oz = self.o2, self.oz
+        return (o2.Dx @ u[0] + o2.Dy @ u[1]) @ oz.J.T + (o2.J @ u[2]) @ oz.Dw.T
+
+    def divergence_T(self, p: np.ndarray) -> np.ndarray:
+        """D^T p: the weak pressure gradient, ``(p, div v)`` for every velocity basis v."""
+        o2, oz = self.o2, self.oz
+        pJ = p @ oz.J
+        return np.stack([o2.Dx.T @ pJ, o2.Dy.T @ pJ, o2.J.T @ (p @ oz.Dw)])
+
+    def pressure_divergence(self, u: np.ndarray) -> np.ndarray:
+        """The divergence of u at the pressure (Gauss) points: (Gauss mass)^-1 D u."""
+        return self.divergence(u) / self.mass_p
+
+    # -- local (element) representation ----------------------------------------------------
+    def to_local(self, f: np.ndarray) -> np.ndarray:
+        """Free-node field(s) ``(..., n2, nz)`` -> element nodes ``(..., E2, N+1, N+1, Kz, N+1)``
+        (zero on walls)."""
+        o2, oz = self.o2, self.oz
+        m2, mz, n1 = self.mesh.mesh2d, self.mesh.meshz, self.N + 1
+        lead = f.shape[:-2]
+        flat = f.reshape(-1, *self.shape_u)
+        out = np.stack([o2.Q @ (g @ oz.Q.T) for g in flat])
+        return out.reshape(*lead, m2.E, n1, n1, mz.K, n1)
+
+    def assemble(self, f_local: np.ndarray, weighted: bool = True) -> np.ndarray:
+        """Integrate element-node values against the velocity basis: ``sum B_local f`` scattered
+        to the free nodes (``weighted=False``: plain scatter-add). Accepts ``(..., E2, N+1, N+1,
+        Kz, N+1)``."""
+        o2, oz = self.o2, self.oz
+        lead = f_local.shape[:-5]
+        g = f_local * self.mass_local if weighted else f_local
+        flat = g.reshape(-1, o2.Q.shape[0], oz.Q.shape[0])
+        out = np.stack([o2.Q.T @ (h @ oz.Q) for h in flat])
+        return out.reshape(*lead, *self.shape_u)
+
+    def gradient_local(self, f_local: np.ndarray) -> np.ndarray:
+        """Gradient of element-node field(s) ``(..., E2, n1, n1, Kz, n1)`` -> ``(..., 3, ...)``
+        at the GLL points."""
+        m2 = self.mesh.mesh2d
+        D = self.o2.D
+        fr = np.einsum("ia,...eabkc->...eibkc", D, f_local)
+        fs = np.einsum("jb,...eabkc->...eajkc", D, f_local)
+        ext = (slice(None), slice(None), slice(None), None, None)
+        J = m2.jac[ext]
+        dx = (m2.ys[ext] * fr - m2.yr[ext] * fs) / J
+        dy = (-m2.xs[ext] * fr + m2.xr[ext] * fs) / J
+        dz = np.einsum("kic,...eabkc->...eabki", self.oz.deriv_local, f_local)
+        return np.stack([dx, dy, dz], axis=-6)
+
+    def velocity_gradient(self, u: np.ndarray) -> np.ndarray:
+        """``grad_u[i, j] = d u_i / d x_j`` at every element GLL point (1/s)."""
+        return self.gradient_local(self.to_local(u))
+
+    def vorticity(self, u: np.ndarray) -> np.ndarray:
+        """curl u at the element GLL points, shape ``(3, E2, n1, n1, Kz, n1)`` (1/s)."""
+        g = self.velocity_gradient(u)
+        return np.stack([g[2, 1] - g[1, 2], g[0, 2] - g[2, 0], g[1, 0] - g[0, 1]])
+
+    def strain_rate(self, u: np.ndarray) -> np.ndarray:
+        """e_ij = (du_i/dx_j + du_j/dx_i)/2 at the element GLL points (1/s)."""
+        g = self.velocity_gradient(u)
+        return 0.5 * (g + np.swapaxes(g, 0, 1))
+
+    def coordinates_local(self) -> np.ndarray:
+        """(3, E2, n1, n1, Kz, n1) coordinates of the element GLL points (micrometres)."""
+        m2, mz = self.mesh.mesh2d, self.mesh.meshz
+        sh = (m2.E, self.N + 1, self.N + 1, mz.K, self.N + 1)
+        x = np.broadcast_to(m2.x[:, :, :, None, None], sh)
+        y = np.broadcast_to(m2.y[:, :, :, None, None], sh)
+        z = np.broadcast_to(mz.x_local[None, None, None], sh)
+        return np.stack([x, y, z])
+
+    def free_coordinates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Coordinates (x1, x2, x3) of the free velocity nodes, each broadcast to (n2, nz)."""
+        m2, mz = self.mesh.mesh2d, self.mesh.meshz
+        sh = self.shape_u
+        return (np.broadcast_to(m2.x_free[:, None], sh), np.broadcast_to(m2.y_free[:, None], sh),
+                np.broadcast_to(mz.x_free[None, :], sh))
+
+    def interpolate_free(self, func) -> np.ndarray:
+        """Evaluate ``func(x1, x2, x3)`` (scalar or stacked components) at the free nodes."""
+        return np.asarray(func(*self.free_coordinates()), dtype=float)
+
+    def pressure_points(self) -> np.ndarray:
+        """(3, np2, npz) coordinates of the pressure (Gauss) points."""
+        m2, mz = self.mesh.mesh2d, self.mesh.meshz
+        b = element_basis(self.N)
+        Ig = b["Ig"]
+        xg = np.einsum("ia,jb,eab->eij", Ig, Ig, m2.x).reshape(-1)
+        yg = np.einsum("ia,jb,eab->eij", Ig, Ig, m2.y).reshape(-1)
+        zg = (mz.breakpoints[:-1, None] + (b["zg"][None] + 1) * mz.jac[:, None]).ravel()
+        sh = (xg.size, zg.size)
+        return np.stack([np.broadcast_to(xg[:, None], sh), np.broadcast_to(yg[:, None], sh),
+                         np.broadcast_to(zg[None, :], sh)])
+
+    # -- fluxes ----------------------------------------------------------------------------
+    def flux_volume(self, u: np.ndarray) -> float:
+        """Q = (1/L1) * integral of u1 over the domain (um^3/s)."""
+        return float(np.sum(self.B * u[0]) / self.mesh.L1)
+
+    def flux_section(self, u: np.ndarray, x1: float) -> float:
+        """Q through the cross-section x1 = const (um^3/s), integrated exactly for the discrete
+        field (x1 = const is a reference line r = r_c in every element of one column)."""
+        m2, _mz = self.mesh.mesh2d, self.mesh.meshz
+        if m2.columns is None:
+            raise ValueError("flux_section needs a column-structured x1-x2 mesh")
+        bx = m2.columns
+        L = bx[-1] - bx[0]
+        c = bx[0] + (x1 - bx[0]) % L if m2.periodic[0] else float(x1)
+        if not (bx[0] <= c <= bx[-1]):
+            raise ValueError(f"x1={x1}: cross-section must lie in [{bx[0]}, {bx[-1]}]")
+        col = int(min(np.searchsorted(bx, c, side="right") - 1, bx.size - 2))
+        b = element_basis(self.N)
+        z, w = b["z"], b["w"]
+        xn = m2.X[col * self.N:(col + 1) * self.N + 1, 0]
+        r = _invert_1d(z, xn, c)
+        lr = interpolation_matrix(z, [r])[0]
+        els = np.nonzero(m2.elem_col == col)[0]
+        ul = self.to_local(u[0])[els]  # (ne, a, b, K, c)
+        line = np.einsum("a,eabkc->ebkc", lr, ul)
+        ys = np.einsum("a,eab->eb", lr, m2.ys[els])
+        wz = self.oz.mass_local  # (K, c)
+        return float(np.einsum("ebkc,eb,b,kc->", line, ys, w, wz))
+
+
+def _invert_1d(z: np.ndarray, xn: np.ndarray, c: float) -> float:
+    """Solve x(r) = c for the Lagrange interpolant through (z, xn), r in [-1, 1]."""
+    from .quadrature import derivative_matrix
+    D = derivative_matrix(z)
+    dx = D @ xn
+    r = -1.0 + 2.0 * (c - xn[0]) / (xn[-1] - xn[0])
+    for _ in range(50):
+        l = interpolation_matrix(z, [r])[0]
+        f = l @ xn - c
+        step = f / (l @ dx)
+        r = float(np.clip(r - step, -1.0, 1.0))
+        if abs(step) < 1e-15:
+            break
+    return r

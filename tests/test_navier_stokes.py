@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from solvers.exact import taylor_green
+from solvers.mesh import box_mesh
+from solvers.navier_stokes import CFLError, NavierStokes, SimulationBlowUpError
+from solvers.operators import Operators
+
+
+@pytest.fixture(scope="module")
+def tg_ops():
+    return Operators(box_mesh((2 * np.pi, 2 * np.pi, 1.0), (4, 4, 1), 12,
+                              periodic=(True, True, True)))
+
+
+def _tg_error(ops, n, T=0.25, nu=0.1, scheme="projection"):
+    P = ops.pressure_points()
+    _, p0 = taylor_green(*P, 0.0, nu)
+    u0, _ = taylor_green(*ops.free_coordinates(), 0.0, nu)
+    ns = NavierStokes(ops, nu, T / n, scheme=scheme)
+    ns.set_state(u0, p0 - np.sum(ops.mass_p * p0) / ops.mass_p.sum())
+    ns.run(n)
+    ue, _ = taylor_green(*ops.free_coordinates(), T, nu)
+    return float(np.abs(ns.u - ue).max())
+
+
+def test_bdf2_second_order_in_dt(tg_ops):
+    n = np.array([16, 32, 64])
+    e = np.array([_tg_error(tg_ops, k) for k in n])
+    rate = -np.polyfit(np.log(1.0 / n), np.log(e), 1)[0] * -1
+    assert abs(rate - 2) < 0.2, (e, rate)
+
+
+def test_coupled_scheme_matches_projection(tg_ops):
+    assert abs(_tg_error(tg_ops, 16, scheme="coupled") - _tg_error(tg_ops, 16)) < 1e-7
+
+
+def test_cfl_monitor_refuses_large_dt(tg_ops):
+    u0, _ = taylor_green(*tg_ops.free_coordinates(), 0.0, 0.1)
+    ns = NavierStokes(tg_ops, 0.1, 0.5)
+    ns.set_state(u0)
+    with pytest.raises(CFLError, match="dt=0.5 exceeds the convective stability limit"):
+        ns.step()
+
+
+def test_blow_up_is_reported():
+    ops = Operators(box_mesh((2.0, 2.0, 2.0), (1, 1, 1), 3))
+    ns = NavierStokes(ops, 1.0, 0.01, convection=False)
+    u = ops.zeros_u()
+    u[0, 0, 0] = np.inf
+    ns.set_state(u)
+    with pytest.raises(SimulationBlowUpError, match="step 1"):
+        ns.step()
+
+
+@pytest.mark.parametrize("kw, match", [({"dt": 0.0}, "dt=0.0"), ({"dt": -1.0}, "dt=-1.0"),
+                                       ({"nu": 0.0}, "nu=0.0"), ({"scheme": "x"}, "scheme")])
+def test_bad_parameters(kw, match):
+    ops = Operators(box_mesh((2.0, 2.0, 2.0), (1, 1, 1), 3))
+    args = {"nu": 1.0, "dt": 0.1, **kw}
+    with pytest.raises(ValueError, match=match):
+        NavierStokes(ops, **args)
+
+
+def test_quasi_steady_mode_is_steady_stokes():
+    ops = Operators(box_mesh((2.0, 6.0, 4.0), (1, 3, 2), 6))
+    ns = NavierStokes(ops, 1000.0, 0.01, scheme="quasi_steady", forcing=(1.0, 0, 0))
+    u1 = ns.step().copy()
+    u2 = ns.step()
+    assert np.abs(u2 - u1).max() < 1e-12 * np.abs(u1).max()
+    assert ns.flux() > 0
+
+
+def test_snapshot_restore_continues_identically():
+    ops = Operators(box_mesh((4.0, 2.0, 2.0), (2, 1, 1), 4))
+    ns = NavierStokes(ops, 1.0, 0.01, forcing=(1.0, 0.0, 0.0))
+    ns.run(3)
+    snap = ns.get_state()
+    a = ns.run(4).copy()
+    ns.restore(snap)
+    np.testing.assert_array_equal(ns.run(4), a)
