@@ -44,43 +44,36 @@ def clear_cache() -> None:
 
 
 class _ModeSolver:
-    """Per-mode factorizations of 2D matrices ``S_k = P + c_k Q`` (P, Q sparse symmetric)."""
-
-    dense_limit = 1200  # below this size a dense inverse per mode is faster than LU solves
+    """Factorization of the 2D matrices ``S_k = P + c_k Q`` (P, Q sparse symmetric) of all x3
+    modes as one block-diagonal sparse LU: one triangular solve per call instead of one per mode
+    (measured 15-20% faster at N = 6)."""
 
     def __init__(self, P: sp.spmatrix, Qm: sp.spmatrix, c: np.ndarray, singular: np.ndarray
                  ) -> None:
-        n = P.shape[0]
-        self.n = n
+        self.n = P.shape[0]
         self.singular = singular
-        self.dense = n <= self.dense_limit
-        P = sp.csc_matrix(P)
-        Qm = sp.csc_matrix(Qm)
-        self.factors = []
-        inv = []
+        P, Qm = sp.csc_matrix(P), sp.csc_matrix(Qm)
+        blocks = []
         for k, ck in enumerate(c):
-            S = (P + ck * Qm).tolil() if singular[k] else (P + ck * Qm)
+            S = P + ck * Qm
             if singular[k]:  # pin unknown 0
+                S = S.tolil()
                 S[0, :] = 0.0
                 S[:, 0] = 0.0
                 S[0, 0] = 1.0
-            S = sp.csc_matrix(S)
-            if self.dense:
-                inv.append(np.linalg.inv(S.toarray()))
-            else:
-                self.factors.append(spla.splu(S, permc_spec="MMD_AT_PLUS_A"))
-        if self.dense:
-            self.inv = np.ascontiguousarray(np.stack(inv))  # (nk, n, n)
+            blocks.append(S)
+        # measured: SuperLU's default COLAMD ordering is several times slower here, and dense
+        # inverses lose to these sparse solves already at n ~ 500
+        self.lu = spla.splu(sp.block_diag(blocks, format="csc"), permc_spec="MMD_AT_PLUS_A")
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """rhs of shape (nk, n, m): mode k solved with matrix k."""
-        rhs = rhs.copy()
+        rhs = np.array(rhs, dtype=float)
         for k in np.nonzero(self.singular)[0]:
             rhs[k] -= rhs[k].mean(axis=0)
             rhs[k, 0] = 0.0
-        if self.dense:
-            return np.matmul(self.inv, rhs)
-        return np.stack([lu.solve(r) for lu, r in zip(self.factors, rhs)])
+        nk, n, m = rhs.shape
+        return self.lu.solve(rhs.reshape(nk * n, m)).reshape(nk, n, m)
 
 
 class HelmholtzSolver:
@@ -108,9 +101,9 @@ class HelmholtzSolver:
         lead = f.shape[:-2]
         n2, nz = f.shape[-2:]
         F = f.reshape(-1, n2, nz)
-        ft = np.einsum("mij,jk->kim", F, self.Z)  # (nz modes, n2, m)
+        ft = (F @ self.Z).transpose(2, 1, 0)  # (nz modes, n2, m)
         w = self.modes.solve(ft)
-        u = np.einsum("kim,jk->mij", w, self.Z)
+        u = w.transpose(2, 1, 0) @ self.Z.T
         if self.has_null:
             B = self.ops.B
             u -= (np.sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]

@@ -88,13 +88,7 @@ class NavierStokes:
         if not np.all(np.isfinite(self.forcing)):
             raise ValueError("forcing: must be finite (um/s^2)")
         ops = self.ops
-        m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
-        # CFL in reference coordinates (Nek5000 style): dt * max(|u.grad r| + |u.grad s| +
-        # |u.grad t|) / dr_min, with the contravariant metric at every GLL point
         z = element_basis(ops.N)["z"]
-        ext = (slice(None), slice(None), slice(None), None, None)
-        self._metric = tuple(a[ext] / m2.jac[ext] for a in (m2.ys, m2.xs, m2.yr, m2.xr))
-        self._dtdz = (1.0 / mz.jac)[None, None, None, :, None]
         self._dr_min = float(z[1] - z[0])
         self.t = 0.0
         self.nstep = 0
@@ -130,23 +124,15 @@ class NavierStokes:
 
     # -- physics ----------------------------------------------------------------------------
     def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
-        """Assembled -(u . grad) u and the CFL number dt * max |u_i| / h."""
-        ops = self.ops
-        ul = ops.to_local(u)
-        g = ops.gradient_local(ul)  # (3, 3, E2, a, b, Kz, c)
-        adv = np.einsum("jeabkc,ijeabkc->ieabkc", ul, g)
-        return -ops.assemble(adv), self._cfl_local(ul)
-
-    def _cfl_local(self, ul: np.ndarray) -> float:
-        ys, xs, yr, xr = self._metric
-        ur = ys * ul[0] - xs * ul[1]
-        us = -yr * ul[0] + xr * ul[1]
-        speed = np.abs(ur) + np.abs(us) + np.abs(ul[2] * self._dtdz)
-        return float(self.dt * speed.max() / self._dr_min)
+        """Assembled -(u . grad) u and the CFL number (see ``cfl_number``)."""
+        adv, speed = self.ops.advection_local(self.ops.to_local(u))
+        return -self.ops.assemble(adv), float(self.dt * speed.max() / self._dr_min)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
-        """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points."""
-        return self._cfl_local(self.ops.to_local(self.u if u is None else u))
+        """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points
+        (Nek5000's definition: reference coordinates, dr_min the closest GLL spacing)."""
+        _, speed = self.ops.advection_local(self.ops.to_local(self.u if u is None else u))
+        return float(self.dt * speed.max() / self._dr_min)
 
     def _stokes_solver(self, h2: float) -> StokesSolver:
         s = self._stokes.get(h2)

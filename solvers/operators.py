@@ -171,6 +171,17 @@ class Operators:
         m2, _mz = mesh.mesh2d, mesh.meshz
         self.fully_periodic = all(mesh.periodic)
         self.mass_local = np.einsum("eab,kc->eabkc", m2.mass, self.oz.mass_local)
+        self._Qz = self.oz.Q.toarray()
+        self._Qz_T = np.ascontiguousarray(self._Qz.T)
+        self._nlz = self._Qz.shape[0]
+        self.o2.QT = self.o2.Q.T.tocsr()
+        ext = (slice(None), slice(None), slice(None), None, None)
+        J = m2.jac[ext]
+        # d/dx1 = (ys d_r - yr d_s)/J, d/dx2 = (-xs d_r + xr d_s)/J at the GLL points
+        self._gxr, self._gxs = m2.ys[ext] / J, -m2.yr[ext] / J
+        self._gyr, self._gys = -m2.xs[ext] / J, m2.xr[ext] / J
+        self._Dz_T = np.ascontiguousarray(self.o2.D.T)
+        self._dtdz = (1.0 / mesh.meshz.jac)[:, None]  # dt/dx3 per x3 element, as (Kz, 1)
 
     # -- basic algebra ---------------------------------------------------------------------
     def zeros_u(self) -> np.ndarray:
@@ -207,37 +218,58 @@ class Operators:
     def to_local(self, f: np.ndarray) -> np.ndarray:
         """Free-node field(s) ``(..., n2, nz)`` -> element nodes ``(..., E2, N+1, N+1, Kz, N+1)``
         (zero on walls)."""
-        o2, oz = self.o2, self.oz
         m2, mz, n1 = self.mesh.mesh2d, self.mesh.meshz, self.N + 1
         lead = f.shape[:-2]
-        flat = f.reshape(-1, *self.shape_u)
-        out = np.stack([o2.Q @ (g @ oz.Q.T) for g in flat])
+        n2, nz = self.shape_u
+        g = f.reshape(-1, n2, nz) @ self._Qz_T  # (m, n2, nlz)
+        m = g.shape[0]
+        h = self.o2.Q @ g.transpose(1, 0, 2).reshape(n2, -1)  # (nl2, m * nlz)
+        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2)
         return out.reshape(*lead, m2.E, n1, n1, mz.K, n1)
 
     def assemble(self, f_local: np.ndarray, weighted: bool = True) -> np.ndarray:
         """Integrate element-node values against the velocity basis: ``sum B_local f`` scattered
         to the free nodes (``weighted=False``: plain scatter-add). Accepts ``(..., E2, N+1, N+1,
         Kz, N+1)``."""
-        o2, oz = self.o2, self.oz
         lead = f_local.shape[:-5]
         g = f_local * self.mass_local if weighted else f_local
-        flat = g.reshape(-1, o2.Q.shape[0], oz.Q.shape[0])
-        out = np.stack([o2.Q.T @ (h @ oz.Q) for h in flat])
+        nl2 = self.o2.Q.shape[0]
+        g = g.reshape(-1, nl2, self._nlz)
+        m = g.shape[0]
+        h = self.o2.QT @ g.transpose(1, 0, 2).reshape(nl2, -1)  # (n2, m * nlz)
+        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2) @ self._Qz
         return out.reshape(*lead, *self.shape_u)
 
     def gradient_local(self, f_local: np.ndarray) -> np.ndarray:
         """Gradient of element-node field(s) ``(..., E2, n1, n1, Kz, n1)`` -> ``(..., 3, ...)``
         at the GLL points."""
-        m2 = self.mesh.mesh2d
         D = self.o2.D
-        fr = np.einsum("ia,...eabkc->...eibkc", D, f_local)
-        fs = np.einsum("jb,...eabkc->...eajkc", D, f_local)
-        ext = (slice(None), slice(None), slice(None), None, None)
-        J = m2.jac[ext]
-        dx = (m2.ys[ext] * fr - m2.yr[ext] * fs) / J
-        dy = (-m2.xs[ext] * fr + m2.xr[ext] * fs) / J
-        dz = np.einsum("kic,...eabkc->...eabki", self.oz.deriv_local, f_local)
-        return np.stack([dx, dy, dz], axis=-6)
+        n1 = self.N + 1
+        sh = f_local.shape
+        f = f_local.reshape(-1, n1, n1 * self._nlz)
+        fr = (D @ f).reshape(sh)  # d/dr
+        fs = (D @ f.reshape(-1, n1, self._nlz)).reshape(sh)  # d/ds
+        dx = self._gxr * fr + self._gxs * fs
+        dy = self._gyr * fr + self._gys * fs
+        return np.stack([dx, dy, self._dz(f_local)], axis=-6)
+
+    def _dz(self, f_local: np.ndarray) -> np.ndarray:
+        return (f_local @ self._Dz_T) * self._dtdz
+
+    def advection_local(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u . grad) u at the element GLL points for local velocity ``ul`` (3, E2, n1, n1, Kz,
+        n1), and the reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (for the CFL)."""
+        D = self.o2.D
+        n1 = self.N + 1
+        sh = ul.shape
+        Ur = ul[0] * self._gxr + ul[1] * self._gyr  # u . grad r
+        Us = ul[0] * self._gxs + ul[1] * self._gys
+        f = ul.reshape(-1, n1, n1 * self._nlz)
+        fr = (D @ f).reshape(sh)
+        fs = (D @ f.reshape(-1, n1, self._nlz)).reshape(sh)
+        Ut = ul[2] * self._dtdz
+        adv = Ur * fr + Us * fs + ul[2] * self._dz(ul)
+        return adv, np.abs(Ur) + np.abs(Us) + np.abs(Ut)
 
     def velocity_gradient(self, u: np.ndarray) -> np.ndarray:
         """``grad_u[i, j] = d u_i / d x_j`` at every element GLL point (1/s)."""
