@@ -140,3 +140,51 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
             "exact_area": _area(L1, W2, cav)}
     return ExtrudedMesh(m2, mz, info=info)
 
+
+
+def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (um) from points Y (n, 3) to the nearest wall of ``mesh`` and the unit normal
+    pointing into the fluid; negative distance: outside the fluid. Periodic directions have no
+    walls. Box meshes and lobed channels (rectangle united with discs, extruded) are known."""
+    Y = np.atleast_2d(np.asarray(Y, dtype=float))
+    n = Y.shape[0]
+    d = np.full(n, np.inf)
+    nrm = np.zeros((n, 3))
+    info = mesh.info
+    m2, mz = mesh.mesh2d, mesh.meshz
+
+    def take(dk: np.ndarray, nk: np.ndarray) -> None:
+        sel = dk < d
+        d[sel] = dk[sel]
+        nrm[sel] = nk[sel]
+
+    if info.get("kind") == "lobed":
+        W2 = info["W2"]
+        dp = W2 / 2 - np.abs(Y[:, 1])
+        npl = np.zeros((n, 3))
+        npl[:, 1] = -np.sign(Y[:, 1])
+        for xc, yc, R in info["cavities"]:
+            rel = Y[:, :2] - np.array([xc, yc])
+            rho = np.hypot(rel[:, 0], rel[:, 1])
+            dd = R - rho
+            better = dd > dp
+            dp = np.where(better, dd, dp)
+            nn = np.zeros((n, 3))
+            nn[:, :2] = -rel / np.maximum(rho, 1e-300)[:, None]
+            npl[better] = nn[better]
+        take(dp, npl)
+    else:
+        for i, (lo, hi, per) in enumerate(((m2.X.min(), m2.X.max(), m2.periodic[0]),
+                                           (m2.Y.min(), m2.Y.max(), m2.periodic[1]))):
+            if not per:
+                e = np.zeros((n, 3))
+                e[:, i] = 1.0
+                take(Y[:, i] - lo, e)
+                take(hi - Y[:, i], -e)
+    if not mz.periodic:
+        lo, hi = mz.breakpoints[0], mz.breakpoints[-1]
+        e = np.zeros((n, 3))
+        e[:, 2] = 1.0
+        take(Y[:, 2] - lo, e)
+        take(hi - Y[:, 2], -e)
+    return d, nrm

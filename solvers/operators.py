@@ -317,6 +317,43 @@ class Operators:
         return np.stack([np.broadcast_to(xg[:, None], sh), np.broadcast_to(yg[:, None], sh),
                          np.broadcast_to(zg[None, :], sh)])
 
+    def evaluate(self, f: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Values of free-node field(s) ``(..., n2, nz)`` at arbitrary points (n, 3) by the
+        elements' own polynomials (column-structured x1-x2 meshes)."""
+        m2, mz = self.mesh.mesh2d, self.mesh.meshz
+        if m2.columns is None:
+            raise ValueError("evaluate needs a column-structured x1-x2 mesh")
+        z = element_basis(self.N)["z"]
+        N = self.N
+        fl = self.to_local(f)  # (..., E2, a, b, K, c)
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        out = np.empty(f.shape[:-2] + (pts.shape[0],))
+        bx = m2.columns
+        for i, (x, y, w) in enumerate(pts):
+            if m2.periodic[0]:
+                x = bx[0] + (x - bx[0]) % (bx[-1] - bx[0])
+            if mz.periodic:
+                w = mz.breakpoints[0] + (w - mz.breakpoints[0]) % mz.length
+            col = int(np.clip(np.searchsorted(bx, x, side="right") - 1, 0, bx.size - 2))
+            r = _invert_1d(z, m2.X[col * N:(col + 1) * N + 1, 0], x)
+            lr = interpolation_matrix(z, [r])[0]
+            els = np.nonzero(m2.elem_col == col)[0]
+            found = None
+            for e in els:
+                ys = lr @ m2.y[e]  # x2 along the line r = const in element e
+                if ys[0] - 1e-12 <= y <= ys[-1] + 1e-12:
+                    found = (e, _invert_1d(z, ys, y))
+                    break
+            k = int(np.clip(np.searchsorted(mz.breakpoints, w, side="right") - 1, 0, mz.K - 1))
+            if found is None or not (mz.breakpoints[0] - 1e-12 <= w <= mz.breakpoints[-1] + 1e-12):
+                raise ValueError(f"point {pts[i]} is outside the mesh")
+            e, s = found
+            t = 2 * (w - mz.breakpoints[k]) / (mz.breakpoints[k + 1] - mz.breakpoints[k]) - 1
+            ls = interpolation_matrix(z, [s])[0]
+            lt = interpolation_matrix(z, [t])[0]
+            out[..., i] = np.einsum("...abc,a,b,c->...", fl[..., e, :, :, k, :], lr, ls, lt)
+        return out
+
     # -- fluxes ----------------------------------------------------------------------------
     def flux_volume(self, u: np.ndarray) -> float:
         """Q = (1/L1) * integral of u1 over the domain (um^3/s)."""

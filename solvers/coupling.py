@@ -1,0 +1,219 @@
+"""Two-way coupling of FCM particles and the spectral-element flow: one call of ``step``
+advances fluid and particles by dt.
+
+Per step, at the particle configuration Y^n: the monopole forces (external + trap + contact +
+penalty restoring) and dipoles (torque part, and the stresslet found by iteration) are spread
+onto the mesh; the fluid advances (any ``NavierStokes`` scheme: BDF2/EXT2 projection, coupled, or
+quasi-steady Stokes for small omega a^2/nu); V, Omega, E are averaged from the new velocity; the
+stresslet iteration repeats the fluid step until |E| < tol |V|/a (a per-particle secant on the
+self-response, starting from Batchelor's S = (20/3) pi mu a^3 E); held particles update their
+restoring force and torque (seed eqs. 8-9); free particles move by AB2, dY/dt = V (seed eq. 7).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .fcm import FCM, torque_dipole
+from .geometry import wall_distance
+from .navier_stokes import NavierStokes
+from .particles import ContactLaw, ParticleError, Particles
+
+DIPOLES = ("none", "torque", "stresslet")
+
+
+@dataclass
+class StepTimings:
+    """Wall-clock seconds accumulated per phase."""
+
+    spread: float = 0.0
+    fluid: float = 0.0
+    average: float = 0.0
+    stresslet_fluid: float = 0.0
+    other: float = 0.0
+    steps: int = 0
+    stresslet_iterations: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class FCMSimulation:
+    """Fluid (``NavierStokes``) plus FCM ``Particles`` on its mesh."""
+
+    def __init__(self, ns: NavierStokes, particles: Particles, dipole: str = "stresslet",
+                 stresslet_tol: float = 0.01, stresslet_maxiter: int = 8,
+                 velocity_floor: float | None = None) -> None:
+        """``dipole``: "none" (monopoles only), "torque" (plus the antisymmetric dipole), or
+        "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a)."""
+        if dipole not in DIPOLES:
+            raise ValueError(f"dipole={dipole!r}: must be one of {DIPOLES}")
+        self.ns, self.p = ns, particles
+        self.fcm = FCM(ns.ops)
+        self.mesh = ns.ops.mesh
+        self.dipole = dipole
+        self.tol, self.maxiter = float(stresslet_tol), int(stresslet_maxiter)
+        self.mu = ns.nu  # rho = 1
+        n = particles.n
+        self.V = np.zeros((n, 3))
+        self.Omega = np.zeros((n, 3))
+        self.E = np.zeros((n, 3, 3))
+        self.S = np.zeros((n, 3, 3))
+        self._V_prev: np.ndarray | None = None
+        self.velocity_floor = velocity_floor
+        m2 = self.mesh.mesh2d
+        self.period = (self.mesh.L1 if m2.periodic[0] else None,
+                       float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
+                       self.mesh.meshz.length if self.mesh.meshz.periodic else None)
+        self.timings = StepTimings()
+        self.power = 0.0
+        self.last_forces = np.zeros((n, 3))
+        self.check_configuration(at_setup=True)
+
+    # -- configuration checks --------------------------------------------------------------
+    def _min_image(self, d: np.ndarray) -> np.ndarray:
+        for i, L in enumerate(self.period):
+            if L:
+                d[..., i] -= L * np.round(d[..., i] / L)
+        return d
+
+    def check_configuration(self, at_setup: bool = False) -> None:
+        """Set-up: no particle overlaps another or a wall. During a run: every centre stays
+        inside the fluid."""
+        Y, a = self.p.Y, self.p.a
+        dist, _ = wall_distance(self.mesh, Y)
+        where = "at set-up" if at_setup else f"at step {self.ns.nstep} (t={self.ns.t:.4g})"
+        for k in range(self.p.n):
+            if dist[k] < 0:
+                raise ParticleError(f"particle {k} at {Y[k]} is outside the fluid {where}")
+            if at_setup and dist[k] < a[k]:
+                raise ParticleError(f"particle {k} at {Y[k]} overlaps a wall {where}: centre "
+                                    f"{dist[k]:.3g} um from it, radius {a[k]:.3g}")
+        if at_setup and self.p.n > 1:
+            d = self._min_image(Y[:, None, :] - Y[None, :, :])
+            r = np.linalg.norm(d, axis=2)
+            i, j = np.triu_indices(self.p.n, 1)
+            bad = r[i, j] < a[i] + a[j]
+            if bad.any():
+                k = int(np.nonzero(bad)[0][0])
+                raise ParticleError(f"particles {i[k]} and {j[k]} overlap {where}: centres "
+                                    f"{r[i[k], j[k]]:.3g} um apart, radii sum "
+                                    f"{a[i[k]] + a[j[k]]:.3g}")
+
+    # -- forces ----------------------------------------------------------------------------
+    def contact_forces(self) -> np.ndarray:
+        law = self.p.contact
+        F = np.zeros((self.p.n, 3))
+        if law is None:
+            return F
+        Y, a = self.p.Y, self.p.a
+        if self.p.n > 1:
+            d = self._min_image(Y[:, None, :] - Y[None, :, :])
+            r = np.linalg.norm(d, axis=2)
+            np.fill_diagonal(r, np.inf)
+            mag = law.pair(r, a[:, None] + a[None, :])
+            F += np.sum(mag[:, :, None] * d / r[:, :, None], axis=1)
+        dist, nrm = wall_distance(self.mesh, Y)
+        F += law.pair(dist, a)[:, None] * nrm
+        return F
+
+    def monopole_forces(self, t: float) -> np.ndarray:
+        p = self.p
+        return (p.external_force(t, self.V) + p.trap_force(self.period) + self.contact_forces()
+                + p.F_restore)
+
+    # -- stepping --------------------------------------------------------------------------
+    def step(self) -> None:
+        ns, p, fcm, T = self.ns, self.p, self.fcm, self.timings
+        t0 = time.perf_counter()
+        t_new = ns.t + ns.dt
+        F = self.monopole_forces(t_new)
+        torque = p.external_torque(t_new, self.V) + p.T_restore
+        t1 = time.perf_counter()
+        env = fcm.envelopes(p.Y, p.a)
+        G = torque_dipole(torque) if self.dipole != "none" else None
+        if self.dipole == "stresslet":
+            G = G + self.S
+        load = fcm.spread(env, F, G)
+        t2 = time.perf_counter()
+        snap = ns.get_state() if self.dipole == "stresslet" else None
+        ns.step(load=load)
+        t3 = time.perf_counter()
+        V = fcm.velocity(env, ns.u)
+        Omega, E = fcm.rotation_and_strain(env, ns.u)
+        t4 = time.perf_counter()
+        if self.dipole == "stresslet":
+            E = self._stresslet_iteration(env, F, torque, snap, V, E)
+            V = fcm.velocity(env, ns.u)
+            Omega, _ = fcm.rotation_and_strain(env, ns.u)
+        t5 = time.perf_counter()
+        self.power = float(np.sum(F * V) + np.sum(torque * Omega))
+        self.last_forces = F
+        self.V, self.Omega, self.E = V, Omega, E
+        p.update_penalty(V, Omega, ns.dt, self.mu)
+        free = ~p.held
+        Vm = V if self._V_prev is None else 1.5 * V - 0.5 * self._V_prev
+        p.Y[free] += ns.dt * Vm[free]
+        self._V_prev = V
+        for i, L in enumerate(self.period):
+            if L:
+                lo = (self.mesh.mesh2d.X.min(), self.mesh.mesh2d.Y.min(),
+                      self.mesh.meshz.breakpoints[0])[i]
+                p.Y[:, i] = lo + np.mod(p.Y[:, i] - lo, L)
+        if not np.all(np.isfinite(p.Y)):
+            raise FloatingPointError(f"particle positions blew up at step {ns.nstep}")
+        self.check_configuration()
+        t6 = time.perf_counter()
+        T.other += (t1 - t0) + (t6 - t5)
+        T.spread += t2 - t1
+        T.fluid += t3 - t2
+        T.average += t4 - t3
+        T.stresslet_fluid += t5 - t4
+        T.steps += 1
+
+    def _stresslet_iteration(self, env, F, torque, snap, V, E) -> np.ndarray:
+        ns, fcm, p = self.ns, self.fcm, self.p
+        a = p.a
+        # tolerance scale |V|/a; a held particle has V -> 0, so the scale never drops below
+        # velocity_floor / a (default: 10% of the largest fluid speed)
+        floor = (self.velocity_floor if self.velocity_floor is not None
+                 else 0.1 * float(np.abs(ns.u).max()))
+        scale = np.maximum(np.linalg.norm(V, axis=1), floor) / a
+        c = -3.0 / (20 * np.pi * self.mu * a**3)  # dE/dS of an isolated sphere (Batchelor)
+        c = np.full(p.n, c)
+        S_prev, E_prev = None, None
+        for _ in range(self.maxiter):
+            err = np.linalg.norm(E, axis=(1, 2))
+            if np.all(err <= self.tol * np.maximum(scale, 1e-300)):
+                break
+            if S_prev is not None:  # per-particle secant on the response E(S)
+                dS = (self.S - S_prev).reshape(p.n, -1)
+                dE = (E - E_prev).reshape(p.n, -1)
+                den = np.sum(dS * dS, axis=1)
+                est = np.where(den > 0, np.sum(dE * dS, axis=1) / np.maximum(den, 1e-300), c)
+                c = np.where(est < 0, est, c)
+            S_prev, E_prev = self.S.copy(), E.copy()
+            self.S = self.S - E / c[:, None, None]
+            self.S = 0.5 * (self.S + np.swapaxes(self.S, 1, 2))
+            tr = np.trace(self.S, axis1=1, axis2=2) / 3
+            self.S -= tr[:, None, None] * np.eye(3)
+            ns.restore(snap)
+            ns.step(load=fcm.spread(env, F, torque_dipole(torque) + self.S))
+            self.timings.stresslet_iterations += 1
+            V = fcm.velocity(env, ns.u)
+            _, E = fcm.rotation_and_strain(env, ns.u)
+            scale = np.maximum(np.linalg.norm(V, axis=1), floor) / a
+        return E
+
+    def run(self, n_steps: int, progress: bool = False) -> None:
+        it = range(int(n_steps))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="FCM steps", leave=False)
+        for _ in it:
+            self.step()
+
+
+__all__ = ["ContactLaw", "FCMSimulation", "Particles", "ParticleError", "NavierStokes"]

@@ -1,0 +1,143 @@
+"""Force-Coupling Method on the spectral-element mesh: Gaussian force monopoles and dipoles
+spread onto the quadrature points, and particle velocity, angular velocity and strain rate
+averaged with the same quadrature, so spreading and averaging are exact adjoints.
+
+Envelopes (seed eqs. 3-4): Delta(s, x) = (2 pi s^2)^(-3/2) exp(-|x|^2 / (2 s^2)) with
+sigma1 = a / sqrt(pi) (monopole, velocity) and sigma2 = a / (6 sqrt(pi))^(1/3) (dipole,
+rotation and strain). The force density of particle n is
+
+    f_i(x) = F_i Delta(sigma1, x - Y) + G_ij d/dx_j Delta(sigma2, x - Y),
+    G = S + G^A,  G^A_ij = (1/2) eps_ijk T_k   (T: torque, S: symmetric traceless stresslet).
+
+Averages use integration by parts (u = 0 on the walls), which makes them the transposes of the
+spreading operators:
+
+    V_i = int u_i Delta1,  Omega_i = -(1/2) eps_ijk int u_k d_j Delta2,
+    E_ij = -(1/2) int (u_i d_j Delta2 + u_j d_i Delta2).
+
+Every Gaussian factorizes over x1, x2 (the extruded mesh's plane) and x3, so each particle's
+envelope is a rank-one (plane x line) field: spreading and averaging are a few small dense
+products. Periodic directions sum the nearest images; near a wall only the part of the Gaussian
+inside the fluid is kept (the quadrature covers the fluid only). Units: um, s, rho = 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .fcm_kernels import gaussian_1d
+from .operators import Operators
+
+SQRT_PI = np.sqrt(np.pi)
+SIGMA1_OVER_A = 1.0 / SQRT_PI
+SIGMA2_OVER_A = (6.0 * SQRT_PI) ** (-1.0 / 3.0)
+EPS = np.zeros((3, 3, 3))
+EPS[0, 1, 2] = EPS[1, 2, 0] = EPS[2, 0, 1] = 1.0
+EPS[0, 2, 1] = EPS[2, 1, 0] = EPS[1, 0, 2] = -1.0
+
+
+def sigmas(a: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma1, sigma2) for radius a (um)."""
+    a = np.asarray(a, dtype=float)
+    return a * SIGMA1_OVER_A, a * SIGMA2_OVER_A
+
+
+@dataclass
+class Envelopes:
+    """Weighted, assembled envelope factors of all particles at one configuration:
+    plane factors (n2, Np) and line factors (nz, Np)."""
+
+    A1: np.ndarray
+    B1: np.ndarray
+    A2: np.ndarray
+    A2x: np.ndarray
+    A2y: np.ndarray
+    B2: np.ndarray
+    B2z: np.ndarray
+
+
+class FCM:
+    """Spreading and averaging operators of the Force-Coupling Method on one mesh."""
+
+    def __init__(self, ops: Operators) -> None:
+        self.ops = ops
+        m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+        self.x2 = np.ascontiguousarray(m2.x.ravel())
+        self.y2 = np.ascontiguousarray(m2.y.ravel())
+        self.w2 = m2.mass.ravel()
+        self.z = np.ascontiguousarray(mz.x_local.ravel())
+        self.wz = ops.oz.mass_local.ravel()
+        self.Q2T = ops.o2.QT
+        self.QzT = ops._Qz.T
+        L1 = ops.mesh.L1
+        L2 = float(m2.Y.max() - m2.Y.min())
+        self.period = (L1, L2, mz.length)
+        self.images = tuple(1 if p else 0 for p in ops.mesh.periodic)
+
+    def _line(self, x, c, s, d):
+        return gaussian_1d(x, np.ascontiguousarray(c, dtype=float),
+                           np.ascontiguousarray(s, dtype=float), self.period[d], self.images[d])
+
+    def envelopes(self, Y: np.ndarray, a: np.ndarray) -> Envelopes:
+        """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
+        Y = np.asarray(Y, dtype=float)
+        s1, s2 = sigmas(a)
+        gx1, _ = self._line(self.x2, Y[:, 0], s1, 0)
+        gy1, _ = self._line(self.y2, Y[:, 1], s1, 1)
+        gz1, _ = self._line(self.z, Y[:, 2], s1, 2)
+        gx2, dgx2 = self._line(self.x2, Y[:, 0], s2, 0)
+        gy2, dgy2 = self._line(self.y2, Y[:, 1], s2, 1)
+        gz2, dgz2 = self._line(self.z, Y[:, 2], s2, 2)
+        w2 = self.w2[:, None]
+        wz = self.wz[:, None]
+        A = self.Q2T @ np.concatenate([w2 * gx1 * gy1, w2 * gx2 * gy2, w2 * dgx2 * gy2,
+                                       w2 * gx2 * dgy2], axis=1)
+        B = self.QzT @ np.concatenate([wz * gz1, wz * gz2, wz * dgz2], axis=1)
+        n = Y.shape[0]
+        return Envelopes(A1=A[:, :n], A2=A[:, n:2 * n], A2x=A[:, 2 * n:3 * n],
+                         A2y=A[:, 3 * n:], B1=B[:, :n], B2=B[:, n:2 * n], B2z=B[:, 2 * n:])
+
+    def envelope_integrals(self, Y: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Discrete integral of each monopole envelope over the fluid (quadrature incl. walls:
+        < 1 where the Gaussian is cut by a wall)."""
+        Y = np.asarray(Y, dtype=float)
+        s1, _ = sigmas(a)
+        gx1, _ = self._line(self.x2, Y[:, 0], s1, 0)
+        gy1, _ = self._line(self.y2, Y[:, 1], s1, 1)
+        gz1, _ = self._line(self.z, Y[:, 2], s1, 2)
+        return (self.w2 @ (gx1 * gy1)) * (self.wz @ gz1)
+
+    def spread(self, env: Envelopes, F: np.ndarray, G: np.ndarray | None = None) -> np.ndarray:
+        """Assembled load (3, n2, nz) of monopoles F (Np, 3) and dipoles G (Np, 3, 3)."""
+        load = np.einsum("an,ni,zn->iaz", env.A1, F, env.B1)
+        if G is not None:
+            load += np.einsum("an,ni,zn->iaz", env.A2x, G[:, :, 0], env.B2)
+            load += np.einsum("an,ni,zn->iaz", env.A2y, G[:, :, 1], env.B2)
+            load += np.einsum("an,ni,zn->iaz", env.A2, G[:, :, 2], env.B2z)
+        return load
+
+    def velocity(self, env: Envelopes, u: np.ndarray) -> np.ndarray:
+        """V (Np, 3): the sigma1-Gaussian average of u."""
+        return np.einsum("an,iaz,zn->ni", env.A1, u, env.B1)
+
+    def dipole_moments(self, env: Envelopes, u: np.ndarray) -> np.ndarray:
+        """W[n, j, k] = int u_k d_j Delta2 (the transpose of dipole spreading)."""
+        Wx = np.einsum("an,kaz,zn->nk", env.A2x, u, env.B2)
+        Wy = np.einsum("an,kaz,zn->nk", env.A2y, u, env.B2)
+        Wz = np.einsum("an,kaz,zn->nk", env.A2, u, env.B2z)
+        return np.stack([Wx, Wy, Wz], axis=1)
+
+    def rotation_and_strain(self, env: Envelopes, u: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """Omega (Np, 3) and E (Np, 3, 3): the sigma2 averages of (1/2) curl u and of e(u)."""
+        W = self.dipole_moments(env, u)
+        Omega = -0.5 * np.einsum("ijk,njk->ni", EPS, W)
+        E = -0.5 * (np.swapaxes(W, 1, 2) + W)
+        return Omega, E
+
+
+def torque_dipole(T: np.ndarray) -> np.ndarray:
+    """G^A_ij = (1/2) eps_ijk T_k for torques T (Np, 3)."""
+    return 0.5 * np.einsum("ijk,nk->nij", EPS, T)
