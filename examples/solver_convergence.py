@@ -57,7 +57,8 @@ def bdf2() -> dict:
             errs.append({"steps": n, "dt": T / n, "max_error": float(np.abs(ns.u - ue).max())})
         e = np.array([r["max_error"] for r in errs])
         dts = np.array([r["dt"] for r in errs])
-        rows[scheme] = {"runs": errs, "fitted_rate": float(np.polyfit(np.log(dts), np.log(e), 1)[0])}
+        rate = float(np.polyfit(np.log(dts), np.log(e), 1)[0])
+        rows[scheme] = {"runs": errs, "fitted_rate": rate}
     return rows
 
 

@@ -26,6 +26,25 @@ def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_validate_table1(args: argparse.Namespace) -> int:
+    from solvers.table1 import run_table1
+
+    out = run_table1(args.resolution, dipole=args.dipole, t_max=args.t_max,
+                     progress=not args.json and sys.stderr.isatty())
+    out.pop("history")
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"Table 1 at resolution {out['resolution']} (N={out['N']}, "
+              f"{out['velocity_unknowns']} unknowns/component, {out['wall_s']:.1f} s):")
+        for name in ("particle_1", "particle_2"):
+            p, s = out[name], out[name]["seed_fcm"]
+            print(f"  {name}: drag {p['drag']:.3f} (seed {s['drag']}, {p['drag_rel_diff']:+.2%})"
+                  f"  lift {p['lift']:.3f} (seed {s['lift']})  torque x3 {p['torque']:.3f} "
+                  f"(seed {s['torque']}, {p['torque_rel_diff']:+.2%})")
+    return 0
+
+
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
     from solvers.geometry import lobed_mesh
     from solvers.plot import plot_mesh2d
@@ -65,6 +84,16 @@ def build_parser() -> argparse.ArgumentParser:
     vp.add_argument("--ratio", type=float, default=0.25,
                     help="geometric grading ratio toward the duct walls (default 0.25)")
     vp.set_defaults(func=_cmd_validate_poiseuille)
+    vt = vs.add_parser("table1", help="the seed's Table 1: two particles held fixed in a "
+                       "pressure-driven channel; restoring forces and torques vs the seed")
+    vt.add_argument("--json", action="store_true", help="print a JSON object")
+    vt.add_argument("--resolution", default="default", choices=["coarse", "default", "fine"],
+                    help="N = 3, 4 (default, meets the tolerances) or 6 on ~1 um elements")
+    vt.add_argument("--dipole", default="stresslet", choices=["none", "torque", "stresslet"],
+                    help="FCM dipole terms (default: torque and stresslet iteration)")
+    vt.add_argument("--t-max", type=float, default=40.0,
+                    help="longest march to steady state, s (default 40)")
+    vt.set_defaults(func=_cmd_validate_table1)
 
     m = sub.add_parser("mesh", help="build and draw meshes")
     ms = m.add_subparsers(dest="kind", required=True)

@@ -69,6 +69,7 @@ class FCMSimulation:
         self.timings = StepTimings()
         self.power = 0.0
         self.last_forces = np.zeros((n, 3))
+        self._wall_cache = None
         self.check_configuration(at_setup=True)
 
     # -- configuration checks --------------------------------------------------------------
@@ -78,11 +79,18 @@ class FCMSimulation:
                 d[..., i] -= L * np.round(d[..., i] / L)
         return d
 
+    def _walls(self) -> tuple[np.ndarray, np.ndarray]:
+        # the check after a move and the contact forces of the next step see the same Y
+        Y = self.p.Y
+        if self._wall_cache is None or not np.array_equal(self._wall_cache[0], Y):
+            self._wall_cache = (Y.copy(), *wall_distance(self.mesh, Y))
+        return self._wall_cache[1], self._wall_cache[2]
+
     def check_configuration(self, at_setup: bool = False) -> None:
         """Set-up: no particle overlaps another or a wall. During a run: every centre stays
         inside the fluid."""
         Y, a = self.p.Y, self.p.a
-        dist, _ = wall_distance(self.mesh, Y)
+        dist, _ = self._walls()
         where = "at set-up" if at_setup else f"at step {self.ns.nstep} (t={self.ns.t:.4g})"
         for k in range(self.p.n):
             if dist[k] < 0:
@@ -114,7 +122,7 @@ class FCMSimulation:
             np.fill_diagonal(r, np.inf)
             mag = law.pair(r, a[:, None] + a[None, :])
             F += np.sum(mag[:, :, None] * d / r[:, :, None], axis=1)
-        dist, nrm = wall_distance(self.mesh, Y)
+        dist, nrm = self._walls()
         F += law.pair(dist, a)[:, None] * nrm
         return F
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fcm_kernels import gaussian_1d
+from .fcm_kernels import envelope_factors, gaussian_1d
 from .operators import Operators
 
 SQRT_PI = np.sqrt(np.pi)
@@ -56,6 +56,8 @@ class Envelopes:
     A2y: np.ndarray
     B2: np.ndarray
     B2z: np.ndarray
+    Acat: np.ndarray | None = None
+    Bcat: np.ndarray | None = None
 
 
 class FCM:
@@ -70,11 +72,13 @@ class FCM:
         self.z = np.ascontiguousarray(mz.x_local.ravel())
         self.wz = ops.oz.mass_local.ravel()
         self.Q2T = ops.o2.QT
-        self.QzT = ops._Qz.T
+        self.QzT = np.ascontiguousarray(ops._Qz.T)
         L1 = ops.mesh.L1
         L2 = float(m2.Y.max() - m2.Y.min())
         self.period = (L1, L2, mz.length)
         self.images = tuple(1 if p else 0 for p in ops.mesh.periodic)
+        self._period = np.array(self.period, dtype=float)
+        self._images = np.array(self.images, dtype=np.int64)
 
     def _line(self, x, c, s, d):
         return gaussian_1d(x, np.ascontiguousarray(c, dtype=float),
@@ -82,19 +86,13 @@ class FCM:
 
     def envelopes(self, Y: np.ndarray, a: np.ndarray) -> Envelopes:
         """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
-        Y = np.asarray(Y, dtype=float)
-        s1, s2 = sigmas(a)
-        gx1, _ = self._line(self.x2, Y[:, 0], s1, 0)
-        gy1, _ = self._line(self.y2, Y[:, 1], s1, 1)
-        gz1, _ = self._line(self.z, Y[:, 2], s1, 2)
-        gx2, dgx2 = self._line(self.x2, Y[:, 0], s2, 0)
-        gy2, dgy2 = self._line(self.y2, Y[:, 1], s2, 1)
-        gz2, dgz2 = self._line(self.z, Y[:, 2], s2, 2)
-        w2 = self.w2[:, None]
-        wz = self.wz[:, None]
-        A = self.Q2T @ np.concatenate([w2 * gx1 * gy1, w2 * gx2 * gy2, w2 * dgx2 * gy2,
-                                       w2 * gx2 * dgy2], axis=1)
-        B = self.QzT @ np.concatenate([wz * gz1, wz * gz2, wz * dgz2], axis=1)
+        Y = np.ascontiguousarray(Y, dtype=float)
+        s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
+        plane, line = envelope_factors(self.x2, self.y2, self.w2, self.z, self.wz, Y,
+                                       np.ascontiguousarray(s1), np.ascontiguousarray(s2),
+                                       self._period, self._images)
+        A = self.Q2T @ plane
+        B = self.QzT @ line
         n = Y.shape[0]
         return Envelopes(A1=A[:, :n], A2=A[:, n:2 * n], A2x=A[:, 2 * n:3 * n],
                          A2y=A[:, 3 * n:], B1=B[:, :n], B2=B[:, n:2 * n], B2z=B[:, 2 * n:])
@@ -110,24 +108,36 @@ class FCM:
         return (self.w2 @ (gx1 * gy1)) * (self.wz @ gz1)
 
     def spread(self, env: Envelopes, F: np.ndarray, G: np.ndarray | None = None) -> np.ndarray:
-        """Assembled load (3, n2, nz) of monopoles F (Np, 3) and dipoles G (Np, 3, 3)."""
-        load = np.einsum("an,ni,zn->iaz", env.A1, F, env.B1)
-        if G is not None:
-            load += np.einsum("an,ni,zn->iaz", env.A2x, G[:, :, 0], env.B2)
-            load += np.einsum("an,ni,zn->iaz", env.A2y, G[:, :, 1], env.B2)
-            load += np.einsum("an,ni,zn->iaz", env.A2, G[:, :, 2], env.B2z)
-        return load
+        """Assembled load (3, n2, nz) of monopoles F (Np, 3) and dipoles G (Np, 3, 3):
+        load_i = sum_n F_ni a1_n b1_n^T + G_nij (d_j plane x line factors), one matrix product
+        per component."""
+        if G is None:
+            return np.stack([(env.A1 * F[:, i]) @ env.B1.T for i in range(3)])
+        if env.Bcat is None:
+            env.Bcat = np.ascontiguousarray(np.concatenate([env.B1, env.B2, env.B2, env.B2z],
+                                                           axis=1).T)
+            env.Acat = np.concatenate([env.A1, env.A2x, env.A2y, env.A2], axis=1)
+        out = np.empty((3, env.A1.shape[0], env.B1.shape[0]))
+        for i in range(3):
+            coef = np.concatenate([F[:, i], G[:, i, 0], G[:, i, 1], G[:, i, 2]])
+            out[i] = (env.Acat * coef) @ env.Bcat
+        return out
 
     def velocity(self, env: Envelopes, u: np.ndarray) -> np.ndarray:
         """V (Np, 3): the sigma1-Gaussian average of u."""
-        return np.einsum("an,iaz,zn->ni", env.A1, u, env.B1)
+        n2, nz = u.shape[1:]
+        Au = env.A1.T @ u.transpose(1, 0, 2).reshape(n2, 3 * nz)  # (Np, 3 nz)
+        return np.einsum("nik,kn->ni", Au.reshape(-1, 3, nz), env.B1)
 
     def dipole_moments(self, env: Envelopes, u: np.ndarray) -> np.ndarray:
         """W[n, j, k] = int u_k d_j Delta2 (the transpose of dipole spreading)."""
-        Wx = np.einsum("an,kaz,zn->nk", env.A2x, u, env.B2)
-        Wy = np.einsum("an,kaz,zn->nk", env.A2y, u, env.B2)
-        Wz = np.einsum("an,kaz,zn->nk", env.A2, u, env.B2z)
-        return np.stack([Wx, Wy, Wz], axis=1)
+        n2, nz = u.shape[1:]
+        n = env.A1.shape[1]
+        A = np.concatenate([env.A2x, env.A2y, env.A2], axis=1)  # (n2, 3 Np)
+        Au = (A.T @ u.transpose(1, 0, 2).reshape(n2, 3 * nz)).reshape(3, n, 3, nz)
+        Wxy = np.einsum("jnkz,zn->njk", Au[:2], env.B2)
+        Wz = np.einsum("nkz,zn->nk", Au[2], env.B2z)
+        return np.concatenate([Wxy, Wz[:, None, :]], axis=1)
 
     def rotation_and_strain(self, env: Envelopes, u: np.ndarray
                             ) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,105 @@
+"""FCM cost per time step for the six particles of the peristaltic pump on its reduced mesh
+(24 x 6 x 4 channel, 12 x 3 x 2 elements, N = 4): milliseconds in spreading, fluid solve,
+averaging and stresslet iterations, and what FCM adds relative to the bare fluid step.
+
+    python benchmarks/fcm.py [--repeats R] [--steps S] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from solvers import box_mesh  # noqa: E402
+from solvers.coupling import FCMSimulation  # noqa: E402
+from solvers.navier_stokes import NavierStokes  # noqa: E402
+from solvers.operators import Operators  # noqa: E402
+from solvers.particles import ContactLaw, Particles  # noqa: E402
+
+
+def pump(ops, dipole: str, dt: float, omega: float = np.pi / 2, P: float = 60.0):
+    ns = NavierStokes(ops, 1.0, dt)
+    phase = np.arange(6) * np.pi / 2
+    Y = np.stack([2.0 + 4.0 * np.arange(6), 0.0 * phase, np.zeros(6)], axis=1)
+
+    def drive(t, Y, V):
+        F = np.zeros((6, 3))
+        F[:, 1] = -P * np.sin(omega * t + phase)
+        return F
+
+    p = Particles(Y=Y, a=1.5, external=drive, stations=Y.copy(), trap_k=50.0,
+                  trap_mask=[True, False, True], contact=ContactLaw(F_c=50.0))
+    return FCMSimulation(ns, p, dipole=dipole)
+
+
+def bench(ops, dipole: str, repeats: int, steps: int, dt: float) -> dict:
+    sim = pump(ops, dipole, dt)
+    sim.run(5)  # numba compile, factorizations
+    per = []
+    for _ in range(repeats):
+        sim.timings.__init__()
+        t0 = time.perf_counter()
+        sim.run(steps)
+        wall = time.perf_counter() - t0
+        T = sim.timings
+        per.append({"total": wall / steps * 1e3, "spread": T.spread / steps * 1e3,
+                    "fluid": T.fluid / steps * 1e3, "average": T.average / steps * 1e3,
+                    "stresslet_iterations_ms": T.stresslet_fluid / steps * 1e3,
+                    "forces_and_motion": T.other / steps * 1e3,
+                    "stresslet_iterations_per_step": T.stresslet_iterations / steps})
+    med = {k: round(float(np.median([p[k] for p in per])), 4) for k in per[0]}
+    added = med["total"] - med["fluid"]
+    med["fcm_overhead_fraction"] = round(added / med["fluid"], 4)
+    return med
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--dt", type=float, default=4 / 400)
+    ap.add_argument("--out")
+    args = ap.parse_args()
+    ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
+    ns = NavierStokes(ops, 1.0, args.dt)
+    ns.run(3)
+    t0 = time.perf_counter()
+    bare = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        ns.run(args.steps)
+        bare.append((time.perf_counter() - t0) / args.steps * 1e3)
+    modes = {d: bench(ops, d, args.repeats, args.steps, args.dt)
+             for d in ("none", "torque", "stresslet")}
+    bare_ms = float(np.median(bare))
+    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                       "python": platform.python_version()},
+           "mesh": {"box": [24, 6, 4], "elements": [12, 3, 2], "N": 4,
+                    "velocity_unknowns": ops.mesh.n_velocity},
+           "particles": 6, "radius": 1.5, "dt": args.dt, "nu": 1.0,
+           "repeats": args.repeats, "steps_per_repeat": args.steps,
+           "bare_fluid_step_ms": round(bare_ms, 4), "modes": modes,
+           "fcm_overhead_fraction": modes["torque"]["fcm_overhead_fraction"],
+           "fcm_overhead_fraction_vs_bare_step": round(
+               (modes["torque"]["total"] - bare_ms) / bare_ms, 4),
+           "note": "fcm_overhead_fraction: (step total - fluid solve) / fluid solve for the "
+                   "monopole + torque coupling; the stresslet mode repeats the fluid solve per "
+                   "iteration (see modes.stresslet)"}
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        with open(args.out + ".tmp", "w") as f:
+            f.write(text + "\n")
+        os.replace(args.out + ".tmp", args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+
+from solvers.coupling import FCMSimulation
+from solvers.fcm import FCM, torque_dipole
+from solvers.mesh import box_mesh
+from solvers.navier_stokes import NavierStokes
+from solvers.operators import Operators
+from solvers.particles import ContactLaw, ParticleError, Particles
+from solvers.stokes import StokesSolver
+
+
+@pytest.fixture(scope="module")
+def channel():
+    ops = Operators(box_mesh((12.0, 6.0, 4.0), (8, 4, 3), 4))
+    return ops, FCM(ops), StokesSolver(ops, 1.0)
+
+
+def test_mobility_symmetric_and_power_equals_dissipation(channel):
+    ops, fcm, stokes = channel
+    Y = np.array([[4.0, 0.8, 0.2], [7.5, -0.7, -0.3]])
+    env = fcm.envelopes(Y, np.array([1.0, 1.0]))
+    M = np.zeros((12, 12))
+    for col in range(12):
+        F = np.zeros((2, 3))
+        T = np.zeros((2, 3))
+        (F if col % 6 < 3 else T)[col // 6, col % 3] = 1.0
+        u, _ = stokes.solve(fcm.spread(env, F, torque_dipole(T)))
+        V = fcm.velocity(env, u)
+        Om, _ = fcm.rotation_and_strain(env, u)
+        M[:, col] = np.concatenate([V[0], Om[0], V[1], Om[1]])
+    assert np.abs(M - M.T).max() < 1e-3 * np.abs(M).max()
+    # power in = viscous dissipation nu int |grad u|^2 for a force and torque combination
+    F = np.array([[1.0, 0.5, -0.2], [-0.3, 0.2, 0.7]])
+    T = np.array([[0.0, 0.4, 1.0], [0.5, 0.0, -0.2]])
+    u, _ = stokes.solve(fcm.spread(env, F, torque_dipole(T)))
+    V = fcm.velocity(env, u)
+    Om, _ = fcm.rotation_and_strain(env, u)
+    power = np.sum(F * V) + np.sum(T * Om)
+    dissipation = 1.0 * np.sum(u * ops.stiffness(u))
+    assert abs(power / dissipation - 1) < 1e-3
+
+
+def _sim(ops, Y, **kw):
+    ns = NavierStokes(ops, 1.0, 0.01)
+    return FCMSimulation(ns, Particles(Y=Y, a=1.0, **kw), dipole="torque")
+
+
+def test_setup_errors_name_the_particle(channel):
+    ops = channel[0]
+    with pytest.raises(ParticleError, match="particles 0 and 1 overlap"):
+        _sim(ops, [[4.0, 0.0, 0.0], [5.5, 0.0, 0.0]])
+    with pytest.raises(ParticleError, match="particle 1 .* overlaps a wall"):
+        _sim(ops, [[4.0, 0.0, 0.0], [8.0, 2.5, 0.0]])
+    with pytest.raises(ParticleError, match="particle 0 .* outside the fluid"):
+        _sim(ops, [[4.0, 3.5, 0.0]])
+    with pytest.raises(ParticleError, match="particle 0: position"):
+        _sim(ops, [[np.nan, 0.0, 0.0]])
+    sim = _sim(ops, [[4.0, 0.0, 0.0]], external=np.array([[np.inf, 0, 0]]))
+    with pytest.raises(ParticleError, match="particle 0: external force .* NaN or infinite"):
+        sim.step()
+
+
+def test_particle_driven_out_of_the_fluid_stops_with_step(channel):
+    ops = channel[0]
+    ns = NavierStokes(ops, 1.0, 0.01, scheme="quasi_steady")
+    sim = FCMSimulation(ns, Particles(Y=[[4.0, 0.0, 0.0]], a=1.0,
+                                      external=np.array([[0.0, 2000.0, 0.0]])), dipole="none")
+    with pytest.raises(ParticleError, match="outside the fluid at step"):
+        sim.run(50)
+
+
+def test_contact_force_keeps_particles_apart(channel):
+    ops = channel[0]
+    ns = NavierStokes(ops, 1.0, 0.01, scheme="quasi_steady")
+    push = np.array([[20.0, 0, 0], [-20.0, 0, 0]])
+    sim = FCMSimulation(ns, Particles(Y=[[4.0, 0.0, 0.0], [6.3, 0.0, 0.0]], a=1.0,
+                                      external=push, contact=ContactLaw(F_c=200.0)),
+                        dipole="torque")
+    sim.run(40)
+    gap = sim.p.Y[1, 0] - sim.p.Y[0, 0]
+    assert 2.0 < gap < 2.2
+
+
+def test_trap_spring_holds_station(channel):
+    ops = channel[0]
+    ns = NavierStokes(ops, 1.0, 0.05, scheme="quasi_steady")
+    p = Particles(Y=[[6.0, 0.0, 0.0]], a=1.0, external=np.array([[25.0, 0, 0]]), trap_k=100.0,
+                  trap_mask=[True, False, False])
+    sim = FCMSimulation(ns, p, dipole="torque")
+    sim.run(80)
+    # equilibrium: k dx = F
+    assert abs((p.Y[0, 0] - 6.0) * 100.0 / 25.0 - 1) < 1e-2
+
+
+def test_free_particle_settles_at_stokes_velocity(channel):
+    ops = channel[0]
+    ns = NavierStokes(ops, 1.0, 0.02, scheme="quasi_steady")
+    F = np.array([[1.0, 0.0, 0.0]])
+    sim = FCMSimulation(ns, Particles(Y=[[4.0, 0.0, 0.0]], a=1.0, external=F), dipole="stresslet")
+    sim.run(5)
+    assert np.all(np.linalg.norm(sim.E[0]) <= 0.01 * np.linalg.norm(sim.V[0]) + 1e-12)
+    assert sim.p.Y[0, 0] > 4.0 and 0.0 < sim.V[0, 0] < 1 / (6 * np.pi)

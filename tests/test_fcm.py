@@ -1,0 +1,72 @@
+import numpy as np
+import pytest
+
+from solvers.fcm import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, sigmas, torque_dipole
+from solvers.mesh import box_mesh
+from solvers.operators import Operators
+from solvers.stokes import StokesSolver
+
+
+@pytest.fixture(scope="module")
+def periodic_box():
+    L = 10.0
+    ops = Operators(box_mesh((L, L, L), (8, 8, 8), 4, periodic=(True,) * 3,
+                             origin=(-L / 2,) * 3))
+    return ops, FCM(ops), StokesSolver(ops, 1.0)
+
+
+def test_kernel_widths():
+    assert abs(SIGMA1_OVER_A - 1 / np.sqrt(np.pi)) < 1e-15
+    assert abs(SIGMA2_OVER_A * (6 * np.sqrt(np.pi)) ** (1 / 3) - 1) < 1e-15
+    s1, s2 = sigmas(1.5)
+    assert abs(s1 - 0.8463) < 1e-4 and abs(s2 - 0.6821) < 1e-4
+
+
+def test_spreading_and_averaging_are_adjoint(periodic_box):
+    ops, fcm, _ = periodic_box
+    rng = np.random.default_rng(0)
+    Y = np.array([[0.3, -1.0, 2.0], [-3.0, 2.5, -4.6]])  # the second wraps around x3
+    env = fcm.envelopes(Y, np.array([1.0, 1.2]))
+    u = rng.standard_normal((3, *ops.shape_u))
+    F = rng.standard_normal((2, 3))
+    G = rng.standard_normal((2, 3, 3))
+    load = fcm.spread(env, F, G)
+    W = fcm.dipole_moments(env, u)
+    lhs = np.sum(u * load)
+    rhs = np.sum(F * fcm.velocity(env, u)) + np.einsum("nij,nji->", G, W)
+    assert abs(lhs - rhs) < 1e-10 * abs(lhs)
+    # the monopole integrates to 1 (resolved, periodic images summed)
+    assert np.abs(fcm.envelope_integrals(Y, np.array([1.0, 1.2])) - 1).max() < 1e-3
+
+
+def test_isolated_sphere_translation_and_rotation(periodic_box):
+    ops, fcm, stokes = periodic_box
+    Y, a = np.array([[0.1, 0.2, -0.15]]), np.array([1.0])
+    env = fcm.envelopes(Y, a)
+    u, _ = stokes.solve(fcm.spread(env, np.array([[1.0, 0.0, 0.0]])))
+    V = fcm.velocity(env, u)[0]
+    # periodic array (Hasimoto 1959): V 6 pi mu a / F = 1 - 2.8373 (a/L) + 4.19 (a/L)^3
+    x = 1.0 / 10.0
+    hasimoto = 1 - 2.8373 * x + 4.19 * x**3 - 27.4 * x**6
+    assert abs(V[0] * 6 * np.pi / hasimoto - 1) < 0.02  # measured 5e-4
+    assert np.abs(V[1:]).max() < 1e-3 * V[0]
+    T = np.array([[0.0, 0.0, 1.0]])
+    u, _ = stokes.solve(fcm.spread(env, np.zeros((1, 3)), torque_dipole(T)))
+    Omega, _ = fcm.rotation_and_strain(env, u)
+    # a torque T spins the sphere at T / (8 pi mu a^3), in the sense of T
+    assert abs(Omega[0, 2] * 8 * np.pi - 1) < 0.03  # measured 4e-3 (periodic images)
+    assert np.abs(fcm.velocity(env, u)).max() < 1e-3 * Omega[0, 2]  # discretization only
+
+
+def test_strain_of_pure_shear(periodic_box):
+    ops, fcm, _ = periodic_box
+    # u1 = sin(2 pi x2 / L): the average of e12 at x2 = 0 is about pi/L
+    _, y, _ = ops.free_coordinates()
+    u = ops.zeros_u()
+    u[0] = np.sin(2 * np.pi * y / 10.0)
+    env = fcm.envelopes(np.array([[0.0, 0.0, 0.0]]), np.array([1.0]))
+    Om, E = fcm.rotation_and_strain(env, u)
+    s2 = SIGMA2_OVER_A
+    expected = np.pi / 10.0 * np.exp(-0.5 * (2 * np.pi * s2 / 10.0) ** 2)
+    assert abs(E[0, 0, 1] / expected - 1) < 1e-3
+    assert abs(Om[0, 2] / -expected - 1) < 1e-3
