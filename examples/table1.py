@@ -1,0 +1,74 @@
+"""The seed's Table 1 and Figures 2-3: two particles held fixed in a pressure-driven channel.
+
+    python examples/table1.py [--resolution coarse|default|fine] [--out docs]
+
+Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (seed Fig. 2:
+u1 against x2 at several x1 on the plane x3 = 0) and ``figures/table1_u1_vs_x1.png`` (seed
+Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from solvers.exact import poiseuille_slit  # noqa: E402
+from solvers.plot import save_figure_atomic  # noqa: E402
+from solvers.table1 import run_table1  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--resolution", default="default", choices=["coarse", "default", "fine"])
+    ap.add_argument("--out", default="docs")
+    args = ap.parse_args()
+    r = run_table1(args.resolution, profiles=True, progress=True)
+    os.makedirs(os.path.join(args.out, "figures"), exist_ok=True)
+    path = os.path.join(args.out, f"table1_{args.resolution}.json")
+    with open(path + ".tmp", "w") as f:
+        json.dump(r, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pr = r["profiles"]
+    x2 = np.array(pr["x2"])
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for label, u in pr["u1_vs_x2"].items():
+        ax.plot(u, x2, label=label)
+    ax.plot(poiseuille_slit(x2, 0.2, 1.0, 3.5), x2, "k:", label="no particles")
+    ax.set_xlabel("u1 (um/s)")
+    ax.set_ylabel("x2 (um)")
+    ax.set_title(f"u1 against x2 on x3 = 0 (FCM, N = {r['N']})")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure_atomic(fig, os.path.join(args.out, "figures", "table1_u1_vs_x2.png"), dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    ax.plot(pr["x1"], pr["u1_vs_x1_at_x2_1.5"], label="FCM")
+    ax.axhline(poiseuille_slit(1.5, 0.2, 1.0, 3.5), color="k", ls=":", label="no particles")
+    for xp in (6.0, 10.0):
+        ax.axvspan(xp - 1, xp + 1, color="gray", alpha=0.15)
+    ax.set_xlabel("x1 (um)")
+    ax.set_ylabel("u1 (um/s)")
+    ax.set_title("u1 against x1 at x2 = 1.5, x3 = 0 (particles shaded)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    save_figure_atomic(fig, os.path.join(args.out, "figures", "table1_u1_vs_x1.png"), dpi=120)
+    plt.close(fig)
+    r.pop("history")
+    r.pop("profiles")
+    print(json.dumps(r, indent=2))
+
+
+if __name__ == "__main__":
+    main()
