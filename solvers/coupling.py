@@ -160,9 +160,8 @@ class FCMSimulation:
         self.last_forces = F
         self.V, self.Omega, self.E = V, Omega, E
         p.update_penalty(V, Omega, ns.dt, self.mu)
-        free = ~p.held
         Vm = V if self._V_prev is None else 1.5 * V - 0.5 * self._V_prev
-        p.Y[free] += ns.dt * Vm[free]
+        p.Y += ns.dt * Vm * ~p.hold_mask
         self._V_prev = V
         for i, L in enumerate(self.period):
             if L:

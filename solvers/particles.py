@@ -47,7 +47,9 @@ class ContactLaw:
 class Particles:
     """Positions Y (Np, 3) and radii a (Np,) of the FCM particles, and what acts on them.
 
-    ``held``: particles held fixed by the penalty method (restoring force and torque).
+    ``held``: particles held fixed by the penalty method (restoring force and torque);
+    ``hold_mask`` (Np, 3) restricts the restoring force to chosen directions (a particle held
+    in x1 and x3 only moves in x2; its torque is then not restrained).
     ``external``: (Np, 3) array or callable ``f(t, Y, V) -> (Np, 3)`` (um^4/s^2).
     ``torque``: (Np, 3) external torques or callable of the same signature.
     ``trap_k``, ``trap_mask``, ``stations``: trap springs toward ``stations``.
@@ -63,6 +65,7 @@ class Particles:
     trap_mask: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=bool))
     contact: ContactLaw | None = None
     tau_restore: float = 0.5
+    hold_mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.Y = np.array(self.Y, dtype=float).reshape(-1, 3)
@@ -76,6 +79,11 @@ class Particles:
             raise ParticleError(f"particle {k}: radius a={self.a[k]} must be > 0 (um)")
         self.held = (np.zeros(n, dtype=bool) if self.held is None
                      else np.broadcast_to(np.asarray(self.held, dtype=bool), (n,)).copy())
+        if self.hold_mask is None:
+            self.hold_mask = np.repeat(self.held[:, None], 3, axis=1)
+        else:
+            self.hold_mask = np.broadcast_to(np.asarray(self.hold_mask, dtype=bool), (n, 3)).copy()
+            self.held = self.held & self.hold_mask.all(axis=1)
         self.stations = self.Y.copy() if self.stations is None else np.array(
             self.stations, dtype=float).reshape(n, 3)
         self.trap_mask = np.broadcast_to(np.asarray(self.trap_mask, dtype=bool), (n, 3)).copy()
@@ -116,8 +124,7 @@ class Particles:
 
     def update_penalty(self, V: np.ndarray, Omega: np.ndarray, dt: float, mu: float) -> None:
         """Seed eqs. 8-9 (explicit in time): only held particles."""
-        h = self.held[:, None]
         kF = 6 * np.pi * mu * self.a[:, None] / self.tau_restore
         kT = 8 * np.pi * mu * self.a[:, None] ** 3 / self.tau_restore
-        self.F_restore -= dt * kF * V * h
-        self.T_restore -= dt * kT * Omega * h
+        self.F_restore -= dt * kF * V * self.hold_mask
+        self.T_restore -= dt * kT * Omega * self.held[:, None]
