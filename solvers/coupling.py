@@ -102,7 +102,7 @@ class FCMSimulation:
             d = self._min_image(Y[:, None, :] - Y[None, :, :])
             r = np.linalg.norm(d, axis=2)
             i, j = np.triu_indices(self.p.n, 1)
-            bad = r[i, j] < a[i] + a[j]
+            bad = r[i, j] < (a[i] + a[j]) * (1 - 1e-9)
             if bad.any():
                 k = int(np.nonzero(bad)[0][0])
                 raise ParticleError(f"particles {i[k]} and {j[k]} overlap {where}: centres "
@@ -120,6 +120,8 @@ class FCMSimulation:
             d = self._min_image(Y[:, None, :] - Y[None, :, :])
             r = np.linalg.norm(d, axis=2)
             np.fill_diagonal(r, np.inf)
+            for i, j in self.p.bonded:
+                r[i, j] = r[j, i] = np.inf
             mag = law.pair(r, a[:, None] + a[None, :])
             F += np.sum(mag[:, :, None] * d / r[:, :, None], axis=1)
         dist, nrm = self._walls()

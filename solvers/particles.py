@@ -66,6 +66,7 @@ class Particles:
     contact: ContactLaw | None = None
     tau_restore: float = 0.5
     hold_mask: np.ndarray | None = None
+    bonded: tuple = ()  # pairs (i, j) exempt from contact forces (rigid dimers)
 
     def __post_init__(self) -> None:
         self.Y = np.array(self.Y, dtype=float).reshape(-1, 3)

@@ -12,7 +12,8 @@ Gear: the lobed channel (19 x 6 x 4, lobes of radius 3.5 centred at x2 = +-2.25 
 each lobe holding one pair of touching particles (a = 1.5, arm 1.5) spinning about the lobe
 centre; the pairs counter-rotate 90 degrees out of phase with period T = 4. The drive is a
 periodic force in the monopole: a stiff spring toward the prescribed orbit position plus the
-Stokes drag of the prescribed velocity.
+Stokes drag of the prescribed velocity. The pair angles advance at ``spin`` (rad/s per pair;
+default +-omega), which an environment may change step by step.
 
 Units: um, s, rho = 1 (forces in um^4/s^2). Flux Q = (1/L1) int u1 dV (um^3/s).
 """
@@ -49,9 +50,9 @@ PRESETS = {
 }
 GEAR_PRESETS = {
     "reduced": {"N": 4, "h1": 2.0, "lobe_columns": 4, "layers": 4, "layers_x3": 2,
-                "steps_per_period": 128},
+                "steps_per_period": 512},
     "paper": {"N": 6, "h1": 2.0, "lobe_columns": 4, "layers": 4, "layers_x3": 2,
-              "steps_per_period": 256},
+              "steps_per_period": 1024},
 }
 
 _OPS_CACHE: dict = {}
@@ -335,7 +336,7 @@ class GearConfig:
     nu: float = 1.0
     phase_offset: float = np.pi / 2
     directions: tuple = (1.0, -1.0)  # rotation sense of the upper and lower pair
-    spring: float | None = None  # orbit-tracking spring (default 6 pi mu a * 20 omega)
+    spring: float | None = None  # orbit-tracking spring (default 6 pi mu a * 50 omega)
     N: int | None = None
     steps_per_period: int | None = None
     dipole: str = "torque"
@@ -375,36 +376,40 @@ class GearPump:
         self.mesh = self.ops.mesh
         self.dt = cfg.period / self.steps_per_period
         drag = 6 * np.pi * cfg.nu * cfg.a
-        self.spring = drag * 20 * cfg.omega if cfg.spring is None else float(cfg.spring)
+        self.spring = drag * 50 * cfg.omega if cfg.spring is None else float(cfg.spring)
         self.drag = drag
         self.reset()
 
-    def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Prescribed positions and velocities (4, 3): pair k spins about its lobe centre with
-        angle directions[k] * omega t + k * phase_offset."""
+    def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (rad;
+        default: the current ones): pair k sits at angle theta_k about its lobe centre and
+        spins at ``spin[k]`` rad/s."""
         cfg = self.cfg
+        th_all = self.theta if theta is None else theta
         Y = np.zeros((4, 3))
         V = np.zeros((4, 3))
         for k in range(2):
-            s = cfg.directions[k]
-            th = s * cfg.omega * t + k * cfg.phase_offset
             for j, off in enumerate((0.0, np.pi)):
-                e = np.array([np.cos(th + off), np.sin(th + off), 0.0])
-                de = np.array([-np.sin(th + off), np.cos(th + off), 0.0]) * s * cfg.omega
-                Y[2 * k + j] = self.centres[k] + cfg.arm * e
-                V[2 * k + j] = cfg.arm * de
+                th = th_all[k] + off
+                Y[2 * k + j] = self.centres[k] + cfg.arm * np.array([np.cos(th), np.sin(th), 0])
+                V[2 * k + j] = cfg.arm * self.spin[k] * np.array([-np.sin(th), np.cos(th), 0])
         return Y, V
 
     def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
-        Yt, Vt = self.target(t)
+        # called once per step at the new time level (target angles already advanced):
+        # feed-forward Stokes drag of the target velocity plus a stiff spring toward the target
+        Yt, Vt = self.target()
         return self.spring * (Yt - Y) + self.drag * Vt
 
     def reset(self) -> None:
         cfg = self.cfg
         ns = NavierStokes(self.ops, cfg.nu, self.dt)
-        Y0, _ = self.target(0.0)
+        self.theta = np.array([0.0, cfg.phase_offset])
+        self.spin = np.asarray(cfg.directions, dtype=float) * cfg.omega
+        Y0, _ = self.target()
         self.particles = Particles(Y=Y0, a=cfg.a, external=self._drive,
-                                   contact=ContactLaw(F_c=self.drag * 10 * cfg.omega))
+                                   contact=ContactLaw(F_c=self.drag * 10 * cfg.omega),
+                                   bonded=((0, 1), (2, 3)))
         self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
         self.t_hist: list[float] = []
         self.Q_hist: list[float] = []
@@ -416,10 +421,11 @@ class GearPump:
 
     def advance(self, n_steps: int) -> None:
         for _ in range(int(n_steps)):
+            self.theta = self.theta + self.spin * self.dt
             self.sim.step()
             self.t_hist.append(self.t)
             self.Q_hist.append(self.sim.ns.flux())
-            Yt, _ = self.target(self.t)
+            Yt, _ = self.target()
             self.deviation.append(float(np.linalg.norm(self.particles.Y - Yt, axis=1).max()))
 
     def run_periods(self, periods: float) -> None:
