@@ -1,0 +1,79 @@
+"""``GearPump-v0``: two counter-rotating particle pairs in a lobed microchannel."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solvers.pumps import GearConfig, GearPump
+
+from .base import PumpEnv
+
+
+class GearPumpEnv(PumpEnv):
+    """
+    ## Description
+
+    The colloidal gear pump: a 19 x 6 x 4 um channel (periodic in x1) with two cylindrical
+    lobes of radius 3.5 um bulging out of its side walls at mid-channel; in each lobe a pair of
+    touching spheres (radius 1.5 um) spins about the lobe centre, driven by forces in the FCM
+    monopole (a stiff spring toward the commanded orbit position plus the Stokes drag of the
+    commanded velocity). The baseline counter-rotates the pairs at omega = 2 pi / 4 s, 90
+    degrees out of phase, and pumps fluid along the channel.
+
+    ## Action Space
+
+    ``Box(-1, 1, (2,), float32)``: the spin rate of the upper and lower pair in units of omega
+    (rad/s), held over the control interval (T/16 by default). The baseline is (+1, -1).
+    Out-of-range values are clipped and counted; NaN or infinite values raise ValueError.
+
+    ## Observation Space
+
+    ``Box(-inf, inf, (27,), float32)``: particle offsets from their lobe centres / a (4 x 3),
+    particle velocities / (a omega) (4 x 3), sin and cos of omega t, and the last interval's
+    mean flux / (a^3 omega).
+
+    ## Rewards
+
+    As ``PeristalticPump-v0``: interval-mean Q/(a^3 omega) in the pumping ``direction``
+    (default -1, the baseline's), times interval / T, minus ``power_cost`` times the mean power
+    spent in units of 6 pi mu a (a omega)^2.
+
+    ## Starting State
+
+    Fluid at rest; upper pair at angle 0, lower pair at 90 degrees, plus a +-0.02 um jitter in x2
+    from ``reset(seed=...)``.
+
+    ## Episode End
+
+    Truncation at ``max_episode_steps`` (64 = 4 periods with ``gym.make``); termination on a
+    blow-up or violated constraint with ``info["reason"]``.
+
+    ## Arguments
+
+    ``gym.make("GearPump-v0", preset="reduced", control_interval=None, direction=-1,
+    power_cost=0.0, render_mode=None, **pump)``; ``pump`` overrides fields of
+    ``solvers.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
+    """
+
+    def __init__(self, preset: str = "reduced", control_interval: float | None = None,
+                 direction: int = -1, power_cost: float = 0.0, render_mode: str | None = None,
+                 **pump) -> None:
+        self.pump = GearPump(GearConfig(preset=preset, **pump))
+        cfg = self.pump.cfg
+        self.omega = cfg.omega
+        self.period = cfg.period
+        self._power_scale = self.pump.drag * (cfg.a * cfg.omega) ** 2
+        self._setup(2, 4, control_interval, direction, power_cost, render_mode)
+
+    def _stations(self) -> np.ndarray:
+        return np.repeat(self.pump.centres, 2, axis=0)
+
+    def _apply_action(self, act: np.ndarray) -> None:
+        self.pump.spin = act * self.omega
+
+    def _pump_extra(self) -> dict:
+        return {"theta": self.pump.theta.copy(), "spin": self.pump.spin.copy()}
+
+    def _set_pump_extra(self, extra: dict) -> None:
+        self.pump.theta = extra["theta"].copy()
+        self.pump.spin = extra["spin"].copy()

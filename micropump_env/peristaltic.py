@@ -1,0 +1,93 @@
+"""``PeristalticPump-v0``: six colloidal particles driven across a microchannel."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from solvers.pumps import PeristalticConfig, PeristalticPump
+
+from .base import PumpEnv
+
+
+class PeristalticPumpEnv(PumpEnv):
+    """
+    ## Description
+
+    The micro-peristaltic pump of Liu, Maxey & Karniadakis: colloidal spheres (radius 1.5 um)
+    at stations 4 um apart in a 24 x 6 x 4 um channel (periodic in x1, no-slip side walls),
+    pushed across the channel (x2) by optical-trap-like forces. The fluid is solved by a
+    spectral-element Navier-Stokes solver coupled two-way to the particles by the
+    Force-Coupling Method. A travelling transverse wave of the particles pumps fluid along the
+    channel; the seed's sinusoidal wave (``agents.baselines.SinusoidalWave``) gives
+    Q/(a^3 omega) of order 0.4 in the direction of the wave.
+
+    ## Action Space
+
+    ``Box(-1, 1, (n_particles,), float32)``: the transverse force F2 on each particle, in units
+    of the force bound ``force_bound`` (default: the drive amplitude P calibrated for the
+    seed's amplitude A = 1.5 um), held over the control interval (T/16 by default).
+    Out-of-range values are clipped (and counted in ``info["clipped_actions"]``); NaN or
+    infinite values raise ValueError.
+
+    ## Observation Space
+
+    ``Box(-inf, inf, (6 n_particles + 3,), float32)``: particle displacements from their
+    stations / a (n_particles x 3), particle velocities / (a omega) (n_particles x 3), the drive
+    phase as sin(omega t), cos(omega t), and the mean flux of the last interval / (a^3 omega).
+
+    ## Rewards
+
+    The mean volume flux Q = (1/L1) int u1 dV over the control interval, in the pumping
+    ``direction`` (default -1: toward -x1, the seed wave's direction), in units of a^3 omega,
+    times (interval / T): summed over one period it is the period-averaged Q/(a^3 omega).
+    Minus ``power_cost`` times the mean power F.V + T.Omega spent, in units of
+    force_bound * a * omega, times (interval / T).
+
+    ## Starting State
+
+    Fluid at rest; particles at their stations with Y2 = A sin(phi_i) (phi_i = (i-1) pi/2),
+    plus a uniform jitter of +-0.02 um in x2 drawn from ``reset(seed=...)``.
+
+    ## Episode End
+
+    Truncation at the horizon (``max_episode_steps``, 64 intervals = 4 periods when made with
+    ``gym.make``). Termination when the simulation breaks a constraint or blows up (a particle
+    leaves the fluid, CFL exceeded, non-finite flow); ``info["reason"]`` says why.
+
+    ## Arguments
+
+    ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
+    force_bound=None, direction=-1, power_cost=0.0, render_mode=None, **pump)`` with ``case``
+    one of I-V (seed Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
+    overrides any field of ``solvers.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
+    n_particles, hold, ...).
+
+    ```python
+    import gymnasium as gym, micropump_env
+    env = gym.make("PeristalticPump-v0", case="II")
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    ```
+    """
+
+    def __init__(self, case: str = "II", preset: str = "reduced",
+                 control_interval: float | None = None, force_bound: float | None = None,
+                 direction: int = -1, power_cost: float = 0.0, render_mode: str | None = None,
+                 **pump) -> None:
+        self.pump = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
+        cfg = self.pump.cfg
+        self.omega = cfg.omega
+        self.period = cfg.period
+        self.force_bound = float(self.pump.P if force_bound is None else force_bound)
+        if not (np.isfinite(self.force_bound) and self.force_bound > 0):
+            raise ValueError(f"force_bound={force_bound!r}: must be > 0")
+        self._power_scale = self.force_bound * cfg.a * cfg.omega
+        self._setup(cfg.n_particles, cfg.n_particles, control_interval, direction, power_cost,
+                    render_mode)
+        self.pump.drive_override = np.zeros(cfg.n_particles)
+
+    def _stations(self) -> np.ndarray:
+        return self.pump.stations
+
+    def _apply_action(self, act: np.ndarray) -> None:
+        self.pump.drive_override = act * self.force_bound

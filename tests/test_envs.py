@@ -1,0 +1,102 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import micropump_env  # noqa: F401
+from agents.baselines import CounterRotation, SinusoidalWave, rollout
+
+IDS = ["PeristalticPump-v0", "GearPump-v0"]
+
+
+@pytest.fixture(scope="module", params=IDS)
+def env(request):
+    e = gym.make(request.param)
+    yield e
+    e.close()
+
+
+def test_gymnasium_env_checker(env):
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_sb3_env_checker(env):
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    sb3_checker.check_env(env.unwrapped, warn=True)
+
+
+def test_same_seed_same_trajectory(env):
+    acts = [env.action_space.sample() for _ in range(3)]
+    out = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=123)
+        traj = [obs]
+        for a in acts:
+            traj.append(env.step(a)[0])
+        out.append(np.array(traj))
+    np.testing.assert_array_equal(out[0], out[1])
+    obs_other, _ = env.reset(seed=124)
+    assert not np.array_equal(obs_other, out[0][0])
+
+
+def test_state_snapshot_continues_identically(env):
+    env.reset(seed=1)
+    env.step(env.action_space.sample())
+    snap = env.unwrapped.get_state()
+    a = env.action_space.sample()
+    o1, r1, *_ = env.step(a)
+    env.unwrapped.set_state(snap)
+    o2, r2, *_ = env.step(a)
+    np.testing.assert_array_equal(o1, o2)
+    assert r1 == r2
+
+
+def test_actions_nan_raise_and_out_of_range_clipped(env):
+    env.reset(seed=0)
+    bad = np.full(env.action_space.shape, np.nan, dtype=np.float32)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        env.step(bad)
+    _, _, _, _, info = env.step(np.full(env.action_space.shape, 3.0, dtype=np.float32))
+    assert info["clipped_actions"] == 1
+    assert info["Q"].size == env.unwrapped.n_sub and np.all(np.isfinite(info["Q"]))
+    assert info["positions"].shape[1] == 3
+
+
+def test_render_rgb_array():
+    e = gym.make("PeristalticPump-v0", render_mode="rgb_array")
+    e.reset(seed=0)
+    e.step(e.action_space.sample())
+    img = e.render()
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and img.std() > 0
+
+
+def test_unknown_case_lists_valid_ones():
+    with pytest.raises(ValueError, match="valid cases: I, II, III, IV, V"):
+        gym.make("PeristalticPump-v0", case="VI")
+
+
+def test_make_without_import_and_horizon_truncates():
+    e = gym.make("micropump_env:PeristalticPump-v0", max_episode_steps=3)
+    e.reset(seed=0)
+    flags = [e.step(e.action_space.sample())[3] for _ in range(3)]
+    assert flags == [False, False, True]
+
+
+def test_baseline_pumps_in_wave_direction():
+    e = gym.make("PeristalticPump-v0")
+    r = rollout(e, SinusoidalWave(e), 32, seed=0)
+    # second period: positive reward = net flow toward -x1 (the direction of the wave)
+    assert sum(r["rewards"][16:32]) > 0.2
+    g = gym.make("GearPump-v0")
+    r = rollout(g, CounterRotation(g), 16, seed=0)
+    assert r["return"] > 0.2
+
+
+def test_vector_env():
+    venv = gym.vector.SyncVectorEnv([lambda: gym.make("PeristalticPump-v0")] * 2)
+    obs, _ = venv.reset(seed=[0, 1])
+    assert obs.shape == (2, 39)
+    obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
+    assert rew.shape == (2,) and not term.any()
+    venv.close()
