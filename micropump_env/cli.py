@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+import numpy as np
+
 
 def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
     from solvers.validation import duct_case, slit_case
@@ -65,6 +67,44 @@ def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
+    from solvers.pumps import PeristalticConfig, PeristalticPump
+
+    if args.periods < 2:
+        raise ValueError(f"--periods {args.periods}: need >= 2 (the first is start-up)")
+    over = {k: v for k, v in (("W3", args.W3), ("nu", args.nu), ("omega", args.omega),
+                              ("A", args.A), ("P", args.P)) if v is not None}
+    pump = PeristalticPump(PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
+                                             dipole=args.dipole, **over))
+    pump.run_recording(args.periods)
+    last = args.periods - 1
+    out = {"case": args.case, "preset": args.preset, "hold": args.hold,
+           "Q_over_a3omega": pump.Q_over_a3omega(last), "P": pump.P,
+           "amplitude": pump.amplitude(1), "target_amplitude": pump.cfg.A,
+           "averaged_periods": last, "omega": pump.cfg.omega, "nu": pump.cfg.nu,
+           "W3": pump.cfg.W3, "scheme": pump.cfg.scheme}
+    print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}"
+                                                               for k, v in out.items()))
+    return 0
+
+
+def _cmd_pump_gear(args: argparse.Namespace) -> int:
+    from solvers.pumps import GearPump
+
+    if args.periods < 2:
+        raise ValueError(f"--periods {args.periods}: need >= 2 (the first is start-up)")
+    g = GearPump(preset=args.preset)
+    g.run_periods(args.periods)
+    n0 = g.steps_per_period
+    out = {"preset": args.preset, "Q_over_a3omega": g.Q_over_a3omega(args.periods - 1),
+           "orbit_deviation": float(max(g.deviation[n0:])), "orbit_deviation_over_a":
+           float(max(g.deviation[n0:]) / g.cfg.a), "averaged_periods": args.periods - 1,
+           "Q_peak_over_a3omega": float(np.abs(g.Q_hist[n0:]).max() / (g.cfg.a**3 * g.cfg.omega))}
+    print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}"
+                                                               for k, v in out.items()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
                                 "simulation: solver validation, meshes (and, later, pumps).")
@@ -108,6 +148,29 @@ def build_parser() -> argparse.ArgumentParser:
                     "centred at x2 = +-2.25 at mid-channel")
     ml.add_argument("--json", action="store_true", help="print a JSON object")
     ml.set_defaults(func=_cmd_mesh_lobed)
+
+    pu = sub.add_parser("pump", help="run a pump with the seed's drive")
+    pus = pu.add_subparsers(dest="pump", required=True)
+    pp = pus.add_parser("peristaltic", help="the peristaltic pump (seed Table 2)")
+    pp.add_argument("--case", default="II", help="I, II, III, IV or V (default II)")
+    pp.add_argument("--periods", type=int, default=3,
+                    help="drive periods; Q is averaged over all but the first (default 3)")
+    pp.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    pp.add_argument("--hold", default="trap", choices=["trap", "penalty", "free"],
+                    help="what holds the particles in x1 and x3 (default trap)")
+    pp.add_argument("--dipole", default="torque", choices=["none", "torque", "stresslet"])
+    pp.add_argument("--W3", type=float, help="channel width in x3, um (default 4)")
+    pp.add_argument("--nu", type=float, help="kinematic viscosity, um^2/s (default: case)")
+    pp.add_argument("--omega", type=float, help="drive frequency, rad/s (default: case)")
+    pp.add_argument("--A", type=float, help="target amplitude, um (default 1.5)")
+    pp.add_argument("--P", type=float, help="drive amplitude (default: calibrated for A)")
+    pp.add_argument("--json", action="store_true", help="print a JSON object")
+    pp.set_defaults(func=_cmd_pump_peristaltic)
+    pg = pus.add_parser("gear", help="the gear pump (seed Figure 9)")
+    pg.add_argument("--periods", type=int, default=3, help="drive periods (default 3)")
+    pg.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    pg.add_argument("--json", action="store_true", help="print a JSON object")
+    pg.set_defaults(func=_cmd_pump_gear)
     return p
 
 
@@ -115,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ValueError as exc:
+    except (ValueError, KeyError) as exc:
         print(f"micropump: error: {exc}", file=sys.stderr)
         return 2
 

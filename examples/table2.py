@@ -1,0 +1,58 @@
+"""The seed's Table 2: Q/(a^3 omega) of the peristaltic pump for cases I-V with the seed's
+sinusoidal drive (P calibrated per case for A = 1.5 um), for each candidate of what holds the
+particles in x1 and x3 (trap springs, penalty, free).
+
+    python examples/table2.py [--preset reduced|paper] [--holds trap penalty free]
+                              [--periods 4] [--out docs]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from solvers.pumps import SEED_TABLE2, PeristalticConfig, PeristalticPump  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    ap.add_argument("--holds", nargs="+", default=["trap", "penalty", "free"])
+    ap.add_argument("--cases", nargs="+", default=list(SEED_TABLE2))
+    ap.add_argument("--periods", type=int, default=4)
+    ap.add_argument("--out", default="docs")
+    args = ap.parse_args()
+    path = os.path.join(args.out, f"table2_{args.preset}.json")
+    rows = json.load(open(path)) if os.path.exists(path) else []
+    done = {(r["hold"], r["case"]) for r in rows}
+    for hold in args.holds:
+        for case in args.cases:
+            if (hold, case) in done:
+                continue
+            t0 = time.perf_counter()
+            try:
+                pump = PeristalticPump(PeristalticConfig(case=case, preset=args.preset,
+                                                         hold=hold))
+                pump.run_recording(args.periods)
+                q = pump.Q_over_a3omega(args.periods - 1)
+                row = {"hold": hold, "case": case, "Q_over_a3omega": q, "P": pump.P,
+                       "amplitude": pump.amplitude(1), "seed": SEED_TABLE2[case],
+                       "rel_diff_magnitude": abs(q) / SEED_TABLE2[case] - 1,
+                       "wave_direction": q < 0, "seconds": time.perf_counter() - t0}
+            except Exception as exc:  # a failed candidate is a result too
+                row = {"hold": hold, "case": case, "error": f"{type(exc).__name__}: {exc}",
+                       "seconds": time.perf_counter() - t0}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            with open(path + ".tmp", "w") as f:
+                json.dump(rows, f, indent=1)
+            os.replace(path + ".tmp", path)
+
+
+if __name__ == "__main__":
+    main()
