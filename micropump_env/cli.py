@@ -105,6 +105,17 @@ def _cmd_pump_gear(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from solvers.studies import reproduce
+
+    res = reproduce(args.preset, args.out, vtk=args.vtk, progress=not args.no_progress,
+                    periods=args.periods)
+    print(json.dumps({"report": f"{args.out}/report.md", "table2": {
+        r["case"]: r["Q_over_a3omega"] for r in res["table2"]},
+        "gear_Q_over_a3omega": res["gear"]["Q_over_a3omega"]}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
                                 "simulation: solver validation, meshes (and, later, pumps).")
@@ -171,6 +182,15 @@ def build_parser() -> argparse.ArgumentParser:
     pg.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
     pg.add_argument("--json", action="store_true", help="print a JSON object")
     pg.set_defaults(func=_cmd_pump_gear)
+
+    rp = sub.add_parser("reproduce", help="run the seed's pump studies (Table 2, Figures 5, 7, "
+                        "9) and write a Markdown report with figures")
+    rp.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    rp.add_argument("--out", default="reproduce", help="output folder (default ./reproduce)")
+    rp.add_argument("--vtk", action="store_true", help="also write flow fields as VTK files")
+    rp.add_argument("--periods", type=int, default=4, help="periods per run (default 4)")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    rp.set_defaults(func=_cmd_reproduce)
     return p
 
 

@@ -30,7 +30,7 @@ import numpy as np
 from .coupling import FCMSimulation
 from .geometry import lobed_mesh
 from .mesh import ExtrudedMesh, box_mesh
-from .navier_stokes import NavierStokes
+from .navier_stokes import CFLError, NavierStokes
 from .operators import Operators
 from .particles import ContactLaw, Particles
 
@@ -120,8 +120,16 @@ class PeristalticConfig:
                              f" um apart cannot hold particles of radius {out.a}")
         out.elements = tuple(p["elements"] if self.elements is None else self.elements)
         out.N = int(p["N"] if self.N is None else self.N)
-        out.steps_per_period = int(p["steps_per_period"] if self.steps_per_period is None
-                                   else self.steps_per_period)
+        if out.scheme is None:
+            out.scheme = "quasi_steady" if out.omega * out.a**2 / out.nu < 0.05 else "projection"
+        if self.steps_per_period is None:
+            # the CFL number per period is set by A/h, not by omega, but inertia (omega a^2/nu
+            # > 10) sharpens the flow around the particles; quasi-steady Stokes has no CFL limit
+            factor = 4 if out.omega * out.a**2 / out.nu > 10 else 1
+            factor = 0.5 if out.scheme == "quasi_steady" else factor
+            out.steps_per_period = int(p["steps_per_period"] * factor)
+        else:
+            out.steps_per_period = int(self.steps_per_period)
         if out.phases is None:
             out.phases = tuple(float(i * np.pi / 2) for i in range(out.n_particles))
         if len(out.phases) != out.n_particles:
@@ -130,8 +138,6 @@ class PeristalticConfig:
         out.trap_k = float(drag * 4 * out.omega if self.trap_k is None else self.trap_k)
         out.contact_force = float(drag * 10 * out.A * out.omega if self.contact_force is None
                               else self.contact_force)
-        if out.scheme is None:
-            out.scheme = "quasi_steady" if out.omega * out.a**2 / out.nu < 0.05 else "projection"
         return out
 
     @property
@@ -290,11 +296,17 @@ def calibrate_P(cfg: PeristalticConfig, periods: float = 2.0, iterations: int = 
     cfg = cfg.resolved()
     P = 6 * np.pi * cfg.nu * cfg.a * cfg.A * cfg.omega * 3.0
     hist = []
-    for _ in range(iterations):
+    for _ in range(iterations + 3):
         pump = PeristalticPump(PeristalticConfig(**{**asdict(cfg), "P": P}))
-        pump.run_recording(periods)
+        try:
+            pump.run_recording(periods)
+        except CFLError:  # far too strong a drive: the particles slam into the walls
+            P *= 0.5
+            continue
         amp = pump.amplitude(1)
         hist.append((P, amp))
+        if len(hist) >= iterations:
+            break
         if abs(amp / cfg.A - 1) < rtol:
             break
         if len(hist) >= 2 and hist[-1][1] != hist[-2][1]:
@@ -303,6 +315,8 @@ def calibrate_P(cfg: PeristalticConfig, periods: float = 2.0, iterations: int = 
         else:
             P = P * cfg.A / max(amp, 1e-6)
         P = float(max(P, 1e-9))
+    if not hist:
+        raise RuntimeError(f"calibrate_P: case {cfg.case}: no drive amplitude ran stably")
     P_best, amp_best = min(hist, key=lambda h: abs(h[1] - cfg.A))
     return {"P": float(P_best), "amplitude": float(amp_best), "history": hist}
 
