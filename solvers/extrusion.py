@@ -32,7 +32,16 @@ def cached(kind: str, ops: Operators, *params: float):
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
-    solver = {"helmholtz": HelmholtzSolver, "pressure": PressureSolver}[kind](ops, *params)
+    from .fdm import BoxHelmholtz, BoxPressure, _tensor_factors
+
+    if not hasattr(ops, "_tensor_factors"):
+        ops._tensor_factors = _tensor_factors(ops)
+    tf = ops._tensor_factors
+    if tf is not None:  # box mesh: full fast diagonalisation, no sparse factorization
+        solver = (BoxHelmholtz(ops, *params, tf) if kind == "helmholtz"
+                  else BoxPressure(ops, tf))
+    else:
+        solver = {"helmholtz": HelmholtzSolver, "pressure": PressureSolver}[kind](ops, *params)
     _CACHE[key] = solver
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
