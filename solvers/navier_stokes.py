@@ -125,8 +125,8 @@ class NavierStokes:
     # -- physics ----------------------------------------------------------------------------
     def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
         """Assembled -(u . grad) u and the CFL number (see ``cfl_number``)."""
-        adv, speed = self.ops.advection_local(self.ops.to_local(u))
-        return -self.ops.assemble(adv), float(self.dt * speed.max() / self._dr_min)
+        adv, smax = self.ops.advection(self.ops.to_local(u))
+        return -self.ops.assemble(adv), float(self.dt * smax / self._dr_min)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
         """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points

@@ -182,6 +182,9 @@ class Operators:
         self._gyr, self._gys = -m2.xs[ext] / J, m2.xr[ext] / J
         self._Dz_T = np.ascontiguousarray(self.o2.D.T)
         self._dtdz = (1.0 / mesh.meshz.jac)[:, None]  # dt/dx3 per x3 element, as (Kz, 1)
+        self._metric_c = tuple(np.ascontiguousarray(g[:, :, :, 0, 0]) for g in
+                               (self._gxr, self._gyr, self._gxs, self._gys))
+        self._dtdz_c = np.ascontiguousarray(1.0 / mesh.meshz.jac)
 
     # -- basic algebra ---------------------------------------------------------------------
     def zeros_u(self) -> np.ndarray:
@@ -256,9 +259,18 @@ class Operators:
     def _dz(self, f_local: np.ndarray) -> np.ndarray:
         return (f_local @ self._Dz_T) * self._dtdz
 
+    def advection(self, ul: np.ndarray) -> tuple[np.ndarray, float]:
+        """(u . grad) u at the element GLL points and the largest reference-space speed
+        |u.grad r| + |u.grad s| + |u.grad t| (for the CFL): the fused numba kernel."""
+        from .sem_kernels import advection
+
+        m = self._metric_c
+        return advection(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
+
     def advection_local(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u . grad) u at the element GLL points for local velocity ``ul`` (3, E2, n1, n1, Kz,
-        n1), and the reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (for the CFL)."""
+        n1), and the reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (for the CFL);
+        numpy reference version of ``advection``."""
         D = self.o2.D
         n1 = self.N + 1
         sh = ul.shape

@@ -82,3 +82,16 @@ def test_flux_of_uniform_stream(box_ops):
     Qs = [ops.flux_section(u, c) for c in (0.0, 0.7, 1.333, 2.0, 3.9)]
     assert np.ptp(Qs) < 1e-12 * abs(Qv)
     assert abs(Qs[0] - Qv) < 1e-12 * abs(Qv)
+
+
+def test_numba_advection_matches_numpy(lobed_ops):
+    ops = lobed_ops
+    rng = np.random.default_rng(3)
+    ul = ops.to_local(rng.standard_normal((3, *ops.shape_u)))
+    adv, smax = ops.advection(ul)
+    ref, speed = ops.advection_local(ul)
+    assert np.abs(adv - ref).max() < 1e-10 * np.abs(ref).max()
+    assert abs(smax - speed.max()) < 1e-12 * smax
+    # and against the gradient: (u . grad) u_i = u_j d_j u_i
+    g = ops.gradient_local(ul)
+    assert np.abs(np.einsum("jeabkc,ijeabkc->ieabkc", ul, g) - adv).max() < 1e-9 * np.abs(adv).max()
