@@ -32,11 +32,9 @@ def cached(kind: str, ops: Operators, *params: float):
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
-    from .fdm import BoxHelmholtz, BoxPressure, _tensor_factors
+    from .fdm import BoxHelmholtz, BoxPressure
 
-    if not hasattr(ops, "_tensor_factors"):
-        ops._tensor_factors = _tensor_factors(ops)
-    tf = ops._tensor_factors
+    tf = ops.tensor
     if tf is not None:  # box mesh: full fast diagonalisation, no sparse factorization
         solver = (BoxHelmholtz(ops, *params, tf) if kind == "helmholtz"
                   else BoxPressure(ops, tf))

@@ -15,32 +15,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg as sla
 
-from .mesh import Mesh1D
-from .operators import Operators, Operators1D
-
-
-def _tensor_factors(ops: Operators) -> tuple[Operators1D, Operators1D] | None:
-    """1D factors in x1 and x2 if the x1-x2 mesh is a tensor product, else None."""
-    m2 = ops.mesh.mesh2d
-    if not (np.allclose(m2.X, m2.X[:, :1], rtol=0, atol=1e-13)
-            and np.allclose(m2.Y, m2.Y[:1, :], rtol=0, atol=1e-13)):
-        return None
-    N = m2.N
-    bx, by = m2.X[::N, 0], m2.Y[0, ::N]
-    mx, my = Mesh1D(bx, N, m2.periodic[0]), Mesh1D(by, N, m2.periodic[1])
-    # the nodes must be the affine GLL nodes of those elements (no custom x1_nodes)
-    x_nodes = np.concatenate([mx.x_local[:, :-1].ravel(), [bx[-1]]])
-    if not np.allclose(x_nodes, m2.X[:, 0], rtol=0, atol=1e-12):
-        return None
-    return Operators1D(mx), Operators1D(my)
-
-
-def _apply3(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
-    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products."""
-    m, nx, ny, _ = F.shape
-    G = F @ Az  # (m, i, j, c)
-    G = np.matmul(Ay.T, G)  # (m, i, b, c)
-    return (Ax.T @ G.reshape(m, nx, -1)).reshape(m, Ax.shape[1], Ay.shape[1], Az.shape[1])
+from .operators import Operators, _apply3
 
 
 def _eig(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,23 +73,8 @@ class BoxPressure:
         mz, self.Yz = _eig(oz.Ep, oz.Mp)
         D = mx[:, None, None] + my[None, :, None] + mz[None, None, :]
         self.Dinv = np.where(D == 0.0, 0.0, 1.0 / np.where(D == 0.0, 1.0, D))
-        # 2D pressure index e*(N-1)^2 + i*(N-1) + j (e = ex*Ky + ey) -> (ex, i, ey, j)
-        m2 = ops.mesh.mesh2d
-        n = m2.N - 1
-        e, i, j = np.meshgrid(np.arange(m2.E), np.arange(n), np.arange(n), indexing="ij")
-        ex, ey = np.divmod(e, m2.Ky)
-        px, py = ex * n + i, ey * n + j
-        self.kron_index = (px * (m2.Ky * n) + py).ravel()  # position in the kron ordering
-        self.npx, self.npy, self.npz = ox.n_p, oy.n_p, oz.n_p
         self.factors = (ox, oy)
-
-    def _to_kron(self, p: np.ndarray) -> np.ndarray:
-        out = np.empty_like(p)
-        out[self.kron_index] = p
-        return out.reshape(self.npx, self.npy, self.npz)
-
-    def _from_kron(self, q: np.ndarray) -> np.ndarray:
-        return q.reshape(self.npx * self.npy, self.npz)[self.kron_index]
+        self._to_kron, self._from_kron = ops._to_kron, ops._from_kron
 
     def solve(self, g: np.ndarray) -> np.ndarray:
         G = self._to_kron(g)

@@ -145,6 +145,30 @@ class Operators2D:
         self.D = D
 
 
+def _tensor_factors(ops: Operators) -> tuple[Operators1D, Operators1D] | None:
+    """1D factors in x1 and x2 if the x1-x2 mesh is a tensor product, else None."""
+    m2 = ops.mesh.mesh2d
+    if not (np.allclose(m2.X, m2.X[:, :1], rtol=0, atol=1e-13)
+            and np.allclose(m2.Y, m2.Y[:1, :], rtol=0, atol=1e-13)):
+        return None
+    N = m2.N
+    bx, by = m2.X[::N, 0], m2.Y[0, ::N]
+    mx, my = Mesh1D(bx, N, m2.periodic[0]), Mesh1D(by, N, m2.periodic[1])
+    # the nodes must be the affine GLL nodes of those elements (no custom x1_nodes)
+    x_nodes = np.concatenate([mx.x_local[:, :-1].ravel(), [bx[-1]]])
+    if not np.allclose(x_nodes, m2.X[:, 0], rtol=0, atol=1e-12):
+        return None
+    return Operators1D(mx), Operators1D(my)
+
+
+def _apply3(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
+    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products."""
+    m, nx, ny, _ = F.shape
+    G = F @ Az  # (m, i, j, c)
+    G = np.matmul(Ay.T, G)  # (m, i, b, c)
+    return (Ax.T @ G.reshape(m, nx, -1)).reshape(m, Ax.shape[1], Ay.shape[1], Az.shape[1])
+
+
 def _fingerprint(mesh: ExtrudedMesh) -> str:
     h = hashlib.sha1()
     m2, mz = mesh.mesh2d, mesh.meshz
@@ -175,6 +199,7 @@ class Operators:
         self._Qz_T = np.ascontiguousarray(self._Qz.T)
         self._nlz = self._Qz.shape[0]
         self.o2.QT = self.o2.Q.T.tocsr()
+        self._setup_tensor()
         ext = (slice(None), slice(None), slice(None), None, None)
         J = m2.jac[ext]
         # d/dx1 = (ys d_r - yr d_s)/J, d/dx2 = (-xs d_r + xr d_s)/J at the GLL points
@@ -185,6 +210,34 @@ class Operators:
         self._metric_c = tuple(np.ascontiguousarray(g[:, :, :, 0, 0]) for g in
                                (self._gxr, self._gyr, self._gxs, self._gys))
         self._dtdz_c = np.ascontiguousarray(1.0 / mesh.meshz.jac)
+
+    def _setup_tensor(self) -> None:
+        """On box meshes keep the 1D factors in x1 and x2: divergence and gradient become three
+        small dense products per component instead of sparse products."""
+        self.tensor = _tensor_factors(self)
+        if self.tensor is None:
+            return
+        ox, oy = self.tensor
+        m2 = self.mesh.mesh2d
+        n = m2.N - 1
+        # 2D pressure index e*(N-1)^2 + i*(N-1) + j (e = ex*Ky + ey) -> kron (ex, i, ey, j)
+        e, i, j = np.meshgrid(np.arange(m2.E), np.arange(n), np.arange(n), indexing="ij")
+        ex, ey = np.divmod(e, m2.Ky)
+        self.kron_index = ((ex * n + i) * (m2.Ky * n) + ey * n + j).ravel()
+        self._pk = (ox.n_p, oy.n_p, self.oz.n_p)
+        self._uk = (ox.n_free, oy.n_free, self.oz.n_free)
+        T = np.ascontiguousarray
+        self._fx = (T(ox.Dw.T), T(ox.J.T), T(ox.Dw), T(ox.J))
+        self._fy = (T(oy.Dw.T), T(oy.J.T), T(oy.Dw), T(oy.J))
+        self._fz = (T(self.oz.Dw.T), T(self.oz.J.T), T(self.oz.Dw), T(self.oz.J))
+
+    def _to_kron(self, p: np.ndarray) -> np.ndarray:
+        out = np.empty_like(p)
+        out[self.kron_index] = p
+        return out.reshape(self._pk)
+
+    def _from_kron(self, q: np.ndarray) -> np.ndarray:
+        return q.reshape(self._pk[0] * self._pk[1], self._pk[2])[self.kron_index]
 
     # -- basic algebra ---------------------------------------------------------------------
     def zeros_u(self) -> np.ndarray:
@@ -204,11 +257,23 @@ class Operators:
 
     def divergence(self, u: np.ndarray) -> np.ndarray:
         """Weak divergence D u: ``(q_k, div u)`` for every pressure basis function."""
+        if self.tensor is not None:
+            (DxT, JxT, _, _), (DyT, JyT, _, _), (DzT, JzT, _, _) = self._fx, self._fy, self._fz
+            U = u.reshape(3, *self._uk)
+            q = (_apply3(U[0:1], DxT, JyT, JzT) + _apply3(U[1:2], JxT, DyT, JzT)
+                 + _apply3(U[2:3], JxT, JyT, DzT))
+            return self._from_kron(q[0])
         o2, oz = self.o2, self.oz
         return (o2.Dx @ u[0] + o2.Dy @ u[1]) @ oz.J.T + (o2.J @ u[2]) @ oz.Dw.T
 
     def divergence_T(self, p: np.ndarray) -> np.ndarray:
         """D^T p: the weak pressure gradient, ``(p, div v)`` for every velocity basis v."""
+        if self.tensor is not None:
+            (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
+            q = self._to_kron(p)[None]
+            g = np.concatenate([_apply3(q, Dx, Jy, Jz), _apply3(q, Jx, Dy, Jz),
+                                _apply3(q, Jx, Jy, Dz)])
+            return g.reshape(3, *self.shape_u)
         o2, oz = self.o2, self.oz
         pJ = p @ oz.J
         return np.stack([o2.Dx.T @ pJ, o2.Dy.T @ pJ, o2.J.T @ (p @ oz.Dw)])
