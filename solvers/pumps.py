@@ -45,7 +45,7 @@ SEED_TABLE2 = {"I": 0.38, "II": 0.40, "III": 0.44, "IV": 0.37, "V": 0.31}
 HOLDS = ("trap", "penalty", "free")
 PRESETS = {
     # elements (x1, x2, x3) and order for the 24 x 6 x 4 channel; steps per period
-    "reduced": {"elements": (12, 3, 2), "N": 4, "steps_per_period": 256},
+    "reduced": {"elements": (12, 3, 2), "N": 4, "steps_per_period": 192},
     "paper": {"elements": (12, 3, 2), "N": 6, "steps_per_period": 512},
 }
 GEAR_PRESETS = {
