@@ -20,6 +20,7 @@ def save_figure_atomic(fig, path: str, **kw) -> None:
     os.close(fd)
     try:
         fig.savefig(tmp, **kw)
+        os.chmod(tmp, 0o644)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -52,4 +52,5 @@ def write_vtk(path: str, ops: Operators, u: np.ndarray, scalars: dict | None = N
     fd, tmp = tempfile.mkstemp(dir=d, suffix=".vtk")
     with os.fdopen(fd, "w") as f:
         f.write("\n".join(lines) + "\n")
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)

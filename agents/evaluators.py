@@ -1,0 +1,127 @@
+"""Evaluating drives on the pump environments, serially, in a local process pool, or on Dask
+distributed (a LocalCluster by default, or a running scheduler), all behind one ``map``."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .waveforms import FourierDrive, OpenLoopPolicy
+
+ENV_IDS = ("PeristalticPump-v0", "GearPump-v0")
+
+
+def check_env_id(env_id: str) -> None:
+    if env_id not in ENV_IDS:
+        raise ValueError(f"env id {env_id!r}: unknown; valid ids: {', '.join(ENV_IDS)}")
+
+
+@dataclass(frozen=True)
+class DriveObjective:
+    """Net flux of an open-loop drive: the period-mean Q/(a^3 omega) in the env's pumping
+    direction over the last ``periods - 1`` of ``periods`` drive periods (the first is the
+    start-up transient). Picklable, so it runs in other processes and on Dask workers."""
+
+    env_id: str = "PeristalticPump-v0"
+    env_kwargs: dict = field(default_factory=dict)
+    K: int = 1
+    periods: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_env_id(self.env_id)
+        if int(self.periods) != self.periods or self.periods < 2:
+            raise ValueError(f"periods={self.periods!r}: need >= 2 (the first is start-up)")
+
+    def drive(self) -> FourierDrive:
+        return FourierDrive(n=self.n_channels(), K=self.K)
+
+    def n_channels(self) -> int:
+        return 6 if self.env_id == "PeristalticPump-v0" else 2
+
+    def __call__(self, x: np.ndarray) -> dict:
+        import gymnasium as gym
+
+        import micropump_env  # noqa: F401
+
+        check_env_id(self.env_id)
+        env = gym.make(self.env_id, max_episode_steps=None, **self.env_kwargs)
+        base = env.unwrapped
+        steps_per_period = int(round(base.period / base.control_interval))
+        policy = OpenLoopPolicy(env, self.drive(), x)
+        env.reset(seed=self.seed)
+        rewards, power, ok, reason = [], [], True, ""
+        for _ in range(self.periods * steps_per_period):
+            _, r, term, trunc, info = env.step(policy())
+            rewards.append(r)
+            power.append(info["power"])
+            if term:
+                ok, reason = False, info.get("reason", "")
+                break
+        env.close()
+        last = rewards[steps_per_period:]
+        q = float(np.sum(last) / max(self.periods - 1, 1)) if ok else float("nan")
+        return {"Q_over_a3omega": q, "mean_power": float(np.mean(power)), "ok": ok,
+                "reason": reason}
+
+
+class SerialEvaluator:
+    """Evaluates one after another in this process."""
+
+    def map(self, fn: Callable, xs: Sequence) -> list:
+        return [fn(x) for x in xs]
+
+    def close(self) -> None:
+        pass
+
+
+class PoolEvaluator:
+    """A local process pool of ``workers`` processes."""
+
+    def __init__(self, workers: int = 2) -> None:
+        self.pool = ProcessPoolExecutor(max_workers=int(workers))
+
+    def map(self, fn: Callable, xs: Sequence) -> list:
+        return list(self.pool.map(fn, xs))
+
+    def close(self) -> None:
+        self.pool.shutdown()
+
+
+class DaskEvaluator:
+    """Dask distributed: a LocalCluster of ``workers`` by default, or the scheduler at
+    ``address``."""
+
+    def __init__(self, address: str | None = None, workers: int = 2,
+                 processes: bool = True) -> None:
+        from dask.distributed import Client, LocalCluster
+
+        self.cluster = None
+        if address is None:
+            self.cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1,
+                                        processes=processes, dashboard_address=None)
+            self.client = Client(self.cluster)
+        else:
+            self.client = Client(address)
+
+    def map(self, fn: Callable, xs: Sequence) -> list:
+        futures = self.client.map(fn, list(xs), pure=False)
+        return self.client.gather(futures)
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def make_evaluator(kind: str = "serial", workers: int = 2, scheduler: str | None = None):
+    if kind == "serial":
+        return SerialEvaluator()
+    if kind == "pool":
+        return PoolEvaluator(workers)
+    if kind == "dask":
+        return DaskEvaluator(scheduler, workers)
+    raise ValueError(f"evaluator={kind!r}: must be 'serial', 'pool' or 'dask'")

@@ -1,0 +1,96 @@
+"""Open-loop drive waveforms for the pumps: per particle a Fourier series of the drive (K
+harmonics), a per-particle phase and a global amplitude, always within the force bound.
+
+Parameters (a flat vector, all in [0, 1] or [-1, 1] so that CMA-ES bounds are simple):
+``[g, phi_1..phi_n, (c_i1, s_i1, ..., c_iK, s_iK) for each particle]``: the normalized action
+of particle i at phase tau = omega t is
+
+    a_i(tau) = g * w_i(tau + 2 pi phi_i) / max_tau |w_i|,
+    w_i(tau) = sum_k c_ik cos k tau + s_ik sin k tau,
+
+so |a_i| <= g <= 1: the force never exceeds the env's bound (the baseline's P). The seed's wave
+is g = 1, phi_i = (i-1)/4, s_i1 = -1, all else 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_TAU = np.linspace(0.0, 2 * np.pi, 256, endpoint=False)
+
+
+@dataclass(frozen=True)
+class FourierDrive:
+    """Parameterization of ``n`` drive channels with ``K`` harmonics each."""
+
+    n: int
+    K: int = 1
+
+    def __post_init__(self) -> None:
+        if int(self.n) != self.n or self.n < 1:
+            raise ValueError(f"n={self.n!r}: need at least one drive channel")
+        if int(self.K) != self.K or self.K < 1:
+            raise ValueError(f"K={self.K!r}: need at least one harmonic")
+
+    @property
+    def dim(self) -> int:
+        return 1 + self.n + 2 * self.n * self.K
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.concatenate([[0.0], np.zeros(self.n), -np.ones(2 * self.n * self.K)])
+        hi = np.concatenate([[1.0], np.ones(self.n), np.ones(2 * self.n * self.K)])
+        return lo, hi
+
+    def baseline(self, phases: np.ndarray | None = None) -> np.ndarray:
+        """The seed's sinusoidal travelling wave in these coordinates."""
+        ph = np.arange(self.n) / 4.0 if phases is None else np.asarray(phases) / (2 * np.pi)
+        c = np.zeros((self.n, self.K, 2))
+        c[:, 0, 1] = -1.0
+        return np.concatenate([[1.0], np.mod(ph, 1.0), c.ravel()])
+
+    def split(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.dim,):
+            raise ValueError(f"parameters: expected {self.dim} values, got shape {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError("parameters: NaN or infinite values")
+        g = float(np.clip(x[0], 0.0, 1.0))
+        phi = x[1:1 + self.n]
+        coef = x[1 + self.n:].reshape(self.n, self.K, 2)
+        return g, phi, coef
+
+    def actions(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Normalized actions (len(tau), n) at drive phases tau = omega t."""
+        g, phi, coef = self.split(x)
+        k = np.arange(1, self.K + 1)
+        out = np.empty((np.size(tau), self.n))
+        for i in range(self.n):
+            ref = coef[i, :, 0] @ np.cos(np.outer(k, _TAU)) + coef[i, :, 1] @ np.sin(
+                np.outer(k, _TAU))
+            peak = np.abs(ref).max()
+            arg = np.outer(k, np.atleast_1d(tau) + 2 * np.pi * phi[i])
+            w = coef[i, :, 0] @ np.cos(arg) + coef[i, :, 1] @ np.sin(arg)
+            # the peak is taken on a 256-point grid; clipping keeps |a| <= g exactly
+            out[:, i] = 0.0 if peak < 1e-12 else np.clip(g * w / peak, -g, g)
+        return out
+
+
+class OpenLoopPolicy:
+    """Plays a ``FourierDrive`` in an env: the action of each control interval is the drive at
+    the interval's mid-phase."""
+
+    def __init__(self, env, drive: FourierDrive, x: np.ndarray) -> None:
+        base = env.unwrapped
+        self.omega, self.dt = base.omega, base.control_interval
+        self.drive, self.x = drive, np.asarray(x, dtype=float)
+        self.k = 0
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def __call__(self, obs=None) -> np.ndarray:
+        tau = self.omega * (self.k + 0.5) * self.dt
+        self.k += 1
+        return self.drive.actions(self.x, np.array([tau]))[0].astype(np.float32)
