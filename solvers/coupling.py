@@ -66,6 +66,7 @@ class FCMSimulation:
         self.period = (self.mesh.L1 if m2.periodic[0] else None,
                        float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
                        self.mesh.meshz.length if self.mesh.meshz.periodic else None)
+        self._lo = (float(m2.X.min()), float(m2.Y.min()), float(self.mesh.meshz.breakpoints[0]))
         self.timings = StepTimings()
         self.power = 0.0
         self.last_forces = np.zeros((n, 3))
@@ -139,7 +140,7 @@ class FCMSimulation:
         t0 = time.perf_counter()
         t_new = ns.t + ns.dt
         F = self.monopole_forces(t_new)
-        torque = p.external_torque(t_new, self.V) + p.T_restore
+        torque = p.T_restore if p.torque is None else p.external_torque(t_new, self.V) + p.T_restore
         t1 = time.perf_counter()
         env = fcm.envelopes(p.Y, p.a)
         G = torque_dipole(torque) if self.dipole != "none" else None
@@ -167,8 +168,7 @@ class FCMSimulation:
         self._V_prev = V
         for i, L in enumerate(self.period):
             if L:
-                lo = (self.mesh.mesh2d.X.min(), self.mesh.mesh2d.Y.min(),
-                      self.mesh.meshz.breakpoints[0])[i]
+                lo = self._lo[i]
                 p.Y[:, i] = lo + np.mod(p.Y[:, i] - lo, L)
         if not np.all(np.isfinite(p.Y)):
             raise FloatingPointError(f"particle positions blew up at step {ns.nstep}")

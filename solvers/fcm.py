@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fcm_kernels import envelope_factors, gaussian_1d
+from .fcm_kernels import envelope_factors_unique, gaussian_1d
 from .operators import Operators
 
 SQRT_PI = np.sqrt(np.pi)
@@ -79,6 +79,9 @@ class FCM:
         self.images = tuple(1 if p else 0 for p in ops.mesh.periodic)
         self._period = np.array(self.period, dtype=float)
         self._images = np.array(self.images, dtype=np.int64)
+        # distinct node coordinates per direction (few on structured meshes)
+        self._ux, self._ix = np.unique(np.round(self.x2, 12), return_inverse=True)
+        self._uy, self._iy = np.unique(np.round(self.y2, 12), return_inverse=True)
 
     def _line(self, x, c, s, d):
         return gaussian_1d(x, np.ascontiguousarray(c, dtype=float),
@@ -88,9 +91,10 @@ class FCM:
         """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
-        plane, line = envelope_factors(self.x2, self.y2, self.w2, self.z, self.wz, Y,
-                                       np.ascontiguousarray(s1), np.ascontiguousarray(s2),
-                                       self._period, self._images)
+        plane, line = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
+                                              self.z, self.wz, Y, np.ascontiguousarray(s1),
+                                              np.ascontiguousarray(s2), self._period,
+                                              self._images)
         A = self.Q2T @ plane
         B = self.QzT @ line
         n = Y.shape[0]

@@ -99,3 +99,56 @@ def envelope_factors(x: np.ndarray, y: np.ndarray, w2: np.ndarray, z: np.ndarray
             line[i, npart + n] = wz[i] * g2
             line[i, 2 * npart + n] = wz[i] * dg2
     return plane, line
+
+
+@njit(cache=True)
+def _line_factors(x: np.ndarray, c: float, s1: float, s2: float, L: float, images: int,
+                  out: np.ndarray) -> None:
+    # out[:, 0] = g1(x), out[:, 1] = g2(x), out[:, 2] = g2'(x) with periodic images
+    for i in range(x.shape[0]):
+        g1 = 0.0
+        g2 = 0.0
+        dg2 = 0.0
+        for k in range(-images, images + 1):
+            d = x[i] - c - k * L
+            if abs(d) < 8.0 * s1:
+                g1 += _g1(d, s1)
+            if abs(d) < 8.0 * s2:
+                e = _g1(d, s2)
+                g2 += e
+                dg2 -= d / (s2 * s2) * e
+        out[i, 0] = g1
+        out[i, 1] = g2
+        out[i, 2] = dg2
+
+
+@njit(cache=True)
+def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: np.ndarray,
+                            w2: np.ndarray, z: np.ndarray, wz: np.ndarray, Y: np.ndarray,
+                            s1: np.ndarray, s2: np.ndarray, period: np.ndarray,
+                            images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``envelope_factors`` evaluating the 1D Gaussians on the distinct node coordinates only
+    (``x = ux[ix]``, ``y = uy[iy]``): on structured meshes a few dozen values per direction."""
+    npart = Y.shape[0]
+    nx, nl = ix.shape[0], z.shape[0]
+    plane = np.empty((nx, 4 * npart))
+    line = np.empty((nl, 3 * npart))
+    fx = np.empty((ux.shape[0], 3))
+    fy = np.empty((uy.shape[0], 3))
+    fz = np.empty((nl, 3))
+    for n in range(npart):
+        _line_factors(ux, Y[n, 0], s1[n], s2[n], period[0], images[0], fx)
+        _line_factors(uy, Y[n, 1], s1[n], s2[n], period[1], images[1], fy)
+        _line_factors(z, Y[n, 2], s1[n], s2[n], period[2], images[2], fz)
+        for i in range(nx):
+            a, b = ix[i], iy[i]
+            wi = w2[i]
+            plane[i, n] = wi * fx[a, 0] * fy[b, 0]
+            plane[i, npart + n] = wi * fx[a, 1] * fy[b, 1]
+            plane[i, 2 * npart + n] = wi * fx[a, 2] * fy[b, 1]
+            plane[i, 3 * npart + n] = wi * fx[a, 1] * fy[b, 2]
+        for i in range(nl):
+            line[i, n] = wz[i] * fz[i, 0]
+            line[i, npart + n] = wz[i] * fz[i, 1]
+            line[i, 2 * npart + n] = wz[i] * fz[i, 2]
+    return plane, line

@@ -174,8 +174,10 @@ def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.nda
             npl[better] = nn[better]
         take(dp, npl)
     else:
-        for i, (lo, hi, per) in enumerate(((m2.X.min(), m2.X.max(), m2.periodic[0]),
-                                           (m2.Y.min(), m2.Y.max(), m2.periodic[1]))):
+        if not hasattr(m2, "_box_bounds"):
+            m2._box_bounds = ((float(m2.X.min()), float(m2.X.max()), m2.periodic[0]),
+                              (float(m2.Y.min()), float(m2.Y.max()), m2.periodic[1]))
+        for i, (lo, hi, per) in enumerate(m2._box_bounds):
             if not per:
                 e = np.zeros((n, 3))
                 e[:, i] = 1.0

@@ -91,6 +91,7 @@ class Particles:
         self.trap_k = np.broadcast_to(np.asarray(self.trap_k, dtype=float), (n,)).copy()
         if not (self.tau_restore > 0):
             raise ParticleError(f"tau_restore={self.tau_restore}: must be > 0 (s)")
+        self._any_held = bool(self.hold_mask.any() or self.held.any())
         self.F_restore = np.zeros((n, 3))
         self.T_restore = np.zeros((n, 3))
 
@@ -125,6 +126,8 @@ class Particles:
 
     def update_penalty(self, V: np.ndarray, Omega: np.ndarray, dt: float, mu: float) -> None:
         """Seed eqs. 8-9 (explicit in time): only held particles."""
+        if not self._any_held:
+            return
         kF = 6 * np.pi * mu * self.a[:, None] / self.tau_restore
         kT = 8 * np.pi * mu * self.a[:, None] ** 3 / self.tau_restore
         self.F_restore -= dt * kF * V * self.hold_mask

@@ -70,3 +70,16 @@ def test_strain_of_pure_shear(periodic_box):
     expected = np.pi / 10.0 * np.exp(-0.5 * (2 * np.pi * s2 / 10.0) ** 2)
     assert abs(E[0, 0, 1] / expected - 1) < 1e-3
     assert abs(Om[0, 2] / -expected - 1) < 1e-3
+
+
+def test_unique_coordinate_kernel_matches_direct(periodic_box):
+    from solvers.fcm_kernels import envelope_factors
+
+    _, fcm, _ = periodic_box
+    Y = np.array([[0.3, -1.0, 2.0], [-3.0, 2.5, -4.6]])
+    s1, s2 = sigmas(np.array([1.0, 1.2]))
+    plane, line = envelope_factors(fcm.x2, fcm.y2, fcm.w2, fcm.z, fcm.wz, Y, s1, s2,
+                                   fcm._period, fcm._images)
+    env = fcm.envelopes(Y, np.array([1.0, 1.2]))
+    np.testing.assert_allclose(env.A1, fcm.Q2T @ plane[:, :2], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(env.B2z, fcm.QzT @ line[:, 4:], rtol=1e-10, atol=1e-12)
