@@ -116,6 +116,86 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluator(args: argparse.Namespace):
+    from agents.evaluators import make_evaluator
+
+    return make_evaluator(args.evaluator, args.workers, args.scheduler)
+
+
+def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
+    import os
+
+    from agents.cmaes import CMAESRun
+    from agents.evaluators import DriveObjective, check_env_id
+
+    check_env_id(args.env)
+    if args.budget <= 0:
+        raise ValueError(f"--budget {args.budget}: must be a positive number of evaluations")
+    obj = DriveObjective(args.env, {"preset": args.preset}, K=args.K, periods=args.periods,
+                         seed=args.seed)
+    drive = obj.drive()
+    x0 = drive.baseline()
+    run = CMAESRun(obj, x0, args.sigma0, drive.bounds(), args.budget, args.out, seed=args.seed,
+                   popsize=args.popsize, restarts=args.restarts,
+                   config={"env": args.env, "K": args.K, "periods": args.periods,
+                           "preset": args.preset})
+    ev = _evaluator(args)
+    try:
+        base = obj(x0)["Q_over_a3omega"]
+        res = run.run(ev, resume=args.resume, progress=not args.json and sys.stderr.isatty())
+    finally:
+        ev.close()
+    out = {"best_over_baseline": res["best_score"] / base if base else None,
+           "best_Q_over_a3omega": res["best_score"], "baseline_Q_over_a3omega": base,
+           "best_params": os.path.join(args.out, "best.json"), "evaluations": res["evaluations"],
+           "env": args.env, "K": args.K}
+    from agents.report import cmaes_figures
+
+    out.update(cmaes_figures(args.out, obj, res["best_x"], x0))
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from agents.sweep import parse_grid, run_sweep
+
+    ev = _evaluator(args)
+    try:
+        rows = run_sweep(args.env, parse_grid(args.grid), args.out, ev, periods=args.periods,
+                         base_kwargs={"preset": args.preset})
+    finally:
+        ev.close()
+    print(json.dumps({"csv": f"{args.out}/sweep.csv", "plot": f"{args.out}/sweep.png",
+                      "rows": rows}, indent=2))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from agents.rl import train
+
+    meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs, seed=args.seed,
+                 env_kwargs={"preset": args.preset}, verbose=0 if args.json else 1)
+    print(json.dumps({**meta, "model": f"{args.out}/model.zip"}, indent=2))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from agents.rl import evaluate
+
+    res = evaluate(args.model, args.episodes)
+    print(json.dumps(res, indent=2) if args.json else
+          f"mean return {res['mean_return']:.4f} over {res['episodes']} episodes "
+          f"(baseline {res['baseline_return']:.4f})")
+    return 0
+
+
+def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--evaluator", default="serial", choices=["serial", "pool", "dask"],
+                   help="where evaluations run (default serial)")
+    p.add_argument("--workers", type=int, default=2, help="pool / LocalCluster workers")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler (dask evaluator)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
                                 "simulation: solver validation, meshes (and, later, pumps).")
@@ -191,6 +271,51 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--periods", type=int, default=4, help="periods per run (default 4)")
     rp.add_argument("--no-progress", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
+
+    op = sub.add_parser("optimize", help="search drives that pump more than the baseline")
+    ops_ = op.add_subparsers(dest="method", required=True)
+    oc = ops_.add_parser("cmaes", help="CMA-ES over Fourier waveforms and phases")
+    oc.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    oc.add_argument("--budget", type=int, default=64, help="evaluations (default 64)")
+    oc.add_argument("--K", type=int, default=1, help="harmonics per particle (default 1)")
+    oc.add_argument("--periods", type=int, default=2, help="periods per evaluation (default 2)")
+    oc.add_argument("--sigma0", type=float, default=0.2, help="initial step size (default 0.2)")
+    oc.add_argument("--popsize", type=int, help="population size (default pycma's)")
+    oc.add_argument("--restarts", type=int, default=0, help="IPOP restarts (default 0)")
+    oc.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    oc.add_argument("--seed", type=int, default=1)
+    oc.add_argument("--out", default="cmaes_run", help="output folder (default ./cmaes_run)")
+    oc.add_argument("--resume", action="store_true", help="continue the run in --out")
+    oc.add_argument("--json", action="store_true", help="print a JSON object (always JSON)")
+    _add_evaluator_args(oc)
+    oc.set_defaults(func=_cmd_optimize_cmaes)
+
+    sw = sub.add_parser("sweep", help="parameter study with the seed's drive (CSV + plot)")
+    sw.add_argument("--env", default="PeristalticPump-v0")
+    sw.add_argument("--grid", nargs="+", required=True, metavar="NAME=v1,v2",
+                    help="grid axes, e.g. nu=1,10 W3=4,8 (any pump parameter)")
+    sw.add_argument("--periods", type=int, default=2)
+    sw.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    sw.add_argument("--out", default="sweep_run")
+    _add_evaluator_args(sw)
+    sw.set_defaults(func=_cmd_sweep)
+
+    tr = sub.add_parser("train", help="train a stable-baselines3 agent (needs the rl extra)")
+    tr.add_argument("algo", choices=["ppo", "sac"])
+    tr.add_argument("--env", default="PeristalticPump-v0")
+    tr.add_argument("--steps", type=int, default=4096, help="environment steps")
+    tr.add_argument("--n-envs", type=int, default=2, help="parallel environments")
+    tr.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", default="rl_run")
+    tr.add_argument("--json", action="store_true", help="quiet training, JSON summary")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser("evaluate", help="evaluate a trained model against the baseline")
+    ev.add_argument("model", help="folder written by `micropump train` (or its model.zip)")
+    ev.add_argument("--episodes", type=int, default=1)
+    ev.add_argument("--json", action="store_true", help="print a JSON object")
+    ev.set_defaults(func=_cmd_evaluate)
     return p
 
 
@@ -198,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, KeyError) as exc:
+    except (ValueError, KeyError, FileExistsError) as exc:
         print(f"micropump: error: {exc}", file=sys.stderr)
         return 2
 

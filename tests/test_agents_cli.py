@@ -1,0 +1,41 @@
+import csv
+import json
+
+import pytest
+
+from agents.sweep import parse_grid
+from micropump_env.cli import main
+
+
+def test_optimize_cmaes_json_and_no_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["optimize", "cmaes", "--env", "PeristalticPump-v0", "--budget", "4", "--popsize",
+            "4", "--out", str(out), "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["best_over_baseline"] > 0 and (out / "best.json").exists()
+    assert (out / "convergence.png").exists() and (out / "best_vs_baseline.png").exists()
+    assert main(argv) == 2  # existing result is not overwritten
+    assert "already holds" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["optimize", "cmaes", "--env", "Nope-v0", "--budget", "4"], "valid ids"),
+    (["optimize", "cmaes", "--budget", "0"], "--budget 0"),
+    (["sweep", "--grid", "W3"], "expected NAME=v1"),
+])
+def test_bad_agent_inputs(argv, match, capsys, tmp_path):
+    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+    assert match in capsys.readouterr().err
+
+
+def test_sweep_writes_csv(tmp_path, capsys):
+    out = tmp_path / "sw"
+    assert main(["sweep", "--grid", "W3=4,6", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert [float(r["W3"]) for r in rows] == [4.0, 6.0]
+    assert all(float(r["Q_over_a3omega"]) > 0 for r in rows) and (out / "sweep.png").exists()
+
+
+def test_parse_grid():
+    assert parse_grid(["nu=1,10", "W3=4"]) == {"nu": [1.0, 10.0], "W3": [4.0]}
