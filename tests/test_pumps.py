@@ -1,0 +1,55 @@
+import json
+
+import numpy as np
+import pytest
+
+from micropump_env.cli import main
+from solvers.pumps import (GearPump, PeristalticConfig, PeristalticPump, _calibration_key,
+                           calibrate_P)
+
+
+def test_pump_peristaltic_cli(capsys):
+    assert main(["pump", "peristaltic", "--case", "II", "--periods", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["Q_over_a3omega"] < -0.3  # net flow toward -x1, the wave's direction
+    assert abs(out["amplitude"] / 1.5 - 1) < 0.05 and out["P"] > 0
+
+
+def test_pump_gear_cli(capsys):
+    assert main(["pump", "gear", "--periods", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["orbit_deviation"] < 0.2 * 1.5
+    assert abs(out["Q_over_a3omega"]) > 0.1
+
+
+def test_calibration_reaches_amplitude_and_is_keyed_by_config(tmp_path, monkeypatch):
+    monkeypatch.setenv("MICROPUMP_CACHE", str(tmp_path))
+    cfg = PeristalticConfig(case="II", W3=5.0).resolved()
+    res = calibrate_P(cfg)
+    assert abs(res["amplitude"] / 1.5 - 1) < 0.03
+    other = PeristalticConfig(case="II", W3=6.0).resolved()
+    assert _calibration_key(cfg) != _calibration_key(other)
+
+
+def test_every_parameter_overridable_and_checked():
+    p = PeristalticPump(PeristalticConfig(case="II", P=200.0, n_particles=4, L1=16.0,
+                                          phases=(0, 1, 2, 3)))
+    assert p.particles.n == 4 and p.mesh.L1 == 16.0
+    with pytest.raises(ValueError, match="valid cases"):
+        PeristalticConfig(case="X").resolved()
+    with pytest.raises(ValueError, match="hold"):
+        PeristalticConfig(hold="glue").resolved()
+    with pytest.raises(ValueError, match="phases"):
+        PeristalticConfig(phases=(0, 1)).resolved()
+    with pytest.raises(ValueError, match="W3"):
+        PeristalticConfig(W3=-1.0).resolved()
+    with pytest.raises(ValueError, match="preset"):
+        GearPump(preset="huge")
+
+
+def test_gear_orbit_follows_prescription():
+    g = GearPump()
+    g.run_periods(2.0)
+    r = np.linalg.norm(g.particles.Y[:, :2] - np.repeat(g.centres[:, :2], 2, axis=0), axis=1)
+    # after the start-up period the orbit deviation stays near 0.15 um (0.1 a)
+    assert np.abs(r - 1.5).max() < 0.2 and max(g.deviation[g.steps_per_period:]) < 0.2
