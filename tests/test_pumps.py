@@ -4,8 +4,13 @@ import numpy as np
 import pytest
 
 from micropump_env.cli import main
-from solvers.pumps import (GearPump, PeristalticConfig, PeristalticPump, _calibration_key,
-                           calibrate_P)
+from solvers.pumps import (
+    GearPump,
+    PeristalticConfig,
+    PeristalticPump,
+    _calibration_key,
+    calibrate_P,
+)
 
 
 def test_pump_peristaltic_cli(capsys):
