@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .fcm import FCM, torque_dipole
+from .fcm_kernels import pair_contact
 from .geometry import wall_distance
 from .navier_stokes import NavierStokes
 from .particles import ContactLaw, ParticleError, Particles
@@ -66,6 +67,10 @@ class FCMSimulation:
         self.period = (self.mesh.L1 if m2.periodic[0] else None,
                        float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
                        self.mesh.meshz.length if self.mesh.meshz.periodic else None)
+        self._period_arr = np.array([L or 0.0 for L in self.period], dtype=float)
+        self._bonded = np.zeros((n, n), dtype=np.bool_)
+        for i, j in particles.bonded:
+            self._bonded[i, j] = self._bonded[j, i] = True
         self._lo = (float(m2.X.min()), float(m2.Y.min()), float(self.mesh.meshz.breakpoints[0]))
         self.timings = StepTimings()
         self.power = 0.0
@@ -118,13 +123,8 @@ class FCMSimulation:
             return F
         Y, a = self.p.Y, self.p.a
         if self.p.n > 1:
-            d = self._min_image(Y[:, None, :] - Y[None, :, :])
-            r = np.linalg.norm(d, axis=2)
-            np.fill_diagonal(r, np.inf)
-            for i, j in self.p.bonded:
-                r[i, j] = r[j, i] = np.inf
-            mag = law.pair(r, a[:, None] + a[None, :])
-            F += np.sum(mag[:, :, None] * d / r[:, :, None], axis=1)
+            F += pair_contact(Y, a, self._period_arr, float(law.F_c), float(law.xi),
+                              self._bonded)
         dist, nrm = self._walls()
         F += law.pair(dist, a)[:, None] * nrm
         return F
@@ -151,13 +151,11 @@ class FCMSimulation:
         snap = ns.get_state() if self.dipole == "stresslet" else None
         ns.step(load=load)
         t3 = time.perf_counter()
-        V = fcm.velocity(env, ns.u)
-        Omega, E = fcm.rotation_and_strain(env, ns.u)
+        V, Omega, E = fcm.averages(env, ns.u)
         t4 = time.perf_counter()
         if self.dipole == "stresslet":
             E = self._stresslet_iteration(env, F, torque, snap, V, E)
-            V = fcm.velocity(env, ns.u)
-            Omega, _ = fcm.rotation_and_strain(env, ns.u)
+            V, Omega, _ = fcm.averages(env, ns.u)
         t5 = time.perf_counter()
         self.power = float(np.sum(F * V) + np.sum(torque * Omega))
         self.last_forces = F
@@ -210,8 +208,7 @@ class FCMSimulation:
             ns.restore(snap)
             ns.step(load=fcm.spread(env, F, torque_dipole(torque) + self.S))
             self.timings.stresslet_iterations += 1
-            V = fcm.velocity(env, ns.u)
-            _, E = fcm.rotation_and_strain(env, ns.u)
+            V, _, E = fcm.averages(env, ns.u)
             scale = np.maximum(np.linalg.norm(V, axis=1), floor) / a
         return E
 

@@ -117,15 +117,35 @@ class FCM:
         per component."""
         if G is None:
             return np.stack([(env.A1 * F[:, i]) @ env.B1.T for i in range(3)])
-        if env.Bcat is None:
-            env.Bcat = np.ascontiguousarray(np.concatenate([env.B1, env.B2, env.B2, env.B2z],
-                                                           axis=1).T)
-            env.Acat = np.concatenate([env.A1, env.A2x, env.A2y, env.A2], axis=1)
+        self._concat(env)
         out = np.empty((3, env.A1.shape[0], env.B1.shape[0]))
         for i in range(3):
             coef = np.concatenate([F[:, i], G[:, i, 0], G[:, i, 1], G[:, i, 2]])
             out[i] = (env.Acat * coef) @ env.Bcat
         return out
+
+    @staticmethod
+    def _concat(env: Envelopes) -> None:
+        if env.Bcat is None:
+            env.Bcat = np.ascontiguousarray(np.concatenate([env.B1, env.B2, env.B2, env.B2z],
+                                                           axis=1).T)
+            env.Acat = np.concatenate([env.A1, env.A2x, env.A2y, env.A2], axis=1)
+
+    def averages(self, env: Envelopes, u: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """V, Omega, E of every particle with one product against u (the transposes of
+        ``spread``)."""
+        self._concat(env)
+        n2, nz = u.shape[1:]
+        n = env.A1.shape[1]
+        M = (env.Acat.T @ u.transpose(1, 0, 2).reshape(n2, 3 * nz)).reshape(4, n, 3, nz)
+        B = env.Bcat.reshape(4, n, nz)  # B1, B2, B2, B2z
+        W = np.einsum("jnkz,jnz->njk", M, B)  # (n, 4, 3): V and the three dipole moments
+        V = W[:, 0]
+        Wd = W[:, 1:]  # Wd[n, j, k] = int u_k d_j Delta2
+        Omega = -0.5 * np.einsum("ijk,njk->ni", EPS, Wd)
+        E = -0.5 * (np.swapaxes(Wd, 1, 2) + Wd)
+        return V, Omega, E
 
     def velocity(self, env: Envelopes, u: np.ndarray) -> np.ndarray:
         """V (Np, 3): the sigma1-Gaussian average of u."""

@@ -152,3 +152,31 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
             line[i, npart + n] = wz[i] * fz[i, 1]
             line[i, 2 * npart + n] = wz[i] * fz[i, 2]
     return plane, line
+
+
+@njit(cache=True)
+def pair_contact(Y: np.ndarray, a: np.ndarray, period: np.ndarray, F_c: float, xi: float,
+                 bonded: np.ndarray) -> np.ndarray:
+    """Particle-particle contact forces (the law of ``solvers.particles``), minimum image in
+    periodic directions (period 0: not periodic), bonded pairs exempt."""
+    n = Y.shape[0]
+    F = np.zeros((n, 3))
+    d = np.empty(3)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if bonded[i, j]:
+                continue
+            for k in range(3):
+                d[k] = Y[i, k] - Y[j, k]
+                if period[k] > 0:
+                    d[k] -= period[k] * np.round(d[k] / period[k])
+            r = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            contact = a[i] + a[j]
+            rc = contact * (1 + xi)
+            if r < rc and r > 0:
+                s = (rc * rc - r * r) / (rc * rc - contact * contact)
+                f = F_c * s * s / r
+                for k in range(3):
+                    F[i, k] += f * d[k]
+                    F[j, k] -= f * d[k]
+    return F

@@ -83,3 +83,15 @@ def test_unique_coordinate_kernel_matches_direct(periodic_box):
     env = fcm.envelopes(Y, np.array([1.0, 1.2]))
     np.testing.assert_allclose(env.A1, fcm.Q2T @ plane[:, :2], rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(env.B2z, fcm.QzT @ line[:, 4:], rtol=1e-10, atol=1e-12)
+
+
+def test_fused_averages_match_separate(periodic_box):
+    ops, fcm, _ = periodic_box
+    rng = np.random.default_rng(5)
+    u = rng.standard_normal((3, *ops.shape_u))
+    env = fcm.envelopes(np.array([[0.3, -1.0, 2.0], [-3.0, 2.5, -4.6]]), np.array([1.0, 1.2]))
+    V, Om, E = fcm.averages(env, u)
+    Om2, E2 = fcm.rotation_and_strain(env, u)
+    np.testing.assert_allclose(V, fcm.velocity(env, u), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(Om, Om2, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(E, E2, rtol=1e-12, atol=1e-14)
