@@ -40,68 +40,6 @@ def _g1(d: float, s: float) -> float:
 
 
 @njit(cache=True)
-def envelope_factors(x: np.ndarray, y: np.ndarray, w2: np.ndarray, z: np.ndarray,
-                     wz: np.ndarray, Y: np.ndarray, s1: np.ndarray, s2: np.ndarray,
-                     period: np.ndarray, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted envelope factors of all particles in one pass.
-
-    plane (n_plane, 4 Np): w2 * [g1(x) g1(y), g2(x) g2(y), g2'(x) g2(y), g2(x) g2'(y)]
-    line  (n_line, 3 Np):  wz * [g1(z), g2(z), g2'(z)]
-    (g1, g2: 1D Gaussians of widths sigma1, sigma2 with periodic images; ' = d/dx)."""
-    npart = Y.shape[0]
-    nx, nl = x.shape[0], z.shape[0]
-    plane = np.zeros((nx, 4 * npart))
-    line = np.zeros((nl, 3 * npart))
-    for n in range(npart):
-        a1, a2 = s1[n], s2[n]
-        c1, c2 = 8.0 * a1, 8.0 * a2
-        for i in range(nx):
-            gx1 = 0.0
-            gy1 = 0.0
-            gx2 = 0.0
-            gy2 = 0.0
-            dgx2 = 0.0
-            dgy2 = 0.0
-            for k in range(-images[0], images[0] + 1):
-                d = x[i] - Y[n, 0] - k * period[0]
-                if abs(d) < c1:
-                    gx1 += _g1(d, a1)
-                if abs(d) < c2:
-                    e = _g1(d, a2)
-                    gx2 += e
-                    dgx2 -= d / (a2 * a2) * e
-            for k in range(-images[1], images[1] + 1):
-                d = y[i] - Y[n, 1] - k * period[1]
-                if abs(d) < c1:
-                    gy1 += _g1(d, a1)
-                if abs(d) < c2:
-                    e = _g1(d, a2)
-                    gy2 += e
-                    dgy2 -= d / (a2 * a2) * e
-            wi = w2[i]
-            plane[i, n] = wi * gx1 * gy1
-            plane[i, npart + n] = wi * gx2 * gy2
-            plane[i, 2 * npart + n] = wi * dgx2 * gy2
-            plane[i, 3 * npart + n] = wi * gx2 * dgy2
-        for i in range(nl):
-            g1 = 0.0
-            g2 = 0.0
-            dg2 = 0.0
-            for k in range(-images[2], images[2] + 1):
-                d = z[i] - Y[n, 2] - k * period[2]
-                if abs(d) < c1:
-                    g1 += _g1(d, a1)
-                if abs(d) < c2:
-                    e = _g1(d, a2)
-                    g2 += e
-                    dg2 -= d / (a2 * a2) * e
-            line[i, n] = wz[i] * g1
-            line[i, npart + n] = wz[i] * g2
-            line[i, 2 * npart + n] = wz[i] * dg2
-    return plane, line
-
-
-@njit(cache=True)
 def _line_factors(x: np.ndarray, c: float, s1: float, s2: float, L: float, images: int,
                   out: np.ndarray) -> None:
     # out[:, 0] = g1(x), out[:, 1] = g2(x), out[:, 2] = g2'(x) with periodic images
@@ -127,8 +65,13 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
                             w2: np.ndarray, z: np.ndarray, wz: np.ndarray, Y: np.ndarray,
                             s1: np.ndarray, s2: np.ndarray, period: np.ndarray,
                             images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``envelope_factors`` evaluating the 1D Gaussians on the distinct node coordinates only
-    (``x = ux[ix]``, ``y = uy[iy]``): on structured meshes a few dozen values per direction."""
+    """Weighted envelope factors of all particles in one pass, the 1D Gaussians evaluated on
+    the distinct node coordinates only (``x = ux[ix]``, ``y = uy[iy]``: on structured meshes a
+    few dozen values per direction):
+
+    plane (n_plane, 4 Np): w2 * [g1(x) g1(y), g2(x) g2(y), g2'(x) g2(y), g2(x) g2'(y)]
+    line  (n_line, 3 Np):  wz * [g1(z), g2(z), g2'(z)]
+    (g1, g2: 1D Gaussians of widths sigma1, sigma2 with periodic images; ' = d/dx)."""
     npart = Y.shape[0]
     nx, nl = ix.shape[0], z.shape[0]
     plane = np.empty((nx, 4 * npart))

@@ -73,16 +73,20 @@ def test_strain_of_pure_shear(periodic_box):
 
 
 def test_unique_coordinate_kernel_matches_direct(periodic_box):
-    from solvers.fcm_kernels import envelope_factors
+    from solvers.fcm_kernels import gaussian_1d
 
     _, fcm, _ = periodic_box
     Y = np.array([[0.3, -1.0, 2.0], [-3.0, 2.5, -4.6]])
-    s1, s2 = sigmas(np.array([1.0, 1.2]))
-    plane, line = envelope_factors(fcm.x2, fcm.y2, fcm.w2, fcm.z, fcm.wz, Y, s1, s2,
-                                   fcm._period, fcm._images)
-    env = fcm.envelopes(Y, np.array([1.0, 1.2]))
-    np.testing.assert_allclose(env.A1, fcm.Q2T @ plane[:, :2], rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(env.B2z, fcm.QzT @ line[:, 4:], rtol=1e-10, atol=1e-12)
+    a = np.array([1.0, 1.2])
+    s1, s2 = sigmas(a)
+    gx, _ = gaussian_1d(fcm.x2, Y[:, 0], s1, fcm.period[0], 1)
+    gy, _ = gaussian_1d(fcm.y2, Y[:, 1], s1, fcm.period[1], 1)
+    _, dgz = gaussian_1d(fcm.z, Y[:, 2], s2, fcm.period[2], 1)
+    env = fcm.envelopes(Y, a)
+    np.testing.assert_allclose(env.A1, fcm.Q2T @ (fcm.w2[:, None] * gx * gy), rtol=1e-10,
+                               atol=1e-12)
+    np.testing.assert_allclose(env.B2z, fcm.QzT @ (fcm.wz[:, None] * dgz), rtol=1e-10,
+                               atol=1e-12)
 
 
 def test_fused_averages_match_separate(periodic_box):
