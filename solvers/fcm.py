@@ -82,6 +82,9 @@ class FCM:
         # distinct node coordinates per direction (few on structured meshes)
         self._ux, self._ix = np.unique(np.round(self.x2, 12), return_inverse=True)
         self._uy, self._iy = np.unique(np.round(self.y2, 12), return_inverse=True)
+        self._l2f = np.ascontiguousarray(m2.l2f.ravel())
+        self._lz2f = np.ascontiguousarray(mz.l2f.ravel())
+        self._n2, self._nz = ops.shape_u
 
     def _line(self, x, c, s, d):
         return gaussian_1d(x, np.ascontiguousarray(c, dtype=float),
@@ -91,12 +94,10 @@ class FCM:
         """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
-        plane, line = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
-                                              self.z, self.wz, Y, np.ascontiguousarray(s1),
-                                              np.ascontiguousarray(s2), self._period,
-                                              self._images)
-        A = self.Q2T @ plane
-        B = self.QzT @ line
+        A, B = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
+                                       self.z, self.wz, Y, np.ascontiguousarray(s1),
+                                       np.ascontiguousarray(s2), self._period, self._images,
+                                       self._l2f, self._n2, self._lz2f, self._nz)
         n = Y.shape[0]
         return Envelopes(A1=A[:, :n], A2=A[:, n:2 * n], A2x=A[:, 2 * n:3 * n],
                          A2y=A[:, 3 * n:], B1=B[:, :n], B2=B[:, n:2 * n], B2z=B[:, 2 * n:])

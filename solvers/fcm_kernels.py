@@ -64,18 +64,20 @@ def _line_factors(x: np.ndarray, c: float, s1: float, s2: float, L: float, image
 def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: np.ndarray,
                             w2: np.ndarray, z: np.ndarray, wz: np.ndarray, Y: np.ndarray,
                             s1: np.ndarray, s2: np.ndarray, period: np.ndarray,
-                            images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                            images: np.ndarray, l2f: np.ndarray, n2: int, lz2f: np.ndarray,
+                            nz: int) -> tuple[np.ndarray, np.ndarray]:
     """Weighted envelope factors of all particles in one pass, the 1D Gaussians evaluated on
     the distinct node coordinates only (``x = ux[ix]``, ``y = uy[iy]``: on structured meshes a
     few dozen values per direction):
 
-    plane (n_plane, 4 Np): w2 * [g1(x) g1(y), g2(x) g2(y), g2'(x) g2(y), g2(x) g2'(y)]
-    line  (n_line, 3 Np):  wz * [g1(z), g2(z), g2'(z)]
-    (g1, g2: 1D Gaussians of widths sigma1, sigma2 with periodic images; ' = d/dx)."""
+    plane (n2, 4 Np): w2 * [g1(x) g1(y), g2(x) g2(y), g2'(x) g2(y), g2(x) g2'(y)]
+    line  (nz, 3 Np):  wz * [g1(z), g2(z), g2'(z)]
+    (g1, g2: 1D Gaussians of widths sigma1, sigma2 with periodic images; ' = d/dx), already
+    assembled onto the free nodes: element node i adds to free node l2f[i] (skipped if < 0)."""
     npart = Y.shape[0]
     nx, nl = ix.shape[0], z.shape[0]
-    plane = np.empty((nx, 4 * npart))
-    line = np.empty((nl, 3 * npart))
+    plane = np.zeros((n2, 4 * npart))
+    line = np.zeros((nz, 3 * npart))
     fx = np.empty((ux.shape[0], 3))
     fy = np.empty((uy.shape[0], 3))
     fz = np.empty((nl, 3))
@@ -84,16 +86,22 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
         _line_factors(uy, Y[n, 1], s1[n], s2[n], period[1], images[1], fy)
         _line_factors(z, Y[n, 2], s1[n], s2[n], period[2], images[2], fz)
         for i in range(nx):
+            g = l2f[i]
+            if g < 0:
+                continue
             a, b = ix[i], iy[i]
             wi = w2[i]
-            plane[i, n] = wi * fx[a, 0] * fy[b, 0]
-            plane[i, npart + n] = wi * fx[a, 1] * fy[b, 1]
-            plane[i, 2 * npart + n] = wi * fx[a, 2] * fy[b, 1]
-            plane[i, 3 * npart + n] = wi * fx[a, 1] * fy[b, 2]
+            plane[g, n] += wi * fx[a, 0] * fy[b, 0]
+            plane[g, npart + n] += wi * fx[a, 1] * fy[b, 1]
+            plane[g, 2 * npart + n] += wi * fx[a, 2] * fy[b, 1]
+            plane[g, 3 * npart + n] += wi * fx[a, 1] * fy[b, 2]
         for i in range(nl):
-            line[i, n] = wz[i] * fz[i, 0]
-            line[i, npart + n] = wz[i] * fz[i, 1]
-            line[i, 2 * npart + n] = wz[i] * fz[i, 2]
+            g = lz2f[i]
+            if g < 0:
+                continue
+            line[g, n] += wz[i] * fz[i, 0]
+            line[g, npart + n] += wz[i] * fz[i, 1]
+            line[g, 2 * npart + n] += wz[i] * fz[i, 2]
     return plane, line
 
 

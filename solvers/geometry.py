@@ -142,22 +142,36 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
 
 
 
+def _walls(mesh: ExtrudedMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plane walls of a mesh as (axis, position, inward sign), cached on the mesh."""
+    if not hasattr(mesh, "_plane_walls"):
+        m2, mz = mesh.mesh2d, mesh.meshz
+        axes, pos, sign = [], [], []
+        bounds = [(m2.X.min(), m2.X.max(), m2.periodic[0]), (m2.Y.min(), m2.Y.max(),
+                                                             m2.periodic[1]),
+                  (mz.breakpoints[0], mz.breakpoints[-1], mz.periodic)]
+        lobed = mesh.info.get("kind") == "lobed"
+        for i, (lo, hi, per) in enumerate(bounds):
+            if per or (lobed and i == 1):  # the lobed channel's x2 walls are curved
+                continue
+            axes += [i, i]
+            pos += [float(lo), float(hi)]
+            sign += [1.0, -1.0]
+        mesh._plane_walls = (np.array(axes, dtype=int), np.array(pos), np.array(sign))
+    return mesh._plane_walls
+
+
 def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance (um) from points Y (n, 3) to the nearest wall of ``mesh`` and the unit normal
     pointing into the fluid; negative distance: outside the fluid. Periodic directions have no
     walls. Box meshes and lobed channels (rectangle united with discs, extruded) are known."""
     Y = np.atleast_2d(np.asarray(Y, dtype=float))
     n = Y.shape[0]
-    d = np.full(n, np.inf)
-    nrm = np.zeros((n, 3))
+    axes, pos, sign = _walls(mesh)
+    cand = (Y[:, axes] - pos) * sign if axes.size else np.full((n, 0), np.inf)
+    normals = np.zeros((axes.size, 3))
+    normals[np.arange(axes.size), axes] = sign
     info = mesh.info
-    m2, mz = mesh.mesh2d, mesh.meshz
-
-    def take(dk: np.ndarray, nk: np.ndarray) -> None:
-        sel = dk < d
-        d[sel] = dk[sel]
-        nrm[sel] = nk[sel]
-
     if info.get("kind") == "lobed":
         W2 = info["W2"]
         dp = W2 / 2 - np.abs(Y[:, 1])
@@ -172,21 +186,12 @@ def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.nda
             nn = np.zeros((n, 3))
             nn[:, :2] = -rel / np.maximum(rho, 1e-300)[:, None]
             npl[better] = nn[better]
-        take(dp, npl)
+        cand = np.concatenate([cand, dp[:, None]], axis=1)
+        nrm_all = np.concatenate([np.broadcast_to(normals, (n, *normals.shape)),
+                                  npl[:, None, :]], axis=1)
     else:
-        if not hasattr(m2, "_box_bounds"):
-            m2._box_bounds = ((float(m2.X.min()), float(m2.X.max()), m2.periodic[0]),
-                              (float(m2.Y.min()), float(m2.Y.max()), m2.periodic[1]))
-        for i, (lo, hi, per) in enumerate(m2._box_bounds):
-            if not per:
-                e = np.zeros((n, 3))
-                e[:, i] = 1.0
-                take(Y[:, i] - lo, e)
-                take(hi - Y[:, i], -e)
-    if not mz.periodic:
-        lo, hi = mz.breakpoints[0], mz.breakpoints[-1]
-        e = np.zeros((n, 3))
-        e[:, 2] = 1.0
-        take(Y[:, 2] - lo, e)
-        take(hi - Y[:, 2], -e)
-    return d, nrm
+        nrm_all = np.broadcast_to(normals, (n, *normals.shape))
+    if cand.shape[1] == 0:
+        return np.full(n, np.inf), np.zeros((n, 3))
+    k = np.argmin(cand, axis=1)
+    return cand[np.arange(n), k], nrm_all[np.arange(n), k].copy()

@@ -31,3 +31,18 @@ def test_lobed_single_and_offset_cavities():
 def test_lobed_bad_cavities(cav, match):
     with pytest.raises(ValueError, match=match):
         lobed_mesh(cavities=cav, N=4)
+
+
+def test_wall_distance_box_and_lobed():
+    from solvers.geometry import wall_distance
+    from solvers.mesh import box_mesh
+
+    box = box_mesh((24.0, 6.0, 4.0), (4, 2, 2), 3)
+    d, n = wall_distance(box, np.array([[5.0, 2.5, 0.0], [5.0, 0.0, -1.7], [5.0, 3.5, 0.0]]))
+    np.testing.assert_allclose(d, [0.5, 0.3, -0.5])
+    np.testing.assert_allclose(n, [[0, -1, 0], [0, 0, 1], [0, -1, 0]])
+    lob = lobed_mesh(N=4)
+    # inside the upper lobe, 0.5 below its arc; and in the channel next to the lobe
+    d, n = wall_distance(lob, np.array([[9.5, 5.25, 0.0], [2.0, 2.0, 0.0]]))
+    np.testing.assert_allclose(d, [0.5, 1.0])
+    np.testing.assert_allclose(n[0], [0, -1, 0], atol=1e-12)
