@@ -99,7 +99,7 @@ class PumpEnv(gym.Env):
                 info["reason"] = f"{type(exc).__name__}: {exc}"
                 Q, power = Q[:k], power[:k]
                 break
-            Q[k] = self.pump.sim.ns.flux()
+            Q[k] = self.pump.Q_hist[-1]  # the flux advance() just recorded
             power[k] = self.pump.sim.power
         Qm = float(np.mean(Q)) if Q.size else 0.0
         Pm = float(np.mean(power)) if power.size else 0.0

@@ -13,7 +13,7 @@ restoring force and torque (seed eqs. 8-9); free particles move by AB2, dY/dt = 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -37,7 +37,6 @@ class StepTimings:
     other: float = 0.0
     steps: int = 0
     stresslet_iterations: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 class FCMSimulation:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -355,7 +355,6 @@ class GearConfig:
     N: int | None = None
     steps_per_period: int | None = None
     dipole: str = "torque"
-    extra: dict = field(default_factory=dict)
 
     @property
     def omega(self) -> float:
