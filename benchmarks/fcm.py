@@ -57,7 +57,7 @@ def bench(ops, dipole: str, repeats: int, steps: int, dt: float) -> dict:
                     "stresslet_iterations_per_step": T.stresslet_iterations / steps})
     med = {k: round(float(np.median([p[k] for p in per])), 4) for k in per[0]}
     added = med["total"] - med["fluid"]
-    med["fcm_overhead_fraction"] = round(added / med["fluid"], 4)
+    med["fcm_overhead_fraction"] = round(added / med["fluid"], 4)  # vs its own fluid solve
     return med
 
 
@@ -87,12 +87,12 @@ def main() -> None:
            "particles": 6, "radius": 1.5, "dt": args.dt, "nu": 1.0,
            "repeats": args.repeats, "steps_per_repeat": args.steps,
            "bare_fluid_step_ms": round(bare_ms, 4), "modes": modes,
-           "fcm_overhead_fraction": modes["torque"]["fcm_overhead_fraction"],
-           "fcm_overhead_fraction_vs_bare_step": round(
-               (modes["torque"]["total"] - bare_ms) / bare_ms, 4),
-           "note": "fcm_overhead_fraction: (step total - fluid solve) / fluid solve for the "
-                   "monopole + torque coupling; the stresslet mode repeats the fluid solve per "
-                   "iteration (see modes.stresslet)"}
+           "fcm_overhead_fraction": round((modes["torque"]["total"] - bare_ms) / bare_ms, 4),
+           "fcm_overhead_fraction_vs_fluid_solve": modes["torque"]["fcm_overhead_fraction"],
+           "note": "fcm_overhead_fraction: (coupled step - bare fluid step) / bare fluid step "
+                   "for the monopole + torque coupling; modes.*.fcm_overhead_fraction: (step - "
+                   "its own fluid solve) / fluid solve; the stresslet mode repeats the fluid "
+                   "solve per iteration (see modes.stresslet)"}
     text = json.dumps(out, indent=2)
     print(text)
     if args.out:
