@@ -198,7 +198,8 @@ def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
-                                "simulation: solver validation, meshes (and, later, pumps).")
+                                "simulation: solver validation, meshes, pumps, reproduction of "
+                                "the seed's studies, drive optimization and RL.")
     sub = p.add_subparsers(dest="command", required=True)
 
     v = sub.add_parser("validate", help="verification runs against exact solutions")
