@@ -40,24 +40,22 @@ def pump(ops, dipole: str, dt: float, omega: float = np.pi / 2, P: float = 60.0)
     return FCMSimulation(ns, p, dipole=dipole)
 
 
-def bench(ops, dipole: str, repeats: int, steps: int, dt: float) -> dict:
-    sim = pump(ops, dipole, dt)
-    sim.run(5)  # numba compile, factorizations
-    per = []
-    for _ in range(repeats):
-        sim.timings.__init__()
-        t0 = time.perf_counter()
-        sim.run(steps)
-        wall = time.perf_counter() - t0
-        T = sim.timings
-        per.append({"total": wall / steps * 1e3, "spread": T.spread / steps * 1e3,
-                    "fluid": T.fluid / steps * 1e3, "average": T.average / steps * 1e3,
-                    "stresslet_iterations_ms": T.stresslet_fluid / steps * 1e3,
-                    "forces_and_motion": T.other / steps * 1e3,
-                    "stresslet_iterations_per_step": T.stresslet_iterations / steps})
-    med = {k: round(float(np.median([p[k] for p in per])), 4) for k in per[0]}
-    added = med["total"] - med["fluid"]
-    med["fcm_overhead_fraction"] = round(added / med["fluid"], 4)  # vs its own fluid solve
+def _timed(sim, steps: int) -> dict:
+    sim.timings.__init__()
+    t0 = time.perf_counter()
+    sim.run(steps)
+    wall = time.perf_counter() - t0
+    T = sim.timings
+    return {"total": wall / steps * 1e3, "spread": T.spread / steps * 1e3,
+            "fluid": T.fluid / steps * 1e3, "average": T.average / steps * 1e3,
+            "stresslet_iterations_ms": T.stresslet_fluid / steps * 1e3,
+            "forces_and_motion": T.other / steps * 1e3,
+            "stresslet_iterations_per_step": T.stresslet_iterations / steps}
+
+
+def _median(rows: list[dict]) -> dict:
+    med = {k: round(float(np.median([p[k] for p in rows])), 4) for k in rows[0]}
+    med["fcm_overhead_fraction"] = round((med["total"] - med["fluid"]) / med["fluid"], 4)
     return med
 
 
@@ -71,15 +69,21 @@ def main() -> None:
     ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
     ns = NavierStokes(ops, 1.0, args.dt)
     ns.run(3)
-    t0 = time.perf_counter()
-    bare = []
+    sims = {d: pump(ops, d, args.dt) for d in ("none", "torque", "stresslet")}
+    for sim in sims.values():
+        sim.run(5)  # numba compile, factorizations
+    # bare and coupled steps are timed in alternation, so that drifts of the machine's speed
+    # affect both alike
+    bare, rows = [], {d: [] for d in sims}
     for _ in range(args.repeats):
         t0 = time.perf_counter()
         ns.run(args.steps)
         bare.append((time.perf_counter() - t0) / args.steps * 1e3)
-    modes = {d: bench(ops, d, args.repeats, args.steps, args.dt)
-             for d in ("none", "torque", "stresslet")}
+        for d, sim in sims.items():
+            rows[d].append(_timed(sim, args.steps))
+    modes = {d: _median(r) for d, r in rows.items()}
     bare_ms = float(np.median(bare))
+    ratio = [(r["total"] - b) / b for r, b in zip(rows["torque"], bare)]
     out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                        "python": platform.python_version()},
            "mesh": {"box": [24, 6, 4], "elements": [12, 3, 2], "N": 4,
@@ -87,7 +91,7 @@ def main() -> None:
            "particles": 6, "radius": 1.5, "dt": args.dt, "nu": 1.0,
            "repeats": args.repeats, "steps_per_repeat": args.steps,
            "bare_fluid_step_ms": round(bare_ms, 4), "modes": modes,
-           "fcm_overhead_fraction": round((modes["torque"]["total"] - bare_ms) / bare_ms, 4),
+           "fcm_overhead_fraction": round(float(np.median(ratio)), 4),
            "fcm_overhead_fraction_vs_fluid_solve": modes["torque"]["fcm_overhead_fraction"],
            "note": "fcm_overhead_fraction: (coupled step - bare fluid step) / bare fluid step "
                    "for the monopole + torque coupling; modes.*.fcm_overhead_fraction: (step - "

@@ -97,12 +97,13 @@ class FCMSimulation:
         Y, a = self.p.Y, self.p.a
         dist, _ = self._walls()
         where = "at set-up" if at_setup else f"at step {self.ns.nstep} (t={self.ns.t:.4g})"
-        for k in range(self.p.n):
+        bad = dist < (a if at_setup else 0.0)
+        if bad.any():
+            k = int(np.nonzero(bad)[0][0])
             if dist[k] < 0:
                 raise ParticleError(f"particle {k} at {Y[k]} is outside the fluid {where}")
-            if at_setup and dist[k] < a[k]:
-                raise ParticleError(f"particle {k} at {Y[k]} overlaps a wall {where}: centre "
-                                    f"{dist[k]:.3g} um from it, radius {a[k]:.3g}")
+            raise ParticleError(f"particle {k} at {Y[k]} overlaps a wall {where}: centre "
+                                f"{dist[k]:.3g} um from it, radius {a[k]:.3g}")
         if at_setup and self.p.n > 1:
             d = self._min_image(Y[:, None, :] - Y[None, :, :])
             r = np.linalg.norm(d, axis=2)

@@ -94,13 +94,13 @@ class FCM:
         """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
-        A, B = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
+        A, Bc = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
                                        self.z, self.wz, Y, np.ascontiguousarray(s1),
                                        np.ascontiguousarray(s2), self._period, self._images,
                                        self._l2f, self._n2, self._lz2f, self._nz)
         n = Y.shape[0]
-        return Envelopes(A1=A[:, :n], A2=A[:, n:2 * n], A2x=A[:, 2 * n:3 * n],
-                         A2y=A[:, 3 * n:], B1=B[:, :n], B2=B[:, n:2 * n], B2z=B[:, 2 * n:])
+        return Envelopes(A1=A[:, :n], A2x=A[:, n:2 * n], A2y=A[:, 2 * n:3 * n], A2=A[:, 3 * n:],
+                         B1=Bc[:n].T, B2=Bc[n:2 * n].T, B2z=Bc[3 * n:].T, Acat=A, Bcat=Bc)
 
     def envelope_integrals(self, Y: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Discrete integral of each monopole envelope over the fluid (quadrature incl. walls:

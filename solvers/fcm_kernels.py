@@ -70,14 +70,15 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
     the distinct node coordinates only (``x = ux[ix]``, ``y = uy[iy]``: on structured meshes a
     few dozen values per direction):
 
-    plane (n2, 4 Np): w2 * [g1(x) g1(y), g2(x) g2(y), g2'(x) g2(y), g2(x) g2'(y)]
-    line  (nz, 3 Np):  wz * [g1(z), g2(z), g2'(z)]
+    plane (n2, 4 Np): w2 * [g1(x) g1(y), g2'(x) g2(y), g2(x) g2'(y), g2(x) g2(y)]
+    line  (4 Np, nz):  wz * [g1(z), g2(z), g2(z), g2'(z)]  (rows; the layout of the products
+    in ``FCM.spread``: column block j of plane pairs with row block j of line)
     (g1, g2: 1D Gaussians of widths sigma1, sigma2 with periodic images; ' = d/dx), already
     assembled onto the free nodes: element node i adds to free node l2f[i] (skipped if < 0)."""
     npart = Y.shape[0]
     nx, nl = ix.shape[0], z.shape[0]
     plane = np.zeros((n2, 4 * npart))
-    line = np.zeros((nz, 3 * npart))
+    line = np.zeros((4 * npart, nz))
     fx = np.empty((ux.shape[0], 3))
     fy = np.empty((uy.shape[0], 3))
     fz = np.empty((nl, 3))
@@ -92,16 +93,17 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
             a, b = ix[i], iy[i]
             wi = w2[i]
             plane[g, n] += wi * fx[a, 0] * fy[b, 0]
-            plane[g, npart + n] += wi * fx[a, 1] * fy[b, 1]
-            plane[g, 2 * npart + n] += wi * fx[a, 2] * fy[b, 1]
-            plane[g, 3 * npart + n] += wi * fx[a, 1] * fy[b, 2]
+            plane[g, npart + n] += wi * fx[a, 2] * fy[b, 1]
+            plane[g, 2 * npart + n] += wi * fx[a, 1] * fy[b, 2]
+            plane[g, 3 * npart + n] += wi * fx[a, 1] * fy[b, 1]
         for i in range(nl):
             g = lz2f[i]
             if g < 0:
                 continue
-            line[g, n] += wz[i] * fz[i, 0]
-            line[g, npart + n] += wz[i] * fz[i, 1]
-            line[g, 2 * npart + n] += wz[i] * fz[i, 2]
+            line[n, g] += wz[i] * fz[i, 0]
+            line[npart + n, g] += wz[i] * fz[i, 1]
+            line[2 * npart + n, g] += wz[i] * fz[i, 1]
+            line[3 * npart + n, g] += wz[i] * fz[i, 2]
     return plane, line
 
 

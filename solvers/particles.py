@@ -104,10 +104,10 @@ class Particles:
         if src is None:
             return np.zeros((n, 3))
         val = np.asarray(src(t, Y, V) if callable(src) else src, dtype=float)
-        val = np.broadcast_to(val, (n, 3))
-        bad = ~np.all(np.isfinite(val), axis=1)
-        if bad.any():
-            k = int(np.nonzero(bad)[0][0])
+        if val.shape != (n, 3):
+            val = np.broadcast_to(val, (n, 3))
+        if not np.isfinite(val).all():
+            k = int(np.nonzero(~np.all(np.isfinite(val), axis=1))[0][0])
             raise ParticleError(f"particle {k}: {name} {val[k]} is NaN or infinite at t={t:.4g}")
         return val.copy()
 
