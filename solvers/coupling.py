@@ -18,7 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .fcm import FCM, torque_dipole
-from .fcm_kernels import pair_contact
+from .fcm_kernels import plane_wall_distance, trap_and_contact
+from .geometry import _walls as _plane_walls
 from .geometry import wall_distance
 from .navier_stokes import NavierStokes
 from .particles import ContactLaw, ParticleError, Particles
@@ -67,6 +68,10 @@ class FCMSimulation:
                        float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
                        self.mesh.meshz.length if self.mesh.meshz.periodic else None)
         self._period_arr = np.array([L or 0.0 for L in self.period], dtype=float)
+        axes, pos, sign = _plane_walls(self.mesh)
+        self._planes = (None if self.mesh.info.get("kind") == "lobed"
+                        else (np.ascontiguousarray(axes), np.ascontiguousarray(pos),
+                              np.ascontiguousarray(sign)))
         self._bonded = np.zeros((n, n), dtype=np.bool_)
         for i, j in particles.bonded:
             self._bonded[i, j] = self._bonded[j, i] = True
@@ -88,7 +93,11 @@ class FCMSimulation:
         # the check after a move and the contact forces of the next step see the same Y
         Y = self.p.Y
         if self._wall_cache is None or not np.array_equal(self._wall_cache[0], Y):
-            self._wall_cache = (Y.copy(), *wall_distance(self.mesh, Y))
+            if self._planes is not None:  # box: plane walls only, numba
+                dist = plane_wall_distance(Y, *self._planes)
+            else:
+                dist = wall_distance(self.mesh, Y)
+            self._wall_cache = (Y.copy(), *dist)
         return self._wall_cache[1], self._wall_cache[2]
 
     def check_configuration(self, at_setup: bool = False) -> None:
@@ -116,23 +125,14 @@ class FCMSimulation:
                                     f"{a[i[k]] + a[j[k]]:.3g}")
 
     # -- forces ----------------------------------------------------------------------------
-    def contact_forces(self) -> np.ndarray:
-        law = self.p.contact
-        F = np.zeros((self.p.n, 3))
-        if law is None:
-            return F
-        Y, a = self.p.Y, self.p.a
-        if self.p.n > 1:
-            F += pair_contact(Y, a, self._period_arr, float(law.F_c), float(law.xi),
-                              self._bonded)
-        dist, nrm = self._walls()
-        F += law.pair(dist, a)[:, None] * nrm
-        return F
-
     def monopole_forces(self, t: float) -> np.ndarray:
         p = self.p
-        return (p.external_force(t, self.V) + p.trap_force(self.period) + self.contact_forces()
-                + p.F_restore)
+        law = p.contact
+        d, nrm = self._walls()
+        fused = trap_and_contact(p.Y, p.a, p.stations, p.trap_k, p.trap_mask, self._period_arr,
+                                 law is not None, float(law.F_c) if law else 0.0,
+                                 float(law.xi) if law else 0.0, self._bonded, d, nrm)
+        return p.external_force(t, self.V) + fused + p.F_restore
 
     # -- stepping --------------------------------------------------------------------------
     def step(self) -> None:

@@ -122,7 +122,7 @@ class FCM:
         out = np.empty((3, env.A1.shape[0], env.B1.shape[0]))
         for i in range(3):
             coef = np.concatenate([F[:, i], G[:, i, 0], G[:, i, 1], G[:, i, 2]])
-            out[i] = (env.Acat * coef) @ env.Bcat
+            out[i] = env.Acat @ (coef[:, None] * env.Bcat)  # scale the small factor
         return out
 
     @staticmethod
@@ -141,10 +141,12 @@ class FCM:
         n = env.A1.shape[1]
         M = (env.Acat.T @ u.transpose(1, 0, 2).reshape(n2, 3 * nz)).reshape(4, n, 3, nz)
         B = env.Bcat.reshape(4, n, nz)  # B1, B2, B2, B2z
-        W = np.einsum("jnkz,jnz->njk", M, B)  # (n, 4, 3): V and the three dipole moments
-        V = W[:, 0]
-        Wd = W[:, 1:]  # Wd[n, j, k] = int u_k d_j Delta2
-        Omega = -0.5 * np.einsum("ijk,njk->ni", EPS, Wd)
+        W = (M @ B[:, :, :, None])[..., 0]  # (4, n, 3): V and the three dipole moments
+        V = W[0]
+        Wd = W[1:].transpose(1, 0, 2)  # Wd[n, j, k] = int u_k d_j Delta2
+        # Omega_i = -(1/2) eps_ijk Wd_jk
+        Omega = -0.5 * np.stack([Wd[:, 1, 2] - Wd[:, 2, 1], Wd[:, 2, 0] - Wd[:, 0, 2],
+                                 Wd[:, 0, 1] - Wd[:, 1, 0]], axis=1)
         E = -0.5 * (np.swapaxes(Wd, 1, 2) + Wd)
         return V, Omega, E
 

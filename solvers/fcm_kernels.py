@@ -133,3 +133,49 @@ def pair_contact(Y: np.ndarray, a: np.ndarray, period: np.ndarray, F_c: float, x
                     F[i, k] += f * d[k]
                     F[j, k] -= f * d[k]
     return F
+
+
+@njit(cache=True)
+def plane_wall_distance(Y: np.ndarray, axes: np.ndarray, pos: np.ndarray, sign: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the nearest plane wall and its inward normal (as ``wall_distance``)."""
+    n = Y.shape[0]
+    d = np.full(n, np.inf)
+    nrm = np.zeros((n, 3))
+    for i in range(n):
+        for w in range(axes.shape[0]):
+            dw = (Y[i, axes[w]] - pos[w]) * sign[w]
+            if dw < d[i]:
+                d[i] = dw
+                nrm[i, 0] = 0.0
+                nrm[i, 1] = 0.0
+                nrm[i, 2] = 0.0
+                nrm[i, axes[w]] = sign[w]
+    return d, nrm
+
+
+@njit(cache=True)
+def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k: np.ndarray,
+                     trap_mask: np.ndarray, period: np.ndarray, contact: bool, F_c: float,
+                     xi: float, bonded: np.ndarray, d: np.ndarray, nrm: np.ndarray
+                     ) -> np.ndarray:
+    """Trap springs plus particle-particle and particle-wall contact forces in one pass (the
+    laws of ``solvers.particles``); ``d``, ``nrm``: wall distances and inward normals."""
+    n = Y.shape[0]
+    F = np.zeros((n, 3))
+    for i in range(n):
+        for k in range(3):
+            if trap_mask[i, k]:
+                dk = Y[i, k] - stations[i, k]
+                if period[k] > 0:
+                    dk -= period[k] * np.round(dk / period[k])
+                F[i, k] -= trap_k[i] * dk
+    if contact:
+        F += pair_contact(Y, a, period, F_c, xi, bonded)
+        for i in range(n):
+            dc = a[i] * (1 + xi)
+            if d[i] < dc:
+                s = max((dc * dc - d[i] * d[i]) / (dc * dc - a[i] * a[i]), 0.0)
+                for k in range(3):
+                    F[i, k] += F_c * s * s * nrm[i, k]
+    return F

@@ -101,3 +101,26 @@ def test_free_particle_settles_at_stokes_velocity(channel):
     sim.run(5)
     assert np.all(np.linalg.norm(sim.E[0]) <= 0.01 * np.linalg.norm(sim.V[0]) + 1e-12)
     assert sim.p.Y[0, 0] > 4.0 and 0.0 < sim.V[0, 0] < 1 / (6 * np.pi)
+
+
+def test_fused_force_kernel_matches_reference_laws(channel):
+    ops = channel[0]
+    law = ContactLaw(F_c=50.0)
+    Y = np.array([[4.0, 0.0, 0.0], [6.1, 0.3, 0.1], [9.0, 1.4, -0.4], [11.5, -1.0, 0.2]])
+    p = Particles(Y=Y, a=1.0, contact=law, trap_k=7.0, trap_mask=[True, False, True],
+                  stations=Y + 0.1, bonded=((2, 3),))
+    sim = FCMSimulation(NavierStokes(ops, 1.0, 0.01), p, dipole="torque")
+    F = sim.monopole_forces(0.0)  # no external force, no penalty: trap + contact
+    ref = p.trap_force(sim.period)
+    d = Y[:, None, :] - Y[None, :, :]
+    d[..., 0] -= 12.0 * np.round(d[..., 0] / 12.0)
+    r = np.linalg.norm(d, axis=2)
+    np.fill_diagonal(r, np.inf)
+    r[2, 3] = r[3, 2] = np.inf
+    ref += np.sum(law.pair(r, 2.0)[:, :, None] * d / r[:, :, None], axis=1)
+    from solvers.geometry import wall_distance
+
+    dist, nrm = wall_distance(ops.mesh, Y)
+    ref += law.pair(dist, 1.0)[:, None] * nrm
+    np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-12)
+    assert np.abs(F[:2, 0]).max() > 1.0  # the first pair is in contact
