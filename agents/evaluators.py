@@ -37,7 +37,13 @@ class DriveObjective:
             raise ValueError(f"periods={self.periods!r}: need >= 2 (the first is start-up)")
 
     def drive(self) -> FourierDrive:
-        return FourierDrive(n=self.n_channels(), K=self.K)
+        # the gear's channels are spin rates: they need a constant part (baseline (+1, -1))
+        return FourierDrive(n=self.n_channels(), K=self.K, dc=self.env_id == "GearPump-v0")
+
+    def baseline(self) -> np.ndarray:
+        if self.env_id == "GearPump-v0":
+            return self.drive().baseline(dc=np.array([1.0, -1.0]))
+        return self.drive().baseline()
 
     def n_channels(self) -> int:
         return 6 if self.env_id == "PeristalticPump-v0" else 2

@@ -43,7 +43,7 @@ def run_sweep(env_id: str, grid: dict[str, list[float]], out: str, evaluator,
     for pt in points:
         kw = {**(base_kwargs or {}), **pt}
         obj = DriveObjective(env_id, kw, K=1, periods=periods)
-        tasks.append((obj, obj.drive().baseline()))
+        tasks.append((obj, obj.baseline()))
     res = evaluator.map(_point, tasks)
     rows = [{**pt, "Q_over_a3omega": r["Q_over_a3omega"], "mean_power": r["mean_power"],
              "ok": r["ok"]} for pt, r in zip(points, res)]

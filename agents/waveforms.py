@@ -9,7 +9,9 @@ of particle i at phase tau = omega t is
     w_i(tau) = sum_k c_ik cos k tau + s_ik sin k tau,
 
 so |a_i| <= g <= 1: the force never exceeds the env's bound (the baseline's P). The seed's wave
-is g = 1, phi_i = (i-1)/4, s_i1 = -1, all else 0.
+is g = 1, phi_i = (i-1)/4, s_i1 = -1, all else 0. With ``dc=True`` each channel also has a
+constant part d_i in [-1, 1]: a_i = g (d_i + (1 - |d_i|) w_i / max |w_i|), still |a_i| <= g (the
+gear pump's baseline is the constant spin d = (+1, -1)).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class FourierDrive:
 
     n: int
     K: int = 1
+    dc: bool = False
 
     def __post_init__(self) -> None:
         if int(self.n) != self.n or self.n < 1:
@@ -36,19 +39,25 @@ class FourierDrive:
 
     @property
     def dim(self) -> int:
-        return 1 + self.n + 2 * self.n * self.K
+        return 1 + self.n + 2 * self.n * self.K + (self.n if self.dc else 0)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo = np.concatenate([[0.0], np.zeros(self.n), -np.ones(2 * self.n * self.K)])
-        hi = np.concatenate([[1.0], np.ones(self.n), np.ones(2 * self.n * self.K)])
+        nd = self.n if self.dc else 0
+        lo = np.concatenate([[0.0], np.zeros(self.n), -np.ones(2 * self.n * self.K + nd)])
+        hi = np.concatenate([[1.0], np.ones(self.n), np.ones(2 * self.n * self.K + nd)])
         return lo, hi
 
-    def baseline(self, phases: np.ndarray | None = None) -> np.ndarray:
-        """The seed's sinusoidal travelling wave in these coordinates."""
+    def baseline(self, phases: np.ndarray | None = None, dc: np.ndarray | None = None
+                 ) -> np.ndarray:
+        """The seed's sinusoidal travelling wave in these coordinates (with ``dc``: a constant
+        drive per channel, e.g. the gear pump's counter-rotation (+1, -1))."""
         ph = np.arange(self.n) / 4.0 if phases is None else np.asarray(phases) / (2 * np.pi)
         c = np.zeros((self.n, self.K, 2))
         c[:, 0, 1] = -1.0
-        return np.concatenate([[1.0], np.mod(ph, 1.0), c.ravel()])
+        x = np.concatenate([[1.0], np.mod(ph, 1.0), c.ravel()])
+        if self.dc:
+            x = np.concatenate([x, np.zeros(self.n) if dc is None else np.asarray(dc, float)])
+        return x
 
     def split(self, x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
         x = np.asarray(x, dtype=float)
@@ -58,12 +67,18 @@ class FourierDrive:
             raise ValueError("parameters: NaN or infinite values")
         g = float(np.clip(x[0], 0.0, 1.0))
         phi = x[1:1 + self.n]
-        coef = x[1 + self.n:].reshape(self.n, self.K, 2)
+        coef = x[1 + self.n:1 + self.n + 2 * self.n * self.K].reshape(self.n, self.K, 2)
         return g, phi, coef
+
+    def constants(self, x: np.ndarray) -> np.ndarray:
+        if not self.dc:
+            return np.zeros(self.n)
+        return np.clip(np.asarray(x, dtype=float)[-self.n:], -1.0, 1.0)
 
     def actions(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Normalized actions (len(tau), n) at drive phases tau = omega t."""
         g, phi, coef = self.split(x)
+        d = self.constants(x)
         k = np.arange(1, self.K + 1)
         out = np.empty((np.size(tau), self.n))
         for i in range(self.n):
@@ -73,7 +88,8 @@ class FourierDrive:
             arg = np.outer(k, np.atleast_1d(tau) + 2 * np.pi * phi[i])
             w = coef[i, :, 0] @ np.cos(arg) + coef[i, :, 1] @ np.sin(arg)
             # the peak is taken on a 256-point grid; clipping keeps |a| <= g exactly
-            out[:, i] = 0.0 if peak < 1e-12 else np.clip(g * w / peak, -g, g)
+            osc = 0.0 if peak < 1e-12 else np.clip(w / peak, -1.0, 1.0)
+            out[:, i] = g * (d[i] + (1 - abs(d[i])) * osc)
         return out
 
 

@@ -134,7 +134,7 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     obj = DriveObjective(args.env, {"preset": args.preset}, K=args.K, periods=args.periods,
                          seed=args.seed)
     drive = obj.drive()
-    x0 = drive.baseline()
+    x0 = obj.baseline()
     run = CMAESRun(obj, x0, args.sigma0, drive.bounds(), args.budget, args.out, seed=args.seed,
                    popsize=args.popsize, restarts=args.restarts,
                    config={"env": args.env, "K": args.K, "periods": args.periods,

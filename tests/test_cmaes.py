@@ -83,3 +83,14 @@ def test_cmaes_end_to_end_on_env(tmp_path):
     r = CMAESRun(obj, d.baseline(), 0.1, d.bounds(), 8, str(tmp_path), seed=1, popsize=4)
     res = r.run(SerialEvaluator(), progress=False)
     assert res["evaluations"] == 8 and np.isfinite(res["best_score"])
+
+
+def test_constant_part_gives_gear_baseline():
+    obj = DriveObjective("GearPump-v0", {}, K=1, periods=2)
+    x = obj.baseline()
+    d = obj.drive()
+    a = d.actions(x, np.linspace(0, 2 * np.pi, 9))
+    np.testing.assert_allclose(a, np.tile([1.0, -1.0], (9, 1)))
+    lo, hi = d.bounds()
+    x2 = np.random.default_rng(1).uniform(lo, hi)
+    assert np.abs(d.actions(x2, np.linspace(0, 6, 50))).max() <= x2[0] + 1e-12
