@@ -8,17 +8,17 @@ at the reduced preset (control interval T/16), one environment and several in pa
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
 
 import gymnasium as gym  # noqa: E402
+from _common import emit, machine  # noqa: E402
 
 import micropump_env  # noqa: E402, F401
 
@@ -68,8 +68,7 @@ def main() -> None:
     ap.add_argument("--parallel", type=int, default=2)
     ap.add_argument("--out")
     args = ap.parse_args()
-    res = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "python": platform.python_version()},
+    res = {"machine": machine(),
            "preset": "reduced", "control_interval": "T/16", "steps": args.steps,
            "repeats": args.repeats}
     for env_id, key in (("PeristalticPump-v0", "peristaltic"), ("GearPump-v0", "gear")):
@@ -78,12 +77,7 @@ def main() -> None:
                                           max(1, args.repeats // 2))
     res["peristaltic_steps_per_s"] = res["peristaltic"]["steps_per_s_median"]
     res["gear_steps_per_s"] = res["gear"]["steps_per_s_median"]
-    text = json.dumps(res, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write(text + "\n")
-        os.replace(args.out + ".tmp", args.out)
+    emit(res, args.out)
 
 
 if __name__ == "__main__":

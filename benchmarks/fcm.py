@@ -8,15 +8,16 @@ averaging and stresslet iterations, and what FCM adds relative to the bare fluid
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit, machine  # noqa: E402
 
 from solvers import box_mesh  # noqa: E402
 from solvers.coupling import FCMSimulation  # noqa: E402
@@ -84,8 +85,7 @@ def main() -> None:
     modes = {d: _median(r) for d, r in rows.items()}
     bare_ms = float(np.median(bare))
     ratio = [(r["total"] - b) / b for r, b in zip(rows["torque"], bare)]
-    out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                       "python": platform.python_version()},
+    out = {"machine": machine(),
            "mesh": {"box": [24, 6, 4], "elements": [12, 3, 2], "N": 4,
                     "velocity_unknowns": ops.mesh.n_velocity},
            "particles": 6, "radius": 1.5, "dt": args.dt, "nu": 1.0,
@@ -97,12 +97,7 @@ def main() -> None:
                    "for the monopole + torque coupling; modes.*.fcm_overhead_fraction: (step - "
                    "its own fluid solve) / fluid solve; the stresslet mode repeats the fluid "
                    "solve per iteration (see modes.stresslet)"}
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        with open(args.out + ".tmp", "w") as f:
-            f.write(text + "\n")
-        os.replace(args.out + ".tmp", args.out)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -8,9 +8,7 @@ channel at N = 4, 6, 8 and two element counts each.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 import tracemalloc
@@ -18,6 +16,9 @@ import tracemalloc
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit, machine  # noqa: E402
 
 from solvers import box_mesh, lobed_mesh  # noqa: E402
 from solvers.extrusion import cached, clear_cache  # noqa: E402
@@ -110,20 +111,12 @@ def main() -> None:
     results = [bench(c, args.repeats, args.steps) for c in cases]
     reduced = next(r for r in results if r["geometry"] == "box"
                    and tuple(r["elements"]) == REDUCED["elements"] and r["N"] == REDUCED["N"])
-    out = {"machine": {"platform": platform.platform(), "processor": platform.processor(),
-                       "cpus": os.cpu_count(), "python": platform.python_version(),
-                       "numpy": np.__version__},
+    out = {"machine": machine(),
            "nu": 1.0, "dt": 2e-3, "scheme": "projection (BDF2/EXT2)", "repeats": args.repeats,
            "steps_per_repeat": args.steps,
            "reduced_preset": {**REDUCED, "elements": list(REDUCED["elements"])},
            "reduced_step_ms": reduced["step_ms_median"], "cases": results}
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text + "\n")
-        os.replace(tmp, args.out)
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -9,6 +9,12 @@ import sys
 import numpy as np
 
 
+def _emit(out: dict, as_json: bool) -> None:
+    """Print a result as JSON or as 'key: value' lines."""
+    print(json.dumps(out, indent=2, default=float) if as_json
+          else "\n".join(f"{k}: {v}" for k, v in out.items()))
+
+
 def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
     from solvers.validation import duct_case, slit_case
 
@@ -62,8 +68,7 @@ def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
         plot_mesh2d(m.mesh2d, args.plot, title=f"lobed channel: {m.mesh2d.E} curved elements "
                     f"in x1-x2, N = {m.N}")
         info["plot"] = args.plot
-    print(json.dumps(info, indent=2) if args.json else "\n".join(f"{k}: {v}"
-                                                                for k, v in info.items()))
+    _emit(info, args.json)
     return 0
 
 
@@ -83,8 +88,7 @@ def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
            "amplitude": pump.amplitude(1), "target_amplitude": pump.cfg.A,
            "averaged_periods": last, "omega": pump.cfg.omega, "nu": pump.cfg.nu,
            "W3": pump.cfg.W3, "scheme": pump.cfg.scheme}
-    print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}"
-                                                               for k, v in out.items()))
+    _emit(out, args.json)
     return 0
 
 
@@ -100,8 +104,7 @@ def _cmd_pump_gear(args: argparse.Namespace) -> int:
            "orbit_deviation": float(max(g.deviation[n0:])), "orbit_deviation_over_a":
            float(max(g.deviation[n0:]) / g.cfg.a), "averaged_periods": args.periods - 1,
            "Q_peak_over_a3omega": float(np.abs(g.Q_hist[n0:]).max() / (g.cfg.a**3 * g.cfg.omega))}
-    print(json.dumps(out, indent=2) if args.json else "\n".join(f"{k}: {v}"
-                                                               for k, v in out.items()))
+    _emit(out, args.json)
     return 0
 
 

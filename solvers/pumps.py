@@ -192,6 +192,7 @@ class PeristalticPump:
         self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
         self.t_hist: list[float] = []
         self.Q_hist: list[float] = []
+        self._pos_hist: list[np.ndarray] = []
 
     def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         F = np.zeros((self.cfg.n_particles, 3))
@@ -238,14 +239,13 @@ class PeristalticPump:
 
     def amplitude(self, last_periods: int = 1) -> float:
         """Half the peak-to-peak x2 excursion, mean over particles, of the last periods
-        (needs the position history; computed from recorded positions)."""
+        (from the positions recorded by ``run_recording``)."""
         pos = np.array(self._pos_hist[-int(last_periods * self.cfg.steps_per_period):])
         return float(np.mean((pos[:, :, 1].max(axis=0) - pos[:, :, 1].min(axis=0)) / 2))
 
     def run_recording(self, periods: float) -> np.ndarray:
         """Advance and record positions (steps, Np, 3)."""
         n = int(round(periods * self.cfg.steps_per_period))
-        self._pos_hist = getattr(self, "_pos_hist", [])
         for _ in range(n):
             self.advance(1)
             self._pos_hist.append(self.particles.Y.copy())

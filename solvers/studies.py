@@ -31,6 +31,7 @@ def peristaltic_case(case: str, preset: str, periods: int = 4, **over) -> dict:
     return {"case": case, "preset": preset, "Q_over_a3omega": q, "P": pump.P,
             "amplitude": pump.amplitude(1), "seed": SEED_TABLE2.get(case),
             "t": list(pump.t_hist), "Q": list(pump.Q_hist), "seconds": time.perf_counter() - t0,
+            "a3omega": pump.cfg.a**3 * pump.cfg.omega,
             "_pump": pump, **{k: v for k, v in over.items()}}
 
 
@@ -73,7 +74,7 @@ def reproduce(preset: str = "reduced", out: str = "reproduce", vtk: bool = False
     res["gear"] = {"Q_over_a3omega": g.Q_over_a3omega(periods - 1),
                    "period_means": per, "noise_over_a3omega": float(abs(per[-1] - per[-2])),
                    "orbit_deviation": float(max(g.deviation[n0:])),
-                   "t": list(g.t_hist), "Q": list(g.Q_hist)}
+                   "t": list(g.t_hist), "Q": list(g.Q_hist), "a3omega": g.cfg.a**3 * g.cfg.omega}
     tick()
     if bar is not None:
         bar.close()
@@ -107,18 +108,20 @@ def _figures(res: dict, out: str) -> None:
 
     from .plot import save_figure_atomic
 
-    a3 = 1.5**3
+    def plot_Q(r: dict, title: str, name: str) -> None:
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.plot(r["t"], np.array(r["Q"]) / r["a3omega"])
+        ax.axhline(r["Q_over_a3omega"], color="k", ls=":", label="mean over the last periods")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel("Q / (a^3 omega)")
+        ax.set_title(title)
+        ax.legend()
+        fig.tight_layout()
+        save_figure_atomic(fig, os.path.join(out, name), dpi=120)
+        plt.close(fig)
+
     v = next(r for r in res["table2"] if r["case"] == "V")
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(v["t"], np.array(v["Q"]) / (a3 * np.pi / 2))
-    ax.axhline(v["Q_over_a3omega"], color="k", ls=":", label="mean over the last periods")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("Q / (a^3 omega)")
-    ax.set_title("peristaltic pump, case V (seed Figure 5)")
-    ax.legend()
-    fig.tight_layout()
-    save_figure_atomic(fig, os.path.join(out, "fig5_Q_case_V.png"), dpi=120)
-    plt.close(fig)
+    plot_Q(v, "peristaltic pump, case V (seed Figure 5)", "fig5_Q_case_V.png")
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
     W = [r["W3"] for r in res["width_study"]]
     ax.plot(W, [-r["Q_over_a3omega"] for r in res["width_study"]], "o-")
@@ -128,17 +131,7 @@ def _figures(res: dict, out: str) -> None:
     fig.tight_layout()
     save_figure_atomic(fig, os.path.join(out, "fig7_width.png"), dpi=120)
     plt.close(fig)
-    g = res["gear"]
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    ax.plot(g["t"], np.array(g["Q"]) / (a3 * np.pi / 2))
-    ax.axhline(g["Q_over_a3omega"], color="k", ls=":", label="mean over the last periods")
-    ax.set_xlabel("t (s)")
-    ax.set_ylabel("Q / (a^3 omega)")
-    ax.set_title("gear pump, T = 4 (seed Figure 9)")
-    ax.legend()
-    fig.tight_layout()
-    save_figure_atomic(fig, os.path.join(out, "fig9_gear.png"), dpi=120)
-    plt.close(fig)
+    plot_Q(res["gear"], "gear pump, T = 4 (seed Figure 9)", "fig9_gear.png")
 
 
 def _report(res: dict, out: str) -> None:
