@@ -1,4 +1,4 @@
-"""Baseline policies: the seed's drives."""
+"""Baseline policies: the paper's drives."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 
 
 class SinusoidalWave:
-    """The seed's travelling wave (eq. 11): F2_i = -P sin(omega t + phi_i), phi_i = (i-1) pi/2,
+    """The paper's travelling wave (eq. 11): F2_i = -P sin(omega t + phi_i), phi_i = (i-1) pi/2,
     as normalized actions of ``PeristalticPump-v0`` (P = the env's force bound by default).
     The force is evaluated at the middle of each control interval."""
 
@@ -29,10 +29,13 @@ class SinusoidalWave:
         return (-self.amplitude * np.sin(self.omega * t + self.phases)).astype(np.float32)
 
 
+COUNTER_ROTATION = (1.0, -1.0)  # the gear pump's baseline action: spins of +-omega
+
+
 class CounterRotation:
     """The gear pump's baseline: the pairs counter-rotate at omega, (+1, -1)."""
 
-    def __init__(self, env=None, spins=(1.0, -1.0)) -> None:
+    def __init__(self, env=None, spins=COUNTER_ROTATION) -> None:
         self.spins = np.asarray(spins, dtype=np.float32)
 
     def reset(self) -> None:
@@ -40,6 +43,16 @@ class CounterRotation:
 
     def __call__(self, obs=None) -> np.ndarray:
         return self.spins.copy()
+
+
+def baseline_policy(env) -> SinusoidalWave | CounterRotation:
+    """The paper's drive for ``env``: the counter-rotation for the gear pump, the travelling
+    wave for the peristaltic pump."""
+    from micropump_env.gear import GearPumpEnv
+
+    if isinstance(env.unwrapped, GearPumpEnv):
+        return CounterRotation(env)
+    return SinusoidalWave(env)
 
 
 def rollout(env, policy, steps: int, seed: int = 0) -> dict:

@@ -47,11 +47,9 @@ import numpy as np
 from solvers.io import write_atomic
 
 MAGIC = "micropump-cmaes-checkpoint-v1"
-FAIL_PENALTY = 1e3
+FAIL_PENALTY = 1e3  # the value pycma minimizes for a failed evaluation (NaN flux)
 RESTART_MODES = ("ipop", "bipop")
 NOISE_MAXEVALS = 30  # most evaluations averaged per solution under noise handling
-# config keys absent from checkpoints written before they existed, with their implied values
-_CONFIG_DEFAULTS = {"restart_mode": "ipop", "noise_handling": False}
 
 
 class CheckpointError(ValueError):
@@ -60,9 +58,6 @@ class CheckpointError(ValueError):
 
 class _BudgetExhaustedError(Exception):
     """The evaluation budget ran out in the middle of a generation."""
-
-
-_atomic_write = write_atomic
 
 
 def load_checkpoint(path: str) -> dict:
@@ -95,7 +90,7 @@ def record_reported_drive(out: str, x, result: dict) -> None:
         best = json.load(f)
     best["reported_x"] = [float(v) for v in x]
     best["reported_evaluation"] = {k: v for k, v in result.items() if k != "reason"}
-    _atomic_write(path, json.dumps(best, indent=1).encode())
+    write_atomic(path, json.dumps(best, indent=1).encode())
 
 
 class _NoiseTreatment:
@@ -173,15 +168,6 @@ class CMAESRun:
                 "maxiter": None, "n_large": 0, "lambda_large": self.lambda0,
                 "budget_large": 0, "budget_small": 0}
 
-    def _legacy_state(self, log: list, restart: int) -> dict:
-        """The restart state of a checkpoint written before it was stored (IPOP only)."""
-        rs = self._initial_state()
-        lam = self.lambda0 * 2**restart
-        rs.update(regime="large" if restart else "initial", popsize=lam, n_large=restart,
-                  lambda_large=lam, budget_large=sum(1 for e in log if e["restart"] > 0),
-                  budget_small=sum(1 for e in log if e["restart"] == 0))
-        return rs
-
     def _plan_restart(self, restart: int, rs: dict) -> dict:
         """The regime, popsize, sigma and iteration limit of restart number ``restart``."""
         rs = dict(rs)
@@ -201,10 +187,9 @@ class CMAESRun:
                   maxiter=max(1.0, min(maxiter0, 0.5 * rs["budget_large"] / lam)))
         return rs
 
-    def _new_es(self, restart: int, x0: np.ndarray, rs: dict | None = None):
+    def _new_es(self, restart: int, x0: np.ndarray, rs: dict):
         import cma
 
-        rs = rs or (self._initial_state() if restart == 0 else self._legacy_state([], restart))
         # a private random stream (pycma would seed and draw from numpy's global one), with the
         # numbers pycma's option seed=seed + 1000 * restart would give
         opts = {"bounds": [list(self.bounds[0]), list(self.bounds[1])], "seed": np.nan,
@@ -235,12 +220,12 @@ class CMAESRun:
 
     def _save(self, snap: dict, log: list) -> None:
         state = {"magic": MAGIC, "config": self.config, **snap, "log": log}
-        _atomic_write(self.ckpt, pickle.dumps(state))
+        write_atomic(self.ckpt, pickle.dumps(state))
         # one evaluation a line, each encoded once: the log only grows during a run
         enc = self._encoded
         enc += [json.dumps(e) for e in log[len(enc):]]
         text = "[\n" + ",\n".join(enc[: len(log)]) + "\n]\n"
-        _atomic_write(os.path.join(self.out, "log.json"), text.encode())
+        write_atomic(os.path.join(self.out, "log.json"), text.encode())
 
     # -- evaluation -------------------------------------------------------------------------
 
@@ -291,56 +276,19 @@ class CMAESRun:
             es.countevals += noise.nh.evaluations_just_done
 
     def run(self, evaluator, resume: bool = False, progress: bool = True) -> dict:
-        if resume:
-            state = load_checkpoint(self.ckpt)
-            mine = {k: v for k, v in self.config.items() if k != "budget"}
-            theirs = {k: v for k, v in {**_CONFIG_DEFAULTS, **state["config"]}.items()
-                      if k != "budget"}
-            if mine != theirs:
-                raise CheckpointError(f"checkpoint {self.ckpt!r} was written by a different "
-                                      f"run: {theirs} != {mine}")
-            es = pickle.loads(state["es"])
-            log, restart = state["log"], state["restart"]
-            complete = state.get("complete", len(log))
-            log, self._pending = log[:complete], log[complete:]
-            self._rs = dict(state.get("restart_state") or self._legacy_state(log, restart))
-            noise = (pickle.loads(state["noise"]) if state.get("noise")
-                     else self._new_noise(es, restart) if self.noise_handling else None)
-            snap = {k: state.get(k) for k in ("es", "noise", "restart")}
-            snap.update(restart_state=dict(self._rs), complete=complete)
-            self.config = {**theirs, "budget": self.budget}
-        else:
-            if os.path.exists(self.ckpt) or os.path.exists(os.path.join(self.out, "best.json")):
-                raise FileExistsError(f"{self.out!r} already holds a CMA-ES run: use --resume "
-                                      "to continue it or another --out")
-            os.makedirs(self.out, exist_ok=True)
-            log, restart, self._pending, self._rs = [], 0, [], self._initial_state()
-            es = self._new_es(0, self.x0, self._rs)
-            noise = self._new_noise(es, 0) if self.noise_handling else None
-            snap = self._snapshot(es, noise, log, restart, self._rs)
+        """Search until the budget is spent or the strategy (and its restarts) stop; writes
+        the checkpoint and log after every generation and ``best.json`` at the end. With
+        ``resume``, continues the run in ``out`` exactly where its checkpoint left it."""
+        es, noise, log, restart, snap = self._resume() if resume else self._start()
         self._bar, self._encoded = None, []
         if progress:
             from tqdm import tqdm
 
             self._bar = tqdm(total=self.budget, initial=len(log), desc="CMA-ES evaluations")
         try:
-            while len(log) < self.budget:
-                if es.stop():
-                    if restart >= self.restarts:
-                        break
-                    restart += 1
-                    self._rs = self._plan_restart(restart, self._rs)
-                    best = max(log, key=_score_key)["x"] if log else self.x0
-                    es = self._new_es(restart, np.asarray(best), self._rs)
-                    noise = self._new_noise(es, restart) if self.noise_handling else None
-                try:
-                    self._generation(evaluator, es, noise, log, restart)
-                except _BudgetExhaustedError:  # last, partial generation: evaluated, not told
-                    break
-                snap = self._snapshot(es, noise, log, restart, self._rs)
-                self._save(snap, log)
+            es, restart, snap = self._loop(evaluator, es, noise, log, restart, snap)
         except KeyboardInterrupt:
-            self._save(snap, log + self._pending)
+            self._save(self._last_snap, log + self._pending)
             raise
         finally:
             if self._bar is not None:
@@ -354,8 +302,59 @@ class CMAESRun:
                   "restarts_used": restart, "generations": int(max(r["generation"] for r in log)
                                                                + 1),
                   "mean_x": [float(v) for v in es.result.xfavorite]}
-        _atomic_write(os.path.join(self.out, "best.json"), json.dumps(result, indent=1).encode())
+        write_atomic(os.path.join(self.out, "best.json"), json.dumps(result, indent=1).encode())
         return result
+
+    def _start(self) -> tuple:
+        """A new run into an output folder that holds none."""
+        if os.path.exists(self.ckpt) or os.path.exists(os.path.join(self.out, "best.json")):
+            raise FileExistsError(f"{self.out!r} already holds a CMA-ES run: use --resume "
+                                  "to continue it or another --out")
+        os.makedirs(self.out, exist_ok=True)
+        log, restart, self._pending, self._rs = [], 0, [], self._initial_state()
+        es = self._new_es(0, self.x0, self._rs)
+        noise = self._new_noise(es, 0) if self.noise_handling else None
+        return es, noise, log, restart, self._snapshot(es, noise, log, restart, self._rs)
+
+    def _resume(self) -> tuple:
+        """The state of the checkpoint in ``out``, refused unless written by the same run."""
+        state = load_checkpoint(self.ckpt)
+        mine = {k: v for k, v in self.config.items() if k != "budget"}
+        theirs = {k: v for k, v in state["config"].items() if k != "budget"}
+        if mine != theirs:
+            raise CheckpointError(f"checkpoint {self.ckpt!r} was written by a different "
+                                  f"run: {theirs} != {mine}")
+        es = pickle.loads(state["es"])
+        log, restart, complete = state["log"], state["restart"], state["complete"]
+        log, self._pending = log[:complete], log[complete:]
+        self._rs = dict(state["restart_state"])
+        noise = pickle.loads(state["noise"]) if state["noise"] else None
+        snap = {k: state[k] for k in ("es", "noise", "restart")}
+        snap.update(restart_state=dict(self._rs), complete=complete)
+        self.config = {**theirs, "budget": self.budget}
+        return es, noise, log, restart, snap
+
+    def _loop(self, evaluator, es, noise, log: list, restart: int, snap: dict) -> tuple:
+        """Generations (and restarts) until the budget is spent or the last restart stops;
+        returns the final strategy, restart index and snapshot."""
+        self._last_snap = snap
+        while len(log) < self.budget:
+            if es.stop():
+                if restart >= self.restarts:
+                    break
+                restart += 1
+                self._rs = self._plan_restart(restart, self._rs)
+                best = max(log, key=_score_key)["x"] if log else self.x0
+                es = self._new_es(restart, np.asarray(best), self._rs)
+                noise = self._new_noise(es, restart) if self.noise_handling else None
+            try:
+                self._generation(evaluator, es, noise, log, restart)
+            except _BudgetExhaustedError:  # last, partial generation: evaluated, not told
+                break
+            snap = self._snapshot(es, noise, log, restart, self._rs)
+            self._last_snap = snap
+            self._save(snap, log)
+        return es, restart, snap
 
     @staticmethod
     def _log(log: list, X, res: list, fields: dict) -> list:

@@ -11,12 +11,49 @@ import numpy as np
 
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
-ENV_IDS = ("PeristalticPump-v0", "GearPump-v0")
+
+def env_ids() -> list[str]:
+    """The ids of the environments ``micropump_env`` registers (from the Gymnasium
+    registry)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401  (registers the ids)
+
+    return sorted(k for k, s in gym.registry.items()
+                  if isinstance(s.entry_point, str) and s.entry_point.startswith("micropump_env"))
 
 
 def check_env_id(env_id: str) -> None:
-    if env_id not in ENV_IDS:
-        raise ValueError(f"env id {env_id!r}: unknown; valid ids: {', '.join(ENV_IDS)}")
+    """ValueError listing the valid ids unless ``env_id`` is a micropump environment."""
+    ids = env_ids()
+    if env_id not in ids:
+        raise ValueError(f"env id {env_id!r}: unknown; valid ids: {', '.join(ids)}")
+
+
+def env_class(env_id: str) -> type:
+    """The environment class registered under ``env_id``."""
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    check_env_id(env_id)
+    return load_env_creator(gym.spec(env_id).entry_point)
+
+
+def action_dim(env_id: str, env_kwargs: dict | None = None) -> int:
+    """The number of action channels of ``env_id`` made with ``env_kwargs`` (from the
+    environment class, without building the pump)."""
+    import gymnasium as gym
+
+    kw = {**gym.spec(env_id).kwargs, **(env_kwargs or {})}
+    return int(env_class(env_id).action_dim(**kw))
+
+
+def spins_pairs(env_id: str) -> bool:
+    """True when the env's actions are spin rates of particle pairs (the gear pump), whose
+    baseline is a constant per channel; False for transverse forces (the peristaltic pump)."""
+    from micropump_env.gear import GearPumpEnv
+
+    return issubclass(env_class(env_id), GearPumpEnv)
 
 
 @dataclass(frozen=True)
@@ -48,23 +85,26 @@ class DriveObjective:
             raise ValueError(f"space={self.space!r}: must be one of {SPACES}")
         if self.power_budget is not None and not (self.power_budget > 0):
             raise ValueError(f"power_budget={self.power_budget!r}: must be > 0")
-        if self.space == "wave" and self.env_id == "GearPump-v0":
-            raise ValueError("space='wave': a travelling wave needs the peristaltic pump's "
-                             "particles; use space='fourier' for GearPump-v0")
+        if self.space == "wave" and spins_pairs(self.env_id):
+            raise ValueError(f"space='wave': a travelling wave needs the peristaltic pump's "
+                             f"particles; use space='fourier' for {self.env_id}")
 
     def drive(self) -> FourierDrive | WaveDrive:
         if self.space == "wave":
             return WaveDrive(n=self.n_channels(), K=self.K)
         # the gear's channels are spin rates: they need a constant part (baseline (+1, -1))
-        return FourierDrive(n=self.n_channels(), K=self.K, dc=self.env_id == "GearPump-v0")
+        return FourierDrive(n=self.n_channels(), K=self.K, dc=spins_pairs(self.env_id))
 
     def baseline(self) -> np.ndarray:
-        if self.env_id == "GearPump-v0":
-            return self.drive().baseline(dc=np.array([1.0, -1.0]))
+        """The paper's drive in the search space's coordinates."""
+        if spins_pairs(self.env_id):
+            from .baselines import COUNTER_ROTATION
+
+            return self.drive().baseline(dc=np.asarray(COUNTER_ROTATION))
         return self.drive().baseline()
 
     def n_channels(self) -> int:
-        return 6 if self.env_id == "PeristalticPump-v0" else 2
+        return action_dim(self.env_id, self.env_kwargs)
 
     def episode(self, x: np.ndarray) -> dict:
         """Play drive ``x`` for ``periods`` periods: per control interval the reward and the

@@ -18,7 +18,7 @@ def _finish(fig, ax, xlabel: str, ylabel: str, path: str) -> str:
     """Label, save atomically and close a one-axes figure; returns its path."""
     import matplotlib.pyplot as plt
 
-    from solvers.plot import save_figure_atomic
+    from solvers.io import save_figure_atomic
 
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

@@ -1,7 +1,7 @@
 """Reinforcement learning on the pump environments with stable-baselines3: PPO or SAC over
 ``SubprocVecEnv`` + ``VecNormalize``, checkpoints that include the normalization statistics,
-TensorBoard logs, and an evaluation callback that records the seed baseline's return beside the
-agent's. Needs the ``rl`` extra (stable-baselines3, torch)."""
+TensorBoard logs, and an evaluation callback that records the paper baseline's return beside
+the agent's. Needs the ``rl`` extra (stable-baselines3, torch)."""
 
 from __future__ import annotations
 
@@ -18,39 +18,29 @@ from .evaluators import check_env_id
 ALGOS = ("ppo", "sac")
 
 
-def _make(env_id: str, env_kwargs: dict, seed: int):
-    def thunk():
-        import gymnasium as gym
-        from stable_baselines3.common.monitor import Monitor
-
-        import micropump_env  # noqa: F401
-
-        env = Monitor(gym.make(env_id, **env_kwargs))
-        env.reset(seed=seed)
-        return env
-
-    return thunk
-
-
 def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict | None = None,
                  subproc: bool = True):
+    """``n_envs`` monitored environments (env i seeded with seed + i), in subprocesses when
+    ``subproc`` and n_envs > 1: stable-baselines3's own ``make_vec_env``."""
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    fns = [_make(env_id, env_kwargs or {}, seed + i) for i in range(int(n_envs))]
-    return SubprocVecEnv(fns) if subproc and n_envs > 1 else DummyVecEnv(fns)
+    cls = SubprocVecEnv if subproc and n_envs > 1 else DummyVecEnv
+    # "module:id" makes a fresh worker process import (and so register) the environments
+    return sb3_make_vec_env(f"micropump_env:{env_id}", n_envs=int(n_envs), seed=seed,
+                            env_kwargs=env_kwargs or {}, vec_env_cls=cls)
 
 
 def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) -> float:
-    """Return of one full episode of the seed's drive."""
+    """Return of one full episode of the paper's drive."""
     import gymnasium as gym
 
     import micropump_env  # noqa: F401
 
-    from .baselines import CounterRotation, SinusoidalWave, rollout
+    from .baselines import baseline_policy, rollout
 
     env = gym.make(env_id, **(env_kwargs or {}))
-    pol = SinusoidalWave(env) if env_id == "PeristalticPump-v0" else CounterRotation(env)
-    r = rollout(env, pol, 10**6, seed=seed)
+    r = rollout(env, baseline_policy(env), 10**6, seed=seed)
     env.close()
     return r["return"]
 
@@ -114,8 +104,10 @@ def train(algo: str, env_id: str, steps: int, out: str, n_envs: int = 2, seed: i
 
 def evaluate(model_path: str, episodes: int = 1, seed: int = 123) -> dict:
     """Reload a trained model (with its normalization statistics) and run ``episodes``
-    deterministic episodes; compares with the seed baseline."""
+    deterministic episodes (stable-baselines3's ``evaluate_policy``); compares with the
+    paper's baseline."""
     from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import VecNormalize
 
     folder = model_path if os.path.isdir(model_path) else os.path.dirname(model_path)
@@ -130,16 +122,9 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123) -> dict:
     venv = VecNormalize.load(os.path.join(folder, "vecnormalize.pkl"), venv)
     venv.training, venv.norm_reward = False, False
     model = {"ppo": PPO, "sac": SAC}[meta["algo"]].load(zip_path)
-    returns = []
-    for _ in range(int(episodes)):
-        obs = venv.reset()
-        done, total = False, 0.0
-        while not done:
-            act, _ = model.predict(obs, deterministic=True)
-            obs, r, dones, _ = venv.step(act)
-            total += float(r[0])
-            done = bool(dones[0])
-        returns.append(total)
+    returns, _ = evaluate_policy(model, venv, n_eval_episodes=int(episodes), deterministic=True,
+                                 return_episode_rewards=True)
+    returns = [float(r) for r in returns]
     venv.close()
     base = meta.get("baseline_return")
     mean = float(np.mean(returns))

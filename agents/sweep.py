@@ -66,7 +66,7 @@ def _plot(rows: list[dict], names: list[str], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from solvers.plot import save_figure_atomic
+    from solvers.io import save_figure_atomic
 
     first = names[0]
     others = names[1:]

@@ -8,19 +8,13 @@ at the reduced preset (control interval T/16), one environment and several in pa
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
+import gymnasium as gym
 import numpy as np
+from _common import emit, machine
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-sys.path.insert(0, os.path.dirname(__file__))
-
-import gymnasium as gym  # noqa: E402
-from _common import emit, machine  # noqa: E402
-
-import micropump_env  # noqa: E402, F401
+import micropump_env  # noqa: F401
 
 
 def one_env(env_id: str, steps: int, repeats: int) -> dict:

@@ -8,22 +8,16 @@ averaging and stresslet iterations, and what FCM adds relative to the bare fluid
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
 import numpy as np
+from _common import emit, machine
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-sys.path.insert(0, os.path.dirname(__file__))
-
-from _common import emit, machine  # noqa: E402
-
-from solvers import box_mesh  # noqa: E402
-from solvers.coupling import FCMSimulation  # noqa: E402
-from solvers.navier_stokes import NavierStokes  # noqa: E402
-from solvers.operators import Operators  # noqa: E402
-from solvers.particles import ContactLaw, Particles  # noqa: E402
+from solvers.fcm.coupling import FCMSimulation
+from solvers.fcm.forces import ContactLaw, Particles
+from solvers.sem import box_mesh
+from solvers.sem.navier_stokes import NavierStokes
+from solvers.sem.operators import Operators
 
 
 def pump(ops, dipole: str, dt: float, omega: float = np.pi / 2, P: float = 60.0):

@@ -8,23 +8,17 @@ channel at N = 4, 6, 8 and two element counts each.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 import tracemalloc
 
 import numpy as np
+from _common import emit, machine
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-sys.path.insert(0, os.path.dirname(__file__))
-
-from _common import emit, machine  # noqa: E402
-
-from solvers import box_mesh, lobed_mesh  # noqa: E402
-from solvers.extrusion import cached, clear_cache  # noqa: E402
-from solvers.navier_stokes import NavierStokes  # noqa: E402
-from solvers.operators import Operators  # noqa: E402
-from solvers.stokes import StokesSolver  # noqa: E402
+from solvers.sem import box_mesh, lobed_mesh
+from solvers.sem.fast_diag import clear_cache, helmholtz_solver, pressure_solver
+from solvers.sem.navier_stokes import NavierStokes
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
 
 # the preset the environments use by default ("reduced"): 12 x 3 x 2 elements, N = 4
 REDUCED = {"geometry": "box", "elements": (12, 3, 2), "N": 4}
@@ -60,9 +54,9 @@ def bench(case: dict, repeats: int, steps: int) -> dict:
     ops = Operators(mesh)
     t_ops = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cached("helmholtz", ops, nu, 1.5 / dt)
-    cached("helmholtz", ops, nu, 1.0 / dt)  # the BDF1 start-up step
-    cached("pressure", ops)
+    helmholtz_solver(ops, nu, 1.5 / dt)
+    helmholtz_solver(ops, nu, 1.0 / dt)  # the BDF1 start-up step
+    pressure_solver(ops)
     t_fact = time.perf_counter() - t0
     ns = NavierStokes(ops, nu, dt, forcing=(1.0, 0.0, 0.0))
     ns.run(3)

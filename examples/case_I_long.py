@@ -10,16 +10,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.pumps import PeristalticConfig, PeristalticPump  # noqa: E402
+from micropump_env.pumps import PeristalticConfig, PeristalticPump
+from solvers.io import write_json_atomic
 
 
 def main() -> None:

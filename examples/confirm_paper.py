@@ -11,14 +11,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from agents.cmaes import load_checkpoint  # noqa: E402
-from agents.evaluators import DriveObjective  # noqa: E402
-from agents.waveforms import SPACES  # noqa: E402
-from solvers.io import write_json_atomic  # noqa: E402
+from agents.cmaes import load_checkpoint
+from agents.evaluators import DriveObjective
+from agents.waveforms import SPACES
+from solvers.io import write_json_atomic
 
 
 def main() -> None:

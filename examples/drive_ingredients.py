@@ -12,14 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from agents.evaluators import DriveObjective  # noqa: E402
+from agents.evaluators import DriveObjective
 
 
 def main() -> None:

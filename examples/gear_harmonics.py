@@ -12,14 +12,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers.pumps import GearPump  # noqa: E402
+from micropump_env.pumps import GearPump
 
 
 def main() -> None:

@@ -11,18 +11,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers import box_mesh  # noqa: E402
-from solvers.fcm import FCM, sigmas, torque_dipole  # noqa: E402
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.operators import Operators  # noqa: E402
-from solvers.stokes import StokesSolver  # noqa: E402
+from solvers.fcm.envelopes import FCM, sigmas, torque_dipole
+from solvers.io import write_json_atomic
+from solvers.sem import box_mesh
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
 
 
 def run(N: int, K: int, L: float = 10.0) -> dict:

@@ -9,21 +9,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers import box_mesh, lobed_mesh  # noqa: E402
-from solvers.exact import ManufacturedStokes, taylor_green  # noqa: E402
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.navier_stokes import NavierStokes, solve_stokes  # noqa: E402
-from solvers.operators import Operators  # noqa: E402
-from solvers.plot import save_figure_atomic  # noqa: E402
-from solvers.stokes import StokesSolver  # noqa: E402
-from solvers.validation import duct_case, slit_case  # noqa: E402
+from solvers.exact import ManufacturedStokes, taylor_green
+from solvers.io import save_figure_atomic, write_json_atomic
+from solvers.sem import box_mesh, lobed_mesh
+from solvers.sem.navier_stokes import NavierStokes, solve_stokes
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
+from solvers.validation import duct_case, slit_case
 
 
 def manufactured() -> list[dict]:
@@ -53,7 +49,7 @@ def bdf2() -> dict:
         errs = []
         for n in (16, 32, 64, 128):
             ns = NavierStokes(ops, nu, T / n, scheme=scheme)
-            ns.set_state(u0, p0)
+            ns.set_initial_condition(u0, p0)
             ns.run(n)
             errs.append({"steps": n, "dt": T / n, "max_error": float(np.abs(ns.u - ue).max())})
         e = np.array([r["max_error"] for r in errs])

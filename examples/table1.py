@@ -12,16 +12,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers.exact import poiseuille_slit  # noqa: E402
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.plot import save_figure_atomic  # noqa: E402
-from solvers.table1 import run_table1  # noqa: E402
+from micropump_env.studies import run_table1
+from solvers.exact import poiseuille_slit
+from solvers.io import save_figure_atomic, write_json_atomic
 
 
 def main() -> None:

@@ -11,20 +11,17 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.pumps import SEED_TABLE2, PeristalticConfig, PeristalticPump  # noqa: E402
+from micropump_env.pumps import PAPER_TABLE2, PeristalticConfig, PeristalticPump
+from solvers.io import write_json_atomic
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="reduced", choices=["reduced", "paper"])
     ap.add_argument("--holds", nargs="+", default=["trap", "penalty", "free"])
-    ap.add_argument("--cases", nargs="+", default=list(SEED_TABLE2))
+    ap.add_argument("--cases", nargs="+", default=list(PAPER_TABLE2))
     ap.add_argument("--periods", type=int, default=4)
     ap.add_argument("--out", default="docs")
     args = ap.parse_args()
@@ -43,8 +40,8 @@ def main() -> None:
                 pump.run_recording(run)
                 q = pump.Q_over_a3omega(last)
                 row = {"hold": hold, "case": case, "Q_over_a3omega": q, "P": pump.P,
-                       "amplitude": pump.amplitude(1), "seed": SEED_TABLE2[case],
-                       "rel_diff_magnitude": abs(q) / SEED_TABLE2[case] - 1,
+                       "amplitude": pump.amplitude(1), "seed": PAPER_TABLE2[case],
+                       "rel_diff_magnitude": abs(q) / PAPER_TABLE2[case] - 1,
                        "wave_direction": q < 0, "seconds": time.perf_counter() - t0}
             except Exception as exc:  # a failed candidate is a result too
                 row = {"hold": hold, "case": case, "error": f"{type(exc).__name__}: {exc}",

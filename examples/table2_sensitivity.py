@@ -14,15 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
-
-from solvers.io import write_json_atomic  # noqa: E402
-from solvers.pumps import SEED_TABLE2, PeristalticConfig, PeristalticPump  # noqa: E402
+from micropump_env.pumps import PAPER_TABLE2, PeristalticConfig, PeristalticPump
+from solvers.io import write_json_atomic
 
 
 def run(**kw) -> dict:
@@ -38,7 +35,7 @@ def run(**kw) -> dict:
             "Q_over_a3omega": pump.Q_over_a3omega(2), "P": pump.P,
             "amplitude_half_peak_to_peak": pump.amplitude(1),
             "amplitude_fundamental": float(fundamental.mean()),
-            "seed": SEED_TABLE2[kw["case"]], "seconds": time.perf_counter() - t0}
+            "seed": PAPER_TABLE2[kw["case"]], "seconds": time.perf_counter() - t0}
 
 
 def main() -> None:

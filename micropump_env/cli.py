@@ -1,4 +1,6 @@
-"""The ``micropump`` console script. Every command has ``--help``."""
+"""The ``micropump`` console script: parses, calls the library, prints. Every command has
+``--help``. Imported by nothing; the agents are imported only inside the commands that use
+them."""
 
 from __future__ import annotations
 
@@ -6,7 +8,11 @@ import argparse
 import json
 import sys
 
-import numpy as np
+# choices of the agents' options, named here so that the parser (and --help) needs no agent
+# import; tests/test_cli.py checks them against agents.cmaes, agents.waveforms, agents.evaluators
+RESTART_MODES = ("ipop", "bipop")
+SPACES = ("fourier", "wave")
+EVALUATORS = ("serial", "pool", "dask")
 
 
 def _emit(out: dict, as_json: bool) -> None:
@@ -15,55 +21,54 @@ def _emit(out: dict, as_json: bool) -> None:
           else "\n".join(f"{k}: {v}" for k, v in out.items()))
 
 
+# -- commands ---------------------------------------------------------------------------------
 def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
-    from solvers.validation import duct_case, slit_case
+    from solvers.validation import poiseuille_report
 
-    slit = slit_case(N=args.N_slit, march=args.march)
-    duct = duct_case(N=args.N, elements=(1, args.elements[0], args.elements[1]),
-                     ratio=args.ratio, march=args.march)
-    out = {"slit_max_rel_error": slit["max_rel_error"],
-           "duct_max_rel_error": duct["max_rel_error"], "slit": slit, "duct": duct}
+    out = poiseuille_report(march=args.march, N_slit=args.N_slit, N=args.N,
+                            elements=tuple(args.elements), ratio=args.ratio)
     if args.json:
         print(json.dumps(out, indent=2, default=float))
-    else:
-        for case in (slit, duct):
-            print(f"{case['case']:5s} N={case['N']} elements={case['elements']:3d} "
-                  f"unknowns/component={case['unknowns_per_component']:6d}  "
-                  f"max rel error {case['max_rel_error']:.3e}  "
-                  f"divergence {case['divergence_rel']:.1e}  ({case['seconds']:.2f} s)")
+        return 0
+    for case in (out["slit"], out["duct"]):
+        print(f"{case['case']:5s} N={case['N']} elements={case['elements']:3d} "
+              f"unknowns/component={case['unknowns_per_component']:6d}  "
+              f"max rel error {case['max_rel_error']:.3e}  "
+              f"divergence {case['divergence_rel']:.1e}  ({case['seconds']:.2f} s)")
     return 0
 
 
 def _cmd_validate_table1(args: argparse.Namespace) -> int:
-    from solvers.table1 import run_table1
+    from micropump_env.studies import run_table1
 
     out = run_table1(args.resolution, dipole=args.dipole, t_max=args.t_max,
                      progress=not args.json and sys.stderr.isatty())
     out.pop("history")
     if args.json:
         print(json.dumps(out, indent=2))
-    else:
-        print(f"Table 1 at resolution {out['resolution']} (N={out['N']}, "
-              f"{out['velocity_unknowns']} unknowns/component, {out['wall_s']:.1f} s):")
-        for name in ("particle_1", "particle_2"):
-            p, s = out[name], out[name]["seed_fcm"]
-            print(f"  {name}: drag {p['drag']:.3f} (seed {s['drag']}, {p['drag_rel_diff']:+.2%})"
-                  f"  lift {p['lift']:.3f} (seed {s['lift']})  torque x3 {p['torque']:.3f} "
-                  f"(seed {s['torque']}, {p['torque_rel_diff']:+.2%})")
+        return 0
+    print(f"Table 1 at resolution {out['resolution']} (N={out['N']}, "
+          f"{out['velocity_unknowns']} unknowns/component, {out['wall_s']:.1f} s):")
+    for name in ("particle_1", "particle_2"):
+        p, s = out[name], out[name]["paper_fcm"]
+        print(f"  {name}: drag {p['drag']:.3f} (paper {s['drag']}, {p['drag_rel_diff']:+.2%})"
+              f"  lift {p['lift']:.3f} (paper {s['lift']})  torque x3 {p['torque']:.3f} "
+              f"(paper {s['torque']}, {p['torque_rel_diff']:+.2%})")
     return 0
 
 
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
-    from solvers.geometry import lobed_mesh
     from solvers.plot import plot_mesh2d
+    from solvers.sem import lobed_mesh
 
     cav = [tuple(c) for c in args.cavity] if args.cavity else [(args.L1 / 2, 2.25, 3.5),
                                                                (args.L1 / 2, -2.25, 3.5)]
     m = lobed_mesh(L1=args.L1, W2=args.W2, W3=args.W3, cavities=cav, N=args.N)
+    exact_volume = m.info["exact_area"] * args.W3
     info = {"elements": m.n_elements, "elements_x1x2": m.mesh2d.E, "N": m.N,
             "velocity_unknowns_per_component": m.n_velocity, "pressure_unknowns": m.n_pressure,
-            "volume": m.volume, "exact_volume": m.info["exact_area"] * args.W3,
-            "volume_rel_error": abs(m.volume / (m.info["exact_area"] * args.W3) - 1)}
+            "volume": m.volume, "exact_volume": exact_volume,
+            "volume_rel_error": abs(m.volume / exact_volume - 1)}
     if args.plot:
         plot_mesh2d(m.mesh2d, args.plot, title=f"lobed channel: {m.mesh2d.E} curved elements "
                     f"in x1-x2, N = {m.N}")
@@ -73,43 +78,31 @@ def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
 
 
 def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
-    from solvers.pumps import PeristalticConfig, PeristalticPump
+    from micropump_env.pumps import PeristalticConfig
+    from micropump_env.studies import run_peristaltic
 
-    if args.periods < 2:
-        raise ValueError(f"--periods {args.periods}: need >= 2 (the first is start-up)")
     over = {k: v for k, v in (("W3", args.W3), ("nu", args.nu), ("omega", args.omega),
                               ("A", args.A), ("P", args.P)) if v is not None}
-    pump = PeristalticPump(PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
-                                             dipole=args.dipole, **over))
-    run, last = pump.cfg.averaging(args.periods)  # inertial case I: 12 periods, the last 8
-    pump.run_recording(run)
-    out = {"case": args.case, "preset": args.preset, "hold": args.hold,
-           "Q_over_a3omega": pump.Q_over_a3omega(last), "P": pump.P,
-           "amplitude": pump.amplitude(1), "target_amplitude": pump.cfg.A,
-           "averaged_periods": last, "periods_run": run, "omega": pump.cfg.omega, "nu": pump.cfg.nu,
-           "W3": pump.cfg.W3, "scheme": pump.cfg.scheme}
+    cfg = PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
+                            dipole=args.dipole, **over)
+    _, out = run_peristaltic(cfg, args.periods)
+    out.pop("seconds")
     _emit(out, args.json)
     return 0
 
 
 def _cmd_pump_gear(args: argparse.Namespace) -> int:
-    from solvers.pumps import GearPump
+    from micropump_env.studies import run_gear
 
-    if args.periods < 2:
-        raise ValueError(f"--periods {args.periods}: need >= 2 (the first is start-up)")
-    g = GearPump(preset=args.preset)
-    g.run_periods(args.periods)
-    n0 = g.steps_per_period
-    out = {"preset": args.preset, "Q_over_a3omega": g.Q_over_a3omega(args.periods - 1),
-           "orbit_deviation": float(max(g.deviation[n0:])), "orbit_deviation_over_a":
-           float(max(g.deviation[n0:]) / g.cfg.a), "averaged_periods": args.periods - 1,
-           "Q_peak_over_a3omega": float(np.abs(g.Q_hist[n0:]).max() / (g.cfg.a**3 * g.cfg.omega))}
+    _, out = run_gear(args.preset, args.periods)
+    for k in ("seconds", "period_means"):
+        out.pop(k)
     _emit(out, args.json)
     return 0
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from solvers.studies import reproduce
+    from micropump_env.studies import reproduce
 
     res = reproduce(args.preset, args.out, vtk=args.vtk, progress=not args.no_progress,
                     periods=args.periods)
@@ -126,67 +119,37 @@ def _evaluator(args: argparse.Namespace):
 
 
 def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
-    import dataclasses
-    import os
+    from agents.drive_search import search_drive
 
-    from agents.cmaes import CMAESRun, record_reported_drive
-    from agents.evaluators import DriveObjective, check_env_id
-
-    check_env_id(args.env)
-    if args.budget <= 0:
-        raise ValueError(f"--budget {args.budget}: must be a positive number of evaluations")
-    if args.power_budget is not None and not args.power_budget > 0:
-        raise ValueError(f"--power-budget {args.power_budget}: must be > 0 (a multiple of the "
-                         "baseline's mean power)")
-    space = args.space
-    if space == "auto":
-        space = "wave" if args.env == "PeristalticPump-v0" else "fourier"
-    exact = DriveObjective(args.env, {"preset": args.preset}, K=args.K, periods=args.periods,
-                           seed=args.seed, space=space)
-    x0 = exact.baseline()
-    base_res = exact(x0)
-    base = base_res["Q_over_a3omega"]
-    if args.power_budget is not None:
-        exact = dataclasses.replace(exact, power_budget=args.power_budget * base_res["mean_power"])
-    # --noise: every evaluation starts from a fresh random perturbation (a noisy objective)
-    obj = dataclasses.replace(exact, seed=None) if args.noise else exact
-    run = CMAESRun(obj, x0, args.sigma0, exact.drive().bounds(), args.budget, args.out,
-                   seed=args.seed, popsize=args.popsize, restarts=args.restarts,
-                   restart_mode=args.restart_mode, noise_handling=args.noise,
-                   stds=None if args.no_scales else exact.drive().stds(),
-                   config={"env": args.env, "K": args.K, "periods": args.periods,
-                           "preset": args.preset, "space": space,
-                           "power_budget_over_baseline": args.power_budget})
     ev = _evaluator(args)
     try:
-        res = run.run(ev, resume=args.resume, progress=not args.json and sys.stderr.isatty())
+        out = search_drive(args.env, args.out, ev, budget=args.budget, K=args.K,
+                           periods=args.periods, preset=args.preset, space=args.space,
+                           sigma0=args.sigma0, popsize=args.popsize, restarts=args.restarts,
+                           restart_mode=args.restart_mode, power_budget=args.power_budget,
+                           noise=args.noise, scales=not args.no_scales, seed=args.seed,
+                           resume=args.resume, progress=not args.json and sys.stderr.isatty())
     finally:
         ev.close()
-    # the ratio is always that of the true (unpenalized, fixed-seed) fluxes; under noise the
-    # luckiest single evaluation is a poor answer: take the search mean
-    best_x = res["mean_x"] if args.noise else res["best_x"]
-    best = exact(np.asarray(best_x))
-    out = {"best_over_baseline": best["Q_over_a3omega"] / base if base else None,
-           "best_Q_over_a3omega": best["Q_over_a3omega"], "baseline_Q_over_a3omega": base,
-           "best_mean_power_over_baseline": best["mean_power"] / base_res["mean_power"],
-           "best_params": os.path.join(args.out, "best.json"), "evaluations": res["evaluations"],
-           "env": args.env, "K": args.K, "space": space, "restarts_used": res["restarts_used"]}
-    if args.power_budget is not None:
-        out["within_power_budget"] = best["within_power_budget"]
-    record_reported_drive(args.out, best_x, best)
-    from agents.report import cmaes_figures
-
-    out.update(cmaes_figures(args.out, exact, best_x, x0))
-    print(json.dumps(out, indent=2))
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"best drive: {out['best_over_baseline']:.4g} x the paper's drive "
+              f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
+              f"{out['baseline_Q_over_a3omega']:.4f}), mean power "
+              f"{out['best_mean_power_over_baseline']:.3g} x, {out['evaluations']} evaluations, "
+              f"{out['restarts_used']} restarts\nparameters: {out['best_params']}\nplots: "
+              f"{out['convergence_plot']}, {out['Q_plot']}")
     return 0
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from agents.sweep import parse_grid, run_sweep
 
+    grid = parse_grid(args.grid)
     ev = _evaluator(args)
     try:
-        rows = run_sweep(args.env, parse_grid(args.grid), args.out, ev, periods=args.periods,
+        rows = run_sweep(args.env, grid, args.out, ev, periods=args.periods,
                          base_kwargs={"preset": args.preset})
     finally:
         ev.close()
@@ -214,29 +177,29 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- the parser ---------------------------------------------------------------------------------
+def _add_json(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print a JSON object")
+
+
 def _add_preset(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="reduced", choices=["reduced", "paper"],
                    help="resolution: reduced (default, for learning) or paper (reproduction)")
 
 
 def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--evaluator", default="serial", choices=["serial", "pool", "dask"],
+    p.add_argument("--evaluator", default="serial", choices=list(EVALUATORS),
                    help="where evaluations run (default serial)")
     p.add_argument("--workers", type=int, default=2, help="pool / LocalCluster workers")
     p.add_argument("--scheduler", help="address of a running Dask scheduler (dask evaluator)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
-                                "simulation: solver validation, meshes, pumps, reproduction of "
-                                "the seed's studies, drive optimization and RL.")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def _add_validate(sub) -> None:
     v = sub.add_parser("validate", help="verification runs against exact solutions")
     vs = v.add_subparsers(dest="case", required=True)
     vp = vs.add_parser("poiseuille", help="slit and 6 x 4 duct Poiseuille flow: max relative "
                        "error against the exact (series) solution")
-    vp.add_argument("--json", action="store_true", help="print a JSON object")
+    _add_json(vp)
     vp.add_argument("--march", action="store_true",
                     help="time-march to steady state instead of the steady Stokes solve")
     vp.add_argument("--N", type=int, default=8, help="duct polynomial order (default 8)")
@@ -246,9 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     vp.add_argument("--ratio", type=float, default=0.25,
                     help="geometric grading ratio toward the duct walls (default 0.25)")
     vp.set_defaults(func=_cmd_validate_poiseuille)
-    vt = vs.add_parser("table1", help="the seed's Table 1: two particles held fixed in a "
-                       "pressure-driven channel; restoring forces and torques vs the seed")
-    vt.add_argument("--json", action="store_true", help="print a JSON object")
+    vt = vs.add_parser("table1", help="the paper's Table 1: two particles held fixed in a "
+                       "pressure-driven channel; restoring forces and torques vs the paper")
+    _add_json(vt)
     vt.add_argument("--resolution", default="default", choices=["coarse", "default", "fine"],
                     help="N = 3, 4 (default, meets the tolerances) or 6 on ~1 um elements")
     vt.add_argument("--dipole", default="stresslet", choices=["none", "torque", "stresslet"],
@@ -257,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="longest march to steady state, s (default 40)")
     vt.set_defaults(func=_cmd_validate_table1)
 
+
+def _add_mesh(sub) -> None:
     m = sub.add_parser("mesh", help="build and draw meshes")
     ms = m.add_subparsers(dest="kind", required=True)
     ml = ms.add_parser("lobed", help="the gear pump's lobed channel (curved elements)")
@@ -268,12 +233,14 @@ def build_parser() -> argparse.ArgumentParser:
     ml.add_argument("--cavity", type=float, nargs=3, action="append", metavar=("XC", "YC", "R"),
                     help="a cylindrical cavity (repeatable); default two lobes of radius 3.5 "
                     "centred at x2 = +-2.25 at mid-channel")
-    ml.add_argument("--json", action="store_true", help="print a JSON object")
+    _add_json(ml)
     ml.set_defaults(func=_cmd_mesh_lobed)
 
-    pu = sub.add_parser("pump", help="run a pump with the seed's drive")
+
+def _add_pump(sub) -> None:
+    pu = sub.add_parser("pump", help="run a pump with the paper's drive")
     pus = pu.add_subparsers(dest="pump", required=True)
-    pp = pus.add_parser("peristaltic", help="the peristaltic pump (seed Table 2)")
+    pp = pus.add_parser("peristaltic", help="the peristaltic pump (the paper's Table 2)")
     pp.add_argument("--case", default="II", help="I, II, III, IV or V (default II)")
     pp.add_argument("--periods", type=int, default=3,
                     help="drive periods; Q is averaged over all but the first (default 3; "
@@ -287,16 +254,18 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--omega", type=float, help="drive frequency, rad/s (default: case)")
     pp.add_argument("--A", type=float, help="target amplitude, um (default 1.5)")
     pp.add_argument("--P", type=float, help="drive amplitude (default: calibrated for A)")
-    pp.add_argument("--json", action="store_true", help="print a JSON object")
+    _add_json(pp)
     pp.set_defaults(func=_cmd_pump_peristaltic)
-    pg = pus.add_parser("gear", help="the gear pump (seed Figure 9)")
+    pg = pus.add_parser("gear", help="the gear pump (the paper's Figure 9)")
     pg.add_argument("--periods", type=int, default=3, help="drive periods (default 3)")
     _add_preset(pg)
-    pg.add_argument("--json", action="store_true", help="print a JSON object")
+    _add_json(pg)
     pg.set_defaults(func=_cmd_pump_gear)
 
-    rp = sub.add_parser("reproduce", help="run the seed's pump studies (Table 2, Figures 5, 7, "
-                        "9) and write a Markdown report with figures")
+
+def _add_reproduce(sub) -> None:
+    rp = sub.add_parser("reproduce", help="run the paper's pump studies (Table 2, Figures 5, "
+                        "7, 9) and write a Markdown report with figures")
     _add_preset(rp)
     rp.add_argument("--out", default="reproduce", help="output folder (default ./reproduce)")
     rp.add_argument("--vtk", action="store_true", help="also write flow fields as VTK files")
@@ -304,9 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--no-progress", action="store_true", help="no progress bar")
     rp.set_defaults(func=_cmd_reproduce)
 
-    from agents.cmaes import RESTART_MODES
-    from agents.waveforms import SPACES
 
+def _add_optimize(sub) -> None:
     op = sub.add_parser("optimize", help="search drives that pump more than the baseline")
     ops_ = op.add_subparsers(dest="method", required=True)
     oc = ops_.add_parser("cmaes", help="CMA-ES over Fourier waveforms and phases")
@@ -336,39 +304,53 @@ def build_parser() -> argparse.ArgumentParser:
                     help="random start perturbation per evaluation, with pycma's noise "
                          "handling (default: fixed seed, deterministic)")
     _add_preset(oc)
-    oc.add_argument("--seed", type=int, default=1)
+    oc.add_argument("--seed", type=int, default=1, help="random seed of the search (default 1)")
     oc.add_argument("--out", default="cmaes_run", help="output folder (default ./cmaes_run)")
     oc.add_argument("--resume", action="store_true", help="continue the run in --out")
-    oc.add_argument("--json", action="store_true", help="print a JSON object (always JSON)")
+    oc.add_argument("--json", action="store_true",
+                    help="print the result as a JSON object (default: a readable summary)")
     _add_evaluator_args(oc)
     oc.set_defaults(func=_cmd_optimize_cmaes)
 
-    sw = sub.add_parser("sweep", help="parameter study with the seed's drive (CSV + plot)")
-    sw.add_argument("--env", default="PeristalticPump-v0")
+
+def _add_sweep(sub) -> None:
+    sw = sub.add_parser("sweep", help="parameter study with the paper's drive (CSV + plot)")
+    sw.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     sw.add_argument("--grid", nargs="+", required=True, metavar="NAME=v1,v2",
                     help="grid axes, e.g. nu=1,10 W3=4,8 (any pump parameter)")
-    sw.add_argument("--periods", type=int, default=2)
+    sw.add_argument("--periods", type=int, default=2, help="periods per point (default 2)")
     _add_preset(sw)
-    sw.add_argument("--out", default="sweep_run")
+    sw.add_argument("--out", default="sweep_run", help="output folder (default ./sweep_run)")
     _add_evaluator_args(sw)
     sw.set_defaults(func=_cmd_sweep)
 
+
+def _add_rl(sub) -> None:
     tr = sub.add_parser("train", help="train a stable-baselines3 agent (needs the rl extra)")
     tr.add_argument("algo", choices=["ppo", "sac"])
-    tr.add_argument("--env", default="PeristalticPump-v0")
+    tr.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     tr.add_argument("--steps", type=int, default=4096, help="environment steps")
     tr.add_argument("--n-envs", type=int, default=2, help="parallel environments")
     _add_preset(tr)
-    tr.add_argument("--seed", type=int, default=0)
-    tr.add_argument("--out", default="rl_run")
+    tr.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    tr.add_argument("--out", default="rl_run", help="output folder (default ./rl_run)")
     tr.add_argument("--json", action="store_true", help="quiet training, JSON summary")
     tr.set_defaults(func=_cmd_train)
-
     ev = sub.add_parser("evaluate", help="evaluate a trained model against the baseline")
     ev.add_argument("model", help="folder written by `micropump train` (or its model.zip)")
-    ev.add_argument("--episodes", type=int, default=1)
-    ev.add_argument("--json", action="store_true", help="print a JSON object")
+    ev.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
+    _add_json(ev)
     ev.set_defaults(func=_cmd_evaluate)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="micropump", description="Colloidal micro-pump "
+                                "simulation: solver validation, meshes, pumps, reproduction of "
+                                "the paper's studies, drive optimization and RL.")
+    sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_validate, _add_mesh, _add_pump, _add_reproduce, _add_optimize, _add_sweep,
+                _add_rl):
+        add(sub)
     return p
 
 

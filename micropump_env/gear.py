@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers.pumps import GearConfig, GearPump
-
-from .base import PumpEnv
+from .env import START_JITTER, PumpEnv
+from .pumps import GearConfig, GearPump
 
 
 class GearPumpEnv(PumpEnv):
@@ -40,8 +39,8 @@ class GearPumpEnv(PumpEnv):
 
     ## Starting State
 
-    Fluid at rest; upper pair at angle 0, lower pair at 90 degrees, plus a +-0.02 um jitter in x2
-    from ``reset(seed=...)``.
+    Fluid at rest; upper pair at angle 0, lower pair at 90 degrees, plus a +-``start_jitter``
+    (default 0.02 um) jitter in x2 from ``reset(seed=...)``.
 
     ## Episode End
 
@@ -51,29 +50,27 @@ class GearPumpEnv(PumpEnv):
     ## Arguments
 
     ``gym.make("GearPump-v0", preset="reduced", control_interval=None, direction=-1,
-    power_cost=0.0, render_mode=None, **pump)``; ``pump`` overrides fields of
-    ``solvers.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
+    power_cost=0.0, start_jitter=0.02, render_mode=None, **pump)``; ``pump`` overrides fields
+    of ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
     """
 
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
-                 direction: int = -1, power_cost: float = 0.0, render_mode: str | None = None,
+                 direction: int = -1, power_cost: float = 0.0,
+                 start_jitter: float = START_JITTER, render_mode: str | None = None,
                  **pump) -> None:
-        self.pump = GearPump(GearConfig(preset=preset, **pump))
-        cfg = self.pump.cfg
-        self.omega = cfg.omega
-        self.period = cfg.period
-        self._power_scale = self.pump.drag * (cfg.a * cfg.omega) ** 2
-        self._setup(2, 4, control_interval, direction, power_cost, render_mode)
+        gp = GearPump(GearConfig(preset=preset, **pump))
+        cfg = gp.cfg
+        super().__init__(gp, 2, gp.drag * (cfg.a * cfg.omega) ** 2, control_interval,
+                         direction, power_cost, start_jitter, render_mode)
 
-    def _stations(self) -> np.ndarray:
+    @staticmethod
+    def action_dim(**kwargs) -> int:
+        """Action channels: the spin rate of each of the two pairs."""
+        return 2
+
+    def reference_positions(self) -> np.ndarray:
+        """The lobe centres, one per particle (um)."""
         return np.repeat(self.pump.centres, 2, axis=0)
 
     def _apply_action(self, act: np.ndarray) -> None:
         self.pump.spin = act * self.omega
-
-    def _pump_extra(self) -> dict:
-        return {"theta": self.pump.theta.copy(), "spin": self.pump.spin.copy()}
-
-    def _set_pump_extra(self, extra: dict) -> None:
-        self.pump.theta = extra["theta"].copy()
-        self.pump.spin = extra["spin"].copy()

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers.pumps import PeristalticConfig, PeristalticPump
-
-from .base import PumpEnv
+from .env import START_JITTER, PumpEnv
+from .pumps import PeristalticConfig, PeristalticPump
 
 
 class PeristalticPumpEnv(PumpEnv):
@@ -18,14 +17,14 @@ class PeristalticPumpEnv(PumpEnv):
     pushed across the channel (x2) by optical-trap-like forces. The fluid is solved by a
     spectral-element Navier-Stokes solver coupled two-way to the particles by the
     Force-Coupling Method. A travelling transverse wave of the particles pumps fluid along the
-    channel; the seed's sinusoidal wave (``agents.baselines.SinusoidalWave``) gives
+    channel; the paper's sinusoidal wave (``agents.baselines.SinusoidalWave``) gives
     Q/(a^3 omega) of order 0.4 in the direction of the wave.
 
     ## Action Space
 
     ``Box(-1, 1, (n_particles,), float32)``: the transverse force F2 on each particle, in units
     of the force bound ``force_bound`` (default: the drive amplitude P calibrated for the
-    seed's amplitude A = 1.5 um), held over the control interval (T/16 by default).
+    paper's amplitude A = 1.5 um), held over the control interval (T/16 by default).
     Out-of-range values are clipped (and counted in ``info["clipped_actions"]``); NaN or
     infinite values raise ValueError.
 
@@ -38,15 +37,17 @@ class PeristalticPumpEnv(PumpEnv):
     ## Rewards
 
     The mean volume flux Q = (1/L1) int u1 dV over the control interval, in the pumping
-    ``direction`` (default -1: toward -x1, the seed wave's direction), in units of a^3 omega,
+    ``direction`` (default -1: toward -x1, the paper wave's direction), in units of a^3 omega,
     times (interval / T): summed over one period it is the period-averaged Q/(a^3 omega).
     Minus ``power_cost`` times the mean power F.V + T.Omega spent, in units of
-    force_bound * a * omega, times (interval / T).
+    force_bound * a * omega, times (interval / T). ``info`` carries both terms
+    (``flux_term``, ``power_term``; reward = flux_term - power_term).
 
     ## Starting State
 
     Fluid at rest; particles at their stations with Y2 = A sin(phi_i) (phi_i = (i-1) pi/2),
-    plus a uniform jitter of +-0.02 um in x2 drawn from ``reset(seed=...)``.
+    plus a uniform jitter of +-``start_jitter`` (default 0.02 um) in x2 drawn from
+    ``reset(seed=...)``.
 
     ## Episode End
 
@@ -57,9 +58,10 @@ class PeristalticPumpEnv(PumpEnv):
     ## Arguments
 
     ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
-    force_bound=None, direction=-1, power_cost=0.0, render_mode=None, **pump)`` with ``case``
-    one of I-V (seed Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
-    overrides any field of ``solvers.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
+    force_bound=None, direction=-1, power_cost=0.0, start_jitter=0.02, render_mode=None,
+    **pump)`` with ``case``
+    one of I-V (the paper's Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
+    overrides any field of ``micropump_env.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
     n_particles, hold, ...).
 
     ```python
@@ -72,21 +74,25 @@ class PeristalticPumpEnv(PumpEnv):
 
     def __init__(self, case: str = "II", preset: str = "reduced",
                  control_interval: float | None = None, force_bound: float | None = None,
-                 direction: int = -1, power_cost: float = 0.0, render_mode: str | None = None,
+                 direction: int = -1, power_cost: float = 0.0,
+                 start_jitter: float = START_JITTER, render_mode: str | None = None,
                  **pump) -> None:
-        self.pump = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
-        cfg = self.pump.cfg
-        self.omega = cfg.omega
-        self.period = cfg.period
-        self.force_bound = float(self.pump.P if force_bound is None else force_bound)
+        pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
+        cfg = pp.cfg
+        self.force_bound = float(pp.P if force_bound is None else force_bound)
         if not (np.isfinite(self.force_bound) and self.force_bound > 0):
             raise ValueError(f"force_bound={force_bound!r}: must be > 0")
-        self._power_scale = self.force_bound * cfg.a * cfg.omega
-        self._setup(cfg.n_particles, cfg.n_particles, control_interval, direction, power_cost,
-                    render_mode)
-        self.pump.drive_override = np.zeros(cfg.n_particles)
+        super().__init__(pp, cfg.n_particles, self.force_bound * cfg.a * cfg.omega,
+                         control_interval, direction, power_cost, start_jitter, render_mode)
+        pp.drive_override = np.zeros(cfg.n_particles)
 
-    def _stations(self) -> np.ndarray:
+    @staticmethod
+    def action_dim(**kwargs) -> int:
+        """Action channels of the env made with ``kwargs``: one per particle."""
+        return int(kwargs.get("n_particles", PeristalticConfig.n_particles))
+
+    def reference_positions(self) -> np.ndarray:
+        """The stations (um)."""
         return self.pump.stations
 
     def _apply_action(self, act: np.ndarray) -> None:

@@ -2,29 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
 
-from .mesh import Mesh2D
-from .quadrature import element_basis, interpolation_matrix
-
-
-def save_figure_atomic(fig, path: str, **kw) -> None:
-    """Write a matplotlib figure to ``path`` via a temporary file and an atomic rename."""
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(d, exist_ok=True)
-    ext = os.path.splitext(path)[1] or ".png"
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=ext)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, **kw)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+from .io import save_figure_atomic
+from .sem.mesh import Mesh2D
+from .sem.quadrature import element_basis, interpolation_matrix
 
 
 def plot_mesh2d(m2: Mesh2D, path: str, title: str = "", points: bool = True) -> None:

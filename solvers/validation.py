@@ -8,9 +8,9 @@ import time
 import numpy as np
 
 from .exact import poiseuille_duct, poiseuille_slit
-from .mesh import box_mesh
-from .navier_stokes import NavierStokes, solve_stokes
-from .operators import Operators
+from .sem.mesh import box_mesh
+from .sem.navier_stokes import NavierStokes, solve_stokes
+from .sem.operators import Operators
 
 
 def _duct_exact(ops: Operators, G: float, nu: float, a: float, b: float) -> np.ndarray:
@@ -70,9 +70,11 @@ def _run(ops: Operators, ue: np.ndarray, nu: float, G: float, march: bool, name:
             "N": ops.N, "elements": ops.mesh.n_elements, "seconds": wall, **extra}
 
 
-def poiseuille_report(march: bool = False) -> dict:
-    """The default validation of ``micropump validate poiseuille``."""
-    slit = slit_case(march=march)
-    duct = duct_case(march=march)
+def poiseuille_report(march: bool = False, N_slit: int = 6, N: int = 8,
+                      elements: tuple[int, int] = (7, 6), ratio: float = 0.25) -> dict:
+    """``micropump validate poiseuille``: the slit (order ``N_slit``) and the duct (order ``N``,
+    ``elements`` across x2 and x3, graded with ``ratio``) against their exact solutions."""
+    slit = slit_case(N=N_slit, march=march)
+    duct = duct_case(N=N, elements=(1, *elements), ratio=ratio, march=march)
     return {"slit_max_rel_error": slit["max_rel_error"],
             "duct_max_rel_error": duct["max_rel_error"], "slit": slit, "duct": duct}

@@ -4,12 +4,10 @@ velocity (and optional scalars) as point data. Written atomically."""
 
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
 
-from .operators import Operators
+from .io import write_atomic
+from .sem.operators import Operators
 
 
 def write_vtk(path: str, ops: Operators, u: np.ndarray, scalars: dict | None = None,
@@ -47,10 +45,4 @@ def write_vtk(path: str, ops: Operators, u: np.ndarray, scalars: dict | None = N
         vl = ops.to_local(val).ravel()
         lines += [f"SCALARS {name} double 1", "LOOKUP_TABLE default"]
         lines += [f"{v:.9g}" for v in vl]
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".vtk")
-    with os.fdopen(fd, "w") as f:
-        f.write("\n".join(lines) + "\n")
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    write_atomic(path, "\n".join(lines) + "\n")

@@ -1,13 +1,13 @@
 import numpy as np
 import pytest
 
-from solvers.coupling import FCMSimulation
-from solvers.fcm import FCM, torque_dipole
-from solvers.mesh import box_mesh
-from solvers.navier_stokes import NavierStokes
-from solvers.operators import Operators
-from solvers.particles import ContactLaw, ParticleError, Particles
-from solvers.stokes import StokesSolver
+from solvers.fcm.coupling import FCMSimulation
+from solvers.fcm.envelopes import FCM, torque_dipole
+from solvers.fcm.forces import ContactLaw, ParticleError, Particles
+from solvers.sem.mesh import box_mesh
+from solvers.sem.navier_stokes import NavierStokes
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
 
 
 @pytest.fixture(scope="module")
@@ -121,6 +121,22 @@ def test_free_particle_settles_at_stokes_velocity(channel):
     assert sim.p.Y[0, 0] > 4.0 and 0.0 < sim.V[0, 0] < 1 / (6 * np.pi)
 
 
+def _contact_law(law, r, contact):
+    """The contact law of ``solvers.fcm.forces`` in plain numpy (the reference)."""
+    rc = contact * (1 + law.xi)
+    s = np.clip((rc**2 - r**2) / (rc**2 - contact**2), 0.0, None)
+    return law.F_c * s**2
+
+
+def _trap_force(p, period):
+    """Trap springs toward the stations, minimum image in periodic directions (numpy)."""
+    d = p.Y - p.stations
+    for i, L in enumerate(period):
+        if L:
+            d[:, i] -= L * np.round(d[:, i] / L)
+    return -p.trap_k[:, None] * d * p.trap_mask
+
+
 def test_fused_force_kernel_matches_reference_laws(channel):
     ops = channel[0]
     law = ContactLaw(F_c=50.0)
@@ -129,16 +145,16 @@ def test_fused_force_kernel_matches_reference_laws(channel):
                   stations=Y + 0.1, bonded=((2, 3),))
     sim = FCMSimulation(NavierStokes(ops, 1.0, 0.01), p, dipole="torque")
     F = sim.monopole_forces(0.0)  # no external force, no penalty: trap + contact
-    ref = p.trap_force(sim.period)
+    ref = _trap_force(p, sim.period)
     d = Y[:, None, :] - Y[None, :, :]
     d[..., 0] -= 12.0 * np.round(d[..., 0] / 12.0)
     r = np.linalg.norm(d, axis=2)
     np.fill_diagonal(r, np.inf)
     r[2, 3] = r[3, 2] = np.inf
-    ref += np.sum(law.pair(r, 2.0)[:, :, None] * d / r[:, :, None], axis=1)
-    from solvers.geometry import wall_distance
+    ref += np.sum(_contact_law(law, r, 2.0)[:, :, None] * d / r[:, :, None], axis=1)
+    from solvers.sem.geometry import wall_distance
 
     dist, nrm = wall_distance(ops.mesh, Y)
-    ref += law.pair(dist, 1.0)[:, None] * nrm
+    ref += _contact_law(law, dist, 1.0)[:, None] * nrm
     np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-12)
     assert np.abs(F[:2, 0]).max() > 1.0  # the first pair is in contact

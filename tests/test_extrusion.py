@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from solvers.extrusion import cached
-from solvers.geometry import lobed_mesh
-from solvers.mesh import box_mesh
-from solvers.operators import Operators
+from solvers.sem.fast_diag import helmholtz_solver, pressure_solver
+from solvers.sem.geometry import lobed_mesh
+from solvers.sem.mesh import box_mesh
+from solvers.sem.operators import Operators
 
 
 @pytest.fixture(scope="module", params=["box", "lobed", "periodic"])
@@ -28,7 +28,7 @@ def test_helmholtz_matches_kronecker_operator(ops):
     H = _full_helmholtz(ops, 0.7, 3.0)
     u = rng.standard_normal((3, *ops.shape_u))
     f = np.stack([(H @ c.ravel()).reshape(ops.shape_u) for c in u])
-    v = cached("helmholtz", ops, 0.7, 3.0).solve(f)
+    v = helmholtz_solver(ops, 0.7, 3.0).solve(f)
     assert np.abs(v - u).max() < 1e-10 * np.abs(u).max()
     # the operator applied through the operator module agrees with the Kronecker form
     assert np.abs(0.7 * ops.stiffness(u) + 3.0 * ops.B * u - f).max() < 1e-10
@@ -36,7 +36,7 @@ def test_helmholtz_matches_kronecker_operator(ops):
 
 def test_pressure_solver_inverts_E(ops):
     rng = np.random.default_rng(2)
-    E = cached("pressure", ops)
+    E = pressure_solver(ops)
     p = rng.standard_normal(ops.shape_p)
     p -= np.sum(ops.mass_p * p) / ops.mass_p.sum()
     g = ops.divergence(ops.divergence_T(p) / ops.B[None])
@@ -45,5 +45,5 @@ def test_pressure_solver_inverts_E(ops):
 
 
 def test_factorizations_are_cached(ops):
-    assert cached("helmholtz", ops, 1.0, 2.0) is cached("helmholtz", ops, 1.0, 2.0)
-    assert cached("pressure", ops) is cached("pressure", ops)
+    assert helmholtz_solver(ops, 1.0, 2.0) is helmholtz_solver(ops, 1.0, 2.0)
+    assert pressure_solver(ops) is pressure_solver(ops)

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from solvers.fcm import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, sigmas, torque_dipole
-from solvers.mesh import box_mesh
-from solvers.operators import Operators
-from solvers.stokes import StokesSolver
+from solvers.fcm.envelopes import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, sigmas, torque_dipole
+from solvers.sem.mesh import box_mesh
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +73,7 @@ def test_strain_of_pure_shear(periodic_box):
 
 
 def test_unique_coordinate_kernel_matches_direct(periodic_box):
-    from solvers.fcm_kernels import gaussian_1d
+    from solvers.fcm.kernels import gaussian_1d
 
     _, fcm, _ = periodic_box
     Y = np.array([[0.3, -1.0, 2.0], [-3.0, 2.5, -4.6]])
@@ -83,9 +83,9 @@ def test_unique_coordinate_kernel_matches_direct(periodic_box):
     gy, _ = gaussian_1d(fcm.y2, Y[:, 1], s1, fcm.period[1], 1)
     _, dgz = gaussian_1d(fcm.z, Y[:, 2], s2, fcm.period[2], 1)
     env = fcm.envelopes(Y, a)
-    np.testing.assert_allclose(env.A1, fcm.Q2T @ (fcm.w2[:, None] * gx * gy), rtol=1e-10,
+    np.testing.assert_allclose(env.A1, fcm.ops.o2.QT @ (fcm.w2[:, None] * gx * gy), rtol=1e-10,
                                atol=1e-12)
-    np.testing.assert_allclose(env.B2z, fcm.QzT @ (fcm.wz[:, None] * dgz), rtol=1e-10,
+    np.testing.assert_allclose(env.B2z, fcm.ops.QzT @ (fcm.wz[:, None] * dgz), rtol=1e-10,
                                atol=1e-12)
 
 

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from solvers.geometry import lobed_area, lobed_mesh
+from solvers.sem.geometry import lobed_area, lobed_mesh
 
 
 @pytest.mark.parametrize("N", [6, 8])
@@ -34,8 +34,8 @@ def test_lobed_bad_cavities(cav, match):
 
 
 def test_wall_distance_box_and_lobed():
-    from solvers.geometry import wall_distance
-    from solvers.mesh import box_mesh
+    from solvers.sem.geometry import wall_distance
+    from solvers.sem.mesh import box_mesh
 
     box = box_mesh((24.0, 6.0, 4.0), (4, 2, 2), 3)
     d, n = wall_distance(box, np.array([[5.0, 2.5, 0.0], [5.0, 0.0, -1.7], [5.0, 3.5, 0.0]]))

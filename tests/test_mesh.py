@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from solvers.mesh import Mesh1D, Mesh2D, box_mesh, graded_breakpoints
+from solvers.sem.mesh import Mesh1D, Mesh2D, box_mesh, graded_breakpoints
 
 
 def test_box_counts_and_volume():

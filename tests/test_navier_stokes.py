@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from solvers.exact import taylor_green
-from solvers.mesh import box_mesh
-from solvers.navier_stokes import CFLError, NavierStokes, SimulationBlowUpError
-from solvers.operators import Operators
+from solvers.sem.mesh import box_mesh
+from solvers.sem.navier_stokes import CFLError, NavierStokes, SimulationBlowUpError
+from solvers.sem.operators import Operators
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +18,7 @@ def _tg_error(ops, n, T=0.25, nu=0.1, scheme="projection"):
     _, p0 = taylor_green(*P, 0.0, nu)
     u0, _ = taylor_green(*ops.free_coordinates(), 0.0, nu)
     ns = NavierStokes(ops, nu, T / n, scheme=scheme)
-    ns.set_state(u0, p0 - np.sum(ops.mass_p * p0) / ops.mass_p.sum())
+    ns.set_initial_condition(u0, p0 - np.sum(ops.mass_p * p0) / ops.mass_p.sum())
     ns.run(n)
     ue, _ = taylor_green(*ops.free_coordinates(), T, nu)
     return float(np.abs(ns.u - ue).max())
@@ -38,7 +38,7 @@ def test_coupled_scheme_matches_projection(tg_ops):
 def test_cfl_monitor_refuses_large_dt(tg_ops):
     u0, _ = taylor_green(*tg_ops.free_coordinates(), 0.0, 0.1)
     ns = NavierStokes(tg_ops, 0.1, 0.5)
-    ns.set_state(u0)
+    ns.set_initial_condition(u0)
     with pytest.raises(CFLError, match="dt=0.5 exceeds the convective stability limit"):
         ns.step()
 
@@ -48,7 +48,7 @@ def test_blow_up_is_reported():
     ns = NavierStokes(ops, 1.0, 0.01, convection=False)
     u = ops.zeros_u()
     u[0, 0, 0] = np.inf
-    ns.set_state(u)
+    ns.set_initial_condition(u)
     with pytest.raises(SimulationBlowUpError, match="step 1"):
         ns.step()
 
@@ -77,5 +77,5 @@ def test_snapshot_restore_continues_identically():
     ns.run(3)
     snap = ns.get_state()
     a = ns.run(4).copy()
-    ns.restore(snap)
+    ns.set_state(snap)
     np.testing.assert_array_equal(ns.run(4), a)

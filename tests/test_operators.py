@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from solvers.geometry import lobed_mesh
-from solvers.mesh import box_mesh
-from solvers.operators import Operators
+from solvers.sem.geometry import lobed_mesh
+from solvers.sem.mesh import box_mesh
+from solvers.sem.operators import Operators
 
 
 @pytest.fixture(scope="module")

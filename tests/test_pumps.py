@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from micropump_env.cli import main
-from solvers.pumps import (
+from micropump_env.pumps import (
     GearPump,
     PeristalticConfig,
     PeristalticPump,
-    _calibration_key,
     calibrate_P,
+    calibration_key,
 )
 
 
@@ -30,10 +30,10 @@ def test_pump_gear_cli(capsys):
 def test_calibration_reaches_amplitude_and_is_keyed_by_config(tmp_path, monkeypatch):
     monkeypatch.setenv("MICROPUMP_CACHE", str(tmp_path))
     cfg = PeristalticConfig(case="II", W3=5.0).resolved()
-    res = calibrate_P(cfg)
+    res = calibrate_P(cfg, PeristalticPump)
     assert abs(res["amplitude"] / 1.5 - 1) < 0.03
     other = PeristalticConfig(case="II", W3=6.0).resolved()
-    assert _calibration_key(cfg) != _calibration_key(other)
+    assert calibration_key(cfg) != calibration_key(other)
 
 
 def test_every_parameter_overridable_and_checked():
@@ -65,7 +65,7 @@ def test_flux_is_the_work_of_the_forces_on_the_poiseuille_field():
     flow under a unit body force in x1 and <.> the FCM average. It holds exactly for the
     discrete (symmetric Galerkin) operators, so it checks the flux measure against the forces
     the particles actually apply."""
-    from solvers.navier_stokes import solve_stokes
+    from solvers.sem.navier_stokes import solve_stokes
 
     pump = PeristalticPump(PeristalticConfig(case="V", P=4.0e5))
     w, _ = solve_stokes(pump.ops, pump.cfg.nu, forcing=(1.0, 0.0, 0.0))

@@ -1,7 +1,13 @@
 import numpy as np
 import pytest
 
-from solvers.quadrature import derivative_matrix, element_basis, gauss, gll, interpolation_matrix
+from solvers.sem.quadrature import (
+    derivative_matrix,
+    element_basis,
+    gauss,
+    gll,
+    interpolation_matrix,
+)
 
 
 @pytest.mark.parametrize("N", [2, 4, 7, 12])

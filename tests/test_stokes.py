@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from solvers.exact import ManufacturedStokes
-from solvers.geometry import lobed_mesh
-from solvers.mesh import box_mesh
-from solvers.navier_stokes import solve_stokes
-from solvers.operators import Operators
-from solvers.stokes import StokesSolver
+from solvers.sem.geometry import lobed_mesh
+from solvers.sem.mesh import box_mesh
+from solvers.sem.navier_stokes import solve_stokes
+from solvers.sem.operators import Operators
+from solvers.sem.stokes import StokesSolver
 
 
 def _manufactured_error(N):

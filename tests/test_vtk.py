@@ -1,7 +1,7 @@
 import numpy as np
 
-from solvers.mesh import box_mesh
-from solvers.operators import Operators
+from solvers.sem.mesh import box_mesh
+from solvers.sem.operators import Operators
 from solvers.vtk import write_vtk
 
 

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .extrusion import cached
+from .fast_diag import helmholtz_solver, pressure_solver
 from .mesh import ExtrudedMesh
 from .operators import Operators
 from .quadrature import element_basis
@@ -100,7 +100,8 @@ class NavierStokes:
         self._stokes: dict[float, StokesSolver] = {}
 
     # -- state ------------------------------------------------------------------------------
-    def set_state(self, u: np.ndarray, p: np.ndarray | None = None, t: float = 0.0) -> None:
+    def set_initial_condition(self, u: np.ndarray, p: np.ndarray | None = None,
+                              t: float = 0.0) -> None:
         """Start from velocity u (3, n2, nz) and pressure p; the BDF history restarts."""
         u = np.asarray(u, dtype=float)
         if u.shape != self.u.shape:
@@ -111,12 +112,13 @@ class NavierStokes:
         self._u_hist, self._n_hist = [], []
 
     def get_state(self) -> dict:
-        """A snapshot (copies) from which ``restore`` continues identically."""
+        """A snapshot (copies) from which ``set_state`` continues identically."""
         return {"u": self.u.copy(), "p": self.p.copy(), "t": self.t, "nstep": self.nstep,
                 "u_hist": [a.copy() for a in self._u_hist],
                 "n_hist": [a.copy() for a in self._n_hist]}
 
-    def restore(self, state: dict) -> None:
+    def set_state(self, state: dict) -> None:
+        """Continue from a ``get_state`` snapshot."""
         self.u, self.p = state["u"].copy(), state["p"].copy()
         self.t, self.nstep = float(state["t"]), int(state["nstep"])
         self._u_hist = [a.copy() for a in state["u_hist"]]
@@ -176,8 +178,8 @@ class NavierStokes:
         if self.scheme == "coupled":
             self.u, self.p = self._stokes_solver(h2).solve(rhs, p0=self.p)
         else:
-            H = cached("helmholtz", ops, self.nu, h2)
-            E = cached("pressure", ops)
+            H = helmholtz_solver(ops, self.nu, h2)
+            E = pressure_solver(ops)
             us = H.solve(rhs + ops.divergence_T(self.p))
             dp = E.solve(-h2 * ops.divergence(us))
             self.u = us + ops.divergence_T(dp) / (h2 * ops.B[None])

@@ -1,6 +1,8 @@
 """Particle state and the forces in the FCM monopole: external drive forces, the penalty
-restoring method of seed eqs. 8-9 for held particles, trap springs, and short-range contact
-forces between particles and with walls.
+restoring method of the paper's eqs. 8-9 for held particles, trap springs, and short-range
+contact forces between particles and with walls. The trap and contact laws are evaluated by the
+numba kernel ``solvers.fcm.kernels.trap_and_contact``; this module states them and holds their
+parameters.
 
 Force laws (units: um, s, rho = 1, so forces are um^4/s^2 per unit density):
 
@@ -13,8 +15,8 @@ Force laws (units: um, s, rho = 1, so forces are um^4/s^2 per unit density):
 - trap spring toward a station X0 in chosen directions: F = -k (Y - X0) * mask.
 - penalty (held particles): dF_R/dt = -k_F V, dT_R/dt = -k_T Omega with k_F = 6 pi mu a / tau_R,
   k_T = 8 pi mu a^3 / tau_R: at convergence V = Omega = 0 and F_R, T_R are minus the
-  hydrodynamic force and torque (the seed's restoring force and torque). tau_R sets only the
-  convergence speed (seed: c1 lambda1).
+  hydrodynamic force and torque (the paper's restoring force and torque). tau_R sets only the
+  convergence speed (paper: c1 lambda1).
 """
 
 from __future__ import annotations
@@ -37,10 +39,13 @@ class ContactLaw:
     F_c: float = 1.0
     xi: float = 0.1
 
-    def pair(self, r: np.ndarray, contact: np.ndarray) -> np.ndarray:
-        rc = contact * (1 + self.xi)
-        s = np.clip((rc**2 - r**2) / (rc**2 - contact**2), 0.0, None)
-        return self.F_c * s**2
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.F_c) and self.F_c >= 0):
+            raise ParticleError(f"contact force F_c={self.F_c!r}: must be a finite number >= 0 "
+                                "(um^4/s^2)")
+        if not (np.isfinite(self.xi) and self.xi > 0):
+            raise ParticleError(f"contact range xi={self.xi!r}: must be a finite number > 0 "
+                                "(a fraction of the contact distance)")
 
 
 @dataclass
@@ -122,15 +127,19 @@ class Particles:
     def external_torque(self, t: float, V: np.ndarray) -> np.ndarray:
         return self._evaluate(self.torque, t, self.Y, V, self.n, "external torque")
 
-    def trap_force(self, period: tuple[float | None, float | None, float | None]) -> np.ndarray:
-        d = self.Y - self.stations
-        for i, L in enumerate(period):
-            if L:
-                d[:, i] -= L * np.round(d[:, i] / L)
-        return -self.trap_k[:, None] * d * self.trap_mask
+    def get_state(self) -> dict:
+        """A snapshot (copies) of what changes during a run: positions, stations, restoring
+        force and torque."""
+        return {"Y": self.Y.copy(), "stations": self.stations.copy(),
+                "F_restore": self.F_restore.copy(), "T_restore": self.T_restore.copy()}
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a ``get_state`` snapshot (same particle count)."""
+        for name in ("Y", "stations", "F_restore", "T_restore"):
+            getattr(self, name)[...] = state[name]
 
     def update_penalty(self, V: np.ndarray, Omega: np.ndarray, dt: float, mu: float) -> None:
-        """Seed eqs. 8-9 (explicit in time): only held particles."""
+        """The paper's eqs. 8-9 (explicit in time): only held particles."""
         if not self._any_held:
             return
         kF = 6 * np.pi * mu * self.a[:, None] / self.tau_restore

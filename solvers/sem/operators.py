@@ -23,8 +23,9 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
+from .kernels import advection
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
-from .quadrature import element_basis, gauss, interpolation_matrix
+from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
 
 def _assemble(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int]
@@ -161,7 +162,7 @@ def _tensor_factors(ops: Operators) -> tuple[Operators1D, Operators1D] | None:
     return Operators1D(mx), Operators1D(my)
 
 
-def _apply3(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
+def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
     """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products."""
     m, nx, ny, _ = F.shape
     G = F @ Az  # (m, i, j, c)
@@ -195,9 +196,9 @@ class Operators:
         m2, _mz = mesh.mesh2d, mesh.meshz
         self.fully_periodic = all(mesh.periodic)
         self.mass_local = np.einsum("eab,kc->eabkc", m2.mass, self.oz.mass_local)
-        self._Qz = self.oz.Q.toarray()
-        self._Qz_T = np.ascontiguousarray(self._Qz.T)
-        self._nlz = self._Qz.shape[0]
+        self.Qz = self.oz.Q.toarray()
+        self.QzT = np.ascontiguousarray(self.Qz.T)
+        self._nlz = self.Qz.shape[0]
         self.o2.QT = self.o2.Q.T.tocsr()
         self._setup_tensor()
         ext = (slice(None), slice(None), slice(None), None, None)
@@ -231,12 +232,15 @@ class Operators:
         self._fy = (T(oy.Dw.T), T(oy.J.T), T(oy.Dw), T(oy.J))
         self._fz = (T(self.oz.Dw.T), T(self.oz.J.T), T(self.oz.Dw), T(self.oz.J))
 
-    def _to_kron(self, p: np.ndarray) -> np.ndarray:
+    def to_kron(self, p: np.ndarray) -> np.ndarray:
+        """Pressure (np2, npz) in element order -> (npx, npy, npz) in tensor order (box
+        meshes)."""
         out = np.empty_like(p)
         out[self.kron_index] = p
         return out.reshape(self._pk)
 
-    def _from_kron(self, q: np.ndarray) -> np.ndarray:
+    def from_kron(self, q: np.ndarray) -> np.ndarray:
+        """The inverse of ``to_kron``."""
         return q.reshape(self._pk[0] * self._pk[1], self._pk[2])[self.kron_index]
 
     # -- basic algebra ---------------------------------------------------------------------
@@ -260,9 +264,9 @@ class Operators:
         if self.tensor is not None:
             (DxT, JxT, _, _), (DyT, JyT, _, _), (DzT, JzT, _, _) = self._fx, self._fy, self._fz
             U = u.reshape(3, *self._uk)
-            q = (_apply3(U[0:1], DxT, JyT, JzT) + _apply3(U[1:2], JxT, DyT, JzT)
-                 + _apply3(U[2:3], JxT, JyT, DzT))
-            return self._from_kron(q[0])
+            q = (kron3_apply(U[0:1], DxT, JyT, JzT) + kron3_apply(U[1:2], JxT, DyT, JzT)
+                 + kron3_apply(U[2:3], JxT, JyT, DzT))
+            return self.from_kron(q[0])
         o2, oz = self.o2, self.oz
         return (o2.Dx @ u[0] + o2.Dy @ u[1]) @ oz.J.T + (o2.J @ u[2]) @ oz.Dw.T
 
@@ -270,13 +274,18 @@ class Operators:
         """D^T p: the weak pressure gradient, ``(p, div v)`` for every velocity basis v."""
         if self.tensor is not None:
             (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
-            q = self._to_kron(p)[None]
-            g = np.concatenate([_apply3(q, Dx, Jy, Jz), _apply3(q, Jx, Dy, Jz),
-                                _apply3(q, Jx, Jy, Dz)])
+            q = self.to_kron(p)[None]
+            g = np.concatenate([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
+                                kron3_apply(q, Jx, Jy, Dz)])
             return g.reshape(3, *self.shape_u)
         o2, oz = self.o2, self.oz
         pJ = p @ oz.J
         return np.stack([o2.Dx.T @ pJ, o2.Dy.T @ pJ, o2.J.T @ (p @ oz.Dw)])
+
+    def pressure_operator(self, p: np.ndarray) -> np.ndarray:
+        """E p with E = D B^-1 D^T = E2 (x) Mz + M2 (x) Ez (the PN-PN-2 pressure operator)."""
+        o2, oz = self.o2, self.oz
+        return o2.Ep @ p @ oz.Mp.T + o2.Mp @ p @ oz.Ep.T
 
     def pressure_divergence(self, u: np.ndarray) -> np.ndarray:
         """The divergence of u at the pressure (Gauss) points: (Gauss mass)^-1 D u."""
@@ -289,7 +298,7 @@ class Operators:
         m2, mz, n1 = self.mesh.mesh2d, self.mesh.meshz, self.N + 1
         lead = f.shape[:-2]
         n2, nz = self.shape_u
-        g = f.reshape(-1, n2, nz) @ self._Qz_T  # (m, n2, nlz)
+        g = f.reshape(-1, n2, nz) @ self.QzT  # (m, n2, nlz)
         m = g.shape[0]
         h = self.o2.Q @ g.transpose(1, 0, 2).reshape(n2, -1)  # (nl2, m * nlz)
         out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2)
@@ -305,7 +314,7 @@ class Operators:
         g = g.reshape(-1, nl2, self._nlz)
         m = g.shape[0]
         h = self.o2.QT @ g.transpose(1, 0, 2).reshape(nl2, -1)  # (n2, m * nlz)
-        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2) @ self._Qz
+        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2) @ self.Qz
         return out.reshape(*lead, *self.shape_u)
 
     def gradient_local(self, f_local: np.ndarray) -> np.ndarray:
@@ -327,8 +336,6 @@ class Operators:
     def advection(self, ul: np.ndarray) -> tuple[np.ndarray, float]:
         """(u . grad) u at the element GLL points and the largest reference-space speed
         |u.grad r| + |u.grad s| + |u.grad t| (for the CFL): the fused numba kernel."""
-        from .sem_kernels import advection
-
         m = self._metric_c
         return advection(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
 
@@ -463,7 +470,6 @@ class Operators:
 
 def _invert_1d(z: np.ndarray, xn: np.ndarray, c: float) -> float:
     """Solve x(r) = c for the Lagrange interpolant through (z, xn), r in [-1, 1]."""
-    from .quadrature import derivative_matrix
     D = derivative_matrix(z)
     dx = D @ xn
     r = -1.0 + 2.0 * (c - xn[0]) / (xn[-1] - xn[0])

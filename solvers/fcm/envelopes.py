@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fcm_kernels import envelope_factors_unique, gaussian_1d
-from .operators import Operators
+from ..sem.operators import Operators
+from .kernels import envelope_factors_unique, gaussian_1d
 
 SQRT_PI = np.sqrt(np.pi)
 SIGMA1_OVER_A = 1.0 / SQRT_PI
@@ -71,8 +71,6 @@ class FCM:
         self.w2 = m2.mass.ravel()
         self.z = np.ascontiguousarray(mz.x_local.ravel())
         self.wz = ops.oz.mass_local.ravel()
-        self.Q2T = ops.o2.QT
-        self.QzT = np.ascontiguousarray(ops._Qz.T)
         L1 = ops.mesh.L1
         L2 = float(m2.Y.max() - m2.Y.min())
         self.period = (L1, L2, mz.length)

@@ -13,9 +13,16 @@ import numpy as np
 from numpy.polynomial import legendre
 
 
-def _check_order(N: int, minimum: int = 1) -> None:
-    if int(N) != N or N < minimum:
-        raise ValueError(f"N={N!r}: polynomial order must be an integer >= {minimum}")
+def check_order(N: int, minimum: int = 2, name: str = "N", what: str = "polynomial order"
+                ) -> int:
+    """``N`` as an int, or ValueError naming ``name`` unless it is an integer >= ``minimum``."""
+    try:
+        ok = int(N) == N and N >= minimum
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name}={N!r}: {what} must be an integer >= {minimum}")
+    return int(N)
 
 
 @cache
@@ -42,14 +49,12 @@ def _gll(N: int) -> tuple[np.ndarray, np.ndarray]:
 
 def gll(N: int) -> tuple[np.ndarray, np.ndarray]:
     """GLL points and weights of order ``N`` (``N + 1`` points, exact for degree ``2N - 1``)."""
-    _check_order(N, 1)
-    return _gll(int(N))
+    return _gll(check_order(N, 1))
 
 
 def gauss(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Legendre points and weights, ``n`` points (exact for degree ``2n - 1``)."""
-    _check_order(n, 1)
-    x, w = legendre.leggauss(int(n))
+    x, w = legendre.leggauss(check_order(n, 1, "n", "number of Gauss points"))
     return x, w
 
 
@@ -92,7 +97,7 @@ def interpolation_matrix(x_from: np.ndarray, x_to: np.ndarray) -> np.ndarray:
 def element_basis(N: int) -> dict[str, np.ndarray]:
     """Reference-element data for order ``N`` (cached): GLL ``z, w``, Gauss ``zg, wg``,
     derivative ``D`` on GLL, interpolation GLL->Gauss ``Ig`` and derivative GLL->Gauss ``Dg``."""
-    _check_order(N, 2)
+    N = check_order(N, 2)
     z, w = gll(N)
     zg, wg = gauss(N - 1)
     D = derivative_matrix(z)

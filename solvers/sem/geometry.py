@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .mesh import ExtrudedMesh, Mesh1D, graded_breakpoints, structured_mesh2d
-from .quadrature import element_basis
+from .quadrature import check_order, element_basis
 
 
 @dataclass(frozen=True)
@@ -87,16 +87,30 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
     for name, v in (("lobe_columns", lobe_columns), ("layers", layers), ("layers_x3", layers_x3)):
         if int(v) != v or v < 1:
             raise ValueError(f"{name}={v!r}: must be an integer >= 1")
+    N = check_order(N)
     cav = _cavity_list(cavities, W2, L1, x0)
-    # column breakpoints: lobe ends (wall kinks) plus lobe_columns inside each lobe, uniform in
-    # the arc angle theta; nodes inside a lobe column are uniform in theta too (x1 = xc + R sin)
+    arcs = [(c.xc - _half(c, side, W2), c.xc + _half(c, side, W2), c) for c, side in cav]
+    bx = _column_breakpoints(cav, arcs, W2, L1, x0, h1, int(lobe_columns))
+    x1n = _column_nodes(bx, arcs, N)
+    eta = np.linspace(0.0, 1.0, int(layers) + 1)
+    m2 = structured_mesh2d(bx, eta, N, lambda x: _wall(x, -1, W2, cav),
+                           lambda x: _wall(x, 1, W2, cav), periodic=(True, False), x1_nodes=x1n)
+    bz = graded_breakpoints(-W3 / 2, W3 / 2, int(layers_x3), ratio_x3)
+    mz = Mesh1D(bz, N, periodic=False)
+    info = {"kind": "lobed", "L1": L1, "W2": W2, "W3": W3,
+            "cavities": [(c.xc, c.yc, c.R) for c, _ in cav],
+            "exact_area": _area(L1, W2, cav)}
+    return ExtrudedMesh(m2, mz, info=info)
+
+
+def _column_breakpoints(cav: list, arcs: list, W2: float, L1: float, x0: float, h1: float,
+                        lobe_columns: int) -> np.ndarray:
+    """x1 breakpoints: the lobe ends (wall kinks) plus ``lobe_columns`` columns across each
+    lobe, uniform in the arc angle; columns of width about ``h1`` elsewhere."""
     fixed = [x0, x0 + L1]
-    arcs = []
     for c, side in cav:
-        s = _half(c, side, W2)
-        th = np.arcsin(s / c.R)
-        fixed += list(c.xc + c.R * np.sin(np.linspace(-th, th, int(lobe_columns) + 1)))
-        arcs.append((c.xc - s, c.xc + s, c))
+        th = np.arcsin(_half(c, side, W2) / c.R)
+        fixed += list(c.xc + c.R * np.sin(np.linspace(-th, th, lobe_columns + 1)))
     fixed = np.unique(np.round(np.array(fixed), 12))
     mid = 0.5 * (fixed[:-1] + fixed[1:])
     bx = [fixed[0]]
@@ -105,11 +119,16 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
         inside = any(lo < mid[k] < hi for lo, hi, _ in arcs)
         n = 1 if inside else max(1, int(np.ceil((b - a) / h1 - 1e-9)))
         bx += list(np.linspace(a, b, n + 1)[1:])
-    bx = np.array(bx)
-    zgll = element_basis(int(N))["z"]
+    return np.array(bx)
+
+
+def _column_nodes(bx: np.ndarray, arcs: list, N: int) -> np.ndarray:
+    """x1 of the GLL node columns: affine in straight columns, uniform in the arc angle inside
+    a lobe column (x1 = xc + R sin theta), which keeps the isoparametric map analytic."""
+    zgll = element_basis(N)["z"]
+    t = (zgll[1:] + 1) / 2
     x1n = [bx[:1]]
     for a, b in zip(bx[:-1], bx[1:]):
-        t = (zgll[1:] + 1) / 2
         arc = [c for lo, hi, c in arcs if lo < 0.5 * (a + b) < hi]
         if arc:
             c = arc[0]
@@ -119,46 +138,40 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
         else:
             xs = a + t * (b - a)
         x1n.append(xs)
-    x1n = np.concatenate(x1n)
-
-    def wall(x: np.ndarray, side: int) -> np.ndarray:
-        y = np.full_like(np.asarray(x, float), side * W2 / 2)
-        for c, s in cav:
-            if s == side:
-                r2 = c.R**2 - (x - c.xc) ** 2
-                bulge = c.yc + side * np.sqrt(np.maximum(r2, 0.0))
-                y = np.where(side * bulge > side * y, bulge, y)
-        return y
-
-    eta = np.linspace(0.0, 1.0, int(layers) + 1)
-    m2 = structured_mesh2d(bx, eta, N, lambda x: wall(x, -1), lambda x: wall(x, 1),
-                           periodic=(True, False), x1_nodes=x1n)
-    bz = graded_breakpoints(-W3 / 2, W3 / 2, int(layers_x3), ratio_x3)
-    mz = Mesh1D(bz, N, periodic=False)
-    info = {"kind": "lobed", "L1": L1, "W2": W2, "W3": W3,
-            "cavities": [(c.xc, c.yc, c.R) for c, _ in cav],
-            "exact_area": _area(L1, W2, cav)}
-    return ExtrudedMesh(m2, mz, info=info)
+    return np.concatenate(x1n)
 
 
+def _wall(x: np.ndarray, side: int, W2: float, cav: list) -> np.ndarray:
+    """x2 of the lower (side -1) or upper (+1) wall at x1 = x, lobes included."""
+    y = np.full_like(np.asarray(x, float), side * W2 / 2)
+    for c, s in cav:
+        if s == side:
+            r2 = c.R**2 - (x - c.xc) ** 2
+            bulge = c.yc + side * np.sqrt(np.maximum(r2, 0.0))
+            y = np.where(side * bulge > side * y, bulge, y)
+    return y
 
-def _walls(mesh: ExtrudedMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Plane walls of a mesh as (axis, position, inward sign), cached on the mesh."""
-    if not hasattr(mesh, "_plane_walls"):
-        m2, mz = mesh.mesh2d, mesh.meshz
-        axes, pos, sign = [], [], []
-        bounds = [(m2.X.min(), m2.X.max(), m2.periodic[0]), (m2.Y.min(), m2.Y.max(),
-                                                             m2.periodic[1]),
-                  (mz.breakpoints[0], mz.breakpoints[-1], mz.periodic)]
-        lobed = mesh.info.get("kind") == "lobed"
-        for i, (lo, hi, per) in enumerate(bounds):
-            if per or (lobed and i == 1):  # the lobed channel's x2 walls are curved
-                continue
-            axes += [i, i]
-            pos += [float(lo), float(hi)]
-            sign += [1.0, -1.0]
-        mesh._plane_walls = (np.array(axes, dtype=int), np.array(pos), np.array(sign))
-    return mesh._plane_walls
+
+def plane_walls(mesh: ExtrudedMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The plane walls of a mesh as (axis, position, inward sign) arrays, one entry a wall."""
+    m2, mz = mesh.mesh2d, mesh.meshz
+    axes, pos, sign = [], [], []
+    bounds = [(m2.X.min(), m2.X.max(), m2.periodic[0]),
+              (m2.Y.min(), m2.Y.max(), m2.periodic[1]),
+              (mz.breakpoints[0], mz.breakpoints[-1], mz.periodic)]
+    lobed = is_lobed(mesh)
+    for i, (lo, hi, per) in enumerate(bounds):
+        if per or (lobed and i == 1):  # the lobed channel's x2 walls are curved
+            continue
+        axes += [i, i]
+        pos += [float(lo), float(hi)]
+        sign += [1.0, -1.0]
+    return np.array(axes, dtype=np.int64), np.array(pos), np.array(sign)
+
+
+def is_lobed(mesh: ExtrudedMesh) -> bool:
+    """True for a lobed channel (curved x2 walls), False for a box."""
+    return mesh.info.get("kind") == "lobed"
 
 
 def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -167,12 +180,12 @@ def wall_distance(mesh: ExtrudedMesh, Y: np.ndarray) -> tuple[np.ndarray, np.nda
     walls. Box meshes and lobed channels (rectangle united with discs, extruded) are known."""
     Y = np.atleast_2d(np.asarray(Y, dtype=float))
     n = Y.shape[0]
-    axes, pos, sign = _walls(mesh)
+    axes, pos, sign = plane_walls(mesh)
     cand = (Y[:, axes] - pos) * sign if axes.size else np.full((n, 0), np.inf)
     normals = np.zeros((axes.size, 3))
     normals[np.arange(axes.size), axes] = sign
     info = mesh.info
-    if info.get("kind") == "lobed":
+    if is_lobed(mesh):
         W2 = info["W2"]
         dp = W2 / 2 - np.abs(Y[:, 1])
         npl = np.zeros((n, 3))

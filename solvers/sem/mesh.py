@@ -2,9 +2,9 @@
 x1-x2 plane (straight or curved, isoparametric), and their extrusion into hexahedra.
 
 Every 3D mesh of the project is an extrusion along x3: ``ExtrudedMesh = Mesh2D x Mesh1D``. The
-operators exploit this (``solvers.extrusion``). Velocity nodes are the GLL points of order ``N``;
-no-slip walls are eliminated (homogeneous Dirichlet), periodic directions identify end nodes.
-Lengths are in micrometres.
+operators exploit this (``solvers.sem.fast_diag``). Velocity nodes are the GLL points of order
+``N``; no-slip walls are eliminated (homogeneous Dirichlet), periodic directions identify end
+nodes. Lengths are in micrometres.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .quadrature import element_basis
+from .quadrature import check_order, element_basis
 
 
 def _check_breakpoints(name: str, b: Sequence[float]) -> np.ndarray:
@@ -70,9 +70,7 @@ class Mesh1D:
     periodic: bool = False
 
     def __post_init__(self) -> None:
-        if int(self.N) != self.N or self.N < 2:
-            raise ValueError(f"N={self.N!r}: polynomial order must be an integer >= 2")
-        self.N = int(self.N)
+        self.N = check_order(self.N)
         self.breakpoints = _check_breakpoints("x3 breakpoints", self.breakpoints)
         K, N = self.K, self.N
         z = element_basis(N)["z"]
@@ -123,9 +121,7 @@ class Mesh2D:
     def __init__(self, X: np.ndarray, Y: np.ndarray, N: int,
                  periodic: tuple[bool, bool] = (True, False),
                  columns: np.ndarray | None = None) -> None:
-        if int(N) != N or N < 2:
-            raise ValueError(f"N={N!r}: polynomial order must be an integer >= 2")
-        N = int(N)
+        N = check_order(N)
         X = np.asarray(X, dtype=float)
         Y = np.asarray(Y, dtype=float)
         if X.shape != Y.shape or X.ndim != 2:
@@ -226,8 +222,7 @@ def structured_mesh2d(bx: np.ndarray, eta: np.ndarray, N: int,
     (the arc angle), which keeps the isoparametric map analytic."""
     bx = _check_breakpoints("x1 breakpoints", bx)
     eta = _check_breakpoints("x2 layer fractions", eta)
-    if int(N) != N or N < 2:
-        raise ValueError(f"N={N!r}: polynomial order must be an integer >= 2")
+    N = check_order(N)
     z = element_basis(int(N))["z"]
     x1 = np.concatenate([bx[:-1, None] + (z[None, :-1] + 1) / 2 * np.diff(bx)[:, None]]
                         ).ravel()
@@ -309,8 +304,7 @@ def box_mesh(lengths: Sequence[float] = (24.0, 6.0, 4.0),
     for i, L in enumerate(lengths):
         if not (np.isfinite(L) and L > 0):
             raise ValueError(f"lengths[{i}]={L!r}: box lengths must be > 0")
-    if int(N) != N or N < 2:
-        raise ValueError(f"N={N!r}: polynomial order must be an integer >= 2")
+    N = check_order(N)
     for i, K in enumerate(elements):
         if int(K) != K or K < 1:
             raise ValueError(f"elements[{i}]={K!r}: element counts must be integers >= 1")

@@ -2,7 +2,7 @@
 
 The pressure Schur complement S = D H^-1 D^T is solved by preconditioned conjugate gradients
 (Uzawa) with the Cahouet-Chabard preconditioner nu Mp^-1 + h2 E^-1, where every H^-1 and E^-1 is
-a fast-diagonalised extruded solve (``solvers.extrusion``). ``h2 = 0`` is the steady Stokes
+a fast-diagonalised extruded solve (``solvers.sem.fast_diag``). ``h2 = 0`` is the steady Stokes
 problem; ``h2 = b0 / dt`` the implicit Stokes step of a time stepper, free of splitting error.
 """
 
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .extrusion import cached
+from .fast_diag import helmholtz_solver, pressure_solver
 from .operators import Operators
 
 
@@ -29,8 +29,8 @@ class StokesSolver:
             raise ValueError(f"h2={h2!r}: must be >= 0")
         self.ops, self.nu, self.h2 = ops, float(nu), float(h2)
         self.rtol, self.maxiter = rtol, maxiter
-        self.H = cached("helmholtz", ops, nu, h2)
-        self.E = cached("pressure", ops) if h2 > 0 else None
+        self.H = helmholtz_solver(ops, nu, h2)
+        self.E = pressure_solver(ops) if h2 > 0 else None
         self.iterations = 0
 
     def _precond(self, r: np.ndarray) -> np.ndarray:

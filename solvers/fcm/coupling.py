@@ -7,7 +7,7 @@ onto the mesh; the fluid advances (any ``NavierStokes`` scheme: BDF2/EXT2 projec
 quasi-steady Stokes for small omega a^2/nu); V, Omega, E are averaged from the new velocity; the
 stresslet iteration repeats the fluid step until |E| < tol |V|/a (a per-particle secant on the
 self-response, starting from Batchelor's S = (20/3) pi mu a^3 E); held particles update their
-restoring force and torque (seed eqs. 8-9); free particles move by AB2, dY/dt = V (seed eq. 7).
+restoring force and torque (the paper's eqs. 8-9); free particles move by AB2, dY/dt = V (eq. 7).
 """
 
 from __future__ import annotations
@@ -17,12 +17,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .fcm import FCM, torque_dipole
-from .fcm_kernels import plane_wall_distance, trap_and_contact
-from .geometry import _walls as _plane_walls
-from .geometry import wall_distance
-from .navier_stokes import NavierStokes
-from .particles import ContactLaw, ParticleError, Particles
+from ..sem.geometry import is_lobed, plane_walls, wall_distance
+from ..sem.navier_stokes import NavierStokes
+from .envelopes import FCM, torque_dipole
+from .forces import ParticleError, Particles
+from .kernels import pair_distances, plane_wall_distance, trap_and_contact
 
 DIPOLES = ("none", "torque", "stresslet")
 
@@ -68,10 +67,7 @@ class FCMSimulation:
                        float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
                        self.mesh.meshz.length if self.mesh.meshz.periodic else None)
         self._period_arr = np.array([L or 0.0 for L in self.period], dtype=float)
-        axes, pos, sign = _plane_walls(self.mesh)
-        self._planes = (None if self.mesh.info.get("kind") == "lobed"
-                        else (np.ascontiguousarray(axes), np.ascontiguousarray(pos),
-                              np.ascontiguousarray(sign)))
+        self._planes = None if is_lobed(self.mesh) else plane_walls(self.mesh)
         self._bonded = np.zeros((n, n), dtype=np.bool_)
         for i, j in particles.bonded:
             self._bonded[i, j] = self._bonded[j, i] = True
@@ -82,13 +78,25 @@ class FCMSimulation:
         self._wall_cache = None
         self.check_configuration(at_setup=True)
 
-    # -- configuration checks --------------------------------------------------------------
-    def _min_image(self, d: np.ndarray) -> np.ndarray:
-        for i, L in enumerate(self.period):
-            if L:
-                d[..., i] -= L * np.round(d[..., i] / L)
-        return d
+    # -- state ----------------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """A snapshot (copies) of fluid, particles and the particle averages, from which
+        ``set_state`` continues identically."""
+        return {"fluid": self.ns.get_state(), "particles": self.p.get_state(),
+                "V": self.V.copy(), "Omega": self.Omega.copy(), "E": self.E.copy(),
+                "S": self.S.copy(),
+                "V_prev": None if self._V_prev is None else self._V_prev.copy()}
 
+    def set_state(self, state: dict) -> None:
+        """Continue from a ``get_state`` snapshot of a simulation of the same configuration."""
+        self.ns.set_state(state["fluid"])
+        self.p.set_state(state["particles"])
+        self.V, self.Omega = state["V"].copy(), state["Omega"].copy()
+        self.E, self.S = state["E"].copy(), state["S"].copy()
+        self._V_prev = None if state["V_prev"] is None else state["V_prev"].copy()
+        self._wall_cache = None
+
+    # -- configuration checks --------------------------------------------------------------
     def _walls(self) -> tuple[np.ndarray, np.ndarray]:
         # the check after a move and the contact forces of the next step see the same Y
         Y = self.p.Y
@@ -114,8 +122,7 @@ class FCMSimulation:
             raise ParticleError(f"particle {k} at {Y[k]} overlaps a wall {where}: centre "
                                 f"{dist[k]:.3g} um from it, radius {a[k]:.3g}")
         if at_setup and self.p.n > 1:
-            d = self._min_image(Y[:, None, :] - Y[None, :, :])
-            r = np.linalg.norm(d, axis=2)
+            r = pair_distances(Y, self._period_arr)
             i, j = np.triu_indices(self.p.n, 1)
             bad = r[i, j] < (a[i] + a[j]) * (1 - 1e-9)
             if bad.any():
@@ -205,7 +212,7 @@ class FCMSimulation:
             self.S = 0.5 * (self.S + np.swapaxes(self.S, 1, 2))
             tr = np.trace(self.S, axis1=1, axis2=2) / 3
             self.S -= tr[:, None, None] * np.eye(3)
-            ns.restore(snap)
+            ns.set_state(snap)
             ns.step(load=fcm.spread(env, F, torque_dipole(torque) + self.S))
             self.timings.stresslet_iterations += 1
             V, _, E = fcm.averages(env, ns.u)
@@ -221,5 +228,3 @@ class FCMSimulation:
         for _ in it:
             self.step()
 
-
-__all__ = ["ContactLaw", "FCMSimulation", "Particles", "ParticleError", "NavierStokes"]

@@ -1,5 +1,7 @@
-"""numba kernels of the Force-Coupling Method: 1D Gaussian envelopes (with periodic images)
-and their derivatives at the quadrature nodes. Compiled once and cached on disk."""
+"""numba kernels of the Force-Coupling Method (compiled once, cached on disk): 1D Gaussian
+envelopes with periodic images and their derivatives at the quadrature nodes, the weighted
+envelope factors of all particles, and the short-range particle forces (traps, particle-particle
+and particle-wall contact: the implementation of the laws stated in ``solvers.fcm.forces``)."""
 
 from __future__ import annotations
 
@@ -108,9 +110,33 @@ def envelope_factors_unique(ux: np.ndarray, ix: np.ndarray, uy: np.ndarray, iy: 
 
 
 @njit(cache=True)
+def minimum_image(d: float, L: float) -> float:
+    """The periodic image of the separation ``d`` nearest to zero (period ``L``; ``L <= 0``:
+    not periodic)."""
+    if L > 0:
+        return d - L * np.round(d / L)
+    return d
+
+
+@njit(cache=True)
+def pair_distances(Y: np.ndarray, period: np.ndarray) -> np.ndarray:
+    """Centre-to-centre distances (Np, Np), minimum image in periodic directions."""
+    n = Y.shape[0]
+    r = np.zeros((n, n))
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.0
+            for k in range(3):
+                dk = minimum_image(Y[i, k] - Y[j, k], period[k])
+                s += dk * dk
+            r[i, j] = r[j, i] = math.sqrt(s)
+    return r
+
+
+@njit(cache=True)
 def pair_contact(Y: np.ndarray, a: np.ndarray, period: np.ndarray, F_c: float, xi: float,
                  bonded: np.ndarray) -> np.ndarray:
-    """Particle-particle contact forces (the law of ``solvers.particles``), minimum image in
+    """Particle-particle contact forces (the law of ``solvers.fcm.forces``), minimum image in
     periodic directions (period 0: not periodic), bonded pairs exempt."""
     n = Y.shape[0]
     F = np.zeros((n, 3))
@@ -120,9 +146,7 @@ def pair_contact(Y: np.ndarray, a: np.ndarray, period: np.ndarray, F_c: float, x
             if bonded[i, j]:
                 continue
             for k in range(3):
-                d[k] = Y[i, k] - Y[j, k]
-                if period[k] > 0:
-                    d[k] -= period[k] * np.round(d[k] / period[k])
+                d[k] = minimum_image(Y[i, k] - Y[j, k], period[k])
             r = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             contact = a[i] + a[j]
             rc = contact * (1 + xi)
@@ -160,16 +184,13 @@ def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k:
                      xi: float, bonded: np.ndarray, d: np.ndarray, nrm: np.ndarray
                      ) -> np.ndarray:
     """Trap springs plus particle-particle and particle-wall contact forces in one pass (the
-    laws of ``solvers.particles``); ``d``, ``nrm``: wall distances and inward normals."""
+    laws of ``solvers.fcm.forces``); ``d``, ``nrm``: wall distances and inward normals."""
     n = Y.shape[0]
     F = np.zeros((n, 3))
     for i in range(n):
         for k in range(3):
             if trap_mask[i, k]:
-                dk = Y[i, k] - stations[i, k]
-                if period[k] > 0:
-                    dk -= period[k] * np.round(dk / period[k])
-                F[i, k] -= trap_k[i] * dk
+                F[i, k] -= trap_k[i] * minimum_image(Y[i, k] - stations[i, k], period[k])
     if contact:
         F += pair_contact(Y, a, period, F_c, xi, bonded)
         for i in range(n):

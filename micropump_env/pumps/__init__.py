@@ -1,0 +1,21 @@
+"""The paper's pumps over the generic numerics of ``solvers``: a small base (``Pump``: reset,
+advance, the flux history, snapshots), the peristaltic pump, the gear pump and the calibration
+of the peristaltic drive amplitude P."""
+
+from .base import Pump, shared_operators
+from .calibration import cache_file, calibrate_P, calibration_key, load_or_calibrate_P
+from .gear import GEAR_PRESETS, GearConfig, GearPump
+from .peristaltic import (
+    HOLDS,
+    PAPER_TABLE2,
+    PERISTALTIC_CASES,
+    PRESETS,
+    PeristalticConfig,
+    PeristalticPump,
+    unknown_case,
+)
+
+__all__ = ["GEAR_PRESETS", "HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS", "GearConfig",
+           "GearPump", "PeristalticConfig", "PeristalticPump", "Pump", "cache_file",
+           "calibrate_P", "calibration_key", "load_or_calibrate_P", "shared_operators",
+           "unknown_case"]

@@ -1,0 +1,252 @@
+"""The paper's peristaltic pump (section 4, Table 2).
+
+Six particles of radius 1.5 at stations 4 um apart in a 24 x 6 x 4 channel (x1 periodic, four
+no-slip side walls), driven across the channel by F2 = -P sin(omega t + phi_i),
+phi_i = (i - 1) pi / 2, with P calibrated so that the transverse motion has amplitude A = 1.5
+(the paper's eqs. 10-11); contact forces between particles and with the walls. What holds the
+particles in x1 (and x3) is not stated in the paper; ``hold`` chooses: ``"trap"`` springs toward
+the station in x1 and x3 (optical tweezers), ``"penalty"`` (held exactly in x1 and x3 by eqs.
+8-9), or ``"free"`` (contact forces only).
+
+Units: um, s, rho = 1 (forces in um^4/s^2). Flux Q = (1/L1) int u1 dV (um^3/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from solvers.fcm import ContactLaw, FCMSimulation, Particles
+from solvers.sem import NavierStokes, box_mesh
+
+from .base import Pump, shared_operators
+from .calibration import load_or_calibrate_P
+
+PERISTALTIC_CASES = {
+    "I": {"omega": 4 * np.pi, "nu": 1.0},
+    "II": {"omega": np.pi / 2, "nu": 1.0},
+    "III": {"omega": np.pi / 12, "nu": 1.0},
+    "IV": {"omega": np.pi / 12, "nu": 1000.0},
+    "V": {"omega": np.pi / 2, "nu": 1000.0},
+}
+PAPER_TABLE2 = {"I": 0.38, "II": 0.40, "III": 0.44, "IV": 0.37, "V": 0.31}
+HOLDS = ("trap", "penalty", "free")
+PRESETS = {
+    # elements (x1, x2, x3) and order for the 24 x 6 x 4 channel; steps per period
+    "reduced": {"elements": (12, 3, 2), "N": 4, "steps_per_period": 192},
+    "paper": {"elements": (12, 3, 2), "N": 6, "steps_per_period": 512},
+}
+
+# Tuning numbers (the defaults of ``PeristalticConfig``, in units of the Stokes drag
+# 6 pi mu a of a particle):
+TRAP_STIFFNESS_FACTOR = 4.0  # trap_k = 6 pi mu a * 4 omega: stiff against the drive
+CONTACT_FACTOR = 10.0  # contact_force = 6 pi mu a * 10 A omega
+QUASI_STEADY_WOMERSLEY = 0.05  # omega a^2 / nu below which the default scheme is quasi-steady
+INERTIAL_WOMERSLEY = 10.0  # omega a^2 / nu above which the flow counts as inertial (case I)
+INERTIAL_STEP_FACTOR = 4  # inertial flow: 4 times the preset's steps per period
+QUASI_STEADY_STEP_FACTOR = 0.5  # quasi-steady Stokes has no CFL limit: half the steps
+INERTIAL_MIN_PERIODS = 12  # inertial flow: periods run for a period-mean flux, at least
+INERTIAL_TRANSIENT_PERIODS = 4  # inertial flow: periods skipped before averaging
+WALL_CLEARANCE = 1.12  # start positions keep their centres this many radii off the walls
+TAU_RESTORE_STEPS = 20  # penalty hold: restoring time scale tau_R in fluid steps
+
+
+def unknown_case(case: str) -> ValueError:
+    return ValueError(f"case={case!r}: unknown peristaltic case; valid cases: "
+                      f"{', '.join(PERISTALTIC_CASES)}")
+
+
+@dataclass
+class PeristalticConfig:
+    """Every parameter of the peristaltic pump (defaults: the paper's case II)."""
+
+    case: str = "II"
+    preset: str = "reduced"
+    omega: float | None = None  # rad/s (default: the case's)
+    nu: float | None = None  # um^2/s (default: the case's)
+    L1: float = 24.0
+    W2: float = 6.0
+    W3: float = 4.0
+    a: float = 1.5
+    n_particles: int = 6
+    A: float = 1.5  # target amplitude of the transverse motion (um)
+    phases: tuple | None = None  # default (i - 1) pi / 2
+    P: float | None = None  # drive amplitude; None: calibrated for A
+    hold: str = "trap"
+    trap_k: float | None = None  # default: 6 pi mu a * TRAP_STIFFNESS_FACTOR omega
+    contact_force: float | None = None  # default: 6 pi mu a * CONTACT_FACTOR A omega
+    elements: tuple | None = None
+    N: int | None = None
+    steps_per_period: int | None = None
+    scheme: str | None = None  # default: quasi_steady when omega a^2 / nu < 0.05
+    dipole: str = "torque"
+    hold_rotation: bool = False  # restoring torques (eq. 9) keep the particles from turning
+
+    def resolved(self) -> PeristalticConfig:
+        """A copy with every default filled in and every value checked."""
+        if self.case not in PERISTALTIC_CASES:
+            raise unknown_case(self.case)
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset={self.preset!r}: must be one of {sorted(PRESETS)}")
+        if self.hold not in HOLDS:
+            raise ValueError(f"hold={self.hold!r}: must be one of {HOLDS}")
+        c = PERISTALTIC_CASES[self.case]
+        p = PRESETS[self.preset]
+        out = PeristalticConfig(**asdict(self))
+        out.omega = float(c["omega"] if self.omega is None else self.omega)
+        out.nu = float(c["nu"] if self.nu is None else self.nu)
+        for name in ("omega", "nu", "L1", "W2", "W3", "a", "A"):
+            v = getattr(out, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v!r}: must be > 0")
+        if int(out.n_particles) != out.n_particles or out.n_particles < 1:
+            raise ValueError(f"n_particles={out.n_particles!r}: must be an integer >= 1")
+        if out.L1 / out.n_particles < 2 * out.a:
+            raise ValueError(f"n_particles={out.n_particles}: stations {out.L1 / out.n_particles}"
+                             f" um apart cannot hold particles of radius {out.a}")
+        out.elements = tuple(p["elements"] if self.elements is None else self.elements)
+        out.N = int(p["N"] if self.N is None else self.N)
+        if out.scheme is None:
+            out.scheme = ("quasi_steady" if out.womersley < QUASI_STEADY_WOMERSLEY
+                          else "projection")
+        out.steps_per_period = self._steps_per_period(out, p)
+        if out.phases is None:
+            out.phases = tuple(float(i * np.pi / 2) for i in range(out.n_particles))
+        if len(out.phases) != out.n_particles:
+            raise ValueError(f"phases: need {out.n_particles} values, got {len(out.phases)}")
+        drag = 6 * np.pi * out.nu * out.a
+        out.trap_k = float(drag * TRAP_STIFFNESS_FACTOR * out.omega if self.trap_k is None
+                           else self.trap_k)
+        out.contact_force = float(drag * CONTACT_FACTOR * out.A * out.omega
+                                  if self.contact_force is None else self.contact_force)
+        return out
+
+    def _steps_per_period(self, out: PeristalticConfig, preset: dict) -> int:
+        if self.steps_per_period is not None:
+            return int(self.steps_per_period)
+        # the CFL number per period is set by A/h, not by omega, but inertia sharpens the flow
+        # around the particles; quasi-steady Stokes has no CFL limit
+        factor = INERTIAL_STEP_FACTOR if out.inertial else 1
+        factor = QUASI_STEADY_STEP_FACTOR if out.scheme == "quasi_steady" else factor
+        return int(preset["steps_per_period"] * factor)
+
+    @property
+    def period(self) -> float:
+        return 2 * np.pi / self.omega
+
+    @property
+    def womersley(self) -> float:
+        """omega a^2 / nu (of a resolved configuration)."""
+        return self.omega * self.a**2 / self.nu
+
+    @property
+    def inertial(self) -> bool:
+        """omega a^2 / nu > INERTIAL_WOMERSLEY (case I): finer steps, longer calibration and
+        averaging."""
+        return self.womersley > INERTIAL_WOMERSLEY
+
+    def averaging(self, periods: int) -> tuple[int, int]:
+        """(periods to run, last periods to average) for a period-mean flux: ``periods`` and
+        ``periods - 1`` (the first is start-up), except in inertial flow (case I), which keeps
+        changing for about four periods while the mean flow builds up and then fluctuates from
+        period to period: at least INERTIAL_MIN_PERIODS, averaging all after the first
+        INERTIAL_TRANSIENT_PERIODS."""
+        if self.inertial:
+            run = max(int(periods), INERTIAL_MIN_PERIODS)
+            return run, run - INERTIAL_TRANSIENT_PERIODS
+        return int(periods), int(periods) - 1
+
+
+class PeristalticPump(Pump):
+    """The peristaltic pump: builds mesh, fluid, particles; advances them; records Q(t)."""
+
+    def __init__(self, config: PeristalticConfig | None = None, **overrides) -> None:
+        cfg = (config or PeristalticConfig())
+        if overrides:
+            cfg = PeristalticConfig(**{**asdict(cfg), **overrides})
+        self.cfg = cfg = cfg.resolved()
+        key = ("box", cfg.L1, cfg.W2, cfg.W3, cfg.elements, cfg.N)
+        self.ops = shared_operators(key, lambda: box_mesh((cfg.L1, cfg.W2, cfg.W3),
+                                                          cfg.elements, cfg.N))
+        self.steps_per_period = cfg.steps_per_period
+        self.dt = cfg.period / cfg.steps_per_period
+        self.stations = np.stack([(np.arange(cfg.n_particles) + 0.5) * cfg.L1 / cfg.n_particles,
+                                  np.zeros(cfg.n_particles), np.zeros(cfg.n_particles)], axis=1)
+        self.phases = np.asarray(cfg.phases, dtype=float)
+        self.P = cfg.P if cfg.P is not None else load_or_calibrate_P(cfg, PeristalticPump)
+        self.drive_override: np.ndarray | None = None
+        self.reset()
+
+    # -- set-up ----------------------------------------------------------------------------
+    def initial_positions(self) -> np.ndarray:
+        """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), kept
+        ``WALL_CLEARANCE`` radii off the walls."""
+        Y = self.stations.copy()
+        lim = self.cfg.W2 / 2 - self.cfg.a * WALL_CLEARANCE
+        Y[:, 1] = np.clip(self.cfg.A * np.sin(self.phases), -lim, lim)
+        return Y
+
+    def reset(self, Y0: np.ndarray | None = None) -> None:
+        """Fluid at rest, particles at ``Y0`` (default ``initial_positions``), empty
+        histories."""
+        cfg = self.cfg
+        ns = NavierStokes(self.ops, cfg.nu, self.dt, scheme=cfg.scheme)
+        Y = self.initial_positions() if Y0 is None else np.array(Y0, dtype=float)
+        mask = np.zeros((cfg.n_particles, 3), dtype=bool)
+        trap = np.zeros((cfg.n_particles, 3), dtype=bool)
+        if cfg.hold == "trap":
+            trap[:, [0, 2]] = True
+        elif cfg.hold == "penalty":
+            mask[:, [0, 2]] = True
+        stations = self.stations.copy()
+        stations[:, 1] = Y[:, 1]
+        self.particles = Particles(Y=Y, a=cfg.a, external=self._drive, stations=stations,
+                                   trap_k=cfg.trap_k, trap_mask=trap,
+                                   contact=ContactLaw(F_c=cfg.contact_force), hold_mask=mask,
+                                   hold_rotation=cfg.hold_rotation,
+                                   tau_restore=self.dt * TAU_RESTORE_STEPS)
+        self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
+        self._start_histories()
+        self._pos_hist: list[np.ndarray] = []
+
+    def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
+        F = np.zeros((self.cfg.n_particles, 3))
+        if self.drive_override is not None:
+            F[:, 1] = self.drive_override
+        else:
+            F[:, 1] = -self.P * np.sin(self.cfg.omega * t + self.phases)
+        return F
+
+    def _extra_state(self) -> dict:
+        return {"drive_override": self.drive_override, "pos_hist": self._pos_hist}
+
+    def _set_extra_state(self, extra: dict) -> None:
+        self.drive_override = extra["drive_override"]
+        self._pos_hist = extra["pos_hist"]
+
+    # -- running ---------------------------------------------------------------------------
+    def run_periods(self, periods: float, progress: bool = False) -> None:
+        """Advance ``periods`` drive periods (a progress bar with ``progress``)."""
+        n = int(round(periods * self.cfg.steps_per_period))
+        if progress:
+            from tqdm import tqdm
+
+            for _ in tqdm(range(n), desc=f"case {self.cfg.case}", leave=False):
+                self.advance(1)
+        else:
+            self.advance(n)
+
+    def amplitude(self, last_periods: int = 1) -> float:
+        """Half the peak-to-peak x2 excursion, mean over particles, of the last periods
+        (from the positions recorded by ``run_recording``)."""
+        pos = np.array(self._pos_hist[-int(last_periods * self.cfg.steps_per_period):])
+        return float(np.mean((pos[:, :, 1].max(axis=0) - pos[:, :, 1].min(axis=0)) / 2))
+
+    def run_recording(self, periods: float) -> np.ndarray:
+        """Advance and record positions (steps, Np, 3)."""
+        n = int(round(periods * self.cfg.steps_per_period))
+        for _ in range(n):
+            self.advance(1)
+            self._pos_hist.append(self.particles.Y.copy())
+        return np.array(self._pos_hist)

@@ -1,0 +1,62 @@
+"""One pump run with the paper's drive, summarized: what ``micropump pump`` prints and what the
+reproduction report and the examples build on."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..pumps import GearPump, PeristalticConfig, PeristalticPump
+
+
+def _check_periods(periods: int) -> int:
+    if int(periods) != periods or periods < 2:
+        raise ValueError(f"periods={periods!r}: need an integer >= 2 (the first is start-up)")
+    return int(periods)
+
+
+def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = False
+                    ) -> tuple[PeristalticPump, dict]:
+    """Run the peristaltic pump for a period-mean flux (``cfg.averaging``: ``periods``, the
+    first skipped; inertial case I: at least 12, averaged after the fourth) and summarize:
+    Q/(a^3 omega), P, the measured and target amplitude (um), the periods run and averaged."""
+    periods = _check_periods(periods)
+    t0 = time.perf_counter()
+    pump = PeristalticPump(cfg)
+    run, last = pump.cfg.averaging(periods)
+    if progress:
+        from tqdm import tqdm
+
+        for _ in tqdm(range(run), desc=f"case {pump.cfg.case} (periods)", leave=False):
+            pump.run_recording(1)
+    else:
+        pump.run_recording(run)
+    c = pump.cfg
+    out = {"case": c.case, "preset": c.preset, "hold": c.hold,
+           "Q_over_a3omega": pump.Q_over_a3omega(last), "P": pump.P,
+           "amplitude": pump.amplitude(1), "target_amplitude": c.A, "averaged_periods": last,
+           "periods_run": run, "omega": c.omega, "nu": c.nu, "W3": c.W3, "scheme": c.scheme,
+           "seconds": time.perf_counter() - t0}
+    return pump, out
+
+
+def run_gear(preset: str = "reduced", periods: int = 3, **config) -> tuple[GearPump, dict]:
+    """Run the gear pump with its baseline drive and summarize: the net Q/(a^3 omega) over all
+    periods but the first, the peak |Q|, the largest deviation from the prescribed orbit (um)
+    after the first period, and the mean flux of every period."""
+    periods = _check_periods(periods)
+    t0 = time.perf_counter()
+    g = GearPump(preset=preset, **config)
+    g.run_periods(periods)
+    n0 = g.steps_per_period
+    Q = np.asarray(g.Q_hist)
+    dev = float(max(g.deviation[n0:]))
+    out = {"preset": preset, "Q_over_a3omega": g.Q_over_a3omega(periods - 1),
+           "orbit_deviation": dev, "orbit_deviation_over_a": dev / g.cfg.a,
+           "averaged_periods": periods - 1,
+           "Q_peak_over_a3omega": float(np.abs(Q[n0:]).max() / g.a3omega),
+           "period_means": [float(Q[k * n0:(k + 1) * n0].mean() / g.a3omega)
+                            for k in range(periods)],
+           "seconds": time.perf_counter() - t0}
+    return g, out
