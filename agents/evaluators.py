@@ -198,7 +198,11 @@ class DaskEvaluator:
             self.cluster.close()
 
 
+EVALUATORS = ("serial", "pool", "dask")
+
+
 def make_evaluator(kind: str = "serial", workers: int = 2, scheduler: str | None = None):
+    """An evaluator by name (``EVALUATORS``)."""
     if kind == "serial":
         return SerialEvaluator()
     if kind == "pool":

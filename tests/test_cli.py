@@ -1,4 +1,5 @@
 import json
+import sys
 
 import pytest
 
@@ -28,3 +29,23 @@ def test_help_and_missing_subcommand(argv, capsys):
 def test_bad_cavity_is_a_clear_error(capsys):
     assert main(["mesh", "lobed", "--cavity", "9.5", "0", "1"]) == 2
     assert "does not cross" in capsys.readouterr().err
+
+
+def test_parser_choices_match_the_agents():
+    """The console script names the agents' choices without importing them; they agree."""
+    from agents.cmaes import RESTART_MODES
+    from agents.evaluators import EVALUATORS
+    from agents.waveforms import SPACES
+    from micropump_env import cli
+
+    assert cli.RESTART_MODES == RESTART_MODES and cli.SPACES == SPACES
+    assert cli.EVALUATORS == EVALUATORS
+
+
+def test_help_imports_no_agent():
+    import subprocess
+
+    code = ("import sys; from micropump_env.cli import build_parser; build_parser(); "
+            "print(any(m == 'agents' or m.startswith('agents.') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -1,0 +1,34 @@
+"""Hermetic tests: every cache and output in temporary folders, nothing written into the
+checkout or the home folder.
+
+- the calibration cache (``MICROPUMP_CACHE``) and matplotlib's cache (``MPLCONFIGDIR``) go to a
+  temporary folder of the session;
+- numba's compiled kernels go to a folder under the system's temporary directory, shared by
+  test sessions so that the kernels compile once (``NUMBA_CACHE_DIR``, set before numba loads);
+- no bytecode files are written.
+"""
+
+import os
+import sys
+import tempfile
+
+import pytest
+
+sys.dont_write_bytecode = True
+os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(),
+                                                      "micropump-env-tests-numba"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def hermetic_caches(tmp_path_factory):
+    """Point the calibration and matplotlib caches at a session temporary folder."""
+    base = tmp_path_factory.mktemp("caches")
+    saved = {k: os.environ.get(k) for k in ("MICROPUMP_CACHE", "MPLCONFIGDIR")}
+    os.environ["MICROPUMP_CACHE"] = str(base / "micropump")
+    os.environ["MPLCONFIGDIR"] = str(base / "matplotlib")
+    yield base
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
