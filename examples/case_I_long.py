@@ -47,7 +47,7 @@ def main() -> None:
            "mean_Q_periods_2_4": float(Q[1:4].mean()),
            "mean_Q_after_period_4": float(Q[4:].mean()) if args.periods > 4 else None,
            "std_Q_after_period_4": float(Q[4:].std(ddof=1)) if args.periods > 5 else None,
-           "seed": 0.38, "seconds": time.perf_counter() - t0}
+           "paper": 0.38, "seconds": time.perf_counter() - t0}
     print(json.dumps(out, indent=1))
     write_json_atomic(args.out, out)
 

@@ -25,7 +25,8 @@ def main() -> None:
     ap.add_argument("--space", choices=list(SPACES), help="default: the run's")
     ap.add_argument("--periods", type=int, default=3)
     args = ap.parse_args()
-    saved = json.load(open(os.path.join(args.run, "best.json")))
+    with open(os.path.join(args.run, "best.json")) as f:
+        saved = json.load(f)
     best = saved.get("reported_x", saved["best_x"])  # the drive the run reported
     cfg = load_checkpoint(os.path.join(args.run, "checkpoint.pkl"))["config"]
     K = args.K or int(cfg.get("K", 1))

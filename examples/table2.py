@@ -12,8 +12,10 @@ import argparse
 import json
 import os
 import time
+from pathlib import Path
 
-from micropump_env.pumps import PAPER_TABLE2, PeristalticConfig, PeristalticPump
+from micropump_env.pumps import PAPER_TABLE2, PeristalticConfig
+from micropump_env.studies import run_peristaltic
 from solvers.io import write_json_atomic
 
 
@@ -26,7 +28,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs")
     args = ap.parse_args()
     path = os.path.join(args.out, f"table2_{args.preset}.json")
-    rows = json.load(open(path)) if os.path.exists(path) else []
+    rows = json.loads(Path(path).read_text()) if os.path.exists(path) else []
     done = {(r["hold"], r["case"]) for r in rows}
     for hold in args.holds:
         for case in args.cases:
@@ -34,15 +36,13 @@ def main() -> None:
                 continue
             t0 = time.perf_counter()
             try:
-                pump = PeristalticPump(PeristalticConfig(case=case, preset=args.preset,
-                                                         hold=hold))
-                run, last = pump.cfg.averaging(args.periods)
-                pump.run_recording(run)
-                q = pump.Q_over_a3omega(last)
-                row = {"hold": hold, "case": case, "Q_over_a3omega": q, "P": pump.P,
-                       "amplitude": pump.amplitude(1), "seed": PAPER_TABLE2[case],
+                _, r = run_peristaltic(PeristalticConfig(case=case, preset=args.preset,
+                                                         hold=hold), args.periods)
+                q = r["Q_over_a3omega"]
+                row = {"hold": hold, "case": case, "Q_over_a3omega": q, "P": r["P"],
+                       "amplitude": r["amplitude"], "paper": PAPER_TABLE2[case],
                        "rel_diff_magnitude": abs(q) / PAPER_TABLE2[case] - 1,
-                       "wave_direction": q < 0, "seconds": time.perf_counter() - t0}
+                       "wave_direction": q < 0, "seconds": r["seconds"]}
             except Exception as exc:  # a failed candidate is a result too
                 row = {"hold": hold, "case": case, "error": f"{type(exc).__name__}: {exc}",
                        "seconds": time.perf_counter() - t0}

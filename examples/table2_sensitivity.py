@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -35,7 +36,7 @@ def run(**kw) -> dict:
             "Q_over_a3omega": pump.Q_over_a3omega(2), "P": pump.P,
             "amplitude_half_peak_to_peak": pump.amplitude(1),
             "amplitude_fundamental": float(fundamental.mean()),
-            "seed": PAPER_TABLE2[kw["case"]], "seconds": time.perf_counter() - t0}
+            "paper": PAPER_TABLE2[kw["case"]], "seconds": time.perf_counter() - t0}
 
 
 def main() -> None:
@@ -45,7 +46,7 @@ def main() -> None:
     ap.add_argument("--mesh", action="store_true", help="also refine the mesh (case V, minutes)")
     ap.add_argument("--out", default="docs/table2_sensitivity.json")
     args = ap.parse_args()
-    rows = json.load(open(args.out)) if os.path.exists(args.out) else []
+    rows = json.loads(Path(args.out).read_text()) if os.path.exists(args.out) else []
     done = {json.dumps({k: r.get(k) for k in ("case", "A", "hold_rotation", "elements", "N")})
             for r in rows}
     todo = [dict(case=c, A=A) for c in args.cases for A in args.amplitudes]

@@ -1,5 +1,6 @@
 import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -26,14 +27,14 @@ def test_optimize_cmaes_power_budget_and_fourier_space(tmp_path, capsys):
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["space"] == "fourier" and isinstance(res["within_power_budget"], bool)
-    log = json.load(open(out / "log.json"))
+    log = json.loads(Path(out / "log.json").read_text())
     # the penalized score ranks; the true flux is kept beside it
     assert all("Q_over_a3omega" in r and r["score"] <= r["Q_over_a3omega"] + 1e-12
                for r in log)
     over = [r for r in log if not r["within_power_budget"]]
     assert over and all(r["score"] < r["Q_over_a3omega"] for r in over)
     # the printed ratio is that of the true flux of the reported drive
-    best = json.load(open(out / "best.json"))
+    best = json.loads(Path(out / "best.json").read_text())
     assert res["best_Q_over_a3omega"] == best["reported_evaluation"]["Q_over_a3omega"]
 
 

@@ -24,7 +24,7 @@ def test_cmaes_finds_known_optimum(tmp_path):
     res = _run(tmp_path / "a", 600)
     assert res["best_score"] > -1e-6
     assert np.abs(np.array(res["best_x"]) - TARGET).max() < 1e-3
-    assert json.load(open(tmp_path / "a" / "best.json"))["evaluations"] == 600
+    assert json.loads((tmp_path / "a" / "best.json").read_text())["evaluations"] == 600
 
 
 def test_resume_continues_identically(tmp_path):
@@ -32,8 +32,8 @@ def test_resume_continues_identically(tmp_path):
     _run(tmp_path / "part", 48)  # stopped after 48 evaluations (6 generations)
     resumed = _run(tmp_path / "part", 96, resume=True)
     assert resumed["best_x"] == full["best_x"] and resumed["evaluations"] == 96
-    log_full = json.load(open(tmp_path / "full" / "log.json"))
-    log_res = json.load(open(tmp_path / "part" / "log.json"))
+    log_full = json.loads((tmp_path / "full" / "log.json").read_text())
+    log_res = json.loads((tmp_path / "part" / "log.json").read_text())
     assert [e["x"] for e in log_full] == [e["x"] for e in log_res]
 
 
@@ -119,7 +119,7 @@ def _runs(log):
 
 def test_bipop_uses_both_regimes_on_rastrigin(tmp_path):
     res = _bipop(tmp_path, 4, 3500, seed=1)
-    log = json.load(open(tmp_path / "log.json"))
+    log = json.loads((tmp_path / "log.json").read_text())
     runs = _runs(log)
     assert runs[0] == (0, "initial", 8) and runs[1] == (1, "large", 16)  # first restart: large
     small = [p for _, regime, p in runs if regime == "small"]
@@ -141,17 +141,17 @@ def test_bipop_uses_both_regimes_on_rastrigin(tmp_path):
 
 def test_bipop_resume_continues_identically(tmp_path):
     full = _bipop(tmp_path / "full", 2, 1600, seed=2)
-    log_full = json.load(open(tmp_path / "full" / "log.json"))
+    log_full = json.loads((tmp_path / "full" / "log.json").read_text())
     assert "small" in {e["regime"] for e in log_full}
     first_small = next(i for i, e in enumerate(log_full) if e["regime"] == "small")
     # stopped in the middle of a generation of the first large restart, then of the small one
     cut1 = next(i for i, e in enumerate(log_full) if e["regime"] == "large") + 17
     for budget in (cut1, first_small + 5):
         _bipop(tmp_path / "part", 2, budget, seed=2, resume=budget != cut1)
-        assert len(json.load(open(tmp_path / "part" / "log.json"))) == budget
+        assert len(json.loads((tmp_path / "part" / "log.json").read_text())) == budget
         np.random.seed(12345)  # the run's random streams do not depend on numpy's global one
     resumed = _bipop(tmp_path / "part", 2, 1600, seed=2, resume=True)
-    log_res = json.load(open(tmp_path / "part" / "log.json"))
+    log_res = json.loads((tmp_path / "part" / "log.json").read_text())
     assert [e["x"] for e in log_full] == [e["x"] for e in log_res]
     assert [e["regime"] for e in log_full] == [e["regime"] for e in log_res]
     assert resumed["best_x"] == full["best_x"] and resumed["restarts_used"] == full["restarts_used"]
@@ -184,7 +184,7 @@ def _noisy(tmp, budget, objective, resume=False, noise_handling=True):
 def test_noise_handling_on_noisy_sphere(tmp_path):
     res = _noisy(tmp_path / "a", 1000, NoisySphere(0))
     assert res["evaluations"] == 1000 and (tmp_path / "a" / "checkpoint.pkl").exists()
-    log = json.load(open(tmp_path / "a" / "log.json"))
+    log = json.loads((tmp_path / "a" / "log.json").read_text())
     assert len(log) == 1000 and any(e["reeval"] for e in log)
     per_gen = {}
     for e in log:
@@ -196,23 +196,24 @@ def test_noise_handling_on_noisy_sphere(tmp_path):
     assert np.sum((np.array(res["mean_x"]) - TARGET) ** 2) < 0.05 * true_f
     # reproducible
     again = _noisy(tmp_path / "b", 1000, NoisySphere(0))
-    assert [e["x"] for e in json.load(open(tmp_path / "b" / "log.json"))] == [e["x"] for e in log]
+    again_log = json.loads((tmp_path / "b" / "log.json").read_text())
+    assert [e["x"] for e in again_log] == [e["x"] for e in log]
     assert again["best_x"] == res["best_x"]
     # the same run without noise handling neither re-evaluates nor repeats
     _noisy(tmp_path / "c", 200, NoisySphere(0), noise_handling=False)
-    plain = json.load(open(tmp_path / "c" / "log.json"))
+    plain = json.loads((tmp_path / "c" / "log.json").read_text())
     assert "reeval" not in plain[0] and len(plain) == 200 and plain[-1]["generation"] == 24
 
 
 def test_noise_handling_resume_continues_identically(tmp_path):
     _noisy(tmp_path / "full", 700, x_seeded_noisy_sphere)
-    log_full = json.load(open(tmp_path / "full" / "log.json"))
+    log_full = json.loads((tmp_path / "full" / "log.json").read_text())
     assert any(e["reeval"] for e in log_full)
     for budget in (123, 401):  # stops in the middle of generations
         _noisy(tmp_path / "part", budget, x_seeded_noisy_sphere, resume=budget != 123)
         np.random.seed(budget)  # pycma's noise handler would draw from this global stream
     _noisy(tmp_path / "part", 700, x_seeded_noisy_sphere, resume=True)
-    log_res = json.load(open(tmp_path / "part" / "log.json"))
+    log_res = json.loads((tmp_path / "part" / "log.json").read_text())
     assert [(e["x"], e["reeval"]) for e in log_full] == [(e["x"], e["reeval"]) for e in log_res]
 
 
@@ -245,10 +246,10 @@ def test_ctrl_c_then_resume_continues_identically(tmp_path):
     _noisy(tmp_path / "full", 300, x_seeded_noisy_sphere)
     with pytest.raises(KeyboardInterrupt):
         _noisy(tmp_path / "part", 300, Interrupted(150))
-    assert 0 < len(json.load(open(tmp_path / "part" / "log.json"))) < 150
+    assert 0 < len(json.loads((tmp_path / "part" / "log.json").read_text())) < 150
     _noisy(tmp_path / "part", 300, x_seeded_noisy_sphere, resume=True)
-    log_full = json.load(open(tmp_path / "full" / "log.json"))
-    log_res = json.load(open(tmp_path / "part" / "log.json"))
+    log_full = json.loads((tmp_path / "full" / "log.json").read_text())
+    log_res = json.loads((tmp_path / "part" / "log.json").read_text())
     assert [e["x"] for e in log_full] == [e["x"] for e in log_res]
 
 

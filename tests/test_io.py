@@ -2,6 +2,7 @@
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -12,7 +13,7 @@ def test_write_json_atomic_replaces_and_creates_folders(tmp_path):
     path = tmp_path / "a" / "b.json"
     write_json_atomic(str(path), {"x": 1})
     write_json_atomic(str(path), {"x": 2})
-    assert json.load(open(path)) == {"x": 2}
+    assert json.loads(Path(path).read_text()) == {"x": 2}
     assert os.listdir(path.parent) == ["b.json"]  # no temporary file left
 
 
