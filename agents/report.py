@@ -45,7 +45,7 @@ def cmaes_figures(out: str, obj, best_x, x0) -> dict:
     ax.plot(np.fmax.accumulate(np.nan_to_num(s, nan=-np.inf)), "-", label="best so far")
     conv = _finish(fig, ax, "evaluation", "Q / (a^3 omega)", os.path.join(out, "convergence.png"))
     fig, ax = plt.subplots(figsize=(7, 3.8))
-    for x, label in ((x0, "baseline (seed wave)"), (best_x, "best CMA-ES drive")):
+    for x, label in ((x0, "baseline (the paper's wave)"), (best_x, "best CMA-ES drive")):
         t, q = drive_Q(obj, np.asarray(x))
         ax.plot(t, obj_sign(obj) * q, label=label)
     qt = _finish(fig, ax, "t (s)", "Q / (a^3 omega), pumping direction",

@@ -8,7 +8,7 @@ of particle i at phase tau = omega t is
     a_i(tau) = g * w_i(tau + 2 pi phi_i) / max_tau |w_i|,
     w_i(tau) = sum_k c_ik cos k tau + s_ik sin k tau,
 
-so |a_i| <= g <= 1: the force never exceeds the env's bound (the baseline's P). The seed's wave
+so |a_i| <= g <= 1: the force never exceeds the env's bound (the baseline's P). The paper's wave
 is g = 1, phi_i = (i-1)/4, s_i1 = -1, all else 0. With ``dc=True`` each channel also has a
 constant part d_i in [-1, 1]: a_i = g (d_i + (1 - |d_i|) w_i / max |w_i|), still |a_i| <= g (the
 gear pump's baseline is the constant spin d = (+1, -1)).
@@ -82,7 +82,7 @@ class FourierDrive:
 
     def baseline(self, phases: np.ndarray | None = None, dc: np.ndarray | None = None
                  ) -> np.ndarray:
-        """The seed's sinusoidal travelling wave in these coordinates (with ``dc``: a constant
+        """The paper's sinusoidal travelling wave in these coordinates (with ``dc``: a constant
         drive per channel, e.g. the gear pump's counter-rotation (+1, -1))."""
         ph = np.arange(self.n) / 4.0 if phases is None else np.asarray(phases) / (2 * np.pi)
         c = np.zeros((self.n, self.K, 2))
@@ -131,7 +131,7 @@ class WaveDrive:
 
     so |a_i| <= g <= 1 (the force bound). ``beta`` in [1, 4] saturates the waveform toward a
     square wave (beta = 1: the waveform itself). Bounds: dphi in [-1/2, 1/2] turns (every
-    wavelength, both directions), delta_i in [-1/4, 1/4]. The seed's wave: g = 1, dphi = 1/4,
+    wavelength, both directions), delta_i in [-1/4, 1/4]. The paper's wave: g = 1, dphi = 1/4,
     delta = 0, beta = 1, s_1 = -1.
     """
 

@@ -1,5 +1,5 @@
 """Confirm a CMA-ES drive found on the reduced preset at the "paper" preset: the ratio of its net
-flux to the seed baseline's on both presets (either pump: the env comes from the run).
+flux to the paper baseline's on both presets (either pump: the env comes from the run).
 
     python examples/confirm_paper.py docs/cmaes_peristaltic_wave_K3 [--periods 3]
 

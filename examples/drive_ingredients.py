@@ -1,8 +1,8 @@
-"""Which ingredient of the CMA-ES drive pumps more: the seed's wave with only the phase step
+"""Which ingredient of the CMA-ES drive pumps more: the paper's wave with only the phase step
 changed to 1/6 turn (one wavelength per channel length), with only saturation (beta = 4, a
-near-square drive), and with both; ratios of net flux to the seed's wave (reduced preset,
+near-square drive), and with both; ratios of net flux to the paper's wave (reduced preset,
 case II, 3 periods, mean over the last 2); and the objective's noise when every evaluation
-starts from a different random perturbation (the seed's wave over 8 seeds: what ``--noise``
+starts from a different random perturbation (the paper's wave over 8 seeds: what ``--noise``
 faces).
 
     python examples/drive_ingredients.py

@@ -1,9 +1,9 @@
-"""The seed's Table 1 and Figures 2-3: two particles held fixed in a pressure-driven channel.
+"""The paper's Table 1 and Figures 2-3: two particles held fixed in a pressure-driven channel.
 
     python examples/table1.py [--resolution coarse|default|fine] [--out docs]
 
-Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (seed Fig. 2:
-u1 against x2 at several x1 on the plane x3 = 0) and ``figures/table1_u1_vs_x1.png`` (seed
+Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (the paper's Fig. 2:
+u1 against x2 at several x1 on the plane x3 = 0) and ``figures/table1_u1_vs_x1.png`` (the paper's
 Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0).
 """
 

@@ -1,4 +1,4 @@
-"""The seed's Table 2: Q/(a^3 omega) of the peristaltic pump for cases I-V with the seed's
+"""The paper's Table 2: Q/(a^3 omega) of the peristaltic pump for cases I-V with the paper's
 sinusoidal drive (P calibrated per case for A = 1.5 um), for each candidate of what holds the
 particles in x1 and x3 (trap springs, penalty, free).
 

@@ -1,5 +1,5 @@
 """What the peristaltic pump's Table 2 flux depends on: the transverse amplitude A (P
-re-calibrated for each), holding the particles' rotation (seed eq. 9), the fundamental
+re-calibrated for each), holding the particles' rotation (the paper's eq. 9), the fundamental
 harmonic of the motion against its half peak-to-peak excursion, and (``--mesh``) the mesh.
 
     python examples/table2_sensitivity.py [--cases II III V] [--amplitudes 0.75 1.0 1.2 1.35 1.5]

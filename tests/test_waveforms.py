@@ -1,4 +1,4 @@
-"""Drive parameterizations: the force bound, the seed's wave as a point of each space."""
+"""Drive parameterizations: the force bound, the paper's wave as a point of each space."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ import pytest
 from agents.waveforms import FourierDrive, WaveDrive
 
 
-def test_wave_drive_baseline_is_the_seed_wave():
+def test_wave_drive_baseline_is_the_paper_wave():
     tau = np.linspace(0, 2 * np.pi, 13)
     for K in (1, 3):
         d = WaveDrive(6, K=K)

@@ -2,7 +2,7 @@
 spread onto the quadrature points, and particle velocity, angular velocity and strain rate
 averaged with the same quadrature, so spreading and averaging are exact adjoints.
 
-Envelopes (seed eqs. 3-4): Delta(s, x) = (2 pi s^2)^(-3/2) exp(-|x|^2 / (2 s^2)) with
+Envelopes (the paper's eqs. 3-4): Delta(s, x) = (2 pi s^2)^(-3/2) exp(-|x|^2 / (2 s^2)) with
 sigma1 = a / sqrt(pi) (monopole, velocity) and sigma2 = a / (6 sqrt(pi))^(1/3) (dipole,
 rotation and strain). The force density of particle n is
 
