@@ -2,9 +2,9 @@
 
     python examples/table1.py [--resolution coarse|default|fine] [--out docs]
 
-Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (the paper's Fig. 2:
-u1 against x2 at several x1 on the plane x3 = 0) and ``figures/table1_u1_vs_x1.png`` (the paper's
-Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0).
+Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (the
+paper's Fig. 2: u1 against x2 at several x1 on the plane x3 = 0) and
+``figures/table1_u1_vs_x1.png`` (the paper's Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0).
 """
 
 from __future__ import annotations

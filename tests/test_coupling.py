@@ -95,7 +95,8 @@ def test_trap_spring_holds_station(channel):
 
 def test_hold_rotation_restores_against_a_torque(channel):
     """A particle held in x1, x3 (moving in x2) with an external torque: without
-    ``hold_rotation`` it spins; with it the restoring torque (the paper's eq. 9) cancels the spin."""
+    ``hold_rotation`` it spins; with it the restoring torque (the paper's eq. 9) cancels the
+    spin."""
     ops = channel[0]
     spins = []
     for hold in (False, True):
