@@ -63,7 +63,7 @@ def rollout(env, policy, steps: int, seed: int = 0) -> dict:
     for _ in range(int(steps)):
         obs, r, term, trunc, info = env.step(policy(obs))
         rewards.append(r)
-        Q.extend(info["Q"].tolist())
+        Q.extend(info["Q"][np.isfinite(info["Q"])].tolist())
         if term or trunc:
             break
     return {"rewards": rewards, "Q": Q, "return": float(np.sum(rewards))}

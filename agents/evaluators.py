@@ -3,6 +3,10 @@ distributed (a LocalCluster by default, or a running scheduler), all behind one 
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -10,6 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
+
+PARENT_POLL_SECONDS = 0.5  # how often a pool worker checks that the process that made it lives
+SCHEDULER_TIMEOUT_SECONDS = 5.0  # how long DaskEvaluator tries to reach a given scheduler
 
 
 def env_ids() -> list[str]:
@@ -115,19 +122,26 @@ class DriveObjective:
         import micropump_env  # noqa: F401
 
         check_env_id(self.env_id)
-        env = gym.make(self.env_id, max_episode_steps=None, **self.env_kwargs)
+        # gym.make(max_episode_steps=None) keeps the registered horizon (64 intervals, 4
+        # periods), which would truncate longer evaluations: the registered TimeLimit is
+        # replaced by one of exactly the intervals played here
+        env = gym.make(self.env_id, **self.env_kwargs)
         base = env.unwrapped
         steps_per_period = int(round(base.period / base.control_interval))
+        n_steps = self.periods * steps_per_period
+        if isinstance(env, gym.wrappers.TimeLimit):
+            env = env.env
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=n_steps)
         policy = OpenLoopPolicy(env, self.drive(), x)
         env.reset(seed=self.seed)
         out = {"rewards": [], "power": [], "Q": [], "ok": True, "reason": "",
                "dt": base.pump.dt, "a3omega": base.a**3 * base.omega,
                "steps_per_period": steps_per_period}
-        for _ in range(self.periods * steps_per_period):
-            _, r, term, trunc, info = env.step(policy())
+        for _ in range(n_steps):
+            _, r, term, _, info = env.step(policy())
             out["rewards"].append(r)
             out["power"].append(info["power"])
-            out["Q"].extend(info["Q"].tolist())
+            out["Q"].extend(info["Q"][np.isfinite(info["Q"])].tolist())
             if term:
                 out["ok"], out["reason"] = False, info.get("reason", "")
                 break
@@ -159,11 +173,42 @@ class SerialEvaluator:
         pass
 
 
+def _exit_with_parent(parent_pid: int) -> None:
+    """Pool worker initializer: a daemon thread that kills the worker (SIGKILL to itself, which
+    ends it even inside compiled code) once the process that made the pool is gone, so that
+    killing that process (even with SIGKILL, which runs no clean-up) leaves no orphaned
+    workers. It polls every ``PARENT_POLL_SECONDS`` whether the worker has been re-parented
+    (``os.getppid()`` changed from its value at start; with the forkserver start method the
+    parent is the fork server, which exits with the pool's process) or ``parent_pid`` no
+    longer exists. Portable (no prctl)."""
+    start_ppid = os.getppid()
+
+    def parent_alive() -> bool:
+        if os.getppid() != start_ppid:
+            return False
+        try:
+            os.kill(parent_pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # exists, owned by someone else
+            pass
+        return True
+
+    def watch() -> None:
+        while parent_alive():
+            time.sleep(PARENT_POLL_SECONDS)
+        os.kill(os.getpid(), getattr(signal, "SIGKILL", signal.SIGTERM))
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 class PoolEvaluator:
-    """A local process pool of ``workers`` processes."""
+    """A local process pool of ``workers`` processes, which exit by themselves when the process
+    that made them dies (``_exit_with_parent``)."""
 
     def __init__(self, workers: int = 2) -> None:
-        self.pool = ProcessPoolExecutor(max_workers=int(workers))
+        self.pool = ProcessPoolExecutor(max_workers=int(workers), initializer=_exit_with_parent,
+                                        initargs=(os.getpid(),))
 
     def map(self, fn: Callable, xs: Sequence) -> list:
         return list(self.pool.map(fn, xs))
@@ -174,7 +219,7 @@ class PoolEvaluator:
 
 class DaskEvaluator:
     """Dask distributed: a LocalCluster of ``workers`` by default, or the scheduler at
-    ``address``."""
+    ``address`` (ValueError when it cannot be reached within ``SCHEDULER_TIMEOUT_SECONDS``)."""
 
     def __init__(self, address: str | None = None, workers: int = 2,
                  processes: bool = True) -> None:
@@ -186,7 +231,14 @@ class DaskEvaluator:
                                         processes=processes, dashboard_address=None)
             self.client = Client(self.cluster)
         else:
-            self.client = Client(address)
+            try:
+                self.client = Client(address, timeout=SCHEDULER_TIMEOUT_SECONDS)
+            except (OSError, TimeoutError, ValueError) as exc:
+                raise ValueError(
+                    f"scheduler={address!r}: the Dask scheduler at {address} could not be "
+                    f"reached within {SCHEDULER_TIMEOUT_SECONDS:g} s ({type(exc).__name__}: "
+                    f"{exc}); give the address of a running scheduler (e.g. "
+                    "tcp://host:8786), or none for a LocalCluster") from None
 
     def map(self, fn: Callable, xs: Sequence) -> list:
         futures = self.client.map(fn, list(xs), pure=False)

@@ -1,7 +1,8 @@
 """micropump-env: Gymnasium environments over colloidal micro-pump simulations.
 
 Importing the package registers ``PeristalticPump-v0`` and ``GearPump-v0`` (64 control
-intervals = 4 drive periods per episode)::
+intervals = 4 drive periods per episode), each with a native batched vector environment
+(``gym.make_vec(id, num_envs=B)``: B pumps stepped in lockstep, ``micropump_env.vector``)::
 
     import gymnasium as gym
     import micropump_env  # noqa: F401
@@ -12,9 +13,15 @@ from gymnasium.envs.registration import register, registry
 
 __version__ = "0.1.0"
 
-for _id, _entry in (("PeristalticPump-v0", "micropump_env.peristaltic:PeristalticPumpEnv"),
-                    ("GearPump-v0", "micropump_env.gear:GearPumpEnv")):
-    if _id not in registry:
-        register(id=_id, entry_point=_entry, max_episode_steps=64)
+MAX_EPISODE_STEPS = 64  # control intervals per episode: 4 drive periods at T/16
 
-__all__ = ["__version__"]
+for _id, _entry, _vector in (
+        ("PeristalticPump-v0", "micropump_env.peristaltic:PeristalticPumpEnv",
+         "micropump_env.vector:PeristalticPumpVectorEnv"),
+        ("GearPump-v0", "micropump_env.gear:GearPumpEnv",
+         "micropump_env.vector:GearPumpVectorEnv")):
+    if _id not in registry:
+        register(id=_id, entry_point=_entry, vector_entry_point=_vector,
+                 max_episode_steps=MAX_EPISODE_STEPS)
+
+__all__ = ["MAX_EPISODE_STEPS", "__version__"]

@@ -13,7 +13,9 @@ from gymnasium import spaces
 from solvers.fcm import ParticleError
 from solvers.sem import CFLError, SimulationBlowUpError, StokesConvergenceError
 
+from .control import check_actions, observe, reward_terms
 from .pumps import Pump
+from .pumps.base import check_keys, first_difference, foreign_snapshot, plain
 
 FAILURES = (CFLError, SimulationBlowUpError, ParticleError, StokesConvergenceError,
             FloatingPointError)
@@ -89,23 +91,18 @@ class PumpEnv(gym.Env):
     def a(self) -> float:
         return self.pump.cfg.a
 
+    @property
+    def power_scale(self) -> float:
+        """The unit of the power cost (um^4/s^2 * um/s)."""
+        return self._power_scale
+
     def _obs(self) -> np.ndarray:
-        p = self.pump.particles
-        rel = (p.Y - self.reference_positions()) / self.a
-        vel = self.pump.sim.V / (self.a * self.omega)
-        ph = self.omega * self.pump.t
-        obs = np.concatenate([rel.ravel(), vel.ravel(), [np.sin(ph), np.cos(ph),
-                                                        self._last_Q / (self.a**3 * self.omega)]])
-        return np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+        return observe(self.pump.particles.Y, self.reference_positions(), self.pump.sim.V,
+                       self.pump.t, self._last_Q, self.a, self.omega)
 
     def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64).reshape(self.action_space.shape)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action {a}: NaN or infinite values are not allowed (range "
-                             "[-1, 1])")
-        clipped = np.clip(a, -1.0, 1.0)
-        if np.any(clipped != a):
-            self.clipped_actions += 1
+        clipped, was = check_actions(action, self.action_space.shape)
+        self.clipped_actions += int(was)
         return clipped
 
     # -- Gymnasium API ----------------------------------------------------------------------
@@ -139,30 +136,64 @@ class PumpEnv(gym.Env):
         Qm = float(np.mean(Q)) if Q.size else 0.0
         Pm = float(np.mean(power)) if power.size else 0.0
         self._last_Q = Qm
-        frac = self.control_interval / self.period
-        flux_term = self.direction * Qm / (self.a**3 * self.omega) * frac
-        power_term = self.power_cost * Pm / self._power_scale * frac
+        flux_term, power_term = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
+                                             self.control_interval / self.period,
+                                             self.power_cost, self._power_scale)
         reward = flux_term - power_term
         if terminated and not np.isfinite(reward):
             reward = 0.0
-        info.update({"t": self.pump.t, "Q": Q.copy(), "power": Pm, "flux_term": flux_term,
+        # the same keys and shapes on every step (vector envs stack them): Q has one entry per
+        # fluid step of the interval, NaN after a failure
+        Q_all = np.full(self.n_sub, np.nan)
+        Q_all[:Q.size] = Q
+        info.setdefault("reason", "")
+        info.update({"t": self.pump.t, "Q": Q_all, "power": Pm, "flux_term": flux_term,
                      "power_term": power_term, "positions": self.pump.particles.Y.copy(),
                      "clipped_actions": self.clipped_actions})
         return self._obs(), float(reward), terminated, False, info
 
     # -- snapshots --------------------------------------------------------------------------
+    STATE_KEYS = ("config", "pump", "last_Q", "clipped", "np_random")
+
+    def config_record(self) -> dict:
+        """What a snapshot must match to be restored in this env: the pump's configuration
+        record (``Pump.config_record``: class, every configuration field, mesh, particle
+        count, time step) and the control interval."""
+        return {**self.pump.config_record(), "n_sub": int(self.n_sub),
+                "control_interval": float(self.control_interval)}
+
     def get_state(self) -> dict:
         """A snapshot from which ``set_state`` continues identically (the pump's fluid,
-        particles and drive, and the random generator)."""
-        return copy.deepcopy({"pump": self.pump.get_state(), "last_Q": self._last_Q,
-                              "clipped": self.clipped_actions,
+        particles and drive, and the random generator), with the configuration it belongs
+        to."""
+        return copy.deepcopy({"config": self.config_record(), "pump": self.pump.get_state(),
+                              "last_Q": self._last_Q, "clipped": self.clipped_actions,
                               "np_random": self.np_random.bit_generator.state})
 
     def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot."""
+        """Continue from a ``get_state`` snapshot of an env of the same configuration. The
+        snapshot is checked first (ValueError naming the first difference for a snapshot of
+        another configuration, or what is missing or malformed); nothing changes unless it
+        passes."""
+        check_keys(state, self.STATE_KEYS, "PumpEnv")
+        diff = first_difference(self.config_record(), plain(state["config"]), "config")
+        if diff is not None:
+            raise foreign_snapshot(diff, "env")
+        self.pump.check_state(state["pump"])
         s = copy.deepcopy(state)
+        probe = copy.deepcopy(self.np_random.bit_generator)
+        try:
+            probe.state = s["np_random"]
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f"snapshot: np_random is not the state of a "
+                             f"{type(probe).__name__} generator ({exc})") from None
+        try:
+            last_Q, clipped = float(s["last_Q"]), int(s["clipped"])
+        except (TypeError, ValueError):
+            raise ValueError(f"snapshot: last_Q={s['last_Q']!r} and clipped={s['clipped']!r} "
+                             "must be a number and an integer") from None
         self.pump.set_state(s["pump"])
-        self._last_Q, self.clipped_actions = s["last_Q"], s["clipped"]
+        self._last_Q, self.clipped_actions = last_Q, clipped
         self.np_random.bit_generator.state = s["np_random"]
 
     def render(self):

@@ -7,12 +7,14 @@ Units: um, s, rho = 1 (forces in um^4/s^2). Flux Q = (1/L1) int u1 dV (um^3/s).
 from __future__ import annotations
 
 import copy
+import dataclasses
+import numbers
 from collections.abc import Callable
 
 import numpy as np
 
 from solvers.fcm import FCMSimulation, Particles
-from solvers.sem import ExtrudedMesh, Operators
+from solvers.sem import ExtrudedMesh, Operators, check_order
 
 _OPERATORS: dict = {}
 
@@ -25,6 +27,91 @@ def shared_operators(key: tuple, build: Callable[[], ExtrudedMesh]) -> Operators
         ops = Operators(build())
         _OPERATORS[key] = ops
     return ops
+
+
+# -- checks of configuration values (shared by the pump configurations) ---------------------
+def check_real(name: str, value, what: str, low: float | None = None, strict: bool = False,
+               unit: str = "", none_means: str | None = None) -> float | None:
+    """``value`` as a float, or ValueError naming ``name`` and the allowed range unless it is a
+    finite real number (> ``low`` when ``strict``, >= ``low`` otherwise, any when ``low`` is
+    None). ``None`` passes (and is returned) when ``none_means`` says what it stands for."""
+    if value is None and none_means is not None:
+        return None
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_)
+    ok = ok and bool(np.isfinite(value))
+    if ok and low is not None:
+        ok = bool(value > low) if strict else bool(value >= low)
+    if not ok:
+        bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+        unit = f" ({unit})" if unit else ""
+        alt = f", or None {none_means}" if none_means is not None else ""
+        raise ValueError(f"{name}={value!r}: {what} must be a finite number{bound}{unit}{alt}")
+    return float(value)
+
+
+def check_int(name: str, value, minimum: int, what: str) -> int:
+    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >=
+    ``minimum`` (booleans and strings are refused)."""
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        raise ValueError(f"{name}={value!r}: {what} must be an integer >= {minimum}")
+    return check_order(value, minimum, name, what)
+
+
+def check_choice(name: str, value, valid: tuple, default: str | None = None) -> None:
+    """ValueError naming ``name`` and listing ``valid`` unless ``value`` is one of them
+    (``default``: what None means, when None is allowed)."""
+    if value is None and default is not None:
+        return
+    if not (isinstance(value, str) and value in valid):
+        alt = f", or None ({default})" if default is not None else ""
+        raise ValueError(f"{name}={value!r}: unknown; must be one of {', '.join(valid)}{alt}")
+
+
+def plain(value):
+    """``value`` with tuples and arrays as lists and numpy scalars as Python numbers (what a
+    configuration record holds, comparable with ``==``)."""
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def first_difference(ours, theirs, path: str) -> tuple[str, object, object] | None:
+    """The first place (a dotted path below ``path``) where two ``plain`` records differ, with
+    the two values there; None when they are equal."""
+    if isinstance(ours, dict) and isinstance(theirs, dict):
+        for k in [*ours, *(k for k in theirs if k not in ours)]:
+            if k not in theirs or k not in ours:
+                return (f"{path}.{k}", ours.get(k, "<missing>"), theirs.get(k, "<missing>"))
+            d = first_difference(ours[k], theirs[k], f"{path}.{k}")
+            if d is not None:
+                return d
+        return None
+    return None if ours == theirs else (path, ours, theirs)
+
+
+def foreign_snapshot(diff: tuple[str, object, object], what: str) -> ValueError:
+    """The error of a snapshot taken on another configuration (``diff`` from
+    ``first_difference``)."""
+    path, ours, theirs = diff
+    return ValueError(f"snapshot of another configuration: {path} is {theirs!r} in the "
+                      f"snapshot but {ours!r} in this {what}; set_state takes only a get_state "
+                      f"snapshot of a {what} of the same configuration (pump class, every "
+                      "configuration field, mesh, particle count, time step)")
+
+
+def check_keys(state, keys: tuple, what: str) -> None:
+    """ValueError unless ``state`` is a dict holding ``keys`` (a ``get_state`` snapshot)."""
+    if not isinstance(state, dict):
+        raise ValueError(f"snapshot: must be the dict returned by {what}.get_state, got "
+                         f"{type(state).__name__}")
+    missing = [k for k in keys if k not in state]
+    if missing:
+        raise ValueError(f"snapshot: lacks the keys {', '.join(map(repr, missing))}; must be "
+                         f"the dict returned by {what}.get_state (keys {', '.join(keys)})")
 
 
 class Pump:
@@ -106,14 +193,47 @@ class Pump:
         return self.mean_Q(last_periods) / self.a3omega
 
     # -- snapshots -------------------------------------------------------------------------
+    STATE_KEYS = ("config", "sim", "t_hist", "Q_hist", "extra")
+
+    def config_record(self) -> dict:
+        """What a snapshot must match to be restored here: the pump class, every field of the
+        (resolved) configuration, the mesh fingerprint, the particle count and the time
+        step."""
+        return {"pump": type(self).__name__, "cfg": plain(dataclasses.asdict(self.cfg)),
+                "mesh": self.ops.key, "n_particles": int(self.particles.n),
+                "dt": float(self.dt)}
+
     def get_state(self) -> dict:
         """A snapshot (copies) from which ``set_state`` continues identically: fluid, particles,
-        flux history and the pump's own drive state."""
-        return {"sim": self.sim.get_state(), "t_hist": list(self.t_hist),
-                "Q_hist": list(self.Q_hist), "extra": copy.deepcopy(self._extra_state())}
+        flux history and the pump's own drive state, and the configuration they belong to."""
+        return {"config": self.config_record(), "sim": self.sim.get_state(),
+                "t_hist": list(self.t_hist), "Q_hist": list(self.Q_hist),
+                "extra": copy.deepcopy(self._extra_state())}
+
+    def check_state(self, state) -> None:
+        """ValueError (naming the first difference) unless ``state`` is a ``get_state``
+        snapshot of a pump of this configuration, with the arrays this pump holds."""
+        check_keys(state, self.STATE_KEYS, "Pump")
+        diff = first_difference(self.config_record(), plain(state["config"]), "config")
+        if diff is not None:
+            raise foreign_snapshot(diff, "pump")
+        sim = state["sim"]
+        check_keys(sim, ("fluid", "particles", "V", "Omega", "E", "S", "V_prev"), "FCMSimulation")
+        check_keys(sim["fluid"], ("u", "p", "t", "nstep", "u_hist", "n_hist"), "NavierStokes")
+        check_keys(sim["particles"], ("Y", "stations", "F_restore", "T_restore"), "Particles")
+        shapes = {"sim.fluid.u": (sim["fluid"]["u"], self.sim.ns.u),
+                  "sim.fluid.p": (sim["fluid"]["p"], self.sim.ns.p),
+                  "sim.particles.Y": (sim["particles"]["Y"], self.particles.Y)}
+        for name, (theirs, ours) in shapes.items():
+            if np.shape(theirs) != np.shape(ours):
+                raise ValueError(f"snapshot: {name} has shape {np.shape(theirs)}, this pump "
+                                 f"needs {np.shape(ours)}")
+        check_keys(state["extra"], tuple(self._extra_state()), type(self).__name__)
 
     def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot of a pump of the same configuration."""
+        """Continue from a ``get_state`` snapshot of a pump of the same configuration; a
+        foreign or malformed snapshot is refused (``check_state``) before anything changes."""
+        self.check_state(state)
         self.sim.set_state(state["sim"])
         self.t_hist, self.Q_hist = list(state["t_hist"]), list(state["Q_hist"])
         self._set_extra_state(copy.deepcopy(state["extra"]))

@@ -4,16 +4,33 @@ JSON cache (``MICROPUMP_CACHE``, default ``~/.cache/micropump-env``) so that it 
 
 The search (``calibrate_P``) runs pumps made by a caller-given ``make_pump(cfg)``, so this module
 does not depend on the pump class (the pump asks for its P when built).
+
+The cache survives crashes and concurrent runs:
+
+- a damaged cache file (not JSON, truncated, not a JSON object) is moved aside to
+  ``calibration.json.damaged-<timestamp>`` in the same folder, named in a
+  ``CalibrationCacheWarning``, and rebuilt; a damaged entry (not an object with a finite
+  ``P`` > 0) is recalibrated and overwritten, the other entries kept;
+- a cache that cannot be written (``MICROPUMP_CACHE`` below a regular file, a read-only folder)
+  is warned about once per process and path; the calibration is kept in memory, so later pumps
+  of the same configuration in this process reuse it;
+- the read-modify-write of the file holds ``filelock.FileLock`` on ``calibration.json.lock``
+  beside it and re-reads the file inside the lock, so concurrent writers lose no entry;
+  calibrating runs outside the lock, and an entry that another process stored meanwhile wins.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import time
+import warnings
 from collections.abc import Callable
 
 import numpy as np
+from filelock import FileLock
 
 from solvers.io import write_json_atomic
 from solvers.sem import CFLError
@@ -47,19 +64,124 @@ def calibration_key(cfg) -> str:
     return json.dumps({**key, "version": CALIBRATION_VERSION}, sort_keys=True)
 
 
-def _load_cache() -> dict:
-    path = cache_file()
-    if not os.path.exists(path):
+LOCK_TIMEOUT_S = 60.0  # seconds to wait for the cache lock before keeping a result in memory
+
+
+class CalibrationCacheWarning(UserWarning):
+    """The calibration cache was damaged (moved aside and rebuilt, or an entry recalibrated), or
+    cannot be read or written (calibrations are kept in memory for this process)."""
+
+
+class _DamagedCacheError(ValueError):
+    """The cache file holds no JSON object of entries (the message says why)."""
+
+
+# calibrations that could not be written, by (cache file, key): reused in this process
+_unsaved: dict[tuple[str, str], dict] = {}
+# cache files already warned about as unwritable in this process
+_warned_unwritable: set[str] = set()
+
+
+def _entry_problem(value) -> str | None:
+    """Why a cache entry is unusable; None when it is an object with a finite ``P`` > 0."""
+    if not isinstance(value, dict):
+        return f"not an object but {type(value).__name__} {value!r:.60}"
+    if "P" not in value:
+        return 'no "P"'
+    P = value["P"]
+    try:
+        ok = not isinstance(P, bool) and isinstance(P, int | float) and math.isfinite(P) and P > 0
+    except OverflowError:  # an integer too large for a float
+        ok = False
+    return None if ok else f'"P"={P!r:.60} is not a finite number > 0'
+
+
+def _read_cache(path: str) -> dict:
+    """The entries of the cache file (``{}`` when there is none). Raises ``_DamagedCacheError`` when
+    the file holds no JSON object, ``OSError`` when it cannot be read."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read()
+    except FileNotFoundError:
         return {}
-    with open(path) as f:
-        return json.load(f)
+    try:
+        data = json.loads(raw.decode("utf-8"))
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, nesting
+        raise _DamagedCacheError(f"not valid JSON: {e}") from None
+    if not isinstance(data, dict):
+        raise _DamagedCacheError(f"a JSON {type(data).__name__}, not an object of entries")
+    return data
 
 
-def _store(key: str, value: dict) -> None:
-    path = cache_file()
-    data = _load_cache()
-    data[key] = value
-    write_json_atomic(path, data)
+def _move_aside(path: str) -> str:
+    """Rename the damaged cache file to ``<path>.damaged-<timestamp>``; return the new name."""
+    stamp = time.strftime("%Y%m%dT%H%M%S")
+    aside, n = f"{path}.damaged-{stamp}", 1
+    while os.path.exists(aside):
+        n += 1
+        aside = f"{path}.damaged-{stamp}-{n}"
+    os.replace(path, aside)
+    return aside
+
+
+def _cached(path: str, key: str) -> dict | None:
+    """The usable entry for ``key`` (from this process's unsaved calibrations, else the cache
+    file), or None. Read without the lock: the file is replaced atomically. A damaged or
+    unreadable file counts as no entry here; storing repairs it (or warns)."""
+    if (path, key) in _unsaved:
+        return _unsaved[(path, key)]
+    try:
+        data = _read_cache(path)
+    except (OSError, _DamagedCacheError):
+        return None
+    if key not in data:
+        return None
+    problem = _entry_problem(data[key])
+    if problem is not None:
+        warnings.warn(f"calibration cache {path}: damaged entry ({problem}) for key {key}; "
+                      "recalibrating and overwriting it", CalibrationCacheWarning, stacklevel=3)
+        return None
+    return data[key]
+
+
+def store_calibration(key: str, value: dict, path: str | None = None) -> dict:
+    """Add the calibration ``value`` (a dict with a finite ``"P"`` > 0) under ``key`` to the cache
+    file ``path`` (default ``cache_file()``), and return the entry the cache now holds.
+
+    The read-modify-write holds ``FileLock(path + ".lock")`` and re-reads the file inside it,
+    so concurrent writers lose no entry. A usable entry that is already there (another process
+    calibrated the same configuration meanwhile) is kept and returned; a damaged one is
+    overwritten. A damaged file is moved aside (``<path>.damaged-<timestamp>``) and rebuilt,
+    with a ``CalibrationCacheWarning``. When the cache cannot be used (an ``OSError``: no
+    folder can be made there, a read-only folder, the lock not acquired in ``LOCK_TIMEOUT_S``)
+    the value is kept in memory for this process, with one warning per process and path."""
+    if not isinstance(key, str):
+        raise TypeError(f"store_calibration: key must be a str, not {type(key).__name__}")
+    problem = _entry_problem(value)
+    if problem is not None:
+        raise ValueError(f"store_calibration: calibration for key {key} unusable: {problem}")
+    path = cache_file() if path is None else os.fspath(path)
+    try:
+        with FileLock(path + ".lock", timeout=LOCK_TIMEOUT_S):
+            try:
+                data = _read_cache(path)
+            except _DamagedCacheError as e:
+                aside = _move_aside(path)
+                warnings.warn(f"calibration cache {path} is damaged ({e}): moved aside to "
+                              f"{aside} and rebuilt", CalibrationCacheWarning, stacklevel=2)
+                data = {}
+            if key in data and _entry_problem(data[key]) is None:
+                return data[key]
+            data[key] = value
+            write_json_atomic(path, data)
+    except OSError as e:
+        _unsaved[(path, key)] = value
+        if path not in _warned_unwritable:
+            _warned_unwritable.add(path)
+            warnings.warn(f"calibration cache {path} cannot be read or written "
+                          f"({type(e).__name__}: {e}); keeping calibrations in memory for this "
+                          "process only", CalibrationCacheWarning, stacklevel=2)
+    return value
 
 
 def calibrate_P(cfg, make_pump: Callable, periods: float | None = None,
@@ -114,12 +236,13 @@ def _next_trial(hist: list, A: float, amp: float) -> float:
 
 
 def load_or_calibrate_P(cfg, make_pump: Callable) -> float:
-    """P for this configuration from the calibration cache, calibrating (and storing) it on
-    first use."""
+    """P for this configuration from the calibration cache, calibrating (and storing, see
+    ``store_calibration``) it on first use. Calibrating runs outside the cache lock; an entry
+    another process stored meanwhile wins."""
     key = calibration_key(cfg)
-    known = _load_cache()
-    if key in known:
-        return float(known[key]["P"])
+    path = cache_file()
+    known = _cached(path, key)
+    if known is not None:
+        return float(known["P"])
     res = calibrate_P(cfg, make_pump)
-    _store(key, res)
-    return float(res["P"])
+    return float(store_calibration(key, res, path)["P"])

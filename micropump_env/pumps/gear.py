@@ -16,10 +16,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.fcm import ContactLaw, FCMSimulation, Particles
+from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
 from solvers.sem import NavierStokes, lobed_mesh
 
-from .base import Pump, shared_operators
+from .base import Pump, check_choice, check_int, check_real, shared_operators
 
 GEAR_PRESETS = {
     "reduced": {"N": 4, "h1": 2.0, "lobe_columns": 4, "layers": 4, "layers_x3": 2,
@@ -57,6 +57,48 @@ class GearConfig:
     def omega(self) -> float:
         return 2 * np.pi / self.period
 
+    def resolved(self) -> GearConfig:
+        """A copy with the preset's N, steps per period and the default spring filled in and
+        every value checked (ValueError naming the parameter and its allowed range)."""
+        check_choice("preset", self.preset, tuple(GEAR_PRESETS))
+        check_choice("dipole", self.dipole, DIPOLES)
+        p = GEAR_PRESETS[self.preset]
+        out = GearConfig(**asdict(self))
+        for name, what, unit in (("L1", "the channel length", "um"),
+                                 ("W2", "the channel width in x2", "um"),
+                                 ("W3", "the channel width in x3", "um"),
+                                 ("R", "the lobe radius", "um"), ("a", "the particle radius", "um"),
+                                 ("arm", "the orbit radius", "um"),
+                                 ("period", "the drive period", "s"),
+                                 ("nu", "the kinematic viscosity", "um^2/s")):
+            setattr(out, name, check_real(name, getattr(self, name), what, 0, strict=True,
+                                          unit=unit))
+        out.yc = check_real("yc", self.yc, "the lobe centre offset", unit="um")
+        out.phase_offset = check_real("phase_offset", self.phase_offset,
+                                      "the phase of the lower pair", unit="rad")
+        bad = (f"directions={self.directions!r}: must be two finite numbers (the rotation "
+               "sense of the upper and lower pair, e.g. (1.0, -1.0))")
+        if isinstance(self.directions, str | bytes | dict):
+            raise ValueError(bad)
+        try:
+            values = tuple(self.directions)
+            if len(values) != 2:
+                raise ValueError(bad)
+            out.directions = tuple(check_real("directions", v, "a direction") for v in values)
+        except (TypeError, ValueError):
+            raise ValueError(bad) from None
+        out.N = check_int("N", p["N"] if self.N is None else self.N, 2, "the polynomial order")
+        out.steps_per_period = check_int(
+            "steps_per_period", p["steps_per_period"] if self.steps_per_period is None
+            else self.steps_per_period, 1, "the number of fluid steps per drive period")
+        drag = 6 * np.pi * out.nu * out.a
+        out.spring = check_real("spring", self.spring, "the orbit-tracking spring", 0,
+                                unit="um^3/s^2, force per um",
+                                none_means=f"for 6 pi mu a * {ORBIT_SPRING_FACTOR:g} omega")
+        if out.spring is None:
+            out.spring = float(drag * ORBIT_SPRING_FACTOR * out.omega)
+        return out
+
 
 class GearPump(Pump):
     """Two counter-rotating particle pairs in the lobed channel; records Q(t) and the orbit
@@ -66,17 +108,10 @@ class GearPump(Pump):
         cfg = config or GearConfig()
         if overrides:
             cfg = GearConfig(**{**asdict(cfg), **overrides})
-        if cfg.preset not in GEAR_PRESETS:
-            raise ValueError(f"preset={cfg.preset!r}: must be one of {sorted(GEAR_PRESETS)}")
-        for name in ("L1", "W2", "W3", "R", "a", "arm", "period", "nu"):
-            v = getattr(cfg, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name}={v!r}: must be > 0")
+        self.cfg = cfg = cfg.resolved()
         p = GEAR_PRESETS[cfg.preset]
-        self.cfg = cfg
-        N = int(p["N"] if cfg.N is None else cfg.N)
-        self.steps_per_period = int(p["steps_per_period"] if cfg.steps_per_period is None
-                                    else cfg.steps_per_period)
+        N = cfg.N
+        self.steps_per_period = cfg.steps_per_period
         xc = cfg.L1 / 2
         self.centres = np.array([[xc, cfg.yc, 0.0], [xc, -cfg.yc, 0.0]])
         cav = ((xc, cfg.yc, cfg.R), (xc, -cfg.yc, cfg.R))
@@ -86,8 +121,7 @@ class GearPump(Pump):
                                                             p["layers"], p["layers_x3"]))
         self.dt = cfg.period / self.steps_per_period
         drag = 6 * np.pi * cfg.nu * cfg.a
-        self.spring = (drag * ORBIT_SPRING_FACTOR * cfg.omega if cfg.spring is None
-                       else float(cfg.spring))
+        self.spring = cfg.spring
         self.drag = drag
         self.reset()
 

@@ -17,10 +17,10 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.fcm import ContactLaw, FCMSimulation, Particles
-from solvers.sem import NavierStokes, box_mesh
+from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
+from solvers.sem import SCHEMES, NavierStokes, box_mesh
 
-from .base import Pump, shared_operators
+from .base import Pump, check_choice, check_int, check_real, shared_operators
 from .calibration import load_or_calibrate_P
 
 PERISTALTIC_CASES = {
@@ -84,47 +84,96 @@ class PeristalticConfig:
     hold_rotation: bool = False  # restoring torques (eq. 9) keep the particles from turning
 
     def resolved(self) -> PeristalticConfig:
-        """A copy with every default filled in and every value checked."""
-        if self.case not in PERISTALTIC_CASES:
+        """A copy with every default filled in and every value checked (ValueError naming the
+        parameter and its allowed range)."""
+        if not (isinstance(self.case, str) and self.case in PERISTALTIC_CASES):
             raise unknown_case(self.case)
-        if self.preset not in PRESETS:
-            raise ValueError(f"preset={self.preset!r}: must be one of {sorted(PRESETS)}")
-        if self.hold not in HOLDS:
-            raise ValueError(f"hold={self.hold!r}: must be one of {HOLDS}")
+        check_choice("preset", self.preset, tuple(PRESETS))
+        check_choice("hold", self.hold, HOLDS)
+        check_choice("scheme", self.scheme, SCHEMES,
+                     default=f"quasi_steady when omega a^2 / nu < {QUASI_STEADY_WOMERSLEY:g}, "
+                             "else projection")
+        check_choice("dipole", self.dipole, DIPOLES)
+        if not isinstance(self.hold_rotation, bool | np.bool_):
+            raise ValueError(f"hold_rotation={self.hold_rotation!r}: must be True or False")
         c = PERISTALTIC_CASES[self.case]
         p = PRESETS[self.preset]
         out = PeristalticConfig(**asdict(self))
-        out.omega = float(c["omega"] if self.omega is None else self.omega)
-        out.nu = float(c["nu"] if self.nu is None else self.nu)
-        for name in ("omega", "nu", "L1", "W2", "W3", "a", "A"):
-            v = getattr(out, name)
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name}={v!r}: must be > 0")
-        if int(out.n_particles) != out.n_particles or out.n_particles < 1:
-            raise ValueError(f"n_particles={out.n_particles!r}: must be an integer >= 1")
+        out.hold_rotation = bool(self.hold_rotation)
+        out.omega = check_real("omega", c["omega"] if self.omega is None else self.omega,
+                               "the drive frequency", 0, strict=True, unit="rad/s")
+        out.nu = check_real("nu", c["nu"] if self.nu is None else self.nu,
+                            "the kinematic viscosity", 0, strict=True, unit="um^2/s")
+        for name, what in (("L1", "the channel length"), ("W2", "the channel width in x2"),
+                           ("W3", "the channel width in x3"), ("a", "the particle radius"),
+                           ("A", "the target amplitude")):
+            setattr(out, name, check_real(name, getattr(out, name), what, 0, strict=True,
+                                          unit="um"))
+        out.P = check_real("P", self.P, "the drive amplitude", 0, strict=True, unit="um^4/s^2",
+                           none_means="to calibrate it")
+        out.n_particles = check_int("n_particles", self.n_particles, 1, "the particle count")
         if out.L1 / out.n_particles < 2 * out.a:
             raise ValueError(f"n_particles={out.n_particles}: stations {out.L1 / out.n_particles}"
                              f" um apart cannot hold particles of radius {out.a}")
-        out.elements = tuple(p["elements"] if self.elements is None else self.elements)
-        out.N = int(p["N"] if self.N is None else self.N)
+        out.elements = self._elements(p)
+        out.N = check_int("N", p["N"] if self.N is None else self.N, 2, "the polynomial order")
         if out.scheme is None:
             out.scheme = ("quasi_steady" if out.womersley < QUASI_STEADY_WOMERSLEY
                           else "projection")
         out.steps_per_period = self._steps_per_period(out, p)
-        if out.phases is None:
-            out.phases = tuple(float(i * np.pi / 2) for i in range(out.n_particles))
-        if len(out.phases) != out.n_particles:
-            raise ValueError(f"phases: need {out.n_particles} values, got {len(out.phases)}")
+        out.phases = self._phases(out.n_particles)
         drag = 6 * np.pi * out.nu * out.a
-        out.trap_k = float(drag * TRAP_STIFFNESS_FACTOR * out.omega if self.trap_k is None
-                           else self.trap_k)
-        out.contact_force = float(drag * CONTACT_FACTOR * out.A * out.omega
-                                  if self.contact_force is None else self.contact_force)
+        out.trap_k = check_real("trap_k", self.trap_k, "the trap stiffness", 0,
+                                unit="um^3/s^2, force per um",
+                                none_means=f"for 6 pi mu a * {TRAP_STIFFNESS_FACTOR:g} omega")
+        if out.trap_k is None:
+            out.trap_k = float(drag * TRAP_STIFFNESS_FACTOR * out.omega)
+        out.contact_force = check_real("contact_force", self.contact_force,
+                                       "the contact force", 0, unit="um^4/s^2",
+                                       none_means=f"for 6 pi mu a * {CONTACT_FACTOR:g} A omega")
+        if out.contact_force is None:
+            out.contact_force = float(drag * CONTACT_FACTOR * out.A * out.omega)
         return out
+
+    def _elements(self, preset: dict) -> tuple:
+        if self.elements is None:
+            return tuple(preset["elements"])
+        bad = ValueError(f"elements={self.elements!r}: must be three integers >= 1 (elements "
+                         "along x1, x2, x3), or None for the preset's")
+        if isinstance(self.elements, str | bytes | dict):
+            raise bad
+        try:
+            values = tuple(self.elements)
+        except TypeError:
+            raise bad from None
+        if len(values) != 3:
+            raise bad
+        try:
+            return tuple(check_int("elements", v, 1, "an element count") for v in values)
+        except ValueError:
+            raise bad from None
+
+    def _phases(self, n: int) -> tuple:
+        if self.phases is None:
+            return tuple(float(i * np.pi / 2) for i in range(n))
+        bad = f"phases={self.phases!r}: need {n} finite numbers (rad, one per particle)"
+        if isinstance(self.phases, str | bytes | dict):
+            raise ValueError(bad)
+        try:
+            values = tuple(self.phases)
+        except TypeError:
+            raise ValueError(bad) from None
+        if len(values) != n:
+            raise ValueError(f"{bad}, got {len(values)}")
+        try:
+            return tuple(check_real("phases", v, "a phase", unit="rad") for v in values)
+        except ValueError:
+            raise ValueError(bad) from None
 
     def _steps_per_period(self, out: PeristalticConfig, preset: dict) -> int:
         if self.steps_per_period is not None:
-            return int(self.steps_per_period)
+            return check_int("steps_per_period", self.steps_per_period, 1,
+                             "the number of fluid steps per drive period")
         # the CFL number per period is set by A/h, not by omega, but inertia sharpens the flow
         # around the particles; quasi-steady Stokes has no CFL limit
         factor = INERTIAL_STEP_FACTOR if out.inertial else 1

@@ -88,15 +88,20 @@ class FCM:
         return gaussian_1d(x, np.ascontiguousarray(c, dtype=float),
                            np.ascontiguousarray(s, dtype=float), self.period[d], self.images[d])
 
-    def envelopes(self, Y: np.ndarray, a: np.ndarray) -> Envelopes:
-        """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
+    def envelope_factors(self, Y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The weighted, assembled plane (n2, 4 Np) and line (4 Np, nz) factors of particles
+        at Y (Np, 3) with radii a (Np,), in the layout of ``envelope_factors_unique``."""
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
-        A, Bc = envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
+        return envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
                                        self.z, self.wz, Y, np.ascontiguousarray(s1),
                                        np.ascontiguousarray(s2), self._period, self._images,
                                        self._l2f, self._n2, self._lz2f, self._nz)
-        n = Y.shape[0]
+
+    def envelopes(self, Y: np.ndarray, a: np.ndarray) -> Envelopes:
+        """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
+        A, Bc = self.envelope_factors(Y, a)
+        n = np.shape(Y)[0]
         return Envelopes(A1=A[:, :n], A2x=A[:, n:2 * n], A2y=A[:, 2 * n:3 * n], A2=A[:, 3 * n:],
                          B1=Bc[:n].T, B2=Bc[n:2 * n].T, B2z=Bc[3 * n:].T, Acat=A, Bcat=Bc)
 

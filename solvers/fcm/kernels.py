@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, fastmath=False)
@@ -179,16 +179,14 @@ def plane_wall_distance(Y: np.ndarray, axes: np.ndarray, pos: np.ndarray, sign: 
 
 
 @njit(cache=True)
-def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k: np.ndarray,
-                     trap_mask: np.ndarray, period: np.ndarray, contact: bool, F_c: float,
-                     xi: float, bonded: np.ndarray, d: np.ndarray, nrm: np.ndarray
-                     ) -> np.ndarray:
-    """Trap springs plus particle-particle and particle-wall contact forces in one pass (the
-    laws of ``solvers.fcm.forces``); ``d``, ``nrm``: wall distances and inward normals."""
+def _trap_and_contact_into(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
+                           trap_k: np.ndarray, trap_mask: np.ndarray, period: np.ndarray,
+                           contact: bool, F_c: float, xi: float, bonded: np.ndarray,
+                           d: np.ndarray, nrm: np.ndarray, F: np.ndarray) -> None:
     n = Y.shape[0]
-    F = np.zeros((n, 3))
     for i in range(n):
         for k in range(3):
+            F[i, k] = 0.0
             if trap_mask[i, k]:
                 F[i, k] -= trap_k[i] * minimum_image(Y[i, k] - stations[i, k], period[k])
     if contact:
@@ -199,4 +197,31 @@ def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k:
                 s = max((dc * dc - d[i] * d[i]) / (dc * dc - a[i] * a[i]), 0.0)
                 for k in range(3):
                     F[i, k] += F_c * s * s * nrm[i, k]
+
+
+@njit(cache=True)
+def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k: np.ndarray,
+                     trap_mask: np.ndarray, period: np.ndarray, contact: bool, F_c: float,
+                     xi: float, bonded: np.ndarray, d: np.ndarray, nrm: np.ndarray
+                     ) -> np.ndarray:
+    """Trap springs plus particle-particle and particle-wall contact forces in one pass (the
+    laws of ``solvers.fcm.forces``); ``d``, ``nrm``: wall distances and inward normals."""
+    F = np.empty((Y.shape[0], 3))
+    _trap_and_contact_into(Y, a, stations, trap_k, trap_mask, period, contact, F_c, xi,
+                           bonded, d, nrm, F)
+    return F
+
+
+@njit(cache=True, parallel=True)
+def trap_and_contact_batch(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
+                           trap_k: np.ndarray, trap_mask: np.ndarray, period: np.ndarray,
+                           contact: bool, F_c: float, xi: float, bonded: np.ndarray,
+                           d: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """``trap_and_contact`` of B particle sets of one configuration (Y, stations, nrm:
+    (B, Np, 3); d: (B, Np)), in parallel over the sets: (B, Np, 3)."""
+    nb = Y.shape[0]
+    F = np.empty(Y.shape)
+    for b in prange(nb):
+        _trap_and_contact_into(Y[b], a, stations[b], trap_k, trap_mask, period, contact, F_c,
+                               xi, bonded, d[b], nrm[b], F[b])
     return F

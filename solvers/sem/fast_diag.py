@@ -130,8 +130,11 @@ class PressureSolver:
         self.ops = ops
 
     def solve(self, g: np.ndarray) -> np.ndarray:
-        p = self._solve(g)
-        return p - np.sum(self.ops.mass_p * p) / self.ops.mass_p.sum()
+        """g: (np2, npz) or a stack (..., np2, npz) -> p of the same shape, zero mean."""
+        mass = self.ops.mass_p
+        p = self._solve(g.reshape(-1, *self.ops.shape_p))
+        p = p - np.sum(mass * p, axis=(-2, -1), keepdims=True) / mass.sum()
+        return p.reshape(g.shape)
 
     def apply(self, p: np.ndarray) -> np.ndarray:
         """E p."""
@@ -180,9 +183,9 @@ class BoxPressure(PressureSolver):
         self.Dinv = np.where(D == 0.0, 0.0, 1.0 / np.where(D == 0.0, 1.0, D))
 
     def _solve(self, g: np.ndarray) -> np.ndarray:
-        G = self.ops.to_kron(g)
-        w = kron3_apply(G[None], self.Yx, self.Yy, self.Yz)[0] * self.Dinv
-        q = kron3_apply(w[None], self.Yx.T, self.Yy.T, self.Yz.T)[0]
+        G = self.ops.to_kron(g)  # (m, npx, npy, npz)
+        w = kron3_apply(G, self.Yx, self.Yy, self.Yz) * self.Dinv
+        q = kron3_apply(w, self.Yx.T, self.Yy.T, self.Yz.T)
         return self.ops.from_kron(q)
 
 
@@ -249,6 +252,6 @@ class ExtrudedPressure(PressureSolver):
         self.modes = ModeSolver(o2.Ep, o2.Mp, mu, mu == 0.0)
 
     def _solve(self, g: np.ndarray) -> np.ndarray:
-        gt = (g @ self.Y).T[:, :, None]  # (modes, np2, 1)
-        w = self.modes.solve(gt)[:, :, 0]
-        return w.T @ self.Y.T
+        gt = (g @ self.Y).transpose(2, 1, 0)  # (modes, np2, m)
+        w = self.modes.solve(gt)
+        return w.transpose(2, 1, 0) @ self.Y.T

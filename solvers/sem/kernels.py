@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True)
-def advection(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
-              gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray
-              ) -> tuple[np.ndarray, float]:
-    """(u . grad) u at the GLL points of every element, and max(|u.grad r| + |u.grad s| +
-    |u.grad t|) for the CFL number. ``ul``: (3, E2, n1, n1, Kz, n1); metric (E2, n1, n1) with
-    d/dx1 = gxr d_r + gxs d_s, d/dx2 = gyr d_r + gys d_s; dtdz (Kz,)."""
+def _advection_into(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
+                    gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray, adv: np.ndarray
+                    ) -> float:
+    """(u . grad) u of one field into ``adv``; returns the largest reference-space speed."""
     _, E, n1, _, K, _ = ul.shape
-    adv = np.empty_like(ul)
     smax = 0.0
     for e in range(E):
         for k in range(K):
@@ -40,4 +37,30 @@ def advection(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
                                 ds += D[b, m] * ul[i, e, a, m, k, c]
                                 dt += D[c, m] * ul[i, e, a, b, k, m]
                             adv[i, e, a, b, k, c] = Ur * dr + Us * ds + Ut * dt
+    return smax
+
+
+@njit(cache=True)
+def advection(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
+              gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray
+              ) -> tuple[np.ndarray, float]:
+    """(u . grad) u at the GLL points of every element, and max(|u.grad r| + |u.grad s| +
+    |u.grad t|) for the CFL number. ``ul``: (3, E2, n1, n1, Kz, n1); metric (E2, n1, n1) with
+    d/dx1 = gxr d_r + gxs d_s, d/dx2 = gyr d_r + gys d_s; dtdz (Kz,)."""
+    adv = np.empty_like(ul)
+    smax = _advection_into(ul, D, gxr, gyr, gxs, gys, dtdz, adv)
+    return adv, smax
+
+
+@njit(cache=True, parallel=True)
+def advection_batch(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
+                    gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``advection`` of a batch of fields ``ul`` (B, 3, E2, n1, n1, Kz, n1), in parallel over
+    the batch: (B, 3, ...) and the largest reference-space speed of each field (B,)."""
+    nb = ul.shape[0]
+    adv = np.empty_like(ul)
+    smax = np.empty(nb)
+    for i in prange(nb):
+        smax[i] = _advection_into(ul[i], D, gxr, gyr, gxs, gys, dtdz, adv[i])
     return adv, smax

@@ -41,7 +41,8 @@ class SimulationBlowUpError(FloatingPointError):
     """The solution became non-finite."""
 
 
-def _operators(mesh_or_ops: ExtrudedMesh | Operators) -> Operators:
+def operators_for(mesh_or_ops: ExtrudedMesh | Operators) -> Operators:
+    """The operators of a mesh (built once per mesh object), or ``ops`` itself."""
     if isinstance(mesh_or_ops, Operators):
         return mesh_or_ops
     return _ops_cache(mesh_or_ops)
@@ -72,7 +73,7 @@ class NavierStokes:
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
-        self.ops = _operators(mesh)
+        self.ops = operators_for(mesh)
         self.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
         self.dt = _check_positive("dt", dt, "time step, s")
         if scheme not in SCHEMES:
@@ -210,7 +211,7 @@ def solve_stokes(mesh: ExtrudedMesh | Operators, nu: float,
                  load: np.ndarray | None = None, rtol: float = 1e-12
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Steady Stokes: -nu lap u + grad p = f, div u = 0. Returns (u, p)."""
-    ops = _operators(mesh)
+    ops = operators_for(mesh)
     F = ops.B[None] * np.asarray(forcing, dtype=float).reshape(3)[:, None, None]
     if body_force is not None:
         F = F + ops.assemble(np.asarray(body_force, dtype=float))

@@ -23,7 +23,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-from .kernels import advection
+from .kernels import advection, advection_batch
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
@@ -170,6 +170,13 @@ def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -
     return (Ax.T @ G.reshape(m, nx, -1)).reshape(m, Ax.shape[1], Ay.shape[1], Az.shape[1])
 
 
+def _sparse_left(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
+    """A @ X[k] for every k of a stack X (m, n, c), as one sparse product: (m, r, c)."""
+    m, n, c = X.shape
+    Y = A @ X.transpose(1, 0, 2).reshape(n, m * c)
+    return Y.reshape(A.shape[0], m, c).transpose(1, 0, 2)
+
+
 def _fingerprint(mesh: ExtrudedMesh) -> str:
     h = hashlib.sha1()
     m2, mz = mesh.mesh2d, mesh.meshz
@@ -233,15 +240,16 @@ class Operators:
         self._fz = (T(self.oz.Dw.T), T(self.oz.J.T), T(self.oz.Dw), T(self.oz.J))
 
     def to_kron(self, p: np.ndarray) -> np.ndarray:
-        """Pressure (np2, npz) in element order -> (npx, npy, npz) in tensor order (box
-        meshes)."""
+        """Pressure (..., np2, npz) in element order -> (..., npx, npy, npz) in tensor order
+        (box meshes)."""
         out = np.empty_like(p)
-        out[self.kron_index] = p
-        return out.reshape(self._pk)
+        out[..., self.kron_index, :] = p
+        return out.reshape(*p.shape[:-2], *self._pk)
 
     def from_kron(self, q: np.ndarray) -> np.ndarray:
         """The inverse of ``to_kron``."""
-        return q.reshape(self._pk[0] * self._pk[1], self._pk[2])[self.kron_index]
+        lead = q.shape[:-3]
+        return q.reshape(*lead, self._pk[0] * self._pk[1], self._pk[2])[..., self.kron_index, :]
 
     # -- basic algebra ---------------------------------------------------------------------
     def zeros_u(self) -> np.ndarray:
@@ -260,27 +268,37 @@ class Operators:
         return out.reshape(u.shape)
 
     def divergence(self, u: np.ndarray) -> np.ndarray:
-        """Weak divergence D u: ``(q_k, div u)`` for every pressure basis function."""
+        """Weak divergence D u: ``(q_k, div u)`` for every pressure basis function; ``u`` of
+        shape (3, n2, nz) or a stack (..., 3, n2, nz)."""
+        lead = u.shape[:-3]
         if self.tensor is not None:
             (DxT, JxT, _, _), (DyT, JyT, _, _), (DzT, JzT, _, _) = self._fx, self._fy, self._fz
-            U = u.reshape(3, *self._uk)
-            q = (kron3_apply(U[0:1], DxT, JyT, JzT) + kron3_apply(U[1:2], JxT, DyT, JzT)
-                 + kron3_apply(U[2:3], JxT, JyT, DzT))
-            return self.from_kron(q[0])
+            U = u.reshape(-1, 3, *self._uk)
+            q = (kron3_apply(U[:, 0], DxT, JyT, JzT) + kron3_apply(U[:, 1], JxT, DyT, JzT)
+                 + kron3_apply(U[:, 2], JxT, JyT, DzT))
+            return self.from_kron(q).reshape(*lead, *self.shape_p)
         o2, oz = self.o2, self.oz
-        return (o2.Dx @ u[0] + o2.Dy @ u[1]) @ oz.J.T + (o2.J @ u[2]) @ oz.Dw.T
+        U = u.reshape(-1, 3, *self.shape_u)
+        q = ((_sparse_left(o2.Dx, U[:, 0]) + _sparse_left(o2.Dy, U[:, 1])) @ oz.J.T
+             + _sparse_left(o2.J, U[:, 2]) @ oz.Dw.T)
+        return q.reshape(*lead, *self.shape_p)
 
     def divergence_T(self, p: np.ndarray) -> np.ndarray:
-        """D^T p: the weak pressure gradient, ``(p, div v)`` for every velocity basis v."""
+        """D^T p: the weak pressure gradient, ``(p, div v)`` for every velocity basis v; ``p``
+        of shape (np2, npz) or a stack (..., np2, npz)."""
+        lead = p.shape[:-2]
         if self.tensor is not None:
             (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
-            q = self.to_kron(p)[None]
-            g = np.concatenate([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
-                                kron3_apply(q, Jx, Jy, Dz)])
-            return g.reshape(3, *self.shape_u)
+            q = self.to_kron(p).reshape(-1, *self._pk)
+            g = np.stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
+                          kron3_apply(q, Jx, Jy, Dz)], axis=1)
+            return g.reshape(*lead, 3, *self.shape_u)
         o2, oz = self.o2, self.oz
-        pJ = p @ oz.J
-        return np.stack([o2.Dx.T @ pJ, o2.Dy.T @ pJ, o2.J.T @ (p @ oz.Dw)])
+        P = p.reshape(-1, *self.shape_p)
+        pJ = P @ oz.J
+        g = np.stack([_sparse_left(o2.Dx.T, pJ), _sparse_left(o2.Dy.T, pJ),
+                      _sparse_left(o2.J.T, P @ oz.Dw)], axis=1)
+        return g.reshape(*lead, 3, *self.shape_u)
 
     def pressure_operator(self, p: np.ndarray) -> np.ndarray:
         """E p with E = D B^-1 D^T = E2 (x) Mz + M2 (x) Ez (the PN-PN-2 pressure operator)."""
@@ -338,6 +356,12 @@ class Operators:
         |u.grad r| + |u.grad s| + |u.grad t| (for the CFL): the fused numba kernel."""
         m = self._metric_c
         return advection(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
+
+    def advection_batch(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``advection`` of a stack of local velocities (B, 3, E2, n1, n1, Kz, n1): (B, 3,
+        ...) and the largest reference-space speed of each (B,)."""
+        m = self._metric_c
+        return advection_batch(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
 
     def advection_local(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u . grad) u at the element GLL points for local velocity ``ul`` (3, E2, n1, n1, Kz,

@@ -1,0 +1,163 @@
+"""Throughput of the native batched vector environments against the single environment, on
+this machine: aggregate env steps per second for B = 1, 8, 32, 64 pumps stepped in lockstep
+(``gym.make_vec(id, num_envs=B)``), the single ``gym.make`` env in the same run, and
+``speedup_32`` = batched B = 32 aggregate / single env, for case II (reduced), case V
+(quasi-steady Stokes) and the gear pump; the quasi-steady Stokes step with the direct and the
+PCG solve; memory per pump; the floating-point rate of the batched fluid step against a
+measured matrix-multiply peak. Medians over repeats; random actions; compile and set-up time
+excluded.
+
+    python benchmarks/vector_env.py [--batches 1 8 32 64] [--steps 16] [--repeats 3]
+                                    [--cases II V gear] [--out FILE.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+from _common import emit, machine
+
+import micropump_env  # noqa: F401
+from solvers.sem import StokesSolver, box_mesh
+from solvers.sem.operators import Operators
+
+CASES = {"II": ("PeristalticPump-v0", {"case": "II"}),
+         "V": ("PeristalticPump-v0", {"case": "V"}),
+         "gear": ("GearPump-v0", {})}
+
+
+def _median_rate(step, n: int, repeats: int, per_call: int) -> float:
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            step()
+        rates.append(n * per_call / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
+def single_rate(env_id: str, kw: dict, steps: int, repeats: int) -> float:
+    env = gym.make(env_id, max_episode_steps=None, **kw)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    env.step(env.action_space.sample())  # compile
+    rate = _median_rate(lambda: env.step(env.action_space.sample()), steps, repeats, 1)
+    env.close()
+    return rate
+
+
+def batched_rate(env_id: str, kw: dict, B: int, steps: int, repeats: int) -> tuple[float, int]:
+    venv = gym.make_vec(env_id, num_envs=B, max_episode_steps=None, **kw)
+    venv.reset(seed=0)
+    venv.action_space.seed(0)
+    venv.step(venv.action_space.sample())
+    rate = _median_rate(lambda: venv.step(venv.action_space.sample()), steps, repeats, B)
+    pump = venv.unwrapped.pump
+    # every array the batched fluid and particles hold (state, histories), per pump
+    state_bytes = sum(v.nbytes for obj in (pump.ns, pump.sim) for v in vars(obj).values()
+                      if isinstance(v, np.ndarray))
+    venv.close()
+    return rate, int(state_bytes / B)
+
+
+def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
+    a, b = np.random.default_rng(0).standard_normal((2, n, n))
+    a @ b
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t0)
+    return 2 * n**3 / float(np.median(ts))
+
+
+def fluid_step_flops(ops: Operators, B: int) -> float:
+    """Floating-point operations of one batched projection step of B flows (the tensor
+    contractions of the fast-diagonalised solves, divergence and gradient, and the convection
+    kernel), counted from the operator sizes."""
+    nx, ny, nz = (o.n_free for o in (*ops.tensor, ops.oz))
+    px, py, pz = (o.n_p for o in (*ops.tensor, ops.oz))
+
+    def k3(m, a, b, c, ao, bo, co):  # kron3_apply of (m, a, b, c) to (m, ao, bo, co)
+        return 2 * m * (a * b * c * co + a * b * co * bo + a * bo * co * ao)
+
+    helm = 2 * k3(3 * B, nx, ny, nz, nx, ny, nz)
+    pres = 2 * k3(B, px, py, pz, px, py, pz)
+    div = 3 * k3(B, nx, ny, nz, px, py, pz)
+    grad = 2 * 3 * k3(B, px, py, pz, nx, ny, nz)
+    m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+    points = m2.E * mz.K * (ops.N + 1) ** 3
+    conv = B * points * (3 * 3 * 2 * (ops.N + 1) + 30)
+    return float(helm + pres + div + grad + conv)
+
+
+def quasi_steady_ms(repeats: int) -> dict:
+    ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
+    rng = np.random.default_rng(0)
+    F = rng.standard_normal((3, *ops.shape_u)) * ops.B
+    out = {}
+    for method in ("direct", "pcg"):
+        s = StokesSolver(ops, 1000.0, 0.0, method=method)
+        s.solve(F)
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            s.solve(F)
+            ts.append(time.perf_counter() - t0)
+        out[method] = 1e3 * float(np.median(ts))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32, 64])
+    ap.add_argument("--steps", type=int, default=16, help="env steps per repeat (batched)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--out", help="also write the JSON here")
+    args = ap.parse_args()
+    res: dict = {"machine": machine(), "preset": "reduced", "control_interval": "T/16",
+                 "steps": args.steps, "repeats": args.repeats, "cases": {}}
+    peak = matmul_peak()
+    res["matmul_peak_gflops"] = peak / 1e9
+    for name in args.cases:
+        env_id, kw = CASES[name]
+        single = single_rate(env_id, kw, max(4, args.steps // 2), args.repeats)
+        row: dict = {"env_id": env_id, "kwargs": kw, "single_steps_per_s": single,
+                     "batched_steps_per_s": {}, "state_bytes_per_pump": None}
+        for B in args.batches:
+            rate, mem = batched_rate(env_id, kw, B, args.steps, args.repeats)
+            row["batched_steps_per_s"][str(B)] = rate
+            row["state_bytes_per_pump"] = mem
+        if "32" in row["batched_steps_per_s"]:
+            row["speedup_32"] = row["batched_steps_per_s"]["32"] / single
+        res["cases"][name] = row
+    qs = quasi_steady_ms(args.repeats)
+    res["quasi_steady_step_ms"] = qs
+    res["quasi_steady_direct_speedup"] = qs["pcg"] / qs["direct"]
+    # the achieved rate of the batched fluid step (box mesh, B = 32)
+    from solvers.sem.batched import BatchNavierStokes
+
+    ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
+    B = 32
+    ns = BatchNavierStokes(ops, 1.0, 4 / 192, B)
+    load = np.random.default_rng(0).standard_normal((B, 3, *ops.shape_u)) * ops.B
+    ns.step(load)
+    ts = []
+    for _ in range(args.repeats * 3):
+        t0 = time.perf_counter()
+        ns.step(load)
+        ts.append(time.perf_counter() - t0)
+    t = float(np.median(ts))
+    flops = fluid_step_flops(ops, B)
+    res["fluid_step_B32_ms"] = 1e3 * t
+    res["fluid_step_B32_gflops"] = flops / t / 1e9
+    res["fluid_step_fraction_of_peak"] = flops / t / peak
+    emit(res, args.out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""What a pump environment observes and rewards, for one environment or a batch: the
+observation vector, the reward's flux and power terms, and the action check. Used by the
+single environments (``env.py``) and the batched vector environments (``vector.py``), so both
+compute the same numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def observe(Y: np.ndarray, reference: np.ndarray, V: np.ndarray, t: np.ndarray,
+            last_Q: np.ndarray, a: float, omega: float) -> np.ndarray:
+    """The observation of each pump: particle offsets from ``reference`` / a (Np x 3),
+    velocities / (a omega) (Np x 3), sin and cos of the drive phase omega t, and the last
+    interval's mean flux / (a^3 omega). Y, reference, V: (..., Np, 3); t, last_Q: (...).
+    Returns float32 (..., 6 Np + 3), non-finite entries as 0."""
+    lead = np.shape(t)
+    rel = (Y - reference) / a
+    vel = V / (a * omega)
+    ph = omega * np.asarray(t, dtype=float)
+    extra = np.stack([np.sin(ph), np.cos(ph), np.asarray(last_Q) / (a**3 * omega)], axis=-1)
+    obs = np.concatenate([rel.reshape(*lead, -1), vel.reshape(*lead, -1), extra], axis=-1)
+    return np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+
+
+def reward_terms(Q_mean: np.ndarray, power_mean: np.ndarray, direction: int, a3omega: float,
+                 fraction: float, power_cost: float, power_scale: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(flux term, power term) of the reward: direction x mean Q / (a^3 omega) x fraction, and
+    power_cost x mean power / power_scale x fraction (fraction = interval / period)."""
+    flux = direction * Q_mean / a3omega * fraction
+    power = power_cost * power_mean / power_scale * fraction
+    return flux, power
+
+
+def check_actions(action, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Actions as float64 of exactly ``shape`` (one env: (n,); a batch: (B, n)), clipped to
+    [-1, 1], and whether each (env) was clipped. ValueError for another shape (also one of the
+    same size, such as (n, 1)), a ragged sequence, a complex or non-numeric type, or NaN or
+    infinite values; bool and integer arrays of the right shape are taken as numbers."""
+    shape = tuple(shape)
+    expect = f"expected real numbers of shape {shape}, one per channel, in [-1, 1]"
+    try:
+        raw = np.asarray(action)
+    except (TypeError, ValueError) as exc:  # ragged sequences
+        raise ValueError(f"action {action!r}: not an array ({exc}); {expect}") from None
+    if raw.dtype.kind not in "biuf":  # complex, strings, objects, dates
+        raise ValueError(f"action {action!r}: dtype {raw.dtype} is not allowed; {expect}")
+    if raw.shape != shape:
+        raise ValueError(f"action of shape {raw.shape}: {expect}")
+    a = raw.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action {a}: NaN or infinite values are not allowed (range [-1, 1])")
+    clipped = np.clip(a, -1.0, 1.0)
+    was = (clipped != a).reshape(*shape[:-1], -1).any(axis=-1)
+    return clipped, was

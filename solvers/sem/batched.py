@@ -1,0 +1,184 @@
+"""Many flows on one mesh advanced in lockstep: the ``NavierStokes`` time stepper with a
+leading batch axis, for B independent problems of one configuration (mesh, nu, dt, scheme).
+
+Every operator and factorized solve acts on the whole stack at once (the fast-diagonalisation
+products and the sparse products take all B right-hand sides together, the convection kernel
+runs in parallel over the batch), so the fixed per-call cost of a small step is paid once for
+B flows. The arithmetic of each flow is that of ``NavierStokes``: a batched flow agrees with a
+single one step for step (bitwise where the products keep their order).
+
+Each flow keeps its own time, step count and BDF history, so flows can be restarted one at a
+time (``reset``). A flow that fails (non-finite load, CFL limit exceeded, non-finite result) is
+reported in the mask ``step`` returns, with its reason in ``reasons`` (the message the single
+stepper's exception would carry, prefixed with the exception's name), and restarted from rest;
+the others are untouched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .fast_diag import helmholtz_solver, pressure_solver
+from .mesh import ExtrudedMesh
+from .navier_stokes import BDF, SCHEMES, operators_for
+from .operators import Operators
+from .quadrature import element_basis
+from .stokes import StokesSolver
+
+
+class BatchNavierStokes:
+    """B flows, BDF/EXT time stepping in lockstep. ``u`` (B, 3, n2, nz) on the free velocity
+    nodes (um/s), ``p`` (B, np2, npz) on the Gauss points (um^2/s^2, rho = 1); ``t`` (B,) s."""
+
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
+                 forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
+        self.ops = operators_for(mesh)
+        if not (np.isfinite(nu) and nu > 0):
+            raise ValueError(f"nu={nu!r}: must be a finite number > 0 (kinematic viscosity, "
+                             "um^2/s)")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt={dt!r}: must be a finite number > 0 (time step, s)")
+        if int(batch) != batch or batch < 1:
+            raise ValueError(f"batch={batch!r}: must be an integer >= 1 (flows)")
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
+        if order not in BDF:
+            raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
+        if not (0 < cfl_max <= 2.0):
+            raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
+        self.nu, self.dt, self.B = float(nu), float(dt), int(batch)
+        self.scheme, self.order = scheme, int(order)
+        self.convection = bool(convection) and scheme != "quasi_steady"
+        self.cfl_max = float(cfl_max)
+        self.forcing = np.asarray(forcing, dtype=float).reshape(3)
+        if not np.all(np.isfinite(self.forcing)):
+            raise ValueError("forcing: must be finite (um/s^2)")
+        z = element_basis(self.ops.N)["z"]
+        self._dr_min = float(z[1] - z[0])
+        ops, B = self.ops, self.B
+        self.u = np.zeros((B, 3, *ops.shape_u))
+        self.p = np.zeros((B, *ops.shape_p))
+        self.t = np.zeros(B)
+        self.nstep = np.zeros(B, dtype=np.int64)
+        self.cfl = np.zeros(B)
+        self.reasons: list[str | None] = [None] * B
+        self._u_prev = np.zeros_like(self.u)
+        self._n_prev = np.zeros_like(self.u)
+        self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
+        self._stokes: dict[float, StokesSolver] = {}
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self, which: np.ndarray | None = None) -> None:
+        """Restart the flows ``which`` (a boolean mask or indices; default all) from rest."""
+        idx = np.arange(self.B) if which is None else np.asarray(which)
+        for arr in (self.u, self.p, self._u_prev, self._n_prev):
+            arr[idx] = 0.0
+        self.t[idx] = 0.0
+        self.nstep[idx] = 0
+        self.cfl[idx] = 0.0
+        self._n_hist[idx] = 0
+
+    def get_state(self, i: int) -> dict:
+        """A snapshot (copies) of flow ``i``, from which ``set_state(i, ...)`` continues."""
+        return {"u": self.u[i].copy(), "p": self.p[i].copy(), "t": float(self.t[i]),
+                "nstep": int(self.nstep[i]), "u_prev": self._u_prev[i].copy(),
+                "n_prev": self._n_prev[i].copy(), "n_hist": int(self._n_hist[i])}
+
+    def set_state(self, i: int, state: dict) -> None:
+        """Continue flow ``i`` from a ``get_state`` snapshot."""
+        self.u[i], self.p[i] = state["u"], state["p"]
+        self.t[i], self.nstep[i] = state["t"], state["nstep"]
+        self._u_prev[i], self._n_prev[i] = state["u_prev"], state["n_prev"]
+        self._n_hist[i] = state["n_hist"]
+
+    # -- stepping ---------------------------------------------------------------------------
+    def _stokes_solver(self, h2: float) -> StokesSolver:
+        s = self._stokes.get(h2)
+        if s is None:
+            s = StokesSolver(self.ops, self.nu, h2)
+            self._stokes[h2] = s
+        return s
+
+    def _fail(self, bad: np.ndarray, reason) -> None:
+        for i in np.nonzero(bad)[0]:
+            if self.reasons[i] is None:
+                self.reasons[i] = reason(i)
+
+    def step(self, load: np.ndarray | None = None) -> np.ndarray:
+        """Advance every flow one time step with the assembled loads ``load`` (B, 3, n2, nz),
+        acting at the new time level. Returns the mask (B,) of flows that failed in this step
+        (``reasons`` says why); they are restarted from rest."""
+        ops, B = self.ops, self.B
+        self.reasons = [None] * B
+        F = np.broadcast_to(ops.B[None] * self.forcing[:, None, None], self.u.shape)
+        if load is not None:
+            F = F + load
+        bad = ~np.isfinite(F).all(axis=(1, 2, 3))
+        self._fail(bad, lambda i: f"ValueError: step {self.nstep[i] + 1}: body force contains "
+                   "NaN or infinite values")
+        if bad.any():
+            F = np.where(bad[:, None, None, None], 0.0, F)
+        if self.scheme == "quasi_steady":
+            self.u, self.p = self._stokes_solver(0.0).solve(np.ascontiguousarray(F),
+                                                            p0=self.p)
+            return self._finish(bad)
+        k = np.minimum(self.order, self._n_hist + 1)  # BDF order of each flow
+        b0 = np.array([BDF[int(v)][0] for v in k])
+        c = np.array([[*BDF[int(v)][1], 0.0][:2] for v in k])  # (B, 2) BDF coefficients
+        e = np.array([[*BDF[int(v)][2], 0.0][:2] for v in k])  # (B, 2) extrapolation
+        x = (slice(None), None, None, None)
+        rhs = F + ops.B[None] * ((c[:, 0][x] * self.u + c[:, 1][x] * self._u_prev) / self.dt)
+        u_old = self.u
+        if self.convection:
+            adv, smax = ops.advection_batch(ops.to_local(self.u))
+            Nc = -ops.assemble(adv)
+            self.cfl = self.dt * smax / self._dr_min
+            over = self.cfl > self.cfl_max
+            self._fail(over, lambda i: (
+                f"CFLError: dt={self.dt:.4g} exceeds the convective stability limit at step "
+                f"{self.nstep[i] + 1} (t={self.t[i]:.4g}): CFL={self.cfl[i]:.3g} > cfl_max="
+                f"{self.cfl_max}; use dt <= {self.dt * self.cfl_max / self.cfl[i]:.3g}"))
+            bad |= over
+            rhs = rhs + (e[:, 0][x] * Nc + e[:, 1][x] * self._n_prev)
+            self._n_prev = Nc
+        h2 = b0 / self.dt
+        u_new = np.empty_like(self.u)
+        if self.scheme == "coupled":
+            p_new = np.empty_like(self.p)
+            for val in np.unique(h2):  # at most two groups: BDF1 (restarted) and BDF2
+                g = h2 == val
+                u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g],
+                                                                          p0=self.p[g])
+            self.p = p_new
+        else:
+            rhs = rhs + ops.divergence_T(self.p)
+            for val in np.unique(h2):
+                g = h2 == val
+                u_new[g] = helmholtz_solver(ops, self.nu, float(val)).solve(rhs[g])
+            dp = pressure_solver(ops).solve(-h2[:, None, None] * ops.divergence(u_new))
+            u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
+            self.p = self.p + dp
+        self._u_prev = u_old
+        self.u = u_new
+        self._n_hist = np.minimum(self._n_hist + 1, self.order - 1)
+        return self._finish(bad)
+
+    def _finish(self, bad: np.ndarray) -> np.ndarray:
+        self.nstep += 1
+        self.t += self.dt
+        blown = ~(np.isfinite(self.u).all(axis=(1, 2, 3)) & np.isfinite(self.p).all(axis=(1, 2)))
+        self._fail(blown & ~bad, lambda i: (
+            f"SimulationBlowUpError: the flow blew up at step {self.nstep[i]} "
+            f"(t={self.t[i]:.4g}): non-finite velocity or pressure (last CFL "
+            f"{self.cfl[i]:.3g}); reduce dt or the forcing"))
+        bad = bad | blown
+        if bad.any():
+            self.reset(bad)
+        return bad
+
+    def flux(self) -> np.ndarray:
+        """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
+        return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1

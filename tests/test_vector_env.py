@@ -1,0 +1,132 @@
+"""The native batched vector environments: agreement with single environments, Gymnasium's
+vector conventions, per-pump failures, and the vectorization modes."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+import micropump_env  # noqa: F401
+from micropump_env.vector import INFO_KEYS
+
+# drive amplitudes given, so no test waits for a calibration
+KW = {"PeristalticPump-v0": {"case": "II", "P": 376.6}, "GearPump-v0": {}}
+
+
+def _run_pair(env_id: str, kw: dict, B: int, steps: int, seed: int = 3):
+    venv = gym.make_vec(env_id, num_envs=B, **kw)
+    singles = [gym.make(env_id, **kw) for _ in range(B)]
+    obs_b, _ = venv.reset(seed=seed)
+    obs_s = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)])
+    rng = np.random.default_rng(seed)
+    out = {"obs": [(obs_b, obs_s)], "rew": [], "Q": []}
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+        ob, rb, tb, trb, ib = venv.step(a)
+        res = [e.step(a[i]) for i, e in enumerate(singles)]
+        out["obs"].append((ob, np.stack([r[0] for r in res])))
+        out["rew"].append((rb, np.array([r[1] for r in res])))
+        out["Q"].append((ib["Q"], np.stack([r[4]["Q"] for r in res])))
+        assert not tb.any()
+        assert (trb == np.array([r[3] for r in res])).all()
+    venv.close()
+    return out
+
+
+def _rel(pairs):
+    num = max(float(np.abs(np.asarray(b, float) - np.asarray(s, float)).max()) for b, s in pairs)
+    den = max(float(np.abs(np.asarray(s, float)).max()) for _, s in pairs)
+    return num / den
+
+
+@pytest.mark.parametrize("env_id, kw, steps", [
+    ("PeristalticPump-v0", KW["PeristalticPump-v0"], 64),  # a full episode
+    ("PeristalticPump-v0", {"case": "V", "P": 4.0e5}, 24),  # quasi-steady Stokes
+    ("GearPump-v0", KW["GearPump-v0"], 16),
+])
+def test_batched_agrees_with_single_envs(env_id, kw, steps):
+    out = _run_pair(env_id, kw, 2, steps)
+    assert _rel(out["obs"]) < 1e-6  # float32 observations
+    assert _rel(out["rew"]) < 1e-10
+    assert _rel(out["Q"]) < 1e-10
+
+
+def test_vector_conventions_spaces_seeding_infos_autoreset():
+    B = 4
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=B, max_episode_steps=3,
+                        **KW["PeristalticPump-v0"])
+    single = gym.make("PeristalticPump-v0", **KW["PeristalticPump-v0"])
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert venv.single_action_space == single.action_space
+    assert venv.action_space == batch_space(single.action_space, B)
+    assert venv.observation_space == batch_space(single.observation_space, B)
+    obs, info = venv.reset(seed=11)
+    assert obs in venv.observation_space
+    # reset(seed=s) seeds sub-environment i with s + i
+    np.testing.assert_array_equal(obs[2], single.reset(seed=13)[0])
+    keys = None
+    for k in range(5):
+        obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
+        assert obs.shape == (B, *single.observation_space.shape) and rew.shape == (B,)
+        assert set(info) == (keys or set(info)) and info["Q"].shape == (B, single.unwrapped.n_sub)
+        keys = set(info)
+        assert all(info["_" + key].shape == (B,) for key in INFO_KEYS)
+        if k == 2:
+            assert trunc.all() and not term.any()  # the horizon
+        if k == 3:  # next-step autoreset: the step after the horizon resets, reward 0
+            assert (rew == 0).all() and not trunc.any() and not info["_Q"].any()
+    venv.close()
+
+
+def test_reset_mask_resets_only_those_envs():
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **KW["PeristalticPump-v0"])
+    venv.reset(seed=0)
+    obs, *_ = venv.step(np.zeros(venv.action_space.shape, np.float32))
+    obs2, info = venv.reset(options={"reset_mask": np.array([True, False])})
+    assert (obs2[1] == obs[1]).all() and not (obs2[0] == obs[0]).all()
+    assert info["_t"].tolist() == [True, False]
+    with pytest.raises(ValueError, match="not supported"):
+        venv.reset(options={"what": 1})
+
+
+def test_same_step_autoreset_gives_final_obs():
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, max_episode_steps=2,
+                        autoreset_mode="SameStep", **KW["PeristalticPump-v0"])
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    venv.reset(seed=0)
+    a = np.zeros(venv.action_space.shape, np.float32)
+    venv.step(a)
+    obs, rew, term, trunc, info = venv.step(a)
+    assert trunc.all() and info["_final_obs"].all()
+    assert not np.allclose(info["final_obs"], obs)  # obs is already the reset one
+
+
+def test_one_failing_pump_ends_only_its_episode():
+    """A drive far beyond the force bound slams env 0's particles into the wall (CFL limit):
+    env 0 terminates with the reason, env 1 runs on unchanged."""
+    kw = dict(KW["PeristalticPump-v0"], force_bound=376.6 * 60)
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **kw)
+    ref = gym.make("PeristalticPump-v0", **kw)
+    venv.reset(seed=0)
+    ref.reset(seed=1)
+    calm = np.zeros(6, np.float32)
+    for _ in range(12):
+        a = np.stack([np.where(np.arange(6) % 2, 1.0, -1.0).astype(np.float32), calm])
+        obs, rew, term, trunc, info = venv.step(a)
+        r_obs, r_rew, *_ = ref.step(calm)
+        np.testing.assert_allclose(obs[1], r_obs, rtol=1e-6, atol=1e-7)
+        if term[0]:
+            break
+    assert term[0] and not term[1] and info["_reason"][0] and info["reason"][0]
+    assert np.isnan(info["Q"][0]).any() or info["reason"][0]
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_sync_and_async_still_work(mode):
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, vectorization_mode=mode,
+                        **KW["PeristalticPump-v0"])
+    venv.reset(seed=0)
+    obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
+    assert obs.shape == (2, 39) and rew.shape == (2,)
+    venv.close()
