@@ -148,8 +148,54 @@ class DriveObjective:
         env.close()
         return out
 
+    def episodes(self, xs: Sequence[np.ndarray]) -> list[dict]:
+        """``episode`` of every drive in ``xs`` at once: one batched vector environment
+        (``gym.make_vec``), all drives stepped in lockstep, each sub-environment reset with
+        this objective's seed (as ``episode`` resets its env)."""
+        import gymnasium as gym
+
+        import micropump_env  # noqa: F401
+
+        check_env_id(self.env_id)
+        xs = [np.asarray(x, dtype=float) for x in xs]
+        B = len(xs)
+        venv = gym.make_vec(self.env_id, num_envs=B, max_episode_steps=None,
+                            **self.env_kwargs)
+        base = venv.unwrapped
+        steps_per_period = int(round(base.period / base.control_interval))
+        n_steps = self.periods * steps_per_period
+        drive = self.drive()
+        policies = [OpenLoopPolicy(venv, drive, x) for x in xs]
+        venv.reset(seed=[self.seed] * B)
+        outs = [{"rewards": [], "power": [], "Q": [], "ok": True, "reason": "",
+                 "dt": base.pump.dt, "a3omega": base.a**3 * base.omega,
+                 "steps_per_period": steps_per_period} for _ in range(B)]
+        live = np.ones(B, dtype=bool)
+        for _ in range(n_steps):
+            act = np.stack([pol() for pol in policies]).astype(np.float32)
+            _, r, term, _, info = venv.step(act)
+            for b in np.nonzero(live)[0]:
+                o = outs[b]
+                o["rewards"].append(float(r[b]))
+                o["power"].append(float(info["power"][b]))
+                q = info["Q"][b]
+                o["Q"].extend(q[np.isfinite(q)].tolist())
+                if term[b]:
+                    o["ok"], o["reason"] = False, str(info["reason"][b])
+                    live[b] = False
+            if not live.any():
+                break
+        venv.close()
+        return outs
+
+    def batch(self, xs: Sequence[np.ndarray]) -> list[dict]:
+        """The objective of every drive in ``xs``, evaluated as one batch (``episodes``)."""
+        return [self._result(ep) for ep in self.episodes(xs)]
+
     def __call__(self, x: np.ndarray) -> dict:
-        ep = self.episode(x)
+        return self._result(self.episode(x))
+
+    def _result(self, ep: dict) -> dict:
         rewards, power, ok, reason = ep["rewards"], ep["power"], ep["ok"], ep["reason"]
         steps_per_period = ep["steps_per_period"]
         last = rewards[steps_per_period:]
@@ -161,6 +207,20 @@ class DriveObjective:
             out["within_power_budget"] = bool(over == 0.0)
             out["score"] = q - 10.0 * over * abs(q)
         return out
+
+
+class BatchedEvaluator:
+    """Evaluates a whole population as one batch of pumps stepped in lockstep (the objective's
+    ``batch``, e.g. ``DriveObjective.batch``); other functions run one after another."""
+
+    def map(self, fn: Callable, xs: Sequence) -> list:
+        xs = list(xs)
+        if hasattr(fn, "batch") and xs:
+            return list(fn.batch(xs))
+        return [fn(x) for x in xs]
+
+    def close(self) -> None:
+        pass
 
 
 class SerialEvaluator:
@@ -250,7 +310,7 @@ class DaskEvaluator:
             self.cluster.close()
 
 
-EVALUATORS = ("serial", "pool", "dask")
+EVALUATORS = ("serial", "pool", "dask", "batched")
 
 
 def make_evaluator(kind: str = "serial", workers: int = 2, scheduler: str | None = None):
@@ -261,4 +321,6 @@ def make_evaluator(kind: str = "serial", workers: int = 2, scheduler: str | None
         return PoolEvaluator(workers)
     if kind == "dask":
         return DaskEvaluator(scheduler, workers)
-    raise ValueError(f"evaluator={kind!r}: must be 'serial', 'pool' or 'dask'")
+    if kind == "batched":
+        return BatchedEvaluator()
+    raise ValueError(f"evaluator={kind!r}: must be one of {', '.join(EVALUATORS)}")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 
 @njit(cache=True, fastmath=False)
@@ -212,16 +212,17 @@ def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k:
     return F
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def trap_and_contact_batch(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
                            trap_k: np.ndarray, trap_mask: np.ndarray, period: np.ndarray,
                            contact: bool, F_c: float, xi: float, bonded: np.ndarray,
                            d: np.ndarray, nrm: np.ndarray) -> np.ndarray:
     """``trap_and_contact`` of B particle sets of one configuration (Y, stations, nrm:
-    (B, Np, 3); d: (B, Np)), in parallel over the sets: (B, Np, 3)."""
+    (B, Np, 3); d: (B, Np)): (B, Np, 3). Serial: a set is a few microseconds of work, less
+    than a thread hand-off."""
     nb = Y.shape[0]
     F = np.empty(Y.shape)
-    for b in prange(nb):
+    for b in range(nb):
         _trap_and_contact_into(Y[b], a, stations[b], trap_k, trap_mask, period, contact, F_c,
                                xi, bonded, d[b], nrm[b], F[b])
     return F

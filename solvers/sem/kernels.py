@@ -64,3 +64,33 @@ def advection_batch(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndar
     for i in prange(nb):
         smax[i] = _advection_into(ul[i], D, gxr, gyr, gxs, gys, dtdz, adv[i])
     return adv, smax
+
+
+@njit(cache=True)
+def gather_rows(f: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """out[m, i, :] = f[m, index[i], :], zero where index[i] < 0 (a wall node):
+    free-node values (m, n, c) to element nodes (m, len(index), c)."""
+    nm, _, nc = f.shape
+    out = np.zeros((nm, index.shape[0], nc))
+    for m in range(nm):
+        for i in range(index.shape[0]):
+            j = index[i]
+            if j >= 0:
+                for c in range(nc):
+                    out[m, i, c] = f[m, j, c]
+    return out
+
+
+@njit(cache=True)
+def scatter_add_rows(f: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
+    """out[m, index[i], :] += f[m, i, :] over i in increasing order, skipping index < 0:
+    element-node values (m, len(index), c) summed onto the free nodes (m, n, c)."""
+    nm, nl, nc = f.shape
+    out = np.zeros((nm, n, nc))
+    for m in range(nm):
+        for i in range(nl):
+            j = index[i]
+            if j >= 0:
+                for c in range(nc):
+                    out[m, j, c] += f[m, i, c]
+    return out

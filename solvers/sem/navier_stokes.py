@@ -217,4 +217,5 @@ def solve_stokes(mesh: ExtrudedMesh | Operators, nu: float,
         F = F + ops.assemble(np.asarray(body_force, dtype=float))
     if load is not None:
         F = F + load
-    return StokesSolver(ops, nu, 0.0, rtol=rtol).solve(F)
+    # a one-off solve: PCG, not the dense factor the quasi-steady stepper reuses
+    return StokesSolver(ops, nu, 0.0, rtol=rtol, method="pcg").solve(F)

@@ -23,7 +23,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-from .kernels import advection, advection_batch
+from .kernels import advection, advection_batch, gather_rows, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
@@ -207,6 +207,7 @@ class Operators:
         self.QzT = np.ascontiguousarray(self.Qz.T)
         self._nlz = self.Qz.shape[0]
         self.o2.QT = self.o2.Q.T.tocsr()
+        self._l2f2 = np.ascontiguousarray(mesh.mesh2d.l2f.ravel().astype(np.int64))
         self._setup_tensor()
         ext = (slice(None), slice(None), slice(None), None, None)
         J = m2.jac[ext]
@@ -316,10 +317,8 @@ class Operators:
         m2, mz, n1 = self.mesh.mesh2d, self.mesh.meshz, self.N + 1
         lead = f.shape[:-2]
         n2, nz = self.shape_u
-        g = f.reshape(-1, n2, nz) @ self.QzT  # (m, n2, nlz)
-        m = g.shape[0]
-        h = self.o2.Q @ g.transpose(1, 0, 2).reshape(n2, -1)  # (nl2, m * nlz)
-        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2)
+        g = np.ascontiguousarray(f.reshape(-1, n2, nz) @ self.QzT)  # (m, n2, nlz)
+        out = gather_rows(g, self._l2f2)  # (m, nl2, nlz)
         return out.reshape(*lead, m2.E, n1, n1, mz.K, n1)
 
     def assemble(self, f_local: np.ndarray, weighted: bool = True) -> np.ndarray:
@@ -328,11 +327,8 @@ class Operators:
         Kz, N+1)``."""
         lead = f_local.shape[:-5]
         g = f_local * self.mass_local if weighted else f_local
-        nl2 = self.o2.Q.shape[0]
-        g = g.reshape(-1, nl2, self._nlz)
-        m = g.shape[0]
-        h = self.o2.QT @ g.transpose(1, 0, 2).reshape(nl2, -1)  # (n2, m * nlz)
-        out = h.reshape(-1, m, self._nlz).transpose(1, 0, 2) @ self.Qz
+        g = np.ascontiguousarray(g.reshape(-1, self._l2f2.size, self._nlz))
+        out = scatter_add_rows(g, self._l2f2, self.shape_u[0]) @ self.Qz  # (m, n2, nz)
         return out.reshape(*lead, *self.shape_u)
 
     def gradient_local(self, f_local: np.ndarray) -> np.ndarray:
