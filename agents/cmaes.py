@@ -44,7 +44,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.io import write_atomic
+from solvers.io import user_interrupts, write_atomic
 
 MAGIC = "micropump-cmaes-checkpoint-v1"
 FAIL_PENALTY = 1e3  # the value pycma minimizes for a failed evaluation (NaN flux)
@@ -71,6 +71,14 @@ def load_checkpoint(path: str) -> dict:
     if not isinstance(state, dict) or state.get("magic") != MAGIC:
         raise CheckpointError(f"checkpoint {path!r}: not a micropump CMA-ES checkpoint")
     return state
+
+
+def check_new_run(out: str) -> None:
+    """FileExistsError unless ``out`` is free for a new run (no checkpoint, no result)."""
+    if (os.path.exists(os.path.join(out, "checkpoint.pkl"))
+            or os.path.exists(os.path.join(out, "best.json"))):
+        raise FileExistsError(f"{out!r} already holds a CMA-ES run: use --resume "
+                              "to continue it or another --out")
 
 
 def _fitness(score: float) -> float:
@@ -136,8 +144,13 @@ class CMAESRun:
         of parameter i is sigma * stds[i])."""
         if int(budget) != budget or budget <= 0:
             raise ValueError(f"budget={budget!r}: must be a positive number of evaluations")
-        if not (sigma0 > 0):
+        if not (sigma0 > 0 and math.isfinite(sigma0)):
             raise ValueError(f"sigma0={sigma0!r}: must be > 0")
+        if popsize is not None and (isinstance(popsize, bool) or int(popsize) != popsize
+                                    or popsize < 2):
+            raise ValueError(f"popsize={popsize!r}: must be an integer >= 2")
+        if isinstance(restarts, bool) or int(restarts) != restarts or restarts < 0:
+            raise ValueError(f"restarts={restarts!r}: must be an integer >= 0")
         if restart_mode not in RESTART_MODES:
             raise ValueError(f"restart_mode={restart_mode!r}: must be one of "
                              f"{', '.join(map(repr, RESTART_MODES))}")
@@ -247,7 +260,8 @@ class CMAESRun:
             i += 1
         todo = xs[i:][: max(0, self.budget - len(log))]
         if todo:
-            res = evaluator.map(self.objective, todo)
+            with user_interrupts():
+                res = evaluator.map(self.objective, todo)
             fits += [_fitness(s) for s in self._log(log, todo, res, fields)]
         key = "budget_large" if fields["regime"] == "large" else "budget_small"
         self._rs[key] += i + len(todo)
@@ -307,9 +321,7 @@ class CMAESRun:
 
     def _start(self) -> tuple:
         """A new run into an output folder that holds none."""
-        if os.path.exists(self.ckpt) or os.path.exists(os.path.join(self.out, "best.json")):
-            raise FileExistsError(f"{self.out!r} already holds a CMA-ES run: use --resume "
-                                  "to continue it or another --out")
+        check_new_run(self.out)
         os.makedirs(self.out, exist_ok=True)
         log, restart, self._pending, self._rs = [], 0, [], self._initial_state()
         es = self._new_es(0, self.x0, self._rs)

@@ -5,11 +5,14 @@ the fixed-seed objective, recorded and drawn."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 
 import numpy as np
 
-from .cmaes import CMAESRun, record_reported_drive
+from solvers.io import exclusive_folder
+
+from .cmaes import CMAESRun, check_new_run, load_checkpoint, record_reported_drive
 from .evaluators import DriveObjective, check_env_id, spins_pairs
 
 
@@ -28,13 +31,53 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
     (``best_over_baseline``: the ratio of the true, fixed-seed fluxes of the reported drive and
     of the paper's drive). ``power_budget``: a multiple of the baseline's mean power;
     ``noise``: every evaluation from a fresh random start, with pycma's noise handling (the
-    reported drive is then the search mean); ``scales``: per-parameter step scales."""
+    reported drive is then the search mean); ``scales``: per-parameter step scales. Holds
+    ``out`` locked (``solvers.io.exclusive_folder``) for the whole search; every option is
+    checked before anything is evaluated or written."""
     check_env_id(env_id)
-    if budget <= 0:
+    check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
+                  restarts=restarts, power_budget=power_budget)
+    with exclusive_folder(out):
+        if resume:
+            load_checkpoint(os.path.join(out, "checkpoint.pkl"))  # refused before any work
+        else:
+            check_new_run(out)
+        return _search(env_id, out, evaluator, budget, K, periods, preset, space, sigma0,
+                       popsize, restarts, restart_mode, power_budget, noise, scales, seed,
+                       resume, progress)
+
+
+def _is_int(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float, np.integer)) \
+        and math.isfinite(v) and int(v) == v
+
+
+def check_options(budget: int, K: int, periods: int, sigma0: float, popsize: int | None,
+                  restarts: int, power_budget: float | None) -> None:
+    """ValueError naming the command-line option of the first bad value."""
+    if not _is_int(budget) or budget <= 0:
         raise ValueError(f"--budget {budget}: must be a positive number of evaluations")
-    if power_budget is not None and not power_budget > 0:
-        raise ValueError(f"--power-budget {power_budget}: must be > 0 (a multiple of the "
-                         "baseline's mean power)")
+    if not _is_int(K) or K < 1:
+        raise ValueError(f"--K {K}: must be a positive number of harmonics")
+    if not _is_int(periods) or periods < 2:
+        raise ValueError(f"--periods {periods}: must be an integer >= 2 (the first is "
+                         "start-up)")
+    if not (math.isfinite(sigma0) and sigma0 > 0):
+        raise ValueError(f"--sigma0 {sigma0}: must be a finite number > 0")
+    if popsize is not None and (not _is_int(popsize) or popsize < 2):
+        raise ValueError(f"--popsize {popsize}: must be an integer >= 2 (CMA-ES ranks at "
+                         "least two candidates per generation)")
+    if not _is_int(restarts) or restarts < 0:
+        raise ValueError(f"--restarts {restarts}: must be an integer >= 0")
+    if power_budget is not None and not (math.isfinite(power_budget) and power_budget > 0):
+        raise ValueError(f"--power-budget {power_budget}: must be a finite number > 0 (a "
+                         "multiple of the baseline's mean power)")
+
+
+def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int, preset: str,
+            space: str, sigma0: float, popsize: int | None, restarts: int, restart_mode: str,
+            power_budget: float | None, noise: bool, scales: bool, seed: int, resume: bool,
+            progress: bool) -> dict:
     space = default_space(env_id) if space == "auto" else space
     exact = DriveObjective(env_id, {"preset": preset}, K=K, periods=periods, seed=seed,
                            space=space)

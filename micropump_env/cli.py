@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 # choices of the agents' options, named here so that the parser (and --help) needs no agent
 # import; tests/test_cli.py checks them against agents.cmaes, agents.waveforms, agents.evaluators
 RESTART_MODES = ("ipop", "bipop")
 SPACES = ("fourier", "wave")
-EVALUATORS = ("serial", "pool", "dask")
+EVALUATORS = ("serial", "pool", "dask", "batched")
 
 
 def _emit(out: dict, as_json: bool) -> None:
@@ -44,6 +45,13 @@ def _cmd_validate_table1(args: argparse.Namespace) -> int:
     out = run_table1(args.resolution, dipole=args.dipole, t_max=args.t_max,
                      progress=not args.json and sys.stderr.isatty())
     out.pop("history")
+    if not out["steady_state"]:
+        change = out["restoring_force_last_rel_change"]
+        print(f"micropump: warning: the held particles did not reach steady state by t = "
+              f"{out['t_end']:g} (largest relative change of drag and torque over the last "
+              f"time unit: {'unknown' if change is None else f'{change:.2e}'}, tolerance "
+              f"{out['rtol_steady']:g}): the forces below are not converged; raise --t-max",
+              file=sys.stderr)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -115,6 +123,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 def _evaluator(args: argparse.Namespace):
     from agents.evaluators import make_evaluator
 
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: must be a positive number of workers")
     return make_evaluator(args.evaluator, args.workers, args.scheduler)
 
 
@@ -144,17 +154,30 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from agents.sweep import parse_grid, run_sweep
+    from agents.sweep import check_grid, parse_grid, point_label, run_sweep
 
     grid = parse_grid(args.grid)
+    check_grid(args.env, grid)
     ev = _evaluator(args)
     try:
+        # in this process: the CSV grows point by point; in parallel: a batch per round of workers
         rows = run_sweep(args.env, grid, args.out, ev, periods=args.periods,
-                         base_kwargs={"preset": args.preset})
+                         base_kwargs={"preset": args.preset},
+                         batch=args.workers if args.evaluator in ("pool", "dask") else 1)
     finally:
         ev.close()
-    print(json.dumps({"csv": f"{args.out}/sweep.csv", "plot": f"{args.out}/sweep.png",
-                      "rows": rows}, indent=2))
+    plot = os.path.join(args.out, "sweep.png")
+    print(json.dumps({"csv": os.path.join(args.out, "sweep.csv"),
+                      "plot": plot if os.path.exists(plot) else None,
+                      "rows": [{k: None if isinstance(v, float) and v != v else v
+                                for k, v in r.items()} for r in rows]}, indent=2))
+    failed = [r for r in rows if not r["ok"]]
+    if failed:
+        names = list(grid)
+        print(f"micropump: error: {len(failed)} of {len(rows)} sweep points failed: "
+              + "; ".join(f"{point_label(r, names)} ({r['error']})" for r in failed)
+              + f"; every point is in {args.out}/sweep.csv", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -189,7 +212,8 @@ def _add_preset(p: argparse.ArgumentParser) -> None:
 
 def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--evaluator", default="serial", choices=list(EVALUATORS),
-                   help="where evaluations run (default serial)")
+                   help="where evaluations run: serial (default), pool (local processes), "
+                        "dask, or batched (a population stepped in lockstep in this process)")
     p.add_argument("--workers", type=int, default=2, help="pool / LocalCluster workers")
     p.add_argument("--scheduler", help="address of a running Dask scheduler (dask evaluator)")
 
@@ -354,12 +378,50 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _interrupted(args: argparse.Namespace) -> str:
+    """What an interrupted command leaves, in one line."""
+    out = getattr(args, "out", None)
+    if out and os.path.isdir(out) and any(not n.startswith(".") for n in os.listdir(out)):
+        more = (" (continue with --resume and the same arguments)"
+                if getattr(args, "method", None) == "cmaes" else "")
+        return f"micropump: interrupted; partial results in {out}{more}"
+    return "micropump: interrupted; no results written"
+
+
+def _one_line(msg: str) -> str:
+    return " ".join(line.strip() for line in msg.splitlines() if line.strip())
+
+
+def _os_error(exc: OSError) -> str:
+    """One line for a failed file operation, naming the path."""
+    if exc.filename is not None and exc.strerror:
+        where = exc.filename if exc.filename2 is None else f"{exc.filename} -> {exc.filename2}"
+        return f"{where}: {exc.strerror}"
+    return str(exc) or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the command of ``argv``; returns the exit status: 0, 2 for a refused input or an
+    unwritable output (one line on stderr, no traceback), 130 after Ctrl-C (what the command
+    finished is saved, and the line says where)."""
+    from solvers.io import is_interrupt
+
     args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or 0)
-    except (ValueError, KeyError, FileExistsError) as exc:
-        print(f"micropump: error: {exc}", file=sys.stderr)
+        try:
+            return int(args.func(args) or 0)
+        except SystemError as exc:  # Ctrl-C inside a numba kernel comes back as a SystemError
+            if is_interrupt(exc):
+                raise KeyboardInterrupt from exc
+            raise
+    except KeyboardInterrupt:
+        print(f"\n{_interrupted(args)}", file=sys.stderr)
+        return 130
+    except (ValueError, KeyError) as exc:
+        print(_one_line(f"micropump: error: {exc}"), file=sys.stderr)
+        return 2
+    except OSError as exc:  # a result in the way, an output folder below a file, read-only...
+        print(_one_line(f"micropump: error: {_os_error(exc)}"), file=sys.stderr)
         return 2
 
 

@@ -5,7 +5,10 @@ checkout or the home folder.
   temporary folder of the session;
 - numba's compiled kernels go to a folder under the system's temporary directory, shared by
   test sessions so that the kernels compile once (``NUMBA_CACHE_DIR``, set before numba loads);
-- no bytecode files are written.
+- no bytecode files are written;
+- BLAS runs single-threaded (``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS``): the tests start
+  worker processes of their own, and threaded BLAS on an oversubscribed 2-core machine ran the
+  solver tests many times slower.
 """
 
 import os
@@ -15,6 +18,8 @@ import tempfile
 import pytest
 
 sys.dont_write_bytecode = True
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(),
                                                       "micropump-env-tests-numba"))
 

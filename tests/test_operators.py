@@ -84,14 +84,20 @@ def test_flux_of_uniform_stream(box_ops):
     assert abs(Qs[0] - Qv) < 1e-12 * abs(Qv)
 
 
-def test_numba_advection_matches_numpy(lobed_ops):
+def test_numba_convective_load_matches_numpy(lobed_ops):
+    """The fused kernel (gather, convection, quadrature, scatter) against the numpy reference
+    of the convection term, assembled, for one field and for a stack."""
     ops = lobed_ops
     rng = np.random.default_rng(3)
-    ul = ops.to_local(rng.standard_normal((3, *ops.shape_u)))
-    adv, smax = ops.advection(ul)
+    u = rng.standard_normal((2, 3, *ops.shape_u))
+    ul = ops.to_local(u[0])
     ref, speed = ops.advection_local(ul)
-    assert np.abs(adv - ref).max() < 1e-10 * np.abs(ref).max()
+    Nc, smax = ops.convective_load(u[0])
+    assert np.abs(Nc + ops.assemble(ref)).max() < 1e-10 * np.abs(ops.assemble(ref)).max()
     assert abs(smax - speed.max()) < 1e-12 * smax
+    Ncb, smaxb = ops.convective_load(u)
+    assert np.array_equal(Ncb[0], Nc) and smaxb[0] == smax and smaxb.shape == (2,)
     # and against the gradient: (u . grad) u_i = u_j d_j u_i
     g = ops.gradient_local(ul)
-    assert np.abs(np.einsum("jeabkc,ijeabkc->ieabkc", ul, g) - adv).max() < 1e-9 * np.abs(adv).max()
+    adv = np.einsum("jeabkc,ijeabkc->ieabkc", ul, g)
+    assert np.abs(ops.assemble(adv) + Nc).max() < 1e-9 * np.abs(Nc).max()

@@ -130,3 +130,54 @@ def test_sync_and_async_still_work(mode):
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert obs.shape == (2, 39) and rew.shape == (2,)
     venv.close()
+
+
+def test_batched_cmaes_evaluator_matches_serial():
+    from agents.evaluators import BatchedEvaluator, DriveObjective, SerialEvaluator
+
+    obj = DriveObjective("PeristalticPump-v0", {"P": 376.6}, K=1, periods=2, space="wave")
+    x0 = obj.baseline()
+    lo, hi = obj.drive().bounds()
+    rng = np.random.default_rng(0)
+    xs = [x0] + [np.clip(x0 + 0.1 * rng.standard_normal(x0.size) * (hi - lo), lo, hi)
+                 for _ in range(2)]
+    serial = SerialEvaluator().map(obj, xs)
+    batched = BatchedEvaluator().map(obj, xs)
+    for s, b in zip(serial, batched):
+        assert abs(s["Q_over_a3omega"] - b["Q_over_a3omega"]) < 1e-10 * abs(s["Q_over_a3omega"])
+        assert abs(s["mean_power"] - b["mean_power"]) < 1e-10 * abs(s["mean_power"])
+
+
+def test_sb3_ppo_smoke_on_the_batched_env(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from agents.vec_env import make_batched_vec_env
+
+    vec = VecNormalize(make_batched_vec_env("PeristalticPump-v0", 4, seed=0,
+                                            env_kwargs={"P": 376.6, "max_episode_steps": 8}))
+    model = PPO("MlpPolicy", vec, n_steps=16, batch_size=32, n_epochs=1, seed=0)
+    model.learn(total_timesteps=128)
+    assert model.num_timesteps >= 128
+    assert len(model.ep_info_buffer) > 0  # episodes ended (horizon 8) and were counted
+    obs = vec.reset()
+    assert obs.shape == (4, 39)
+    vec.close()
+
+
+@pytest.mark.parametrize("mode", ["sync", "vector_entry_point"])
+def test_gear_failure_mid_interval_stacks(mode):
+    """A gear env reset with seed 7 under random actions from an action space seeded 7 meets a
+    CFL failure near step 61; its info still stacks (one Q entry per fluid step)."""
+    venv = gym.make_vec("GearPump-v0", num_envs=2, vectorization_mode=mode)
+    venv.reset(seed=7)
+    venv.action_space.seed(7)
+    n_sub = 32
+    for _ in range(64):
+        obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
+        assert info["Q"].shape == (2, n_sub) and np.isfinite(rew).all()
+        if term.any():
+            assert info["reason"][np.argmax(term)]
+            break
+    venv.close()

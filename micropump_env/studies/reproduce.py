@@ -9,13 +9,21 @@ import os
 
 import numpy as np
 
-from solvers.io import save_figure_atomic, write_atomic, write_json_atomic
+from solvers.io import (
+    exclusive_folder,
+    save_figure_atomic,
+    user_interrupts,
+    write_atomic,
+    write_json_atomic,
+)
 
-from ..pumps import PAPER_TABLE2, PeristalticConfig
-from .runs import run_gear, run_peristaltic
+from ..pumps import PAPER_TABLE2, PRESETS, PeristalticConfig
+from .runs import check_periods, run_gear, run_peristaltic
 
 WIDTHS = (4.0, 6.0, 8.0, 12.0, 16.0, 20.0)
 REPORT = "report.md"
+RESULTS = "results.json"
+PARTIAL = "partial.json"  # the studies an interrupted run finished
 
 
 def peristaltic_case(case: str, preset: str, periods: int = 4, **over) -> tuple[object, dict]:
@@ -50,25 +58,60 @@ class _Progress:
 def reproduce(preset: str = "reduced", out: str = "reproduce", vtk: bool = False,
               progress: bool = True, widths: tuple = WIDTHS, periods: int = 4) -> dict:
     """Run every study at ``preset`` and write ``report.md``, its figures, ``results.json`` and
-    (with ``vtk``) the final flow fields of case II and of the gear pump into ``out``."""
-    os.makedirs(out, exist_ok=True)
+    (with ``vtk``) the final flow fields of case II and of the gear pump into ``out``, which it
+    holds locked (``solvers.io.exclusive_folder``). Refuses, before computing anything, bad
+    arguments and a folder that already holds a report. On Ctrl-C the studies finished so far
+    go to ``partial.json`` before the KeyboardInterrupt goes on."""
+    periods = check_periods(periods)
+    if preset not in PRESETS:
+        raise ValueError(f"preset={preset!r}: must be one of {sorted(PRESETS)}")
+    widths = tuple(float(w) for w in widths)
+    if not widths or not all(np.isfinite(w) and w > 0 for w in widths):
+        raise ValueError(f"widths={widths!r}: need positive x3 widths")
+    with exclusive_folder(out):
+        held = [f for f in (REPORT, RESULTS) if os.path.exists(os.path.join(out, f))]
+        if held:
+            raise FileExistsError(f"{out!r} already holds a report ({', '.join(held)}): "
+                                  "choose another --out")
+        res: dict = {"preset": preset, "table2": []}
+        try:
+            with user_interrupts():
+                return _reproduce(res, preset, out, vtk, progress, widths, periods)
+        except KeyboardInterrupt:
+            if res["table2"]:
+                write_json_atomic(os.path.join(out, PARTIAL), {**_slim(res), "complete": False})
+            raise
+
+
+def _slim(res: dict) -> dict:
+    """``res`` as JSON, without the Q(t) histories."""
+    slim = json.loads(json.dumps(res, default=float))
+    for r in [*slim["table2"], *([slim["gear"]] if "gear" in slim else [])]:
+        r.pop("t", None)
+        r.pop("Q", None)
+    return slim
+
+
+def _reproduce(res: dict, preset: str, out: str, vtk: bool, progress: bool, widths: tuple,
+               periods: int) -> dict:
     bar = _Progress(len(PAPER_TABLE2) + 1 + len(widths) + 1, f"reproduce ({preset})", progress)
-    res: dict = {"preset": preset, "table2": []}
-    for case in PAPER_TABLE2:
-        pump, row = peristaltic_case(case, preset, periods)
-        if case == "II":
-            pump_II = pump
-        res["table2"].append(row)
+    try:
+        for case in PAPER_TABLE2:
+            pump, row = peristaltic_case(case, preset, periods)
+            if case == "II":
+                pump_II = pump
+            res["table2"].append(row)
+            bar.tick()
+        res["case_II_other_preset"] = _other_preset(preset, periods)
         bar.tick()
-    res["case_II_other_preset"] = _other_preset(preset, periods)
-    bar.tick()
-    res["width_study"] = []
-    for W3 in widths:
-        res["width_study"].append(_width_row(preset, periods, W3))
+        res["width_study"] = []
+        for W3 in widths:
+            res["width_study"].append(_width_row(preset, periods, W3))
+            bar.tick()
+        gear, res["gear"] = _gear(preset, periods)
         bar.tick()
-    gear, res["gear"] = _gear(preset, periods)
-    bar.tick()
-    bar.close()
+    finally:
+        bar.close()
     _figures(res, out)
     if vtk:
         from solvers.vtk import write_vtk
@@ -78,11 +121,10 @@ def reproduce(preset: str = "reduced", out: str = "reproduce", vtk: bool = False
         write_vtk(os.path.join(out, "gear.vtk"), gear.ops, gear.sim.ns.u,
                   title="gear pump, final field")
     _report(res, out)
-    slim = json.loads(json.dumps(res, default=float))
-    for r in [*slim["table2"], slim["gear"]]:
-        r.pop("t")
-        r.pop("Q")
-    write_json_atomic(os.path.join(out, "results.json"), slim)
+    slim = _slim(res)
+    write_json_atomic(os.path.join(out, RESULTS), slim)
+    if os.path.exists(os.path.join(out, PARTIAL)):
+        os.unlink(os.path.join(out, PARTIAL))
     return slim
 
 

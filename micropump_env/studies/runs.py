@@ -10,8 +10,10 @@ import numpy as np
 from ..pumps import GearPump, PeristalticConfig, PeristalticPump
 
 
-def _check_periods(periods: int) -> int:
-    if int(periods) != periods or periods < 2:
+def check_periods(periods: int) -> int:
+    """``periods`` as an int; ValueError unless it is an integer >= 2."""
+    if (isinstance(periods, bool) or not np.isfinite(periods) or int(periods) != periods
+            or periods < 2):
         raise ValueError(f"periods={periods!r}: need an integer >= 2 (the first is start-up)")
     return int(periods)
 
@@ -21,7 +23,7 @@ def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = F
     """Run the peristaltic pump for a period-mean flux (``cfg.averaging``: ``periods``, the
     first skipped; inertial case I: at least 12, averaged after the fourth) and summarize:
     Q/(a^3 omega), P, the measured and target amplitude (um), the periods run and averaged."""
-    periods = _check_periods(periods)
+    periods = check_periods(periods)
     t0 = time.perf_counter()
     pump = PeristalticPump(cfg)
     run, last = pump.cfg.averaging(periods)
@@ -45,7 +47,7 @@ def run_gear(preset: str = "reduced", periods: int = 3, **config) -> tuple[GearP
     """Run the gear pump with its baseline drive and summarize: the net Q/(a^3 omega) over all
     periods but the first, the peak |Q|, the largest deviation from the prescribed orbit (um)
     after the first period, and the mean flux of every period."""
-    periods = _check_periods(periods)
+    periods = check_periods(periods)
     t0 = time.perf_counter()
     g = GearPump(preset=preset, **config)
     g.run_periods(periods)

@@ -51,20 +51,30 @@ def run_table1(resolution: str = "default", dipole: str = "stresslet", t_max: fl
                ) -> dict:
     """March to steady state; returns the restoring forces and torques of both particles with
     their differences from the paper's FCM values (and, with ``profiles``, u1 along the lines of
-    the paper's Figures 2 and 3)."""
+    the paper's Figures 2 and 3). ``steady_state``: whether the march stopped because the drag
+    and torque of both particles changed by at most ``rtol_steady`` (relative) over the last
+    time unit, rather than at ``t_max``; ``restoring_force_last_rel_change``: that largest
+    relative change (None after a single time unit)."""
     if resolution not in RESOLUTIONS:
         raise ValueError(f"resolution={resolution!r}: must be one of {sorted(RESOLUTIONS)}")
+    if isinstance(t_max, bool) or not (np.isfinite(t_max) and t_max > 0):
+        raise ValueError(f"--t-max {t_max}: must be a finite time > 0 (s)")
+    if not (np.isfinite(rtol_steady) and rtol_steady > 0):
+        raise ValueError(f"rtol_steady={rtol_steady!r}: must be a finite number > 0")
     cfg = RESOLUTIONS[resolution]
     t0 = time.perf_counter()
     sim = _setup(cfg["N"], cfg["dt"], dipole)
     history = _march_to_steady(sim, cfg["dt"], t_max, rtol_steady, progress)
+    change = last_rel_change(history)
     ns, parts, mesh = sim.ns, sim.p, sim.mesh
     out = {"resolution": resolution, "N": cfg["N"], "dt": cfg["dt"], "dipole": dipole,
            "elements": mesh.n_elements, "velocity_unknowns": mesh.n_velocity,
            "gll_points_per_sigma2": gll_points_per_sigma2(mesh), "t_end": ns.t,
            "steps": ns.nstep, "stresslet_iterations": sim.timings.stresslet_iterations,
            "max_particle_speed": float(np.abs(sim.V).max()),
-           "wall_s": time.perf_counter() - t0, "torque_component": "x3"}
+           "wall_s": time.perf_counter() - t0, "torque_component": "x3",
+           "steady_state": bool(change is not None and change <= rtol_steady),
+           "restoring_force_last_rel_change": change, "rtol_steady": rtol_steady}
     for k, name in enumerate(("particle_1", "particle_2")):
         out[name] = _particle_summary(parts.F_restore[k], parts.T_restore[k], k, name)
     if profiles:
@@ -111,6 +121,23 @@ def _march_to_steady(sim: FCMSimulation, dt: float, t_max: float, rtol_steady: f
     if bar is not None:
         bar.close()
     return history
+
+
+def _steady_quantities(entry: dict) -> np.ndarray:
+    """The drag (x1 force) and x3 torque of both particles in a history entry."""
+    F, T = np.asarray(entry["F"]), np.asarray(entry["T"])
+    return np.concatenate([F[:, 0], T[:, 2]])
+
+
+def last_rel_change(history: list[dict]) -> float | None:
+    """The largest relative change of the drag and torque of the particles over the last time
+    unit of ``history``; None with fewer than two entries."""
+    if len(history) < 2:
+        return None
+    cur, prev = _steady_quantities(history[-1]), _steady_quantities(history[-2])
+    scale = np.maximum(np.abs(cur), np.finfo(float).tiny)
+    change = float(np.max(np.abs(cur - prev) / scale))
+    return change if np.isfinite(change) else None
 
 
 def _particle_summary(F: np.ndarray, T: np.ndarray, k: int, name: str) -> dict:

@@ -133,8 +133,7 @@ class BatchNavierStokes:
         rhs = F + ops.B[None] * ((c[:, 0][x] * self.u + c[:, 1][x] * self._u_prev) / self.dt)
         u_old = self.u
         if self.convection:
-            adv, smax = ops.advection_batch(ops.to_local(self.u))
-            Nc = -ops.assemble(adv)
+            Nc, smax = ops.convective_load(self.u)
             self.cfl = self.dt * smax / self._dr_min
             over = self.cfl > self.cfl_max
             self._fail(over, lambda i: (

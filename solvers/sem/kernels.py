@@ -3,67 +3,94 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 
 @njit(cache=True)
-def _advection_into(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
-                    gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray, adv: np.ndarray
-                    ) -> float:
-    """(u . grad) u of one field into ``adv``; returns the largest reference-space speed."""
-    _, E, n1, _, K, _ = ul.shape
+def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,
+                          gxr: np.ndarray, gyr: np.ndarray, gxs: np.ndarray, gys: np.ndarray,
+                          dtdz: np.ndarray, mass: np.ndarray, out: np.ndarray) -> float:
+    """-(assembled (u . grad) u) of one free-node field u (3, n2, nz) into ``out`` (same
+    shape); returns the largest reference-space speed. Element by element: the element's
+    nodes are gathered from the free nodes (zero on walls), the three reference derivatives
+    formed with unit-stride inner loops, the convection term weighted by the element
+    quadrature and summed back onto the free nodes, with no element-sized intermediate."""
+    E, n1 = gxr.shape[0], gxr.shape[1]
+    K = dtdz.shape[0]
+    U = np.empty((3, n1, n1, n1))
+    dr = np.empty((3, n1, n1, n1))
+    ds = np.empty((3, n1, n1, n1))
+    dt = np.empty((3, n1, n1, n1))
+    out[:] = 0.0
     smax = 0.0
     for e in range(E):
         for k in range(K):
             for a in range(n1):
                 for b in range(n1):
-                    Gxr, Gyr, Gxs, Gys = gxr[e, a, b], gyr[e, a, b], gxs[e, a, b], gys[e, a, b]
+                    j = l2f2[(e * n1 + a) * n1 + b]
                     for c in range(n1):
-                        u0 = ul[0, e, a, b, k, c]
-                        u1 = ul[1, e, a, b, k, c]
-                        u2 = ul[2, e, a, b, k, c]
+                        z = lz2f[k * n1 + c]
+                        for i in range(3):
+                            U[i, a, b, c] = u[i, j, z] if (j >= 0 and z >= 0) else 0.0
+            dr[:] = 0.0
+            ds[:] = 0.0
+            for i in range(3):
+                for a in range(n1):
+                    for m in range(n1):
+                        Dam = D[a, m]
+                        for b in range(n1):
+                            for c in range(n1):
+                                dr[i, a, b, c] += Dam * U[i, m, b, c]
+                    for b in range(n1):
+                        for m in range(n1):
+                            Dbm = D[b, m]
+                            for c in range(n1):
+                                ds[i, a, b, c] += Dbm * U[i, a, m, c]
+                        for c in range(n1):
+                            acc = 0.0
+                            for m in range(n1):
+                                acc += D[c, m] * U[i, a, b, m]
+                            dt[i, a, b, c] = acc
+            tz = dtdz[k]
+            for a in range(n1):
+                for b in range(n1):
+                    Gxr, Gyr, Gxs, Gys = gxr[e, a, b], gyr[e, a, b], gxs[e, a, b], gys[e, a, b]
+                    j = l2f2[(e * n1 + a) * n1 + b]
+                    for c in range(n1):
+                        u0 = U[0, a, b, c]
+                        u1 = U[1, a, b, c]
                         Ur = u0 * Gxr + u1 * Gyr
                         Us = u0 * Gxs + u1 * Gys
-                        Ut = u2 * dtdz[k]
+                        Ut = U[2, a, b, c] * tz
                         s = abs(Ur) + abs(Us) + abs(Ut)
                         if s > smax:
                             smax = s
-                        for i in range(3):
-                            dr = 0.0
-                            ds = 0.0
-                            dt = 0.0
-                            for m in range(n1):
-                                dr += D[a, m] * ul[i, e, m, b, k, c]
-                                ds += D[b, m] * ul[i, e, a, m, k, c]
-                                dt += D[c, m] * ul[i, e, a, b, k, m]
-                            adv[i, e, a, b, k, c] = Ur * dr + Us * ds + Ut * dt
+                        z = lz2f[k * n1 + c]
+                        if j >= 0 and z >= 0:
+                            w = mass[e, a, b, k, c]
+                            for i in range(3):
+                                out[i, j, z] -= (Ur * dr[i, a, b, c] + Us * ds[i, a, b, c]
+                                                 + Ut * dt[i, a, b, c]) * w
     return smax
 
 
 @njit(cache=True)
-def advection(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
-              gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray
-              ) -> tuple[np.ndarray, float]:
-    """(u . grad) u at the GLL points of every element, and max(|u.grad r| + |u.grad s| +
-    |u.grad t|) for the CFL number. ``ul``: (3, E2, n1, n1, Kz, n1); metric (E2, n1, n1) with
-    d/dx1 = gxr d_r + gxs d_s, d/dx2 = gyr d_r + gys d_s; dtdz (Kz,)."""
-    adv = np.empty_like(ul)
-    smax = _advection_into(ul, D, gxr, gyr, gxs, gys, dtdz, adv)
-    return adv, smax
-
-
-@njit(cache=True, parallel=True)
-def advection_batch(ul: np.ndarray, D: np.ndarray, gxr: np.ndarray, gyr: np.ndarray,
-                    gxs: np.ndarray, gys: np.ndarray, dtdz: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """``advection`` of a batch of fields ``ul`` (B, 3, E2, n1, n1, Kz, n1), in parallel over
-    the batch: (B, 3, ...) and the largest reference-space speed of each field (B,)."""
-    nb = ul.shape[0]
-    adv = np.empty_like(ul)
+def convective_load(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,
+                    gxr: np.ndarray, gyr: np.ndarray, gxs: np.ndarray, gys: np.ndarray,
+                    dtdz: np.ndarray, mass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The assembled convective load -(u . grad) u of a stack of free-node fields u
+    (B, 3, n2, nz), and the largest reference-space speed |u.grad r| + |u.grad s| +
+    |u.grad t| of each field (B,) for the CFL number. Metric (E2, n1, n1) with
+    d/dx1 = gxr d_r + gxs d_s, d/dx2 = gyr d_r + gys d_s; dtdz (Kz,); ``mass`` the element
+    quadrature weights (E2, n1, n1, Kz, n1); l2f2, lz2f: element node -> free node (-1 on
+    walls) in x1-x2 and x3. The fields run one after another (each in cache)."""
+    nb = u.shape[0]
+    out = np.empty_like(u)
     smax = np.empty(nb)
-    for i in prange(nb):
-        smax[i] = _advection_into(ul[i], D, gxr, gyr, gxs, gys, dtdz, adv[i])
-    return adv, smax
+    for f in range(nb):
+        smax[f] = _convective_load_into(u[f], l2f2, lz2f, D, gxr, gyr, gxs, gys, dtdz, mass,
+                                        out[f])
+    return out, smax
 
 
 @njit(cache=True)

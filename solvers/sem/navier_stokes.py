@@ -128,8 +128,8 @@ class NavierStokes:
     # -- physics ----------------------------------------------------------------------------
     def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
         """Assembled -(u . grad) u and the CFL number (see ``cfl_number``)."""
-        adv, smax = self.ops.advection(self.ops.to_local(u))
-        return -self.ops.assemble(adv), float(self.dt * smax / self._dr_min)
+        Nc, smax = self.ops.convective_load(u)
+        return Nc, float(self.dt * smax / self._dr_min)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
         """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points

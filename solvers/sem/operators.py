@@ -23,7 +23,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-from .kernels import advection, advection_batch, gather_rows, scatter_add_rows
+from .kernels import convective_load, gather_rows, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
@@ -163,11 +163,17 @@ def _tensor_factors(ops: Operators) -> tuple[Operators1D, Operators1D] | None:
 
 
 def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
-    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products."""
-    m, nx, ny, _ = F.shape
-    G = F @ Az  # (m, i, j, c)
-    G = np.matmul(Ay.T, G)  # (m, i, b, c)
-    return (Ax.T @ G.reshape(m, nx, -1)).reshape(m, Ax.shape[1], Ay.shape[1], Az.shape[1])
+    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products: the x3
+    factor as one product over the whole stack, the x2 factor per field, the x1 factor per
+    field (measured fastest on stacks of 1 to 96 fields of the pump meshes)."""
+    m, nx, ny, nz = F.shape
+    a, b, c = Ax.shape[1], Ay.shape[1], Az.shape[1]
+    G = (F.reshape(-1, nz) @ Az).reshape(m, nx, ny, c)
+    H = np.empty((m, nx, b, c))
+    AyT = Ay.T
+    for f in range(m):
+        np.matmul(AyT, G[f], out=H[f])
+    return (Ax.T @ H.reshape(m, nx, -1)).reshape(m, a, b, c)
 
 
 def _sparse_left(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
@@ -208,6 +214,8 @@ class Operators:
         self._nlz = self.Qz.shape[0]
         self.o2.QT = self.o2.Q.T.tocsr()
         self._l2f2 = np.ascontiguousarray(mesh.mesh2d.l2f.ravel().astype(np.int64))
+        self._lz2f = np.ascontiguousarray(mesh.meshz.l2f.ravel().astype(np.int64))
+        self._mass_local_c = np.ascontiguousarray(self.mass_local)
         self._setup_tensor()
         ext = (slice(None), slice(None), slice(None), None, None)
         J = m2.jac[ext]
@@ -347,22 +355,22 @@ class Operators:
     def _dz(self, f_local: np.ndarray) -> np.ndarray:
         return (f_local @ self._Dz_T) * self._dtdz
 
-    def advection(self, ul: np.ndarray) -> tuple[np.ndarray, float]:
-        """(u . grad) u at the element GLL points and the largest reference-space speed
-        |u.grad r| + |u.grad s| + |u.grad t| (for the CFL): the fused numba kernel."""
+    def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | float]:
+        """The assembled -(u . grad) u of u (3, n2, nz) or a stack (B, 3, n2, nz), and the
+        largest reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (per field of a
+        stack) for the CFL number: the fused numba kernel (``kernels.convective_load``)."""
+        U = np.ascontiguousarray(u.reshape(-1, 3, *self.shape_u))
         m = self._metric_c
-        return advection(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
-
-    def advection_batch(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``advection`` of a stack of local velocities (B, 3, E2, n1, n1, Kz, n1): (B, 3,
-        ...) and the largest reference-space speed of each (B,)."""
-        m = self._metric_c
-        return advection_batch(np.ascontiguousarray(ul), self.o2.D, *m, self._dtdz_c)
+        out, smax = convective_load(U, self._l2f2, self._lz2f, self.o2.D, *m, self._dtdz_c,
+                                    self._mass_local_c)
+        if u.ndim == 3:
+            return out[0], float(smax[0])
+        return out.reshape(u.shape), smax
 
     def advection_local(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u . grad) u at the element GLL points for local velocity ``ul`` (3, E2, n1, n1, Kz,
         n1), and the reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (for the CFL);
-        numpy reference version of ``advection``."""
+        the numpy reference of the kernel in ``convective_load``."""
         D = self.o2.D
         n1 = self.N + 1
         sh = ul.shape
