@@ -1,5 +1,6 @@
-"""Reinforcement learning on the pump environments with stable-baselines3: PPO or SAC over
-``SubprocVecEnv`` + ``VecNormalize``, checkpoints that include the normalization statistics,
+"""Reinforcement learning on the pump environments with stable-baselines3: PPO or SAC over the
+batched vector environment (``agents.vec_env``; or ``SubprocVecEnv`` / ``DummyVecEnv``) with
+``VecNormalize``, checkpoints that include the normalization statistics,
 TensorBoard logs, and an evaluation callback that records the paper baseline's return beside
 the agent's. Needs the ``rl`` extra (stable-baselines3, torch)."""
 
@@ -33,17 +34,28 @@ def _make_env(env_id: str, ignore_sigint: bool = False, **env_kwargs):
     return gym.make(env_id, **{"render_mode": "rgb_array", **env_kwargs})
 
 
+VEC_ENVS = ("batched", "subproc", "dummy")
+
+
 def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict | None = None,
-                 subproc: bool = True):
-    """``n_envs`` monitored environments (env i seeded with seed + i), in subprocesses when
-    ``subproc`` and n_envs > 1: stable-baselines3's own ``make_vec_env``."""
+                 vec_env: str = "batched"):
+    """``n_envs`` monitored environments (env i seeded with seed + i): ``"batched"`` the
+    native batched vector env (all pumps stepped in lockstep in this process,
+    ``agents.vec_env``), ``"subproc"`` one process each, ``"dummy"`` one after another (the
+    last two by stable-baselines3's own ``make_vec_env``)."""
     import functools
 
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     check_n_envs(n_envs)
-    sub = subproc and n_envs > 1
+    if vec_env not in VEC_ENVS:
+        raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
+    if vec_env == "batched":
+        from .vec_env import make_batched_vec_env
+
+        return make_batched_vec_env(env_id, int(n_envs), seed, env_kwargs)
+    sub = vec_env == "subproc" and n_envs > 1
     cls = SubprocVecEnv if sub else DummyVecEnv
     make = functools.partial(_make_env, env_id, sub)
     return sb3_make_vec_env(make, n_envs=int(n_envs), seed=seed, env_kwargs=env_kwargs or {},
@@ -72,7 +84,7 @@ def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) 
 
 def train(algo: str, env_id: str, steps: int, out: str, n_envs: int = 2, seed: int = 0,
           env_kwargs: dict | None = None, eval_freq: int | None = None, n_eval: int = 1,
-          subproc: bool = True, verbose: int = 0) -> dict:
+          vec_env: str = "batched", verbose: int = 0) -> dict:
     """Train and save ``model.zip``, ``vecnormalize.pkl`` and ``meta.json`` into ``out``,
     which it holds locked (``solvers.io.exclusive_folder``). On Ctrl-C the model trained so far
     is saved the same way (``meta.json``: ``interrupted`` true, ``steps_done``) before the
@@ -83,6 +95,8 @@ def train(algo: str, env_id: str, steps: int, out: str, n_envs: int = 2, seed: i
     if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
         raise ValueError(f"steps={steps!r}: must be a positive number of environment steps")
     n_envs = check_n_envs(n_envs)
+    if vec_env not in VEC_ENVS:
+        raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
     for name, v in (("eval_freq", eval_freq), ("n_eval", n_eval)):
         if v is not None and (int(v) != v or v < 1):
             raise ValueError(f"{name}={v!r}: must be a positive integer")
@@ -90,22 +104,22 @@ def train(algo: str, env_id: str, steps: int, out: str, n_envs: int = 2, seed: i
         if os.path.exists(os.path.join(out, "model.zip")):
             raise FileExistsError(f"{out!r} already holds a trained model: choose another --out")
         return _train(algo, env_id, int(steps), out, n_envs, seed, env_kwargs or {}, eval_freq,
-                      n_eval, subproc, verbose)
+                      n_eval, vec_env, verbose)
 
 
 def _train(algo: str, env_id: str, steps: int, out: str, n_envs: int, seed: int,
-           env_kwargs: dict, eval_freq: int | None, n_eval: int, subproc: bool,
+           env_kwargs: dict, eval_freq: int | None, n_eval: int, vec_env: str,
            verbose: int) -> dict:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
     base = baseline_return(env_id, env_kwargs, seed)
-    venv = VecNormalize(make_vec_env(env_id, n_envs, seed, env_kwargs, subproc),
+    venv = VecNormalize(make_vec_env(env_id, n_envs, seed, env_kwargs, vec_env),
                         norm_obs=True, norm_reward=True, gamma=0.99)
     eval_env = None
     try:
-        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, False),
+        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, "dummy"),
                                 norm_obs=True, norm_reward=False, training=False)
         eval_freq = eval_freq or max(64, steps // (4 * n_envs))
 
@@ -131,7 +145,7 @@ def _train(algo: str, env_id: str, steps: int, out: str, n_envs: int, seed: int,
             model = SAC("MlpPolicy", venv, learning_starts=min(256, steps // 2), batch_size=64,
                         seed=seed, tensorboard_log=os.path.join(out, "tb"), verbose=verbose)
         meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": steps,
-                "n_envs": n_envs, "seed": seed, "baseline_return": base}
+                "n_envs": n_envs, "vec_env": vec_env, "seed": seed, "baseline_return": base}
         t0 = time.perf_counter()
         try:
             with user_interrupts():
@@ -247,7 +261,8 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123) -> dict:
     zip_path, meta_path, stats_path = _find_model(model_path)
     meta = _read_meta(meta_path)
     try:
-        venv = make_vec_env(meta["env_id"], 1, seed, meta.get("env_kwargs", {}), subproc=False)
+        venv = make_vec_env(meta["env_id"], 1, seed, meta.get("env_kwargs", {}),
+                            vec_env="dummy")
     except TypeError as exc:  # env_kwargs the environment does not take
         raise ValueError(f"{meta_path!r}: env_kwargs {meta.get('env_kwargs')}: "
                          f"{str(exc).splitlines()[0]}") from None

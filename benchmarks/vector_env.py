@@ -4,8 +4,8 @@ this machine: aggregate env steps per second for B = 1, 8, 32, 64 pumps stepped 
 ``speedup_32`` = batched B = 32 aggregate / single env, for case II (reduced), case V
 (quasi-steady Stokes) and the gear pump; the quasi-steady Stokes step with the direct and the
 PCG solve; memory per pump; the floating-point rate of the batched fluid step against a
-measured matrix-multiply peak. Medians over repeats; random actions; compile and set-up time
-excluded.
+measured matrix-multiply peak (one core's BLAS, times the threads). Medians over repeats,
+single and batched timed in alternation; random actions; compile and set-up time excluded.
 
     python benchmarks/vector_env.py [--batches 1 8 32 64] [--steps 16] [--repeats 3]
                                     [--cases II V gear] [--out FILE.json]
@@ -29,38 +29,59 @@ CASES = {"II": ("PeristalticPump-v0", {"case": "II"}),
          "gear": ("GearPump-v0", {})}
 
 
-def _median_rate(step, n: int, repeats: int, per_call: int) -> float:
-    rates = []
+def _timed(step, n: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step()
+    return time.perf_counter() - t0
+
+
+def case_rates(env_id: str, kw: dict, batches: list[int], steps: int, repeats: int) -> dict:
+    """Steps per second of the single env and of the batched envs of every B, measured in
+    alternation (each repeat times all of them), so that the ratios compare the same moments
+    of the machine; medians over the repeats. Random actions; compile and set-up excluded."""
+    single = gym.make(env_id, max_episode_steps=None, **kw)
+    single.reset(seed=0)
+    single.action_space.seed(0)
+    single.step(single.action_space.sample())  # compile
+    venvs = {}
+    for B in batches:
+        v = gym.make_vec(env_id, num_envs=B, max_episode_steps=None, **kw)
+        v.reset(seed=0)
+        v.action_space.seed(0)
+        v.step(v.action_space.sample())
+        venvs[B] = v
+    # two single envs in two processes (Gymnasium's AsyncVectorEnv): the other way to use
+    # both cores
+    procs = gym.make_vec(env_id, num_envs=2, vectorization_mode="async",
+                         max_episode_steps=None, **kw)
+    procs.reset(seed=0)
+    procs.action_space.seed(0)
+    procs.step(procs.action_space.sample())
+    n_single = max(2, steps // 2)
+    rates: dict = {"single": [], "async_2": [], **{B: [] for B in batches}}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            step()
-        rates.append(n * per_call / (time.perf_counter() - t0))
-    return float(np.median(rates))
-
-
-def single_rate(env_id: str, kw: dict, steps: int, repeats: int) -> float:
-    env = gym.make(env_id, max_episode_steps=None, **kw)
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    env.step(env.action_space.sample())  # compile
-    rate = _median_rate(lambda: env.step(env.action_space.sample()), steps, repeats, 1)
-    env.close()
-    return rate
-
-
-def batched_rate(env_id: str, kw: dict, B: int, steps: int, repeats: int) -> tuple[float, int]:
-    venv = gym.make_vec(env_id, num_envs=B, max_episode_steps=None, **kw)
-    venv.reset(seed=0)
-    venv.action_space.seed(0)
-    venv.step(venv.action_space.sample())
-    rate = _median_rate(lambda: venv.step(venv.action_space.sample()), steps, repeats, B)
-    pump = venv.unwrapped.pump
+        rates["single"].append(n_single / _timed(
+            lambda: single.step(single.action_space.sample()), n_single))
+        rates["async_2"].append(2 * n_single / _timed(
+            lambda: procs.step(procs.action_space.sample()), n_single))
+        for B, v in venvs.items():
+            rates[B].append(B * steps / _timed(lambda v=v: v.step(v.action_space.sample()),
+                                               steps))
+    procs.close()
+    out = {"single_steps_per_s": float(np.median(rates["single"])),
+           "async_2_processes_steps_per_s": float(np.median(rates["async_2"])),
+           "batched_steps_per_s": {str(B): float(np.median(rates[B])) for B in batches}}
+    B0 = batches[-1]
+    pump = venvs[B0].unwrapped.pump
     # every array the batched fluid and particles hold (state, histories), per pump
-    state_bytes = sum(v.nbytes for obj in (pump.ns, pump.sim) for v in vars(obj).values()
-                      if isinstance(v, np.ndarray))
-    venv.close()
-    return rate, int(state_bytes / B)
+    out["state_bytes_per_pump"] = int(sum(
+        a.nbytes for obj in (pump.ns, pump.sim) for a in vars(obj).values()
+        if isinstance(a, np.ndarray)) / B0)
+    single.close()
+    for v in venvs.values():
+        v.close()
+    return out
 
 
 def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
@@ -125,25 +146,21 @@ def main() -> None:
     res["matmul_peak_gflops"] = peak / 1e9
     for name in args.cases:
         env_id, kw = CASES[name]
-        single = single_rate(env_id, kw, max(4, args.steps // 2), args.repeats)
-        row: dict = {"env_id": env_id, "kwargs": kw, "single_steps_per_s": single,
-                     "batched_steps_per_s": {}, "state_bytes_per_pump": None}
-        for B in args.batches:
-            rate, mem = batched_rate(env_id, kw, B, args.steps, args.repeats)
-            row["batched_steps_per_s"][str(B)] = rate
-            row["state_bytes_per_pump"] = mem
+        row = {"env_id": env_id, "kwargs": kw,
+               **case_rates(env_id, kw, args.batches, args.steps, args.repeats)}
         if "32" in row["batched_steps_per_s"]:
-            row["speedup_32"] = row["batched_steps_per_s"]["32"] / single
+            row["speedup_32"] = row["batched_steps_per_s"]["32"] / row["single_steps_per_s"]
         res["cases"][name] = row
     qs = quasi_steady_ms(args.repeats)
     res["quasi_steady_step_ms"] = qs
     res["quasi_steady_direct_speedup"] = qs["pcg"] / qs["direct"]
     # the achieved rate of the batched fluid step (box mesh, B = 32)
-    from solvers.sem.batched import BatchNavierStokes
+    from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
 
     ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
     B = 32
-    ns = BatchNavierStokes(ops, 1.0, 4 / 192, B)
+    ns = BatchNavierStokes(ops, 1.0, 4 / 192, B, threads=DEFAULT_THREADS)
+    res["threads"] = DEFAULT_THREADS
     load = np.random.default_rng(0).standard_normal((B, 3, *ops.shape_u)) * ops.B
     ns.step(load)
     ts = []
@@ -155,7 +172,7 @@ def main() -> None:
     flops = fluid_step_flops(ops, B)
     res["fluid_step_B32_ms"] = 1e3 * t
     res["fluid_step_B32_gflops"] = flops / t / 1e9
-    res["fluid_step_fraction_of_peak"] = flops / t / peak
+    res["fluid_step_fraction_of_peak"] = flops / t / (peak * DEFAULT_THREADS)
     emit(res, args.out)
 
 

@@ -13,6 +13,7 @@ import sys
 # import; tests/test_cli.py checks them against agents.cmaes, agents.waveforms, agents.evaluators
 RESTART_MODES = ("ipop", "bipop")
 SPACES = ("fourier", "wave")
+VEC_ENVS = ("batched", "subproc", "dummy")
 EVALUATORS = ("serial", "pool", "dask", "batched")
 
 
@@ -184,7 +185,8 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from agents.rl import train
 
-    meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs, seed=args.seed,
+    meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs,
+                 vec_env=args.vec_env, seed=args.seed,
                  env_kwargs={"preset": args.preset}, verbose=0 if args.json else 1)
     print(json.dumps({**meta, "model": f"{args.out}/model.zip"}, indent=2))
     return 0
@@ -355,6 +357,9 @@ def _add_rl(sub) -> None:
     tr.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     tr.add_argument("--steps", type=int, default=4096, help="environment steps")
     tr.add_argument("--n-envs", type=int, default=2, help="parallel environments")
+    tr.add_argument("--vec-env", default="batched", choices=list(VEC_ENVS),
+                    help="how the environments run: batched (default: all pumps stepped in "
+                         "lockstep in this process), subproc (one process each) or dummy")
     _add_preset(tr)
     tr.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tr.add_argument("--out", default="rl_run", help="output folder (default ./rl_run)")

@@ -5,7 +5,8 @@ of B environments one after another.
 
 Sub-environment i is the single environment with the same arguments, reset with seed s + i
 (``reset(seed=s)``): the same actions give the same observations, rewards and fluxes (to
-round-off). Gymnasium 1.x conventions: batched spaces, ``autoreset_mode`` in the metadata
+round-off; ``threads`` parts of the batch step in parallel, with the same results).
+Gymnasium 1.x conventions: batched spaces, ``autoreset_mode`` in the metadata
 (next-step autoreset by default; same-step on request), infos as arrays with ``_key`` masks and
 the same keys and shapes on every step, truncation at ``max_episode_steps``.
 """
@@ -17,6 +18,8 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+
+from solvers.sem.batched import DEFAULT_THREADS
 
 from .control import check_actions, observe, reward_terms
 from .env import START_JITTER
@@ -195,11 +198,11 @@ class PeristalticPumpVectorEnv(PumpVectorEnv):
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 **pump) -> None:
+                 threads: int = DEFAULT_THREADS, **pump) -> None:
         single = PeristalticPumpEnv(case=case, preset=preset, control_interval=control_interval,
                                     force_bound=force_bound, direction=direction,
                                     power_cost=power_cost, start_jitter=start_jitter, **pump)
-        batch = BatchPeristalticPump(int(num_envs), single=single.pump)
+        batch = BatchPeristalticPump(int(num_envs), single=single.pump, threads=threads)
         self.force_bound = single.force_bound
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
         batch.drive_override = np.zeros((self.num_envs, batch.cfg.n_particles))
@@ -216,11 +219,11 @@ class GearPumpVectorEnv(PumpVectorEnv):
                  power_cost: float = 0.0, start_jitter: float = START_JITTER,
                  max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 **pump) -> None:
+                 threads: int = DEFAULT_THREADS, **pump) -> None:
         single = GearPumpEnv(preset=preset, control_interval=control_interval,
                              direction=direction, power_cost=power_cost,
                              start_jitter=start_jitter, **pump)
-        batch = BatchGearPump(int(num_envs), single=single.pump)
+        batch = BatchGearPump(int(num_envs), single=single.pump, threads=threads)
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
 
     def _apply_actions(self, act: np.ndarray) -> None:

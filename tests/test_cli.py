@@ -40,6 +40,9 @@ def test_parser_choices_match_the_agents():
 
     assert cli.RESTART_MODES == RESTART_MODES and cli.SPACES == SPACES
     assert cli.EVALUATORS == EVALUATORS
+    from agents.rl import VEC_ENVS
+
+    assert cli.VEC_ENVS == VEC_ENVS
 
 
 def test_help_imports_no_agent():

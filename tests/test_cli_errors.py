@@ -47,7 +47,7 @@ def trained(tmp_path_factory):
     from agents.rl import train
 
     out = tmp_path_factory.mktemp("trained") / "ppo"
-    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, subproc=False)
+    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, vec_env="dummy")
     return out
 
 

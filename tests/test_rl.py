@@ -10,7 +10,7 @@ from agents.rl import evaluate, train  # noqa: E402
 def test_ppo_smoke_train_save_reload(tmp_path):
     out = tmp_path / "ppo"
     meta = train("ppo", "PeristalticPump-v0", 256, str(out), n_envs=2, eval_freq=64,
-                 subproc=True)
+                 vec_env="subproc")
     assert (out / "model.zip").exists() and (out / "vecnormalize.pkl").exists()
     assert any((out / "checkpoints").iterdir())  # checkpoints incl. normalization statistics
     assert any(p.name.endswith(".pkl") for p in (out / "checkpoints").iterdir())

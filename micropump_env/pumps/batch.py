@@ -12,7 +12,7 @@ import numpy as np
 
 from solvers.fcm import ContactLaw, Particles
 from solvers.fcm.batched import BatchFCMSimulation
-from solvers.sem.batched import BatchNavierStokes
+from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
 
 from .gear import GearConfig, GearPump
 from .peristaltic import PeristalticConfig, PeristalticPump
@@ -94,9 +94,11 @@ class BatchPeristalticPump(BatchPump):
     drive forces (um^4/s^2) of every pump, or None for the paper's sinusoidal drive."""
 
     def __init__(self, batch: int, config: PeristalticConfig | None = None,
-                 single: PeristalticPump | None = None, **overrides) -> None:
+                 single: PeristalticPump | None = None, threads: int = DEFAULT_THREADS,
+                 **overrides) -> None:
         """``single``: a pump of the configuration to copy (default: built from ``config``
-        and ``overrides``: resolved, P calibrated, meshed)."""
+        and ``overrides``: resolved, P calibrated, meshed); ``threads``: parts of the batch
+        whose fluid steps run in parallel (the results do not depend on it)."""
         self.single = single if single is not None else PeristalticPump(config, **overrides)
         cfg = self.cfg
         if int(batch) != batch or batch < 1:
@@ -111,7 +113,8 @@ class BatchPeristalticPump(BatchPump):
                              trap_mask=tp.trap_mask, contact=ContactLaw(F_c=cfg.contact_force),
                              hold_mask=tp.hold_mask, hold_rotation=tp.hold_rotation,
                              tau_restore=tp.tau_restore)
-        ns = BatchNavierStokes(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme)
+        ns = BatchNavierStokes(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
+                               threads=threads)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self._drive)
         self.reset()
 
@@ -143,9 +146,10 @@ class BatchGearPump(BatchPump):
     """B gear pumps of one configuration; ``spin`` (B, 2) the pair spin rates (rad/s)."""
 
     def __init__(self, batch: int, config: GearConfig | None = None,
-                 single: GearPump | None = None, **overrides) -> None:
+                 single: GearPump | None = None, threads: int = DEFAULT_THREADS,
+                 **overrides) -> None:
         """``single``: a pump of the configuration to copy (default: built from ``config``
-        and ``overrides``)."""
+        and ``overrides``); ``threads`` as for ``BatchPeristalticPump``."""
         self.single = single if single is not None else GearPump(config, **overrides)
         if int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
@@ -154,7 +158,7 @@ class BatchGearPump(BatchPump):
         self.centres, self.spring, self.drag = g.centres, g.spring, g.drag
         tp = g.particles
         template = Particles(Y=tp.Y, a=tp.a, contact=tp.contact, bonded=tp.bonded)
-        ns = BatchNavierStokes(self.ops, self.cfg.nu, self.dt, self.B)
+        ns = BatchNavierStokes(self.ops, self.cfg.nu, self.dt, self.B, threads=threads)
         self.sim = BatchFCMSimulation(ns, template, dipole=self.cfg.dipole, drive=self._drive)
         self.theta = np.zeros((self.B, 2))
         self.spin = np.zeros((self.B, 2))

@@ -16,6 +16,7 @@ the others are untouched.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -27,6 +28,18 @@ from .operators import Operators
 from .quadrature import element_basis
 from .stokes import StokesSolver
 
+DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (measured: 2 cores)
+_CONTROLLER = []
+
+
+def _blas_controller():
+    """threadpoolctl's controller of the loaded BLAS libraries (made once)."""
+    if not _CONTROLLER:
+        from threadpoolctl import ThreadpoolController
+
+        _CONTROLLER.append(ThreadpoolController())
+    return _CONTROLLER[0]
+
 
 class BatchNavierStokes:
     """B flows, BDF/EXT time stepping in lockstep. ``u`` (B, 3, n2, nz) on the free velocity
@@ -34,7 +47,10 @@ class BatchNavierStokes:
 
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
-                 order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5,
+                 threads: int = 1) -> None:
+        """``threads``: parts of the batch advanced in parallel (``DEFAULT_THREADS`` is the
+        machine's core count, at most 4); the results do not depend on it."""
         self.ops = operators_for(mesh)
         if not (np.isfinite(nu) and nu > 0):
             raise ValueError(f"nu={nu!r}: must be a finite number > 0 (kinematic viscosity, "
@@ -49,6 +65,10 @@ class BatchNavierStokes:
             raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
         if not (0 < cfl_max <= 2.0):
             raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
+        if int(threads) != threads or threads < 1:
+            raise ValueError(f"threads={threads!r}: must be an integer >= 1")
+        self.threads = int(threads)
+        self._executor = None
         self.nu, self.dt, self.B = float(nu), float(dt), int(batch)
         self.scheme, self.order = scheme, int(order)
         self.convection = bool(convection) and scheme != "quasi_steady"
@@ -110,7 +130,9 @@ class BatchNavierStokes:
     def step(self, load: np.ndarray | None = None) -> np.ndarray:
         """Advance every flow one time step with the assembled loads ``load`` (B, 3, n2, nz),
         acting at the new time level. Returns the mask (B,) of flows that failed in this step
-        (``reasons`` says why); they are restarted from rest."""
+        (``reasons`` says why); they are restarted from rest. With ``threads`` > 1 the batch
+        is split into that many contiguous parts advanced in parallel threads (the products
+        and kernels release the interpreter lock)."""
         ops, B = self.ops, self.B
         self.reasons = [None] * B
         F = np.broadcast_to(ops.B[None] * self.forcing[:, None, None], self.u.shape)
@@ -121,49 +143,71 @@ class BatchNavierStokes:
                    "NaN or infinite values")
         if bad.any():
             F = np.where(bad[:, None, None, None], 0.0, F)
-        if self.scheme == "quasi_steady":
-            self.u, self.p = self._stokes_solver(0.0).solve(np.ascontiguousarray(F),
-                                                            p0=self.p)
-            return self._finish(bad)
-        k = np.minimum(self.order, self._n_hist + 1)  # BDF order of each flow
-        b0 = np.array([BDF[int(v)][0] for v in k])
-        c = np.array([[*BDF[int(v)][1], 0.0][:2] for v in k])  # (B, 2) BDF coefficients
-        e = np.array([[*BDF[int(v)][2], 0.0][:2] for v in k])  # (B, 2) extrapolation
-        x = (slice(None), None, None, None)
-        rhs = F + ops.B[None] * ((c[:, 0][x] * self.u + c[:, 1][x] * self._u_prev) / self.dt)
-        u_old = self.u
+        parts = [slice(int(a[0]), int(a[-1]) + 1)
+                 for a in np.array_split(np.arange(B), min(self.threads, B))]
+        if len(parts) == 1:
+            results = [self._advance(parts[0], F)]
+        else:  # BLAS single-threaded meanwhile: the threads are the parallelism
+            with _blas_controller().limit(limits=1, user_api="blas"):
+                results = list(self._pool().map(lambda sl: self._advance(sl, F), parts))
+        u_new, p_new, n_new = (np.concatenate([r[k] for r in results]) for k in range(3))
+        cfl = np.concatenate([r[3] for r in results])
         if self.convection:
-            Nc, smax = ops.convective_load(self.u)
-            self.cfl = self.dt * smax / self._dr_min
-            over = self.cfl > self.cfl_max
+            self.cfl = cfl
+            over = cfl > self.cfl_max
             self._fail(over, lambda i: (
                 f"CFLError: dt={self.dt:.4g} exceeds the convective stability limit at step "
                 f"{self.nstep[i] + 1} (t={self.t[i]:.4g}): CFL={self.cfl[i]:.3g} > cfl_max="
                 f"{self.cfl_max}; use dt <= {self.dt * self.cfl_max / self.cfl[i]:.3g}"))
             bad |= over
-            rhs = rhs + (e[:, 0][x] * Nc + e[:, 1][x] * self._n_prev)
-            self._n_prev = Nc
+            self._n_prev = n_new
+        if self.scheme != "quasi_steady":
+            self._u_prev = self.u
+            self._n_hist = np.minimum(self._n_hist + 1, self.order - 1)
+        self.u, self.p = u_new, p_new
+        return self._finish(bad)
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=self.threads)
+        return self._executor
+
+    def _advance(self, sl: slice, F: np.ndarray) -> tuple:
+        """The new velocity, pressure and convective load, and the CFL numbers, of the flows
+        ``sl`` (this object's arrays are only read)."""
+        ops = self.ops
+        F, u, p = F[sl], self.u[sl], self.p[sl]
+        if self.scheme == "quasi_steady":
+            u_new, p_new = self._stokes_solver(0.0).solve(np.ascontiguousarray(F), p0=p)
+            return u_new, p_new, self._n_prev[sl], np.zeros(len(u))
+        k = np.minimum(self.order, self._n_hist[sl] + 1)  # BDF order of each flow
+        b0 = np.array([BDF[int(v)][0] for v in k])
+        c = np.array([[*BDF[int(v)][1], 0.0][:2] for v in k])  # (b, 2) BDF coefficients
+        e = np.array([[*BDF[int(v)][2], 0.0][:2] for v in k])  # (b, 2) extrapolation
+        x = (slice(None), None, None, None)
+        rhs = F + ops.B[None] * ((c[:, 0][x] * u + c[:, 1][x] * self._u_prev[sl]) / self.dt)
+        Nc, cfl = self._n_prev[sl], np.zeros(len(u))
+        if self.convection:
+            Nc, smax = ops.convective_load(u)
+            cfl = self.dt * smax / self._dr_min
+            rhs = rhs + (e[:, 0][x] * Nc + e[:, 1][x] * self._n_prev[sl])
         h2 = b0 / self.dt
-        u_new = np.empty_like(self.u)
+        u_new = np.empty_like(u)
         if self.scheme == "coupled":
-            p_new = np.empty_like(self.p)
+            p_new = np.empty_like(p)
             for val in np.unique(h2):  # at most two groups: BDF1 (restarted) and BDF2
                 g = h2 == val
-                u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g],
-                                                                          p0=self.p[g])
-            self.p = p_new
-        else:
-            rhs = rhs + ops.divergence_T(self.p)
-            for val in np.unique(h2):
-                g = h2 == val
-                u_new[g] = helmholtz_solver(ops, self.nu, float(val)).solve(rhs[g])
-            dp = pressure_solver(ops).solve(-h2[:, None, None] * ops.divergence(u_new))
-            u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
-            self.p = self.p + dp
-        self._u_prev = u_old
-        self.u = u_new
-        self._n_hist = np.minimum(self._n_hist + 1, self.order - 1)
-        return self._finish(bad)
+                u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g], p0=p[g])
+            return u_new, p_new, Nc, cfl
+        rhs = rhs + ops.divergence_T(p)
+        for val in np.unique(h2):
+            g = h2 == val
+            u_new[g] = helmholtz_solver(ops, self.nu, float(val)).solve(rhs[g])
+        dp = pressure_solver(ops).solve(-h2[:, None, None] * ops.divergence(u_new))
+        u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
+        return u_new, p + dp, Nc, cfl
 
     def _finish(self, bad: np.ndarray) -> np.ndarray:
         self.nstep += 1

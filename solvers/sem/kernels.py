@@ -6,7 +6,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,
                           gxr: np.ndarray, gyr: np.ndarray, gxs: np.ndarray, gys: np.ndarray,
                           dtdz: np.ndarray, mass: np.ndarray, out: np.ndarray) -> float:
@@ -74,7 +74,7 @@ def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: 
     return smax
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def convective_load(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,
                     gxr: np.ndarray, gyr: np.ndarray, gxs: np.ndarray, gys: np.ndarray,
                     dtdz: np.ndarray, mass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
