@@ -58,13 +58,28 @@ def case_rates(env_id: str, kw: dict, batches: list[int], steps: int, repeats: i
     procs.reset(seed=0)
     procs.action_space.seed(0)
     procs.step(procs.action_space.sample())
+    pcg = None
+    if kw.get("case") in ("IV", "V"):  # quasi-steady Stokes: also the iterative solve
+        import solvers.sem.stokes as stokes
+
+        budget = stokes.DIRECT_STOKES_MAX_BYTES
+        stokes.DIRECT_STOKES_MAX_BYTES = 0  # the solver picks PCG when it is first built
+        try:
+            pcg = gym.make(env_id, max_episode_steps=None, **kw)
+            pcg.reset(seed=0)
+            pcg.step(pcg.action_space.sample())
+        finally:
+            stokes.DIRECT_STOKES_MAX_BYTES = budget
     n_single = max(2, steps // 2)
-    rates: dict = {"single": [], "async_2": [], **{B: [] for B in batches}}
+    rates: dict = {"single": [], "async_2": [], "pcg": [], **{B: [] for B in batches}}
     for _ in range(repeats):
         rates["single"].append(n_single / _timed(
             lambda: single.step(single.action_space.sample()), n_single))
         rates["async_2"].append(2 * n_single / _timed(
             lambda: procs.step(procs.action_space.sample()), n_single))
+        if pcg is not None:
+            rates["pcg"].append(n_single / _timed(
+                lambda: pcg.step(pcg.action_space.sample()), n_single))
         for B, v in venvs.items():
             rates[B].append(B * steps / _timed(lambda v=v: v.step(v.action_space.sample()),
                                                steps))
@@ -72,6 +87,10 @@ def case_rates(env_id: str, kw: dict, batches: list[int], steps: int, repeats: i
     out = {"single_steps_per_s": float(np.median(rates["single"])),
            "async_2_processes_steps_per_s": float(np.median(rates["async_2"])),
            "batched_steps_per_s": {str(B): float(np.median(rates[B])) for B in batches}}
+    if pcg is not None:
+        out["single_pcg_steps_per_s"] = float(np.median(rates["pcg"]))
+        out["direct_over_pcg"] = out["single_steps_per_s"] / out["single_pcg_steps_per_s"]
+        pcg.close()
     B0 = batches[-1]
     pump = venvs[B0].unwrapped.pump
     # every array the batched fluid and particles hold (state, histories), per pump

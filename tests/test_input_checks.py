@@ -279,3 +279,14 @@ def test_unreachable_dask_scheduler_is_a_quick_clear_error():
                                          r"5 s"):
         make_evaluator("dask", scheduler="tcp://127.0.0.1:1")
     assert time.monotonic() - t0 < 3 * SCHEDULER_TIMEOUT_SECONDS
+
+
+def test_mean_Q_refuses_zero_periods_and_more_than_were_run():
+    from micropump_env.pumps import PeristalticConfig, PeristalticPump
+
+    pump = PeristalticPump(PeristalticConfig(case="II", P=376.6))
+    pump.advance(pump.steps_per_period // 2)  # half a period
+    with pytest.raises(ValueError, match="last_periods=0: must be an integer >= 1"):
+        pump.mean_Q(0)
+    with pytest.raises(ValueError, match="needs 192 flux samples, the pump has 96"):
+        pump.mean_Q(1)
