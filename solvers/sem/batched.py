@@ -23,9 +23,8 @@ import numpy as np
 
 from .fast_diag import helmholtz_solver, pressure_solver
 from .mesh import ExtrudedMesh
-from .navier_stokes import BDF, SCHEMES, operators_for
+from .navier_stokes import BDF, operators_for, set_stepper_parameters
 from .operators import Operators
-from .quadrature import element_basis
 from .stokes import StokesSolver
 
 DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (measured: 2 cores)
@@ -52,32 +51,13 @@ class BatchNavierStokes:
         """``threads``: parts of the batch advanced in parallel (``DEFAULT_THREADS`` is the
         machine's core count, at most 4); the results do not depend on it."""
         self.ops = operators_for(mesh)
-        if not (np.isfinite(nu) and nu > 0):
-            raise ValueError(f"nu={nu!r}: must be a finite number > 0 (kinematic viscosity, "
-                             "um^2/s)")
-        if not (np.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt={dt!r}: must be a finite number > 0 (time step, s)")
         if int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (flows)")
-        if scheme not in SCHEMES:
-            raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
-        if order not in BDF:
-            raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
-        if not (0 < cfl_max <= 2.0):
-            raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
         if int(threads) != threads or threads < 1:
             raise ValueError(f"threads={threads!r}: must be an integer >= 1")
-        self.threads = int(threads)
+        set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
+        self.threads, self.B = int(threads), int(batch)
         self._executor = None
-        self.nu, self.dt, self.B = float(nu), float(dt), int(batch)
-        self.scheme, self.order = scheme, int(order)
-        self.convection = bool(convection) and scheme != "quasi_steady"
-        self.cfl_max = float(cfl_max)
-        self.forcing = np.asarray(forcing, dtype=float).reshape(3)
-        if not np.all(np.isfinite(self.forcing)):
-            raise ValueError("forcing: must be finite (um/s^2)")
-        z = element_basis(self.ops.N)["z"]
-        self._dr_min = float(z[1] - z[0])
         ops, B = self.ops, self.B
         self.u = np.zeros((B, 3, *ops.shape_u))
         self.p = np.zeros((B, *ops.shape_p))
@@ -191,7 +171,7 @@ class BatchNavierStokes:
         Nc, cfl = self._n_prev[sl], np.zeros(len(u))
         if self.convection:
             Nc, smax = ops.convective_load(u)
-            cfl = self.dt * smax / self._dr_min
+            cfl = self.dt * smax / self.dr_min
             rhs = rhs + (e[:, 0][x] * Nc + e[:, 1][x] * self._n_prev[sl])
         h2 = b0 / self.dt
         u_new = np.empty_like(u)

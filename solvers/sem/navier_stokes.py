@@ -66,6 +66,30 @@ def _check_positive(name: str, value: float, unit: str) -> float:
     return float(value)
 
 
+def set_stepper_parameters(stepper, nu: float, dt: float, forcing: Sequence[float],
+                           scheme: str, order: int, convection: bool, cfl_max: float) -> None:
+    """Check the parameters of a time stepper (``NavierStokes``, ``BatchNavierStokes``) and set
+    them on it: ``nu``, ``dt``, ``forcing``, ``scheme``, ``order``, ``convection`` (never for
+    the quasi-steady scheme), ``cfl_max``, and ``dr_min`` (the closest GLL spacing, for the
+    CFL number, in reference coordinates)."""
+    stepper.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
+    stepper.dt = _check_positive("dt", dt, "time step, s")
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
+    if order not in BDF:
+        raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
+    if not (0 < cfl_max <= 2.0):
+        raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
+    stepper.scheme, stepper.order = scheme, int(order)
+    stepper.convection = bool(convection) and scheme != "quasi_steady"
+    stepper.cfl_max = float(cfl_max)
+    stepper.forcing = np.asarray(forcing, dtype=float).reshape(3)
+    if not np.all(np.isfinite(stepper.forcing)):
+        raise ValueError("forcing: must be finite (um/s^2)")
+    z = element_basis(stepper.ops.N)["z"]
+    stepper.dr_min = float(z[1] - z[0])
+
+
 class NavierStokes:
     """BDF/EXT time stepper. ``u`` is (3, n2, nz) on the free velocity nodes (um/s), ``p`` is
     on the Gauss points (um^2/s^2, rho = 1)."""
@@ -74,23 +98,8 @@ class NavierStokes:
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
         self.ops = operators_for(mesh)
-        self.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
-        self.dt = _check_positive("dt", dt, "time step, s")
-        if scheme not in SCHEMES:
-            raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
-        if order not in BDF:
-            raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
-        if not (0 < cfl_max <= 2.0):
-            raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
-        self.scheme, self.order = scheme, int(order)
-        self.convection = bool(convection) and scheme != "quasi_steady"
-        self.cfl_max = float(cfl_max)
-        self.forcing = np.asarray(forcing, dtype=float).reshape(3)
-        if not np.all(np.isfinite(self.forcing)):
-            raise ValueError("forcing: must be finite (um/s^2)")
+        set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
         ops = self.ops
-        z = element_basis(ops.N)["z"]
-        self._dr_min = float(z[1] - z[0])
         self.t = 0.0
         self.nstep = 0
         self.u = ops.zeros_u()
@@ -129,13 +138,13 @@ class NavierStokes:
     def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
         """Assembled -(u . grad) u and the CFL number (see ``cfl_number``)."""
         Nc, smax = self.ops.convective_load(u)
-        return Nc, float(self.dt * smax / self._dr_min)
+        return Nc, float(self.dt * smax / self.dr_min)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
         """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points
         (Nek5000's definition: reference coordinates, dr_min the closest GLL spacing)."""
         _, speed = self.ops.advection_local(self.ops.to_local(self.u if u is None else u))
-        return float(self.dt * speed.max() / self._dr_min)
+        return float(self.dt * speed.max() / self.dr_min)
 
     def _stokes_solver(self, h2: float) -> StokesSolver:
         s = self._stokes.get(h2)
