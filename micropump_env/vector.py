@@ -14,7 +14,6 @@ the same keys and shapes on every step, truncation at ``max_episode_steps``.
 from __future__ import annotations
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -230,4 +229,4 @@ class GearPumpVectorEnv(PumpVectorEnv):
         self.pump.spin = act * self.omega
 
 
-__all__ = ["GearPumpVectorEnv", "PeristalticPumpVectorEnv", "PumpVectorEnv", "spaces"]
+__all__ = ["INFO_KEYS", "GearPumpVectorEnv", "PeristalticPumpVectorEnv", "PumpVectorEnv"]

@@ -1,8 +1,9 @@
 """The paper's pumps over the generic numerics of ``solvers``: a small base (``Pump``: reset,
-advance, the flux history, snapshots), the peristaltic pump, the gear pump and the calibration
-of the peristaltic drive amplitude P."""
+advance, the flux history, snapshots), the peristaltic pump, the gear pump, the calibration
+of the peristaltic drive amplitude P, and B pumps of one configuration in lockstep (``batch``)."""
 
 from .base import Pump, shared_operators
+from .batch import BatchGearPump, BatchPeristalticPump, BatchPump
 from .calibration import cache_file, calibrate_P, calibration_key, load_or_calibrate_P
 from .gear import GEAR_PRESETS, GearConfig, GearPump
 from .peristaltic import (
@@ -15,7 +16,7 @@ from .peristaltic import (
     unknown_case,
 )
 
-__all__ = ["GEAR_PRESETS", "HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS", "GearConfig",
-           "GearPump", "PeristalticConfig", "PeristalticPump", "Pump", "cache_file",
-           "calibrate_P", "calibration_key", "load_or_calibrate_P", "shared_operators",
-           "unknown_case"]
+__all__ = ["GEAR_PRESETS", "HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS",
+           "BatchGearPump", "BatchPeristalticPump", "BatchPump", "GearConfig", "GearPump",
+           "PeristalticConfig", "PeristalticPump", "Pump", "cache_file", "calibrate_P",
+           "calibration_key", "load_or_calibrate_P", "shared_operators", "unknown_case"]

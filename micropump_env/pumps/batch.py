@@ -6,8 +6,6 @@ blow-up, a particle leaving the fluid) is reported with its reason and restarted
 
 from __future__ import annotations
 
-from dataclasses import asdict
-
 import numpy as np
 
 from solvers.fcm import ContactLaw, Particles
@@ -201,9 +199,3 @@ class BatchGearPump(BatchPump):
         Yt, _ = self.target()
         self.deviation = np.linalg.norm(self.sim.Y - Yt, axis=2).max(axis=1)
 
-
-def batch_pump_for(single_cfg, batch: int) -> BatchPump:
-    """The batched pump of a single pump's configuration."""
-    if isinstance(single_cfg, GearConfig):
-        return BatchGearPump(batch, GearConfig(**asdict(single_cfg)))
-    return BatchPeristalticPump(batch, PeristalticConfig(**asdict(single_cfg)))

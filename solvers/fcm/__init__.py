@@ -3,13 +3,15 @@ eqs. 3-9): Gaussian force monopoles and dipoles spread onto the quadrature point
 velocities averaged with the same quadrature.
 
 ``envelopes`` (spreading and averaging), ``forces`` (particle state, traps, contact, penalty),
-``coupling`` (the two-way coupled step), ``kernels`` (numba). Units: um, s, rho = 1.
+``coupling`` (the two-way coupled step), ``batched`` (B simulations in lockstep), ``kernels``
+(numba). Units: um, s, rho = 1.
 """
 
+from .batched import BATCH_DIPOLES, BatchFCMSimulation
 from .coupling import DIPOLES, FCMSimulation, StepTimings
 from .envelopes import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, Envelopes, sigmas, torque_dipole
 from .forces import ContactLaw, ParticleError, Particles
 
-__all__ = ["DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A", "ContactLaw", "Envelopes",
-           "FCMSimulation", "ParticleError", "Particles", "StepTimings", "sigmas",
-           "torque_dipole"]
+__all__ = ["BATCH_DIPOLES", "DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A",
+           "BatchFCMSimulation", "ContactLaw", "Envelopes", "FCMSimulation", "ParticleError",
+           "Particles", "StepTimings", "sigmas", "torque_dipole"]
