@@ -140,7 +140,6 @@ class PumpVectorEnv(VectorEnv):
         mode = self.metadata["autoreset_mode"]
         restarting = self._needs_reset.copy() if mode == AutoresetMode.NEXT_STEP else \
             np.zeros(B, dtype=bool)
-        self._reset_envs(np.nonzero(restarting)[0])
         self._clipped += was_clipped & ~restarting
         self._apply_actions(act)
         Q, power, failed_at, reasons = self.pump.advance(self.n_sub)
@@ -163,6 +162,9 @@ class PumpVectorEnv(VectorEnv):
         self._steps += ~restarting
         truncated = (np.zeros(B, dtype=bool) if self.max_episode_steps is None
                      else (self._steps >= self.max_episode_steps) & ~terminated & ~restarting)
+        # next-step autoreset: the envs that ended last step return their reset state (the
+        # lockstep advance moved them too; that interval is discarded)
+        self._reset_envs(np.nonzero(restarting)[0])
         info = self._empty_info()
         info.update({"t": self.pump.t.copy(), "Q": Qv, "power": Pm, "flux_term": flux,
                      "power_term": pw, "positions": self.pump.sim.Y.copy(),

@@ -76,6 +76,9 @@ def test_vector_conventions_spaces_seeding_infos_autoreset():
             assert trunc.all() and not term.any()  # the horizon
         if k == 3:  # next-step autoreset: the step after the horizon resets, reward 0
             assert (rew == 0).all() and not trunc.any() and not info["_Q"].any()
+            # ... and returns the reset state: t = 0 (sin 0, cos 1), no last flux
+            np.testing.assert_array_equal(obs[:, -3:], np.tile([0.0, 1.0, 0.0], (B, 1)))
+            assert (info["t"] == 0).all()
     venv.close()
 
 
