@@ -78,13 +78,9 @@ class BatchPump:
                 reasons[b] = self.sim.reasons[b]
             failed_at[new] = k
             self._after_step()
-            if bad.any():
-                self._restart(np.nonzero(bad)[0])
+            if bad.any():  # keep failed pumps finite until their owner resets them
+                self.reset(np.nonzero(bad)[0])
         return Q, power, failed_at, reasons
-
-    def _restart(self, idx: np.ndarray) -> None:
-        """Keep failed pumps finite until their owner resets them."""
-        self.reset(idx)
 
 
 class BatchPeristalticPump(BatchPump):
@@ -115,10 +111,6 @@ class BatchPeristalticPump(BatchPump):
                                threads=threads)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self._drive)
         self.reset()
-
-    @property
-    def particles_Y(self) -> np.ndarray:
-        return self.sim.Y
 
     def reset(self, which: np.ndarray | None = None, Y0: np.ndarray | None = None) -> None:
         """Restart pumps ``which`` (default all) with fluid at rest and particles at ``Y0``

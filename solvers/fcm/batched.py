@@ -66,6 +66,7 @@ class BatchFCMSimulation:
                      float(law.xi) if law else 0.0)
         self._held_any = bool(template.hold_mask.any() or template.hold_rotation.any())
         self.reasons: list[str | None] = [None] * B
+        self._wall_cache: tuple | None = None
 
     # -- state ----------------------------------------------------------------------------
     def reset(self, which: np.ndarray, Y: np.ndarray, stations: np.ndarray) -> None:
@@ -83,13 +84,20 @@ class BatchFCMSimulation:
     # -- one step -------------------------------------------------------------------------
     def walls(self) -> tuple[np.ndarray, np.ndarray]:
         """Distance of every particle centre to the nearest wall (B, Np) and the inward
-        normal (B, Np, 3)."""
+        normal (B, Np, 3). The check after a move and the contact forces of the next step see
+        the same Y: computed once for it (positions changed in place, e.g. by a reset, are
+        noticed)."""
+        cache = self._wall_cache
+        if cache is not None and np.array_equal(cache[0], self.Y):
+            return cache[1], cache[2]
         Yf = self.Y.reshape(-1, 3)
         if self._planes is not None:
             d, nrm = plane_wall_distance(Yf, *self._planes)
         else:
             d, nrm = wall_distance(self.mesh, Yf)
-        return d.reshape(self.B, self.n), nrm.reshape(self.B, self.n, 3)
+        out = d.reshape(self.B, self.n), nrm.reshape(self.B, self.n, 3)
+        self._wall_cache = (self.Y.copy(), *out)
+        return out
 
     def monopole_forces(self, t: np.ndarray) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
