@@ -66,6 +66,36 @@ def _cmd_validate_table1(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_validate_thermal(args: argparse.Namespace) -> int:
+    from solvers.thermal import thermal_report
+
+    out = thermal_report(quick=args.quick, seed=args.seed)
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return 0
+    m, d, w = out["mobility_covariance"], out["periodic_diffusion"], out["wall_uniformity"]
+    print(f"mobility covariance (duct): rel error {m['rel_error']:.3f} (sampling error "
+          f"{m['sampling_error']:.3f}, {m['samples']} samples)")
+    print(f"diffusion (periodic box): D = {d['D']:.4g} against kT M = {d['D_ref']:.4g}, "
+          f"z = {d['z']:+.2f} standard errors ({d['steps']} steps)")
+    print(f"wall-normal density (slit): chi-squared p = {w['p']:.3g} with the drift, "
+          f"{out['wall_uniformity_p_without_drift']:.3g} without ({w['samples']} samples)")
+    return 0
+
+
+def _thermal_overrides(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in (("kT", args.kT), ("peclet", args.peclet)) if v is not None}
+
+
+def _cmd_thermal_units(args: argparse.Namespace) -> int:
+    from micropump_env.pumps import thermal_parameters
+
+    out = thermal_parameters(args.temperature, args.viscosity, args.density,
+                             case=args.case, preset=args.preset)
+    _emit(out, args.json)
+    return 0
+
+
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
     from solvers.plot import plot_mesh2d
     from solvers.sem import lobed_mesh
@@ -93,8 +123,8 @@ def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
     over = {k: v for k, v in (("W3", args.W3), ("nu", args.nu), ("omega", args.omega),
                               ("A", args.A), ("P", args.P)) if v is not None}
     cfg = PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
-                            dipole=args.dipole, **over)
-    _, out = run_peristaltic(cfg, args.periods)
+                            dipole=args.dipole, **over, **_thermal_overrides(args))
+    _, out = run_peristaltic(cfg, args.periods, seed=args.seed)
     out.pop("seconds")
     _emit(out, args.json)
     return 0
@@ -103,7 +133,7 @@ def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
 def _cmd_pump_gear(args: argparse.Namespace) -> int:
     from micropump_env.studies import run_gear
 
-    _, out = run_gear(args.preset, args.periods)
+    _, out = run_gear(args.preset, args.periods, seed=args.seed, **_thermal_overrides(args))
     for k in ("seconds", "period_means"):
         out.pop(k)
     _emit(out, args.json)
@@ -220,6 +250,15 @@ def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", help="address of a running Dask scheduler (dask evaluator)")
 
 
+def _add_thermal_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--kT", type=float, help="thermal energy per unit density, um^5/s^2 "
+                   "(default 0: no Brownian motion)")
+    g.add_argument("--peclet", type=float, help="Peclet number drive force x a / kT instead "
+                   "of --kT (see `micropump thermal units`)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the thermal noise (default 0)")
+
+
 def _add_validate(sub) -> None:
     v = sub.add_parser("validate", help="verification runs against exact solutions")
     vs = v.add_subparsers(dest="case", required=True)
@@ -242,6 +281,13 @@ def _add_validate(sub) -> None:
                     help="N = 3, 4 (default, meets the tolerances) or 6 on ~1 um elements")
     vt.add_argument("--dipole", default="stresslet", choices=["none", "torque", "stresslet"],
                     help="FCM dipole terms (default: torque and stresslet iteration)")
+    vh = vs.add_parser("thermal", help="thermal noise: velocity covariance against the FCM "
+                       "mobility (duct), diffusion in a periodic box, wall-normal density "
+                       "between walls with and without the Ito drift")
+    vh.add_argument("--quick", action="store_true", help="half the samples (about a minute)")
+    vh.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    _add_json(vh)
+    vh.set_defaults(func=_cmd_validate_thermal)
     vt.add_argument("--t-max", type=float, default=40.0,
                     help="longest march to steady state, s (default 40)")
     vt.set_defaults(func=_cmd_validate_table1)
@@ -280,13 +326,31 @@ def _add_pump(sub) -> None:
     pp.add_argument("--omega", type=float, help="drive frequency, rad/s (default: case)")
     pp.add_argument("--A", type=float, help="target amplitude, um (default 1.5)")
     pp.add_argument("--P", type=float, help="drive amplitude (default: calibrated for A)")
+    _add_thermal_args(pp)
     _add_json(pp)
     pp.set_defaults(func=_cmd_pump_peristaltic)
     pg = pus.add_parser("gear", help="the gear pump (the paper's Figure 9)")
     pg.add_argument("--periods", type=int, default=3, help="drive periods (default 3)")
+    _add_thermal_args(pg)
     _add_preset(pg)
     _add_json(pg)
     pg.set_defaults(func=_cmd_pump_gear)
+
+
+def _add_thermal(sub) -> None:
+    th = sub.add_parser("thermal", help="thermal noise: physical units")
+    ths = th.add_subparsers(dest="what", required=True)
+    tu = ths.add_parser("units", help="kT in the solver's units and the Peclet number of a "
+                        "peristaltic case for a physical temperature, viscosity and density")
+    tu.add_argument("--temperature", type=float, default=300.0, help="K (default 300)")
+    tu.add_argument("--viscosity", type=float, default=1e-3,
+                    help="dynamic viscosity, Pa s (default 1e-3, water)")
+    tu.add_argument("--density", type=float, default=1000.0,
+                    help="fluid density, kg/m^3 (default 1000)")
+    tu.add_argument("--case", default="V", help="peristaltic case I-V (default V)")
+    _add_preset(tu)
+    _add_json(tu)
+    tu.set_defaults(func=_cmd_thermal_units)
 
 
 def _add_reproduce(sub) -> None:
@@ -377,8 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 "simulation: solver validation, meshes, pumps, reproduction of "
                                 "the paper's studies, drive optimization and RL.")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_validate, _add_mesh, _add_pump, _add_reproduce, _add_optimize, _add_sweep,
-                _add_rl):
+    for add in (_add_validate, _add_mesh, _add_pump, _add_thermal, _add_reproduce,
+                _add_optimize, _add_sweep, _add_rl):
         add(sub)
     return p
 

@@ -108,6 +108,7 @@ class PumpEnv(gym.Env):
     # -- Gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self.pump.rng = self.np_random  # the thermal noise comes from the env's stream
         self.pump.reset()
         p = self.pump.particles
         jitter = self.np_random.uniform(-self.start_jitter, self.start_jitter, size=(p.n,))

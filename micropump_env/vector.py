@@ -61,6 +61,8 @@ class PumpVectorEnv(VectorEnv):
         self._power_scale = single.power_scale
         B = self.num_envs
         self._rngs = [seeding.np_random(None)[0] for _ in range(B)]
+        if batch.ns.kT:  # each pump's thermal noise comes from its env's stream
+            batch.ns.rngs = self._rngs
         self._last_Q = np.zeros(B)
         self._clipped = np.zeros(B, dtype=np.int64)
         self._steps = np.zeros(B, dtype=np.int64)

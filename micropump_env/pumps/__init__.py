@@ -15,8 +15,10 @@ from .peristaltic import (
     PeristalticPump,
     unknown_case,
 )
+from .thermal import thermal_energy_per_density, thermal_parameters
 
 __all__ = ["GEAR_PRESETS", "HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS",
            "BatchGearPump", "BatchPeristalticPump", "BatchPump", "GearConfig", "GearPump",
            "PeristalticConfig", "PeristalticPump", "Pump", "cache_file", "calibrate_P",
-           "calibration_key", "load_or_calibrate_P", "shared_operators", "unknown_case"]
+           "calibration_key", "load_or_calibrate_P", "shared_operators",
+           "thermal_energy_per_density", "thermal_parameters", "unknown_case"]

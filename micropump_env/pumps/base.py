@@ -114,6 +114,23 @@ def check_keys(state, keys: tuple, what: str) -> None:
                          f"the dict returned by {what}.get_state (keys {', '.join(keys)})")
 
 
+def check_thermal(kT, peclet) -> None:
+    """ValueError unless ``kT`` (>= 0, um^5/s^2) and ``peclet`` (> 0 or None) are valid and not
+    both set."""
+    check_real("kT", kT, "the thermal energy per unit density", 0, unit="um^5/s^2")
+    check_real("peclet", peclet, "the Peclet number (drive force x a / kT)", 0, strict=True,
+               none_means="for kT as given")
+    if peclet is not None and kT:
+        raise ValueError(f"kT={kT!r} and peclet={peclet!r}: give one of them (peclet sets "
+                         "kT = force x a / peclet)")
+
+
+def thermal_energy(kT: float, peclet: float | None, force: float, a: float) -> float:
+    """kT (um^5/s^2) of a pump whose drive force scale is ``force`` (um^4/s^2) and particle
+    radius ``a`` (um): ``kT`` itself, or force a / peclet when ``peclet`` is given."""
+    return float(force * a / peclet) if peclet is not None else float(kT)
+
+
 class Pump:
     """Base of the pumps. Subclasses set ``cfg``, ``ops``, ``dt``, ``steps_per_period`` and
     ``omega``, build ``particles`` and ``sim`` in ``reset``, and may hook ``_before_step`` /
@@ -125,6 +142,23 @@ class Pump:
     steps_per_period: int
     particles: Particles
     sim: FCMSimulation
+    kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: deterministic
+    rng: np.random.Generator | None = None  # the thermal noise's generator (an env sets it)
+
+    @property
+    def force_scale(self) -> float:
+        """The drive force scale (um^4/s^2) the Peclet number is measured with."""
+        raise NotImplementedError
+
+    @property
+    def peclet(self) -> float:
+        """Pe = force_scale a / kT (infinite without thermal noise)."""
+        return float(self.force_scale * self.cfg.a / self.kT) if self.kT else float("inf")
+
+    def _thermal_rng(self) -> np.random.Generator | None:
+        if self.kT and self.rng is None:
+            self.rng = np.random.default_rng()
+        return self.rng
 
     @property
     def mesh(self) -> ExtrudedMesh:

@@ -108,7 +108,7 @@ class BatchPeristalticPump(BatchPump):
                              hold_mask=tp.hold_mask, hold_rotation=tp.hold_rotation,
                              tau_restore=tp.tau_restore)
         ns = BatchNavierStokes(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
-                               threads=threads)
+                               threads=threads, kT=self.single.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self._drive)
         self.reset()
 
@@ -148,7 +148,8 @@ class BatchGearPump(BatchPump):
         self.centres, self.spring, self.drag = g.centres, g.spring, g.drag
         tp = g.particles
         template = Particles(Y=tp.Y, a=tp.a, contact=tp.contact, bonded=tp.bonded)
-        ns = BatchNavierStokes(self.ops, self.cfg.nu, self.dt, self.B, threads=threads)
+        ns = BatchNavierStokes(self.ops, self.cfg.nu, self.dt, self.B, threads=threads,
+                               kT=g.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=self.cfg.dipole, drive=self._drive)
         self.theta = np.zeros((self.B, 2))
         self.spin = np.zeros((self.B, 2))

@@ -58,7 +58,7 @@ def calibration_key(cfg) -> str:
     """The cache key of a resolved configuration: every field but P, case and preset (which
     only select the other fields), and the calibration version."""
     # options added later enter the key only when set, so older entries stay valid
-    late = {"hold_rotation": False}
+    late = {"hold_rotation": False, "kT": 0.0, "peclet": None}
     key = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()
            if k not in ("P", "case", "preset") and late.get(k, object()) != v}
     return json.dumps({**key, "version": CALIBRATION_VERSION}, sort_keys=True)

@@ -19,7 +19,15 @@ import numpy as np
 from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
 from solvers.sem import NavierStokes, lobed_mesh
 
-from .base import Pump, check_choice, check_int, check_real, shared_operators
+from .base import (
+    Pump,
+    check_choice,
+    check_int,
+    check_real,
+    check_thermal,
+    shared_operators,
+    thermal_energy,
+)
 
 GEAR_PRESETS = {
     "reduced": {"N": 4, "h1": 2.0, "lobe_columns": 4, "layers": 4, "layers_x3": 2,
@@ -52,6 +60,8 @@ class GearConfig:
     N: int | None = None
     steps_per_period: int | None = None
     dipole: str = "torque"
+    kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: no Brownian motion
+    peclet: float | None = None  # instead of kT: Pe = (6 pi mu a arm omega) a / kT
 
     @property
     def omega(self) -> float:
@@ -62,8 +72,11 @@ class GearConfig:
         every value checked (ValueError naming the parameter and its allowed range)."""
         check_choice("preset", self.preset, tuple(GEAR_PRESETS))
         check_choice("dipole", self.dipole, DIPOLES)
+        check_thermal(self.kT, self.peclet)
         p = GEAR_PRESETS[self.preset]
         out = GearConfig(**asdict(self))
+        out.kT = float(self.kT)
+        out.peclet = None if self.peclet is None else float(self.peclet)
         for name, what, unit in (("L1", "the channel length", "um"),
                                  ("W2", "the channel width in x2", "um"),
                                  ("W3", "the channel width in x3", "um"),
@@ -123,7 +136,13 @@ class GearPump(Pump):
         drag = 6 * np.pi * cfg.nu * cfg.a
         self.spring = cfg.spring
         self.drag = drag
+        self.kT = thermal_energy(cfg.kT, cfg.peclet, self.force_scale, cfg.a)
         self.reset()
+
+    @property
+    def force_scale(self) -> float:
+        """The Stokes drag of the orbit speed, 6 pi mu a arm omega (um^4/s^2)."""
+        return float(self.drag * self.cfg.arm * self.cfg.omega)
 
     def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (rad;
@@ -149,7 +168,7 @@ class GearPump(Pump):
     def reset(self) -> None:
         """Fluid at rest, pairs at their starting angles, empty histories."""
         cfg = self.cfg
-        ns = NavierStokes(self.ops, cfg.nu, self.dt)
+        ns = NavierStokes(self.ops, cfg.nu, self.dt, kT=self.kT, rng=self._thermal_rng())
         self.theta = np.array([0.0, cfg.phase_offset])
         self.spin = np.asarray(cfg.directions, dtype=float) * cfg.omega
         Y0, _ = self.target()

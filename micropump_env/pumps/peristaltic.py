@@ -13,14 +13,22 @@ Units: um, s, rho = 1 (forces in um^4/s^2). Flux Q = (1/L1) int u1 dV (um^3/s).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
 from solvers.sem import SCHEMES, NavierStokes, box_mesh
 
-from .base import Pump, check_choice, check_int, check_real, shared_operators
+from .base import (
+    Pump,
+    check_choice,
+    check_int,
+    check_real,
+    check_thermal,
+    shared_operators,
+    thermal_energy,
+)
 from .calibration import load_or_calibrate_P
 
 PERISTALTIC_CASES = {
@@ -82,6 +90,8 @@ class PeristalticConfig:
     scheme: str | None = None  # default: quasi_steady when omega a^2 / nu < 0.05
     dipole: str = "torque"
     hold_rotation: bool = False  # restoring torques (eq. 9) keep the particles from turning
+    kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: no Brownian motion
+    peclet: float | None = None  # instead of kT: Pe = P a / kT (P the drive amplitude)
 
     def resolved(self) -> PeristalticConfig:
         """A copy with every default filled in and every value checked (ValueError naming the
@@ -96,10 +106,13 @@ class PeristalticConfig:
         check_choice("dipole", self.dipole, DIPOLES)
         if not isinstance(self.hold_rotation, bool | np.bool_):
             raise ValueError(f"hold_rotation={self.hold_rotation!r}: must be True or False")
+        check_thermal(self.kT, self.peclet)
         c = PERISTALTIC_CASES[self.case]
         p = PRESETS[self.preset]
         out = PeristalticConfig(**asdict(self))
         out.hold_rotation = bool(self.hold_rotation)
+        out.kT = float(self.kT)
+        out.peclet = None if self.peclet is None else float(self.peclet)
         out.omega = check_real("omega", c["omega"] if self.omega is None else self.omega,
                                "the drive frequency", 0, strict=True, unit="rad/s")
         out.nu = check_real("nu", c["nu"] if self.nu is None else self.nu,
@@ -223,7 +236,11 @@ class PeristalticPump(Pump):
         self.stations = np.stack([(np.arange(cfg.n_particles) + 0.5) * cfg.L1 / cfg.n_particles,
                                   np.zeros(cfg.n_particles), np.zeros(cfg.n_particles)], axis=1)
         self.phases = np.asarray(cfg.phases, dtype=float)
-        self.P = cfg.P if cfg.P is not None else load_or_calibrate_P(cfg, PeristalticPump)
+        # the drive is calibrated without noise: the amplitude A is that of the deterministic
+        # motion, and the Peclet number is measured with it
+        self.P = cfg.P if cfg.P is not None else load_or_calibrate_P(
+            replace(cfg, kT=0.0, peclet=None), PeristalticPump)
+        self.kT = thermal_energy(cfg.kT, cfg.peclet, self.P, cfg.a)
         self.drive_override: np.ndarray | None = None
         self.reset()
 
@@ -240,7 +257,8 @@ class PeristalticPump(Pump):
         """Fluid at rest, particles at ``Y0`` (default ``initial_positions``), empty
         histories."""
         cfg = self.cfg
-        ns = NavierStokes(self.ops, cfg.nu, self.dt, scheme=cfg.scheme)
+        ns = NavierStokes(self.ops, cfg.nu, self.dt, scheme=cfg.scheme, kT=self.kT,
+                          rng=self._thermal_rng())
         Y = self.initial_positions() if Y0 is None else np.array(Y0, dtype=float)
         mask = np.zeros((cfg.n_particles, 3), dtype=bool)
         trap = np.zeros((cfg.n_particles, 3), dtype=bool)
@@ -258,6 +276,11 @@ class PeristalticPump(Pump):
         self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
         self._start_histories()
         self._pos_hist: list[np.ndarray] = []
+
+    @property
+    def force_scale(self) -> float:
+        """The drive amplitude P (um^4/s^2)."""
+        return float(self.P)
 
     def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         F = np.zeros((self.cfg.n_particles, 3))

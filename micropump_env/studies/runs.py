@@ -18,14 +18,18 @@ def check_periods(periods: int) -> int:
     return int(periods)
 
 
-def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = False
-                    ) -> tuple[PeristalticPump, dict]:
+def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = False,
+                    seed: int | None = None) -> tuple[PeristalticPump, dict]:
     """Run the peristaltic pump for a period-mean flux (``cfg.averaging``: ``periods``, the
     first skipped; inertial case I: at least 12, averaged after the fourth) and summarize:
-    Q/(a^3 omega), P, the measured and target amplitude (um), the periods run and averaged."""
+    Q/(a^3 omega), P, the measured and target amplitude (um), the periods run and averaged,
+    and kT and the Peclet number (``seed``: of the thermal noise)."""
     periods = check_periods(periods)
     t0 = time.perf_counter()
     pump = PeristalticPump(cfg)
+    if pump.kT:
+        pump.rng = np.random.default_rng(seed)
+        pump.reset()
     run, last = pump.cfg.averaging(periods)
     if progress:
         from tqdm import tqdm
@@ -39,17 +43,23 @@ def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = F
            "Q_over_a3omega": pump.Q_over_a3omega(last), "P": pump.P,
            "amplitude": pump.amplitude(1), "target_amplitude": c.A, "averaged_periods": last,
            "periods_run": run, "omega": c.omega, "nu": c.nu, "W3": c.W3, "scheme": c.scheme,
+           "kT": pump.kT, "peclet": pump.peclet if pump.kT else None,
            "seconds": time.perf_counter() - t0}
     return pump, out
 
 
-def run_gear(preset: str = "reduced", periods: int = 3, **config) -> tuple[GearPump, dict]:
+def run_gear(preset: str = "reduced", periods: int = 3, seed: int | None = None, **config
+             ) -> tuple[GearPump, dict]:
     """Run the gear pump with its baseline drive and summarize: the net Q/(a^3 omega) over all
     periods but the first, the peak |Q|, the largest deviation from the prescribed orbit (um)
-    after the first period, and the mean flux of every period."""
+    after the first period, and the mean flux of every period (``seed``: of the thermal
+    noise, with ``kT`` or ``peclet`` in ``config``)."""
     periods = check_periods(periods)
     t0 = time.perf_counter()
     g = GearPump(preset=preset, **config)
+    if g.kT:
+        g.rng = np.random.default_rng(seed)
+        g.reset()
     g.run_periods(periods)
     n0 = g.steps_per_period
     Q = np.asarray(g.Q_hist)
@@ -60,5 +70,6 @@ def run_gear(preset: str = "reduced", periods: int = 3, **config) -> tuple[GearP
            "Q_peak_over_a3omega": float(np.abs(Q[n0:]).max() / g.a3omega),
            "period_means": [float(Q[k * n0:(k + 1) * n0].mean() / g.a3omega)
                             for k in range(periods)],
+           "kT": g.kT, "peclet": g.peclet if g.kT else None,
            "seconds": time.perf_counter() - t0}
     return g, out

@@ -4,7 +4,10 @@ distances), spreading and averaging as batched matrix products. Each simulation 
 particle state; one that fails (its flow fails, or a particle leaves the fluid) is reported in
 the mask ``step`` returns, with the reason, and the others go on. The physics of each
 simulation is that of ``FCMSimulation`` with the monopole and torque dipole (the stresslet
-iteration, which repeats the fluid step, is not batched)."""
+iteration, which repeats the fluid step, is not batched), thermal noise included: with the
+flows' kT > 0 in the quasi-steady scheme, the midpoint scheme with the random finite difference
+drift (``solvers.fcm.coupling``), each simulation drawing from its own generator
+(``ns.rngs[b]``: first its RFD direction, then the fluid's noise)."""
 
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import numpy as np
 
 from ..sem.batched import BatchNavierStokes
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
+from .coupling import RFD_DELTA
 from .envelopes import FCM, torque_dipole
 from .forces import Particles
 from .kernels import plane_wall_distance, trap_and_contact_batch
@@ -29,13 +33,18 @@ class BatchFCMSimulation:
     time level (s), Y and V (B, Np, 3); ``None`` for no external force."""
 
     def __init__(self, ns: BatchNavierStokes, template: Particles, dipole: str = "torque",
-                 drive: Callable | None = None) -> None:
+                 drive: Callable | None = None, thermal_drift: bool = True) -> None:
+        """``thermal_drift``: with thermal noise in the quasi-steady scheme, the midpoint scheme
+        with the RFD drift (default); False moves the particles by Euler-Maruyama without the
+        Ito drift kT div M (wrong near walls: for demonstrations)."""
         if dipole not in BATCH_DIPOLES:
             raise ValueError(f"dipole={dipole!r}: the batched coupling takes one of "
                              f"{BATCH_DIPOLES} (the stresslet iteration is not batched)")
         if template.torque is not None:
             raise ValueError("template.torque: external torques are not batched")
         self.ns, self.template, self.dipole, self.drive = ns, template, dipole, drive
+        self.brownian = bool(ns.kT) and ns.scheme == "quasi_steady"
+        self.thermal_drift = bool(thermal_drift)
         self.fcm = FCM(ns.ops)
         self.mesh = ns.ops.mesh
         self.mu = ns.nu
@@ -99,6 +108,12 @@ class BatchFCMSimulation:
         self._wall_cache = (self.Y.copy(), *out)
         return out
 
+    def _wrap(self, Y: np.ndarray) -> np.ndarray:
+        """Y (B, Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
+        per = self.period > 0
+        Y[..., per] = self._lo[per] + np.mod(Y[..., per] - self._lo[per], self.period[per])
+        return Y
+
     def monopole_forces(self, t: np.ndarray) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
         tp = self.template
@@ -110,11 +125,13 @@ class BatchFCMSimulation:
             F = ext + F
         return F + self.F_restore
 
-    def _envelopes(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per simulation the plane (B, n2, 4 Np) and line (B, 4 Np, nz) envelope factors, in
-        the column layout of ``FCM.spread``."""
+    def _envelopes(self, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per simulation the plane (B, n2, 4 Np) and line (B, 4 Np, nz) envelope factors of
+        particles at Y (B, Np, 3; default the current positions), in the column layout of
+        ``FCM.spread``."""
         B, n = self.B, self.n
-        A, Bc = self.fcm.envelope_factors(self.Y.reshape(-1, 3), self._a_all)
+        Y = self.Y if Y is None else Y
+        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), self._a_all)
         n2, nz = A.shape[0], Bc.shape[1]
         Ab = np.ascontiguousarray(A.reshape(n2, 4, B, n).transpose(2, 0, 1, 3)).reshape(
             B, n2, 4 * n)
@@ -157,8 +174,22 @@ class BatchFCMSimulation:
         A, Bl = self._envelopes()
         G = (torque_dipole(torque.reshape(-1, 3)).reshape(self.B, self.n, 3, 3)
              if self.dipole != "none" else None)
-        failed = ns.step(load=self._spread(A, Bl, F, G))
+        free = ~tp.hold_mask
+        drift = self.brownian and self.thermal_drift
+        if drift:  # the RFD force pair (``FCMSimulation._brownian_step``)
+            W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs]) * free
+            delta = RFD_DELTA * tp.a[:, None]
+            c = (ns.kT / delta) * W
+            Ar, Br = self._envelopes(self.Y + delta * W)
+            load = self._spread(A, Bl, F - c, G) + self._spread(Ar, Br, c, None)
+        else:
+            load = self._spread(A, Bl, F, G)
+        failed = ns.step(load=load)
         reasons = list(ns.reasons)
+        if drift:  # the velocity at the midpoint
+            V0 = self._averages(A, Bl, ns.u)[0]
+            Y_mid = self._wrap(self.Y + 0.5 * ns.dt * V0 * free)
+            A, Bl = self._envelopes(Y_mid)
         V, Omega, E = self._averages(A, Bl, ns.u)
         self.power = np.sum(F * V, axis=(1, 2)) + np.sum(torque * Omega, axis=(1, 2))
         self.last_forces = F
@@ -168,13 +199,13 @@ class BatchFCMSimulation:
             kT = 8 * np.pi * self.mu * tp.a[:, None] ** 3 / tp.tau_restore
             self.F_restore -= ns.dt * kF * V * tp.hold_mask
             self.T_restore -= ns.dt * kT * Omega * tp.hold_rotation[:, None]
-        Vm = np.where(self._first[:, None, None], V, 1.5 * V - 0.5 * self._V_prev)
+        if self.brownian:  # Euler-Maruyama (at the midpoint velocity with the drift)
+            Vm = V
+        else:
+            Vm = np.where(self._first[:, None, None], V, 1.5 * V - 0.5 * self._V_prev)
         Y_old = self.Y
-        self.Y = self.Y + ns.dt * Vm * ~tp.hold_mask
+        self.Y = self._wrap(self.Y + ns.dt * Vm * free)
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
-        per = self.period > 0
-        self.Y[..., per] = self._lo[per] + np.mod(self.Y[..., per] - self._lo[per],
-                                                  self.period[per])
         finite = np.isfinite(self.Y).all(axis=(1, 2))
         d, _ = self.walls()
         outside = ~finite | (np.where(np.isfinite(d), d, -1.0) < 0).any(axis=1)

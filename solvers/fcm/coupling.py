@@ -8,6 +8,17 @@ quasi-steady Stokes for small omega a^2/nu); V, Omega, E are averaged from the n
 stresslet iteration repeats the fluid step until |E| < tol |V|/a (a per-particle secant on the
 self-response, starting from Batchelor's S = (20/3) pi mu a^3 E); held particles update their
 restoring force and torque (the paper's eqs. 8-9); free particles move by AB2, dY/dt = V (eq. 7).
+
+Brownian motion (the fluid's ``kT`` > 0): the fluid step carries the random stress
+(``solvers.sem.fluctuations``), so V = J u fluctuates with covariance (2 kT / dt) M, M = J S J^T
+the discrete FCM mobility, exactly (fluctuation-dissipation of the discrete system). In the
+quasi-steady scheme the particles then follow the midpoint scheme of Delong, Balboa Usabiaga,
+Delgado-Buscalioni, Griffith & Donev (J. Chem. Phys. 140, 134110, 2014), which supplies the Ito
+drift kT div M without extra solves: a random finite difference (RFD) adds the force pair
++-(kT/delta) W (W standard normal, delta = ``RFD_DELTA`` a) spread at Y + delta W and at Y (the
+J S (div J^T) part), and the velocity is averaged at the midpoint Y + (dt/2) J(Y) u (the
+(grad J) S J^T part); Y^{n+1} = Y^n + dt J(Y^{n+1/2}) u. In the unsteady schemes the particles
+follow the interpolated fluctuating velocity (AB2, no drift term).
 """
 
 from __future__ import annotations
@@ -24,6 +35,10 @@ from .forces import ParticleError, Particles
 from .kernels import pair_distances, plane_wall_distance, trap_and_contact
 
 DIPOLES = ("none", "torque", "stresslet")
+# Random finite difference displacement, in particle radii: the drift's bias is O(delta), its
+# round-off O(eps / delta); 1e-4 keeps both below 1e-8 of the drift (Delong et al. use 1e-4 to
+# 1e-6 of the grid spacing)
+RFD_DELTA = 1e-4
 
 
 @dataclass
@@ -44,15 +59,22 @@ class FCMSimulation:
 
     def __init__(self, ns: NavierStokes, particles: Particles, dipole: str = "stresslet",
                  stresslet_tol: float = 0.01, stresslet_maxiter: int = 8,
-                 velocity_floor: float | None = None) -> None:
+                 velocity_floor: float | None = None, thermal_drift: bool = True) -> None:
         """``dipole``: "none" (monopoles only), "torque" (plus the antisymmetric dipole), or
-        "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a)."""
+        "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a).
+        ``thermal_drift``: with thermal noise in the quasi-steady scheme, the midpoint scheme
+        with the RFD drift (default); False moves the particles by Euler-Maruyama without the
+        Ito drift kT div M (wrong near walls: for demonstrations)."""
         if dipole not in DIPOLES:
             raise ValueError(f"dipole={dipole!r}: must be one of {DIPOLES}")
+        if ns.kT and dipole == "stresslet":
+            raise ValueError("dipole='stresslet' with kT > 0: the stresslet iteration is not "
+                             "implemented for thermal noise; use dipole 'torque' or 'none'")
         self.ns, self.p = ns, particles
         self.fcm = FCM(ns.ops)
         self.mesh = ns.ops.mesh
         self.dipole = dipole
+        self.thermal_drift = bool(thermal_drift)
         self.tol, self.maxiter = float(stresslet_tol), int(stresslet_maxiter)
         self.mu = ns.nu  # rho = 1
         n = particles.n
@@ -142,8 +164,24 @@ class FCMSimulation:
         return p.external_force(t, self.V) + fused + p.F_restore
 
     # -- stepping --------------------------------------------------------------------------
+    def _wrap(self, Y: np.ndarray) -> np.ndarray:
+        """Y (Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
+        for i, L in enumerate(self.period):
+            if L:
+                lo = self._lo[i]
+                Y[:, i] = lo + np.mod(Y[:, i] - lo, L)
+        return Y
+
+    def _after_move(self) -> None:
+        self._wrap(self.p.Y)
+        if not np.all(np.isfinite(self.p.Y)):
+            raise FloatingPointError(f"particle positions blew up at step {self.ns.nstep}")
+        self.check_configuration()
+
     def step(self) -> None:
         ns, p, fcm, T = self.ns, self.p, self.fcm, self.timings
+        if ns.kT and ns.scheme == "quasi_steady":
+            return self._brownian_step()
         t0 = time.perf_counter()
         t_new = ns.t + ns.dt
         F = self.monopole_forces(t_new)
@@ -171,19 +209,54 @@ class FCMSimulation:
         Vm = V if self._V_prev is None else 1.5 * V - 0.5 * self._V_prev
         p.Y += ns.dt * Vm * ~p.hold_mask
         self._V_prev = V
-        for i, L in enumerate(self.period):
-            if L:
-                lo = self._lo[i]
-                p.Y[:, i] = lo + np.mod(p.Y[:, i] - lo, L)
-        if not np.all(np.isfinite(p.Y)):
-            raise FloatingPointError(f"particle positions blew up at step {ns.nstep}")
-        self.check_configuration()
+        self._after_move()
         t6 = time.perf_counter()
         T.other += (t1 - t0) + (t6 - t5)
         T.spread += t2 - t1
         T.fluid += t3 - t2
         T.average += t4 - t3
         T.stresslet_fluid += t5 - t4
+        T.steps += 1
+
+    def _brownian_step(self) -> None:
+        """One step of the midpoint scheme with the RFD drift (module docstring)."""
+        ns, p, fcm = self.ns, self.p, self.fcm
+        t0 = time.perf_counter()
+        dt = ns.dt
+        F = self.monopole_forces(ns.t + dt)
+        torque = (p.T_restore if p.torque is None
+                  else p.external_torque(ns.t + dt, self.V) + p.T_restore)
+        free = ~p.hold_mask
+        env = fcm.envelopes(p.Y, p.a)
+        G = torque_dipole(torque) if self.dipole != "none" else None
+        if self.thermal_drift:
+            W = ns.rng.standard_normal((p.n, 3)) * free  # drawn before the fluid's noise
+            delta = RFD_DELTA * p.a[:, None]
+            c = (ns.kT / delta) * W
+            load = (fcm.spread(env, F - c, G)
+                    + fcm.spread(fcm.envelopes(p.Y + delta * W, p.a), c))
+        else:
+            load = fcm.spread(env, F, G)
+        t1 = time.perf_counter()
+        ns.step(load=load)
+        t2 = time.perf_counter()
+        if self.thermal_drift:
+            Y_mid = self._wrap(p.Y + 0.5 * dt * fcm.velocity(env, ns.u) * free)
+            env = fcm.envelopes(Y_mid, p.a)
+        V, Omega, E = fcm.averages(env, ns.u)
+        t3 = time.perf_counter()
+        self.power = float(np.sum(F * V) + np.sum(torque * Omega))
+        self.last_forces = F
+        self.V, self.Omega, self.E = V, Omega, E
+        p.update_penalty(V, Omega, dt, self.mu)
+        p.Y += dt * V * free
+        self._V_prev = V
+        self._after_move()
+        T = self.timings
+        T.spread += t1 - t0
+        T.fluid += t2 - t1
+        T.average += t3 - t2
+        T.other += time.perf_counter() - t3
         T.steps += 1
 
     def _stresslet_iteration(self, env, F, torque, snap, V, E) -> np.ndarray:

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .fast_diag import helmholtz_solver, pressure_solver
+from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .mesh import ExtrudedMesh
 from .navier_stokes import BDF, operators_for, set_stepper_parameters
 from .operators import Operators
@@ -47,9 +48,12 @@ class BatchNavierStokes:
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5,
-                 threads: int = 1) -> None:
+                 threads: int = 1, kT: float = 0.0, rngs: list | None = None) -> None:
         """``threads``: parts of the batch advanced in parallel (``DEFAULT_THREADS`` is the
-        machine's core count, at most 4); the results do not depend on it."""
+        machine's core count, at most 4); the results do not depend on it. ``kT``: thermal
+        energy per unit density (um^5/s^2; 0: deterministic), ``rngs``: one generator per flow
+        for its thermal noise (a list the owner may replace entries of; default fresh
+        unseeded ones)."""
         self.ops = operators_for(mesh)
         if int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (flows)")
@@ -57,6 +61,12 @@ class BatchNavierStokes:
             raise ValueError(f"threads={threads!r}: must be an integer >= 1")
         set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
         self.threads, self.B = int(threads), int(batch)
+        self.kT = check_kT(kT)
+        if rngs is not None and len(rngs) != self.B:
+            raise ValueError(f"rngs: need one generator per flow ({self.B}), got {len(rngs)}")
+        self.rngs = rngs if rngs is not None else (
+            [np.random.default_rng() for _ in range(self.B)] if self.kT else None)
+        self.noise = stochastic_stress(self.ops) if self.kT else None
         self._executor = None
         ops, B = self.ops, self.B
         self.u = np.zeros((B, 3, *ops.shape_u))
@@ -123,6 +133,8 @@ class BatchNavierStokes:
                    "NaN or infinite values")
         if bad.any():
             F = np.where(bad[:, None, None, None], 0.0, F)
+        if self.kT:
+            F = F + self.noise.sample(self.rngs, noise_scale(self.kT, self.nu, self.dt))
         parts = [slice(int(a[0]), int(a[-1]) + 1)
                  for a in np.array_split(np.arange(B), min(self.threads, B))]
         if len(parts) == 1:

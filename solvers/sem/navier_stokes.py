@@ -15,6 +15,11 @@ Body forces: a constant vector ``forcing`` (a uniform pressure gradient, um/s^2)
 step an optional field at the element GLL quadrature points (``body_force``) or an already
 assembled load (``load``, the integral of f against every velocity basis function): the hook the
 FCM particles use.
+
+Thermal fluctuations (``kT`` > 0, the thermal energy per unit density, um^5/s^2): every step
+adds the random-stress load of fluctuating hydrodynamics (``solvers.sem.fluctuations``), with
+covariance (2 kT nu / dt) A, drawn from the generator ``rng``. With kT = 0 (the default) nothing
+is drawn and the step is the deterministic one.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .fast_diag import helmholtz_solver, pressure_solver
+from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .mesh import ExtrudedMesh
 from .operators import Operators
 from .quadrature import element_basis
@@ -96,9 +102,15 @@ class NavierStokes:
 
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
-                 order: int = 2, convection: bool = True, cfl_max: float = 0.5) -> None:
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5,
+                 kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
+        """``kT``: thermal energy per unit density (um^5/s^2), 0 for a deterministic flow;
+        ``rng``: the generator of the thermal noise (default: a fresh unseeded one)."""
         self.ops = operators_for(mesh)
         set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
+        self.kT = check_kT(kT)
+        self.rng = rng if rng is not None else (np.random.default_rng() if self.kT else None)
+        self.noise = stochastic_stress(self.ops) if self.kT else None
         ops = self.ops
         self.t = 0.0
         self.nstep = 0
@@ -165,6 +177,8 @@ class NavierStokes:
             F = F + load
         if not np.all(np.isfinite(F)):
             raise ValueError(f"step {self.nstep + 1}: body force contains NaN or infinite values")
+        if self.kT:
+            F = F + self.noise.sample([self.rng], noise_scale(self.kT, self.nu, self.dt))[0]
         if self.scheme == "quasi_steady":
             self.u, self.p = self._stokes_solver(0.0).solve(F, p0=self.p)
             return self._finish()

@@ -1,0 +1,149 @@
+"""Thermal fluctuations of the fluid: the random stress of fluctuating hydrodynamics as a load
+on the spectral-element mesh, with the covariance of the discrete viscous operator exactly.
+
+Landau-Lifshitz: the momentum equation (per unit density, rho = 1) gains div Sigma with
+<Sigma_ij(x, t) Sigma_kl(x', t')> = 2 kT nu delta_ik delta_jl delta(x - x') delta(t - t')
+(kT the thermal energy per unit density, um^5/s^2). Discretized, the load of one time step dt
+is the weak form of that divergence on the velocity basis,
+
+    L = (2 kT nu / dt)^(1/2) G^T xi,      cov(L) = (2 kT nu / dt) G^T G = (2 kT nu / dt) A,
+
+with xi independent standard normals at the quadrature points and G the gradient at those
+points times the square root of the quadrature weight: G^T G is exactly the stiffness A that
+the viscous operator uses (``Operators.stiffness``). The mesh is an extrusion, A = A2 (x) Bz +
+B2 (x) Az, so G has two parts:
+
+    x1-x2 part: G2 (x) Bz^(1/2),  G2 = W2^(1/2) [d/dx1; d/dx2] Q2    (the 2D element points x
+                                                                    the free x3 nodes)
+    x3 part:    B2^(1/2) (x) Gz,  Gz = Wz^(1/2) d/dx3 Qz            (the free x1-x2 nodes x
+                                                                    the x3 element points)
+
+(W2 = GLL weights x Jacobian on every element point, Q2 the gather from free nodes, B2 and Bz
+the diagonal assembled masses). G2^T G2 = A2 and Gz^T Gz = Az hold to round-off on any
+isoparametric x1-x2 mesh (box or lobed), so cov(L) = (2 kT nu / dt) A exactly. Walls: the
+free nodes only (no-slip velocity is not a degree of freedom); a constant velocity has G = 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from .operators import Operators
+from .quadrature import element_basis
+
+_CACHE: dict = {}
+
+
+class StochasticStress:
+    """The random-stress load of one mesh: ``load(xi)`` = G^T xi for standard-normal ``xi``,
+    ``gradient(u)`` = G u (its adjoint), ``sample(rngs, scale)`` draws it."""
+
+    def __init__(self, ops: Operators) -> None:
+        self.ops = ops
+        m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+        N, E = m2.N, m2.E
+        n1 = N + 1
+        b = element_basis(N)
+        w, D = b["w"], b["D"]
+        n2, nz = ops.shape_u
+        # x1-x2 part: gradient at every element GLL point, times sqrt(w_a w_b J)
+        sw = np.sqrt(w[:, None] * w[None, :] * m2.jac)  # (E, n1, n1)
+        J = m2.jac
+        gxr, gxs = m2.ys / J, -m2.yr / J  # d/dx1 = gxr d_r + gxs d_s
+        gyr, gys = -m2.xs / J, m2.xr / J
+        I1 = np.eye(n1)
+        Dr = np.einsum("ia,jb->ijab", D, I1).reshape(n1 * n1, n1 * n1)
+        Ds = np.einsum("ia,jb->ijab", I1, D).reshape(n1 * n1, n1 * n1)
+        P2 = E * n1 * n1
+        l2f = m2.l2f.reshape(E, n1 * n1)
+        rows = np.arange(P2).reshape(E, n1 * n1, 1).repeat(n1 * n1, axis=2)
+        cols = np.repeat(l2f[:, None, :], n1 * n1, axis=1)
+        blocks = []
+        for gr, gs in ((gxr, gxs), (gyr, gys)):
+            s = (sw * gr).reshape(E, -1, 1), (sw * gs).reshape(E, -1, 1)
+            vals = s[0] * Dr[None] + s[1] * Ds[None]  # (E, pts, nodes)
+            keep = cols >= 0
+            blocks.append(sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(P2, n2)))
+        self.G2 = sp.vstack(blocks).tocsr()  # (2 P2, n2)
+        self.G2T = self.G2.T.tocsr()
+        # x3 part: d/dx3 at every x3 element point, times sqrt(w_c jac_k)
+        K = mz.K
+        Pz = K * n1
+        Gz = np.zeros((Pz, nz))
+        for k in range(K):
+            blk = (np.sqrt(w * mz.jac[k])[:, None] * D / mz.jac[k])  # (points, nodes)
+            for c in range(n1):
+                f = mz.l2f[k, c]
+                if f >= 0:
+                    Gz[k * n1:(k + 1) * n1, f] += blk[:, c]
+        self.Gz = Gz
+        self.sqrt_Bz = np.sqrt(ops.oz.B)
+        self.sqrt_B2 = np.sqrt(ops.o2.B)
+        self.n_xy = 2 * P2 * 3 * nz  # normals per field: x1-x2 part (3 components)
+        self.n_z = 3 * n2 * Pz  # x3 part
+        self.shape_xy = (2 * P2, 3 * nz)
+        self.shape_z = (3, n2, Pz)
+
+    @property
+    def n_normals(self) -> int:
+        """Standard normals one load needs (all three components)."""
+        return self.n_xy + self.n_z
+
+    def load(self, xi_xy: np.ndarray, xi_z: np.ndarray) -> np.ndarray:
+        """G^T xi for a stack of m draws: ``xi_xy`` (m, 2 P2, 3 nz), ``xi_z`` (m, 3, n2, Pz)
+        -> (m, 3, n2, nz)."""
+        m = xi_xy.shape[0]
+        n2, nz = self.ops.shape_u
+        X = xi_xy.transpose(1, 0, 2).reshape(self.shape_xy[0], m * 3 * nz)
+        Lxy = (self.G2T @ X).reshape(n2, m, 3, nz).transpose(1, 2, 0, 3) * self.sqrt_Bz
+        Lz = (xi_z @ self.Gz) * self.sqrt_B2[:, None]
+        return Lxy + Lz
+
+    def gradient(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """G u for velocity u (3, n2, nz): the (2 P2, 3 nz) and (3, n2, Pz) parts, the adjoint
+        of ``load`` (|G u|^2 = sum_c u_c^T A u_c)."""
+        n2, nz = self.ops.shape_u
+        gxy = (self.G2 @ (u * self.sqrt_Bz).transpose(1, 0, 2).reshape(n2, 3 * nz))
+        gz = (u * self.sqrt_B2[:, None]) @ self.Gz.T
+        return gxy, gz
+
+    def sample(self, rngs: list, scale: float) -> np.ndarray:
+        """``scale`` G^T xi for one draw per generator of ``rngs`` (m,): (m, 3, n2, nz). Each
+        generator draws its own xi (x1-x2 part first, then x3), so a pump's noise does not
+        depend on the others in a batch."""
+        m = len(rngs)
+        xi_xy = np.empty((m, *self.shape_xy))
+        xi_z = np.empty((m, *self.shape_z))
+        for i, rng in enumerate(rngs):
+            rng.standard_normal(out=xi_xy[i])
+            rng.standard_normal(out=xi_z[i])
+        return scale * self.load(xi_xy, xi_z)
+
+
+def stochastic_stress(ops: Operators) -> StochasticStress:
+    """The ``StochasticStress`` of ``ops``' mesh, built once."""
+    key = ops.key
+    s = _CACHE.get(key)
+    if s is None or s.ops is not ops:
+        s = StochasticStress(ops)
+        _CACHE[key] = s
+    return s
+
+
+def noise_scale(kT: float, nu: float, dt: float) -> float:
+    """(2 kT nu / dt)^(1/2): the factor of G^T xi in one step's load."""
+    return float(np.sqrt(2.0 * kT * nu / dt))
+
+
+def check_kT(kT) -> float:
+    """``kT`` as a float, or ValueError unless it is a finite number >= 0."""
+    try:
+        val = float(kT)
+    except (TypeError, ValueError):
+        raise ValueError(f"kT={kT!r}: the thermal energy per unit density must be a finite "
+                         "number >= 0 (um^5/s^2)") from None
+    if isinstance(kT, bool) or not (np.isfinite(val) and val >= 0):
+        raise ValueError(f"kT={kT!r}: the thermal energy per unit density must be a finite "
+                         "number >= 0 (um^5/s^2)")
+    return val
