@@ -47,15 +47,6 @@ def test_free_particle_in_a_periodic_box_diffuses_with_kT_times_the_mobility():
     assert r["D"] < r["stokes_einstein_D"]  # the periodic images slow it (Hasimoto)
 
 
-def test_wall_normal_density_is_uniform_only_with_the_drift():
-    kw = {"steps": 1300, "batch": 24, "seed": 2, "thin": 20, "burn": 300}
-    with_drift = thermal.wall_uniformity(True, **kw)
-    without = thermal.wall_uniformity(False, **kw)
-    assert with_drift["p"] > 0.01
-    assert without["p"] < 1e-3
-    assert without["near_wall_fraction"] > with_drift["near_wall_fraction"]
-
-
 def test_each_divergence_free_mode_holds_kT():
     r = thermal.equipartition(steps=2000, seed=3)
     assert abs(r["ratio"] - 1) < 3 * r["ratio_se"]
@@ -93,3 +84,108 @@ def test_same_seed_same_brownian_trajectory():
 
     assert np.array_equal(run(7), run(7))
     assert not np.allclose(run(7), run(8))
+
+
+# -- pumps and environments (drive amplitudes given: no calibration waits) ------------------
+CASE_V = {"case": "V", "P": 4.17e5}
+CASE_II = {"case": "II", "P": 376.6}
+
+
+@pytest.mark.parametrize("env_id, kw, steps", [
+    ("PeristalticPump-v0", {**CASE_V, "peclet": 30.0}, 6),  # Brownian midpoint scheme
+    ("PeristalticPump-v0", {**CASE_II, "peclet": 30.0}, 4),  # linearized fluctuating NS
+    ("GearPump-v0", {"peclet": 100.0}, 1),
+], ids=["V", "II", "gear"])
+def test_thermal_vector_env_agrees_with_single_envs(env_id, kw, steps):
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    B, seed = 2, 5
+    venv = gym.make_vec(env_id, num_envs=B, **kw)
+    singles = [gym.make(env_id, **kw) for _ in range(B)]
+    venv.reset(seed=seed)
+    for i, e in enumerate(singles):
+        e.reset(seed=seed + i)
+    rng = np.random.default_rng(0)
+    rew_b, rew_s = [], []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, venv.action_space.shape).astype(np.float32)
+        _, rb, tb, _, _ = venv.step(a)
+        res = [e.step(a[i]) for i, e in enumerate(singles)]
+        assert not tb.any() and not any(r[2] for r in res)
+        rew_b.append(rb)
+        rew_s.append([r[1] for r in res])
+    rew_b, rew_s = np.array(rew_b), np.array(rew_s)
+    assert np.abs(rew_b - rew_s).max() <= 1e-10 * np.abs(rew_s).max()
+    assert singles[0].unwrapped.pump.peclet == pytest.approx(kw["peclet"])
+
+
+def test_thermal_env_is_seeded_and_snapshots_continue_identically():
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    env = gym.make("PeristalticPump-v0", **CASE_V, peclet=30.0)
+    a = np.full(6, 0.3, dtype=np.float32)
+
+    def run(seed):
+        env.reset(seed=seed)
+        return np.concatenate([env.step(a)[0] for _ in range(2)])
+
+    assert np.array_equal(run(3), run(3))
+    assert not np.allclose(run(3), run(4))
+    env.reset(seed=9)
+    env.step(a)
+    snap = env.unwrapped.get_state()
+    first = [env.step(a)[0] for _ in range(2)]
+    env.unwrapped.set_state(snap)
+    again = [env.step(a)[0] for _ in range(2)]
+    assert all(np.array_equal(x, y) for x, y in zip(first, again))
+
+
+def test_no_drive_gives_no_mean_flux():
+    from micropump_env.pumps import PeristalticPump
+
+    pump = PeristalticPump(**CASE_V, peclet=30.0)
+    pump.rng = np.random.default_rng(11)
+    pump.reset()
+    pump.drive_override = np.zeros(6)
+    Q = pump.advance(400) / pump.a3omega
+    blocks = Q.reshape(20, -1).mean(axis=1)  # batch means: the flux noise is white
+    se = blocks.std(ddof=1) / np.sqrt(blocks.size)
+    assert Q.std() > 0.05  # the noise is there
+    assert abs(Q.mean()) < 3 * se
+
+
+def test_thermal_configuration_is_checked():
+    from micropump_env.pumps import PeristalticConfig
+
+    for kw, match in (({"kT": -1.0}, "kT="), ({"kT": float("nan")}, "kT="),
+                      ({"peclet": 0.0}, "peclet="), ({"peclet": -3.0}, "peclet="),
+                      ({"kT": 1.0, "peclet": 30.0}, "give one of them")):
+        with pytest.raises(ValueError, match=match):
+            PeristalticConfig(**kw).resolved()
+    with pytest.raises(ValueError, match="stresslet"):
+        from micropump_env.pumps import PeristalticPump
+
+        PeristalticPump(**CASE_V, peclet=30.0, dipole="stresslet")
+
+
+def test_cli_validate_thermal_and_units(capsys):
+    import json
+
+    from micropump_env.cli import main
+
+    assert main(["thermal", "units", "--case", "V", "--json"]) == 0
+    units = json.loads(capsys.readouterr().out)
+    assert 100 < units["peclet"] < 250  # water, 300 K: the calibrated case-V drive
+    assert units["kT"] == pytest.approx(units["P"] * 1.5 / units["peclet"])
+    assert main(["validate", "thermal", "--quick", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert abs(out["diffusion_z"]) < 3
+    assert out["mobility_covariance_rel_error"] < 0.15
+    # between walls: uniform with the Ito drift, piled up at the walls without it
+    assert out["wall_uniformity_p"] > 0.01 > 1e-3 > out["wall_uniformity_p_without_drift"]
+    assert (out["wall_uniformity_without_drift"]["near_wall_fraction"]
+            > out["wall_uniformity"]["near_wall_fraction"])

@@ -11,6 +11,7 @@ import numpy as np
 from solvers.fcm import ContactLaw, Particles
 from solvers.fcm.batched import BatchFCMSimulation
 from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
+from solvers.sem.thermal_flow import BatchThermalFlow, batch_fluid_stepper
 
 from .gear import GearConfig, GearPump
 from .peristaltic import PeristalticConfig, PeristalticPump
@@ -25,7 +26,7 @@ class BatchPump:
     sim: BatchFCMSimulation
 
     @property
-    def ns(self) -> BatchNavierStokes:
+    def ns(self) -> BatchNavierStokes | BatchThermalFlow:
         return self.sim.ns
 
     @property
@@ -107,8 +108,8 @@ class BatchPeristalticPump(BatchPump):
                              trap_mask=tp.trap_mask, contact=ContactLaw(F_c=cfg.contact_force),
                              hold_mask=tp.hold_mask, hold_rotation=tp.hold_rotation,
                              tau_restore=tp.tau_restore)
-        ns = BatchNavierStokes(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
-                               threads=threads, kT=self.single.kT)
+        ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
+                                 threads=threads, kT=self.single.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self._drive)
         self.reset()
 
@@ -148,8 +149,8 @@ class BatchGearPump(BatchPump):
         self.centres, self.spring, self.drag = g.centres, g.spring, g.drag
         tp = g.particles
         template = Particles(Y=tp.Y, a=tp.a, contact=tp.contact, bonded=tp.bonded)
-        ns = BatchNavierStokes(self.ops, self.cfg.nu, self.dt, self.B, threads=threads,
-                               kT=g.kT)
+        ns = batch_fluid_stepper(self.ops, self.cfg.nu, self.dt, self.B, threads=threads,
+                                 kT=g.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=self.cfg.dipole, drive=self._drive)
         self.theta = np.zeros((self.B, 2))
         self.spin = np.zeros((self.B, 2))

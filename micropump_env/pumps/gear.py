@@ -17,7 +17,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
-from solvers.sem import NavierStokes, lobed_mesh
+from solvers.sem import lobed_mesh
+from solvers.sem.thermal_flow import fluid_stepper
 
 from .base import (
     Pump,
@@ -168,7 +169,7 @@ class GearPump(Pump):
     def reset(self) -> None:
         """Fluid at rest, pairs at their starting angles, empty histories."""
         cfg = self.cfg
-        ns = NavierStokes(self.ops, cfg.nu, self.dt, kT=self.kT, rng=self._thermal_rng())
+        ns = fluid_stepper(self.ops, cfg.nu, self.dt, kT=self.kT, rng=self._thermal_rng())
         self.theta = np.array([0.0, cfg.phase_offset])
         self.spin = np.asarray(cfg.directions, dtype=float) * cfg.omega
         Y0, _ = self.target()

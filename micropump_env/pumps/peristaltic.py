@@ -18,7 +18,8 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
-from solvers.sem import SCHEMES, NavierStokes, box_mesh
+from solvers.sem import SCHEMES, box_mesh
+from solvers.sem.thermal_flow import fluid_stepper
 
 from .base import (
     Pump,
@@ -257,8 +258,8 @@ class PeristalticPump(Pump):
         """Fluid at rest, particles at ``Y0`` (default ``initial_positions``), empty
         histories."""
         cfg = self.cfg
-        ns = NavierStokes(self.ops, cfg.nu, self.dt, scheme=cfg.scheme, kT=self.kT,
-                          rng=self._thermal_rng())
+        ns = fluid_stepper(self.ops, cfg.nu, self.dt, scheme=cfg.scheme, kT=self.kT,
+                           rng=self._thermal_rng())
         Y = self.initial_positions() if Y0 is None else np.array(Y0, dtype=float)
         mask = np.zeros((cfg.n_particles, 3), dtype=bool)
         trap = np.zeros((cfg.n_particles, 3), dtype=bool)
