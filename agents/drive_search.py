@@ -25,16 +25,20 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
                  periods: int = 2, preset: str = "reduced", space: str = "auto",
                  sigma0: float = 1.0, popsize: int | None = None, restarts: int = 0,
                  restart_mode: str = "ipop", power_budget: float | None = None,
-                 noise: bool = False, scales: bool = True, seed: int = 1, resume: bool = False,
-                 progress: bool = False) -> dict:
+                 noise: bool = False, scales: bool = True, seed: int = 1,
+                 env_kwargs: dict | None = None, resume: bool = False, progress: bool = False
+                 ) -> dict:
     """CMA-ES over open-loop drives of ``env_id`` into ``out``; returns the summary
     (``best_over_baseline``: the ratio of the true, fixed-seed fluxes of the reported drive and
     of the paper's drive). ``power_budget``: a multiple of the baseline's mean power;
     ``noise``: every evaluation from a fresh random start, with pycma's noise handling (the
     reported drive is then the search mean); ``scales``: per-parameter step scales. Holds
     ``out`` locked (``solvers.io.exclusive_folder``) for the whole search; every option is
-    checked before anything is evaluated or written."""
+    checked before anything is evaluated or written. ``env_kwargs``: further environment
+    arguments (e.g. ``{"case": "V", "peclet": 30}``)."""
     check_env_id(env_id)
+    if not isinstance(env_kwargs or {}, dict):
+        raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
     check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
                   restarts=restarts, power_budget=power_budget)
     with exclusive_folder(out):
@@ -44,7 +48,7 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
             check_new_run(out)
         return _search(env_id, out, evaluator, budget, K, periods, preset, space, sigma0,
                        popsize, restarts, restart_mode, power_budget, noise, scales, seed,
-                       resume, progress)
+                       resume, progress, dict(env_kwargs or {}))
 
 
 def _is_int(v) -> bool:
@@ -77,10 +81,10 @@ def check_options(budget: int, K: int, periods: int, sigma0: float, popsize: int
 def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int, preset: str,
             space: str, sigma0: float, popsize: int | None, restarts: int, restart_mode: str,
             power_budget: float | None, noise: bool, scales: bool, seed: int, resume: bool,
-            progress: bool) -> dict:
+            progress: bool, env_kwargs: dict) -> dict:
     space = default_space(env_id) if space == "auto" else space
-    exact = DriveObjective(env_id, {"preset": preset}, K=K, periods=periods, seed=seed,
-                           space=space)
+    exact = DriveObjective(env_id, {**env_kwargs, "preset": preset}, K=K, periods=periods,
+                           seed=seed, space=space)
     x0 = exact.baseline()
     base_res = exact(x0)
     base = base_res["Q_over_a3omega"]
@@ -91,7 +95,8 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
     run = CMAESRun(obj, x0, sigma0, drive.bounds(), budget, out, seed=seed, popsize=popsize,
                    restarts=restarts, restart_mode=restart_mode, noise_handling=noise,
                    stds=drive.stds() if scales else None,
-                   config={"env": env_id, "K": K, "periods": periods, "preset": preset,
+                   config={"env": env_id, **({"env_kwargs": env_kwargs} if env_kwargs else {}),
+                           "K": K, "periods": periods, "preset": preset,
                            "space": space, "power_budget_over_baseline": power_budget})
     res = run.run(evaluator, resume=resume, progress=progress)
     # under noise the luckiest single evaluation is a poor answer: take the search mean

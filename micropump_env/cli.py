@@ -96,6 +96,44 @@ def _cmd_thermal_units(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_thermal_flux(args: argparse.Namespace) -> int:
+    from agents.thermal_study import flux_vs_peclet, plot_flux_vs_peclet
+    from solvers.io import write_atomic
+
+    drives: dict = {"wave": None}
+    for item in args.drive or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not os.path.isfile(path):
+            raise ValueError(f"--drive {item!r}: must be NAME=PATH of an existing best.json")
+        drives[name] = path
+    for pe in args.peclet:
+        if not pe > 0:
+            raise ValueError(f"--peclet {pe}: Peclet numbers must be > 0 (inf: no noise)")
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    res = flux_vs_peclet(args.case, args.peclet, seeds, drives, periods=args.periods,
+                         preset=args.preset, steps_per_period=args.steps_per_period,
+                         progress=not args.json and sys.stderr.isatty())
+    res["command"] = " ".join(
+        ["micropump thermal flux --case", args.case, "--peclet",
+         *(f"{v:g}" for v in args.peclet), "--seeds", str(args.seeds), "--seed",
+         str(args.seed), "--periods", str(args.periods), "--preset", args.preset,
+         *(["--steps-per-period", str(args.steps_per_period)] if args.steps_per_period else []),
+         *(f"--drive {d}" for d in args.drive or [])])
+    if args.out:
+        write_atomic(args.out, json.dumps(res, indent=1) + "\n")
+    if args.plot:
+        plot_flux_vs_peclet(res, args.plot, res["command"])
+    if args.json:
+        print(json.dumps(res, indent=1))
+        return 0
+    for r in res["rows"]:
+        pe = "inf" if r["peclet"] is None else f"{r['peclet']:g}"
+        val = "all failed" if r["mean"] is None else f"{r['mean']:.4f} +- {r['ci']:.4f}"
+        print(f"Pe {pe:>5s}  {r['drive']:>10s}: Q/(a^3 omega) {val}  (n={r['n']}, failed "
+              f"{r['failed']})")
+    return 0
+
+
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
     from solvers.plot import plot_mesh2d
     from solvers.sem import lobed_mesh
@@ -169,7 +207,8 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
                            sigma0=args.sigma0, popsize=args.popsize, restarts=args.restarts,
                            restart_mode=args.restart_mode, power_budget=args.power_budget,
                            noise=args.noise, scales=not args.no_scales, seed=args.seed,
-                           resume=args.resume, progress=not args.json and sys.stderr.isatty())
+                           env_kwargs=args.env_kwargs, resume=args.resume,
+                           progress=not args.json and sys.stderr.isatty())
     finally:
         ev.close()
     if args.json:
@@ -351,6 +390,26 @@ def _add_thermal(sub) -> None:
     _add_preset(tu)
     _add_json(tu)
     tu.set_defaults(func=_cmd_thermal_units)
+    tf = ths.add_parser("flux", help="net flux Q/(a^3 omega) of the paper's wave (and CMA-ES "
+                        "drives) against the Peclet number, with confidence intervals from "
+                        "independent seeds")
+    tf.add_argument("--case", default="II", help="peristaltic case I-V (default II)")
+    tf.add_argument("--peclet", type=float, nargs="+", default=[float("inf"), 300, 100, 30],
+                    help="Peclet numbers (inf: no noise; default inf 300 100 30)")
+    tf.add_argument("--drive", action="append", metavar="NAME=BEST.json",
+                    help="also a CMA-ES drive (K = 3 wave space), e.g. "
+                         "cmaes=docs/cmaes_peristaltic_wave_K3/best.json")
+    tf.add_argument("--seeds", type=int, default=8, help="episodes per point (default 8)")
+    tf.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    tf.add_argument("--periods", type=int, default=4, help="periods per episode, the first "
+                    "not averaged (default 4)")
+    tf.add_argument("--steps-per-period", type=int, help="fluid steps per period (default: "
+                    "the preset's)")
+    _add_preset(tf)
+    tf.add_argument("--out", help="write the result as JSON here")
+    tf.add_argument("--plot", metavar="FILE.png", help="draw Q against Pe")
+    _add_json(tf)
+    tf.set_defaults(func=_cmd_thermal_flux)
 
 
 def _add_reproduce(sub) -> None:
@@ -369,6 +428,8 @@ def _add_optimize(sub) -> None:
     ops_ = op.add_subparsers(dest="method", required=True)
     oc = ops_.add_parser("cmaes", help="CMA-ES over Fourier waveforms and phases")
     oc.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    oc.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+                    help='environment arguments, e.g. \'{"case": "II", "peclet": 30}\'')
     oc.add_argument("--budget", type=int, default=64, help="evaluations (default 64)")
     oc.add_argument("--K", type=int, default=1, help="harmonics per particle (default 1)")
     oc.add_argument("--periods", type=int, default=2, help="periods per evaluation (default 2)")
