@@ -1,11 +1,13 @@
-"""Cost of thermal noise: env step time with kT > 0 (Pe = 30) against the deterministic env
-of the same configuration, timed in alternation in one run (the machine's speed drifts), for
-the peristaltic case V (quasi-steady Stokes: the noise enters the load, the Brownian midpoint
-scheme adds two envelope evaluations), case II (linearized fluctuating hydrodynamics: a second,
-linear fluid solve) and the gear; plus the noise draw alone. ``thermal_step_ratio`` is case
-V's (the case the seed's drive makes Pe about 150 in water), the others are listed with it.
+"""Cost of thermal noise: the time step of a pump with kT > 0 (Pe = 30) against the
+deterministic pump of the same configuration, one fluid step of each in alternation (the
+machine's speed drifts; medians over ``--fluid-steps``), and the env step likewise (blocks of
+``--steps``), for the peristaltic case V (quasi-steady Stokes: the noise enters the load, the
+Brownian midpoint scheme adds one envelope evaluation of the particles and their RFD images
+and one at the midpoint), case II (linearized fluctuating hydrodynamics: a second, linear fluid
+solve) and the gear; plus the noise draw alone. ``thermal_step_ratio`` is case V's fluid-step
+ratio (the case whose drive gives Pe about 150 in water); the others are listed with it.
 
-    python benchmarks/thermal.py [--steps S] [--repeats R] [--out FILE.json]
+    python benchmarks/thermal.py [--steps S] [--repeats R] [--fluid-steps N] [--out FILE.json]
 """
 
 from __future__ import annotations
@@ -35,7 +37,20 @@ def _rate(env, steps: int, seed: int) -> float:
     return (time.perf_counter() - t0) / steps
 
 
-def case(name: str, steps: int, repeats: int) -> dict:
+def _fluid_steps(det, th, n: int) -> tuple[float, float]:
+    """Median seconds of one fluid step of each pump, alternating step by step."""
+    td, tt = [], []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        det.advance(1)
+        td.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        th.advance(1)
+        tt.append(time.perf_counter() - t0)
+    return float(np.median(td)), float(np.median(tt))
+
+
+def case(name: str, steps: int, repeats: int, fluid_steps: int) -> dict:
     env_id, kw = CASES[name]
     det = gym.make(env_id, **kw)
     th = gym.make(env_id, **kw, peclet=PECLET)
@@ -46,9 +61,13 @@ def case(name: str, steps: int, repeats: int) -> dict:
         t_det.append(_rate(det, steps, r + 1))
         t_th.append(_rate(th, steps, r + 1))
     md, mt = float(np.median(t_det)), float(np.median(t_th))
+    fd, ft = _fluid_steps(det.unwrapped.pump, th.unwrapped.pump, fluid_steps)
     return {"env": env_id, **kw, "peclet": PECLET, "kT": th.unwrapped.pump.kT,
-            "deterministic_step_ms_median": round(1e3 * md, 3),
-            "thermal_step_ms_median": round(1e3 * mt, 3), "ratio": round(mt / md, 3),
+            "deterministic_fluid_step_ms_median": round(1e3 * fd, 3),
+            "thermal_fluid_step_ms_median": round(1e3 * ft, 3),
+            "fluid_step_ratio": round(ft / fd, 3),
+            "deterministic_env_step_ms_median": round(1e3 * md, 3),
+            "thermal_env_step_ms_median": round(1e3 * mt, 3), "env_step_ratio": round(mt / md, 3),
             "fluid_steps_per_env_step": det.unwrapped.n_sub}
 
 
@@ -70,15 +89,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=8, help="env steps per timing (default 8)")
     ap.add_argument("--repeats", type=int, default=5, help="timings per variant (default 5)")
+    ap.add_argument("--fluid-steps", type=int, default=200,
+                    help="alternated fluid steps per variant (default 200)")
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--out", help="also write the JSON here")
     args = ap.parse_args()
-    res = {name: case(name, args.steps, args.repeats) for name in args.cases}
+    res = {name: case(name, args.steps, args.repeats, args.fluid_steps) for name in args.cases}
     out = {"machine": machine(), "steps": args.steps, "repeats": args.repeats,
-           "cases": res, "noise_draw": noise_draw(args.repeats)}
+           "fluid_steps": args.fluid_steps, "cases": res, "noise_draw": noise_draw(args.repeats)}
     if "V" in res:
-        out["thermal_step_ratio"] = res["V"]["ratio"]
-    out["thermal_step_ratio_per_case"] = {k: v["ratio"] for k, v in res.items()}
+        out["thermal_step_ratio"] = res["V"]["fluid_step_ratio"]
+    out["thermal_step_ratio_per_case"] = {k: v["fluid_step_ratio"] for k, v in res.items()}
+    out["thermal_env_step_ratio_per_case"] = {k: v["env_step_ratio"] for k, v in res.items()}
     emit(out, args.out)
 
 

@@ -31,6 +31,14 @@ def test_random_stress_covariance_is_the_viscous_stiffness(mesh):
         xy, z = rng.standard_normal((1, *s.shape_xy)), rng.standard_normal((1, *s.shape_z))
         assert np.sum(s.load(xy, z)[0] * u) == pytest.approx(
             np.sum(gxy * xy[0]) + np.sum(gz * z[0]), rel=1e-12)
+        if s.tensor:  # box meshes: the Kronecker form that sample() draws
+            g = s.gradient_tensor(u)
+            assert sum(np.sum(x**2) for x in g) == pytest.approx(
+                np.sum(u * ops.stiffness(u)), rel=1e-12)
+            xi = [rng.standard_normal((3, *sh)) for sh in s.tensor_shapes]
+            assert np.sum(s.load_tensor(xi)[0] * u) == pytest.approx(
+                sum(np.sum(a * b) for a, b in zip(xi, g)), rel=1e-12)
+    assert s.tensor == (ops.tensor is not None)
 
 
 def test_velocity_covariance_is_the_fcm_mobility():

@@ -227,21 +227,25 @@ class FCMSimulation:
         torque = (p.T_restore if p.torque is None
                   else p.external_torque(ns.t + dt, self.V) + p.T_restore)
         free = ~p.hold_mask
-        env = fcm.envelopes(p.Y, p.a)
         G = torque_dipole(torque) if self.dipole != "none" else None
+        n = p.n
         if self.thermal_drift:
-            W = ns.rng.standard_normal((p.n, 3)) * free  # drawn before the fluid's noise
+            W = ns.rng.standard_normal((n, 3)) * free  # drawn before the fluid's noise
             delta = RFD_DELTA * p.a[:, None]
             c = (ns.kT / delta) * W
-            load = (fcm.spread(env, F - c, G)
-                    + fcm.spread(fcm.envelopes(p.Y + delta * W, p.a), c))
+            # the particles and their RFD images in one envelope evaluation and one spread
+            env2 = fcm.envelopes(np.concatenate([p.Y, p.Y + delta * W]), np.tile(p.a, 2))
+            G2 = None if G is None else np.concatenate([G, np.zeros_like(G)])
+            load = fcm.spread(env2, np.concatenate([F - c, c]), G2)
         else:
+            env = fcm.envelopes(p.Y, p.a)
             load = fcm.spread(env, F, G)
         t1 = time.perf_counter()
         ns.step(load=load)
         t2 = time.perf_counter()
         if self.thermal_drift:
-            Y_mid = self._wrap(p.Y + 0.5 * dt * fcm.velocity(env, ns.u) * free)
+            V0 = fcm.velocity(env2, ns.u)[:n]
+            Y_mid = self._wrap(p.Y + 0.5 * dt * V0 * free)
             env = fcm.envelopes(Y_mid, p.a)
         V, Omega, E = fcm.averages(env, ns.u)
         t3 = time.perf_counter()

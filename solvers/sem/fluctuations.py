@@ -22,6 +22,12 @@ B2 (x) Az, so G has two parts:
 the diagonal assembled masses). G2^T G2 = A2 and Gz^T Gz = Az hold to round-off on any
 isoparametric x1-x2 mesh (box or lobed), so cov(L) = (2 kT nu / dt) A exactly. Walls: the
 free nodes only (no-slip velocity is not a degree of freedom); a constant velocity has G = 0.
+
+On box meshes the x1-x2 factor splits once more, A2 = Ax (x) By + Bx (x) Ay, and G becomes three
+Kronecker products of 1D factors, Gx (x) By^(1/2) (x) Bz^(1/2) and its two permutations
+(``tensor=True``): the same covariance with fewer normals (the element points of one direction
+times the free nodes of the other two, 16 % fewer on the pump channel) and small dense products
+instead of a sparse one (measured 5x faster to apply).
 """
 
 from __future__ import annotations
@@ -29,7 +35,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .operators import Operators
+from .mesh import Mesh1D
+from .operators import Operators, kron3_apply
 from .quadrature import element_basis
 
 _CACHE: dict = {}
@@ -67,28 +74,53 @@ class StochasticStress:
             blocks.append(sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(P2, n2)))
         self.G2 = sp.vstack(blocks).tocsr()  # (2 P2, n2)
         self.G2T = self.G2.T.tocsr()
-        # x3 part: d/dx3 at every x3 element point, times sqrt(w_c jac_k)
-        K = mz.K
-        Pz = K * n1
-        Gz = np.zeros((Pz, nz))
-        for k in range(K):
-            blk = (np.sqrt(w * mz.jac[k])[:, None] * D / mz.jac[k])  # (points, nodes)
-            for c in range(n1):
-                f = mz.l2f[k, c]
-                if f >= 0:
-                    Gz[k * n1:(k + 1) * n1, f] += blk[:, c]
-        self.Gz = Gz
+        self.Gz = line_gradient(mz)
+        Pz = self.Gz.shape[0]
         self.sqrt_Bz = np.sqrt(ops.oz.B)
         self.sqrt_B2 = np.sqrt(ops.o2.B)
         self.n_xy = 2 * P2 * 3 * nz  # normals per field: x1-x2 part (3 components)
         self.n_z = 3 * n2 * Pz  # x3 part
         self.shape_xy = (2 * P2, 3 * nz)
         self.shape_z = (3, n2, Pz)
+        self.tensor = ops.tensor is not None
+        if self.tensor:  # box: three Kronecker terms (module docstring)
+            ox, oy = ops.tensor
+            self._G = (line_gradient(ox.mesh), line_gradient(oy.mesh), self.Gz)
+            self._sqrtB = (np.sqrt(ox.B), np.sqrt(oy.B), self.sqrt_Bz)
+            self._uk = (ox.n_free, oy.n_free, ops.oz.n_free)
+            self.tensor_shapes = [tuple(self._G[d].shape[0] if d == e else self._uk[e]
+                                  for e in range(3)) for d in range(3)]
+            self._sizes = [3 * int(np.prod(sh)) for sh in self.tensor_shapes]
 
     @property
     def n_normals(self) -> int:
         """Standard normals one load needs (all three components)."""
-        return self.n_xy + self.n_z
+        return sum(self._sizes) if self.tensor else self.n_xy + self.n_z
+
+    def load_tensor(self, xi: list[np.ndarray]) -> np.ndarray:
+        """G^T xi on a box mesh for a stack of M = 3 m component draws, ``xi[d]`` of shape
+        (M, *``tensor_shapes[d]``) (the element points of direction d, the free nodes of the others):
+        -> (m, 3, n2, nz)."""
+        (Gx, Gy, Gz), (bx, by, bz) = self._G, self._sqrtB
+        nx, ny, nz = self._uk
+        M = xi[0].shape[0]
+        out = (Gx.T @ xi[0].reshape(M, -1, ny * nz)).reshape(M, nx, ny, nz) \
+            * (by[:, None] * bz[None, :])
+        out += (Gy.T @ xi[1].reshape(M * nx, -1, nz)).reshape(M, nx, ny, nz) \
+            * (bx[:, None, None] * bz[None, None, :])
+        out += (xi[2] @ Gz) * (bx[:, None, None] * by[None, :, None])
+        return out.reshape(-1, 3, nx * ny, nz)
+
+    def gradient_tensor(self, u: np.ndarray) -> list[np.ndarray]:
+        """G u on a box mesh for u (3, n2, nz): the three parts, the adjoint of
+        ``load_tensor``."""
+        (Gx, Gy, Gz), (bx, by, bz) = self._G, self._sqrtB
+        nx, ny, nz = self._uk
+        U = u.reshape(3, nx, ny, nz)
+        g0 = (Gx @ (U * (by[:, None] * bz)).reshape(3, nx, ny * nz)).reshape(3, -1, ny, nz)
+        g1 = Gy @ (U * (bx[:, None, None] * bz)).reshape(3 * nx, ny, nz)
+        g2 = (U * (bx[:, None, None] * by[:, None])) @ Gz.T
+        return [g0, g1.reshape(3, nx, -1, nz), g2]
 
     def load(self, xi_xy: np.ndarray, xi_z: np.ndarray) -> np.ndarray:
         """G^T xi for a stack of m draws: ``xi_xy`` (m, 2 P2, 3 nz), ``xi_z`` (m, 3, n2, Pz)
@@ -113,12 +145,34 @@ class StochasticStress:
         generator draws its own xi (x1-x2 part first, then x3), so a pump's noise does not
         depend on the others in a batch."""
         m = len(rngs)
+        if self.tensor:
+            xi = [np.empty((m, 3, *sh)) for sh in self.tensor_shapes]
+            for i, rng in enumerate(rngs):
+                for part in xi:
+                    rng.standard_normal(out=part[i])
+            return scale * self.load_tensor([x.reshape(3 * m, *x.shape[2:]) for x in xi])
         xi_xy = np.empty((m, *self.shape_xy))
         xi_z = np.empty((m, *self.shape_z))
         for i, rng in enumerate(rngs):
             rng.standard_normal(out=xi_xy[i])
             rng.standard_normal(out=xi_z[i])
         return scale * self.load(xi_xy, xi_z)
+
+
+def line_gradient(m: Mesh1D) -> np.ndarray:
+    """(K (N+1), n_free): d/dx at every element GLL point of a 1D mesh, times the square root
+    of the point's weight w_c jac_k, from the free nodes: G^T G is the 1D stiffness."""
+    b = element_basis(m.N)
+    w, D = b["w"], b["D"]
+    n1 = m.N + 1
+    G = np.zeros((m.K * n1, m.n_free))
+    for k in range(m.K):
+        blk = np.sqrt(w * m.jac[k])[:, None] * D / m.jac[k]  # (points, nodes)
+        for c in range(n1):
+            f = m.l2f[k, c]
+            if f >= 0:
+                G[k * n1:(k + 1) * n1, f] += blk[:, c]
+    return G
 
 
 def stochastic_stress(ops: Operators) -> StochasticStress:
