@@ -20,6 +20,7 @@ import numpy as np
 from _common import emit, machine
 
 import micropump_env  # noqa: F401
+from micropump_env.env import FAILURES
 from solvers.sem.fluctuations import stochastic_stress
 
 CASES = {"V": ("PeristalticPump-v0", {"case": "V"}),
@@ -33,21 +34,30 @@ def _rate(env, steps: int, seed: int) -> float:
     a = np.random.default_rng(seed).uniform(-1, 1, (steps, *env.action_space.shape))
     t0 = time.perf_counter()
     for k in range(steps):
-        env.step(a[k].astype(np.float32))
+        if any(env.step(a[k].astype(np.float32))[2:4]):
+            env.reset()
     return (time.perf_counter() - t0) / steps
 
 
-def _fluid_steps(det, th, n: int) -> tuple[float, float]:
-    """Median seconds of one fluid step of each pump, alternating step by step."""
+def _fluid_steps(det, th, n: int) -> tuple[float, float, int]:
+    """Median seconds of one fluid step of each pump, alternating step by step (a step that
+    fails, e.g. at the CFL limit, restarts both pumps and is not counted), and the failures."""
     td, tt = [], []
-    for _ in range(n):
+    failures = 0
+    while len(td) < n:
         t0 = time.perf_counter()
         det.advance(1)
-        td.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        th.advance(1)
-        tt.append(time.perf_counter() - t0)
-    return float(np.median(td)), float(np.median(tt))
+        t1 = time.perf_counter()
+        try:
+            th.advance(1)
+        except FAILURES:
+            failures += 1
+            det.reset()
+            th.reset()
+            continue
+        tt.append(time.perf_counter() - t1)
+        td.append(t1 - t0)
+    return float(np.median(td)), float(np.median(tt)), failures
 
 
 def case(name: str, steps: int, repeats: int, fluid_steps: int) -> dict:
@@ -61,11 +71,11 @@ def case(name: str, steps: int, repeats: int, fluid_steps: int) -> dict:
         t_det.append(_rate(det, steps, r + 1))
         t_th.append(_rate(th, steps, r + 1))
     md, mt = float(np.median(t_det)), float(np.median(t_th))
-    fd, ft = _fluid_steps(det.unwrapped.pump, th.unwrapped.pump, fluid_steps)
+    fd, ft, failures = _fluid_steps(det.unwrapped.pump, th.unwrapped.pump, fluid_steps)
     return {"env": env_id, **kw, "peclet": PECLET, "kT": th.unwrapped.pump.kT,
             "deterministic_fluid_step_ms_median": round(1e3 * fd, 3),
             "thermal_fluid_step_ms_median": round(1e3 * ft, 3),
-            "fluid_step_ratio": round(ft / fd, 3),
+            "fluid_step_ratio": round(ft / fd, 3), "thermal_fluid_step_failures": failures,
             "deterministic_env_step_ms_median": round(1e3 * md, 3),
             "thermal_env_step_ms_median": round(1e3 * mt, 3), "env_step_ratio": round(mt / md, 3),
             "fluid_steps_per_env_step": det.unwrapped.n_sub}

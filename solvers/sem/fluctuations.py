@@ -25,9 +25,12 @@ free nodes only (no-slip velocity is not a degree of freedom); a constant veloci
 
 On box meshes the x1-x2 factor splits once more, A2 = Ax (x) By + Bx (x) Ay, and G becomes three
 Kronecker products of 1D factors, Gx (x) By^(1/2) (x) Bz^(1/2) and its two permutations
-(``tensor=True``): the same covariance with fewer normals (the element points of one direction
-times the free nodes of the other two, 16 % fewer on the pump channel) and small dense products
-instead of a sparse one (measured 5x faster to apply).
+(``tensor=True``). Each 1D factor G_d (element points x free nodes) is then replaced by R_d from
+its thin QR factorization G_d = Q_d R_d: G_d^T xi = R_d^T (Q_d^T xi), and Q_d^T xi is exactly a
+vector of independent standard normals (Q_d has orthonormal columns), so R_d^T eta draws the
+same distribution from one normal per free node instead of one per element point. On the pump
+channel that is 33,264 normals per load instead of 53,640, and the products are small and dense
+(measured 5x faster than the sparse one).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .mesh import Mesh1D
-from .operators import Operators, kron3_apply
+from .operators import Operators
 from .quadrature import element_basis
 
 _CACHE: dict = {}
@@ -85,7 +88,9 @@ class StochasticStress:
         self.tensor = ops.tensor is not None
         if self.tensor:  # box: three Kronecker terms (module docstring)
             ox, oy = ops.tensor
-            self._G = (line_gradient(ox.mesh), line_gradient(oy.mesh), self.Gz)
+            # R of the thin QR of each 1D gradient factor: R^T R = G^T G (module docstring)
+            self._G = tuple(np.linalg.qr(line_gradient(m), mode="r")
+                            for m in (ox.mesh, oy.mesh, mz))
             self._sqrtB = (np.sqrt(ox.B), np.sqrt(oy.B), self.sqrt_Bz)
             self._uk = (ox.n_free, oy.n_free, ops.oz.n_free)
             self.tensor_shapes = [tuple(self._G[d].shape[0] if d == e else self._uk[e]
@@ -98,8 +103,8 @@ class StochasticStress:
         return sum(self._sizes) if self.tensor else self.n_xy + self.n_z
 
     def load_tensor(self, xi: list[np.ndarray]) -> np.ndarray:
-        """G^T xi on a box mesh for a stack of M = 3 m component draws, ``xi[d]`` of shape
-        (M, *``tensor_shapes[d]``) (the element points of direction d, the free nodes of the others):
+        """The load on a box mesh, sum_d (R_d^T in direction d, B^(1/2) in the others) xi[d],
+        for a stack of M = 3 m component draws, ``xi[d]`` of shape (M, *``tensor_shapes[d]``):
         -> (m, 3, n2, nz)."""
         (Gx, Gy, Gz), (bx, by, bz) = self._G, self._sqrtB
         nx, ny, nz = self._uk
@@ -112,8 +117,8 @@ class StochasticStress:
         return out.reshape(-1, 3, nx * ny, nz)
 
     def gradient_tensor(self, u: np.ndarray) -> list[np.ndarray]:
-        """G u on a box mesh for u (3, n2, nz): the three parts, the adjoint of
-        ``load_tensor``."""
+        """The adjoint of ``load_tensor`` for u (3, n2, nz), its three parts (their squares
+        sum to u^T A u)."""
         (Gx, Gy, Gz), (bx, by, bz) = self._G, self._sqrtB
         nx, ny, nz = self._uk
         U = u.reshape(3, nx, ny, nz)
