@@ -88,14 +88,16 @@ def _lattice_mobility(ops: Operators, nu: float, a: float, rng: np.random.Genera
     return np.array(out)
 
 
-def periodic_diffusion(steps: int = 3000, seed: int = 1, kT: float = 1.0, dt: float = 1.0,
+def periodic_diffusion(steps: int = 3000, seed: int = 1, kT: float = 1.0, dt: float = 0.25,
                        nu: float = 1.0, a: float = 1.0, positions: int = 8) -> dict:
     """A free particle in a triply periodic box (``PERIODIC_BOX``): the diffusion
     coefficient D = <|dY|^2> / (6 dt) of its ``steps`` increments (the lag-one mean-square
     displacement, each step independent) against D_ref = kT <M_self>, the FCM self-mobility of
     the periodic lattice averaged over ``positions`` random points (its spread over them, the
     discretization's departure from translation invariance, is ``mobility_spread``). ``z``:
-    (D - D_ref) in standard errors of D."""
+    (D - D_ref) in standard errors of D. dt = 0.25 keeps the RMS step at 0.13 a: the midpoint
+    scheme is first order, and D - D_ref measured -2.8 % at dt = 1, -0.7 % at 0.5 and +0.8 % at
+    0.25 (6000 steps, standard error 1.0 %)."""
     ops = Operators(box_mesh(**PERIODIC_BOX, periodic=(True, True, True)))
     rng = np.random.default_rng(seed)
     ns = NavierStokes(ops, nu, dt, scheme="quasi_steady", kT=kT, rng=rng)
@@ -217,13 +219,18 @@ def thermal_report(quick: bool = False, seed: int = 0) -> dict:
     """The figures of ``micropump validate thermal``: ``diffusion_z`` (periodic box, the
     deviation of D in standard errors), ``mobility_covariance_rel_error`` (duct) and
     ``wall_uniformity_p`` (slit, with the drift), plus the run without the drift and the
-    details of each check. ``quick`` runs fewer samples (the tests' sizes)."""
+    details of each check. ``quick`` runs fewer samples (the tests' sizes, about a minute; the
+    full run about six)."""
     f = 0.5 if quick else 1.0
     mob = mobility_covariance(samples=int(4000 * f), seed=seed)
     dif = periodic_diffusion(steps=int(6000 * f), seed=seed + 1)
-    steps = 1300 if quick else 4000
-    wall = wall_uniformity(True, steps=steps, seed=seed + 2)
-    nodrift = wall_uniformity(False, steps=steps, seed=seed + 2)
+    # the slit at dt = 1 (RMS step 0.19 a) for the quick run; the full run halves dt, which
+    # halves the scheme's O(dt) excess near the walls (near-wall fraction 0.215 at dt = 1,
+    # 0.212 at 0.5, against 0.2) at twice the steps per relaxation time
+    wall_kw = ({"steps": 1300} if quick else
+               {"steps": 8000, "dt": 0.5, "thin": 40, "burn": 600})
+    wall = wall_uniformity(True, seed=seed + 2, **wall_kw)
+    nodrift = wall_uniformity(False, seed=seed + 2, **wall_kw)
     return {"diffusion_z": dif["z"], "mobility_covariance_rel_error": mob["rel_error"],
             "wall_uniformity_p": wall["p"], "wall_uniformity_p_without_drift": nodrift["p"],
             "mobility_covariance": mob, "periodic_diffusion": dif, "wall_uniformity": wall,

@@ -255,6 +255,7 @@ def test_reproduce_refuses_periods(n, tmp_path, capsys):
     ("--power-budget", "nan", "--power-budget nan: must be a finite number > 0"),
     ("--sigma0", "0", "--sigma0 0.0: must be a finite number > 0"),
     ("--workers", "0", "--workers 0: must be a positive number of workers"),
+    ("--env-kwargs", "[1]", "--env-kwargs [1]: must be a JSON object"),
 ])
 def test_cmaes_refuses_option(opt, value, match, tmp_path, capsys):
     out = tmp_path / "c"

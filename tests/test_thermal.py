@@ -197,3 +197,31 @@ def test_cli_validate_thermal_and_units(capsys):
     assert out["wall_uniformity_p"] > 0.01 > 1e-3 > out["wall_uniformity_p_without_drift"]
     assert (out["wall_uniformity_without_drift"]["near_wall_fraction"]
             > out["wall_uniformity"]["near_wall_fraction"])
+
+
+def test_cli_thermal_flux_and_cmaes_env_kwargs(tmp_path, capsys):
+    import json
+
+    from micropump_env.cli import main
+
+    out = tmp_path / "flux.json"
+    assert main(["thermal", "flux", "--case", "V", "--peclet", "inf", "30", "--seeds", "2",
+                 "--periods", "2", "--out", str(out), "--plot", str(tmp_path / "q.png")]) == 0
+    res = json.loads(out.read_text())
+    rows = {(r["peclet"], r["drive"]): r for r in res["rows"]}
+    assert set(rows) == {(None, "wave"), (30.0, "wave")}
+    assert rows[(None, "wave")]["mean"] > 0.5  # the paper's wave pumps
+    assert rows[(30.0, "wave")]["n"] == 2 and rows[(30.0, "wave")]["se"] > 0
+    assert res["command"].startswith("micropump thermal flux --case V --peclet inf 30")
+    assert (tmp_path / "q.png").stat().st_size > 0
+    capsys.readouterr()
+    assert main(["thermal", "flux", "--peclet", "0"]) == 2
+    assert main(["thermal", "flux", "--drive", "x=missing.json"]) == 2
+    run = tmp_path / "c"
+    assert main(["optimize", "cmaes", "--env-kwargs", json.dumps({**CASE_V, "peclet": 30.0}),
+                 "--budget", "2", "--popsize", "2", "--periods", "2", "--out", str(run),
+                 "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["evaluations"] == 2
+    with open(run / "log.json") as f:
+        assert len(json.load(f)) == 2
