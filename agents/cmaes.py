@@ -101,6 +101,14 @@ def record_reported_drive(out: str, x, result: dict) -> None:
     write_atomic(path, json.dumps(best, indent=1).encode())
 
 
+def load_reported_drive(path: str) -> np.ndarray:
+    """The drive a search reports in its ``best.json``: ``reported_x`` (the re-evaluated
+    drive, e.g. the search mean under noise), else ``best_x``."""
+    with open(path) as f:
+        best = json.load(f)
+    return np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
+
+
 class _NoiseTreatment:
     """A ``cma.NoiseHandler`` whose random choices (which solutions to re-evaluate) come from its
     own stream instead of numpy's global one, so that it pickles with its state."""

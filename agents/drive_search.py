@@ -26,8 +26,8 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
                  sigma0: float = 1.0, popsize: int | None = None, restarts: int = 0,
                  restart_mode: str = "ipop", power_budget: float | None = None,
                  noise: bool = False, scales: bool = True, seed: int = 1,
-                 env_kwargs: dict | None = None, resume: bool = False, progress: bool = False
-                 ) -> dict:
+                 env_kwargs: dict | None = None, start: np.ndarray | None = None,
+                 resume: bool = False, progress: bool = False) -> dict:
     """CMA-ES over open-loop drives of ``env_id`` into ``out``; returns the summary
     (``best_over_baseline``: the ratio of the true, fixed-seed fluxes of the reported drive and
     of the paper's drive). ``power_budget``: a multiple of the baseline's mean power;
@@ -35,10 +35,19 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
     reported drive is then the search mean); ``scales``: per-parameter step scales. Holds
     ``out`` locked (``solvers.io.exclusive_folder``) for the whole search; every option is
     checked before anything is evaluated or written. ``env_kwargs``: further environment
-    arguments (e.g. ``{"case": "V", "peclet": 30}``)."""
+    arguments (e.g. ``{"case": "V", "peclet": 30}``); ``start``: the search's first mean (a
+    drive of the search space, e.g. an earlier run's best; default the paper's drive, which
+    stays the reference of ``best_over_baseline``)."""
     check_env_id(env_id)
     if not isinstance(env_kwargs or {}, dict):
         raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
+    if start is not None:
+        sp = default_space(env_id) if space == "auto" else space
+        dim = DriveObjective(env_id, {**(env_kwargs or {}), "preset": preset}, K=K,
+                             space=sp).drive().dim
+        if np.shape(start) != (dim,):
+            raise ValueError(f"--x0: a drive of {dim} parameters is needed for the {sp} "
+                             f"space with K={K}, got {np.size(start)}")
     check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
                   restarts=restarts, power_budget=power_budget)
     with exclusive_folder(out):
@@ -48,7 +57,7 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
             check_new_run(out)
         return _search(env_id, out, evaluator, budget, K, periods, preset, space, sigma0,
                        popsize, restarts, restart_mode, power_budget, noise, scales, seed,
-                       resume, progress, dict(env_kwargs or {}))
+                       resume, progress, dict(env_kwargs or {}), start)
 
 
 def _is_int(v) -> bool:
@@ -81,7 +90,7 @@ def check_options(budget: int, K: int, periods: int, sigma0: float, popsize: int
 def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int, preset: str,
             space: str, sigma0: float, popsize: int | None, restarts: int, restart_mode: str,
             power_budget: float | None, noise: bool, scales: bool, seed: int, resume: bool,
-            progress: bool, env_kwargs: dict) -> dict:
+            progress: bool, env_kwargs: dict, start: np.ndarray | None) -> dict:
     space = default_space(env_id) if space == "auto" else space
     exact = DriveObjective(env_id, {**env_kwargs, "preset": preset}, K=K, periods=periods,
                            seed=seed, space=space)
@@ -92,10 +101,12 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
         exact = dataclasses.replace(exact, power_budget=power_budget * base_res["mean_power"])
     obj = dataclasses.replace(exact, seed=None) if noise else exact
     drive = exact.drive()
-    run = CMAESRun(obj, x0, sigma0, drive.bounds(), budget, out, seed=seed, popsize=popsize,
+    run = CMAESRun(obj, x0 if start is None else start, sigma0, drive.bounds(), budget, out,
+                   seed=seed, popsize=popsize,
                    restarts=restarts, restart_mode=restart_mode, noise_handling=noise,
                    stds=drive.stds() if scales else None,
                    config={"env": env_id, **({"env_kwargs": env_kwargs} if env_kwargs else {}),
+                           **({"x0": [float(v) for v in start]} if start is not None else {}),
                            "K": K, "periods": periods, "preset": preset,
                            "space": space, "power_budget_over_baseline": power_budget})
     res = run.run(evaluator, resume=resume, progress=progress)

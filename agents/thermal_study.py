@@ -9,23 +9,17 @@ last ``periods - 1`` periods. A failed episode (e.g. the CFL limit) is counted a
 
 from __future__ import annotations
 
-import json
 import math
+import textwrap
 from collections.abc import Sequence
 
 import numpy as np
 from scipy import stats
 
+from .cmaes import load_reported_drive
 from .waveforms import OpenLoopPolicy, WaveDrive
 
 CONFIDENCE = 0.95  # two-sided level of the intervals
-
-
-def load_drive(path: str) -> np.ndarray:
-    """The drive a CMA-ES run reports (``best.json``: ``reported_x``, else ``best_x``)."""
-    with open(path) as f:
-        best = json.load(f)
-    return np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
 
 
 def interval(values: Sequence[float]) -> dict:
@@ -82,7 +76,7 @@ def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
     path of a CMA-ES ``best.json`` over the K = 3 travelling-wave space, or None for the
     paper's wave."""
     wave = WaveDrive(n=6, K=3)
-    table = {n: (wave, wave.baseline() if p is None else load_drive(p))
+    table = {n: (wave, wave.baseline() if p is None else load_reported_drive(p))
              for n, p in drives.items()}
     kw = {"case": case, "preset": preset}
     if steps_per_period is not None:
@@ -132,8 +126,9 @@ def plot_flux_vs_peclet(result: dict, path: str, command: str = "") -> None:
                  f"({len(result['seeds'])} seeds, {int(100 * result['confidence'])} % CI)",
                  fontsize=9)
     ax.legend()
-    if command:
-        fig.text(0.01, 0.005, command, fontsize=6, family="monospace")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    lines = textwrap.wrap(command, 105) if command else []
+    if lines:
+        fig.text(0.01, 0.005, "\n".join(lines), fontsize=6, family="monospace", va="bottom")
+    fig.tight_layout(rect=(0, 0.012 + 0.022 * len(lines), 1, 1))
     save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)

@@ -197,6 +197,16 @@ def _evaluator(args: argparse.Namespace):
     return make_evaluator(args.evaluator, args.workers, args.scheduler)
 
 
+def _start_drive(path: str | None):
+    if path is None:
+        return None
+    from agents.cmaes import load_reported_drive
+
+    if not os.path.isfile(path):
+        raise ValueError(f"--x0 {path}: no such file (a best.json of an earlier search)")
+    return load_reported_drive(path)
+
+
 def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     from agents.drive_search import search_drive
 
@@ -207,7 +217,8 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
                            sigma0=args.sigma0, popsize=args.popsize, restarts=args.restarts,
                            restart_mode=args.restart_mode, power_budget=args.power_budget,
                            noise=args.noise, scales=not args.no_scales, seed=args.seed,
-                           env_kwargs=args.env_kwargs, resume=args.resume,
+                           env_kwargs=args.env_kwargs, start=_start_drive(args.x0),
+                           resume=args.resume,
                            progress=not args.json and sys.stderr.isatty())
     finally:
         ev.close()
@@ -430,6 +441,8 @@ def _add_optimize(sub) -> None:
     oc.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     oc.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
                     help='environment arguments, e.g. \'{"case": "II", "peclet": 30}\'')
+    oc.add_argument("--x0", metavar="BEST.json", help="start the search at an earlier run's "
+                    "reported drive (default: the paper's drive)")
     oc.add_argument("--budget", type=int, default=64, help="evaluations (default 64)")
     oc.add_argument("--K", type=int, default=1, help="harmonics per particle (default 1)")
     oc.add_argument("--periods", type=int, default=2, help="periods per evaluation (default 2)")

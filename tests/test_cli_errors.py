@@ -256,11 +256,23 @@ def test_reproduce_refuses_periods(n, tmp_path, capsys):
     ("--sigma0", "0", "--sigma0 0.0: must be a finite number > 0"),
     ("--workers", "0", "--workers 0: must be a positive number of workers"),
     ("--env-kwargs", "[1]", "--env-kwargs [1]: must be a JSON object"),
+    ("--x0", "missing.json", "--x0 missing.json: no such file"),
 ])
 def test_cmaes_refuses_option(opt, value, match, tmp_path, capsys):
     out = tmp_path / "c"
     assert main(["optimize", "cmaes", "--budget", "4", opt, value, "--out", str(out)]) == 2
     assert match in one_line_err(capsys)
+    assert not out.exists()
+
+
+def test_cmaes_refuses_a_start_drive_of_another_space(tmp_path, capsys):
+    best = tmp_path / "best.json"
+    best.write_text('{"best_x": [1.0, 0.25, 0.0]}')
+    out = tmp_path / "c"
+    assert main(["optimize", "cmaes", "--budget", "4", "--x0", str(best), "--out",
+                 str(out)]) == 2
+    assert "--x0: a drive of 11 parameters is needed for the wave space with K=1, got 3" in \
+        one_line_err(capsys)
     assert not out.exists()
 
 
