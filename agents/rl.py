@@ -82,50 +82,135 @@ def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) 
     return r["return"]
 
 
-def train(algo: str, env_id: str, steps: int, out: str, n_envs: int = 2, seed: int = 0,
-          env_kwargs: dict | None = None, eval_freq: int | None = None, n_eval: int = 1,
-          vec_env: str = "batched", verbose: int = 0) -> dict:
+DEFAULT_STEPS = 4096  # environment steps of a training run without --steps or hyperparams
+DEFAULT_N_ENVS = 2
+
+
+def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | None = None,
+          seed: int = 0, env_kwargs: dict | None = None, eval_freq: int | None = None,
+          n_eval: int = 1, vec_env: str = "batched", verbose: int = 0,
+          hyperparams: dict | None = None) -> dict:
     """Train and save ``model.zip``, ``vecnormalize.pkl`` and ``meta.json`` into ``out``,
-    which it holds locked (``solvers.io.exclusive_folder``). On Ctrl-C the model trained so far
-    is saved the same way (``meta.json``: ``interrupted`` true, ``steps_done``) before the
-    KeyboardInterrupt goes on."""
+    which it holds locked (``solvers.io.exclusive_folder``). ``hyperparams``: an entry of a
+    zoo file (``agents.hyperparams.load_hyperparams``), whose ``n_envs``, ``n_timesteps`` and
+    ``env_kwargs`` apply unless given here. Checkpoints (with the normalization statistics and,
+    for SAC, the replay buffer) go to ``out/checkpoints``; ``resume`` continues from them. On
+    Ctrl-C the model trained so far is saved the same way (``meta.json``: ``interrupted`` true,
+    ``steps_done``) before the KeyboardInterrupt goes on."""
     if algo not in ALGOS:
         raise ValueError(f"algorithm {algo!r}: must be one of {ALGOS}")
     check_env_id(env_id)
+    hp = hyperparams or {}
+    if steps is None:
+        steps = hp.get("n_timesteps") or DEFAULT_STEPS
     if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
         raise ValueError(f"steps={steps!r}: must be a positive number of environment steps")
-    n_envs = check_n_envs(n_envs)
+    n_envs = check_n_envs(n_envs if n_envs is not None else hp.get("n_envs") or DEFAULT_N_ENVS)
     if vec_env not in VEC_ENVS:
         raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
     for name, v in (("eval_freq", eval_freq), ("n_eval", n_eval)):
         if v is not None and (int(v) != v or v < 1):
             raise ValueError(f"{name}={v!r}: must be a positive integer")
+    env_kwargs = {**hp.get("env_kwargs", {}), **(env_kwargs or {})}
     with exclusive_folder(out):
         if os.path.exists(os.path.join(out, "model.zip")):
-            raise FileExistsError(f"{out!r} already holds a trained model: choose another --out")
-        return _train(algo, env_id, int(steps), out, n_envs, seed, env_kwargs or {}, eval_freq,
-                      n_eval, vec_env, verbose)
+            raise FileExistsError(f"{out!r} already holds a trained model: choose another "
+                                  "--out, or continue it with --resume")
+        from .hyperparams import describe
+
+        meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": int(steps),
+                "n_envs": n_envs, "vec_env": vec_env, "seed": seed,
+                "eval_freq": eval_freq, "n_eval": n_eval,
+                "hyperparams": describe(hp) if hp else None}
+        return _run(meta, out, None, hp, verbose)
 
 
-def _train(algo: str, env_id: str, steps: int, out: str, n_envs: int, seed: int,
-           env_kwargs: dict, eval_freq: int | None, n_eval: int, vec_env: str,
-           verbose: int) -> dict:
+def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
+    """Continue the training in ``out`` from its latest save (the newest checkpoint, or the
+    model an interrupted or finished run saved): the model with its optimizer state, the
+    ``VecNormalize`` statistics and, for SAC, the replay buffer; the step counter goes on to
+    ``steps`` (default: the run's own target; a larger value extends a finished run)."""
+    with exclusive_folder(out):
+        meta_path = os.path.join(out, "meta.json")
+        if not os.path.isfile(meta_path):
+            raise ValueError(f"--resume {out}: no meta.json (not a folder of micropump train)")
+        meta = _read_meta(meta_path)
+        save = latest_save(out, meta)
+        if save is None:
+            raise ValueError(f"--resume {out}: no checkpoint or model to continue from")
+        if steps is not None:
+            if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
+                raise ValueError(f"--steps {steps!r}: must be a positive number of steps")
+            meta["steps"] = int(steps)
+        if save["steps"] >= meta["steps"]:
+            raise ValueError(f"--resume {out}: already at {save['steps']} of {meta['steps']} "
+                             "steps; give a larger --steps to train further")
+        meta.pop("interrupted", None)
+        return _run(meta, out, save, None, verbose)
+
+
+def latest_save(out: str, meta: dict) -> dict | None:
+    """The newest state of a training folder: {"steps", "model", "stats", "buffer"} of the
+    checkpoint with the most steps, or of ``model.zip`` if it is newer (``steps_done``)."""
+    import re
+
+    algo = meta["algo"]
+    found = []
+    ck = os.path.join(out, "checkpoints")
+    pat = re.compile(rf"^{algo}_(\d+)_steps\.zip$")
+    for name in (os.listdir(ck) if os.path.isdir(ck) else []):
+        m = pat.match(name)
+        if m:
+            n = int(m.group(1))
+            found.append({"steps": n, "model": os.path.join(ck, name),
+                          "stats": os.path.join(ck, f"{algo}_vecnormalize_{n}_steps.pkl"),
+                          "buffer": os.path.join(ck, f"{algo}_replay_buffer_{n}_steps.pkl")})
+    final = os.path.join(out, "model.zip")
+    if os.path.isfile(final):
+        n = int(meta.get("steps_done", meta.get("steps", 0)))
+        found.append({"steps": n, "model": final,
+                      "stats": os.path.join(out, "vecnormalize.pkl"),
+                      "buffer": os.path.join(out, "replay_buffer.pkl")})
+    found = [f for f in found if os.path.isfile(f["stats"])]
+    # on a tie the final save: a checkpoint is written before its step's transition is stored
+    return max(found, key=lambda f: (f["steps"], f["model"] == final)) if found else None
+
+
+def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int) -> dict:
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    base = baseline_return(env_id, env_kwargs, seed)
-    venv = VecNormalize(make_vec_env(env_id, n_envs, seed, env_kwargs, vec_env),
-                        norm_obs=True, norm_reward=True, gamma=0.99)
+    algo, env_id, env_kwargs = meta["algo"], meta["env_id"], meta["env_kwargs"]
+    n_envs, seed, steps = meta["n_envs"], meta["seed"], meta["steps"]
+    base = meta.get("baseline_return")
+    if base is None:
+        base = baseline_return(env_id, env_kwargs, seed)
+    meta["baseline_return"] = base
+    raw = make_vec_env(env_id, n_envs, seed + (save["steps"] if save else 0), env_kwargs,
+                       meta["vec_env"])
+    cls = {"ppo": PPO, "sac": SAC}[algo]
+    if save is None:
+        norm = hp.get("normalize", {}) if hp else {}
+        if norm is None:  # normalize: false (kept as a pass-through: evaluate reads its file)
+            norm = {"norm_obs": False, "norm_reward": False}
+        venv = VecNormalize(raw, **{"norm_obs": True, "norm_reward": True, "gamma": 0.99,
+                                    **norm})
+    else:
+        venv = _load_stats(save["stats"], raw)
+        venv.training = True
     eval_env = None
     try:
-        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, "dummy"),
+        # wrapped as the training env is (EvalCallback syncs the statistics wrapper by wrapper)
+        kind = "batched" if meta["vec_env"] == "batched" else "dummy"
+        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, kind),
                                 norm_obs=True, norm_reward=False, training=False)
-        eval_freq = eval_freq or max(64, steps // (4 * n_envs))
+        eval_freq = meta.get("eval_freq") or max(64, steps // (4 * n_envs))
 
         class BaselineEval(EvalCallback):
             def _on_step(self) -> bool:
-                self.eval_env.obs_rms = self.training_env.obs_rms  # share normalization
+                if self.training_env.norm_obs:  # share the normalization
+                    self.eval_env.obs_rms = self.training_env.obs_rms
                 ok = super()._on_step()
                 if self.n_calls % self.eval_freq == 0:
                     self.logger.record("eval/baseline_return", base)
@@ -134,28 +219,32 @@ def _train(algo: str, env_id: str, steps: int, out: str, n_envs: int, seed: int,
         callbacks = CallbackList([
             CheckpointCallback(save_freq=max(eval_freq, 1),
                                save_path=os.path.join(out, "checkpoints"), name_prefix=algo,
-                               save_vecnormalize=True),
-            BaselineEval(eval_env, n_eval_episodes=n_eval, eval_freq=eval_freq,
-                         best_model_save_path=os.path.join(out, "best"),
+                               save_vecnormalize=True, save_replay_buffer=algo == "sac"),
+            BaselineEval(eval_env, n_eval_episodes=meta.get("n_eval") or 1,
+                         eval_freq=eval_freq, best_model_save_path=os.path.join(out, "best"),
                          log_path=os.path.join(out, "eval"), deterministic=True)])
-        if algo == "ppo":
-            model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, learning_rate=3e-4,
-                        seed=seed, tensorboard_log=os.path.join(out, "tb"), verbose=verbose)
+        if save is None:
+            model = _new_model(cls, algo, venv, hp, seed, steps, out, verbose)
         else:
-            model = SAC("MlpPolicy", venv, learning_starts=min(256, steps // 2), batch_size=64,
-                        seed=seed, tensorboard_log=os.path.join(out, "tb"), verbose=verbose)
-        meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": steps,
-                "n_envs": n_envs, "vec_env": vec_env, "seed": seed, "baseline_return": base}
+            model = cls.load(save["model"], env=venv, tensorboard_log=os.path.join(out, "tb"),
+                             verbose=verbose)
+            if algo == "sac" and os.path.isfile(save["buffer"]):
+                model.load_replay_buffer(save["buffer"])
+            meta["resumed_from"] = meta.get("resumed_from", []) + [int(save["steps"])]
+        done_before = int(model.num_timesteps)
         t0 = time.perf_counter()
+        wall_before = float(meta.get("wall_s", 0.0)) if save else 0.0
         try:
             with user_interrupts():
-                model.learn(total_timesteps=steps, callback=callbacks)
+                model.learn(total_timesteps=steps - done_before, callback=callbacks,
+                            reset_num_timesteps=save is None)
         except KeyboardInterrupt:
-            _save_model(model, venv, out, {**meta, "wall_s": time.perf_counter() - t0,
-                                           "interrupted": True,
+            _save_model(model, venv, out, {**meta, "interrupted": True,
+                                           "wall_s": wall_before + time.perf_counter() - t0,
                                            "steps_done": int(model.num_timesteps)})
             raise
-        meta["wall_s"] = time.perf_counter() - t0
+        meta.update({"wall_s": wall_before + time.perf_counter() - t0,
+                     "steps_done": int(model.num_timesteps)})
         _save_model(model, venv, out, meta)
     finally:
         for env in (venv, eval_env):
@@ -167,9 +256,30 @@ def _train(algo: str, env_id: str, steps: int, out: str, n_envs: int, seed: int,
     return meta
 
 
+def _new_model(cls, algo: str, venv, hp: dict | None, seed: int, steps: int, out: str,
+               verbose: int):
+    """A fresh PPO or SAC: the zoo entry's settings, else the project's defaults."""
+    if hp:
+        kw = {**hp.get("algo_kwargs", {})}
+        if hp.get("policy_kwargs"):
+            kw["policy_kwargs"] = hp["policy_kwargs"]
+        policy = hp.get("policy", "MlpPolicy")
+    elif algo == "ppo":
+        kw, policy = {"n_steps": 64, "batch_size": 64, "learning_rate": 3e-4}, "MlpPolicy"
+    else:
+        kw, policy = {"learning_starts": min(256, steps // 2), "batch_size": 64}, "MlpPolicy"
+    try:
+        return cls(policy, venv, seed=seed, tensorboard_log=os.path.join(out, "tb"),
+                   verbose=verbose, **kw)
+    except TypeError as exc:
+        raise ValueError(f"hyperparameters for {algo.upper()}: {exc}") from None
+
+
 def _save_model(model, venv, out: str, meta: dict) -> None:
     model.save(os.path.join(out, "model.zip"))
     venv.save(os.path.join(out, "vecnormalize.pkl"))
+    if meta["algo"] == "sac":
+        model.save_replay_buffer(os.path.join(out, "replay_buffer.pkl"))
     write_json_atomic(os.path.join(out, "meta.json"), meta)
 
 

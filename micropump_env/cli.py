@@ -265,9 +265,27 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 def _cmd_train(args: argparse.Namespace) -> int:
     from agents.rl import train
 
+    verbose = 0 if args.json else 1
+    if args.resume is not None:
+        from agents.rl import resume
+
+        meta = resume(args.resume, steps=args.steps, verbose=verbose)
+        print(json.dumps({**meta, "model": f"{args.resume}/model.zip"}, indent=2))
+        return 0
+    hp = None
+    if args.hyperparams is not None:
+        from agents.hyperparams import default_file, load_hyperparams
+
+        path = default_file(args.algo) if args.hyperparams == "default" else args.hyperparams
+        hp = load_hyperparams(path, args.env)
+    if not isinstance(args.env_kwargs, dict):
+        raise ValueError(f"--env-kwargs {args.env_kwargs!r}: must be a JSON object")
+    env_kwargs = {**args.env_kwargs, "preset": args.preset}
+    if args.case is not None:
+        env_kwargs["case"] = args.case
     meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs,
-                 vec_env=args.vec_env, seed=args.seed,
-                 env_kwargs={"preset": args.preset}, verbose=0 if args.json else 1)
+                 vec_env=args.vec_env, seed=args.seed, env_kwargs=env_kwargs,
+                 verbose=verbose, hyperparams=hp)
     print(json.dumps({**meta, "model": f"{args.out}/model.zip"}, indent=2))
     return 0
 
@@ -493,8 +511,19 @@ def _add_rl(sub) -> None:
     tr = sub.add_parser("train", help="train a stable-baselines3 agent (needs the rl extra)")
     tr.add_argument("algo", choices=["ppo", "sac"])
     tr.add_argument("--env", default="PeristalticPump-v0", help="environment id")
-    tr.add_argument("--steps", type=int, default=4096, help="environment steps")
-    tr.add_argument("--n-envs", type=int, default=2, help="parallel environments")
+    tr.add_argument("--steps", type=int, help="environment steps (default: the "
+                    "hyperparameter file's n_timesteps, else 4096; with --resume the new total)")
+    tr.add_argument("--n-envs", type=int, help="parallel environments (default: the "
+                    "hyperparameter file's n_envs, else 2)")
+    tr.add_argument("--case", help="peristaltic case I-V (default: the env's, II)")
+    tr.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+                    help='further environment arguments, e.g. \'{"peclet": 30}\'')
+    tr.add_argument("--hyperparams", metavar="FILE", help="RL Baselines3 Zoo YAML file (the "
+                    "entry of --env), or 'default' for the project's "
+                    "(agents/hyperparams/ALGO.yml)")
+    tr.add_argument("--resume", metavar="DIR", help="continue the training in DIR from its "
+                    "latest checkpoint (normalization statistics and SAC replay buffer "
+                    "included; the other options are those of the run)")
     tr.add_argument("--vec-env", default="batched", choices=list(VEC_ENVS),
                     help="how the environments run: batched (default: all pumps stepped in "
                          "lockstep in this process), subproc (one process each) or dummy")

@@ -29,3 +29,76 @@ def test_bad_inputs(tmp_path):
         train("dqn", "PeristalticPump-v0", 64, str(tmp_path / "y"))
     with pytest.raises(ValueError, match="expected a folder"):
         evaluate(str(tmp_path))
+
+
+def test_zoo_hyperparameter_files_parse(tmp_path):
+    import torch.nn as nn
+
+    from agents.hyperparams import default_file, load_hyperparams
+
+    for algo in ("ppo", "sac"):
+        for env_id in ("PeristalticPump-v0", "GearPump-v0"):
+            hp = load_hyperparams(default_file(algo), env_id)
+            assert hp["n_envs"] >= 1 and hp["n_timesteps"] >= 1
+            assert hp["normalize"] == {} and isinstance(hp["policy_kwargs"]["net_arch"], list)
+    f = tmp_path / "hp.yml"
+    f.write_text("PeristalticPump-v0:\n  n_envs: 4\n  learning_rate: lin_1e-3\n"
+                 "  policy_kwargs: \"dict(net_arch=[8], activation_fn=nn.Tanh)\"\n"
+                 "  normalize: \"{'norm_obs': True, 'norm_reward': False}\"\n")
+    hp = load_hyperparams(str(f), "PeristalticPump-v0")
+    assert hp["algo_kwargs"]["learning_rate"](0.5) == pytest.approx(5e-4)
+    assert hp["policy_kwargs"]["activation_fn"] is nn.Tanh
+    assert hp["normalize"] == {"norm_obs": True, "norm_reward": False}
+    for text, match in (("GearPump-v0: {}\n", "no entry for PeristalticPump-v0"),
+                        ("PeristalticPump-v0:\n  frame_stack: 2\n", "frame_stack: not supported"),
+                        ("PeristalticPump-v0:\n  policy_kwargs: \"__import__('os')\"\n",
+                         "is not a literal"),
+                        ("PeristalticPump-v0:\n  n_envs: 0\n", "must be a positive integer"),
+                        ("PeristalticPump-v0: [\n", "not YAML")):
+        f.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            load_hyperparams(str(f), "PeristalticPump-v0")
+
+
+def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
+    import pickle
+
+    from agents.rl import latest_save, resume
+
+    out = tmp_path / "ppo"
+    kw = {"case": "II", "P": 376.6}
+    train("ppo", "PeristalticPump-v0", 128, str(out), n_envs=2, eval_freq=32, env_kwargs=kw)
+    with open(out / "vecnormalize.pkl", "rb") as f:
+        count0 = pickle.load(f).obs_rms.count
+    with pytest.raises(ValueError, match="already at 128 of 128 steps"):
+        resume(str(out))
+    meta = resume(str(out), steps=256)
+    assert meta["steps_done"] == 256 and meta["resumed_from"] == [128]
+    with open(out / "vecnormalize.pkl", "rb") as f:
+        assert pickle.load(f).obs_rms.count > count0 + 100  # statistics reloaded, not reset
+    assert latest_save(str(out), meta)["steps"] == 256
+    sac = tmp_path / "sac"
+    train("sac", "PeristalticPump-v0", 64, str(sac), n_envs=2, eval_freq=16, env_kwargs=kw)
+    meta = resume(str(sac), steps=96)
+    from stable_baselines3 import SAC
+
+    model = SAC.load(sac / "model.zip")
+    model.load_replay_buffer(sac / "replay_buffer.pkl")
+    assert meta["steps_done"] == 96 and model.replay_buffer.size() == 96 // 2
+
+
+def test_train_cli_takes_case_env_kwargs_and_hyperparams(tmp_path, capsys):
+    from micropump_env.cli import main
+
+    hp = tmp_path / "hp.yml"
+    hp.write_text("PeristalticPump-v0:\n  n_envs: 2\n  n_timesteps: 64\n  n_steps: 32\n"
+                  "  batch_size: 32\n  policy_kwargs: \"dict(net_arch=[16])\"\n")
+    out = tmp_path / "run"
+    assert main(["train", "ppo", "--case", "V", "--env-kwargs", '{"P": 4.17e5}',
+                 "--hyperparams", str(hp), "--out", str(out), "--json"]) == 0
+    meta = json.loads(capsys.readouterr().out)
+    assert meta["env_kwargs"] == {"P": 4.17e5, "preset": "reduced", "case": "V"}
+    assert meta["steps_done"] == 64 and meta["n_envs"] == 2
+    assert meta["hyperparams"]["policy_kwargs"] == {"net_arch": [16]}
+    assert main(["train", "ppo", "--hyperparams", str(tmp_path / "none.yml"),
+                 "--out", str(tmp_path / "x")]) == 2
