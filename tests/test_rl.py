@@ -102,3 +102,33 @@ def test_train_cli_takes_case_env_kwargs_and_hyperparams(tmp_path, capsys):
     assert meta["hyperparams"]["policy_kwargs"] == {"net_arch": [16]}
     assert main(["train", "ppo", "--hyperparams", str(tmp_path / "none.yml"),
                  "--out", str(tmp_path / "x")]) == 2
+
+
+def test_rl_zoo3_trains_on_the_environments(tmp_path):
+    # python -m rl_zoo3.train ... --gym-packages micropump_env -conf FILE, with the project's
+    # PPO file made small (2 envs, one 64-step update) and P given (no calibration wait)
+    pytest.importorskip("rl_zoo3")
+    import os
+    import subprocess
+    import sys
+
+    import yaml
+
+    from agents.hyperparams import default_file
+
+    with open(default_file("ppo")) as f:
+        conf = yaml.safe_load(f)
+    entry = {**conf["PeristalticPump-v0"], "n_envs": 2, "n_steps": 32, "batch_size": 32,
+             "env_kwargs": {"P": 376.6}}
+    (tmp_path / "ppo.yml").write_text(yaml.safe_dump({"PeristalticPump-v0": entry}))
+    env = {**os.environ, "MICROPUMP_CACHE": str(tmp_path / "cache"),
+           "MPLCONFIGDIR": str(tmp_path / "mpl")}
+    cmd = [sys.executable, "-m", "rl_zoo3.train", "--algo", "ppo", "--env",
+           "PeristalticPump-v0", "--gym-packages", "micropump_env", "-conf", "ppo.yml",
+           "-f", "logs", "-n", "64", "--eval-freq", "-1", "--seed", "0"]
+    res = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = tmp_path / "logs" / "ppo" / "PeristalticPump-v0_1"
+    assert (run / "PeristalticPump-v0.zip").exists()
+    assert (run / "PeristalticPump-v0" / "vecnormalize.pkl").exists()
