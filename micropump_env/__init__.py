@@ -15,13 +15,18 @@ __version__ = "0.1.0"
 
 MAX_EPISODE_STEPS = 64  # control intervals per episode: 4 drive periods at T/16
 
-for _id, _entry, _vector in (
+# the defaults every env takes, shown in gym.spec(id).kwargs (any pump configuration field
+# may be added: case, nu, omega, kT, peclet, ...)
+_COMMON = {"preset": "reduced", "control_interval": None, "direction": -1, "power_cost": 0.0,
+           "start_jitter": 0.02}
+for _id, _entry, _vector, _kwargs in (
         ("PeristalticPump-v0", "micropump_env.peristaltic:PeristalticPumpEnv",
-         "micropump_env.vector:PeristalticPumpVectorEnv"),
+         "micropump_env.vector:PeristalticPumpVectorEnv",
+         {"case": "II", **_COMMON, "force_bound": None}),
         ("GearPump-v0", "micropump_env.gear:GearPumpEnv",
-         "micropump_env.vector:GearPumpVectorEnv")):
+         "micropump_env.vector:GearPumpVectorEnv", dict(_COMMON))):
     if _id not in registry:
         register(id=_id, entry_point=_entry, vector_entry_point=_vector,
-                 max_episode_steps=MAX_EPISODE_STEPS)
+                 max_episode_steps=MAX_EPISODE_STEPS, kwargs=_kwargs)
 
 __all__ = ["MAX_EPISODE_STEPS", "__version__"]

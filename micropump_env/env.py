@@ -106,12 +106,28 @@ class PumpEnv(gym.Env):
         return clipped
 
     # -- Gymnasium API ----------------------------------------------------------------------
+    RESET_OPTIONS = ("start_jitter",)  # what reset(options=...) takes (subclasses add)
+
+    def _reset_pump(self, positions) -> None:
+        self.pump.reset()
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Fluid at rest, particles at their start positions plus the seeded jitter.
+        ``options``: ``start_jitter`` (um, this reset's half-width instead of the env's) and,
+        where ``RESET_OPTIONS`` lists it, ``positions`` ((Np, 3) start positions, um)."""
+        opts = dict(options or {})
+        unknown = sorted(set(opts) - set(self.RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"reset options {unknown}: not supported; this env takes "
+                             f"{', '.join(self.RESET_OPTIONS)}")
+        half = opts.get("start_jitter", self.start_jitter)
+        if not (isinstance(half, int | float) and np.isfinite(half) and half >= 0):
+            raise ValueError(f"options['start_jitter']={half!r}: must be a number >= 0 (um)")
         super().reset(seed=seed)
         self.pump.rng = self.np_random  # the thermal noise comes from the env's stream
-        self.pump.reset()
+        self._reset_pump(opts.get("positions"))
         p = self.pump.particles
-        jitter = self.np_random.uniform(-self.start_jitter, self.start_jitter, size=(p.n,))
+        jitter = self.np_random.uniform(-half, half, size=(p.n,))
         p.Y[:, 1] += jitter  # small seeded perturbation of the start
         p.stations[:, 1] = p.Y[:, 1]
         self.clipped_actions = 0

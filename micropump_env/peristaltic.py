@@ -30,9 +30,19 @@ class PeristalticPumpEnv(PumpEnv):
 
     ## Observation Space
 
-    ``Box(-inf, inf, (6 n_particles + 3,), float32)``: particle displacements from their
-    stations / a (n_particles x 3), particle velocities / (a omega) (n_particles x 3), the drive
-    phase as sin(omega t), cos(omega t), and the mean flux of the last interval / (a^3 omega).
+    ``Box(-inf, inf, (6 n_particles + 3,), float32)`` (n = n_particles, default 6):
+
+    | index | quantity | scale |
+    |---|---|---|
+    | 3 i + k (i < n, k = 0, 1, 2) | displacement of particle i from its station, x1, x2, x3 | a |
+    | 3 n + 3 i + k | velocity of particle i, x1, x2, x3 | a omega |
+    | 6 n | sin(omega t) | 1 |
+    | 6 n + 1 | cos(omega t) | 1 |
+    | 6 n + 2 | mean flux Q of the last control interval (0 after a reset) | a^3 omega |
+
+    The x3 entries are zero to round-off without thermal noise (the drive and the channel are
+    symmetric about x3 = 0); they are kept because with ``kT``/``peclet`` the particles move in
+    x3 too, and so that both pumps share one layout.
 
     ## Rewards
 
@@ -47,7 +57,9 @@ class PeristalticPumpEnv(PumpEnv):
 
     Fluid at rest; particles at their stations with Y2 = A sin(phi_i) (phi_i = (i-1) pi/2),
     plus a uniform jitter of +-``start_jitter`` (default 0.02 um) in x2 drawn from
-    ``reset(seed=...)``.
+    ``reset(seed=...)``. ``reset(options={"start_jitter": w, "positions": Y})`` changes the
+    jitter of this reset and the start positions ((n, 3), um; checked inside the fluid and
+    free of overlaps).
 
     ## Episode End
 
@@ -90,6 +102,19 @@ class PeristalticPumpEnv(PumpEnv):
     def action_dim(**kwargs) -> int:
         """Action channels of the env made with ``kwargs``: one per particle."""
         return int(kwargs.get("n_particles", PeristalticConfig.n_particles))
+
+    RESET_OPTIONS = ("start_jitter", "positions")
+
+    def _reset_pump(self, positions) -> None:
+        if positions is None:
+            self.pump.reset()
+            return
+        Y = np.asarray(positions, dtype=float)
+        n = self.pump.cfg.n_particles
+        if Y.shape != (n, 3) or not np.all(np.isfinite(Y)):
+            raise ValueError(f"options['positions']: need {n} x 3 finite coordinates (um), "
+                             f"got shape {Y.shape}")
+        self.pump.reset(Y0=Y)  # checked there: inside the fluid, no overlaps
 
     def reference_positions(self) -> np.ndarray:
         """The stations (um)."""

@@ -78,15 +78,15 @@ class PumpVectorEnv(VectorEnv):
         return observe(self.pump.sim.Y, self._reference, self.pump.sim.V, self.pump.t,
                        self._last_Q, self.a, self.omega)
 
-    def _reset_envs(self, idx: np.ndarray) -> None:
+    def _reset_envs(self, idx: np.ndarray, start_jitter: float | None = None) -> None:
         """Restart sub-environments ``idx`` from their own random streams."""
         if idx.size == 0:
             return
+        half = self.start_jitter if start_jitter is None else start_jitter
         self.pump.reset(idx)
         sim = self.pump.sim
         for i in idx:
-            jitter = self._rngs[i].uniform(-self.start_jitter, self.start_jitter,
-                                           size=(sim.n,))
+            jitter = self._rngs[i].uniform(-half, half, size=(sim.n,))
             sim.Y[i, :, 1] += jitter
             sim.stations[i, :, 1] = sim.Y[i, :, 1]
         self._last_Q[idx] = 0.0
@@ -111,15 +111,20 @@ class PumpVectorEnv(VectorEnv):
     # -- Gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         """Reset every sub-environment (or those of ``options["reset_mask"]``); with ``seed``
-        s, sub-environment i is seeded with s + i (or ``seed[i]`` for a list)."""
+        s, sub-environment i is seeded with s + i (or ``seed[i]`` for a list).
+        ``options["start_jitter"]``: this reset's jitter half-width (um)."""
         B = self.num_envs
         options = dict(options or {})
         mask = np.asarray(options.pop("reset_mask", np.ones(B, dtype=bool)), dtype=bool)
         if mask.shape != (B,):
             raise ValueError(f"options['reset_mask']: need a boolean array of shape ({B},)")
+        half = options.pop("start_jitter", None)
+        if half is not None and not (isinstance(half, int | float) and np.isfinite(half)
+                                     and half >= 0):
+            raise ValueError(f"options['start_jitter']={half!r}: must be a number >= 0 (um)")
         if options:
             raise ValueError(f"reset options {sorted(options)}: not supported (only "
-                             "'reset_mask')")
+                             "'reset_mask' and 'start_jitter')")
         if seed is not None:
             seeds = [seed + i for i in range(B)] if isinstance(seed, int) else list(seed)
             if len(seeds) != B:
@@ -128,7 +133,7 @@ class PumpVectorEnv(VectorEnv):
                 if seeds[i] is not None:
                     self._rngs[i], _ = seeding.np_random(int(seeds[i]))
         idx = np.nonzero(mask)[0]
-        self._reset_envs(idx)
+        self._reset_envs(idx, half)
         info = self._empty_info()
         info["t"] = self.pump.t.copy()
         info["positions"] = self.pump.sim.Y.copy()

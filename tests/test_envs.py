@@ -100,3 +100,32 @@ def test_vector_env():
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert rew.shape == (2,) and not term.any()
     venv.close()
+
+
+def test_spec_kwargs_show_the_defaults_and_reset_options():
+    import inspect
+
+    from micropump_env.gear import GearPumpEnv
+    from micropump_env.peristaltic import PeristalticPumpEnv
+
+    for env_id, cls in (("PeristalticPump-v0", PeristalticPumpEnv),
+                        ("GearPump-v0", GearPumpEnv)):
+        sig = inspect.signature(cls.__init__).parameters
+        kw = gym.spec(env_id).kwargs
+        assert kw and all(sig[k].default == v for k, v in kw.items())
+    env = gym.make("PeristalticPump-v0", P=376.6)
+    _, info = env.reset(seed=1, options={"start_jitter": 0.0})
+    Y0 = env.unwrapped.pump.initial_positions()
+    assert np.array_equal(info["positions"], Y0)
+    Y = Y0.copy()
+    Y[:, 1] = 0.3
+    _, info = env.reset(seed=1, options={"positions": Y, "start_jitter": 0.0})
+    assert np.array_equal(info["positions"], Y)
+    for bad, match in (({"nu": 2.0}, "not supported"), ({"start_jitter": -1}, "start_jitter"),
+                       ({"positions": np.zeros((2, 3))}, "6 x 3"),
+                       ({"positions": Y + [0.0, 5.0, 0.0]}, "outside the fluid")):
+        with pytest.raises(ValueError, match=match):
+            env.reset(options=bad)
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, P=376.6)
+    _, info = venv.reset(seed=0, options={"start_jitter": 0.0})
+    assert np.array_equal(info["positions"][1], Y0)

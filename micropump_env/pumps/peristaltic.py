@@ -269,12 +269,13 @@ class PeristalticPump(Pump):
             mask[:, [0, 2]] = True
         stations = self.stations.copy()
         stations[:, 1] = Y[:, 1]
-        self.particles = Particles(Y=Y, a=cfg.a, external=self._drive, stations=stations,
-                                   trap_k=cfg.trap_k, trap_mask=trap,
-                                   contact=ContactLaw(F_c=cfg.contact_force), hold_mask=mask,
-                                   hold_rotation=cfg.hold_rotation,
-                                   tau_restore=self.dt * TAU_RESTORE_STEPS)
-        self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
+        particles = Particles(Y=Y, a=cfg.a, external=self._drive, stations=stations,
+                              trap_k=cfg.trap_k, trap_mask=trap,
+                              contact=ContactLaw(F_c=cfg.contact_force), hold_mask=mask,
+                              hold_rotation=cfg.hold_rotation,
+                              tau_restore=self.dt * TAU_RESTORE_STEPS)
+        sim = FCMSimulation(ns, particles, dipole=cfg.dipole)  # checks Y before any change
+        self.particles, self.sim = particles, sim
         self._start_histories()
         self._pos_hist: list[np.ndarray] = []
 
