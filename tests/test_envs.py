@@ -63,12 +63,22 @@ def test_actions_nan_raise_and_out_of_range_clipped(env):
     assert info["positions"].shape[1] == 3
 
 
-def test_render_rgb_array():
-    e = gym.make("PeristalticPump-v0", render_mode="rgb_array")
+@pytest.mark.parametrize("env_id", ["PeristalticPump-v0", "GearPump-v0"])
+def test_render_rgb_array(env_id):
+    import warnings
+
+    e = gym.make(env_id, render_mode="rgb_array")
     e.reset(seed=0)
-    e.step(e.action_space.sample())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the first frame: fluid at rest, no warning
+        first = e.render()
+    e.step(np.ones(e.action_space.shape, dtype=np.float32))
     img = e.render()
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and img.std() > 0
+    assert img.shape == first.shape and not np.array_equal(img, first)
+    pump = e.unwrapped.pump
+    if env_id == "PeristalticPump-v0":  # the drawn drive force is the applied one
+        assert np.allclose(pump.drive_forces()[:, 1], e.unwrapped.force_bound)
 
 
 def test_unknown_case_lists_valid_ones():

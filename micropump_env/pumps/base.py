@@ -150,6 +150,10 @@ class Pump:
         """The drive force scale (um^4/s^2) the Peclet number is measured with."""
         raise NotImplementedError
 
+    def drive_forces(self) -> np.ndarray:
+        """The drive force on each particle now (Np, 3; um^4/s^2)."""
+        raise NotImplementedError
+
     @property
     def peclet(self) -> float:
         """Pe = force_scale a / kT (infinite without thermal noise)."""

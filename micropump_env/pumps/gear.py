@@ -160,6 +160,10 @@ class GearPump(Pump):
                 V[2 * k + j] = cfg.arm * self.spin[k] * np.array([-np.sin(th), np.cos(th), 0])
         return Y, V
 
+    def drive_forces(self) -> np.ndarray:
+        """The drive force on each particle at the current pair angles (4, 3; um^4/s^2)."""
+        return self._drive(self.t, self.particles.Y, self.sim.V)
+
     def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         # called once per step at the new time level (target angles already advanced):
         # feed-forward Stokes drag of the target velocity plus a stiff spring toward the target

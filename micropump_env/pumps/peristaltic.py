@@ -284,6 +284,10 @@ class PeristalticPump(Pump):
         """The drive amplitude P (um^4/s^2)."""
         return float(self.P)
 
+    def drive_forces(self) -> np.ndarray:
+        """The drive force on each particle at the current time (Np, 3; um^4/s^2)."""
+        return self._drive(self.t, self.particles.Y, self.sim.V)
+
     def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         F = np.zeros((self.cfg.n_particles, 3))
         if self.drive_override is not None:
