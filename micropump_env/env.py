@@ -28,7 +28,7 @@ class PumpEnv(gym.Env):
     define ``_apply_action`` (how a normalized action drives the pump) and
     ``reference_positions`` (what the observed particle offsets are measured from)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # RecordVideo: 8 intervals a second
 
     def __init__(self, pump: Pump, n_actions: int, power_scale: float,
                  control_interval: float | None = None, direction: int = -1,

@@ -139,3 +139,16 @@ def test_spec_kwargs_show_the_defaults_and_reset_options():
     venv = gym.make_vec("PeristalticPump-v0", num_envs=2, P=376.6)
     _, info = venv.reset(seed=0, options={"start_jitter": 0.0})
     assert np.array_equal(info["positions"][1], Y0)
+
+
+def test_record_video_writes_an_episode(tmp_path):
+    pytest.importorskip("moviepy")  # the rl extra
+    e = gym.make("PeristalticPump-v0", render_mode="rgb_array", max_episode_steps=3, P=376.6)
+    e = gym.wrappers.RecordVideo(e, str(tmp_path / "videos"), episode_trigger=lambda i: True,
+                                 disable_logger=True)
+    e.reset(seed=0)
+    for _ in range(3):
+        e.step(e.action_space.sample())
+    e.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
