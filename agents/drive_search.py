@@ -95,7 +95,10 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
     exact = DriveObjective(env_id, {**env_kwargs, "preset": preset}, K=K, periods=periods,
                            seed=seed, space=space)
     x0 = exact.baseline()
-    base_res = exact(x0)
+    try:
+        base_res = exact(x0)
+    except TypeError as exc:  # an argument the environment does not take
+        raise ValueError(f"--env-kwargs {env_kwargs}: {str(exc).splitlines()[0]}") from None
     base = base_res["Q_over_a3omega"]
     if power_budget is not None:
         exact = dataclasses.replace(exact, power_budget=power_budget * base_res["mean_power"])

@@ -257,6 +257,7 @@ def test_reproduce_refuses_periods(n, tmp_path, capsys):
     ("--workers", "0", "--workers 0: must be a positive number of workers"),
     ("--env-kwargs", "[1]", "--env-kwargs [1]: must be a JSON object"),
     ("--x0", "missing.json", "--x0 missing.json: no such file"),
+    ("--env-kwargs", '{"bogus": 1}', "--env-kwargs {'bogus': 1}: "),
 ])
 def test_cmaes_refuses_option(opt, value, match, tmp_path, capsys):
     out = tmp_path / "c"
