@@ -406,7 +406,8 @@ def _add_pump(sub) -> None:
 
 
 def _add_thermal(sub) -> None:
-    th = sub.add_parser("thermal", help="thermal noise: physical units")
+    th = sub.add_parser("thermal", help="thermal noise: physical units, flux against the "
+                        "Peclet number")
     ths = th.add_subparsers(dest="what", required=True)
     tu = ths.add_parser("units", help="kT in the solver's units and the Peclet number of a "
                         "peristaltic case for a physical temperature, viscosity and density")
