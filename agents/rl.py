@@ -359,23 +359,30 @@ def _load_stats(path: str, venv):
     return stats
 
 
-def evaluate(model_path: str, episodes: int = 1, seed: int = 123) -> dict:
-    """Reload a trained model (with its normalization statistics) and run ``episodes``
-    deterministic episodes (stable-baselines3's ``evaluate_policy``); compares with the
-    paper's baseline. ``model_path``: see ``_find_model``."""
+def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
+             env_kwargs: dict | None = None, drive: str | None = None) -> dict:
+    """Reload a trained model (with its normalization statistics) and play ``episodes``
+    deterministic episodes, episode k reset with seed ``seed + k`` (stable-baselines3's
+    ``evaluate_policy``), on the training configuration updated by ``env_kwargs`` (any case or
+    pump field); the paper's drive plays the same seeded episodes, and so does the CMA-ES
+    drive of ``drive`` (a ``best.json``, K = 3 wave space by default) when given. Returns the
+    returns, their mean and standard deviation, and ``over_baseline`` (the mean return over the
+    baseline's on the same episodes); ``model_path``: see ``_find_model``."""
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.evaluation import evaluate_policy
 
     if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
         raise ValueError(f"--episodes {episodes}: must be a positive number of episodes")
+    if env_kwargs is not None and not isinstance(env_kwargs, dict):
+        raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
     zip_path, meta_path, stats_path = _find_model(model_path)
     meta = _read_meta(meta_path)
+    kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}
     try:
-        venv = make_vec_env(meta["env_id"], 1, seed, meta.get("env_kwargs", {}),
-                            vec_env="dummy")
+        venv = make_vec_env(meta["env_id"], 1, seed, kw, vec_env="dummy")
     except TypeError as exc:  # env_kwargs the environment does not take
-        raise ValueError(f"{meta_path!r}: env_kwargs {meta.get('env_kwargs')}: "
-                         f"{str(exc).splitlines()[0]}") from None
+        raise ValueError(f"env_kwargs {kw}: {str(exc).splitlines()[0]}") from None
+    returns = []
     try:
         venv = _load_stats(stats_path, venv)
         venv.training, venv.norm_reward = False, False
@@ -386,13 +393,58 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123) -> dict:
             raise ValueError(f"{zip_path!r}: not a {meta['algo'].upper()} model of "
                              f"{meta['env_id']} ({type(exc).__name__}: "
                              f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
-        returns, _ = evaluate_policy(model, venv, n_eval_episodes=int(episodes),
-                                     deterministic=True, return_episode_rewards=True)
+        for k in range(int(episodes)):
+            venv.seed(seed + k)
+            r, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
+                                   return_episode_rewards=True)
+            returns.append(float(r[0]))
     finally:
         venv.close()
-    returns = [float(r) for r in returns]
-    base = meta.get("baseline_return")
-    mean = float(np.mean(returns))
-    return {"episodes": int(episodes), "mean_return": mean, "returns": returns,
-            "baseline_return": base, "over_baseline": mean / base if base else None,
-            "env_id": meta["env_id"], "algo": meta["algo"], "model": zip_path}
+    base = [baseline_return(meta["env_id"], kw, seed + k) for k in range(int(episodes))]
+    mean, mean_base = float(np.mean(returns)), float(np.mean(base))
+    out = {"episodes": int(episodes), "seeds": [seed + k for k in range(int(episodes))],
+           "mean_return": mean, "std_return": float(np.std(returns)), "returns": returns,
+           "baseline_return": mean_base, "baseline_returns": base,
+           "over_baseline": mean / mean_base if mean_base else None,
+           "env_id": meta["env_id"], "env_kwargs": kw, "algo": meta["algo"],
+           "model": zip_path, "training_steps": meta.get("steps_done", meta.get("steps"))}
+    if drive is not None:
+        d = drive_returns(meta["env_id"], kw, drive, out["seeds"])
+        out.update({"cmaes_drive": drive, "cmaes_returns": d,
+                    "cmaes_return": float(np.mean(d)),
+                    "over_cmaes": mean / float(np.mean(d)) if np.mean(d) else None})
+    return out
+
+
+def drive_returns(env_id: str, env_kwargs: dict, path: str, seeds: list[int],
+                  K: int = 3, space: str = "wave") -> list[float]:
+    """Returns of the open-loop drive of a CMA-ES ``best.json`` on full episodes, one per
+    seed (the horizon of the env as registered)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    from .cmaes import load_reported_drive
+    from .evaluators import DriveObjective
+    from .waveforms import OpenLoopPolicy
+
+    if not os.path.isfile(path):
+        raise ValueError(f"--drive {path}: no such file (a best.json of micropump optimize)")
+    x = load_reported_drive(path)
+    drive = DriveObjective(env_id, env_kwargs, K=K, space=space).drive()
+    if x.shape != (drive.dim,):
+        raise ValueError(f"--drive {path}: {x.size} parameters, the {space} space with K={K} "
+                         f"has {drive.dim}")
+    out = []
+    for s in seeds:
+        env = gym.make(env_id, **env_kwargs)
+        pol = OpenLoopPolicy(env, drive, x)
+        env.reset(seed=int(s))
+        total, done = 0.0, False
+        while not done:
+            _, r, term, trunc, _ = env.step(pol())
+            total += r
+            done = term or trunc
+        env.close()
+        out.append(total)
+    return out

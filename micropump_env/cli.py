@@ -293,10 +293,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from agents.rl import evaluate
 
-    res = evaluate(args.model, args.episodes)
-    print(json.dumps(res, indent=2) if args.json else
-          f"mean return {res['mean_return']:.4f} over {res['episodes']} episodes "
-          f"(baseline {res['baseline_return']:.4f})")
+    res = evaluate(args.model, args.episodes, seed=args.seed, env_kwargs=args.env_kwargs,
+                   drive=args.drive)
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    line = (f"mean return {res['mean_return']:.4f} +- {res['std_return']:.4f} over "
+            f"{res['episodes']} episodes: {res['over_baseline']:.3f} x the paper's drive "
+            f"({res['baseline_return']:.4f} on the same episodes)")
+    if "cmaes_return" in res:
+        line += f", {res['over_cmaes']:.3f} x the CMA-ES drive ({res['cmaes_return']:.4f})"
+    print(line)
     return 0
 
 
@@ -536,6 +543,12 @@ def _add_rl(sub) -> None:
     ev = sub.add_parser("evaluate", help="evaluate a trained model against the baseline")
     ev.add_argument("model", help="folder written by `micropump train` (or its model.zip)")
     ev.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
+    ev.add_argument("--seed", type=int, default=123, help="episode k is reset with seed + k "
+                    "(default 123)")
+    ev.add_argument("--env-kwargs", type=json.loads, default=None, metavar="JSON",
+                    help="change the training configuration, e.g. '{\"case\": \"V\"}'")
+    ev.add_argument("--drive", metavar="BEST.json", help="also play this CMA-ES drive (K = 3 "
+                    "travelling-wave space) on the same episodes")
     _add_json(ev)
     ev.set_defaults(func=_cmd_evaluate)
 

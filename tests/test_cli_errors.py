@@ -115,6 +115,26 @@ def test_evaluate_best_model_of_the_eval_callback(trained, capsys):
     assert res["model"] == str(best)
 
 
+def test_evaluate_other_case_seeded_with_baseline_and_cmaes_drive(trained, capsys):
+    from agents.waveforms import WaveDrive
+
+    best = trained.parent / "best.json"
+    best.write_text(json.dumps({"best_x": WaveDrive(n=6, K=3).baseline().tolist()}))
+    argv = ["evaluate", str(trained), "--episodes", "2", "--seed", "5", "--env-kwargs",
+            '{"case": "V", "P": 4.17e5}', "--drive", str(best), "--json"]
+    assert main(argv) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["seeds"] == [5, 6] and len(res["returns"]) == 2
+    assert res["env_kwargs"]["case"] == "V" and res["std_return"] >= 0
+    assert res["over_baseline"] == pytest.approx(res["mean_return"] / res["baseline_return"])
+    # the paper's wave as the "CMA-ES" drive reproduces the baseline on the same episodes
+    assert res["cmaes_returns"] == pytest.approx(res["baseline_returns"], rel=1e-9)
+    assert main(argv) == 0  # seeded: the same numbers again
+    assert json.loads(capsys.readouterr().out)["returns"] == res["returns"]
+    assert main(["evaluate", str(trained), "--env-kwargs", '{"bogus": 1}']) == 2
+    assert "env_kwargs" in one_line_err(capsys)
+
+
 def test_evaluate_checkpoint_with_its_own_statistics(trained, capsys):
     ckpt = next((trained / "checkpoints").glob("ppo_*_steps.zip"))
     assert main(["evaluate", str(ckpt), "--json"]) == 0
