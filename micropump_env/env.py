@@ -33,7 +33,7 @@ class PumpEnv(gym.Env):
     def __init__(self, pump: Pump, n_actions: int, power_scale: float,
                  control_interval: float | None = None, direction: int = -1,
                  power_cost: float = 0.0, start_jitter: float = START_JITTER,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, warm_start: bool = False) -> None:
         """
         Args:
             pump: the simulation, built and reset.
@@ -47,6 +47,8 @@ class PumpEnv(gym.Env):
             start_jitter: half-width (um) of the uniform x2 perturbation of the start positions
                 drawn at every reset, >= 0.
             render_mode: None or "rgb_array".
+            warm_start: start every episode from the settled state of the paper's drive
+                (``Pump.settled_state``: after its start-up transient) instead of rest.
         """
         if direction not in (-1, 1):
             raise ValueError(f"direction={direction!r}: must be -1 (toward -x1) or +1")
@@ -54,6 +56,9 @@ class PumpEnv(gym.Env):
             raise ValueError(f"power_cost={power_cost!r}: must be >= 0")
         if not (np.isfinite(start_jitter) and start_jitter >= 0):
             raise ValueError(f"start_jitter={start_jitter!r}: must be >= 0 (um)")
+        if not isinstance(warm_start, bool | np.bool_):
+            raise ValueError(f"warm_start={warm_start!r}: must be True or False")
+        self.warm_start = bool(warm_start)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r}: must be None or 'rgb_array'")
         self.pump = pump
@@ -111,6 +116,9 @@ class PumpEnv(gym.Env):
     def _reset_pump(self, positions) -> None:
         self.pump.reset()
 
+    def _after_warm_start(self) -> None:
+        """What the env's control needs back after a settled state is restored."""
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Fluid at rest, particles at their start positions plus the seeded jitter.
         ``options``: ``start_jitter`` (um, this reset's half-width instead of the env's) and,
@@ -123,9 +131,15 @@ class PumpEnv(gym.Env):
         half = opts.get("start_jitter", self.start_jitter)
         if not (isinstance(half, int | float) and np.isfinite(half) and half >= 0):
             raise ValueError(f"options['start_jitter']={half!r}: must be a number >= 0 (um)")
+        if self.warm_start and opts.get("positions") is not None:
+            raise ValueError("options['positions'] with warm_start=True: a warm start begins "
+                             "at the settled state of the paper's drive")
         super().reset(seed=seed)
         self.pump.rng = self.np_random  # the thermal noise comes from the env's stream
         self._reset_pump(opts.get("positions"))
+        if self.warm_start:
+            self.pump.set_state(self.pump.settled_state())
+            self._after_warm_start()
         p = self.pump.particles
         jitter = self.np_random.uniform(-half, half, size=(p.n,))
         p.Y[:, 1] += jitter  # small seeded perturbation of the start

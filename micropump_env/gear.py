@@ -57,11 +57,11 @@ class GearPumpEnv(PumpEnv):
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 **pump) -> None:
+                 warm_start: bool = False, **pump) -> None:
         gp = GearPump(GearConfig(preset=preset, **pump))
         cfg = gp.cfg
         super().__init__(gp, 2, gp.drag * (cfg.a * cfg.omega) ** 2, control_interval,
-                         direction, power_cost, start_jitter, render_mode)
+                         direction, power_cost, start_jitter, render_mode, warm_start)
 
     @staticmethod
     def action_dim(**kwargs) -> int:

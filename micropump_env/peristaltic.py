@@ -59,7 +59,9 @@ class PeristalticPumpEnv(PumpEnv):
     plus a uniform jitter of +-``start_jitter`` (default 0.02 um) in x2 drawn from
     ``reset(seed=...)``. ``reset(options={"start_jitter": w, "positions": Y})`` changes the
     jitter of this reset and the start positions ((n, 3), um; checked inside the fluid and
-    free of overlaps).
+    free of overlaps). ``warm_start=True``: every episode starts instead from the settled
+    state of the paper's wave after its start-up transient (one period; four in case I),
+    made once per configuration, plus the jitter.
 
     ## Episode End
 
@@ -71,6 +73,7 @@ class PeristalticPumpEnv(PumpEnv):
 
     ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
     force_bound=None, direction=-1, power_cost=0.0, start_jitter=0.02, render_mode=None,
+    warm_start=False,
     **pump)`` with ``case``
     one of I-V (the paper's Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
     overrides any field of ``micropump_env.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
@@ -88,15 +91,19 @@ class PeristalticPumpEnv(PumpEnv):
                  control_interval: float | None = None, force_bound: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 **pump) -> None:
+                 warm_start: bool = False, **pump) -> None:
         pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
         cfg = pp.cfg
         self.force_bound = float(pp.P if force_bound is None else force_bound)
         if not (np.isfinite(self.force_bound) and self.force_bound > 0):
             raise ValueError(f"force_bound={force_bound!r}: must be > 0")
         super().__init__(pp, cfg.n_particles, self.force_bound * cfg.a * cfg.omega,
-                         control_interval, direction, power_cost, start_jitter, render_mode)
+                         control_interval, direction, power_cost, start_jitter, render_mode,
+                         warm_start)
         pp.drive_override = np.zeros(cfg.n_particles)
+
+    def _after_warm_start(self) -> None:
+        self.pump.drive_override = np.zeros(self.pump.cfg.n_particles)  # actions drive it
 
     @staticmethod
     def action_dim(**kwargs) -> int:

@@ -57,7 +57,7 @@ class PumpVectorEnv(VectorEnv):
         self.n_sub, self.control_interval = single.n_sub, single.control_interval
         self.omega, self.period, self.a = single.omega, single.period, single.a
         self.direction, self.power_cost = single.direction, single.power_cost
-        self.start_jitter = single.start_jitter
+        self.start_jitter, self.warm_start = single.start_jitter, single.warm_start
         self._power_scale = single.power_scale
         B = self.num_envs
         self._rngs = [seeding.np_random(None)[0] for _ in range(B)]
@@ -84,6 +84,10 @@ class PumpVectorEnv(VectorEnv):
             return
         half = self.start_jitter if start_jitter is None else start_jitter
         self.pump.reset(idx)
+        if self.warm_start:
+            settled = self.single.pump.settled_state()
+            for i in idx:
+                self.pump.set_from_single(int(i), settled)
         sim = self.pump.sim
         for i in idx:
             jitter = self._rngs[i].uniform(-half, half, size=(sim.n,))
@@ -206,10 +210,11 @@ class PeristalticPumpVectorEnv(PumpVectorEnv):
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 threads: int = DEFAULT_THREADS, **pump) -> None:
+                 threads: int = DEFAULT_THREADS, warm_start: bool = False, **pump) -> None:
         single = PeristalticPumpEnv(case=case, preset=preset, control_interval=control_interval,
                                     force_bound=force_bound, direction=direction,
-                                    power_cost=power_cost, start_jitter=start_jitter, **pump)
+                                    power_cost=power_cost, start_jitter=start_jitter,
+                                    warm_start=warm_start, **pump)
         batch = BatchPeristalticPump(int(num_envs), single=single.pump, threads=threads)
         self.force_bound = single.force_bound
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
@@ -227,10 +232,10 @@ class GearPumpVectorEnv(PumpVectorEnv):
                  power_cost: float = 0.0, start_jitter: float = START_JITTER,
                  max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 threads: int = DEFAULT_THREADS, **pump) -> None:
+                 threads: int = DEFAULT_THREADS, warm_start: bool = False, **pump) -> None:
         single = GearPumpEnv(preset=preset, control_interval=control_interval,
                              direction=direction, power_cost=power_cost,
-                             start_jitter=start_jitter, **pump)
+                             start_jitter=start_jitter, warm_start=warm_start, **pump)
         batch = BatchGearPump(int(num_envs), single=single.pump, threads=threads)
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
 

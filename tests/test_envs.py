@@ -152,3 +152,22 @@ def test_record_video_writes_an_episode(tmp_path):
     e.close()
     videos = list((tmp_path / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_warm_start_begins_settled_in_single_and_vector_envs():
+    kw = {"case": "II", "P": 376.6, "warm_start": True}
+    env = gym.make("PeristalticPump-v0", **kw)
+    obs, info = env.reset(seed=3)
+    pump = env.unwrapped.pump
+    assert pump.t == pytest.approx(pump.period)  # one period of the paper's wave
+    assert np.any(obs[:-3] != 0) and pump.sim.ns.flux() != 0  # moving, not at rest
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **kw)
+    vobs, _ = venv.reset(seed=2)
+    assert np.array_equal(vobs[1], obs)  # sub-env 1 is seeded 2 + 1
+    a = np.full((2, 6), 0.5, dtype=np.float32)
+    rb = venv.step(a)[1]
+    assert rb[1] == pytest.approx(env.step(a[1])[1], rel=1e-10)
+    with pytest.raises(ValueError, match="warm_start"):
+        env.reset(options={"positions": pump.initial_positions()})
+    with pytest.raises(ValueError, match="warm_start="):
+        gym.make("PeristalticPump-v0", P=376.6, warm_start="yes")

@@ -17,6 +17,8 @@ from solvers.fcm import FCMSimulation, Particles
 from solvers.sem import ExtrudedMesh, Operators, check_order
 
 _OPERATORS: dict = {}
+_SETTLED: dict = {}
+WARM_START_SEED = 0  # seed of the thermal noise while a settled state is made (kT > 0)
 
 
 def shared_operators(key: tuple, build: Callable[[], ExtrudedMesh]) -> Operators:
@@ -275,6 +277,33 @@ class Pump:
         self.sim.set_state(state["sim"])
         self.t_hist, self.Q_hist = list(state["t_hist"]), list(state["Q_hist"])
         self._set_extra_state(copy.deepcopy(state["extra"]))
+
+    # -- the settled state of the paper's drive (warm starts) ------------------------------
+    @property
+    def transient_periods(self) -> int:
+        """Drive periods after which the paper's drive has settled (the start-up transient
+        a period-mean flux skips)."""
+        return 1
+
+    def fresh_copy(self) -> Pump:
+        """A new pump of this configuration, reset, with the paper's drive."""
+        return type(self)(self.cfg)
+
+    def settled_state(self) -> dict:
+        """A snapshot of this configuration after ``transient_periods`` periods of the paper's
+        drive from rest (made once per configuration in this process, thermal noise from
+        ``WARM_START_SEED``): what a warm-started episode starts from."""
+        import json
+
+        key = json.dumps(plain(self.config_record()), sort_keys=True)
+        if key not in _SETTLED:
+            warm = self.fresh_copy()
+            if warm.kT:
+                warm.rng = np.random.default_rng(WARM_START_SEED)
+                warm.reset()
+            warm.run_periods(warm.transient_periods)
+            _SETTLED[key] = warm.get_state()
+        return copy.deepcopy(_SETTLED[key])
 
     def _extra_state(self) -> dict:
         return {}

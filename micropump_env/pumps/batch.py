@@ -60,6 +60,16 @@ class BatchPump:
     def _after_step(self) -> None:
         pass
 
+    def set_from_single(self, i: int, state: dict) -> None:
+        """Continue pump ``i`` from a ``get_state`` snapshot of the single pump's
+        configuration (e.g. ``single.settled_state()``)."""
+        self.single.check_state(state)
+        self.sim.set_state_from_single(i, state["sim"])
+        self._set_extra(i, state["extra"])
+
+    def _set_extra(self, i: int, extra: dict) -> None:
+        pass
+
     def advance(self, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
         """Advance every pump ``n_steps`` fluid steps. Returns the flux Q (n_steps, B) and
         power (n_steps, B) of each step, the step at which each pump failed (B,; -1 if it did
@@ -185,6 +195,9 @@ class BatchGearPump(BatchPump):
     def _drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         Yt, Vt = self.target()
         return self.spring * (Yt - Y) + self.drag * Vt
+
+    def _set_extra(self, i: int, extra: dict) -> None:
+        self.theta[i], self.spin[i] = extra["theta"], extra["spin"]
 
     def _before_step(self) -> None:
         self.theta = self.theta + self.spin * self.dt

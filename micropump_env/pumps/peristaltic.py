@@ -284,6 +284,12 @@ class PeristalticPump(Pump):
         """The drive amplitude P (um^4/s^2)."""
         return float(self.P)
 
+    @property
+    def transient_periods(self) -> int:
+        """1 period, 4 in inertial flow (``PeristalticConfig.averaging``)."""
+        run, last = self.cfg.averaging(2)
+        return int(run - last)
+
     def drive_forces(self) -> np.ndarray:
         """The drive force on each particle at the current time (Np, 3; um^4/s^2)."""
         return self._drive(self.t, self.particles.Y, self.sim.V)

@@ -90,6 +90,19 @@ class BatchFCMSimulation:
         self.power[idx] = 0.0
         self._first[idx] = True
 
+    def set_state_from_single(self, i: int, state: dict) -> None:
+        """Continue simulation ``i`` from an ``FCMSimulation.get_state`` snapshot of the same
+        configuration (its stresslets, not batched, are not taken)."""
+        self.ns.set_state_from_single(i, state["fluid"])
+        part = state["particles"]
+        self.Y[i], self.stations[i] = part["Y"], part["stations"]
+        self.F_restore[i], self.T_restore[i] = part["F_restore"], part["T_restore"]
+        self.V[i], self.Omega[i], self.E[i] = state["V"], state["Omega"], state["E"]
+        first = state["V_prev"] is None
+        self._V_prev[i] = 0.0 if first else state["V_prev"]
+        self._first[i] = first
+        self._wall_cache = None
+
     # -- one step -------------------------------------------------------------------------
     def walls(self) -> tuple[np.ndarray, np.ndarray]:
         """Distance of every particle centre to the nearest wall (B, Np) and the inward

@@ -104,6 +104,15 @@ class BatchNavierStokes:
         self._u_prev[i], self._n_prev[i] = state["u_prev"], state["n_prev"]
         self._n_hist[i] = state["n_hist"]
 
+    def set_state_from_single(self, i: int, state: dict) -> None:
+        """Continue flow ``i`` from a ``NavierStokes.get_state`` snapshot (same mesh, nu, dt,
+        scheme): its one-step BDF/EXT history becomes this flow's."""
+        self.u[i], self.p[i] = state["u"], state["p"]
+        self.t[i], self.nstep[i] = state["t"], state["nstep"]
+        self._u_prev[i] = state["u_hist"][0] if state["u_hist"] else 0.0
+        self._n_prev[i] = state["n_hist"][0] if state["n_hist"] else 0.0
+        self._n_hist[i] = len(state["u_hist"])
+
     # -- stepping ---------------------------------------------------------------------------
     def _stokes_solver(self, h2: float) -> StokesSolver:
         s = self._stokes.get(h2)

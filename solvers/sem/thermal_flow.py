@@ -165,6 +165,12 @@ class BatchThermalFlow:
         self.th.set_state(i, state["thermal"])
         self.u[i] = self.det.u[i] + self.th.u[i]
 
+    def set_state_from_single(self, i: int, state: dict) -> None:
+        """Continue flow ``i`` from a ``ThermalFlow.get_state`` snapshot."""
+        self.det.set_state_from_single(i, state)
+        self.th.set_state_from_single(i, state["thermal"])
+        self.u[i] = self.det.u[i] + self.th.u[i]
+
 
 def fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float,
                   scheme: str = "projection", kT: float = 0.0,
