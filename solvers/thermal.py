@@ -124,8 +124,9 @@ def wall_uniformity(drift: bool = True, steps: int = 1300, batch: int = 24, seed
                     bins: int = 10, thin: int = 20, burn: int = 300) -> dict:
     """``batch`` free particles, each alone between two plane walls (``SLIT``: walls at x2 =
     -+2.5, x1 and x3 periodic), reflected at the contact distance a: the histogram of their
-    x2 (every ``thin`` steps after ``burn``, roughly independent samples; the slowest
-    wall-normal relaxation time, w^2 / (pi^2 D_perp), is about 60 steps) against the uniform
+    x2 (every ``thin`` steps after ``burn``; the slowest wall-normal relaxation time,
+    w^2 / (pi^2 D_perp), is about 60 steps at dt = 1, so the samples are positively correlated
+    and the p-value approximate, if anything too small) against the uniform
     density over the accessible gap; ``p`` the chi-squared p-value (``bins`` - 1 degrees of
     freedom). ``drift=False`` leaves out the Ito drift kT div M: the particles then pile up
     where the wall-normal mobility is small, near the walls."""

@@ -225,3 +225,16 @@ def test_cli_thermal_flux_and_cmaes_env_kwargs(tmp_path, capsys):
     assert summary["evaluations"] == 2
     with open(run / "log.json") as f:
         assert len(json.load(f)) == 2
+
+
+def test_thermal_pump_snapshot_without_its_fluctuating_part_is_refused():
+    from micropump_env.pumps import PeristalticPump
+
+    pump = PeristalticPump(**CASE_II, peclet=100.0)
+    pump.advance(2)
+    state = pump.get_state()
+    del state["sim"]["fluid"]["thermal"]
+    before = pump.sim.ns.u.copy()
+    with pytest.raises(ValueError, match="thermal"):
+        pump.set_state(state)
+    assert np.array_equal(pump.sim.ns.u, before)  # nothing half-restored

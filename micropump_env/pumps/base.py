@@ -15,6 +15,7 @@ import numpy as np
 
 from solvers.fcm import FCMSimulation, Particles
 from solvers.sem import ExtrudedMesh, Operators, check_order
+from solvers.sem.thermal_flow import ThermalFlow
 
 _OPERATORS: dict = {}
 _SETTLED: dict = {}
@@ -245,7 +246,8 @@ class Pump:
 
     def get_state(self) -> dict:
         """A snapshot (copies) from which ``set_state`` continues identically: fluid, particles,
-        flux history and the pump's own drive state, and the configuration they belong to."""
+        flux history and the pump's own drive state, and the configuration they belong to
+        (with thermal noise, given the same state of ``rng``: the env's snapshot carries it)."""
         return {"config": self.config_record(), "sim": self.sim.get_state(),
                 "t_hist": list(self.t_hist), "Q_hist": list(self.Q_hist),
                 "extra": copy.deepcopy(self._extra_state())}
@@ -260,6 +262,10 @@ class Pump:
         sim = state["sim"]
         check_keys(sim, ("fluid", "particles", "V", "Omega", "E", "S", "V_prev"), "FCMSimulation")
         check_keys(sim["fluid"], ("u", "p", "t", "nstep", "u_hist", "n_hist"), "NavierStokes")
+        if isinstance(self.sim.ns, ThermalFlow):  # linearized fluctuations: the second flow
+            check_keys(sim["fluid"], ("thermal",), "ThermalFlow")
+            check_keys(sim["fluid"]["thermal"], ("u", "p", "t", "nstep", "u_hist", "n_hist"),
+                       "NavierStokes")
         check_keys(sim["particles"], ("Y", "stations", "F_restore", "T_restore"), "Particles")
         shapes = {"sim.fluid.u": (sim["fluid"]["u"], self.sim.ns.u),
                   "sim.fluid.p": (sim["fluid"]["p"], self.sim.ns.p),

@@ -103,7 +103,8 @@ class FCMSimulation:
     # -- state ----------------------------------------------------------------------------
     def get_state(self) -> dict:
         """A snapshot (copies) of fluid, particles and the particle averages, from which
-        ``set_state`` continues identically."""
+        ``set_state`` continues identically (with thermal noise, given the same state of the
+        fluid's ``rng``, which is not part of it)."""
         return {"fluid": self.ns.get_state(), "particles": self.p.get_state(),
                 "V": self.V.copy(), "Omega": self.Omega.copy(), "E": self.E.copy(),
                 "S": self.S.copy(),

@@ -134,7 +134,8 @@ class NavierStokes:
         self._u_hist, self._n_hist = [], []
 
     def get_state(self) -> dict:
-        """A snapshot (copies) from which ``set_state`` continues identically."""
+        """A snapshot (copies) from which ``set_state`` continues identically (with thermal
+        noise: given the same state of ``rng``, which is not part of it)."""
         return {"u": self.u.copy(), "p": self.p.copy(), "t": self.t, "nstep": self.nstep,
                 "u_hist": [a.copy() for a in self._u_hist],
                 "n_hist": [a.copy() for a in self._n_hist]}
