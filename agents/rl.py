@@ -187,6 +187,8 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
     if base is None:
         base = baseline_return(env_id, env_kwargs, seed)
     meta["baseline_return"] = base
+    if save is None:  # on disk from the start: a run killed before its first save resumes
+        write_json_atomic(os.path.join(out, "meta.json"), {**meta, "steps_done": 0})
     raw = make_vec_env(env_id, n_envs, seed + (save["steps"] if save else 0), env_kwargs,
                        meta["vec_env"])
     cls = {"ppo": PPO, "sac": SAC}[algo]

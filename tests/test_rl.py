@@ -1,4 +1,5 @@
 import json
+import shutil
 
 import pytest
 
@@ -68,6 +69,16 @@ def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
     out = tmp_path / "ppo"
     kw = {"case": "II", "P": 376.6}
     train("ppo", "PeristalticPump-v0", 128, str(out), n_envs=2, eval_freq=32, env_kwargs=kw)
+    # a run killed before its end keeps its meta.json and checkpoints: it resumes from them
+    killed = tmp_path / "killed"
+    shutil.copytree(out, killed)
+    for name in ("model.zip", "vecnormalize.pkl"):
+        (killed / name).unlink()
+    meta = json.loads((killed / "meta.json").read_text())
+    meta.pop("steps_done")
+    (killed / "meta.json").write_text(json.dumps(meta))
+    assert latest_save(str(killed), meta)["steps"] == 128  # the last checkpoint
+    assert resume(str(killed), steps=192)["resumed_from"] == [128]
     with open(out / "vecnormalize.pkl", "rb") as f:
         count0 = pickle.load(f).obs_rms.count
     with pytest.raises(ValueError, match="already at 128 of 128 steps"):
