@@ -55,3 +55,38 @@ def cmaes_figures(out: str, obj, best_x, x0) -> dict:
 
 def obj_sign(obj) -> float:
     return float(obj.env_kwargs.get("direction", -1))
+
+
+def learning_curve(run: str, path: str, reference: dict | None = None,
+                   command: str = "") -> str:
+    """The deterministic evaluation return of a ``micropump train`` run (``OUT/eval``)
+    against environment steps and against wall time (the run's mean rate), with horizontal
+    lines at ``reference`` returns ({label: return}); ``command`` in the caption."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from solvers.io import save_figure_atomic
+
+    ev = np.load(os.path.join(run, "eval", "evaluations.npz"))
+    with open(os.path.join(run, "meta.json")) as f:
+        meta = json.load(f)
+    steps, ret = ev["timesteps"], ev["results"].mean(axis=1)
+    rate = meta["steps_done"] / meta["wall_s"] if meta.get("wall_s") else None
+    fig, axes = plt.subplots(1, 2 if rate else 1, figsize=(9, 3.6), squeeze=False)
+    for ax, x, xlabel in zip(axes[0], (steps, steps / rate / 60 if rate else None),
+                             ("environment steps", "wall time (min)")):
+        ax.plot(x, ret, "o-", label=f"{meta['algo'].upper()}, seed {meta['seed']}")
+        for label, value in (reference or {}).items():
+            ax.axhline(value, ls="--", lw=1, color="gray")
+            ax.text(x[0], value, f" {label}", va="bottom", fontsize=7, color="gray")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("evaluation return (4 periods)")
+        ax.legend(fontsize=8)
+    if command:
+        fig.text(0.01, 0.005, command, fontsize=6, family="monospace")
+    fig.tight_layout(rect=(0, 0.04 if command else 0, 1, 1))
+    save_figure_atomic(fig, path, dpi=110)
+    plt.close(fig)
+    return path
