@@ -143,3 +143,15 @@ def test_rl_zoo3_trains_on_the_environments(tmp_path):
     run = tmp_path / "logs" / "ppo" / "PeristalticPump-v0_1"
     assert (run / "PeristalticPump-v0.zip").exists()
     assert (run / "PeristalticPump-v0" / "vecnormalize.pkl").exists()
+
+
+def test_shipped_model_loads_and_beats_the_paper_drive(capsys):
+    # docs/rl_ppo_caseII_s0 (docs/rl.md): the measured 1.19x on 3 seeded episodes
+    from pathlib import Path
+
+    from micropump_env.cli import main
+
+    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_caseII_s0"
+    assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["training_steps"] == 65536 and res["over_baseline"] > 1.15
