@@ -38,11 +38,13 @@ VEC_ENVS = ("batched", "subproc", "dummy")
 
 
 def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict | None = None,
-                 vec_env: str = "batched"):
+                 vec_env: str = "batched", residual: dict | None = None):
     """``n_envs`` monitored environments (env i seeded with seed + i): ``"batched"`` the
     native batched vector env (all pumps stepped in lockstep in this process,
     ``agents.vec_env``), ``"subproc"`` one process each, ``"dummy"`` one after another (the
-    last two by stable-baselines3's own ``make_vec_env``)."""
+    last two by stable-baselines3's own ``make_vec_env``). ``residual``: an
+    ``agents.residual.drive_spec`` record: the actions are corrections to that open-loop
+    drive (``agents.residual``)."""
     import functools
 
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
@@ -54,12 +56,17 @@ def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict |
     if vec_env == "batched":
         from .vec_env import make_batched_vec_env
 
-        return make_batched_vec_env(env_id, int(n_envs), seed, env_kwargs)
+        return make_batched_vec_env(env_id, int(n_envs), seed, env_kwargs, residual)
     sub = vec_env == "subproc" and n_envs > 1
     cls = SubprocVecEnv if sub else DummyVecEnv
     make = functools.partial(_make_env, env_id, sub)
+    wrap = {}
+    if residual is not None:
+        from .residual import ResidualDrive
+
+        wrap = {"wrapper_class": ResidualDrive, "wrapper_kwargs": {"spec": residual}}
     return sb3_make_vec_env(make, n_envs=int(n_envs), seed=seed, env_kwargs=env_kwargs or {},
-                            vec_env_cls=cls)
+                            vec_env_cls=cls, **wrap)
 
 
 def check_n_envs(n_envs) -> int:
@@ -89,14 +96,16 @@ DEFAULT_N_ENVS = 2
 def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | None = None,
           seed: int = 0, env_kwargs: dict | None = None, eval_freq: int | None = None,
           n_eval: int = 1, vec_env: str = "batched", verbose: int = 0,
-          hyperparams: dict | None = None) -> dict:
+          hyperparams: dict | None = None, residual: dict | None = None) -> dict:
     """Train and save ``model.zip``, ``vecnormalize.pkl`` and ``meta.json`` into ``out``,
     which it holds locked (``solvers.io.exclusive_folder``). ``hyperparams``: an entry of a
     zoo file (``agents.hyperparams.load_hyperparams``), whose ``n_envs``, ``n_timesteps`` and
     ``env_kwargs`` apply unless given here. Checkpoints (with the normalization statistics and,
     for SAC, the replay buffer) go to ``out/checkpoints``; ``resume`` continues from them. On
     Ctrl-C the model trained so far is saved the same way (``meta.json``: ``interrupted`` true,
-    ``steps_done``) before the KeyboardInterrupt goes on."""
+    ``steps_done``) before the KeyboardInterrupt goes on. ``residual``: an
+    ``agents.residual.drive_spec`` record (kept in meta.json): the policy learns corrections
+    to that open-loop drive."""
     if algo not in ALGOS:
         raise ValueError(f"algorithm {algo!r}: must be one of {ALGOS}")
     check_env_id(env_id)
@@ -121,7 +130,7 @@ def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | Non
         meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": int(steps),
                 "n_envs": n_envs, "vec_env": vec_env, "seed": seed,
                 "eval_freq": eval_freq, "n_eval": n_eval,
-                "hyperparams": describe(hp) if hp else None}
+                "hyperparams": describe(hp) if hp else None, "residual": residual}
         return _run(meta, out, None, hp, verbose)
 
 
@@ -189,8 +198,9 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
     meta["baseline_return"] = base
     if save is None:  # on disk from the start: a run killed before its first save resumes
         write_json_atomic(os.path.join(out, "meta.json"), {**meta, "steps_done": 0})
+    residual = meta.get("residual")
     raw = make_vec_env(env_id, n_envs, seed + (save["steps"] if save else 0), env_kwargs,
-                       meta["vec_env"])
+                       meta["vec_env"], residual)
     cls = {"ppo": PPO, "sac": SAC}[algo]
     if save is None:
         norm = hp.get("normalize", {}) if hp else {}
@@ -205,7 +215,7 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
     try:
         # wrapped as the training env is (EvalCallback syncs the statistics wrapper by wrapper)
         kind = "batched" if meta["vec_env"] == "batched" else "dummy"
-        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, kind),
+        eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, kind, residual),
                                 norm_obs=True, norm_reward=False, training=False)
         eval_freq = meta.get("eval_freq") or max(64, steps // (4 * n_envs))
 
@@ -381,7 +391,8 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
     meta = _read_meta(meta_path)
     kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}
     try:
-        venv = make_vec_env(meta["env_id"], 1, seed, kw, vec_env="dummy")
+        venv = make_vec_env(meta["env_id"], 1, seed, kw, vec_env="dummy",
+                            residual=meta.get("residual"))
     except TypeError as exc:  # env_kwargs the environment does not take
         raise ValueError(f"env_kwargs {kw}: {str(exc).splitlines()[0]}") from None
     returns = []
@@ -409,7 +420,8 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
            "baseline_return": mean_base, "baseline_returns": base,
            "over_baseline": mean / mean_base if mean_base else None,
            "env_id": meta["env_id"], "env_kwargs": kw, "algo": meta["algo"],
-           "model": zip_path, "training_steps": meta.get("steps_done", meta.get("steps"))}
+           "model": zip_path, "training_steps": meta.get("steps_done", meta.get("steps")),
+           "residual_drive": (meta.get("residual") or {}).get("path")}
     if drive is not None:
         d = drive_returns(meta["env_id"], kw, drive, out["seeds"])
         out.update({"cmaes_drive": drive, "cmaes_returns": d,

@@ -93,9 +93,11 @@ class BatchedVecEnv(VecEnv):
 
 
 def make_batched_vec_env(env_id: str, n_envs: int, seed: int = 0,
-                         env_kwargs: dict | None = None) -> VecEnv:
+                         env_kwargs: dict | None = None, residual: dict | None = None
+                         ) -> VecEnv:
     """``n_envs`` batched pumps of ``env_id`` for stable-baselines3, with episode statistics
-    (``VecMonitor``); env i is seeded with seed + i at the first reset."""
+    (``VecMonitor``); env i is seeded with seed + i at the first reset. ``residual``: a
+    ``agents.residual.drive_spec`` record; the actions are then corrections to that drive."""
     from stable_baselines3.common.vec_env import VecMonitor
 
     import micropump_env  # noqa: F401
@@ -103,6 +105,10 @@ def make_batched_vec_env(env_id: str, n_envs: int, seed: int = 0,
     check_env_id(env_id)
     venv = gym.make_vec(env_id, num_envs=int(n_envs), autoreset_mode="SameStep",
                         **(env_kwargs or {}))
+    if residual is not None:
+        from .residual import ResidualDriveVector
+
+        venv = ResidualDriveVector(venv, residual)
     vec = BatchedVecEnv(venv)
     vec.seed(seed)
     return VecMonitor(vec)

@@ -22,7 +22,7 @@ _COMMON = {"preset": "reduced", "control_interval": None, "direction": -1, "powe
 for _id, _entry, _vector, _kwargs in (
         ("PeristalticPump-v0", "micropump_env.peristaltic:PeristalticPumpEnv",
          "micropump_env.vector:PeristalticPumpVectorEnv",
-         {"case": "II", **_COMMON, "force_bound": None}),
+         {"case": "II", **_COMMON, "force_bound": None, "randomize": None}),
         ("GearPump-v0", "micropump_env.gear:GearPumpEnv",
          "micropump_env.vector:GearPumpVectorEnv", dict(_COMMON))):
     if _id not in registry:

@@ -266,7 +266,18 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from agents.rl import train
 
     verbose = 0 if args.json else 1
+    if args.backend == "rllib" and args.algo != "ppo":
+        raise ValueError(f"--backend rllib: trains ppo only (got {args.algo})")
     if args.resume is not None:
+        from agents.rllib import is_rllib_folder
+
+        if is_rllib_folder(args.resume):
+            from agents.rllib import resume_rllib
+
+            meta = resume_rllib(args.resume, steps=args.steps, address=args.address,
+                                progress=not args.json)
+            print(json.dumps({**meta, "model": f"{args.resume}/checkpoint"}, indent=2))
+            return 0
         from agents.rl import resume
 
         meta = resume(args.resume, steps=args.steps, verbose=verbose)
@@ -283,16 +294,44 @@ def _cmd_train(args: argparse.Namespace) -> int:
     env_kwargs = {**args.env_kwargs, "preset": args.preset}
     if args.case is not None:
         env_kwargs["case"] = args.case
+    if args.backend == "rllib":
+        return _train_rllib(args, env_kwargs, hp)
+    residual = None
+    if args.residual is not None:
+        from agents.residual import drive_spec
+
+        residual = drive_spec(args.residual, args.env, env_kwargs, scale=args.residual_scale)
     meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs,
                  vec_env=args.vec_env, seed=args.seed, env_kwargs=env_kwargs,
-                 verbose=verbose, hyperparams=hp)
+                 verbose=verbose, hyperparams=hp, residual=residual)
     print(json.dumps({**meta, "model": f"{args.out}/model.zip"}, indent=2))
     return 0
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from agents.rl import evaluate
+def _train_rllib(args: argparse.Namespace, env_kwargs: dict, hp: dict | None) -> int:
+    from agents.rl import DEFAULT_N_ENVS, DEFAULT_STEPS
+    from agents.rllib import train_rllib
 
+    if args.residual is not None:
+        raise ValueError("--residual: with --backend sb3 only")
+    hp = hp or {}
+    steps = args.steps or hp.get("n_timesteps") or DEFAULT_STEPS
+    n_envs = args.n_envs or hp.get("n_envs") or DEFAULT_N_ENVS
+    meta = train_rllib(args.env, steps, args.out, n_envs, seed=args.seed,
+                       env_kwargs={**hp.get("env_kwargs", {}), **env_kwargs},
+                       address=args.address, num_env_runners=args.env_runners,
+                       hyperparams=hp or None, progress=not args.json)
+    print(json.dumps({**meta, "model": f"{args.out}/checkpoint"}, indent=2))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from agents.rllib import is_rllib_folder
+
+    if os.path.isdir(args.model) and is_rllib_folder(args.model):
+        from agents.rllib import evaluate_rllib as evaluate
+    else:
+        from agents.rl import evaluate
     res = evaluate(args.model, args.episodes, seed=args.seed, env_kwargs=args.env_kwargs,
                    drive=args.drive)
     if args.json:
@@ -535,6 +574,19 @@ def _add_rl(sub) -> None:
     tr.add_argument("--vec-env", default="batched", choices=list(VEC_ENVS),
                     help="how the environments run: batched (default: all pumps stepped in "
                          "lockstep in this process), subproc (one process each) or dummy")
+    tr.add_argument("--backend", default="sb3", choices=["sb3", "rllib"],
+                    help="sb3 (default: stable-baselines3 in this process) or rllib (Ray "
+                    "RLlib PPO: a local Ray instance, or a cluster with --address)")
+    tr.add_argument("--address", help="with --backend rllib: 'auto' or HOST:PORT of a running "
+                    "Ray cluster (default: start a local instance)")
+    tr.add_argument("--env-runners", type=int, default=0, help="with --backend rllib: Ray "
+                    "env-runner actors, each stepping --n-envs batched pumps (default 0: "
+                    "sample in the driver)")
+    tr.add_argument("--residual", metavar="BEST.json", help="residual policy: the actions "
+                    "are corrections to this CMA-ES drive (K = 3 travelling-wave space), the "
+                    "total clipped to the force bound (agents/residual.py)")
+    tr.add_argument("--residual-scale", type=float, default=1.0, help="force of a policy "
+                    "action of 1 with --residual, in units of the force bound (default 1)")
     _add_preset(tr)
     tr.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tr.add_argument("--out", default="rl_run", help="output folder (default ./rl_run)")

@@ -146,7 +146,10 @@ class PumpEnv(gym.Env):
         p.stations[:, 1] = p.Y[:, 1]
         self.clipped_actions = 0
         self._last_Q = 0.0
-        return self._obs(), {"t": self.pump.t, "positions": p.Y.copy()}
+        info = {"t": self.pump.t, "positions": p.Y.copy()}
+        if getattr(self, "randomize", None):  # what this episode drew (domain randomization)
+            info["randomized"] = dict(self.randomized)
+        return self._obs(), info
 
     def step(self, action):
         act = self._check_action(action)

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from .env import START_JITTER, PumpEnv
 from .pumps import PeristalticConfig, PeristalticPump
+from .pumps.peristaltic import WALL_CLEARANCE
+from .randomize import OPERATOR_KEYS, check_randomize, draw
 
 
 class PeristalticPumpEnv(PumpEnv):
@@ -63,6 +67,12 @@ class PeristalticPumpEnv(PumpEnv):
     state of the paper's wave after its start-up transient (one period; four in case I),
     made once per configuration, plus the jitter.
 
+    ``randomize={key: range}`` (domain randomization, ``micropump_env.randomize``): every
+    reset draws the episode's start offsets (``positions``: x2 offsets uniform in [-w, w] um),
+    trap stiffness, force bound, viscosity and frequency (``trap_k``, ``force_bound``, ``nu``,
+    ``omega``: factors (lo, hi) of the nominal values) from the seeded generator;
+    ``info["randomized"]`` of the reset says what was drawn, and the observation does not.
+
     ## Episode End
 
     Truncation at the horizon (``max_episode_steps``, 64 intervals = 4 periods when made with
@@ -73,7 +83,7 @@ class PeristalticPumpEnv(PumpEnv):
 
     ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
     force_bound=None, direction=-1, power_cost=0.0, start_jitter=0.02, render_mode=None,
-    warm_start=False,
+    warm_start=False, randomize=None,
     **pump)`` with ``case``
     one of I-V (the paper's Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
     overrides any field of ``micropump_env.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
@@ -91,7 +101,12 @@ class PeristalticPumpEnv(PumpEnv):
                  control_interval: float | None = None, force_bound: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 warm_start: bool = False, **pump) -> None:
+                 warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
+        self.randomize = check_randomize(randomize)
+        if warm_start and set(self.randomize) - {"force_bound"}:
+            raise ValueError(f"randomize keys {sorted(set(self.randomize) - {'force_bound'})} "
+                             "with warm_start=True: a warm start begins at the settled state "
+                             "of the nominal configuration (only force_bound may vary)")
         pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
         cfg = pp.cfg
         self.force_bound = float(pp.P if force_bound is None else force_bound)
@@ -101,6 +116,8 @@ class PeristalticPumpEnv(PumpEnv):
                          control_interval, direction, power_cost, start_jitter, render_mode,
                          warm_start)
         pp.drive_override = np.zeros(cfg.n_particles)
+        self._nominal = {"cfg": pp.cfg, "force_bound": self.force_bound, "P": pp.P}
+        self.randomized: dict = {}
 
     def _after_warm_start(self) -> None:
         self.pump.drive_override = np.zeros(self.pump.cfg.n_particles)  # actions drive it
@@ -112,7 +129,35 @@ class PeristalticPumpEnv(PumpEnv):
 
     RESET_OPTIONS = ("start_jitter", "positions")
 
+    def _randomize(self) -> np.ndarray | None:
+        """Draw and apply this episode's conditions; returns the start positions (or None)."""
+        vals = draw(self.np_random, self.randomize, self.pump.cfg.n_particles)
+        self.randomized = {k: (v.copy() if isinstance(v, np.ndarray) else v)
+                           for k, v in vals.items()}
+        cfg0 = self._nominal["cfg"]
+        changes = {k: getattr(cfg0, k) * vals[k] for k in ("nu", "omega", "trap_k")
+                   if k in vals}
+        cfg = replace(cfg0, **changes)
+        if any(getattr(cfg, k) != getattr(self.pump.cfg, k) for k in OPERATOR_KEYS):
+            pp = PeristalticPump(replace(cfg, P=self._nominal["P"]))  # not re-calibrated
+            pp.rng = self.np_random
+            pp.drive_override = np.zeros(cfg.n_particles)
+            self.pump, self.omega, self.period = pp, pp.omega, pp.period
+            self.control_interval = self.n_sub * pp.dt
+        else:
+            self.pump.cfg = replace(self.pump.cfg, trap_k=cfg.trap_k)
+        self.force_bound = self._nominal["force_bound"] * vals.get("force_bound", 1.0)
+        if "positions" not in vals:
+            return None
+        Y = self.pump.initial_positions()
+        lim = cfg.W2 / 2 - cfg.a * WALL_CLEARANCE
+        Y[:, 1] = np.clip(Y[:, 1] + vals["positions"], -lim, lim)
+        return Y
+
     def _reset_pump(self, positions) -> None:
+        drawn = self._randomize() if self.randomize else None
+        if positions is None:
+            positions = drawn
         if positions is None:
             self.pump.reset()
             return

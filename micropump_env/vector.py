@@ -25,6 +25,8 @@ from .env import START_JITTER
 from .gear import GearPumpEnv
 from .peristaltic import PeristalticPumpEnv
 from .pumps.batch import BatchGearPump, BatchPeristalticPump, BatchPump
+from .pumps.peristaltic import WALL_CLEARANCE
+from .randomize import check_randomize, draw
 
 INFO_KEYS = ("t", "Q", "power", "flux_term", "power_term", "positions", "clipped_actions",
              "reason")
@@ -73,6 +75,11 @@ class PumpVectorEnv(VectorEnv):
     def _apply_actions(self, act: np.ndarray) -> None:
         raise NotImplementedError
 
+    def _draw_conditions(self, idx: np.ndarray) -> dict:
+        """Arguments of the batched pump's reset of sub-environments ``idx`` for their drawn
+        episode conditions (domain randomization; none by default)."""
+        return {}
+
     # -- helpers ----------------------------------------------------------------------------
     def _obs(self) -> np.ndarray:
         return observe(self.pump.sim.Y, self._reference, self.pump.sim.V, self.pump.t,
@@ -83,7 +90,7 @@ class PumpVectorEnv(VectorEnv):
         if idx.size == 0:
             return
         half = self.start_jitter if start_jitter is None else start_jitter
-        self.pump.reset(idx)
+        self.pump.reset(idx, **self._draw_conditions(idx))
         if self.warm_start:
             settled = self.single.pump.settled_state()
             for i in idx:
@@ -210,18 +217,43 @@ class PeristalticPumpVectorEnv(PumpVectorEnv):
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 threads: int = DEFAULT_THREADS, warm_start: bool = False, **pump) -> None:
+                 threads: int = DEFAULT_THREADS, warm_start: bool = False,
+                 randomize: dict | None = None, **pump) -> None:
+        self.randomize = check_randomize(randomize, batched=True)
         single = PeristalticPumpEnv(case=case, preset=preset, control_interval=control_interval,
                                     force_bound=force_bound, direction=direction,
                                     power_cost=power_cost, start_jitter=start_jitter,
-                                    warm_start=warm_start, **pump)
+                                    warm_start=warm_start, randomize=randomize, **pump)
         batch = BatchPeristalticPump(int(num_envs), single=single.pump, threads=threads)
-        self.force_bound = single.force_bound
+        self.force_bound = np.full(int(num_envs), single.force_bound)  # (B,)
+        self.randomized: dict = {}  # per key the values of every sub-environment's episode
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
         batch.drive_override = np.zeros((self.num_envs, batch.cfg.n_particles))
 
     def _apply_actions(self, act: np.ndarray) -> None:
-        self.pump.drive_override = act * self.force_bound
+        self.pump.drive_override = act * self.force_bound[:, None]
+
+    def _draw_conditions(self, idx: np.ndarray) -> dict:
+        if not self.randomize:
+            return {}
+        n, cfg = self.pump.cfg.n_particles, self.pump.cfg
+        draws = [draw(self._rngs[int(i)], self.randomize, n) for i in idx]
+        for key in self.randomize:
+            shape = (self.num_envs, n) if key == "positions" else (self.num_envs,)
+            vals = self.randomized.setdefault(key, np.full(shape, np.nan))
+            vals[idx] = [d[key] for d in draws]
+        fb = np.array([d.get("force_bound", 1.0) for d in draws])
+        self.force_bound[idx] = self.single.force_bound * fb
+        out: dict = {}
+        if "trap_k" in self.randomize:
+            out["trap_k"] = cfg.trap_k * np.array([d["trap_k"] for d in draws])
+        if "positions" in self.randomize:
+            Y = np.repeat(self.pump.single.initial_positions()[None], idx.size, axis=0)
+            lim = cfg.W2 / 2 - cfg.a * WALL_CLEARANCE
+            Y[..., 1] = np.clip(Y[..., 1] + np.stack([d["positions"] for d in draws]),
+                                -lim, lim)
+            out["Y0"] = Y
+        return out
 
 
 class GearPumpVectorEnv(PumpVectorEnv):

@@ -123,9 +123,11 @@ class BatchPeristalticPump(BatchPump):
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self._drive)
         self.reset()
 
-    def reset(self, which: np.ndarray | None = None, Y0: np.ndarray | None = None) -> None:
+    def reset(self, which: np.ndarray | None = None, Y0: np.ndarray | None = None,
+              trap_k: np.ndarray | None = None) -> None:
         """Restart pumps ``which`` (default all) with fluid at rest and particles at ``Y0``
-        (k, Np, 3; default the single pump's initial positions)."""
+        (k, Np, 3; default the single pump's initial positions), with the trap stiffness
+        ``trap_k`` (k,) (um^3/s^2; default the configuration's)."""
         idx = np.arange(self.B) if which is None else np.asarray(which)
         k = idx.size
         Y = (np.repeat(self.single.initial_positions()[None], k, axis=0) if Y0 is None
@@ -133,6 +135,8 @@ class BatchPeristalticPump(BatchPump):
         stations = np.repeat(self.stations[None], k, axis=0)
         stations[..., 1] = Y[..., 1]
         self.sim.reset(idx, Y, stations)
+        self.sim.trap_k[idx] = (self.single.particles.trap_k[None] if trap_k is None
+                                else np.asarray(trap_k, dtype=float).reshape(k, 1))
 
     def _drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         F = np.zeros((self.B, self.cfg.n_particles, 3))

@@ -54,6 +54,7 @@ class BatchFCMSimulation:
         self._a_all = np.tile(template.a, B)
         rep = lambda x: np.repeat(np.asarray(x)[None], B, axis=0)  # noqa: E731
         self.Y, self.stations = rep(template.Y), rep(template.stations)
+        self.trap_k = rep(template.trap_k)  # (B, Np): each simulation's trap stiffness
         self.F_restore, self.T_restore = np.zeros((B, n, 3)), np.zeros((B, n, 3))
         self.V, self.Omega = np.zeros((B, n, 3)), np.zeros((B, n, 3))
         self.E = np.zeros((B, n, 3, 3))
@@ -131,7 +132,7 @@ class BatchFCMSimulation:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
         tp = self.template
         d, nrm = self.walls()
-        F = trap_and_contact_batch(self.Y, tp.a, self.stations, tp.trap_k, tp.trap_mask,
+        F = trap_and_contact_batch(self.Y, tp.a, self.stations, self.trap_k, tp.trap_mask,
                                    self.period, *self._law, self._bonded, d, nrm)
         if self.drive is not None:
             ext = np.asarray(self.drive(t, self.Y, self.V), dtype=float)

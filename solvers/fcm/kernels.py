@@ -218,11 +218,11 @@ def trap_and_contact_batch(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
                            contact: bool, F_c: float, xi: float, bonded: np.ndarray,
                            d: np.ndarray, nrm: np.ndarray) -> np.ndarray:
     """``trap_and_contact`` of B particle sets of one configuration (Y, stations, nrm:
-    (B, Np, 3); d: (B, Np)): (B, Np, 3). Serial: a set is a few microseconds of work, less
-    than a thread hand-off."""
+    (B, Np, 3); d, trap_k: (B, Np)): (B, Np, 3). Serial: a set is a few microseconds of work,
+    less than a thread hand-off."""
     nb = Y.shape[0]
     F = np.empty(Y.shape)
     for b in range(nb):
-        _trap_and_contact_into(Y[b], a, stations[b], trap_k, trap_mask, period, contact, F_c,
-                               xi, bonded, d[b], nrm[b], F[b])
+        _trap_and_contact_into(Y[b], a, stations[b], trap_k[b], trap_mask, period, contact,
+                               F_c, xi, bonded, d[b], nrm[b], F[b])
     return F

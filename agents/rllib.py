@@ -1,0 +1,318 @@
+"""PPO on Ray RLlib (``micropump train ppo --backend rllib``): training on a local Ray instance
+or a running cluster (``address``), each env runner stepping the native batched vector env
+(``gym.make_vec``'s vector entry point: one lockstep batch of pumps per runner). Ray is the
+distributed engine; this module only maps the project's options onto an ``PPOConfig``,
+registers the environments, checkpoints and resumes. Needs the ``ray`` extra.
+
+A training folder holds ``meta.json`` (the run's options and progress), ``progress.jsonl``
+(one line per training iteration: env steps, mean episode return, wall time) and
+``checkpoint/`` (RLlib's ``save_to_path``; replaced atomically after every iteration), from
+which ``resume`` continues and ``micropump evaluate`` plays the policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+
+import numpy as np
+
+from solvers.io import write_json_atomic
+
+from .evaluators import check_env_id
+
+BACKENDS = ("sb3", "rllib")
+DEFAULT_RUNNERS = 0  # env runners besides the driver's own (0: sample in the driver process)
+CHECKPOINT = "checkpoint"
+MODULE_PATH = ("learner_group", "learner", "rl_module", "default_policy")
+
+
+def make_env(env_config) -> object:
+    """RLlib's env creator for every micropump env id (registered under the env id with
+    ``ray.tune.registry.register_env``): with ``num_envs`` in the config (RLlib asks so in
+    ``vector_entry_point`` mode) the native batched vector env, else one env."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401  (a fresh Ray worker registers the environments)
+
+    cfg = dict(env_config)
+    env_id = cfg.pop("env_id")
+    n = cfg.pop("num_envs", None)
+    if n is None:
+        return gym.make(env_id, **cfg)
+    return gym.make_vec(env_id, num_envs=int(n), vectorization_mode="vector_entry_point", **cfg)
+
+
+def register(env_id: str) -> None:
+    """The env id known to RLlib (in this process and, through Ray, its workers)."""
+    from ray.tune.registry import register_env
+
+    check_env_id(env_id)
+    register_env(env_id, make_env)
+
+
+def ppo_config(env_id: str, env_kwargs: dict, n_envs: int, seed: int,
+               num_env_runners: int = DEFAULT_RUNNERS, hyperparams: dict | None = None,
+               steps: int | None = None):
+    """An RLlib ``PPOConfig`` for ``env_id``: ``n_envs`` batched pumps per env runner, the zoo
+    entry's PPO settings mapped onto RLlib's (n_steps x n_envs x runners: the train batch;
+    batch_size: the minibatch; n_epochs, learning_rate, gamma, gae_lambda, clip_range,
+    ent_coef; net_arch: fcnet_hiddens; a ``lin_X`` learning rate becomes RLlib's schedule
+    from X at step 0 to 0 at ``steps``)."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+    hp = dict(hyperparams or {})
+    kw = dict(hp.get("algo_kwargs", {}))
+    n_steps = int(kw.get("n_steps", 64))
+    batch = n_steps * n_envs * max(1, num_env_runners)
+    lr = kw.get("learning_rate", 3e-4)
+    if callable(lr):  # rl_zoo3's lin_X
+        lr = [[0, float(lr.initial)], [int(steps or batch), 0.0]]
+    clip = kw.get("clip_range", 0.2)
+    clip = float(getattr(clip, "initial", clip))
+    unknown = sorted(set(kw) - {"n_steps", "batch_size", "n_epochs", "learning_rate", "gamma",
+                                "gae_lambda", "clip_range", "ent_coef"})
+    if unknown:
+        raise ValueError(f"hyperparameters {unknown}: not mapped onto RLlib's PPO (it takes "
+                         "n_steps, batch_size, n_epochs, learning_rate, gamma, gae_lambda, "
+                         "clip_range, ent_coef)")
+    hidden = (hp.get("policy_kwargs") or {}).get("net_arch", [64, 64])
+    if not (isinstance(hidden, list) and all(isinstance(h, int) and h > 0 for h in hidden)):
+        raise ValueError(f"policy_kwargs net_arch={hidden!r}: RLlib takes a list of layer "
+                         "sizes shared by policy and value function")
+    training = {"train_batch_size_per_learner": batch,
+                "minibatch_size": int(min(kw.get("batch_size", 64), batch)),
+                "num_epochs": int(kw.get("n_epochs", 10)),
+                "lr": lr,
+                "gamma": float(kw.get("gamma", 0.99)),
+                "lambda_": float(kw.get("gae_lambda", 0.95)),
+                "clip_param": clip,
+                "entropy_coeff": float(kw.get("ent_coef", 0.0))}
+    return (PPOConfig()
+            .environment(env_id, env_config={"env_id": env_id, **env_kwargs})
+            .env_runners(num_env_runners=int(num_env_runners), num_envs_per_env_runner=n_envs,
+                         gym_env_vectorize_mode="vector_entry_point")
+            .training(**training)
+            .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=hidden))
+            .debugging(seed=int(seed)))
+
+
+def _init_ray(address: str | None, temp_dir: str | None = None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    kw = {"include_dashboard": False, "log_to_driver": False}
+    if temp_dir is not None:
+        kw["_temp_dir"] = temp_dir
+    if address in (None, "", "local"):
+        ray.init(**kw)
+    else:
+        try:
+            ray.init(address=address, **kw)
+        except ConnectionError as exc:
+            raise ValueError(f"--address {address}: no Ray cluster there ({exc}); start one "
+                             "with `ray start --head`, or leave --address out for a local "
+                             "instance") from None
+
+
+def _save(algo, out: str) -> None:
+    """Replace ``out/checkpoint`` by a new save: written beside it, then swapped in, so that a
+    stop at any moment leaves a complete checkpoint (``checkpoint`` or ``checkpoint.old``)."""
+    new, cur, old = (os.path.join(out, CHECKPOINT + s) for s in (".new", "", ".old"))
+    shutil.rmtree(new, ignore_errors=True)
+    algo.save_to_path(os.path.abspath(new))
+    if os.path.isdir(cur):
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(cur, old)
+    os.replace(new, cur)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def latest_checkpoint(out: str) -> str | None:
+    for name in (CHECKPOINT, CHECKPOINT + ".old"):
+        path = os.path.join(out, name)
+        if os.path.isfile(os.path.join(path, "rllib_checkpoint.json")):
+            return path
+    return None
+
+
+def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
+                env_kwargs: dict | None = None, address: str | None = None,
+                num_env_runners: int = DEFAULT_RUNNERS, hyperparams: dict | None = None,
+                progress: bool = True, temp_dir: str | None = None) -> dict:
+    """Train PPO on RLlib until ``steps`` env steps are sampled; returns the meta record
+    (also in ``out/meta.json``). ``address``: None for a local Ray instance, "auto" or
+    "HOST:PORT" for a running cluster."""
+    from solvers.io import exclusive_folder
+
+    from .hyperparams import describe
+
+    check_env_id(env_id)
+    if int(num_env_runners) != num_env_runners or num_env_runners < 0:
+        raise ValueError(f"--env-runners {num_env_runners}: must be an integer >= 0")
+    with exclusive_folder(out):
+        if os.path.exists(os.path.join(out, "meta.json")):
+            raise FileExistsError(f"{out!r} already holds a training: choose another --out, "
+                                  "or continue it with --resume")
+        meta = {"algo": "ppo", "backend": "rllib", "env_id": env_id,
+                "env_kwargs": dict(env_kwargs or {}), "steps": int(steps),
+                "n_envs": int(n_envs), "num_env_runners": int(num_env_runners),
+                "seed": int(seed), "address": address,
+                "hyperparams": describe(hyperparams) if hyperparams else None,
+                "steps_done": 0, "wall_s": 0.0}
+        write_json_atomic(os.path.join(out, "meta.json"), meta)
+        return _run(meta, out, None, hyperparams, progress, temp_dir)
+
+
+def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
+                 progress: bool = True, temp_dir: str | None = None) -> dict:
+    """Continue an RLlib training from its checkpoint (model, optimizer, env-runner
+    connector states and the step counter)."""
+    from solvers.io import exclusive_folder
+
+    with exclusive_folder(out):
+        meta = read_meta(out)
+        ck = latest_checkpoint(out)
+        if ck is None:
+            raise ValueError(f"--resume {out}: no RLlib checkpoint to continue from")
+        if steps is not None:
+            meta["steps"] = int(steps)
+        if meta.get("steps_done", 0) >= meta["steps"]:
+            raise ValueError(f"--resume {out}: already at {meta['steps_done']} of "
+                             f"{meta['steps']} steps; give a larger --steps to train further")
+        if address is not None:
+            meta["address"] = address
+        return _run(meta, out, ck, None, progress, temp_dir)
+
+
+def read_meta(out: str) -> dict:
+    path = os.path.join(out, "meta.json")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc})") from None
+    if not isinstance(meta, dict) or meta.get("backend") != "rllib":
+        raise ValueError(f"{path!r}: not an RLlib training of `micropump train`")
+    return meta
+
+
+def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
+         progress: bool, temp_dir: str | None) -> dict:
+    from tqdm import tqdm
+
+    env_id = meta["env_id"]
+    _init_ray(meta.get("address"), temp_dir)
+    register(env_id)
+    if checkpoint is None:
+        algo = ppo_config(env_id, meta["env_kwargs"], meta["n_envs"], meta["seed"],
+                          meta["num_env_runners"], hyperparams, meta["steps"]).build_algo()
+    else:
+        from ray.rllib.algorithms.algorithm import Algorithm
+
+        algo = Algorithm.from_checkpoint(os.path.abspath(checkpoint))
+        meta["resumed_from"] = meta.get("resumed_from", []) + [int(meta["steps_done"])]
+    done = int(meta.get("steps_done", 0))
+    wall0, t0 = float(meta.get("wall_s", 0.0)), time.perf_counter()
+    bar = tqdm(total=meta["steps"], initial=done, unit="step", disable=not progress,
+               desc="rllib ppo")
+    try:
+        while done < meta["steps"]:
+            res = algo.train()
+            runners = res.get("env_runners", {})
+            now = int(runners.get("num_env_steps_sampled_lifetime", done))
+            bar.update(now - done)
+            done = now
+            ret = runners.get("episode_return_mean")
+            line = {"iteration": int(res.get("training_iteration", 0)), "env_steps": done,
+                    "episode_return_mean": None if ret is None or not np.isfinite(ret)
+                    else float(ret),
+                    "wall_s": wall0 + time.perf_counter() - t0}
+            _save(algo, out)
+            with open(os.path.join(out, "progress.jsonl"), "a") as f:
+                f.write(json.dumps(line) + "\n")
+            meta.update({"steps_done": done, "wall_s": line["wall_s"],
+                         "episode_return_mean": line["episode_return_mean"]})
+            write_json_atomic(os.path.join(out, "meta.json"), meta)
+    finally:
+        bar.close()
+        algo.stop()
+    return meta
+
+
+def load_policy(out: str):
+    """The trained policy of an RLlib folder as a function obs (n,) -> deterministic action
+    (the mean of the Gaussian)."""
+    import torch
+    from ray.rllib.core.columns import Columns
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    ck = latest_checkpoint(out)
+    if ck is None:
+        raise ValueError(f"{out!r}: no RLlib checkpoint")
+    module = RLModule.from_checkpoint(os.path.join(os.path.abspath(ck), *MODULE_PATH))
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            o = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            dist = module.forward_inference({Columns.OBS: o})[Columns.ACTION_DIST_INPUTS]
+        mean = dist.numpy()[0]
+        return mean[:mean.size // 2]  # Gaussian inputs: means, then log stds
+
+    return policy
+
+
+def evaluate_rllib(out: str, episodes: int = 1, seed: int = 123,
+                   env_kwargs: dict | None = None, drive: str | None = None) -> dict:
+    """``micropump evaluate`` of an RLlib folder: deterministic episodes (episode k reset with
+    seed + k) on the training configuration updated by ``env_kwargs``, beside the paper's
+    drive and, with ``drive``, a CMA-ES drive on the same episodes (keys as
+    ``agents.rl.evaluate``'s)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    from .rl import baseline_return, drive_returns
+
+    meta = read_meta(out)
+    kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}
+    policy = load_policy(out)
+    seeds = [seed + k for k in range(int(episodes))]
+    returns = []
+    for s in seeds:
+        env = gym.make(meta["env_id"], **kw)
+        obs, _ = env.reset(seed=s)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(np.clip(policy(obs), -1.0, 1.0))
+            total += float(r)
+            done = term or trunc
+        env.close()
+        returns.append(total)
+    base = [baseline_return(meta["env_id"], kw, s) for s in seeds]
+    mean, mean_base = float(np.mean(returns)), float(np.mean(base))
+    res = {"episodes": int(episodes), "seeds": seeds, "mean_return": mean,
+           "std_return": float(np.std(returns)), "returns": returns,
+           "baseline_return": mean_base, "baseline_returns": base,
+           "over_baseline": mean / mean_base if mean_base else None,
+           "env_id": meta["env_id"], "env_kwargs": kw, "algo": "ppo", "backend": "rllib",
+           "model": latest_checkpoint(out), "training_steps": meta.get("steps_done")}
+    if drive is not None:
+        d = drive_returns(meta["env_id"], kw, drive, seeds)
+        res.update({"cmaes_drive": drive, "cmaes_returns": d,
+                    "cmaes_return": float(np.mean(d)),
+                    "over_cmaes": mean / float(np.mean(d)) if np.mean(d) else None})
+    return res
+
+
+def is_rllib_folder(path: str) -> bool:
+    """Whether ``path`` is a training folder of the RLlib backend."""
+    try:
+        with open(os.path.join(path, "meta.json")) as f:
+            return json.load(f).get("backend") == "rllib"
+    except (OSError, ValueError, AttributeError):
+        return False

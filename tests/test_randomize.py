@@ -1,0 +1,90 @@
+"""Domain randomization (randomize=): seeded draws at reset, applied to the pump, batched =
+single, clear errors."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import micropump_env  # noqa: F401
+from micropump_env.randomize import LEVELS, check_randomize, draw
+
+BATCHABLE = {"positions": 0.5, "trap_k": (0.5, 2.0), "force_bound": (0.7, 1.3)}
+
+
+def test_draws_are_seeded_in_range_and_applied():
+    env = gym.make("PeristalticPump-v0", randomize={**BATCHABLE, "nu": (0.5, 2.0),
+                                                    "omega": (0.8, 1.25)})
+    base = env.unwrapped
+    nominal = base._nominal["cfg"]
+    _, info = env.reset(seed=4)
+    d = info["randomized"]
+    _, info2 = env.reset(seed=4)
+    assert info2["randomized"]["trap_k"] == d["trap_k"]  # same seed, same conditions
+    np.testing.assert_array_equal(info2["randomized"]["positions"], d["positions"])
+    seen = set()
+    for s in range(12):
+        _, info = env.reset(seed=s)
+        d = info["randomized"]
+        assert 0.5 <= d["trap_k"] <= 2.0 and 0.7 <= d["force_bound"] <= 1.3
+        assert np.all(np.abs(d["positions"]) <= 0.5)
+        lv = np.log(d["nu"] / 0.5) / np.log(4.0) * (LEVELS - 1)  # a discrete level
+        assert abs(lv - round(lv)) < 1e-9
+        seen.add(round(lv))
+        cfg = base.pump.cfg
+        assert cfg.nu == pytest.approx(nominal.nu * d["nu"])
+        assert cfg.omega == pytest.approx(nominal.omega * d["omega"])
+        assert base.omega == pytest.approx(cfg.omega)
+        assert cfg.trap_k == pytest.approx(nominal.trap_k * d["trap_k"])
+        assert base.pump.P == base._nominal["P"]  # not re-calibrated
+        assert base.force_bound == pytest.approx(base._nominal["force_bound"]
+                                                 * d["force_bound"])
+        assert base.control_interval == pytest.approx(base.period / 16)
+        Y0 = base.pump.initial_positions()
+        assert np.all(np.abs(base.pump.particles.Y[:, 1] - Y0[:, 1]) <= 0.5 + 0.02 + 1e-12)
+    assert len(seen) > 2
+    obs, r, term, trunc, info = env.step(np.ones(6, dtype=np.float32))
+    assert np.all(np.isfinite(obs)) and np.isfinite(r)
+    np.testing.assert_allclose(base.pump.drive_override, base.force_bound)
+
+
+def test_batched_randomized_env_equals_single_envs():
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=3, randomize=BATCHABLE)
+    obs, _ = venv.reset(seed=10)
+    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(3)]
+    so = np.stack([e.reset(seed=10 + i)[0] for i, e in enumerate(singles)])
+    np.testing.assert_array_equal(obs, so)
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        a = rng.uniform(-1, 1, (3, 6)).astype(np.float32)
+        o, r, *_ = venv.step(a)
+        sr = [e.step(a[i]) for i, e in enumerate(singles)]
+        np.testing.assert_allclose(r, [x[1] for x in sr], rtol=1e-10)
+        np.testing.assert_allclose(o, np.stack([x[0] for x in sr]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(venv.unwrapped.randomized["trap_k"],
+                               [e.unwrapped.randomized["trap_k"] for e in singles])
+
+
+@pytest.mark.parametrize("spec, match", [
+    ({"viscosity": (1, 2)}, "unknown"),
+    ({"nu": (0.1, 2)}, "lo"),
+    ({"trap_k": (2, 1)}, "lo"),
+    ({"trap_k": 3}, "pair"),
+    ({"positions": -1}, "half-width"),
+    ("nu", "dict"),
+])
+def test_bad_ranges(spec, match):
+    with pytest.raises(ValueError, match=match):
+        check_randomize(spec)
+
+
+def test_operator_keys_need_single_envs_and_warm_start_rules():
+    with pytest.raises(ValueError, match="vectorization_mode"):
+        gym.make_vec("PeristalticPump-v0", num_envs=2, randomize={"nu": (0.5, 2)})
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, randomize={"nu": (0.5, 2)},
+                        vectorization_mode="sync")
+    venv.reset(seed=0)
+    venv.step(np.zeros((2, 6), dtype=np.float32))
+    with pytest.raises(ValueError, match="warm_start"):
+        gym.make("PeristalticPump-v0", warm_start=True, randomize={"trap_k": (0.5, 2)})
+    gym.make("PeristalticPump-v0", warm_start=True, randomize={"force_bound": (0.5, 2)})
+    assert draw(np.random.default_rng(0), {}, 6) == {}
