@@ -57,11 +57,12 @@ def obj_sign(obj) -> float:
     return float(obj.env_kwargs.get("direction", -1))
 
 
-def learning_curve(run: str, path: str, reference: dict | None = None,
-                   command: str = "") -> str:
-    """The deterministic evaluation return of a ``micropump train`` run (``OUT/eval``)
-    against environment steps and against wall time (the run's mean rate), with horizontal
-    lines at ``reference`` returns ({label: return}); ``command`` in the caption."""
+def learning_curve(runs: str | list[str], path: str, reference: dict | None = None,
+                   command: str = "", title: str = "") -> str:
+    """The deterministic evaluation return of ``micropump train`` runs (``OUT/eval``; one line
+    per run, and their mean where they share the evaluation steps) against environment steps
+    and against wall time (each run's mean rate), with horizontal lines at ``reference``
+    returns ({label: return}); ``command`` in the caption."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -69,21 +70,34 @@ def learning_curve(run: str, path: str, reference: dict | None = None,
 
     from solvers.io import save_figure_atomic
 
-    ev = np.load(os.path.join(run, "eval", "evaluations.npz"))
-    with open(os.path.join(run, "meta.json")) as f:
-        meta = json.load(f)
-    steps, ret = ev["timesteps"], ev["results"].mean(axis=1)
-    rate = meta["steps_done"] / meta["wall_s"] if meta.get("wall_s") else None
-    fig, axes = plt.subplots(1, 2 if rate else 1, figsize=(9, 3.6), squeeze=False)
-    for ax, x, xlabel in zip(axes[0], (steps, steps / rate / 60 if rate else None),
-                             ("environment steps", "wall time (min)")):
-        ax.plot(x, ret, "o-", label=f"{meta['algo'].upper()}, seed {meta['seed']}")
+    runs = [runs] if isinstance(runs, str) else list(runs)
+    curves = []
+    for run in runs:
+        ev = np.load(os.path.join(run, "eval", "evaluations.npz"))
+        with open(os.path.join(run, "meta.json")) as f:
+            meta = json.load(f)
+        rate = meta["steps_done"] / meta["wall_s"] if meta.get("wall_s") else None
+        curves.append((meta, ev["timesteps"], ev["results"].mean(axis=1), rate))
+    timed = all(c[3] for c in curves)
+    fig, axes = plt.subplots(1, 2 if timed else 1, figsize=(9, 3.6), squeeze=False)
+    same = len(curves) > 1 and all(np.array_equal(c[1], curves[0][1]) for c in curves)
+    for j, (ax, xlabel) in enumerate(zip(axes[0], ("environment steps", "wall time (min)"))):
+        for meta, steps, ret, rate in curves:
+            x = steps if j == 0 else steps / rate / 60
+            ax.plot(x, ret, "o-", ms=3, lw=1, alpha=0.7 if same else 1,
+                    label=f"{meta['algo'].upper()}, seed {meta['seed']}")
+        if same and j == 0:
+            ax.plot(curves[0][1], np.mean([c[2] for c in curves], axis=0), "k-", lw=2,
+                    label=f"mean of {len(curves)} seeds")
+        x0 = curves[0][1][0] if j == 0 else curves[0][1][0] / curves[0][3] / 60
         for label, value in (reference or {}).items():
             ax.axhline(value, ls="--", lw=1, color="gray")
-            ax.text(x[0], value, f" {label}", va="bottom", fontsize=7, color="gray")
+            ax.text(x0, value, f" {label}", va="bottom", fontsize=7, color="gray")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("evaluation return (4 periods)")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
     if command:
         fig.text(0.01, 0.005, command, fontsize=6, family="monospace")
     fig.tight_layout(rect=(0, 0.04 if command else 0, 1, 1))

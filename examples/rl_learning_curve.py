@@ -1,7 +1,7 @@
-"""Draw the learning curve of a `micropump train` run beside the returns of the paper's drive
-and of a CMA-ES drive on the evaluation episodes.
+"""Draw the learning curves of `micropump train` runs (seeds of one setting) beside the returns
+of the paper's drive and of a CMA-ES drive on the first run's evaluation episode.
 
-    python examples/rl_learning_curve.py RUN_DIR OUT.png [--drive BEST.json]
+    python examples/rl_learning_curve.py RUN_DIR [RUN_DIR ...] OUT.png [--drive BEST.json]
 """
 
 import argparse
@@ -14,11 +14,14 @@ from agents.rl import baseline_return, drive_returns
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run")
-    ap.add_argument("out")
+    ap.add_argument("paths", nargs="+", metavar="RUN_DIR ... OUT.png")
     ap.add_argument("--drive", help="a CMA-ES best.json (K = 3 wave space)")
+    ap.add_argument("--title", default="")
     args = ap.parse_args()
-    with open(os.path.join(args.run, "meta.json")) as f:
+    if len(args.paths) < 2:
+        ap.error("need at least one run folder and the output figure")
+    runs, out = args.paths[:-1], args.paths[-1]
+    with open(os.path.join(runs[0], "meta.json")) as f:
         meta = json.load(f)
     seed = meta["seed"] + 1000  # the evaluation env's seed (agents.rl)
     ref = {"paper's drive": baseline_return(meta["env_id"], meta["env_kwargs"], seed)}
@@ -26,8 +29,8 @@ def main() -> None:
         ref["CMA-ES drive"] = drive_returns(meta["env_id"], meta["env_kwargs"], args.drive,
                                             [seed])[0]
     cmd = "python examples/rl_learning_curve.py " + " ".join(
-        [args.run, args.out] + (["--drive", args.drive] if args.drive else []))
-    print(json.dumps({"figure": learning_curve(args.run, args.out, ref, cmd), **ref}))
+        args.paths + (["--drive", args.drive] if args.drive else []))
+    print(json.dumps({"figure": learning_curve(runs, out, ref, cmd, args.title), **ref}))
 
 
 if __name__ == "__main__":

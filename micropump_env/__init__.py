@@ -18,11 +18,11 @@ MAX_EPISODE_STEPS = 64  # control intervals per episode: 4 drive periods at T/16
 # the defaults every env takes, shown in gym.spec(id).kwargs (any pump configuration field
 # may be added: case, nu, omega, kT, peclet, ...)
 _COMMON = {"preset": "reduced", "control_interval": None, "direction": -1, "power_cost": 0.0,
-           "start_jitter": 0.02, "warm_start": False}
+           "start_jitter": 0.02, "warm_start": False, "randomize": None}
 for _id, _entry, _vector, _kwargs in (
         ("PeristalticPump-v0", "micropump_env.peristaltic:PeristalticPumpEnv",
          "micropump_env.vector:PeristalticPumpVectorEnv",
-         {"case": "II", **_COMMON, "force_bound": None, "randomize": None}),
+         {"case": "II", **_COMMON, "force_bound": None}),
         ("GearPump-v0", "micropump_env.gear:GearPumpEnv",
          "micropump_env.vector:GearPumpVectorEnv", dict(_COMMON))):
     if _id not in registry:

@@ -57,7 +57,11 @@ class GearPumpEnv(PumpEnv):
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 warm_start: bool = False, **pump) -> None:
+                 warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
+        if randomize:
+            raise ValueError("randomize: domain randomization is implemented for "
+                             "PeristalticPump-v0 (positions, trap_k, force_bound, nu, omega); "
+                             "GearPump-v0 takes randomize=None")
         gp = GearPump(GearConfig(preset=preset, **pump))
         cfg = gp.cfg
         super().__init__(gp, 2, gp.drag * (cfg.a * cfg.omega) ** 2, control_interval,

@@ -9,6 +9,8 @@ round-off; ``threads`` parts of the batch step in parallel, with the same result
 Gymnasium 1.x conventions: batched spaces, ``autoreset_mode`` in the metadata
 (next-step autoreset by default; same-step on request), infos as arrays with ``_key`` masks and
 the same keys and shapes on every step, truncation at ``max_episode_steps``.
+``randomize=`` (``micropump_env.randomize``): each sub-environment draws its episode's start
+offsets, trap stiffness and force bound from its own stream, as the single env does.
 """
 
 from __future__ import annotations
@@ -264,10 +266,12 @@ class GearPumpVectorEnv(PumpVectorEnv):
                  power_cost: float = 0.0, start_jitter: float = START_JITTER,
                  max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
-                 threads: int = DEFAULT_THREADS, warm_start: bool = False, **pump) -> None:
+                 threads: int = DEFAULT_THREADS, warm_start: bool = False,
+                 randomize: dict | None = None, **pump) -> None:
         single = GearPumpEnv(preset=preset, control_interval=control_interval,
                              direction=direction, power_cost=power_cost,
-                             start_jitter=start_jitter, warm_start=warm_start, **pump)
+                             start_jitter=start_jitter, warm_start=warm_start,
+                             randomize=randomize, **pump)
         batch = BatchGearPump(int(num_envs), single=single.pump, threads=threads)
         super().__init__(single, batch, num_envs, max_episode_steps, autoreset_mode)
 

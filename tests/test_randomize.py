@@ -88,3 +88,8 @@ def test_operator_keys_need_single_envs_and_warm_start_rules():
         gym.make("PeristalticPump-v0", warm_start=True, randomize={"trap_k": (0.5, 2)})
     gym.make("PeristalticPump-v0", warm_start=True, randomize={"force_bound": (0.5, 2)})
     assert draw(np.random.default_rng(0), {}, 6) == {}
+
+
+def test_gear_refuses_randomize():
+    with pytest.raises(ValueError, match="PeristalticPump-v0"):
+        gym.make("GearPump-v0", randomize={"trap_k": (0.5, 2.0)})
