@@ -60,7 +60,8 @@ def obj_sign(obj) -> float:
 def learning_curve(runs: str | list[str], path: str, reference: dict | None = None,
                    command: str = "", title: str = "") -> str:
     """The deterministic evaluation return of ``micropump train`` runs (``OUT/eval``; one line
-    per run, and their mean where they share the evaluation steps) against environment steps
+    per run, and their mean where they share the evaluation steps; for an RLlib run the mean
+    return of its stochastic training episodes, ``progress.jsonl``) against environment steps
     and against wall time (each run's mean rate), with horizontal lines at ``reference``
     returns ({label: return}); ``command`` in the caption."""
     import matplotlib
@@ -73,10 +74,17 @@ def learning_curve(runs: str | list[str], path: str, reference: dict | None = No
     runs = [runs] if isinstance(runs, str) else list(runs)
     curves = []
     for run in runs:
-        ev = np.load(os.path.join(run, "eval", "evaluations.npz"))
         with open(os.path.join(run, "meta.json")) as f:
             meta = json.load(f)
         rate = meta["steps_done"] / meta["wall_s"] if meta.get("wall_s") else None
+        if meta.get("backend") == "rllib":  # no evaluation env: the training episodes
+            with open(os.path.join(run, "progress.jsonl")) as f:
+                lines = [json.loads(s) for s in f if s.strip()]
+            lines = [ln for ln in lines if ln["episode_return_mean"] is not None]
+            curves.append((meta, np.array([ln["env_steps"] for ln in lines]),
+                           np.array([ln["episode_return_mean"] for ln in lines]), rate))
+            continue
+        ev = np.load(os.path.join(run, "eval", "evaluations.npz"))
         curves.append((meta, ev["timesteps"], ev["results"].mean(axis=1), rate))
     timed = all(c[3] for c in curves)
     fig, axes = plt.subplots(1, 2 if timed else 1, figsize=(9, 3.6), squeeze=False)
@@ -84,8 +92,10 @@ def learning_curve(runs: str | list[str], path: str, reference: dict | None = No
     for j, (ax, xlabel) in enumerate(zip(axes[0], ("environment steps", "wall time (min)"))):
         for meta, steps, ret, rate in curves:
             x = steps if j == 0 else steps / rate / 60
-            ax.plot(x, ret, "o-", ms=3, lw=1, alpha=0.7 if same else 1,
-                    label=f"{meta['algo'].upper()}, seed {meta['seed']}")
+            rllib = meta.get("backend") == "rllib"
+            ax.plot(x, ret, "-" if rllib else "o-", ms=3, lw=1, alpha=0.7 if same else 1,
+                    label=f"{meta['algo'].upper()}{' (RLlib), training episodes' if rllib else ''}"
+                          f", seed {meta['seed']}")
         if same and j == 0:
             ax.plot(curves[0][1], np.mean([c[2] for c in curves], axis=0), "k-", lw=2,
                     label=f"mean of {len(curves)} seeds")
