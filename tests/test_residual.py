@@ -78,3 +78,16 @@ def test_train_and_evaluate_with_a_residual(tmp_path, spec):
     assert res["residual_drive"] == BEST
     # an almost untrained correction: the CMA-ES drive's ~2x over the paper's drive
     assert res["over_baseline"] > 1.5
+
+
+def test_shipped_residual_model_keeps_the_drives_lead(capsys):
+    # docs/rl_ppo_residual_caseII_s0 (docs/rl.md): measured 2.02x the paper's drive
+    from pathlib import Path
+
+    pytest.importorskip("stable_baselines3")
+    from micropump_env.cli import main
+
+    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_residual_caseII_s0"
+    assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["training_steps"] == 32768 and res["over_baseline"] >= 1.8

@@ -64,3 +64,16 @@ def test_rllib_cli_options_and_errors(tmp_path):
 
     with pytest.raises(ValueError, match="not mapped onto RLlib"):
         ppo_config("PeristalticPump-v0", {}, 2, 0, hyperparams={"algo_kwargs": {"vf_coef": 1}})
+
+
+def test_shipped_rllib_model_reaches_the_cmaes_level(capsys):
+    # docs/rl_rllib_ppo_caseII_s0 (docs/rl.md): measured 2.10x the paper's drive on 3 episodes
+    from pathlib import Path
+
+    from micropump_env.cli import main
+
+    model = Path(__file__).resolve().parents[1] / "docs" / "rl_rllib_ppo_caseII_s0"
+    assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["backend"] == "rllib" and res["training_steps"] == 98304
+    assert res["over_baseline"] >= 1.8
