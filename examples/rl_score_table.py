@@ -36,6 +36,9 @@ def setting(meta: dict) -> tuple[str, str, str]:
     label = meta["algo"].upper()
     if meta.get("backend") == "rllib":
         label += " (RLlib)"
+    hp = meta.get("hyperparams") or {}
+    if hp and hp.get("normalize") is None and meta.get("backend") != "rllib":
+        label += " (no VecNormalize)"
     if meta.get("residual"):
         label += " residual on the CMA-ES drive"
     if kw.get("randomize"):
@@ -79,7 +82,20 @@ def main() -> None:
     print("| env, case | agent | seeds | training steps | wall time (min) | return | "
           "over the paper's drive | over the CMA-ES drive |")
     print("|---|---|---|---|---|---|---|---|")
+    shown = set()
     for (env_id, case, label), runs in sorted(groups.items()):
+        if (env_id, case) not in shown:  # the open-loop references on these episodes
+            shown.add((env_id, case))
+            first = runs[0]
+            print(f"| {env_id}, {case} | the paper's drive | - | - | - | "
+                  f"{first['baseline_return']:.3f} | 1 | - |")
+            if first.get("cmaes_return"):
+                c = first["cmaes_return"]
+                with open(first["cmaes_drive"]) as f:
+                    n_eval = json.load(f).get("evaluations", "?")
+                print(f"| {env_id}, {case} | CMA-ES drive, open loop ({first['cmaes_drive']}) "
+                      f"| - | {n_eval} evaluations | - | {c:.3f} | "
+                      f"**{c / first['baseline_return']:.2f}** | 1 |")
         ret = np.array([r["mean_return"] for r in runs])
         ob = np.array([r["over_baseline"] for r in runs])
         oc = np.array([r.get("over_cmaes") or np.nan for r in runs])
