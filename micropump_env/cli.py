@@ -268,10 +268,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     verbose = 0 if args.json else 1
     if args.backend == "rllib" and args.algo != "ppo":
         raise ValueError(f"--backend rllib: trains ppo only (got {args.algo})")
-    if args.resume is not None:
-        from agents.rllib import is_rllib_folder
+    from agents.rllib import is_rllib_folder
 
-        if is_rllib_folder(args.resume):
+    rllib_resume = args.resume is not None and is_rllib_folder(args.resume)
+    if args.backend == "sb3" and not rllib_resume and (args.address is not None
+                                                       or args.env_runners):
+        raise ValueError("--address and --env-runners: with --backend rllib only")
+    if args.resume is not None:
+        if rllib_resume:
             from agents.rllib import resume_rllib
 
             meta = resume_rllib(args.resume, steps=args.steps, address=args.address,

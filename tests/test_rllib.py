@@ -60,6 +60,9 @@ def test_rllib_cli_options_and_errors(tmp_path):
     r = subprocess.run(run + ["train", "sac", "--backend", "rllib", "--out",
                               str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode != 0 and "trains ppo only" in r.stderr
+    r = subprocess.run(run + ["train", "ppo", "--address", "auto", "--out",
+                              str(tmp_path / "y")], capture_output=True, text=True)
+    assert r.returncode != 0 and "with --backend rllib only" in r.stderr
     from agents.rllib import ppo_config
 
     with pytest.raises(ValueError, match="not mapped onto RLlib"):
