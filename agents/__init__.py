@@ -1,8 +1,10 @@
 """Agents over the micropump environments: the paper's baseline drives (``baselines``), Fourier
 and travelling-wave drive waveforms (``waveforms``), evaluators (serial, process pool, Dask,
 batched; ``evaluators``), CMA-ES (``cmaes``) and the drive search (``drive_search``), parameter
-sweeps (``sweep``), and stable-baselines3 training (``rl``) over the batched vector envs
-(``vec_env``); the last two need the ``rl`` extra and are not imported here."""
+sweeps (``sweep``), stable-baselines3 training (``rl``) over the batched vector envs
+(``vec_env``), residual policies over an open-loop drive (``residual``) and Ray RLlib training
+(``rllib``); the RL modules need the ``rl`` (and for ``rllib`` the ``ray``) extra and are not
+imported here."""
 
 from .baselines import COUNTER_ROTATION, CounterRotation, SinusoidalWave, baseline_policy, rollout
 from .cmaes import RESTART_MODES, CheckpointError, CMAESRun
