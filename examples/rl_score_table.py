@@ -73,7 +73,7 @@ def main() -> None:
     groups: dict = {}
     for run in args.runs:
         meta = _meta(run)
-        key = setting(meta)
+        key = (*setting(meta), int(meta.get("steps_done") or 0))  # one row per budget
         res = evaluation(run, args.episodes, args.seed, drives.get(key[1]))
         groups.setdefault(key, []).append({"run": run, "seed": meta["seed"],
                                            "steps": meta.get("steps_done"),
@@ -83,7 +83,7 @@ def main() -> None:
           "over the paper's drive | over the CMA-ES drive |")
     print("|---|---|---|---|---|---|---|---|")
     shown = set()
-    for (env_id, case, label), runs in sorted(groups.items()):
+    for (env_id, case, label, _), runs in sorted(groups.items()):
         if (env_id, case) not in shown:  # the open-loop references on these episodes
             shown.add((env_id, case))
             first = runs[0]
