@@ -150,8 +150,12 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     from solvers.io import exclusive_folder
 
     from .hyperparams import describe
+    from .rl import check_n_envs
 
     check_env_id(env_id)
+    check_n_envs(n_envs)
+    if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
+        raise ValueError(f"--steps {steps!r}: must be a positive number of environment steps")
     if int(num_env_runners) != num_env_runners or num_env_runners < 0:
         raise ValueError(f"--env-runners {num_env_runners}: must be an integer >= 0")
     with exclusive_folder(out):

@@ -63,7 +63,14 @@ def test_rllib_cli_options_and_errors(tmp_path):
     r = subprocess.run(run + ["train", "ppo", "--address", "auto", "--out",
                               str(tmp_path / "y")], capture_output=True, text=True)
     assert r.returncode != 0 and "with --backend rllib only" in r.stderr
-    from agents.rllib import ppo_config
+    from agents.rllib import ppo_config, train_rllib
+
+    for kw, match in (({"steps": -5}, "--steps"), ({"n_envs": 0}, "--n-envs"),
+                      ({"num_env_runners": -1}, "--env-runners")):
+        args = {"steps": 64, "n_envs": 2, **kw}
+        with pytest.raises(ValueError, match=match):
+            train_rllib("PeristalticPump-v0", args.pop("steps"), str(tmp_path / "z"),
+                        args.pop("n_envs"), **args)
 
     with pytest.raises(ValueError, match="not mapped onto RLlib"):
         ppo_config("PeristalticPump-v0", {}, 2, 0, hyperparams={"algo_kwargs": {"vf_coef": 1}})
