@@ -94,17 +94,18 @@ class ResidualDrive(gym.Wrapper):
             raise ValueError(f"residual drive of {self.drive.n} channels for an env with "
                              f"actions of shape {env.action_space.shape}")
 
+    def _tau(self) -> np.ndarray:
+        """The drive phase at the middle of the coming control interval (1,)."""
+        base = self.env.unwrapped
+        return np.array([base.omega * (base.pump.t + 0.5 * base.control_interval)])
+
     def base_action(self) -> np.ndarray:
         """The open-loop drive's action for the coming control interval."""
-        base = self.env.unwrapped
-        tau = base.omega * (base.pump.t + 0.5 * base.control_interval)
-        return self.drive.actions(self.x, np.array([tau]))[0]
+        return self.drive.actions(self.x, self._tau())[0]
 
     def step(self, action):
         act = _check_policy_action(action, self.action_space.shape)
-        base = self.env.unwrapped
-        tau = base.omega * (base.pump.t + 0.5 * base.control_interval)
-        return self.env.step(_total(self.drive, self.x, self.scale, np.array([tau]), act)[0])
+        return self.env.step(_total(self.drive, self.x, self.scale, self._tau(), act)[0])
 
 
 class ResidualDriveVector(gym.vector.VectorWrapper):

@@ -77,16 +77,9 @@ def check_n_envs(n_envs) -> int:
 
 def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) -> float:
     """Return of one full episode of the paper's drive."""
-    import gymnasium as gym
+    from .baselines import baseline_policy
 
-    import micropump_env  # noqa: F401
-
-    from .baselines import baseline_policy, rollout
-
-    env = gym.make(env_id, **(env_kwargs or {}))
-    r = rollout(env, baseline_policy(env), 10**6, seed=seed)
-    env.close()
-    return r["return"]
+    return play(env_id, env_kwargs or {}, baseline_policy, seed)
 
 
 DEFAULT_STEPS = 4096  # environment steps of a training run without --steps or hyperparams
@@ -413,17 +406,28 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
             returns.append(float(r[0]))
     finally:
         venv.close()
-    base = [baseline_return(meta["env_id"], kw, seed + k) for k in range(int(episodes))]
+    return episode_report(meta["env_id"], kw, [seed + k for k in range(int(episodes))],
+                          returns, drive,
+                          {"algo": meta["algo"], "model": zip_path,
+                           "training_steps": meta.get("steps_done", meta.get("steps")),
+                           "residual_drive": (meta.get("residual") or {}).get("path")})
+
+
+def episode_report(env_id: str, env_kwargs: dict, seeds: list[int], returns: list[float],
+                   drive: str | None = None, extra: dict | None = None) -> dict:
+    """What ``micropump evaluate`` prints for an agent's ``returns`` on the episodes reset with
+    ``seeds``: their mean and spread, the paper's drive on the same episodes
+    (``over_baseline``) and, with ``drive`` (a CMA-ES ``best.json``), that drive too
+    (``over_cmaes``); ``extra`` entries are added."""
+    base = [baseline_return(env_id, env_kwargs, s) for s in seeds]
     mean, mean_base = float(np.mean(returns)), float(np.mean(base))
-    out = {"episodes": int(episodes), "seeds": [seed + k for k in range(int(episodes))],
-           "mean_return": mean, "std_return": float(np.std(returns)), "returns": returns,
+    out = {"episodes": len(seeds), "seeds": list(seeds), "mean_return": mean,
+           "std_return": float(np.std(returns)), "returns": list(returns),
            "baseline_return": mean_base, "baseline_returns": base,
            "over_baseline": mean / mean_base if mean_base else None,
-           "env_id": meta["env_id"], "env_kwargs": kw, "algo": meta["algo"],
-           "model": zip_path, "training_steps": meta.get("steps_done", meta.get("steps")),
-           "residual_drive": (meta.get("residual") or {}).get("path")}
+           "env_id": env_id, "env_kwargs": env_kwargs, **(extra or {})}
     if drive is not None:
-        d = drive_returns(meta["env_id"], kw, drive, out["seeds"])
+        d = drive_returns(env_id, env_kwargs, drive, out["seeds"])
         out.update({"cmaes_drive": drive, "cmaes_returns": d,
                     "cmaes_return": float(np.mean(d)),
                     "over_cmaes": mean / float(np.mean(d)) if np.mean(d) else None})
@@ -434,10 +438,6 @@ def drive_returns(env_id: str, env_kwargs: dict, path: str, seeds: list[int],
                   K: int = 3, space: str = "wave") -> list[float]:
     """Returns of the open-loop drive of a CMA-ES ``best.json`` on full episodes, one per
     seed (the horizon of the env as registered)."""
-    import gymnasium as gym
-
-    import micropump_env  # noqa: F401
-
     from .cmaes import load_reported_drive
     from .evaluators import DriveObjective
     from .waveforms import OpenLoopPolicy
@@ -449,16 +449,22 @@ def drive_returns(env_id: str, env_kwargs: dict, path: str, seeds: list[int],
     if x.shape != (drive.dim,):
         raise ValueError(f"--drive {path}: {x.size} parameters, the {space} space with K={K} "
                          f"has {drive.dim}")
-    out = []
-    for s in seeds:
-        env = gym.make(env_id, **env_kwargs)
-        pol = OpenLoopPolicy(env, drive, x)
-        env.reset(seed=int(s))
-        total, done = 0.0, False
-        while not done:
-            _, r, term, trunc, _ = env.step(pol())
-            total += r
-            done = term or trunc
+    return [play(env_id, env_kwargs, lambda env: OpenLoopPolicy(env, drive, x), s)
+            for s in seeds]
+
+
+def play(env_id: str, env_kwargs: dict, make_policy, seed: int) -> float:
+    """Return of one full episode (the registered horizon) of ``make_policy(env)`` (a
+    callable obs -> action with ``reset()``) on ``gym.make(env_id, **env_kwargs)`` reset with
+    ``seed``."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    from .baselines import rollout
+
+    env = gym.make(env_id, **env_kwargs)
+    try:
+        return rollout(env, make_policy(env), 10**9, seed=int(seed))["return"]
+    finally:
         env.close()
-        out.append(total)
-    return out

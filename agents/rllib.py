@@ -249,8 +249,8 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
 
 
 def load_policy(out: str):
-    """The trained policy of an RLlib folder as a function obs (n,) -> deterministic action
-    (the mean of the Gaussian)."""
+    """The trained policy of an RLlib folder: a callable obs (n,) -> deterministic action (the
+    mean of the Gaussian, clipped to [-1, 1]) with ``reset()``."""
     import torch
     from ray.rllib.core.columns import Columns
     from ray.rllib.core.rl_module.rl_module import RLModule
@@ -260,14 +260,19 @@ def load_policy(out: str):
         raise ValueError(f"{out!r}: no RLlib checkpoint")
     module = RLModule.from_checkpoint(os.path.join(os.path.abspath(ck), *MODULE_PATH))
 
-    def policy(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            o = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            dist = module.forward_inference({Columns.OBS: o})[Columns.ACTION_DIST_INPUTS]
-        mean = dist.numpy()[0]
-        return mean[:mean.size // 2]  # Gaussian inputs: means, then log stds
+    class Policy:
+        def reset(self) -> None:  # stateless (agents.baselines.rollout calls it)
+            pass
 
-    return policy
+        def __call__(self, obs: np.ndarray) -> np.ndarray:
+            with torch.no_grad():
+                o = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+                dist = module.forward_inference({Columns.OBS: o})[Columns.ACTION_DIST_INPUTS]
+            mean = dist.numpy()[0]
+            # Gaussian inputs: means, then log stds; the mean within the action bounds
+            return np.clip(mean[:mean.size // 2], -1.0, 1.0)
+
+    return Policy()
 
 
 def evaluate_rllib(out: str, episodes: int = 1, seed: int = 123,
@@ -276,41 +281,16 @@ def evaluate_rllib(out: str, episodes: int = 1, seed: int = 123,
     seed + k) on the training configuration updated by ``env_kwargs``, beside the paper's
     drive and, with ``drive``, a CMA-ES drive on the same episodes (keys as
     ``agents.rl.evaluate``'s)."""
-    import gymnasium as gym
-
-    import micropump_env  # noqa: F401
-
-    from .rl import baseline_return, drive_returns
+    from .rl import episode_report, play
 
     meta = read_meta(out)
     kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}
     policy = load_policy(out)
     seeds = [seed + k for k in range(int(episodes))]
-    returns = []
-    for s in seeds:
-        env = gym.make(meta["env_id"], **kw)
-        obs, _ = env.reset(seed=s)
-        total, done = 0.0, False
-        while not done:
-            obs, r, term, trunc, _ = env.step(np.clip(policy(obs), -1.0, 1.0))
-            total += float(r)
-            done = term or trunc
-        env.close()
-        returns.append(total)
-    base = [baseline_return(meta["env_id"], kw, s) for s in seeds]
-    mean, mean_base = float(np.mean(returns)), float(np.mean(base))
-    res = {"episodes": int(episodes), "seeds": seeds, "mean_return": mean,
-           "std_return": float(np.std(returns)), "returns": returns,
-           "baseline_return": mean_base, "baseline_returns": base,
-           "over_baseline": mean / mean_base if mean_base else None,
-           "env_id": meta["env_id"], "env_kwargs": kw, "algo": "ppo", "backend": "rllib",
-           "model": latest_checkpoint(out), "training_steps": meta.get("steps_done")}
-    if drive is not None:
-        d = drive_returns(meta["env_id"], kw, drive, seeds)
-        res.update({"cmaes_drive": drive, "cmaes_returns": d,
-                    "cmaes_return": float(np.mean(d)),
-                    "over_cmaes": mean / float(np.mean(d)) if np.mean(d) else None})
-    return res
+    returns = [play(meta["env_id"], kw, lambda env: policy, s) for s in seeds]
+    return episode_report(meta["env_id"], kw, seeds, returns, drive,
+                          {"algo": "ppo", "backend": "rllib", "model": latest_checkpoint(out),
+                           "training_steps": meta.get("steps_done")})
 
 
 def is_rllib_folder(path: str) -> bool:

@@ -8,7 +8,6 @@ import numpy as np
 
 from .env import START_JITTER, PumpEnv
 from .pumps import PeristalticConfig, PeristalticPump
-from .pumps.peristaltic import WALL_CLEARANCE
 from .randomize import OPERATOR_KEYS, check_randomize, draw
 
 
@@ -149,10 +148,7 @@ class PeristalticPumpEnv(PumpEnv):
         self.force_bound = self._nominal["force_bound"] * vals.get("force_bound", 1.0)
         if "positions" not in vals:
             return None
-        Y = self.pump.initial_positions()
-        lim = cfg.W2 / 2 - cfg.a * WALL_CLEARANCE
-        Y[:, 1] = np.clip(Y[:, 1] + vals["positions"], -lim, lim)
-        return Y
+        return self.pump.initial_positions(vals["positions"])
 
     def _reset_pump(self, positions) -> None:
         drawn = self._randomize() if self.randomize else None

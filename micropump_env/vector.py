@@ -27,7 +27,6 @@ from .env import START_JITTER
 from .gear import GearPumpEnv
 from .peristaltic import PeristalticPumpEnv
 from .pumps.batch import BatchGearPump, BatchPeristalticPump, BatchPump
-from .pumps.peristaltic import WALL_CLEARANCE
 from .randomize import check_randomize, draw
 
 INFO_KEYS = ("t", "Q", "power", "flux_term", "power_term", "positions", "clipped_actions",
@@ -250,11 +249,8 @@ class PeristalticPumpVectorEnv(PumpVectorEnv):
         if "trap_k" in self.randomize:
             out["trap_k"] = cfg.trap_k * np.array([d["trap_k"] for d in draws])
         if "positions" in self.randomize:
-            Y = np.repeat(self.pump.single.initial_positions()[None], idx.size, axis=0)
-            lim = cfg.W2 / 2 - cfg.a * WALL_CLEARANCE
-            Y[..., 1] = np.clip(Y[..., 1] + np.stack([d["positions"] for d in draws]),
-                                -lim, lim)
-            out["Y0"] = Y
+            out["Y0"] = np.stack([self.pump.single.initial_positions(d["positions"])
+                                  for d in draws])
         return out
 
 

@@ -246,12 +246,15 @@ class PeristalticPump(Pump):
         self.reset()
 
     # -- set-up ----------------------------------------------------------------------------
-    def initial_positions(self) -> np.ndarray:
-        """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), kept
-        ``WALL_CLEARANCE`` radii off the walls."""
+    def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
+        """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), plus
+        ``offsets`` (Np,) in x2 (um; domain randomization), kept ``WALL_CLEARANCE`` radii off
+        the walls."""
         Y = self.stations.copy()
         lim = self.cfg.W2 / 2 - self.cfg.a * WALL_CLEARANCE
         Y[:, 1] = np.clip(self.cfg.A * np.sin(self.phases), -lim, lim)
+        if offsets is not None:
+            Y[:, 1] = np.clip(Y[:, 1] + offsets, -lim, lim)
         return Y
 
     def reset(self, Y0: np.ndarray | None = None) -> None:
