@@ -55,8 +55,10 @@ def drive_spec(path: str, env_id: str, env_kwargs: dict | None = None, K: int = 
             "x": [float(v) for v in x], "scale": check_scale(scale)}
 
 
-def drive_from_spec(spec: dict) -> tuple[FourierDrive | WaveDrive, np.ndarray, float]:
-    """(drive, parameters, scale) of a ``drive_spec`` record."""
+def drive_from_spec(spec: dict, action_shape: tuple | None = None
+                    ) -> tuple[FourierDrive | WaveDrive, np.ndarray, float]:
+    """(drive, parameters, scale) of a ``drive_spec`` record; with ``action_shape`` (an env's
+    single action shape) the drive's channel count is checked against it."""
     try:
         space, K, n = spec["space"], int(spec["K"]), int(spec["n"])
         x = np.asarray(spec["x"], dtype=float)
@@ -70,6 +72,9 @@ def drive_from_spec(spec: dict) -> tuple[FourierDrive | WaveDrive, np.ndarray, f
     if x.shape != (drive.dim,):
         raise ValueError(f"residual drive record: {x.size} parameters, the {space} space with "
                          f"K={K} has {drive.dim}")
+    if action_shape is not None and tuple(action_shape) != (drive.n,):
+        raise ValueError(f"residual drive of {drive.n} channels for an env with "
+                         f"actions of shape {tuple(action_shape)}")
     return drive, x, scale
 
 
@@ -89,10 +94,7 @@ class ResidualDrive(gym.Wrapper):
 
     def __init__(self, env: gym.Env, spec: dict) -> None:
         super().__init__(env)
-        self.drive, self.x, self.scale = drive_from_spec(spec)
-        if env.action_space.shape != (self.drive.n,):
-            raise ValueError(f"residual drive of {self.drive.n} channels for an env with "
-                             f"actions of shape {env.action_space.shape}")
+        self.drive, self.x, self.scale = drive_from_spec(spec, env.action_space.shape)
 
     def _tau(self) -> np.ndarray:
         """The drive phase at the middle of the coming control interval (1,)."""
@@ -114,10 +116,7 @@ class ResidualDriveVector(gym.vector.VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, spec: dict) -> None:
         super().__init__(env)
-        self.drive, self.x, self.scale = drive_from_spec(spec)
-        if env.single_action_space.shape != (self.drive.n,):
-            raise ValueError(f"residual drive of {self.drive.n} channels for an env with "
-                             f"actions of shape {env.single_action_space.shape}")
+        self.drive, self.x, self.scale = drive_from_spec(spec, env.single_action_space.shape)
 
     def step(self, actions):
         act = _check_policy_action(actions, self.action_space.shape)

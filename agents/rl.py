@@ -84,6 +84,11 @@ def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) 
 
 DEFAULT_STEPS = 4096  # environment steps of a training run without --steps or hyperparams
 DEFAULT_N_ENVS = 2
+# torch threads of the learner's updates. The networks are small (64-256 wide, batches of
+# 256): one thread does their products about as fast as two, and two fight the batched env's
+# threads and any other process for this machine's 2 cores (a SAC gradient step measured
+# 39 ms with one thread, 387 ms with two, while another training ran).
+TORCH_THREADS = 1
 
 
 def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | None = None,
@@ -179,10 +184,12 @@ def latest_save(out: str, meta: dict) -> dict | None:
 
 
 def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int) -> dict:
+    import torch
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
+    torch.set_num_threads(TORCH_THREADS)
     algo, env_id, env_kwargs = meta["algo"], meta["env_id"], meta["env_kwargs"]
     n_envs, seed, steps = meta["n_envs"], meta["seed"], meta["steps"]
     base = meta.get("baseline_return")
