@@ -8,7 +8,8 @@ JSON file.
         [--drive CASE=BEST.json ...] [--episodes 3] [--seed 123]
 
 An evaluation already in RUN_evaluation.json (beside the folder; written by this script or by
-`micropump evaluate RUN --json > RUN_evaluation.json`) with the same episodes is reused.
+`micropump evaluate RUN --json > RUN_evaluation.json`) with the same episodes, and newer than
+the run's model, is reused.
 """
 
 import argparse
@@ -39,6 +40,8 @@ def setting(meta: dict) -> tuple[str, str, str]:
     hp = meta.get("hyperparams") or {}
     if hp and hp.get("normalize") is None and meta.get("backend") != "rllib":
         label += " (no VecNormalize)"
+    if meta["algo"] == "sac" and not (hp.get("algo_kwargs") or {}).get("use_sde"):
+        label += " (no gSDE)"
     if meta.get("residual"):
         label += " residual on the CMA-ES drive"
     if kw.get("randomize"):
@@ -48,7 +51,8 @@ def setting(meta: dict) -> tuple[str, str, str]:
 
 def evaluation(run: str, episodes: int, seed: int, drive: str | None) -> dict:
     path = run.rstrip("/") + "_evaluation.json"
-    if os.path.isfile(path):
+    model = os.path.join(run, "checkpoint" if is_rllib_folder(run) else "model.zip")
+    if os.path.isfile(path) and os.path.getmtime(path) >= os.path.getmtime(model):
         with open(path) as f:
             res = json.load(f)
         if res.get("episodes") == episodes and res.get("seeds", [None])[0] == seed and (

@@ -1,32 +1,38 @@
 # SAC settings of micropump train (RL Baselines3 Zoo format; also for
 # python -m rl_zoo3.train --algo sac --env ENV --gym-packages micropump_env -conf THIS_FILE).
-# One gradient step per environment step (gradient_steps: -1 = as many as the batched envs
-# collected in the step), after a random-action warm-up of two episodes per env.
+# gSDE exploration (use_sde, state-dependent noise, small initial std) with the RL Zoo's
+# PyBullet-style learning rate and tau; one gradient step per environment step
+# (gradient_steps: -1 = as many as the batched envs collected in the step) after a
+# random-action warm-up of two episodes per env. On case II this reached 2.25 (the paper's
+# drive: 2.15) after 16,384 steps where SAC without gSDE (Gaussian noise, lr 3e-4,
+# tau 0.005) was at 0.93 (docs/rl.md). The GearPump-v0 entry takes the same values untried.
 PeristalticPump-v0:
   n_envs: 8
-  n_timesteps: !!float 5e4
+  n_timesteps: !!float 32768
   policy: 'MlpPolicy'
   normalize: true
   learning_starts: 1024
   buffer_size: 100000
   batch_size: 256
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 7.3e-4
   gamma: 0.99
-  tau: 0.005
+  tau: 0.02
   train_freq: 1
   gradient_steps: -1
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  use_sde: true
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
 GearPump-v0:
   n_envs: 8
-  n_timesteps: !!float 2e4
+  n_timesteps: !!float 16384
   policy: 'MlpPolicy'
   normalize: true
   learning_starts: 1024
   buffer_size: 50000
   batch_size: 256
-  learning_rate: !!float 3e-4
+  learning_rate: !!float 7.3e-4
   gamma: 0.99
-  tau: 0.005
+  tau: 0.02
   train_freq: 1
   gradient_steps: -1
-  policy_kwargs: "dict(net_arch=[256, 256])"
+  use_sde: true
+  policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
