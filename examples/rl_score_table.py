@@ -40,8 +40,11 @@ def setting(meta: dict) -> tuple[str, str, str]:
     hp = meta.get("hyperparams") or {}
     if hp and hp.get("normalize") is None and meta.get("backend") != "rllib":
         label += " (no VecNormalize)"
-    if meta["algo"] == "sac" and not (hp.get("algo_kwargs") or {}).get("use_sde"):
+    sde = bool((hp.get("algo_kwargs") or {}).get("use_sde"))
+    if meta["algo"] == "sac" and not sde:  # the project's SAC file explores with gSDE
         label += " (no gSDE)"
+    elif meta["algo"] == "ppo" and sde and meta.get("backend") != "rllib":
+        label += " (gSDE)"
     if meta.get("residual"):
         label += " residual on the CMA-ES drive"
     if kw.get("randomize"):

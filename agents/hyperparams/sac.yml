@@ -3,9 +3,9 @@
 # gSDE exploration (use_sde, state-dependent noise, small initial std) with the RL Zoo's
 # PyBullet-style learning rate and tau; one gradient step per environment step
 # (gradient_steps: -1 = as many as the batched envs collected in the step) after a
-# random-action warm-up of two episodes per env. On case II this reached 2.25 (the paper's
-# drive: 2.15) after 16,384 steps where SAC without gSDE (Gaussian noise, lr 3e-4,
-# tau 0.005) was at 0.93 (docs/rl.md). The GearPump-v0 entry takes the same values untried.
+# random-action warm-up of two episodes per env. On case II this reached 1.68x the paper's
+# drive after 32,768 steps (3 seeds) where SAC without gSDE (Gaussian noise, lr 3e-4,
+# tau 0.005) reached 0.89x (docs/rl.md). The GearPump-v0 entry takes the same values untried.
 PeristalticPump-v0:
   n_envs: 8
   n_timesteps: !!float 32768
