@@ -1,4 +1,5 @@
 import json
+import os
 import shutil
 
 import pytest
@@ -37,9 +38,12 @@ def test_zoo_hyperparameter_files_parse(tmp_path):
 
     from agents.hyperparams import default_file, load_hyperparams
 
-    for algo in ("ppo", "sac"):
+    folder = os.path.dirname(default_file("ppo"))
+    files = [os.path.join(folder, f) for f in sorted(os.listdir(folder)) if f.endswith(".yml")]
+    assert default_file("ppo") in files and default_file("sac") in files
+    for path in files:  # every shipped file, for both pumps
         for env_id in ("PeristalticPump-v0", "GearPump-v0"):
-            hp = load_hyperparams(default_file(algo), env_id)
+            hp = load_hyperparams(path, env_id)
             assert hp["n_envs"] >= 1 and hp["n_timesteps"] >= 1
             assert hp["normalize"] == {} and isinstance(hp["policy_kwargs"]["net_arch"], list)
     f = tmp_path / "hp.yml"
