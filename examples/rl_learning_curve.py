@@ -29,7 +29,8 @@ def main() -> None:
         ref["CMA-ES drive"] = drive_returns(meta["env_id"], meta["env_kwargs"], args.drive,
                                             [seed])[0]
     cmd = "python examples/rl_learning_curve.py " + " ".join(
-        args.paths + (["--drive", args.drive] if args.drive else []))
+        args.paths + (["--drive", args.drive] if args.drive else [])
+        + ([f"--title {json.dumps(args.title)}"] if args.title else []))
     print(json.dumps({"figure": learning_curve(runs, out, ref, cmd, args.title), **ref}))
 
 
