@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import textwrap
 
 import numpy as np
 
@@ -57,6 +58,9 @@ def obj_sign(obj) -> float:
     return float(obj.env_kwargs.get("direction", -1))
 
 
+CAPTION_WIDTH = 180  # characters of the command per caption line (monospace 6 pt, 9 in wide)
+
+
 def learning_curve(runs: str | list[str], path: str, reference: dict | None = None,
                    command: str = "", title: str = "") -> str:
     """The deterministic evaluation return of ``micropump train`` runs (``OUT/eval``; one line
@@ -108,9 +112,10 @@ def learning_curve(runs: str | list[str], path: str, reference: dict | None = No
         ax.legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=9)
-    if command:
-        fig.text(0.01, 0.005, command, fontsize=6, family="monospace")
-    fig.tight_layout(rect=(0, 0.04 if command else 0, 1, 1))
+    lines = textwrap.wrap(command, CAPTION_WIDTH) if command else []
+    if lines:
+        fig.text(0.01, 0.005, "\n".join(lines), fontsize=6, family="monospace")
+    fig.tight_layout(rect=(0, 0.035 * len(lines) + (0.005 if lines else 0), 1, 1))
     save_figure_atomic(fig, path, dpi=110)
     plt.close(fig)
     return path

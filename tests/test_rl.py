@@ -22,6 +22,11 @@ def test_ppo_smoke_train_save_reload(tmp_path):
     with pytest.raises(FileExistsError):
         train("ppo", "PeristalticPump-v0", 64, str(out))
     json.dumps(res)
+    from agents.report import CAPTION_WIDTH, learning_curve
+
+    fig = learning_curve([str(out)], str(tmp_path / "curve.png"), {"paper's drive": 1.0},
+                         "python x.py " + "a/run " * CAPTION_WIDTH)  # a caption of many lines
+    assert open(fig, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
 
 
 def test_bad_inputs(tmp_path):
