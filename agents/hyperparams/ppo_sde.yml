@@ -1,8 +1,8 @@
 # PPO settings with gSDE, state-dependent exploration (RL Baselines3 Zoo format; for
 # micropump train ppo --hyperparams THIS_FILE or rl_zoo3 -conf THIS_FILE).
 # The project's PPO file (ppo.yml) plus RL Zoo's gSDE recipe: use_sde, a new noise matrix
-# every 4 steps, log_std_init -2. On case II this reached 1.61x the paper's drive after
-# 32,768 steps (one seed) where ppo.yml reached 1.19x after 65,536 (docs/rl.md). The
+# every 4 steps, log_std_init -2. On case II this reached 1.47 +- 0.11x the paper's drive
+# after 32,768 steps (3 seeds) where ppo.yml reached 1.19x after 65,536 (docs/rl.md). The
 # GearPump-v0 entry takes the same values untried.
 PeristalticPump-v0:
   n_envs: 16
