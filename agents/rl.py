@@ -69,6 +69,13 @@ def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict |
                             vec_env_cls=cls, **wrap)
 
 
+def check_steps(steps) -> int:
+    """A training budget (``--steps``): a positive whole number of environment steps."""
+    if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
+        raise ValueError(f"--steps {steps!r}: must be a positive number of environment steps")
+    return int(steps)
+
+
 def check_n_envs(n_envs) -> int:
     if isinstance(n_envs, bool) or int(n_envs) != n_envs or n_envs < 1:
         raise ValueError(f"--n-envs {n_envs}: must be a positive number of environments")
@@ -110,8 +117,7 @@ def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | Non
     hp = hyperparams or {}
     if steps is None:
         steps = hp.get("n_timesteps") or DEFAULT_STEPS
-    if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
-        raise ValueError(f"steps={steps!r}: must be a positive number of environment steps")
+    steps = check_steps(steps)
     n_envs = check_n_envs(n_envs if n_envs is not None else hp.get("n_envs") or DEFAULT_N_ENVS)
     if vec_env not in VEC_ENVS:
         raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
@@ -146,9 +152,7 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
         if save is None:
             raise ValueError(f"--resume {out}: no checkpoint or model to continue from")
         if steps is not None:
-            if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
-                raise ValueError(f"--steps {steps!r}: must be a positive number of steps")
-            meta["steps"] = int(steps)
+            meta["steps"] = check_steps(steps)
         if save["steps"] >= meta["steps"]:
             raise ValueError(f"--resume {out}: already at {save['steps']} of {meta['steps']} "
                              "steps; give a larger --steps to train further")

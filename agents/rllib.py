@@ -150,12 +150,11 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     from solvers.io import exclusive_folder
 
     from .hyperparams import describe
-    from .rl import check_n_envs
+    from .rl import check_n_envs, check_steps
 
     check_env_id(env_id)
     check_n_envs(n_envs)
-    if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
-        raise ValueError(f"--steps {steps!r}: must be a positive number of environment steps")
+    steps = check_steps(steps)
     if int(num_env_runners) != num_env_runners or num_env_runners < 0:
         raise ValueError(f"--env-runners {num_env_runners}: must be an integer >= 0")
     with exclusive_folder(out):
@@ -184,7 +183,9 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
         if ck is None:
             raise ValueError(f"--resume {out}: no RLlib checkpoint to continue from")
         if steps is not None:
-            meta["steps"] = int(steps)
+            from .rl import check_steps
+
+            meta["steps"] = check_steps(steps)
         if meta.get("steps_done", 0) >= meta["steps"]:
             raise ValueError(f"--resume {out}: already at {meta['steps_done']} of "
                              f"{meta['steps']} steps; give a larger --steps to train further")

@@ -35,15 +35,15 @@ def setting(meta: dict) -> tuple[str, str, str]:
     kw = meta.get("env_kwargs", {})
     case = str(kw.get("case", "II")) if meta["env_id"].startswith("Peristaltic") else "-"
     label = meta["algo"].upper()
+    hp = meta.get("hyperparams") or {}
+    sde = bool((hp.get("algo_kwargs") or {}).get("use_sde"))
     if meta.get("backend") == "rllib":
         label += " (RLlib)"
-    hp = meta.get("hyperparams") or {}
-    if hp and hp.get("normalize") is None and meta.get("backend") != "rllib":
+    elif hp and hp.get("normalize") is None:
         label += " (no VecNormalize)"
-    sde = bool((hp.get("algo_kwargs") or {}).get("use_sde"))
     if meta["algo"] == "sac" and not sde:  # the project's SAC file explores with gSDE
         label += " (no gSDE)"
-    elif meta["algo"] == "ppo" and sde and meta.get("backend") != "rllib":
+    elif meta["algo"] == "ppo" and sde:  # the RLlib mapping refuses use_sde
         label += " (gSDE)"
     if meta.get("residual"):
         label += " residual on the CMA-ES drive"
