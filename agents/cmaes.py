@@ -90,14 +90,18 @@ def _score_key(r: dict) -> float:
     return r["score"] if np.isfinite(r["score"]) else -np.inf
 
 
-def record_reported_drive(out: str, x, result: dict) -> None:
+def record_reported_drive(out: str, x, result: dict, search: dict | None = None) -> None:
     """Add the drive a caller reports (e.g. the search mean under noise, re-evaluated) to
-    ``best.json`` as ``reported_x`` with its evaluation, so that later tools confirm that one."""
+    ``best.json`` as ``reported_x`` with its evaluation, so that later tools confirm that one;
+    ``search`` (``env``, ``K``, ``space``: the space the drive's coordinates live in) is kept
+    beside it, so that later tools rebuild the drive without being told its space."""
     path = os.path.join(out, "best.json")
     with open(path) as f:
         best = json.load(f)
     best["reported_x"] = [float(v) for v in x]
     best["reported_evaluation"] = {k: v for k, v in result.items() if k != "reason"}
+    if search is not None:
+        best["search"] = dict(search)
     write_atomic(path, json.dumps(best, indent=1).encode())
 
 
@@ -107,6 +111,14 @@ def load_reported_drive(path: str) -> np.ndarray:
     with open(path) as f:
         best = json.load(f)
     return np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
+
+
+def reported_drive_space(path: str, K: int = 3, space: str = "wave") -> tuple[int, str]:
+    """(K, space) of the drive in ``best.json``: its recorded ``search``, else the given
+    defaults (the travelling-wave space with K = 3 of the shipped peristaltic searches)."""
+    with open(path) as f:
+        search = json.load(f).get("search") or {}
+    return int(search.get("K", K)), str(search.get("space", space))
 
 
 class _NoiseTreatment:

@@ -124,7 +124,7 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
                "restarts_used": res["restarts_used"]}
     if power_budget is not None:
         summary["within_power_budget"] = best["within_power_budget"]
-    record_reported_drive(out, best_x, best)
+    record_reported_drive(out, best_x, best, search={"env": env_id, "K": K, "space": space})
     from .report import cmaes_figures
 
     summary.update(cmaes_figures(out, exact, best_x, x0))

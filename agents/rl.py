@@ -381,9 +381,9 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
     deterministic episodes, episode k reset with seed ``seed + k`` (stable-baselines3's
     ``evaluate_policy``), on the training configuration updated by ``env_kwargs`` (any case or
     pump field); the paper's drive plays the same seeded episodes, and so does the CMA-ES
-    drive of ``drive`` (a ``best.json``, K = 3 wave space by default) when given. Returns the
-    returns, their mean and standard deviation, and ``over_baseline`` (the mean return over the
-    baseline's on the same episodes); ``model_path``: see ``_find_model``."""
+    drive of ``drive`` (a ``best.json``, in the space it records, else K = 3 wave) when
+    given. Returns the returns, their mean and standard deviation, and ``over_baseline`` (the
+    mean return over the baseline's on the same episodes); ``model_path``: see ``_find_model``."""
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -446,16 +446,20 @@ def episode_report(env_id: str, env_kwargs: dict, seeds: list[int], returns: lis
 
 
 def drive_returns(env_id: str, env_kwargs: dict, path: str, seeds: list[int],
-                  K: int = 3, space: str = "wave") -> list[float]:
+                  K: int | None = None, space: str | None = None) -> list[float]:
     """Returns of the open-loop drive of a CMA-ES ``best.json`` on full episodes, one per
-    seed (the horizon of the env as registered)."""
-    from .cmaes import load_reported_drive
+    seed (the horizon of the env as registered). ``K`` and ``space`` default to the ones
+    ``best.json`` records (``search``), else K = 3 and the travelling-wave space."""
+    from .cmaes import load_reported_drive, reported_drive_space
     from .evaluators import DriveObjective
     from .waveforms import OpenLoopPolicy
 
     if not os.path.isfile(path):
         raise ValueError(f"--drive {path}: no such file (a best.json of micropump optimize)")
     x = load_reported_drive(path)
+    K_saved, space_saved = reported_drive_space(path)
+    K = K_saved if K is None else K
+    space = space_saved if space is None else space
     drive = DriveObjective(env_id, env_kwargs, K=K, space=space).drive()
     if x.shape != (drive.dim,):
         raise ValueError(f"--drive {path}: {x.size} parameters, the {space} space with K={K} "

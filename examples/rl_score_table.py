@@ -5,7 +5,7 @@ drive), with the training steps and wall time; the per-run evaluations and the t
 JSON file.
 
     python examples/rl_score_table.py RUN [RUN ...] --out docs/rl_scores.json \
-        [--drive CASE=BEST.json ...] [--episodes 3] [--seed 123]
+        [--drive CASE=BEST.json ...] [--drive ENV_ID=BEST.json] [--episodes 3] [--seed 123]
 
 An evaluation already in RUN_evaluation.json (beside the folder; written by this script or by
 `micropump evaluate RUN --json > RUN_evaluation.json`) with the same episodes, and newer than
@@ -72,7 +72,8 @@ def main() -> None:
     ap.add_argument("runs", nargs="+")
     ap.add_argument("--out", required=True, help="JSON file of the evaluations and the table")
     ap.add_argument("--drive", action="append", default=[], metavar="CASE=BEST.json",
-                    help="the CMA-ES drive to compare with on a case (repeatable)")
+                    help="the CMA-ES drive to compare with on a peristaltic case, or "
+                    "ENV_ID=BEST.json on an env (repeatable)")
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seed", type=int, default=123)
     args = ap.parse_args()
@@ -81,7 +82,8 @@ def main() -> None:
     for run in args.runs:
         meta = _meta(run)
         key = (*setting(meta), int(meta.get("steps_done") or 0))  # one row per budget
-        res = evaluation(run, args.episodes, args.seed, drives.get(key[1]))
+        # a peristaltic case's drive, else the env's (the gear has no cases)
+        res = evaluation(run, args.episodes, args.seed, drives.get(key[1], drives.get(key[0])))
         groups.setdefault(key, []).append({"run": run, "seed": meta["seed"],
                                            "steps": meta.get("steps_done"),
                                            "wall_s": meta.get("wall_s"), **res})

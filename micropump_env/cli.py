@@ -603,8 +603,9 @@ def _add_rl(sub) -> None:
                     "(default 123)")
     ev.add_argument("--env-kwargs", type=json.loads, default=None, metavar="JSON",
                     help="change the training configuration, e.g. '{\"case\": \"V\"}'")
-    ev.add_argument("--drive", metavar="BEST.json", help="also play this CMA-ES drive (K = 3 "
-                    "travelling-wave space) on the same episodes")
+    ev.add_argument("--drive", metavar="BEST.json", help="also play this CMA-ES drive (in the "
+                    "search space its best.json records, else K = 3 travelling wave) on the "
+                    "same episodes")
     _add_json(ev)
     ev.set_defaults(func=_cmd_evaluate)
 

@@ -2,8 +2,11 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from agents.evaluators import DriveObjective
+from agents.rl import drive_returns
 from agents.sweep import parse_grid
 from micropump_env.cli import main
 
@@ -36,6 +39,20 @@ def test_optimize_cmaes_power_budget_and_fourier_space(tmp_path, capsys):
     # the printed ratio is that of the true flux of the reported drive
     best = json.loads(Path(out / "best.json").read_text())
     assert res["best_Q_over_a3omega"] == best["reported_evaluation"]["Q_over_a3omega"]
+    # best.json records its space, so evaluations rebuild the drive without being told it
+    assert best["search"] == {"env": "PeristalticPump-v0", "K": 1, "space": "fourier"}
+    assert np.isfinite(drive_returns("PeristalticPump-v0", {}, str(out / "best.json"), [0])[0])
+
+
+def test_shipped_drives_match_their_recorded_space():
+    recorded = [p for p in (Path(__file__).resolve().parents[1] / "docs").glob(
+        "cmaes_*/best.json") if "search" in json.loads(p.read_text())]
+    assert recorded  # the gear's search at least
+    for path in recorded:
+        best = json.loads(path.read_text())
+        s = best["search"]
+        dim = DriveObjective(s["env"], K=s["K"], space=s["space"]).drive().dim
+        assert len(best.get("reported_x", best["best_x"])) == dim, path
 
 
 @pytest.mark.parametrize("argv, match", [
