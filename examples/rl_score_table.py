@@ -81,11 +81,14 @@ def main() -> None:
     groups: dict = {}
     for run in args.runs:
         meta = _meta(run)
-        key = (*setting(meta), int(meta.get("steps_done") or 0))  # one row per budget
+        done = int(meta.get("steps_done") or 0)
+        # one row per budget: a finished run's target (RLlib may overshoot it by part of an
+        # iteration), else the steps it got to
+        key = (*setting(meta), int(meta["steps"]) if done >= int(meta["steps"]) else done)
         # a peristaltic case's drive, else the env's (the gear has no cases)
         res = evaluation(run, args.episodes, args.seed, drives.get(key[1], drives.get(key[0])))
         groups.setdefault(key, []).append({"run": run, "seed": meta["seed"],
-                                           "steps": meta.get("steps_done"),
+                                           "steps": key[3], "steps_done": done,
                                            "wall_s": meta.get("wall_s"), **res})
     rows = []
     print("| env, case | agent | seeds | training steps | wall time (min) | return | "
