@@ -221,7 +221,8 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
         kind = "batched" if meta["vec_env"] == "batched" else "dummy"
         eval_env = VecNormalize(make_vec_env(env_id, 1, seed + 1000, env_kwargs, kind, residual),
                                 norm_obs=True, norm_reward=False, training=False)
-        eval_freq = meta.get("eval_freq") or max(64, steps // (4 * n_envs))
+        # fixed by the first run, so that an extended resume keeps the cadence of its curve
+        eval_freq = meta["eval_freq"] = meta.get("eval_freq") or max(64, steps // (4 * n_envs))
 
         class BaselineEval(EvalCallback):
             def _on_step(self) -> bool:
@@ -247,6 +248,8 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
             if algo == "sac" and os.path.isfile(save["buffer"]):
                 model.load_replay_buffer(save["buffer"])
             meta["resumed_from"] = meta.get("resumed_from", []) + [int(save["steps"])]
+            restore_eval_history(callbacks.callbacks[1], os.path.join(out, "eval"),
+                                 int(save["steps"]))
         done_before = int(model.num_timesteps)
         t0 = time.perf_counter()
         wall_before = float(meta.get("wall_s", 0.0)) if save else 0.0
@@ -270,6 +273,25 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
                 except Exception:  # workers already gone (an interrupted run)
                     pass
     return meta
+
+
+def restore_eval_history(callback, log_path: str, upto: int) -> None:
+    """Carry a resumed run's earlier evaluations (those up to its checkpoint's ``upto`` steps)
+    and their best mean return into a fresh ``EvalCallback``: it starts with empty lists and
+    rewrites ``log_path``/evaluations.npz at its first evaluation, which would drop the
+    learning curve before the resume and let a worse model replace ``best/``."""
+    path = os.path.join(log_path, "evaluations.npz")
+    if not os.path.isfile(path):
+        return
+    with np.load(path) as log:
+        keep = log["timesteps"] <= upto
+        callback.evaluations_timesteps = [int(t) for t in log["timesteps"][keep]]
+        callback.evaluations_results = [[float(r) for r in row] for row in log["results"][keep]]
+        callback.evaluations_length = [[int(n) for n in row]
+                                       for row in log["ep_lengths"][keep]]
+    if callback.evaluations_results:
+        callback.best_mean_reward = max(float(np.mean(r))
+                                        for r in callback.evaluations_results)
 
 
 def _new_model(cls, algo: str, venv, hp: dict | None, seed: int, steps: int, out: str,

@@ -2,6 +2,7 @@ import json
 import os
 import shutil
 
+import numpy as np
 import pytest
 
 pytest.importorskip("stable_baselines3")
@@ -88,12 +89,18 @@ def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
     (killed / "meta.json").write_text(json.dumps(meta))
     assert latest_save(str(killed), meta)["steps"] == 128  # the last checkpoint
     assert resume(str(killed), steps=192)["resumed_from"] == [128]
+    # the evaluation log goes on where it was (2 envs, an evaluation every 32 calls; PPO
+    # completes its 128-step rollout, so the run ends at 256)
+    assert np.load(killed / "eval" / "evaluations.npz")["timesteps"].tolist() == [64, 128, 192,
+                                                                                   256]
     with open(out / "vecnormalize.pkl", "rb") as f:
         count0 = pickle.load(f).obs_rms.count
     with pytest.raises(ValueError, match="already at 128 of 128 steps"):
         resume(str(out))
     meta = resume(str(out), steps=256)
     assert meta["steps_done"] == 256 and meta["resumed_from"] == [128]
+    assert np.load(out / "eval" / "evaluations.npz")["timesteps"].tolist() == [64, 128, 192,
+                                                                                256]
     with open(out / "vecnormalize.pkl", "rb") as f:
         assert pickle.load(f).obs_rms.count > count0 + 100  # statistics reloaded, not reset
     assert latest_save(str(out), meta)["steps"] == 256
