@@ -44,7 +44,8 @@ def setting(meta: dict) -> tuple[str, str, str]:
     if meta["algo"] == "sac" and not sde:  # the project's SAC file explores with gSDE
         label += " (no gSDE)"
     elif meta["algo"] == "ppo" and sde:  # the RLlib mapping refuses use_sde
-        label += " (gSDE)"
+        std0 = (hp.get("policy_kwargs") or {}).get("log_std_init")
+        label += " (gSDE)" if std0 is None else f" (gSDE, log_std_init {std0:g})"
     if meta.get("residual"):
         label += " residual on the CMA-ES drive"
     if kw.get("randomize"):

@@ -171,3 +171,16 @@ def test_shipped_model_loads_and_beats_the_paper_drive(capsys):
     assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["training_steps"] == 65536 and res["over_baseline"] > 1.15
+
+
+def test_shipped_ppo_model_reaches_the_open_loop_optimum(capsys):
+    # docs/rl_ppo_sde65k_caseII_s0 (docs/rl.md): SB3 PPO with gSDE from scratch, measured
+    # 2.11x the paper's drive on 3 episodes (the CMA-ES drive: 2.04x)
+    from pathlib import Path
+
+    from micropump_env.cli import main
+
+    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_sde65k_caseII_s0"
+    assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["training_steps"] == 65536 and res["over_baseline"] >= 1.8
