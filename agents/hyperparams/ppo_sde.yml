@@ -1,9 +1,10 @@
 # PPO settings with gSDE, state-dependent exploration (RL Baselines3 Zoo format; for
 # micropump train ppo --hyperparams THIS_FILE or rl_zoo3 -conf THIS_FILE).
-# The project's PPO file (ppo.yml) plus RL Zoo's gSDE recipe: use_sde, a new noise matrix
-# every 4 steps, log_std_init -2. On case II this reached 1.47 +- 0.11x the paper's drive
-# after 32,768 steps (3 seeds) where ppo.yml reached 1.19x after 65,536 (docs/rl.md). The
-# GearPump-v0 entry takes the same values untried.
+# The project's PPO file (ppo.yml) plus gSDE: use_sde, a new noise matrix every 4 steps, and
+# the initial std of ppo.yml (log_std_init 0). After 32,768 steps (3 seeds, docs/rl.md):
+# case II 1.94 +- 0.05x the paper's drive (the CMA-ES drive: 2.04x; ppo.yml: 1.19x after
+# 65,536), case V 1.69 +- 0.09x (ppo.yml 1.51x). RL Zoo's log_std_init -2 learned more slowly
+# (1.47x and 1.25x; case II 2.05x after 65,536). The GearPump-v0 entry is untried.
 PeristalticPump-v0:
   n_envs: 16
   n_timesteps: !!float 32768
@@ -19,7 +20,7 @@ PeristalticPump-v0:
   ent_coef: 0.0
   use_sde: true
   sde_sample_freq: 4
-  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-2)"
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=0)"
 GearPump-v0:
   n_envs: 8
   n_timesteps: !!float 16384
@@ -35,4 +36,4 @@ GearPump-v0:
   ent_coef: 0.0
   use_sde: true
   sde_sample_freq: 4
-  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-2)"
+  policy_kwargs: "dict(net_arch=[64, 64], log_std_init=0)"
