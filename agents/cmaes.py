@@ -113,12 +113,31 @@ def load_reported_drive(path: str) -> np.ndarray:
     return np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
 
 
-def reported_drive_space(path: str, K: int = 3, space: str = "wave") -> tuple[int, str]:
-    """(K, space) of the drive in ``best.json``: its recorded ``search``, else the given
-    defaults (the travelling-wave space with K = 3 of the shipped peristaltic searches)."""
-    with open(path) as f:
-        search = json.load(f).get("search") or {}
-    return int(search.get("K", K)), str(search.get("space", space))
+def load_drive(path: str, env_id: str, env_kwargs: dict | None = None, K: int | None = None,
+               space: str | None = None, option: str = "--drive"):
+    """(drive, parameters) of the CMA-ES ``best.json`` at ``path`` for ``env_id``: the drive
+    space is the one the file records (``search``: K, space), else K = 3 travelling wave (the
+    shipped peristaltic searches); ``K``/``space`` override it. A ValueError naming
+    ``option`` if the file is missing, unreadable or of another size."""
+    from .evaluators import DriveObjective
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{option} {path}: no such file (a best.json of micropump optimize)")
+    try:
+        with open(path) as f:
+            best = json.load(f)
+        x = np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ValueError(f"{option} {path}: not a best.json of micropump optimize "
+                         f"({type(exc).__name__}: {exc})") from None
+    search = best.get("search") or {}
+    K = int(search.get("K", 3)) if K is None else K
+    space = str(search.get("space", "wave")) if space is None else space
+    drive = DriveObjective(env_id, env_kwargs or {}, K=K, space=space).drive()
+    if x.shape != (drive.dim,):
+        raise ValueError(f"{option} {path}: {x.size} parameters, the {space} space with "
+                         f"K={K} has {drive.dim}")
+    return drive, x
 
 
 class _NoiseTreatment:

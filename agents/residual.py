@@ -13,7 +13,6 @@ Gymnasium vector env (the batched pumps), both reading the drive time from the p
 from __future__ import annotations
 
 import json
-import os
 
 import gymnasium as gym
 import numpy as np
@@ -30,27 +29,19 @@ def check_scale(scale) -> float:
     return float(scale)
 
 
-def drive_spec(path: str, env_id: str, env_kwargs: dict | None = None, K: int = 3,
-               space: str = "wave", scale: float = DEFAULT_RESIDUAL_SCALE) -> dict:
+def drive_spec(path: str, env_id: str, env_kwargs: dict | None = None, K: int | None = None,
+               space: str | None = None, scale: float = DEFAULT_RESIDUAL_SCALE) -> dict:
     """The record of a residual drive (stored in a training's meta.json, so that the model
     folder is complete without the file): the parameters of the CMA-ES ``best.json`` at
-    ``path`` in the ``space``/``K`` drive space of ``env_id``, and the residual ``scale``."""
-    from .cmaes import load_reported_drive
-    from .evaluators import DriveObjective
+    ``path`` in its drive space for ``env_id`` (the one it records, else K = 3 wave;
+    ``space``/``K`` override it), and the residual ``scale``."""
+    from .cmaes import load_drive
 
-    if space not in SPACES:
+    if space is not None and space not in SPACES:
         raise ValueError(f"space={space!r}: must be one of {SPACES}")
-    if not os.path.isfile(path):
-        raise ValueError(f"--residual {path}: no such file (a best.json of micropump optimize)")
-    try:
-        x = load_reported_drive(path)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"--residual {path}: not a best.json of micropump optimize "
-                         f"({type(exc).__name__}: {exc})") from None
-    drive = DriveObjective(env_id, env_kwargs or {}, K=K, space=space).drive()
-    if x.shape != (drive.dim,):
-        raise ValueError(f"--residual {path}: {x.size} parameters, the {space} space with "
-                         f"K={K} has {drive.dim}")
+    drive, x = load_drive(path, env_id, env_kwargs, K=K, space=space, option="--residual")
+    space = "wave" if isinstance(drive, WaveDrive) else "fourier"
+    K = drive.K
     return {"path": path, "space": space, "K": int(K), "n": int(drive.n),
             "x": [float(v) for v in x], "scale": check_scale(scale)}
 

@@ -472,20 +472,10 @@ def drive_returns(env_id: str, env_kwargs: dict, path: str, seeds: list[int],
     """Returns of the open-loop drive of a CMA-ES ``best.json`` on full episodes, one per
     seed (the horizon of the env as registered). ``K`` and ``space`` default to the ones
     ``best.json`` records (``search``), else K = 3 and the travelling-wave space."""
-    from .cmaes import load_reported_drive, reported_drive_space
-    from .evaluators import DriveObjective
+    from .cmaes import load_drive
     from .waveforms import OpenLoopPolicy
 
-    if not os.path.isfile(path):
-        raise ValueError(f"--drive {path}: no such file (a best.json of micropump optimize)")
-    x = load_reported_drive(path)
-    K_saved, space_saved = reported_drive_space(path)
-    K = K_saved if K is None else K
-    space = space_saved if space is None else space
-    drive = DriveObjective(env_id, env_kwargs, K=K, space=space).drive()
-    if x.shape != (drive.dim,):
-        raise ValueError(f"--drive {path}: {x.size} parameters, the {space} space with K={K} "
-                         f"has {drive.dim}")
+    drive, x = load_drive(path, env_id, env_kwargs, K=K, space=space)
     return [play(env_id, env_kwargs, lambda env: OpenLoopPolicy(env, drive, x), s)
             for s in seeds]
 
