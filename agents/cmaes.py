@@ -70,7 +70,47 @@ def load_checkpoint(path: str) -> dict:
         raise CheckpointError(f"checkpoint {path!r}: unreadable ({type(exc).__name__})") from exc
     if not isinstance(state, dict) or state.get("magic") != MAGIC:
         raise CheckpointError(f"checkpoint {path!r}: not a micropump CMA-ES checkpoint")
+    _check_state(state, path)
     return state
+
+
+# what a checkpoint holds beside its magic, with the types a resume relies on
+_STATE_TYPES = {"config": dict, "es": bytes, "noise": (bytes, type(None)), "restart": int,
+                "restart_state": dict, "complete": int, "log": list}
+
+
+def _check_state(state: dict, path: str) -> None:
+    """CheckpointError unless ``state`` has every entry a resume reads, of its type, with a
+    strategy (and noise handler) that unpickles and a log of evaluation records."""
+    for key, typ in _STATE_TYPES.items():
+        if not isinstance(state.get(key), typ) or isinstance(state.get(key), bool):
+            raise CheckpointError(f"checkpoint {path!r}: damaged (entry {key!r} is missing or "
+                                  "of the wrong type)")
+    if not 0 <= state["complete"] <= len(state["log"]) or not all(
+            isinstance(e, dict) and isinstance(e.get("x"), list) and "score" in e
+            for e in state["log"]):
+        raise CheckpointError(f"checkpoint {path!r}: damaged (log of evaluations)")
+    for key in ("es", "noise"):
+        if state[key] is not None:
+            try:
+                pickle.loads(state[key])
+            except Exception as exc:
+                raise CheckpointError(f"checkpoint {path!r}: damaged (entry {key!r}: "
+                                      f"{type(exc).__name__})") from None
+
+
+CMAES_MANIFEST = ("checkpoint.pkl", "log.json", "best.json", "convergence.png",
+                  "best_vs_baseline.png")  # what a CMA-ES run writes into its folder
+
+
+def is_cmaes_folder(out: str) -> bool:
+    """True for a folder with a CMA-ES checkpoint of this package (also one an earlier
+    version wrote, before run folders had a marker)."""
+    try:
+        load_checkpoint(os.path.join(out, "checkpoint.pkl"))
+    except CheckpointError:
+        return False
+    return True
 
 
 def check_new_run(out: str) -> None:
@@ -105,12 +145,37 @@ def record_reported_drive(out: str, x, result: dict, search: dict | None = None)
     write_atomic(path, json.dumps(best, indent=1).encode())
 
 
-def load_reported_drive(path: str) -> np.ndarray:
+def load_reported_drive(path: str, option: str = "--x0") -> np.ndarray:
     """The drive a search reports in its ``best.json``: ``reported_x`` (the re-evaluated
-    drive, e.g. the search mean under noise), else ``best_x``."""
-    with open(path) as f:
-        best = json.load(f)
-    return np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
+    drive, e.g. the search mean under noise), else ``best_x``. A ValueError naming ``option``
+    and the file if it is missing, not JSON, not an object, or holds no finite drive."""
+    return _read_best(path, option)[1]
+
+
+def _read_best(path: str, option: str) -> tuple[dict, np.ndarray]:
+    """(the object of a ``best.json``, its reported drive), checked."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{option} {path}: no such file (a best.json of micropump optimize)")
+    what = f"{option} {path}: not a best.json of micropump optimize"
+    try:
+        with open(path) as f:
+            best = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{what} ({type(exc).__name__}: {exc})") from None
+    if not isinstance(best, dict):
+        raise ValueError(f"{what} (a JSON {type(best).__name__}, not an object)")
+    if "reported_x" not in best and "best_x" not in best:
+        raise ValueError(f"{what} (no reported_x or best_x)")
+    try:
+        x = np.asarray(best.get("reported_x", best.get("best_x")), dtype=float)
+    except (TypeError, ValueError):
+        x = np.array([np.nan])
+    if x.ndim != 1 or x.size == 0 or not np.all(np.isfinite(x)):
+        raise ValueError(f"{what} (its drive is not a list of finite numbers)")
+    search = best.get("search")
+    if search is not None and not isinstance(search, dict):
+        raise ValueError(f"{what} (its search record is not an object)")
+    return best, x
 
 
 def load_drive(path: str, env_id: str, env_kwargs: dict | None = None, K: int | None = None,
@@ -121,17 +186,13 @@ def load_drive(path: str, env_id: str, env_kwargs: dict | None = None, K: int | 
     ``option`` if the file is missing, unreadable or of another size."""
     from .evaluators import DriveObjective
 
-    if not os.path.isfile(path):
-        raise ValueError(f"{option} {path}: no such file (a best.json of micropump optimize)")
-    try:
-        with open(path) as f:
-            best = json.load(f)
-        x = np.asarray(best.get("reported_x", best["best_x"]), dtype=float)
-    except (OSError, ValueError, KeyError) as exc:
-        raise ValueError(f"{option} {path}: not a best.json of micropump optimize "
-                         f"({type(exc).__name__}: {exc})") from None
+    best, x = _read_best(path, option)
     search = best.get("search") or {}
-    K = int(search.get("K", 3)) if K is None else K
+    try:
+        K = int(search.get("K", 3)) if K is None else K
+    except (TypeError, ValueError):
+        raise ValueError(f"{option} {path}: K={search.get('K')!r} in its search record is "
+                         "not an integer") from None
     space = str(search.get("space", "wave")) if space is None else space
     drive = DriveObjective(env_id, env_kwargs or {}, K=K, space=space).drive()
     if x.shape != (drive.dim,):

@@ -10,10 +10,26 @@ import os
 
 import numpy as np
 
-from solvers.io import exclusive_folder
+from solvers.io import run_folder
 
-from .cmaes import CMAESRun, check_new_run, load_checkpoint, record_reported_drive
-from .evaluators import DriveObjective, check_env_id, spins_pairs
+from .cmaes import (
+    CMAES_MANIFEST,
+    CMAESRun,
+    check_new_run,
+    is_cmaes_folder,
+    load_checkpoint,
+    record_reported_drive,
+)
+from .evaluators import (
+    DEFAULT_PRESET,
+    DriveObjective,
+    check_env_id,
+    check_env_kwargs,
+    check_preset,
+    check_seed,
+    one_value,
+    spins_pairs,
+)
 
 
 def default_space(env_id: str) -> str:
@@ -22,7 +38,7 @@ def default_space(env_id: str) -> str:
 
 
 def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
-                 periods: int = 2, preset: str = "reduced", space: str = "auto",
+                 periods: int = 2, preset: str | None = None, space: str = "auto",
                  sigma0: float = 1.0, popsize: int | None = None, restarts: int = 0,
                  restart_mode: str = "ipop", power_budget: float | None = None,
                  noise: bool = False, scales: bool = True, seed: int = 1,
@@ -33,14 +49,19 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
     of the paper's drive). ``power_budget``: a multiple of the baseline's mean power;
     ``noise``: every evaluation from a fresh random start, with pycma's noise handling (the
     reported drive is then the search mean); ``scales``: per-parameter step scales. Holds
-    ``out`` locked (``solvers.io.exclusive_folder``) for the whole search; every option is
+    ``out`` locked (``solvers.io.run_folder``: a new or empty folder, or this kind's run
+    folder) for the whole search; every option is
     checked before anything is evaluated or written. ``env_kwargs``: further environment
-    arguments (e.g. ``{"case": "V", "peclet": 30}``); ``start``: the search's first mean (a
-    drive of the search space, e.g. an earlier run's best; default the paper's drive, which
-    stays the reference of ``best_over_baseline``)."""
+    arguments (e.g. ``{"case": "V", "peclet": 30}``; a ``preset`` there is taken when
+    ``preset`` is None, an error when it differs from ``preset``; default "reduced");
+    ``start``: the search's first mean (a drive of the search space, e.g. an earlier run's
+    best; default the paper's drive, which stays the reference of
+    ``best_over_baseline``)."""
     check_env_id(env_id)
-    if not isinstance(env_kwargs or {}, dict):
-        raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
+    check_seed(seed)
+    env_kwargs = check_env_kwargs(env_id, {} if env_kwargs is None else env_kwargs)
+    preset = check_preset(one_value(env_kwargs, "preset", preset, DEFAULT_PRESET, "--preset"))
+    env_kwargs.pop("preset", None)
     if start is not None:
         sp = default_space(env_id) if space == "auto" else space
         dim = DriveObjective(env_id, {**(env_kwargs or {}), "preset": preset}, K=K,
@@ -50,7 +71,8 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
                              f"space with K={K}, got {np.size(start)}")
     check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
                   restarts=restarts, power_budget=power_budget)
-    with exclusive_folder(out):
+    with run_folder(out, "cmaes", CMAES_MANIFEST, new=not resume, adopt=is_cmaes_folder,
+                    what="CMA-ES run", hint="use --resume to continue it or another --out"):
         if resume:
             load_checkpoint(os.path.join(out, "checkpoint.pkl"))  # refused before any work
         else:

@@ -17,6 +17,7 @@ from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
 PARENT_POLL_SECONDS = 0.5  # how often a pool worker checks that the process that made it lives
 SCHEDULER_TIMEOUT_SECONDS = 5.0  # how long DaskEvaluator tries to reach a given scheduler
+DEFAULT_PRESET = "reduced"  # the resolution of a run that names none
 
 
 def env_ids() -> list[str]:
@@ -53,6 +54,67 @@ def action_dim(env_id: str, env_kwargs: dict | None = None) -> int:
 
     kw = {**gym.spec(env_id).kwargs, **(env_kwargs or {})}
     return int(env_class(env_id).action_dim(**kw))
+
+
+def env_parameters(env_id: str) -> list[str]:
+    """The keyword arguments ``gym.make(env_id, ...)`` takes: the fields of the pump's
+    configuration (``micropump_env.pumps.PeristalticConfig`` or ``GearConfig``) and the
+    environment's own keyword arguments (what a sweep may vary, what ``env_kwargs`` may
+    hold)."""
+    import dataclasses
+    import inspect
+
+    from micropump_env.pumps import GearConfig, PeristalticConfig
+
+    cfg = GearConfig if spins_pairs(env_id) else PeristalticConfig
+    names = {f.name for f in dataclasses.fields(cfg)}
+    params = inspect.signature(env_class(env_id).__init__).parameters.values()
+    names |= {p.name for p in params if p.kind is p.KEYWORD_ONLY
+              or p.kind is p.POSITIONAL_OR_KEYWORD}
+    return sorted(names - {"self", "render_mode"})
+
+
+def check_env_kwargs(env_id: str, env_kwargs, option: str = "--env-kwargs") -> dict:
+    """``env_kwargs`` checked before any work: a JSON object (dict) whose names are
+    parameters of ``env_id`` (``env_parameters``); a ValueError naming ``option`` and the
+    valid names otherwise. Returns a copy."""
+    if not isinstance(env_kwargs, dict):
+        raise ValueError(f"{option} {env_kwargs!r}: must be a JSON object")
+    valid = env_parameters(env_id)
+    unknown = sorted(k for k in env_kwargs if k not in valid)
+    if unknown:
+        raise ValueError(f"{option}: {', '.join(map(repr, unknown))}: not a parameter of "
+                         f"{env_id}; valid names: {', '.join(valid)}")
+    return dict(env_kwargs)
+
+
+def check_seed(seed, option: str = "--seed") -> int:
+    """A random seed: a whole number >= 0 (what numpy's and Gymnasium's generators take)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"{option} {seed!r}: must be an integer >= 0")
+    return int(seed)
+
+
+def check_preset(preset) -> str:
+    """ValueError unless ``preset`` names a resolution preset of the pumps."""
+    from micropump_env.pumps import GEAR_PRESETS, PRESETS
+
+    names = sorted(set(PRESETS) | set(GEAR_PRESETS))
+    if preset not in names:
+        raise ValueError(f"preset {preset!r}: unknown; must be one of {', '.join(names)}")
+    return preset
+
+
+def one_value(env_kwargs: dict, name: str, value, default, option: str):
+    """The value of ``name`` given as its own option (``value``, None if not given) or in
+    ``env_kwargs``: one value given twice is honoured when both agree and an error when they
+    differ, never silently replaced; ``default`` when neither is given."""
+    if name in env_kwargs and value is not None and env_kwargs[name] != value:
+        raise ValueError(f"{option} {value!r} and --env-kwargs {name}={env_kwargs[name]!r}: "
+                         f"{name} given twice with different values; give it once")
+    if value is not None:
+        return value
+    return env_kwargs.get(name, default)
 
 
 def spins_pairs(env_id: str) -> bool:
@@ -262,19 +324,67 @@ def _exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def _pool_worker(parent_pid: int) -> None:
+    """Pool worker initializer: the worker ignores Ctrl-C (SIGINT, which a terminal sends to
+    the whole process group: the parent handles it and stops the workers, so no worker prints
+    a traceback), takes SIGTERM at its default action (a forked worker would otherwise inherit
+    the parent's handler, e.g. the console script's, and not end when terminated), and exits
+    with its parent (``_exit_with_parent``)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _exit_with_parent(parent_pid)
+
+
 class PoolEvaluator:
-    """A local process pool of ``workers`` processes, which exit by themselves when the process
-    that made them dies (``_exit_with_parent``)."""
+    """A local process pool of ``workers`` processes, which ignore Ctrl-C and exit by
+    themselves when the process that made them dies (``_pool_worker``). A KeyboardInterrupt
+    in the parent while it waits (``map``) or shuts the pool down (``close``) kills the workers
+    at once (the evaluations in flight are lost; those finished before were returned by
+    earlier calls), waits for the pool's threads to end, ignoring further KeyboardInterrupts
+    meanwhile (a second and third Ctrl-C while it cleans up), and goes on."""
 
     def __init__(self, workers: int = 2) -> None:
-        self.pool = ProcessPoolExecutor(max_workers=int(workers), initializer=_exit_with_parent,
+        self.pool = ProcessPoolExecutor(max_workers=int(workers), initializer=_pool_worker,
                                         initargs=(os.getpid(),))
+        self._closed = False
 
     def map(self, fn: Callable, xs: Sequence) -> list:
-        return list(self.pool.map(fn, xs))
+        try:
+            return list(self.pool.map(fn, xs))
+        except KeyboardInterrupt:
+            self._abort()
+            raise
 
     def close(self) -> None:
-        self.pool.shutdown()
+        if self._closed:
+            return
+        try:
+            self.pool.shutdown()
+        except KeyboardInterrupt:
+            self._abort()
+            raise
+        self._closed = True
+
+    def _abort(self) -> None:
+        """Kill the workers, drop the queued calls and wait for the pool's threads (short once
+        the workers are dead), through any further KeyboardInterrupt."""
+        self._closed = True
+        procs = None
+        while True:
+            try:
+                if procs is None:  # the executor's processes (private; None once shut down)
+                    procs = list((getattr(self.pool, "_processes", None) or {}).values())
+                for p in procs:
+                    try:
+                        p.kill()  # nothing once the process is reaped
+                    except (OSError, ValueError, AttributeError):  # gone already / closed
+                        pass
+                self.pool.shutdown(wait=True, cancel_futures=True)
+                for p in procs:
+                    p.join(timeout=PARENT_POLL_SECONDS)
+                return
+            except KeyboardInterrupt:  # a repeated Ctrl-C: the clean-up is short, finish it
+                continue
 
 
 class DaskEvaluator:

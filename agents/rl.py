@@ -12,11 +12,21 @@ import time
 
 import numpy as np
 
-from solvers.io import exclusive_folder, user_interrupts, write_json_atomic
+from solvers.io import (
+    TMP_PREFIX,
+    replace_atomic,
+    run_folder,
+    sha256_file,
+    user_interrupts,
+    write_json_atomic,
+)
 
-from .evaluators import check_env_id
+from .evaluators import check_env_id, check_env_kwargs, check_seed
 
 ALGOS = ("ppo", "sac")
+# what a stable-baselines3 training writes into its run folder (solvers.io.run_folder)
+SB3_MANIFEST = ("meta.json", "model.zip", "vecnormalize.pkl", "replay_buffer.pkl",
+                "checkpoints/", "best/", "eval/", "tb/")
 
 
 def _make_env(env_id: str, ignore_sigint: bool = False, **env_kwargs):
@@ -124,17 +134,19 @@ def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | Non
     for name, v in (("eval_freq", eval_freq), ("n_eval", n_eval)):
         if v is not None and (int(v) != v or v < 1):
             raise ValueError(f"{name}={v!r}: must be a positive integer")
-    env_kwargs = {**hp.get("env_kwargs", {}), **(env_kwargs or {})}
-    with exclusive_folder(out):
-        if os.path.exists(os.path.join(out, "model.zip")):
-            raise FileExistsError(f"{out!r} already holds a trained model: choose another "
-                                  "--out, or continue it with --resume")
+    seed = check_seed(seed)
+    env_kwargs = check_env_kwargs(env_id, {**hp.get("env_kwargs", {}), **(env_kwargs or {})})
+    with run_folder(out, "sb3", SB3_MANIFEST, what="training",
+                    hint="continue it with --resume, or choose another --out"):
+        import uuid
+
         from .hyperparams import describe
 
         meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": int(steps),
                 "n_envs": n_envs, "vec_env": vec_env, "seed": seed,
                 "eval_freq": eval_freq, "n_eval": n_eval,
-                "hyperparams": describe(hp) if hp else None, "residual": residual}
+                "hyperparams": describe(hp) if hp else None, "residual": residual,
+                "run_id": uuid.uuid4().hex}
         return _run(meta, out, None, hp, verbose)
 
 
@@ -142,15 +154,25 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
     """Continue the training in ``out`` from its latest save (the newest checkpoint, or the
     model an interrupted or finished run saved): the model with its optimizer state, the
     ``VecNormalize`` statistics and, for SAC, the replay buffer; the step counter goes on to
-    ``steps`` (default: the run's own target; a larger value extends a finished run)."""
-    with exclusive_folder(out):
+    ``steps`` (default: the run's own target; a larger value extends a finished run). Every
+    save must belong to the run of ``meta.json`` (its ``run_id``); a save that a kill cut
+    short or that was damaged is skipped (a ``ResumeWarning`` names it) for the newest
+    intact one."""
+    import warnings
+
+    with run_folder(out, "sb3", SB3_MANIFEST, new=False, adopt=_is_sb3_folder,
+                    what="training"):
         meta_path = os.path.join(out, "meta.json")
         if not os.path.isfile(meta_path):
             raise ValueError(f"--resume {out}: no meta.json (not a folder of micropump train)")
         meta = _read_meta(meta_path)
-        save = latest_save(out, meta)
+        save, skipped = latest_save(out, meta, report=True)
+        for name, why in skipped:
+            warnings.warn(f"--resume {out}: {name} skipped ({why})", ResumeWarning,
+                          stacklevel=2)
         if save is None:
-            raise ValueError(f"--resume {out}: no checkpoint or model to continue from")
+            raise ValueError(f"--resume {out}: no intact checkpoint or model to continue from"
+                             + (f" ({len(skipped)} damaged or incomplete)" if skipped else ""))
         if steps is not None:
             meta["steps"] = check_steps(steps)
         if save["steps"] >= meta["steps"]:
@@ -160,31 +182,127 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
         return _run(meta, out, save, None, verbose)
 
 
-def latest_save(out: str, meta: dict) -> dict | None:
-    """The newest state of a training folder: {"steps", "model", "stats", "buffer"} of the
-    checkpoint with the most steps, or of ``model.zip`` if it is newer (``steps_done``)."""
+class ResumeWarning(UserWarning):
+    """A save of a training folder was skipped on resume (damaged, or cut short by a kill)."""
+
+
+def _is_sb3_folder(out: str) -> bool:
+    """True for a training folder of ``micropump train`` (sb3) without a run marker (written
+    before run folders had one)."""
+    try:
+        meta = _read_meta(os.path.join(out, "meta.json"))
+    except ValueError:
+        return False
+    return meta.get("backend", "sb3") == "sb3"
+
+
+def save_record_path(model_zip: str) -> str:
+    """The record of a save (``ALGO_N_steps.json`` beside ``ALGO_N_steps.zip``): its run id,
+    steps and the SHA-256 of every file, written after them."""
+    return model_zip[:-len(".zip")] + ".json"
+
+
+def _intact(folder: str, files: dict) -> str | None:
+    """None when every file of a save record is there with its recorded hash, else why not."""
+    for name, digest in files.items():
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            return f"{name} missing"
+        if sha256_file(path) != digest:
+            return f"{name} is not the file that was saved (truncated or replaced)"
+    return None
+
+
+def _zip_readable(path: str) -> bool:
+    """A model archive that opens and holds stable-baselines3's ``data`` entry (the check for
+    saves of runs older than save records)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "data" in z.namelist() and z.testzip() is None
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def latest_save(out: str, meta: dict, report: bool = False):
+    """The newest intact state of a training folder: {"steps", "model", "stats", "buffer"} of
+    the checkpoint with the most steps, or of ``model.zip`` if it is newer (``steps_done``).
+    A run with a ``run_id`` counts only saves with a record of that id whose files match
+    their hashes; a record of another run id is an error (a checkpoint of another run in this
+    folder). ``report``: return (save, [(name, why skipped), ...])."""
     import re
 
-    algo = meta["algo"]
-    found = []
+    algo, run_id = meta["algo"], meta.get("run_id")
+    found, skipped = [], []
     ck = os.path.join(out, "checkpoints")
     pat = re.compile(rf"^{algo}_(\d+)_steps\.zip$")
-    for name in (os.listdir(ck) if os.path.isdir(ck) else []):
+    for name in sorted(os.listdir(ck) if os.path.isdir(ck) else []):
         m = pat.match(name)
-        if m:
-            n = int(m.group(1))
-            found.append({"steps": n, "model": os.path.join(ck, name),
-                          "stats": os.path.join(ck, f"{algo}_vecnormalize_{n}_steps.pkl"),
-                          "buffer": os.path.join(ck, f"{algo}_replay_buffer_{n}_steps.pkl")})
+        if not m:
+            continue
+        n = int(m.group(1))
+        save = {"steps": n, "model": os.path.join(ck, name),
+                "stats": os.path.join(ck, f"{algo}_vecnormalize_{n}_steps.pkl"),
+                "buffer": os.path.join(ck, f"{algo}_replay_buffer_{n}_steps.pkl")}
+        why = _check_save(save, ck, _read_record(save_record_path(save["model"])), run_id,
+                          out)
+        if why:
+            skipped.append((f"checkpoints/{name}", why))
+        else:
+            found.append(save)
     final = os.path.join(out, "model.zip")
     if os.path.isfile(final):
         n = int(meta.get("steps_done", meta.get("steps", 0)))
-        found.append({"steps": n, "model": final,
-                      "stats": os.path.join(out, "vecnormalize.pkl"),
-                      "buffer": os.path.join(out, "replay_buffer.pkl")})
-    found = [f for f in found if os.path.isfile(f["stats"])]
+        save = {"steps": n, "model": final, "stats": os.path.join(out, "vecnormalize.pkl"),
+                "buffer": os.path.join(out, "replay_buffer.pkl")}
+        why = _check_save(save, out, meta.get("saved"), run_id, out)
+        if why:
+            skipped.append(("model.zip", why))
+        else:
+            found.append(save)
     # on a tie the final save: a checkpoint is written before its step's transition is stored
-    return max(found, key=lambda f: (f["steps"], f["model"] == final)) if found else None
+    best = max(found, key=lambda f: (f["steps"], f["model"] == final)) if found else None
+    return (best, skipped) if report else best
+
+
+def _read_record(path: str) -> dict | None:
+    try:
+        with open(path) as f:
+            rec = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return rec if isinstance(rec, dict) and isinstance(rec.get("files"), dict) else None
+
+
+def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None,
+                out: str) -> str | None:
+    """Why ``save`` cannot be resumed from (None: it can); ValueError for a save that
+    another run wrote."""
+    if run_id is None:  # a run from before save records: the files must at least open
+        if not os.path.isfile(save["stats"]):
+            return "no normalization statistics beside it"
+        return None if _zip_readable(save["model"]) else "not a readable model archive"
+    if record is None:
+        return "no save record: the save was cut short"
+    if record.get("run_id") != run_id:
+        raise ValueError(f"--resume {out}: {save['model']!r} belongs to another training "
+                         f"(run id {record.get('run_id')!r}, not {run_id!r} of "
+                         f"{os.path.join(out, 'meta.json')!r}); move it out of the folder")
+    if int(record.get("steps", -1)) != save["steps"]:
+        return f"its record is of {record.get('steps')} steps"
+    return _intact(folder, record["files"])
+
+
+def save_state(model, venv, paths: dict) -> dict:
+    """Write the model (``paths["model"]``), the ``VecNormalize`` statistics (``"stats"``)
+    and, with ``"buffer"``, the replay buffer, each atomically (``solvers.io
+    .replace_atomic``); returns {file name: SHA-256} for the save record."""
+    replace_atomic(paths["model"], lambda tmp: model.save(tmp), suffix=".zip")
+    replace_atomic(paths["stats"], venv.save, suffix=".pkl")
+    if paths.get("buffer"):
+        replace_atomic(paths["buffer"], model.save_replay_buffer, suffix=".pkl")
+    return {os.path.basename(p): sha256_file(p) for k, p in paths.items() if p}
 
 
 def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int) -> dict:
@@ -225,20 +343,52 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
         eval_freq = meta["eval_freq"] = meta.get("eval_freq") or max(64, steps // (4 * n_envs))
 
         class BaselineEval(EvalCallback):
+            """SB3's evaluation, with the baseline's return logged beside the agent's and
+            its files written atomically: the log to a temporary name renamed over
+            ``evaluations.npz``, the best model through ``replace_atomic``."""
+
+            def _init_callback(self) -> None:
+                super()._init_callback()
+                self.final_log = self.log_path + ".npz"
+                self.log_path = os.path.join(os.path.dirname(self.log_path),
+                                             TMP_PREFIX + "evaluations")
+
             def _on_step(self) -> bool:
                 if self.training_env.norm_obs:  # share the normalization
                     self.eval_env.obs_rms = self.training_env.obs_rms
+                best = self.best_mean_reward
                 ok = super()._on_step()
+                if os.path.isfile(self.log_path + ".npz"):
+                    os.replace(self.log_path + ".npz", self.final_log)
+                if self.best_mean_reward > best:
+                    replace_atomic(os.path.join(out, "best", "best_model.zip"),
+                                   lambda tmp: self.model.save(tmp), suffix=".zip")
                 if self.n_calls % self.eval_freq == 0:
                     self.logger.record("eval/baseline_return", base)
                 return ok
 
+        class RecordedCheckpoint(CheckpointCallback):
+            """SB3's checkpoints (same names), each file written atomically and followed by
+            its save record (``save_record_path``: run id, steps, hashes), so that a resume
+            tells a complete checkpoint of this run from a cut or foreign one."""
+
+            def _on_step(self) -> bool:
+                if self.n_calls % self.save_freq == 0:
+                    paths = {"model": self._checkpoint_path(extension="zip"),
+                             "stats": self._checkpoint_path("vecnormalize_", "pkl"),
+                             "buffer": self._checkpoint_path("replay_buffer_", "pkl")
+                             if algo == "sac" else None}
+                    files = save_state(self.model, self.model.get_vec_normalize_env(), paths)
+                    write_json_atomic(save_record_path(paths["model"]),
+                                      {"run_id": meta.get("run_id"),
+                                       "steps": int(self.num_timesteps), "files": files})
+                return True
+
         callbacks = CallbackList([
-            CheckpointCallback(save_freq=max(eval_freq, 1),
-                               save_path=os.path.join(out, "checkpoints"), name_prefix=algo,
-                               save_vecnormalize=True, save_replay_buffer=algo == "sac"),
+            RecordedCheckpoint(save_freq=max(eval_freq, 1),
+                               save_path=os.path.join(out, "checkpoints"), name_prefix=algo),
             BaselineEval(eval_env, n_eval_episodes=meta.get("n_eval") or 1,
-                         eval_freq=eval_freq, best_model_save_path=os.path.join(out, "best"),
+                         eval_freq=eval_freq, best_model_save_path=None,
                          log_path=os.path.join(out, "eval"), deterministic=True)])
         if save is None:
             model = _new_model(cls, algo, venv, hp, seed, steps, out, verbose)
@@ -314,10 +464,13 @@ def _new_model(cls, algo: str, venv, hp: dict | None, seed: int, steps: int, out
 
 
 def _save_model(model, venv, out: str, meta: dict) -> None:
-    model.save(os.path.join(out, "model.zip"))
-    venv.save(os.path.join(out, "vecnormalize.pkl"))
-    if meta["algo"] == "sac":
-        model.save_replay_buffer(os.path.join(out, "replay_buffer.pkl"))
+    """The final (or interrupted) save: the files, then ``meta.json`` with their record
+    (``saved``), which a resume checks them against."""
+    files = save_state(model, venv, {
+        "model": os.path.join(out, "model.zip"), "stats": os.path.join(out, "vecnormalize.pkl"),
+        "buffer": os.path.join(out, "replay_buffer.pkl") if meta["algo"] == "sac" else None})
+    meta["saved"] = {"run_id": meta.get("run_id"), "steps": int(meta["steps_done"]),
+                     "files": files}
     write_json_atomic(os.path.join(out, "meta.json"), meta)
 
 
@@ -411,6 +564,7 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
 
     if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
         raise ValueError(f"--episodes {episodes}: must be a positive number of episodes")
+    check_seed(seed)
     if env_kwargs is not None and not isinstance(env_kwargs, dict):
         raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
     zip_path, meta_path, stats_path = _find_model(model_path)

@@ -14,19 +14,29 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 
 import numpy as np
 
-from solvers.io import write_json_atomic
+from solvers.io import (
+    complete_dir,
+    replace_dir_atomic,
+    run_folder,
+    write_atomic,
+    write_json_atomic,
+)
 
-from .evaluators import check_env_id
+from .evaluators import check_env_id, check_env_kwargs, check_seed
 
 BACKENDS = ("sb3", "rllib")
 DEFAULT_RUNNERS = 0  # env runners besides the driver's own (0: sample in the driver process)
 CHECKPOINT = "checkpoint"
+PROGRESS = "progress.jsonl"
+# what an RLlib training writes into its run folder (solvers.io.run_folder)
+MANIFEST = ("meta.json", PROGRESS, CHECKPOINT + "/", CHECKPOINT + ".old/")
 MODULE_PATH = ("learner_group", "learner", "rl_module", "default_policy")
+ADDRESS_TIMEOUT_SECONDS = 5.0  # how long a cluster address may take to accept a connection
+LOCAL_ADDRESSES = (None, "", "local")  # a new local Ray instance
 
 
 def make_env(env_config) -> object:
@@ -100,19 +110,69 @@ def ppo_config(env_id: str, env_kwargs: dict, n_envs: int, seed: int,
             .debugging(seed=int(seed)))
 
 
+def check_address(address: str | None, timeout: float = ADDRESS_TIMEOUT_SECONDS) -> None:
+    """ValueError unless the Ray cluster address ``address`` ("HOST:PORT", also with a scheme
+    such as ``ray://``) accepts a TCP connection within ``timeout`` seconds (``ray.init``
+    itself retries an address that does not answer for a minute and more). None, "" and
+    "local" (a new local instance) and "auto" (Ray finds the running cluster) are not
+    checked."""
+    import socket
+
+    if address in LOCAL_ADDRESSES or address == "auto":
+        return
+    hint = "start one with `ray start --head`, or leave --address out for a local instance"
+    hostport = str(address).split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    host = host.strip("[]")  # [::1]:6379
+    if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
+        raise ValueError(f"--address {address}: expected HOST:PORT of a Ray cluster's head "
+                         f"(e.g. 127.0.0.1:6379), 'auto' for the running one, or none for a "
+                         f"local instance")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout):
+            pass
+    except OSError as exc:  # refused, unreachable, unknown host, TimeoutError
+        raise ValueError(f"--address {address}: no Ray cluster answered at {host}:{port} "
+                         f"within {timeout:g} s ({type(exc).__name__}: {exc}); {hint}") from None
+
+
+class _SigtermHandlerKept:
+    """``ray.init`` replaces the SIGTERM handler by one that calls ``sys.exit(15)``; a Python
+    handler installed before it (the console script's, which stops a command as Ctrl-C does:
+    the training keeps its last checkpoint, exit 143) is put back afterwards. SIG_DFL and
+    SIG_IGN are left to Ray's."""
+
+    def __enter__(self) -> None:
+        import signal
+        import threading
+
+        self.prev = None
+        if threading.current_thread() is threading.main_thread():
+            self.prev = signal.getsignal(signal.SIGTERM)
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if callable(self.prev):
+            signal.signal(signal.SIGTERM, self.prev)
+
+
 def _init_ray(address: str | None, temp_dir: str | None = None) -> None:
     import ray
 
     if ray.is_initialized():
         return
+    check_address(address)
     kw = {"include_dashboard": False, "log_to_driver": False}
     if temp_dir is not None:
         kw["_temp_dir"] = temp_dir
-    if address in (None, "", "local"):
-        ray.init(**kw)
+    if address in LOCAL_ADDRESSES:
+        with _SigtermHandlerKept():
+            ray.init(**kw)
     else:
         try:
-            ray.init(address=address, **kw)
+            with _SigtermHandlerKept():
+                ray.init(address=address, **kw)
         except ConnectionError as exc:
             raise ValueError(f"--address {address}: no Ray cluster there ({exc}); start one "
                              "with `ray start --head`, or leave --address out for a local "
@@ -120,24 +180,15 @@ def _init_ray(address: str | None, temp_dir: str | None = None) -> None:
 
 
 def _save(algo, out: str) -> None:
-    """Replace ``out/checkpoint`` by a new save: written beside it, then swapped in, so that a
-    stop at any moment leaves a complete checkpoint (``checkpoint`` or ``checkpoint.old``)."""
-    new, cur, old = (os.path.join(out, CHECKPOINT + s) for s in (".new", "", ".old"))
-    shutil.rmtree(new, ignore_errors=True)
-    algo.save_to_path(os.path.abspath(new))
-    if os.path.isdir(cur):
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(cur, old)
-    os.replace(new, cur)
-    shutil.rmtree(old, ignore_errors=True)
+    """Replace ``out/checkpoint`` by a new save (``solvers.io.replace_dir_atomic``: a stop at
+    any moment leaves a complete checkpoint, ``checkpoint`` or ``checkpoint.old``)."""
+    replace_dir_atomic(os.path.join(out, CHECKPOINT),
+                       lambda tmp: algo.save_to_path(os.path.abspath(tmp)))
 
 
 def latest_checkpoint(out: str) -> str | None:
-    for name in (CHECKPOINT, CHECKPOINT + ".old"):
-        path = os.path.join(out, name)
-        if os.path.isfile(os.path.join(path, "rllib_checkpoint.json")):
-            return path
-    return None
+    return complete_dir(os.path.join(out, CHECKPOINT),
+                        lambda p: os.path.isfile(os.path.join(p, "rllib_checkpoint.json")))
 
 
 def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
@@ -147,8 +198,6 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     """Train PPO on RLlib until ``steps`` env steps are sampled; returns the meta record
     (also in ``out/meta.json``). ``address``: None for a local Ray instance, "auto" or
     "HOST:PORT" for a running cluster."""
-    from solvers.io import exclusive_folder
-
     from .hyperparams import describe
     from .rl import check_n_envs, check_steps
 
@@ -157,10 +206,11 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     steps = check_steps(steps)
     if int(num_env_runners) != num_env_runners or num_env_runners < 0:
         raise ValueError(f"--env-runners {num_env_runners}: must be an integer >= 0")
-    with exclusive_folder(out):
-        if os.path.exists(os.path.join(out, "meta.json")):
-            raise FileExistsError(f"{out!r} already holds a training: choose another --out, "
-                                  "or continue it with --resume")
+    check_seed(seed)
+    env_kwargs = check_env_kwargs(env_id, {} if env_kwargs is None else env_kwargs)
+    check_address(address)  # before the folder is made
+    with run_folder(out, "rllib", MANIFEST, what="training",
+                    hint="continue it with --resume, or choose another --out"):
         meta = {"algo": "ppo", "backend": "rllib", "env_id": env_id,
                 "env_kwargs": dict(env_kwargs or {}), "steps": int(steps),
                 "n_envs": int(n_envs), "num_env_runners": int(num_env_runners),
@@ -177,6 +227,7 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
     connector states and the step counter)."""
     from solvers.io import exclusive_folder
 
+    check_address(address)  # before the folder is locked (the recorded one: in _init_ray)
     with exclusive_folder(out):
         meta = read_meta(out)
         ck = latest_checkpoint(out)
@@ -238,8 +289,9 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
                     else float(ret),
                     "wall_s": wall0 + time.perf_counter() - t0}
             _save(algo, out)
-            with open(os.path.join(out, "progress.jsonl"), "a") as f:
-                f.write(json.dumps(line) + "\n")
+            progress_log = os.path.join(out, PROGRESS)  # rewritten whole: never half a line
+            old = open(progress_log).read() if os.path.isfile(progress_log) else ""
+            write_atomic(progress_log, old + json.dumps(line) + "\n")
             meta.update({"steps_done": done, "wall_s": line["wall_s"],
                          "episode_return_mean": line["episode_return_mean"]})
             write_json_atomic(os.path.join(out, "meta.json"), meta)

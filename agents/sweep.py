@@ -8,19 +8,18 @@ recorded with ``ok`` False and its ``error`` and the other points go on."""
 from __future__ import annotations
 
 import csv
-import dataclasses
-import inspect
 import io
 import itertools
 import math
 import os
 
-from solvers.io import exclusive_folder, is_interrupt, user_interrupts, write_atomic
+from solvers.io import is_interrupt, run_folder, user_interrupts, write_atomic
 
-from .evaluators import DriveObjective, check_env_id, env_class, spins_pairs
+from .evaluators import DriveObjective, check_env_id, env_parameters
 
 RESULT_FIELDS = ("Q_over_a3omega", "mean_power", "ok", "error")
 CSV_NAME = "sweep.csv"
+MANIFEST = (CSV_NAME, "sweep.png")  # what a sweep writes into its folder
 
 
 def parse_grid(items: list[str]) -> dict[str, list[float]]:
@@ -44,24 +43,10 @@ def parse_grid(items: list[str]) -> dict[str, list[float]]:
     return grid
 
 
-def grid_names(env_id: str) -> list[str]:
-    """The parameters a sweep of ``env_id`` may vary: the fields of the pump's configuration
-    (``micropump_env.pumps.PeristalticConfig`` or ``GearConfig``) and the environment's own
-    keyword arguments."""
-    from micropump_env.pumps import GearConfig, PeristalticConfig
-
-    cfg = GearConfig if spins_pairs(env_id) else PeristalticConfig
-    names = {f.name for f in dataclasses.fields(cfg)}
-    params = inspect.signature(env_class(env_id).__init__).parameters.values()
-    names |= {p.name for p in params if p.kind is p.KEYWORD_ONLY
-              or p.kind is p.POSITIONAL_OR_KEYWORD}
-    return sorted(names - {"self", "render_mode"})
-
-
 def check_grid(env_id: str, grid: dict[str, list[float]]) -> None:
     """ValueError naming the valid names unless every axis of ``grid`` is a parameter of
     ``env_id``."""
-    valid = grid_names(env_id)
+    valid = env_parameters(env_id)
     unknown = [k for k in grid if k not in valid]
     if unknown:
         raise ValueError(f"grid name{'s' if len(unknown) > 1 else ''} "
@@ -110,9 +95,7 @@ def run_sweep(env_id: str, grid: dict[str, list[float]], out: str, evaluator,
     tasks = [(env_id, {**(base_kwargs or {}), **pt}, periods) for pt in points]
     batch = int(batch or len(tasks))
     path = os.path.join(out, CSV_NAME)
-    with exclusive_folder(out):
-        if os.path.exists(path):
-            raise FileExistsError(f"{out!r} already holds a sweep: choose another --out")
+    with run_folder(out, "sweep", MANIFEST, what="sweep"):
         rows: list[dict] = []
         for start in range(0, len(tasks), batch):
             with user_interrupts():

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import stats
 
-from .cmaes import load_reported_drive
+from .cmaes import load_drive
 from .waveforms import OpenLoopPolicy, WaveDrive
 
 CONFIDENCE = 0.95  # two-sided level of the intervals
@@ -28,8 +28,10 @@ def interval(values: Sequence[float]) -> dict:
     n = v.size
     if n == 0:
         return {"mean": None, "se": None, "ci": None, "n": 0}
-    se = float(v.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
-    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * se) if n > 1 else float("nan")
+    if n == 1:  # no spread from one sample: None (JSON null), never NaN
+        return {"mean": float(v[0]), "se": None, "ci": None, "n": 1}
+    se = float(v.std(ddof=1) / np.sqrt(n))
+    half = float(stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1) * se)
     return {"mean": float(v.mean()), "se": se, "ci": half, "n": int(n)}
 
 
@@ -74,9 +76,23 @@ def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
     """Q/(a^3 omega) of each drive at each Peclet number (``inf``: no noise) of peristaltic
     ``case``: mean, standard error and 95 % interval over ``seeds``. ``drives``: name -> the
     path of a CMA-ES ``best.json`` over the K = 3 travelling-wave space, or None for the
-    paper's wave."""
+    paper's wave. Every argument is checked before any episode runs; the result's
+    ``failed`` counts the episodes that stopped (their reasons in ``reasons``)."""
+    from .evaluators import check_seed
+
+    if isinstance(periods, bool) or int(periods) != periods or periods < 2:
+        raise ValueError(f"--periods {periods}: must be an integer >= 2 (the first is "
+                         "start-up, the flux is the mean over the others)")
+    if len(seeds) == 0:
+        raise ValueError("--seeds: at least one episode per point")
+    for s in seeds:
+        check_seed(s)
+    for pe in peclets:
+        if not pe > 0:
+            raise ValueError(f"--peclet {pe}: Peclet numbers must be > 0 (inf: no noise)")
     wave = WaveDrive(n=6, K=3)
-    table = {n: (wave, wave.baseline() if p is None else load_reported_drive(p))
+    table = {n: (wave, wave.baseline() if p is None else
+                 load_drive(p, "PeristalticPump-v0", {"case": case}, K=3, space="wave")[1])
              for n, p in drives.items()}
     kw = {"case": case, "preset": preset}
     if steps_per_period is not None:

@@ -19,8 +19,19 @@ EVALUATORS = ("serial", "pool", "dask", "batched")
 
 def _emit(out: dict, as_json: bool) -> None:
     """Print a result as JSON or as 'key: value' lines."""
-    print(json.dumps(out, indent=2, default=float) if as_json
-          else "\n".join(f"{k}: {v}" for k, v in out.items()))
+    if as_json:
+        _print_json(out, default=float)
+    else:
+        print("\n".join(f"{k}: {v}" for k, v in out.items()))
+
+
+_json_stdout = None  # main's stdout while a --json command runs with its other output on stderr
+
+
+def _print_json(obj, indent: int = 2, **kw) -> None:
+    """Print a command's JSON result: to the real stdout (main sends the rest of a --json
+    command's printing, e.g. stable-baselines3's evaluation lines, to stderr)."""
+    print(json.dumps(obj, indent=indent, **kw), file=_json_stdout or sys.stdout, flush=True)
 
 
 # -- commands ---------------------------------------------------------------------------------
@@ -30,7 +41,7 @@ def _cmd_validate_poiseuille(args: argparse.Namespace) -> int:
     out = poiseuille_report(march=args.march, N_slit=args.N_slit, N=args.N,
                             elements=tuple(args.elements), ratio=args.ratio)
     if args.json:
-        print(json.dumps(out, indent=2, default=float))
+        _print_json(out, default=float)
         return 0
     for case in (out["slit"], out["duct"]):
         print(f"{case['case']:5s} N={case['N']} elements={case['elements']:3d} "
@@ -54,7 +65,7 @@ def _cmd_validate_table1(args: argparse.Namespace) -> int:
               f"{out['rtol_steady']:g}): the forces below are not converged; raise --t-max",
               file=sys.stderr)
     if args.json:
-        print(json.dumps(out, indent=2))
+        _print_json(out)
         return 0
     print(f"Table 1 at resolution {out['resolution']} (N={out['N']}, "
           f"{out['velocity_unknowns']} unknowns/component, {out['wall_s']:.1f} s):")
@@ -71,7 +82,7 @@ def _cmd_validate_thermal(args: argparse.Namespace) -> int:
 
     out = thermal_report(quick=args.quick, seed=args.seed)
     if args.json:
-        print(json.dumps(out, indent=2, default=float))
+        _print_json(out, default=float)
         return 0
     m, d, w = out["mobility_covariance"], out["periodic_diffusion"], out["wall_uniformity"]
     print(f"mobility covariance (duct): rel error {m['rel_error']:.3f} (sampling error "
@@ -97,8 +108,9 @@ def _cmd_thermal_units(args: argparse.Namespace) -> int:
 
 
 def _cmd_thermal_flux(args: argparse.Namespace) -> int:
+    from agents.evaluators import check_seed
     from agents.thermal_study import flux_vs_peclet, plot_flux_vs_peclet
-    from solvers.io import write_atomic
+    from solvers.io import check_output_file, write_atomic
 
     drives: dict = {"wave": None}
     for item in args.drive or []:
@@ -106,9 +118,12 @@ def _cmd_thermal_flux(args: argparse.Namespace) -> int:
         if not sep or not name or not os.path.isfile(path):
             raise ValueError(f"--drive {item!r}: must be NAME=PATH of an existing best.json")
         drives[name] = path
-    for pe in args.peclet:
-        if not pe > 0:
-            raise ValueError(f"--peclet {pe}: Peclet numbers must be > 0 (inf: no noise)")
+    check_seed(args.seed)
+    if args.seeds < 1:
+        raise ValueError(f"--seeds {args.seeds}: must be a positive number of episodes")
+    for path, option in ((args.out, "--out"), (args.plot, "--plot")):
+        if path is not None:  # refused before the work, not after it
+            check_output_file(path, option)
     seeds = list(range(args.seed, args.seed + args.seeds))
     res = flux_vs_peclet(args.case, args.peclet, seeds, drives, periods=args.periods,
                          preset=args.preset, steps_per_period=args.steps_per_period,
@@ -120,18 +135,33 @@ def _cmd_thermal_flux(args: argparse.Namespace) -> int:
          *(["--steps-per-period", str(args.steps_per_period)] if args.steps_per_period else []),
          *(f"--drive {d}" for d in args.drive or [])])
     if args.out:
-        write_atomic(args.out, json.dumps(res, indent=1) + "\n")
+        write_atomic(args.out, json.dumps(res, indent=1, allow_nan=False) + "\n")
     if args.plot:
         plot_flux_vs_peclet(res, args.plot, res["command"])
     if args.json:
-        print(json.dumps(res, indent=1))
-        return 0
-    for r in res["rows"]:
-        pe = "inf" if r["peclet"] is None else f"{r['peclet']:g}"
-        val = "all failed" if r["mean"] is None else f"{r['mean']:.4f} +- {r['ci']:.4f}"
-        print(f"Pe {pe:>5s}  {r['drive']:>10s}: Q/(a^3 omega) {val}  (n={r['n']}, failed "
-              f"{r['failed']})")
+        _print_json(res, indent=1, allow_nan=False)
+    else:
+        for r in res["rows"]:
+            pe = _pe_label(r["peclet"])
+            val = ("all failed" if r["mean"] is None else f"{r['mean']:.4f}" if r["ci"] is None
+                   else f"{r['mean']:.4f} +- {r['ci']:.4f}")
+            print(f"Pe {pe:>5s}  {r['drive']:>10s}: Q/(a^3 omega) {val}  (n={r['n']}, failed "
+                  f"{r['failed']})")
+    failed = [r for r in res["rows"] if r["failed"]]
+    if failed:  # a mean over the survivors is not the study that was asked for
+        what = "; ".join(
+            f"Pe {_pe_label(r['peclet'])} {r['drive']}: {r['failed']} of "
+            f"{r['failed'] + r['n']} episodes failed ({', '.join(r['reasons']) or 'no reason'})"
+            for r in failed)
+        print(_one_line(f"micropump: error: {what}; the means above leave them out (more "
+                        "--steps-per-period, e.g. 384, keeps noisy runs stable)"),
+              file=sys.stderr)
+        return 2
     return 0
+
+
+def _pe_label(peclet: float | None) -> str:
+    return "inf" if peclet is None else f"{peclet:g}"
 
 
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
@@ -202,9 +232,7 @@ def _start_drive(path: str | None):
         return None
     from agents.cmaes import load_reported_drive
 
-    if not os.path.isfile(path):
-        raise ValueError(f"--x0 {path}: no such file (a best.json of an earlier search)")
-    return load_reported_drive(path)
+    return load_reported_drive(path, option="--x0")
 
 
 def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
@@ -223,7 +251,7 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     finally:
         ev.close()
     if args.json:
-        print(json.dumps(out, indent=2))
+        _print_json(out)
     else:
         print(f"best drive: {out['best_over_baseline']:.4g} x the paper's drive "
               f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
@@ -280,12 +308,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
             meta = resume_rllib(args.resume, steps=args.steps, address=args.address,
                                 progress=not args.json)
-            print(json.dumps({**meta, "model": f"{args.resume}/checkpoint"}, indent=2))
+            _print_json({**meta, "model": f"{args.resume}/checkpoint"})
             return 0
         from agents.rl import resume
 
         meta = resume(args.resume, steps=args.steps, verbose=verbose)
-        print(json.dumps({**meta, "model": f"{args.resume}/model.zip"}, indent=2))
+        _print_json({**meta, "model": f"{args.resume}/model.zip"})
         return 0
     hp = None
     if args.hyperparams is not None:
@@ -293,11 +321,23 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
         path = default_file(args.algo) if args.hyperparams == "default" else args.hyperparams
         hp = load_hyperparams(path, args.env)
-    if not isinstance(args.env_kwargs, dict):
-        raise ValueError(f"--env-kwargs {args.env_kwargs!r}: must be a JSON object")
-    env_kwargs = {**args.env_kwargs, "preset": args.preset}
-    if args.case is not None:
-        env_kwargs["case"] = args.case
+    from agents.evaluators import (
+        DEFAULT_PRESET,
+        check_env_id,
+        check_env_kwargs,
+        check_preset,
+        check_seed,
+        one_value,
+    )
+
+    check_env_id(args.env)
+    check_seed(args.seed)
+    env_kwargs = check_env_kwargs(args.env, args.env_kwargs)
+    env_kwargs["preset"] = check_preset(one_value(env_kwargs, "preset", args.preset,
+                                                  DEFAULT_PRESET, "--preset"))
+    case = one_value(env_kwargs, "case", args.case, None, "--case")
+    if case is not None:
+        env_kwargs["case"] = case
     if args.backend == "rllib":
         return _train_rllib(args, env_kwargs, hp)
     residual = None
@@ -308,7 +348,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     meta = train(args.algo, args.env, args.steps, args.out, n_envs=args.n_envs,
                  vec_env=args.vec_env, seed=args.seed, env_kwargs=env_kwargs,
                  verbose=verbose, hyperparams=hp, residual=residual)
-    print(json.dumps({**meta, "model": f"{args.out}/model.zip"}, indent=2))
+    _print_json({**meta, "model": f"{args.out}/model.zip"})
     return 0
 
 
@@ -325,13 +365,15 @@ def _train_rllib(args: argparse.Namespace, env_kwargs: dict, hp: dict | None) ->
                        env_kwargs={**hp.get("env_kwargs", {}), **env_kwargs},
                        address=args.address, num_env_runners=args.env_runners,
                        hyperparams=hp or None, progress=not args.json)
-    print(json.dumps({**meta, "model": f"{args.out}/checkpoint"}, indent=2))
+    _print_json({**meta, "model": f"{args.out}/checkpoint"})
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from agents.evaluators import check_seed
     from agents.rllib import is_rllib_folder
 
+    check_seed(args.seed)
     if os.path.isdir(args.model) and is_rllib_folder(args.model):
         from agents.rllib import evaluate_rllib as evaluate
     else:
@@ -339,7 +381,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     res = evaluate(args.model, args.episodes, seed=args.seed, env_kwargs=args.env_kwargs,
                    drive=args.drive)
     if args.json:
-        print(json.dumps(res, indent=2))
+        _print_json(res)
         return 0
     line = (f"mean return {res['mean_return']:.4f} +- {res['std_return']:.4f} over "
             f"{res['episodes']} episodes: {res['over_baseline']:.3f} x the paper's drive "
@@ -355,8 +397,10 @@ def _add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print a JSON object")
 
 
-def _add_preset(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="reduced", choices=["reduced", "paper"],
+def _add_preset(p: argparse.ArgumentParser, default: str | None = "reduced") -> None:
+    """``--preset``; ``default`` None where ``--env-kwargs`` may give it too (the command
+    takes it from there, refuses two different values, and defaults to reduced)."""
+    p.add_argument("--preset", default=default, choices=["reduced", "paper"],
                    help="resolution: reduced (default, for learning) or paper (reproduction)")
 
 
@@ -536,7 +580,7 @@ def _add_optimize(sub) -> None:
     oc.add_argument("--noise", action="store_true",
                     help="random start perturbation per evaluation, with pycma's noise "
                          "handling (default: fixed seed, deterministic)")
-    _add_preset(oc)
+    _add_preset(oc, default=None)
     oc.add_argument("--seed", type=int, default=1, help="random seed of the search (default 1)")
     oc.add_argument("--out", default="cmaes_run", help="output folder (default ./cmaes_run)")
     oc.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -591,7 +635,7 @@ def _add_rl(sub) -> None:
                     "total clipped to the force bound (agents/residual.py)")
     tr.add_argument("--residual-scale", type=float, default=1.0, help="force of a policy "
                     "action of 1 with --residual, in units of the force bound (default 1)")
-    _add_preset(tr)
+    _add_preset(tr, default=None)
     tr.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     tr.add_argument("--out", default="rl_run", help="output folder (default ./rl_run)")
     tr.add_argument("--json", action="store_true", help="quiet training, JSON summary")
@@ -643,29 +687,107 @@ def _os_error(exc: OSError) -> str:
     return str(exc) or type(exc).__name__
 
 
+INTERRUPT_GRACE_SECONDS = 2.0  # a repeated SIGINT/SIGTERM this soon after the first: ignored
+STOP_SIGNALS = ("SIGINT", "SIGTERM")  # both stop a command as Ctrl-C does
+
+
+class _StopSignals:
+    """main's handlers of SIGINT and SIGTERM while a command runs. The first of either raises
+    KeyboardInterrupt (the command saves what it has, as on Ctrl-C) and is recorded
+    (``signum``: main's exit status is 128 + it, 130 or 143); repeats within
+    ``INTERRUPT_GRACE_SECONDS`` of it, or once main prints its line (``quiet``), are ignored,
+    so that the first one's clean-up runs to its end (three Ctrl-C in a row stop the command
+    once); a later one interrupts the clean-up as well. A signal ignored when main starts
+    (nohup, a background job) stays ignored; outside the main thread nothing is installed."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.first_at = 0.0
+        self.quiet = False
+        self._saved: dict = {}
+
+    def install(self) -> None:
+        import signal
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for name in STOP_SIGNALS:
+            sig = getattr(signal, name, None)
+            if sig is None or signal.getsignal(sig) is signal.SIG_IGN:
+                continue
+            self._saved[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame) -> None:
+        import time
+
+        now = time.monotonic()
+        if self.signum is None:
+            self.signum, self.first_at = signum, now
+            raise KeyboardInterrupt
+        if self.quiet or now - self.first_at < INTERRUPT_GRACE_SECONDS:
+            return
+        raise KeyboardInterrupt
+
+    def status(self) -> int:
+        """The exit status of an interrupted command: 128 + the signal, 130 for a Ctrl-C that
+        came as a KeyboardInterrupt alone."""
+        import signal
+
+        return 128 + self.signum if self.signum is not None else 128 + signal.SIGINT
+
+    def restore(self, keep_ignoring: bool = False) -> None:
+        """The handlers from before ``install``; with ``keep_ignoring``, SIG_IGN instead (the
+        process is about to exit: a late Ctrl-C would print a traceback from the interpreter's
+        shut-down)."""
+        import signal
+
+        for sig, prev in self._saved.items():
+            signal.signal(sig, signal.SIG_IGN if keep_ignoring
+                          else signal.SIG_DFL if prev is None else prev)
+        self._saved = {}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Run the command of ``argv``; returns the exit status: 0, 2 for a refused input or an
-    unwritable output (one line on stderr, no traceback), 130 after Ctrl-C (what the command
-    finished is saved, and the line says where)."""
+    """Run the command of ``argv`` (None: ``sys.argv``, the console script); returns the exit
+    status: 0, 2 for a refused input or an unwritable output (one line on stderr, no
+    traceback), 130 after Ctrl-C and 143 after SIGTERM (the same: what the command finished
+    is saved, and the line says where; see ``_StopSignals``). With ``--json``, stdout holds
+    the JSON object only: whatever else the command prints goes to stderr. After an
+    interruption of the console script (``argv`` None) SIGINT and SIGTERM stay ignored
+    until the process exits; a call with an ``argv`` list gets its old handlers back."""
+    import contextlib
+
     from solvers.io import is_interrupt
 
+    global _json_stdout
     args = build_parser().parse_args(argv)
+    stop, saved_json, interrupted = _StopSignals(), _json_stdout, False
+    stop.install()
     try:
-        try:
-            return int(args.func(args) or 0)
-        except SystemError as exc:  # Ctrl-C inside a numba kernel comes back as a SystemError
-            if is_interrupt(exc):
-                raise KeyboardInterrupt from exc
-            raise
+        with contextlib.ExitStack() as quiet_stdout:
+            if getattr(args, "json", False):
+                _json_stdout = sys.stdout
+                quiet_stdout.enter_context(contextlib.redirect_stdout(sys.stderr))
+            try:
+                return int(args.func(args) or 0)
+            except SystemError as exc:  # Ctrl-C inside a numba kernel: a SystemError
+                if is_interrupt(exc):
+                    raise KeyboardInterrupt from exc
+                raise
     except KeyboardInterrupt:
+        stop.quiet = interrupted = True
         print(f"\n{_interrupted(args)}", file=sys.stderr)
-        return 130
+        return stop.status()
     except (ValueError, KeyError) as exc:
         print(_one_line(f"micropump: error: {exc}"), file=sys.stderr)
         return 2
     except OSError as exc:  # a result in the way, an output folder below a file, read-only...
         print(_one_line(f"micropump: error: {_os_error(exc)}"), file=sys.stderr)
         return 2
+    finally:
+        _json_stdout = saved_json
+        stop.restore(keep_ignoring=interrupted and argv is None)
 
 
 if __name__ == "__main__":

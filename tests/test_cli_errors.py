@@ -277,7 +277,7 @@ def test_reproduce_refuses_periods(n, tmp_path, capsys):
     ("--workers", "0", "--workers 0: must be a positive number of workers"),
     ("--env-kwargs", "[1]", "--env-kwargs [1]: must be a JSON object"),
     ("--x0", "missing.json", "--x0 missing.json: no such file"),
-    ("--env-kwargs", '{"bogus": 1}', "--env-kwargs {'bogus': 1}: "),
+    ("--env-kwargs", '{"bogus": 1}', "--env-kwargs: 'bogus': not a parameter of "),
 ])
 def test_cmaes_refuses_option(opt, value, match, tmp_path, capsys):
     out = tmp_path / "c"
@@ -419,13 +419,22 @@ def test_reproduce_refuses_a_folder_with_a_report(name, tmp_path, capsys, monkey
         raise AssertionError("reproduce computed before refusing the folder")
 
     monkeypatch.setattr(rep, "peristaltic_case", never)
+    from solvers.io import run_folder
+
     out = tmp_path / "rep"
-    out.mkdir()
-    (out / name).write_bytes(b"# the earlier report\n")
+    with run_folder(str(out), "reproduce", rep.MANIFEST):  # a reproduce run's folder
+        (out / name).write_bytes(b"# the earlier report\n")
     assert main(["reproduce", "--no-progress", "--out", str(out)]) == 2
     err = one_line_err(capsys)
     assert f"{str(out)!r} already holds a report ({name})" in err
     assert (out / name).read_bytes() == b"# the earlier report\n"
+    # the same file in a folder no run wrote: refused as the user's own
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / name).write_bytes(b"# my notes\n")
+    assert main(["reproduce", "--no-progress", "--out", str(mine)]) == 2
+    assert f"holds files that no micropump reproduce run wrote ({name})" in one_line_err(capsys)
+    assert sorted(os.listdir(mine)) == [name]
 
 
 # -- 5. a sweep with a bad point keeps the good ones -------------------------------------------
@@ -501,16 +510,22 @@ def test_lock_held_by_another_process(tmp_path, capsys):
 
 # -- 7. orphaned temporary files ------------------------------------------------------------------
 def test_orphaned_tmp_files_removed_by_the_next_run(tmp_path, capsys):
+    from agents.sweep import MANIFEST
+    from solvers.io import run_folder
+
     out = tmp_path / "sw"
-    out.mkdir()
-    (out / ".tmp-abc").write_bytes(b"half a file")
-    (out / "notes.txt").write_bytes(b"mine")
-    (out / "sub").mkdir()
-    (out / "sub" / ".tmp-deep").write_bytes(b"")
+    with run_folder(str(out), "sweep", MANIFEST):  # a sweep killed in its first write
+        (out / ".tmp-abc").write_bytes(b"half a file")
+        (out / ".tmp-dir").mkdir()
     assert main(["sweep", "--grid", "W3=4", "--out", str(out)]) == 0
-    assert not (out / ".tmp-abc").exists()
-    assert (out / "notes.txt").read_bytes() == b"mine"
-    assert (out / "sub" / ".tmp-deep").exists()  # only the folder itself is cleaned
+    assert not (out / ".tmp-abc").exists() and not (out / ".tmp-dir").exists()
+    # a .tmp- file in a folder that is not a run folder is the user's: refused, kept
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / ".tmp-abc").write_bytes(b"mine")
+    assert main(["sweep", "--grid", "W3=4", "--out", str(mine)]) == 2
+    assert "holds files that no micropump sweep run wrote (.tmp-abc)" in one_line_err(capsys)
+    assert (mine / ".tmp-abc").read_bytes() == b"mine"
 
 
 def test_clean_orphans_and_resume_clears_them(tmp_path, capsys):
@@ -523,8 +538,13 @@ def test_clean_orphans_and_resume_clears_them(tmp_path, capsys):
     assert clean_orphans(str(d)) == [".tmp-1", ".tmp-2.png"]
     assert sorted(os.listdir(d)) == [".lock", "keep.json"]
     assert clean_orphans(str(tmp_path / "missing")) == []
-    # a resume into a folder a killed run left: the orphan goes before anything runs
-    (d / ".tmp-3").write_text("")
-    assert main(["optimize", "cmaes", "--budget", "4", "--resume", "--out", str(d)]) == 2
+    # a resume into the folder a killed run left: the orphan goes before anything runs
+    from agents.cmaes import CMAES_MANIFEST
+    from solvers.io import run_folder
+
+    run = tmp_path / "run"
+    with run_folder(str(run), "cmaes", CMAES_MANIFEST):
+        (run / ".tmp-3").write_text("")
+    assert main(["optimize", "cmaes", "--budget", "4", "--resume", "--out", str(run)]) == 2
     assert "no such file" in one_line_err(capsys)
-    assert not (d / ".tmp-3").exists() and (d / "keep.json").exists()
+    assert not (run / ".tmp-3").exists()

@@ -4,7 +4,13 @@ of the peristaltic drive amplitude P, and B pumps of one configuration in lockst
 
 from .base import Pump, shared_operators
 from .batch import BatchGearPump, BatchPeristalticPump, BatchPump
-from .calibration import cache_file, calibrate_P, calibration_key, load_or_calibrate_P
+from .calibration import (
+    CalibrationError,
+    cache_file,
+    calibrate_P,
+    calibration_key,
+    load_or_calibrate_P,
+)
 from .gear import GEAR_PRESETS, GearConfig, GearPump
 from .peristaltic import (
     HOLDS,
@@ -18,7 +24,8 @@ from .peristaltic import (
 from .thermal import thermal_energy_per_density, thermal_parameters
 
 __all__ = ["GEAR_PRESETS", "HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS",
-           "BatchGearPump", "BatchPeristalticPump", "BatchPump", "GearConfig", "GearPump",
+           "BatchGearPump", "BatchPeristalticPump", "BatchPump", "CalibrationError",
+           "GearConfig", "GearPump",
            "PeristalticConfig", "PeristalticPump", "Pump", "cache_file", "calibrate_P",
            "calibration_key", "load_or_calibrate_P", "shared_operators",
            "thermal_energy_per_density", "thermal_parameters", "unknown_case"]

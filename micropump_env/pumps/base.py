@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from solvers.fcm import FCMSimulation, Particles
-from solvers.sem import ExtrudedMesh, Operators, check_order
+from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 from solvers.sem.thermal_flow import ThermalFlow
 
 _OPERATORS: dict = {}
@@ -134,6 +134,14 @@ def thermal_energy(kT: float, peclet: float | None, force: float, a: float) -> f
     return float(force * a / peclet) if peclet is not None else float(kT)
 
 
+def steps_advice(steps_per_period: int, cfl: float, cfl_max: float) -> str:
+    """What a CFL failure means for a pump's parameters: the ``steps_per_period`` (which sets
+    dt = period / steps_per_period) that would have passed the failed step."""
+    need = int(np.ceil(steps_per_period * cfl / cfl_max))
+    return (f" (steps_per_period={steps_per_period} sets dt here; steps_per_period >= {need} "
+            "would pass this step)")
+
+
 class Pump:
     """Base of the pumps. Subclasses set ``cfg``, ``ops``, ``dt``, ``steps_per_period`` and
     ``omega``, build ``particles`` and ``sim`` in ``reset``, and may hook ``_before_step`` /
@@ -203,11 +211,18 @@ class Pump:
         pass
 
     def advance(self, n_steps: int) -> np.ndarray:
-        """Advance ``n_steps`` fluid steps; returns the Q samples (um^3/s) of these steps."""
+        """Advance ``n_steps`` fluid steps; returns the Q samples (um^3/s) of these steps. A
+        step past the CFL limit raises ``CFLError`` naming the ``steps_per_period`` that
+        would pass it."""
         out = np.empty(int(n_steps))
         for k in range(int(n_steps)):
             self._before_step()
-            self.sim.step()
+            try:
+                self.sim.step()
+            except CFLError as exc:
+                ns = self.sim.ns
+                raise CFLError(f"{exc}{steps_advice(self.steps_per_period, ns.cfl, ns.cfl_max)}"
+                               ) from None
             out[k] = self.sim.ns.flux()
             self.t_hist.append(self.t)
             self.Q_hist.append(out[k])

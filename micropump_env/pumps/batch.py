@@ -13,6 +13,7 @@ from solvers.fcm.batched import BatchFCMSimulation
 from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
 from solvers.sem.thermal_flow import BatchThermalFlow, batch_fluid_stepper
 
+from .base import steps_advice
 from .gear import GearConfig, GearPump
 from .peristaltic import PeristalticConfig, PeristalticPump
 
@@ -87,6 +88,9 @@ class BatchPump:
             new = bad & (failed_at < 0)
             for b in np.nonzero(new)[0]:
                 reasons[b] = self.sim.reasons[b]
+                if reasons[b].startswith("CFLError"):
+                    reasons[b] += steps_advice(self.single.steps_per_period,
+                                               self.ns.cfl[b], self.ns.cfl_max)
             failed_at[new] = k
             self._after_step()
             if bad.any():  # keep failed pumps finite until their owner resets them

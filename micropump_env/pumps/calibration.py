@@ -67,6 +67,10 @@ def calibration_key(cfg) -> str:
 LOCK_TIMEOUT_S = 60.0  # seconds to wait for the cache lock before keeping a result in memory
 
 
+class CalibrationError(ValueError):
+    """No drive amplitude P gives the target amplitude: every one tried failed."""
+
+
 class CalibrationCacheWarning(UserWarning):
     """The calibration cache was damaged (moved aside and rebuilt, or an entry recalibrated), or
     cannot be read or written (calibrations are kept in memory for this process)."""
@@ -220,7 +224,10 @@ def calibrate_P(cfg, make_pump: Callable, periods: float | None = None,
         if P >= P_fail:
             P = 0.5 * (hist[-1][0] + P_fail)
     if not hist:
-        raise RuntimeError(f"calibrate_P: case {cfg.case}: no drive amplitude ran stably")
+        raise CalibrationError(
+            f"A={cfg.A:g}: case {cfg.case}: no drive amplitude P ran stably toward this target "
+            f"amplitude ({iterations + 3} tries, the weakest P={P_fail:.4g} failed by the CFL "
+            "limit); choose a smaller A or more steps_per_period, or give P")
     P_best, amp_best = min(hist, key=lambda h: abs(h[1] - cfg.A))
     return {"P": float(P_best), "amplitude": float(amp_best), "history": hist}
 

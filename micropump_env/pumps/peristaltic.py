@@ -123,6 +123,11 @@ class PeristalticConfig:
                            ("A", "the target amplitude")):
             setattr(out, name, check_real(name, getattr(out, name), what, 0, strict=True,
                                           unit="um"))
+        room = out.W2 / 2 - out.a  # the centre's reach before the particle touches a wall
+        if out.A > room:
+            raise ValueError(f"A={out.A:g}: the target amplitude must be at most W2/2 - a = "
+                             f"{room:g} um (a particle of radius {out.a:g} swinging by more "
+                             f"would pass the walls of the {out.W2:g} um channel)")
         out.P = check_real("P", self.P, "the drive amplitude", 0, strict=True, unit="um^4/s^2",
                            none_means="to calibrate it")
         out.n_particles = check_int("n_particles", self.n_particles, 1, "the particle count")

@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from solvers.io import (
-    exclusive_folder,
+    run_folder,
     save_figure_atomic,
     user_interrupts,
     write_atomic,
@@ -24,6 +24,9 @@ WIDTHS = (4.0, 6.0, 8.0, 12.0, 16.0, 20.0)
 REPORT = "report.md"
 RESULTS = "results.json"
 PARTIAL = "partial.json"  # the studies an interrupted run finished
+# what a run writes into its folder (solvers.io.run_folder)
+MANIFEST = (REPORT, RESULTS, PARTIAL, "fig5_Q_case_V.png", "fig7_width.png", "fig9_gear.png",
+            "peristaltic_caseII.vtk", "gear.vtk")
 
 
 def peristaltic_case(case: str, preset: str, periods: int = 4, **over) -> tuple[object, dict]:
@@ -59,8 +62,9 @@ def reproduce(preset: str = "reduced", out: str = "reproduce", vtk: bool = False
               progress: bool = True, widths: tuple = WIDTHS, periods: int = 4) -> dict:
     """Run every study at ``preset`` and write ``report.md``, its figures, ``results.json`` and
     (with ``vtk``) the final flow fields of case II and of the gear pump into ``out``, which it
-    holds locked (``solvers.io.exclusive_folder``). Refuses, before computing anything, bad
-    arguments and a folder that already holds a report. On Ctrl-C the studies finished so far
+    holds locked (``solvers.io.run_folder``). Refuses, before computing anything, bad
+    arguments, a folder with files of its own and a folder that already holds a report (an
+    interrupted run's ``partial.json`` is started over). On Ctrl-C the studies finished so far
     go to ``partial.json`` before the KeyboardInterrupt goes on."""
     periods = check_periods(periods)
     if preset not in PRESETS:
@@ -68,11 +72,7 @@ def reproduce(preset: str = "reduced", out: str = "reproduce", vtk: bool = False
     widths = tuple(float(w) for w in widths)
     if not widths or not all(np.isfinite(w) and w > 0 for w in widths):
         raise ValueError(f"widths={widths!r}: need positive x3 widths")
-    with exclusive_folder(out):
-        held = [f for f in (REPORT, RESULTS) if os.path.exists(os.path.join(out, f))]
-        if held:
-            raise FileExistsError(f"{out!r} already holds a report ({', '.join(held)}): "
-                                  "choose another --out")
+    with run_folder(out, "reproduce", MANIFEST, what="report", may_replace=(PARTIAL,)):
         res: dict = {"preset": preset, "table2": []}
         try:
             with user_interrupts():

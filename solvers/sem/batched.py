@@ -23,8 +23,9 @@ import numpy as np
 
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
+from .memory import check_memory
 from .mesh import ExtrudedMesh
-from .navier_stokes import BDF, operators_for, set_stepper_parameters
+from .navier_stokes import BDF, cfl_message, operators_for, set_stepper_parameters
 from .operators import Operators
 from .stokes import StokesSolver
 
@@ -60,6 +61,12 @@ class BatchNavierStokes:
         if int(threads) != threads or threads < 1:
             raise ValueError(f"threads={threads!r}: must be an integer >= 1")
         set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
+        m2, mz = self.ops.mesh.mesh2d, self.ops.mesh.meshz
+        K = (m2.Kx, m2.Ky, mz.K)
+        check_memory(K, self.ops.N, batch=int(batch), parts=("flows",),  # before the fields
+                     what=f"{int(batch)} flows on the mesh {K[0]} x {K[1]} x {K[2]} elements, "
+                          f"N={self.ops.N}",
+                     lower="lower the batch (num_envs, workers) or the element counts or N")
         self.threads, self.B = int(threads), int(batch)
         self.kT = check_kT(kT)
         if rngs is not None and len(rngs) != self.B:
@@ -156,10 +163,8 @@ class BatchNavierStokes:
         if self.convection:
             self.cfl = cfl
             over = cfl > self.cfl_max
-            self._fail(over, lambda i: (
-                f"CFLError: dt={self.dt:.4g} exceeds the convective stability limit at step "
-                f"{self.nstep[i] + 1} (t={self.t[i]:.4g}): CFL={self.cfl[i]:.3g} > cfl_max="
-                f"{self.cfl_max}; use dt <= {self.dt * self.cfl_max / self.cfl[i]:.3g}"))
+            self._fail(over, lambda i: "CFLError: " + cfl_message(
+                self.dt, self.nstep[i] + 1, self.t[i], self.cfl[i], self.cfl_max))
             bad |= over
             self._n_prev = n_new
         if self.scheme != "quasi_steady":

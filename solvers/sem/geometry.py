@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .memory import check_memory
 from .mesh import ExtrudedMesh, Mesh1D, graded_breakpoints, structured_mesh2d
 from .quadrature import check_order, element_basis
 
@@ -90,7 +91,19 @@ def lobed_mesh(L1: float = 19.0, W2: float = 6.0, W3: float = 4.0,
     N = check_order(N)
     cav = _cavity_list(cavities, W2, L1, x0)
     arcs = [(c.xc - _half(c, side, W2), c.xc + _half(c, side, W2), c) for c, side in cav]
+    # before anything of the mesh's size is allocated: a lower bound of the column count (the
+    # channel outside the lobes in columns of at most h1, and one lobe's columns), then the
+    # exact count
+    lower = "raise h1, or lower lobe_columns, layers, layers_x3 or the polynomial order N"
+    least = max(1, int((L1 - sum(hi - lo for lo, hi, _ in arcs)) / h1)) + (
+        int(lobe_columns) if arcs else 0)
+    check_memory((least, int(layers), int(layers_x3)), N, curved=True, lower=lower,
+                 what=f"lobed mesh of at least {least} x {int(layers)} x {int(layers_x3)} "
+                      f"elements (h1={h1:g}), N={N}")
     bx = _column_breakpoints(cav, arcs, W2, L1, x0, h1, int(lobe_columns))
+    check_memory((bx.size - 1, int(layers), int(layers_x3)), N, curved=True, lower=lower,
+                 what=f"lobed mesh {bx.size - 1} x {int(layers)} x {int(layers_x3)} elements, "
+                      f"N={N}")
     x1n = _column_nodes(bx, arcs, N)
     eta = np.linspace(0.0, 1.0, int(layers) + 1)
     m2 = structured_mesh2d(bx, eta, N, lambda x: _wall(x, -1, W2, cav),

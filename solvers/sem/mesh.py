@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .memory import check_memory
 from .quadrature import check_order, element_basis
 
 
@@ -209,6 +210,14 @@ class Mesh2D:
         return np.minimum(dx_r.reshape(self.E, -1).min(1), dx_s.reshape(self.E, -1).min(1))
 
 
+def is_tensor_product(m2: Mesh2D) -> bool:
+    """True when the x1-x2 mesh is a tensor product of 1D meshes (straight element columns and
+    rows: x1 constant along every node column, x2 along every node row, as in a box), the
+    meshes whose every solver is a full fast diagonalisation."""
+    return bool(np.allclose(m2.X, m2.X[:, :1], rtol=0, atol=1e-13)
+                and np.allclose(m2.Y, m2.Y[:1, :], rtol=0, atol=1e-13))
+
+
 def structured_mesh2d(bx: np.ndarray, eta: np.ndarray, N: int,
                       y_lo: Callable[[np.ndarray], np.ndarray],
                       y_hi: Callable[[np.ndarray], np.ndarray],
@@ -254,6 +263,9 @@ class ExtrudedMesh:
         if self.mesh2d.N != self.meshz.N:
             raise ValueError(f"N mismatch: x1-x2 mesh has N={self.mesh2d.N}, x3 mesh "
                              f"N={self.meshz.N}")
+        # the 3D arrays (operators, fields) come later: refuse a mesh they would not fit
+        m2 = self.mesh2d
+        check_memory((m2.Kx, m2.Ky, self.meshz.K), self.N, curved=not is_tensor_product(m2))
 
     @property
     def N(self) -> int:
@@ -308,6 +320,10 @@ def box_mesh(lengths: Sequence[float] = (24.0, 6.0, 4.0),
     for i, K in enumerate(elements):
         if int(K) != K or K < 1:
             raise ValueError(f"elements[{i}]={K!r}: element counts must be integers >= 1")
+    if len(elements) == 3:  # before anything of the mesh's size is allocated
+        bp = [None] * 3 if breakpoints is None else list(breakpoints)
+        check_memory(tuple(int(elements[d]) if bp[d] is None else max(len(bp[d]) - 1, 1)
+                           for d in range(3)), N)
     if origin is None:
         origin = (0.0, -lengths[1] / 2, -lengths[2] / 2)
     bps = []

@@ -43,6 +43,14 @@ class CFLError(ValueError):
     """The time step exceeds the convective stability limit."""
 
 
+def cfl_message(dt: float, step: int, t: float, cfl: float, cfl_max: float) -> str:
+    """Why a step of ``dt`` failed the CFL check, and the longest step that would pass (in
+    the solver's own terms: a pump says which of its parameters sets dt)."""
+    return (f"dt={dt:.4g} exceeds the convective stability limit at step {step} "
+            f"(t={t:.4g}): CFL={cfl:.3g} > cfl_max={cfl_max}; a step of at most "
+            f"{dt * cfl_max / cfl:.3g} would pass")
+
+
 class SimulationBlowUpError(FloatingPointError):
     """The solution became non-finite."""
 
@@ -190,11 +198,8 @@ class NavierStokes:
         if self.convection:
             Nc, self.cfl = self.convective_load(self.u)
             if self.cfl > self.cfl_max:
-                dt_ok = self.dt * self.cfl_max / self.cfl
-                raise CFLError(
-                    f"dt={self.dt:.4g} exceeds the convective stability limit at step "
-                    f"{self.nstep + 1} (t={self.t:.4g}): CFL={self.cfl:.3g} > cfl_max="
-                    f"{self.cfl_max}; use dt <= {dt_ok:.3g}")
+                raise CFLError(cfl_message(self.dt, self.nstep + 1, self.t, self.cfl,
+                                           self.cfl_max))
             hist_n = [Nc] + self._n_hist[: k - 1]
             rhs = rhs + sum(e * h for e, h in zip(es, hist_n))
             self._n_hist = hist_n[: self.order - 1]

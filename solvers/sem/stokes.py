@@ -15,9 +15,11 @@ S p = -D H^-1 F, S = D H^-1 D^T. Two methods (``StokesSolver(method=...)``):
 - ``"pcg"``: Uzawa preconditioned conjugate gradients on S with the Cahouet-Chabard
   preconditioner nu Mp^-1 + h2 E^-1; the fallback when the dense factor exceeds the budget.
 
-``"auto"`` (the default) takes "direct" when 8 n_p^2 <= the budget (whatever the mesh), else
-"pcg". ``h2 = 0`` is the steady Stokes problem; ``h2 = b0 / dt`` the implicit Stokes step of a
-time stepper, free of splitting error.
+``"auto"`` (the default) takes "direct" when 8 n_p^2 <= the budget (whatever the mesh) and the
+factor with the work arrays of its build fits the memory available now
+(``check_direct_memory``, ``solvers.sem.memory``), else "pcg"; ``"direct"`` raises
+``MeshTooLargeError`` where it does not fit. ``h2 = 0`` is the steady Stokes problem;
+``h2 = b0 / dt`` the implicit Stokes step of a time stepper, free of splitting error.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import scipy.linalg as sla
 from scipy.linalg import blas
 
 from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
+from .memory import MeshTooLargeError, check_memory
 from .operators import Operators
 
 METHODS = ("auto", "direct", "pcg")
@@ -59,6 +62,18 @@ def direct_factor_bytes(ops: Operators) -> int:
     """Bytes of the dense Schur-complement factor of ``ops``' mesh: 8 n_p^2."""
     n = ops.shape_p[0] * ops.shape_p[1]
     return 8 * n * n
+
+
+def check_direct_memory(ops: Operators) -> int:
+    """``MeshTooLargeError`` unless the dense Schur factor of ``ops``' mesh and the work arrays
+    of its build (``solvers.sem.memory``, part ``"dense_stokes"``) fit the memory available
+    now; returns their estimate (bytes)."""
+    m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+    mesh = f"{m2.Kx} x {m2.Ky} x {mz.K} elements, N={ops.N}"
+    return check_memory((m2.Kx, m2.Ky, mz.K), ops.N, direct=True, parts=("dense_stokes",),
+                        what=f"the dense Stokes factor (n_p = {ops.shape_p[0] * ops.shape_p[1]:,}"
+                             f" pressure unknowns) of the mesh {mesh}",
+                        lower="use method='pcg', or lower the element counts or N")
 
 
 def clear_direct_cache() -> None:
@@ -188,6 +203,13 @@ class StokesSolver:
         self.method = "direct" if method == "direct" or (method == "auto" and need <= budget) \
             else "pcg"
         self.factor = None
+        if self.method == "direct" and (ops.key, self.nu, self.h2) not in _FACTORS:
+            try:
+                check_direct_memory(ops)
+            except MeshTooLargeError:
+                if method == "direct":
+                    raise
+                self.method = "pcg"  # auto: the iteration needs no dense factor
         if self.method == "direct":
             try:
                 self.factor = schur_factor(ops, nu, h2)

@@ -71,6 +71,10 @@ class ThermalFlow:
     def cfl(self) -> float:
         return self.det.cfl
 
+    @property
+    def cfl_max(self) -> float:
+        return self.det.cfl_max
+
     def step(self, body_force: np.ndarray | None = None, load: np.ndarray | None = None
              ) -> np.ndarray:
         """Advance both parts one step (the loads act on u_det); returns the total u."""
@@ -134,6 +138,10 @@ class BatchThermalFlow:
     @property
     def cfl(self) -> np.ndarray:
         return self.det.cfl
+
+    @property
+    def cfl_max(self) -> float:
+        return self.det.cfl_max
 
     def reset(self, which: np.ndarray | None = None) -> None:
         self.det.reset(which)
