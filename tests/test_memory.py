@@ -8,12 +8,14 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections import OrderedDict
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import micropump_env  # noqa: F401  (registers the environments)
+import solvers.sem.stokes as stokes_module
 from micropump_env.cli import main
 from solvers.sem import (
     BatchNavierStokes,
@@ -99,6 +101,10 @@ def test_batch_refuses_too_many_flows():
 
 
 def test_dense_stokes_factor_checked(monkeypatch):
+    # an empty factor cache of this test's own: a factor of this (mesh, nu, h2) cached by an
+    # earlier test (case V's pump: the reduced box, nu = 1000, h2 = 0) is reused without a
+    # check, as it allocates nothing; the other tests' cache is left as it was
+    monkeypatch.setattr(stokes_module, "_FACTORS", OrderedDict())
     ops = Operators(box_mesh())  # the reduced channel: n_p = 1944, a 30 MB factor
     monkeypatch.setenv(MEMORY_LIMIT_ENV, "20M")
     with pytest.raises(MeshTooLargeError, match=r"dense Stokes factor \(n_p = 1,944") as info:
@@ -106,6 +112,11 @@ def test_dense_stokes_factor_checked(monkeypatch):
     assert f"{MEMORY_LIMIT_ENV}=20M" in str(info.value)
     assert "method='pcg'" in str(info.value)
     assert StokesSolver(ops, 1000.0, 0.0).method == "pcg"  # auto: the iteration instead
+    # once built (here without the limit), the cached factor needs no new memory: not refused
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "off")
+    built = StokesSolver(ops, 1000.0, 0.0, method="direct").factor
+    monkeypatch.setenv(MEMORY_LIMIT_ENV, "20M")
+    assert StokesSolver(ops, 1000.0, 0.0, method="direct").factor is built
 
 
 # -- the limit and its override ----------------------------------------------------------------
@@ -148,23 +159,32 @@ def test_available_memory_and_terms():
 
 
 # -- (b) the estimate against the measured peak -------------------------------------------------
+# The peak is VmHWM of /proc/self/status (this process's own address space), reset after the
+# warm-up where the kernel allows it. Not ru_maxrss: Linux keeps it across execve, and a
+# subprocess starts as a (v)fork of the pytest process, so ru_maxrss was at least the test
+# process's own peak (1 GB and more after the earlier test files), not the probe's.
 PROBE = textwrap.dedent("""
-    import json, resource, sys
+    import json, sys
     from solvers.sem import NavierStokes, box_mesh, estimate_bytes
 
-    def rss():
+    def status(key):
         with open("/proc/self/status") as f:
-            return next(int(l.split()[1]) * 1024 for l in f if l.startswith("VmRSS:"))
+            return next(int(l.split()[1]) * 1024 for l in f if l.startswith(key + ":"))
 
     elements, N, scheme, nu = json.loads(sys.argv[1])
     # warm-up: the numba kernel and the libraries' first calls are not the mesh's memory
     NavierStokes(box_mesh((4.0, 2.0, 2.0), (2, 1, 1), 2), nu, 1e-3, forcing=(1.0, 0, 0),
                  scheme=scheme).run(2)
-    r0 = rss()
+    r0 = status("VmRSS")
+    try:  # reset VmHWM to the RSS now (Linux >= 4.0): the peak of the measured part only
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass  # VmHWM since the start: the warm-up's peak is about r0
     ns = NavierStokes(box_mesh((24.0, 6.0, 4.0), elements, N), nu, 1e-3, forcing=(1.0, 0, 0),
                       scheme=scheme)
     ns.run(3)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    peak = status("VmHWM")
     print(json.dumps({"measured": peak - r0,
                       "estimate": estimate_bytes(elements, N, scheme=scheme)}))
 """)
