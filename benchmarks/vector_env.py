@@ -174,7 +174,7 @@ def main() -> None:
     res["quasi_steady_step_ms"] = qs
     res["quasi_steady_direct_speedup"] = qs["pcg"] / qs["direct"]
     # the achieved rate of the batched fluid step (box mesh, B = 32)
-    from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
+    from solvers.sem import DEFAULT_THREADS, BatchNavierStokes
 
     ops = Operators(box_mesh((24.0, 6.0, 4.0), (12, 3, 2), 4))
     B = 32

@@ -158,9 +158,11 @@ class PumpEnv(gym.Env):
         power = np.empty(self.n_sub)
         info: dict = {}
         terminated = False
+        substeps = 0
         for k in range(self.n_sub):
             try:
                 Q[k] = self.pump.advance(1)[0]
+                substeps += self.pump.substeps
             except FAILURES as exc:
                 terminated = True
                 info["reason"] = f"{type(exc).__name__}: {exc}"
@@ -183,7 +185,7 @@ class PumpEnv(gym.Env):
         info.setdefault("reason", "")
         info.update({"t": self.pump.t, "Q": Q_all, "power": Pm, "flux_term": flux_term,
                      "power_term": power_term, "positions": self.pump.particles.Y.copy(),
-                     "clipped_actions": self.clipped_actions})
+                     "clipped_actions": self.clipped_actions, "substeps": substeps})
         return self._obs(), float(reward), terminated, False, info
 
     # -- snapshots --------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from solvers.sem.batched import DEFAULT_THREADS
+from solvers.sem import DEFAULT_THREADS
 
 from .control import check_actions, observe, reward_terms
 from .env import START_JITTER
@@ -30,7 +30,7 @@ from .pumps.batch import BatchGearPump, BatchPeristalticPump, BatchPump
 from .randomize import check_randomize, draw
 
 INFO_KEYS = ("t", "Q", "power", "flux_term", "power_term", "positions", "clipped_actions",
-             "reason")
+             "substeps", "reason")
 
 
 class PumpVectorEnv(VectorEnv):
@@ -111,7 +111,7 @@ class PumpVectorEnv(VectorEnv):
         return {"t": np.zeros(B), "Q": np.full((B, self.n_sub), np.nan), "power": np.zeros(B),
                 "flux_term": np.zeros(B), "power_term": np.zeros(B),
                 "positions": np.zeros((B, n, 3)), "clipped_actions": np.zeros(B, np.int64),
-                "reason": np.full(B, "", dtype=object)}
+                "substeps": np.zeros(B, np.int64), "reason": np.full(B, "", dtype=object)}
 
     @staticmethod
     def _with_masks(info: dict, masks: dict) -> dict:
@@ -187,7 +187,8 @@ class PumpVectorEnv(VectorEnv):
         info = self._empty_info()
         info.update({"t": self.pump.t.copy(), "Q": Qv, "power": Pm, "flux_term": flux,
                      "power_term": pw, "positions": self.pump.sim.Y.copy(),
-                     "clipped_actions": self._clipped.copy()})
+                     "clipped_actions": self._clipped.copy(),
+                     "substeps": self.pump.substeps.copy()})
         for b in np.nonzero(terminated)[0]:
             info["reason"][b] = reasons[b] or ""
         stepped = ~restarting

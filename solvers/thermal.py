@@ -22,8 +22,7 @@ import scipy.linalg as sla
 from scipy import stats
 
 from .fcm import FCM, BatchFCMSimulation, FCMSimulation, Particles
-from .sem import BatchNavierStokes, NavierStokes, Operators, StokesSolver, box_mesh
-from .sem.navier_stokes import BDF
+from .sem import BatchNavierStokes, NavierStokes, Operators, StokesSolver, bdf_ext, box_mesh
 
 # problem sizes of the checks (small meshes; the figures they give are in docs/thermal.md)
 DUCT = {"lengths": (24.0, 6.0, 4.0), "elements": (12, 3, 2), "N": 4}  # the pump channel
@@ -164,10 +163,9 @@ def wall_uniformity(drift: bool = True, steps: int = 1300, batch: int = 24, seed
 def _ar2_variance(x: float, order: int) -> float:
     """Stationary variance / kT of one divergence-free mode (x = nu lambda dt) under BDF
     ``order`` with the random stress: exact for the discrete recurrence."""
-    b0, (c1, *rest), _ = BDF[order]
+    b0, c1, c2, _, _ = bdf_ext(order)
     if order == 1:
         return 1.0 / (1.0 + x / 2)
-    c2 = rest[0]
     d = b0 + x
     phi1, phi2 = c1 / d, c2 / d
     s2 = 2 * x / d**2  # variance of the scaled noise term / kT

@@ -35,11 +35,46 @@ def test_coupled_scheme_matches_projection(tg_ops):
     assert abs(_tg_error(tg_ops, 16, scheme="coupled") - _tg_error(tg_ops, 16)) < 1e-7
 
 
-def test_cfl_monitor_refuses_large_dt(tg_ops):
+def _tg_run(ops, dt, n, nu=0.1, cfl_max=0.5):
+    P = ops.pressure_points()
+    _, p0 = taylor_green(*P, 0.0, nu)
+    u0, _ = taylor_green(*ops.free_coordinates(), 0.0, nu)
+    ns = NavierStokes(ops, nu, dt, cfl_max=cfl_max)
+    ns.set_initial_condition(u0, p0 - np.sum(ops.mass_p * p0) / ops.mass_p.sum())
+    subs = []
+    for _ in range(n):
+        ns.step()
+        subs.append(ns.substeps)
+    ue, _ = taylor_green(*ops.free_coordinates(), dt * n, nu)
+    return ns, float(np.abs(ns.u - ue).max()), subs
+
+
+def test_a_step_past_the_cfl_limit_is_sub_stepped(tg_ops):
+    # dt = 0.5 has CFL 12 on this flow: 32 sub-steps of 1/64, the same arithmetic as 64
+    # uniform steps of 1/64 (up to the last bits), and the time levels kept exactly
+    ns, err, subs = _tg_run(tg_ops, 0.5, 2)
+    fine, err_fine, subs_fine = _tg_run(tg_ops, 1 / 64, 64)
+    assert subs == [32, 32] and set(subs_fine) == {1}
+    assert ns.t == 1.0 and ns.nstep == 2 and ns.cfl <= ns.cfl_max
+    assert np.abs(ns.u - fine.u).max() < 1e-12 and err == pytest.approx(err_fine, rel=1e-6)
+
+
+def test_sub_steps_shrink_and_grow_with_second_order(tg_ops):
+    # a decaying flow: fewer sub-steps as it slows (variable-step BDF2/EXT2 at every change)
+    _, e1, subs = _tg_run(tg_ops, 0.5, 4, nu=0.5, cfl_max=0.5)
+    _, e2, subs2 = _tg_run(tg_ops, 0.5, 4, nu=0.5, cfl_max=0.25)
+    assert subs[0] > subs[-1] > 1 and subs2[0] == 2 * subs[0]
+    assert 3.0 < e1 / e2 < 4.5  # halving every sub-step: second order
+    _, e_uniform, _ = _tg_run(tg_ops, 2.0 / 32, 32, nu=0.5, cfl_max=2.0)
+    assert e1 < 2.5 * e_uniform  # within ~2x of a uniform run as long as its longest step
+
+
+def test_cfl_beyond_the_finest_sub_step_fails(tg_ops):
     u0, _ = taylor_green(*tg_ops.free_coordinates(), 0.0, 0.1)
-    ns = NavierStokes(tg_ops, 0.1, 0.5)
+    ns = NavierStokes(tg_ops, 0.1, 1000.0)
     ns.set_initial_condition(u0)
-    with pytest.raises(CFLError, match="dt=0.5 exceeds the convective stability limit"):
+    with pytest.raises(CFLError, match="dt=1000 exceeds the convective stability limit .* "
+                                       "and 64 sub-steps would not"):
         ns.step()
 
 

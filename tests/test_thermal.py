@@ -233,8 +233,8 @@ def test_thermal_pump_snapshot_without_its_fluctuating_part_is_refused():
     pump = PeristalticPump(**CASE_II, peclet=100.0)
     pump.advance(2)
     state = pump.get_state()
-    del state["sim"]["fluid"]["thermal"]
+    state["sim"]["fluid"] = state["sim"]["fluid"].flow  # the deterministic part alone
     before = pump.sim.ns.u.copy()
-    with pytest.raises(ValueError, match="thermal"):
+    with pytest.raises(ValueError, match="must be a ThermalFlowState"):
         pump.set_state(state)
     assert np.array_equal(pump.sim.ns.u, before)  # nothing half-restored

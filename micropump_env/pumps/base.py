@@ -15,7 +15,6 @@ import numpy as np
 
 from solvers.fcm import FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
-from solvers.sem.thermal_flow import ThermalFlow
 
 _OPERATORS: dict = {}
 _SETTLED: dict = {}
@@ -212,13 +211,16 @@ class Pump:
 
     def advance(self, n_steps: int) -> np.ndarray:
         """Advance ``n_steps`` fluid steps; returns the Q samples (um^3/s) of these steps. A
-        step past the CFL limit raises ``CFLError`` naming the ``steps_per_period`` that
-        would pass it."""
+        step past the CFL limit is cut into sub-steps by the fluid (``substeps``: their count
+        over these steps); one that sub-steps cannot make pass raises ``CFLError`` naming the
+        ``steps_per_period`` that would."""
         out = np.empty(int(n_steps))
+        self.substeps = 0
         for k in range(int(n_steps)):
             self._before_step()
             try:
                 self.sim.step()
+                self.substeps += self.sim.ns.substeps
             except CFLError as exc:
                 ns = self.sim.ns
                 raise CFLError(f"{exc}{steps_advice(self.steps_per_period, ns.cfl, ns.cfl_max)}"
@@ -276,15 +278,9 @@ class Pump:
             raise foreign_snapshot(diff, "pump")
         sim = state["sim"]
         check_keys(sim, ("fluid", "particles", "V", "Omega", "E", "S", "V_prev"), "FCMSimulation")
-        check_keys(sim["fluid"], ("u", "p", "t", "nstep", "u_hist", "n_hist"), "NavierStokes")
-        if isinstance(self.sim.ns, ThermalFlow):  # linearized fluctuations: the second flow
-            check_keys(sim["fluid"], ("thermal",), "ThermalFlow")
-            check_keys(sim["fluid"]["thermal"], ("u", "p", "t", "nstep", "u_hist", "n_hist"),
-                       "NavierStokes")
+        self.sim.ns.check_state(sim["fluid"])  # the fluid's snapshot checks itself
         check_keys(sim["particles"], ("Y", "stations", "F_restore", "T_restore"), "Particles")
-        shapes = {"sim.fluid.u": (sim["fluid"]["u"], self.sim.ns.u),
-                  "sim.fluid.p": (sim["fluid"]["p"], self.sim.ns.p),
-                  "sim.particles.Y": (sim["particles"]["Y"], self.particles.Y)}
+        shapes = {"sim.particles.Y": (sim["particles"]["Y"], self.particles.Y)}
         for name, (theirs, ours) in shapes.items():
             if np.shape(theirs) != np.shape(ours):
                 raise ValueError(f"snapshot: {name} has shape {np.shape(theirs)}, this pump "

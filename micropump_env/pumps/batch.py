@@ -10,7 +10,7 @@ import numpy as np
 
 from solvers.fcm import ContactLaw, Particles
 from solvers.fcm.batched import BatchFCMSimulation
-from solvers.sem.batched import DEFAULT_THREADS, BatchNavierStokes
+from solvers.sem import DEFAULT_THREADS, BatchNavierStokes
 from solvers.sem.thermal_flow import BatchThermalFlow, batch_fluid_stepper
 
 from .base import steps_advice
@@ -74,15 +74,18 @@ class BatchPump:
     def advance(self, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
         """Advance every pump ``n_steps`` fluid steps. Returns the flux Q (n_steps, B) and
         power (n_steps, B) of each step, the step at which each pump failed (B,; -1 if it did
-        not) and the reasons (a list, None where none). A failed pump keeps running from rest
+        not) and the reasons (a list, None where none); ``substeps`` (B,): the fluid steps
+        taken, n_steps where none was cut. A failed pump keeps running from rest
         (its later samples are meaningless) until its owner resets it."""
         n = int(n_steps)
         Q, power = np.empty((n, self.B)), np.empty((n, self.B))
         failed_at = np.full(self.B, -1, dtype=np.int64)
         reasons: list = [None] * self.B
+        self.substeps = np.zeros(self.B, dtype=np.int64)
         for k in range(n):
             self._before_step()
             bad = self.sim.step()
+            self.substeps += self.ns.substeps
             Q[k] = self.ns.flux()
             power[k] = self.sim.power
             new = bad & (failed_at < 0)

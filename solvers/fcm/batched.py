@@ -15,8 +15,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..sem.batched import BatchNavierStokes
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
+from ..sem.navier_stokes import BatchNavierStokes
 from .coupling import RFD_DELTA
 from .envelopes import FCM, torque_dipole
 from .forces import Particles
@@ -94,7 +94,7 @@ class BatchFCMSimulation:
     def set_state_from_single(self, i: int, state: dict) -> None:
         """Continue simulation ``i`` from an ``FCMSimulation.get_state`` snapshot of the same
         configuration (its stresslets, not batched, are not taken)."""
-        self.ns.set_state_from_single(i, state["fluid"])
+        self.ns.set_state(i, state["fluid"])
         part = state["particles"]
         self.Y[i], self.stations[i] = part["Y"], part["stations"]
         self.F_restore[i], self.T_restore[i] = part["F_restore"], part["T_restore"]

@@ -1,42 +1,79 @@
-"""Time integration of the incompressible Navier-Stokes equations on an extruded PN-PN-2 mesh.
+"""Time integration of the incompressible Navier-Stokes equations on an extruded PN-PN-2 mesh,
+batch first: ``BatchNavierStokes`` advances B independent flows of one configuration (mesh,
+nu, dt, scheme) in lockstep, and ``NavierStokes`` is its B = 1 case.
 
     du/dt + (u . grad) u = -grad p + nu lap u + f,   div u = 0      (rho = 1, so mu = nu)
 
 Schemes (``scheme=``):
 
 - ``"projection"``: BDF2/EXT2, convection explicit, viscosity implicit, incremental pressure
-  projection (Nek5000 PLAN3 style): H u* = rhs + D^T p^n; E dp = -(b0/dt) D u*;
-  u = u* + (dt/b0) B^-1 D^T dp. Splitting error grows with nu dt / h^2.
+  projection (Nek5000 PLAN3 style): H u* = rhs + D^T p^n; E dp = -(b0/h) D u*;
+  u = u* + (h/b0) B^-1 D^T dp. Splitting error grows with nu h / dx^2.
 - ``"coupled"``: the same BDF2/EXT2 step but the Stokes part solved exactly (Uzawa-PCG), no
-  splitting error; use it when nu dt / h^2 >> 1.
+  splitting error; use it when nu h / dx^2 >> 1.
 - ``"quasi_steady"``: steady Stokes at every step (no inertia), for omega a^2 / nu << 1.
 
+Robust time stepping: a step of ``dt`` whose convective CFL number (from the velocity at its
+start, which the explicit convection uses) would pass ``cfl_max`` is cut into sub-steps of
+dt / 2^k, the longest that pass, for as long as the flow needs them, and the next step is
+nominal again; the time levels dt, 2 dt, ... are kept exactly. The variable-step BDF2/EXT2
+coefficients of the step ratio w = h / h_prev (``bdf_ext``) keep second order through every
+change; the sub-steps grow back at most by w = 2 from one step to the next (the variable-step
+BDF2 is zero-stable for w < 1 + sqrt 2), and never within a step, so that its end is met
+exactly (measured on Taylor-Green flow: the error is within about 2 times that of a uniform
+step as long as the longest sub-step taken, and falls 3.6 times when cfl_max halves).
+``substeps`` counts the sub-steps of the last step per flow; a flow that would need more than
+2^``MAX_SUBSTEP_LEVEL`` fails with a ``CFLError``. The decision of a flow depends on that flow
+alone: the same alone as in a batch.
+
 Body forces: a constant vector ``forcing`` (a uniform pressure gradient, um/s^2), plus at each
-step an optional field at the element GLL quadrature points (``body_force``) or an already
-assembled load (``load``, the integral of f against every velocity basis function): the hook the
-FCM particles use.
+step an optional field at the element GLL quadrature points (``body_force``, the single flow) or
+an already assembled load (``load``, the integral of f against every velocity basis function):
+the hook the FCM particles use. The load of a step acts over all its sub-steps.
 
 Thermal fluctuations (``kT`` > 0, the thermal energy per unit density, um^5/s^2): every step
-adds the random-stress load of fluctuating hydrodynamics (``solvers.sem.fluctuations``), with
-covariance (2 kT nu / dt) A, drawn from the generator ``rng``. With kT = 0 (the default) nothing
-is drawn and the step is the deterministic one.
+(sub-step) of length h adds the random-stress load of fluctuating hydrodynamics
+(``solvers.sem.fluctuations``), with covariance (2 kT nu / h) A, drawn from the flow's
+generator. With kT = 0 (the default) nothing is drawn and the step is the deterministic one.
+
+Failures: a flow that fails (non-finite load, a CFL limit that sub-stepping cannot meet, a
+non-finite result) is reported in the mask ``step`` returns, with its exception object in
+``failures`` (``NavierStokes.step`` raises it), and restarted from rest; the others go on.
+Every operator and factorized solve acts on the whole stack at once (the fast-diagonalisation
+products and the sparse products take all right-hand sides together, the convection kernel runs
+in parallel over the batch), so the fixed per-call cost of a small step is paid once for B
+flows.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
+from .memory import check_memory
 from .mesh import ExtrudedMesh
 from .operators import Operators
 from .quadrature import element_basis
 from .stokes import StokesSolver
 
-BDF = {1: (1.0, (1.0,), (1.0,)), 2: (1.5, (2.0, -0.5), (2.0, -1.0))}
 SCHEMES = ("projection", "coupled", "quasi_steady")
+MAX_SUBSTEP_LEVEL = 6  # a step is cut into at most 2^6 = 64 sub-steps before a flow fails
+DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (measured: 2 cores)
+_CONTROLLER = []
+
+
+def bdf_ext(order: int, w: float = 1.0) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, e1, e2) of the BDF/EXT step of ``order`` 1 or 2 after a step ratio
+    w = h / h_prev: (b0 u^{n+1} - b1 u^n - b2 u^{n-1}) / h = f^{n+1}, the explicit terms
+    extrapolated as e1 N^n + e2 N^{n-1}. w = 1: BDF2 (3/2, 2, -1/2), EXT2 (2, -1)."""
+    if order == 1:
+        return 1.0, 1.0, 0.0, 1.0, 0.0
+    return (1 + 2 * w) / (1 + w), 1 + w, -w * w / (1 + w), 1 + w, -w
 
 
 class CFLError(ValueError):
@@ -80,93 +117,156 @@ def _check_positive(name: str, value: float, unit: str) -> float:
     return float(value)
 
 
-def set_stepper_parameters(stepper, nu: float, dt: float, forcing: Sequence[float],
-                           scheme: str, order: int, convection: bool, cfl_max: float) -> None:
-    """Check the parameters of a time stepper (``NavierStokes``, ``BatchNavierStokes``) and set
-    them on it: ``nu``, ``dt``, ``forcing``, ``scheme``, ``order``, ``convection`` (never for
-    the quasi-steady scheme), ``cfl_max``, and ``dr_min`` (the closest GLL spacing, for the
-    CFL number, in reference coordinates)."""
-    stepper.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
-    stepper.dt = _check_positive("dt", dt, "time step, s")
-    if scheme not in SCHEMES:
-        raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
-    if order not in BDF:
-        raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
-    if not (0 < cfl_max <= 2.0):
-        raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
-    stepper.scheme, stepper.order = scheme, int(order)
-    stepper.convection = bool(convection) and scheme != "quasi_steady"
-    stepper.cfl_max = float(cfl_max)
-    stepper.forcing = np.asarray(forcing, dtype=float).reshape(3)
-    if not np.all(np.isfinite(stepper.forcing)):
-        raise ValueError("forcing: must be finite (um/s^2)")
-    z = element_basis(stepper.ops.N)["z"]
-    stepper.dr_min = float(z[1] - z[0])
+def _rows(idx: np.ndarray) -> slice | np.ndarray:
+    """The rows ``idx`` (sorted indices) as a slice where they are contiguous: views of the
+    batch arrays instead of copies."""
+    if idx.size and idx[-1] - idx[0] + 1 == idx.size:
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
-class NavierStokes:
-    """BDF/EXT time stepper. ``u`` is (3, n2, nz) on the free velocity nodes (um/s), ``p`` is
-    on the Gauss points (um^2/s^2, rho = 1)."""
+def _blas_controller():
+    """threadpoolctl's controller of the loaded BLAS libraries (made once)."""
+    if not _CONTROLLER:
+        from threadpoolctl import ThreadpoolController
 
-    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
+        _CONTROLLER.append(ThreadpoolController())
+    return _CONTROLLER[0]
+
+
+@dataclass
+class FlowState:
+    """A snapshot of one flow (copies), from which ``set_state`` continues identically (with
+    thermal noise: given the same generator state, which is not part of it). ``u_prev``,
+    ``n_prev``: the velocity and convective load of the step before (the BDF/EXT history,
+    ``n_hist`` of its levels held: 0 after a restart), ``h_prev`` that step's length (s)."""
+
+    u: np.ndarray
+    p: np.ndarray
+    t: float
+    nstep: int
+    u_prev: np.ndarray
+    n_prev: np.ndarray
+    n_hist: int
+    h_prev: float
+
+    def check(self, flows: BatchNavierStokes) -> None:
+        """ValueError naming the first entry that does not fit ``flows`` (shapes, values)."""
+        need = {"u": flows.u.shape[1:], "p": flows.p.shape[1:], "u_prev": flows.u.shape[1:],
+                "n_prev": flows.u.shape[1:]}
+        for name, shape in need.items():
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(f"snapshot: fluid {name} has shape "
+                                 f"{np.shape(getattr(self, name))}, this flow needs {shape}")
+        if not (0 <= int(self.n_hist) < flows.order and np.isfinite(self.t)
+                and int(self.nstep) >= 0 and self.h_prev >= 0):
+            raise ValueError(f"snapshot: fluid history (n_hist {self.n_hist}, t {self.t}, "
+                             f"nstep {self.nstep}, h_prev {self.h_prev}) is not of this flow")
+
+
+class BatchNavierStokes:
+    """B flows, BDF/EXT time stepping in lockstep (module docstring). ``u`` (B, 3, n2, nz) on
+    the free velocity nodes (um/s), ``p`` (B, np2, npz) on the Gauss points (um^2/s^2,
+    rho = 1); ``t`` (B,) s; ``substeps`` (B,) the sub-steps of each flow's last step."""
+
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int = 1,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5,
-                 kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
-        """``kT``: thermal energy per unit density (um^5/s^2), 0 for a deterministic flow;
-        ``rng``: the generator of the thermal noise (default: a fresh unseeded one)."""
-        self.ops = operators_for(mesh)
-        set_stepper_parameters(self, nu, dt, forcing, scheme, order, convection, cfl_max)
+                 threads: int = 1, kT: float = 0.0, rngs: list | None = None) -> None:
+        """``threads``: parts of the batch advanced in parallel (``DEFAULT_THREADS`` is the
+        machine's core count, at most 4); the results do not depend on it. ``kT``: thermal
+        energy per unit density (um^5/s^2; 0: deterministic), ``rngs``: one generator per flow
+        for its thermal noise (a list the owner may replace entries of; default fresh
+        unseeded ones)."""
+        self.ops = ops = operators_for(mesh)
+        if isinstance(batch, bool) or int(batch) != batch or batch < 1:
+            raise ValueError(f"batch={batch!r}: must be an integer >= 1 (flows)")
+        if int(threads) != threads or threads < 1:
+            raise ValueError(f"threads={threads!r}: must be an integer >= 1")
+        self.nu = _check_positive("nu", nu, "kinematic viscosity, um^2/s")
+        self.dt = _check_positive("dt", dt, "time step, s")
+        if scheme not in SCHEMES:
+            raise ValueError(f"scheme={scheme!r}: must be one of {SCHEMES}")
+        if order not in (1, 2):
+            raise ValueError(f"order={order!r}: BDF order must be 1 or 2")
+        if not (0 < cfl_max <= 2.0):
+            raise ValueError(f"cfl_max={cfl_max!r}: must be in (0, 2]")
+        self.scheme, self.order = scheme, int(order)
+        self.convection = bool(convection) and scheme != "quasi_steady"
+        self.cfl_max = float(cfl_max)
+        self.forcing = np.asarray(forcing, dtype=float).reshape(3)
+        if not np.all(np.isfinite(self.forcing)):
+            raise ValueError("forcing: must be finite (um/s^2)")
+        z = element_basis(ops.N)["z"]
+        self.dr_min = float(z[1] - z[0])  # the closest GLL spacing, for the CFL number
+        m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
+        K = (m2.Kx, m2.Ky, mz.K)
+        check_memory(K, ops.N, batch=int(batch), parts=("flows",),  # before the fields
+                     what=f"{int(batch)} flows on the mesh {K[0]} x {K[1]} x {K[2]} elements, "
+                          f"N={ops.N}",
+                     lower="lower the batch (num_envs, workers) or the element counts or N")
+        self.threads, self.B = int(threads), int(batch)
         self.kT = check_kT(kT)
-        self.rng = rng if rng is not None else (np.random.default_rng() if self.kT else None)
-        self.noise = stochastic_stress(self.ops) if self.kT else None
-        ops = self.ops
-        self.t = 0.0
-        self.nstep = 0
-        self.u = ops.zeros_u()
-        self.p = ops.zeros_p()
-        self._u_hist: list[np.ndarray] = []
-        self._n_hist: list[np.ndarray] = []
-        self.cfl = 0.0
+        if rngs is not None and len(rngs) != self.B:
+            raise ValueError(f"rngs: need one generator per flow ({self.B}), got {len(rngs)}")
+        self.rngs = rngs if rngs is not None else (
+            [np.random.default_rng() for _ in range(self.B)] if self.kT else None)
+        self.noise = stochastic_stress(ops) if self.kT else None
+        self._executor = None
+        B = self.B
+        self.u = np.zeros((B, 3, *ops.shape_u))
+        self.p = np.zeros((B, *ops.shape_p))
+        self.t = np.zeros(B)
+        self.nstep = np.zeros(B, dtype=np.int64)
+        self.cfl = np.zeros(B)
+        self.substeps = np.ones(B, dtype=np.int64)
+        self.failures: list[Exception | None] = [None] * B
+        self._u_prev = np.zeros_like(self.u)
+        self._n_prev = np.zeros_like(self.u)
+        self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
+        self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
 
+    @property
+    def reasons(self) -> list[str | None]:
+        """Why each flow failed in the last step: "ExceptionName: message", None if not."""
+        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
+
     # -- state ------------------------------------------------------------------------------
-    def set_initial_condition(self, u: np.ndarray, p: np.ndarray | None = None,
-                              t: float = 0.0) -> None:
-        """Start from velocity u (3, n2, nz) and pressure p; the BDF history restarts."""
-        u = np.asarray(u, dtype=float)
-        if u.shape != self.u.shape:
-            raise ValueError(f"u: shape {u.shape}, expected {self.u.shape}")
-        self.u = u.copy()
-        self.p = self.ops.zeros_p() if p is None else np.asarray(p, dtype=float).copy()
-        self.t = float(t)
-        self._u_hist, self._n_hist = [], []
+    def reset(self, which: np.ndarray | None = None) -> None:
+        """Restart the flows ``which`` (a boolean mask or indices; default all) from rest."""
+        idx = np.arange(self.B) if which is None else np.asarray(which)
+        for arr in (self.u, self.p, self._u_prev, self._n_prev):
+            arr[idx] = 0.0
+        self.t[idx] = 0.0
+        self.nstep[idx] = 0
+        self.cfl[idx] = 0.0
+        self._n_hist[idx] = 0
+        self._h_prev[idx] = 0.0
 
-    def get_state(self) -> dict:
-        """A snapshot (copies) from which ``set_state`` continues identically (with thermal
-        noise: given the same state of ``rng``, which is not part of it)."""
-        return {"u": self.u.copy(), "p": self.p.copy(), "t": self.t, "nstep": self.nstep,
-                "u_hist": [a.copy() for a in self._u_hist],
-                "n_hist": [a.copy() for a in self._n_hist]}
+    def get_state(self, i: int) -> FlowState:
+        """A snapshot (copies) of flow ``i``, from which ``set_state(i, ...)`` continues."""
+        return FlowState(self.u[i].copy(), self.p[i].copy(), float(self.t[i]),
+                         int(self.nstep[i]), self._u_prev[i].copy(), self._n_prev[i].copy(),
+                         int(self._n_hist[i]), float(self._h_prev[i]))
 
-    def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot."""
-        self.u, self.p = state["u"].copy(), state["p"].copy()
-        self.t, self.nstep = float(state["t"]), int(state["nstep"])
-        self._u_hist = [a.copy() for a in state["u_hist"]]
-        self._n_hist = [a.copy() for a in state["n_hist"]]
+    def check_state(self, state) -> None:
+        """ValueError unless ``state`` is a ``FlowState`` that fits these flows."""
+        if not isinstance(state, FlowState):
+            raise ValueError(f"snapshot: the fluid must be a FlowState (the get_state of a "
+                             f"flow), got {type(state).__name__}")
+        state.check(self)
 
-    # -- physics ----------------------------------------------------------------------------
-    def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, float]:
-        """Assembled -(u . grad) u and the CFL number (see ``cfl_number``)."""
-        Nc, smax = self.ops.convective_load(u)
-        return Nc, float(self.dt * smax / self.dr_min)
+    def set_state(self, i: int, state: FlowState) -> None:
+        """Continue flow ``i`` from a ``get_state`` snapshot (refused, ValueError, unless it
+        fits these flows)."""
+        self.check_state(state)
+        self.u[i], self.p[i] = state.u, state.p
+        self.t[i], self.nstep[i] = state.t, state.nstep
+        self._u_prev[i], self._n_prev[i] = state.u_prev, state.n_prev
+        self._n_hist[i], self._h_prev[i] = state.n_hist, state.h_prev
 
-    def cfl_number(self, u: np.ndarray | None = None) -> float:
-        """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points
-        (Nek5000's definition: reference coordinates, dr_min the closest GLL spacing)."""
-        _, speed = self.ops.advection_local(self.ops.to_local(self.u if u is None else u))
-        return float(self.dt * speed.max() / self.dr_min)
-
+    # -- stepping ---------------------------------------------------------------------------
     def _stokes_solver(self, h2: float) -> StokesSolver:
         s = self._stokes.get(h2)
         if s is None:
@@ -174,55 +274,257 @@ class NavierStokes:
             self._stokes[h2] = s
         return s
 
+    def _fail(self, bad: np.ndarray, error) -> None:
+        for i in np.nonzero(bad)[0]:
+            if self.failures[i] is None:
+                self.failures[i] = error(i)
+
+    def cfl_number(self, u: np.ndarray) -> np.ndarray:
+        """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points
+        of each flow of ``u`` (B, 3, n2, nz) (Nek5000's definition: reference coordinates,
+        dr_min the closest GLL spacing)."""
+        u = np.asarray(u, dtype=float).reshape(-1, *self.u.shape[1:])
+        return np.array([self.dt * self.ops.advection_local(self.ops.to_local(v))[1].max()
+                         / self.dr_min for v in u])
+
+    def step(self, load: np.ndarray | None = None) -> np.ndarray:
+        """Advance every flow one time step of ``dt`` (sub-stepped where the CFL limit asks)
+        with the assembled loads ``load`` (B, 3, n2, nz), acting at the new time level.
+        Returns the mask (B,) of flows that failed in this step (``failures`` says why); they
+        are restarted from rest. With ``threads`` > 1 the batch is split into that many
+        contiguous parts advanced in parallel threads (the products and kernels release the
+        interpreter lock)."""
+        ops, B = self.ops, self.B
+        self.failures = [None] * B
+        F = np.broadcast_to(ops.B[None] * self.forcing[:, None, None], self.u.shape)
+        if load is not None:
+            F = F + load
+        bad = ~np.isfinite(F).all(axis=(1, 2, 3))
+        self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
+                                             "NaN or infinite values"))
+        if bad.any():
+            F = np.where(bad[:, None, None, None], 0.0, F)
+        self.substeps = np.ones(B, dtype=np.int64)
+        if self.scheme == "quasi_steady":
+            if self.kT:
+                F = F + self.noise.sample(self.rngs, noise_scale(self.kT, self.nu, self.dt))
+            self.u, self.p = self._run_parts(np.arange(B), lambda idx: self._stokes_solver(
+                0.0).solve(np.ascontiguousarray(F[_rows(idx)]), p0=self.p[_rows(idx)]))
+        else:
+            bad |= self._march(F)
+        return self._finish(bad)
+
+    def _run_parts(self, idx: np.ndarray, fn) -> tuple:
+        """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
+        threads, BLAS single-threaded meanwhile), the results joined along the batch axis."""
+        parts = np.array_split(idx, min(self.threads, len(idx)))
+        if len(parts) == 1:
+            return fn(idx)
+        with _blas_controller().limit(limits=1, user_api="blas"):
+            results = list(self._pool().map(fn, parts))
+        return tuple(np.concatenate([r[k] for r in results]) for k in range(len(results[0])))
+
+    def _march(self, F: np.ndarray) -> np.ndarray:
+        """The step of the unsteady schemes: sub-steps of dt / 2^k until every flow has
+        advanced dt (module docstring), the parts of the batch in parallel threads; returns
+        the mask of flows the CFL limit failed."""
+        over = np.zeros(self.B, dtype=bool)
+        self._run_parts(np.arange(self.B), lambda idx: self._march_part(idx, F, over))
+        return over
+
+    def _march_part(self, idx: np.ndarray, F: np.ndarray, over: np.ndarray) -> tuple:
+        """``_march`` of the flows ``idx`` (only their rows of this object's arrays are
+        written)."""
+        ticks = 2 ** MAX_SUBSTEP_LEVEL  # the step in units of its finest sub-step
+        left = np.full(self.B, 0, dtype=np.int64)
+        left[idx] = ticks
+        t0 = self.t.copy()
+        floor_level = np.zeros(self.B, dtype=np.int64)
+        first = True
+        while True:
+            idx = np.nonzero(left > 0)[0]
+            if not idx.size:
+                return ()
+            Nc, smax = (self.ops.convective_load(self.u[idx]) if self.convection
+                        else (self._n_prev[idx], np.zeros(idx.size)))
+            cfl = self.dt * smax / self.dr_min  # of a whole step
+            level = np.maximum(np.ceil(np.log2(np.maximum(cfl / self.cfl_max, 1.0)) - 1e-12),
+                               0).astype(np.int64)
+            cut = level > MAX_SUBSTEP_LEVEL
+            if cut.any():
+                cfl_now = np.zeros(self.B)
+                cfl_now[idx] = cfl
+                over[idx[cut]] = True
+                left[idx[cut]] = 0
+                self._fail(over & (cfl_now > 0), lambda i, c=cfl_now: CFLError(
+                    cfl_message(self.dt, self.nstep[i] + 1, self.t[i], c[i], self.cfl_max)
+                    + f", and {ticks} sub-steps would not"))
+                keep = ~cut
+                idx, Nc, smax, level = idx[keep], Nc[keep], smax[keep], level[keep]
+                if not idx.size:
+                    return ()
+            # the longest dyadic step that passes, at most twice the last one (the variable-step
+            # BDF2 is zero-stable for ratios below 1 + sqrt 2), and within a step never longer
+            # than its first sub-step (so the step's end is met exactly)
+            if first:
+                held = self._n_hist[idx] > 0
+                h_last = np.where(held & (self._h_prev[idx] > 0), self._h_prev[idx], self.dt)
+                last = np.round(np.log2(self.dt / h_last)).astype(np.int64)
+                floor_level[idx] = np.where(held, np.maximum(level, last - 1), level)
+            level = np.maximum(level, floor_level[idx])
+            n = ticks >> level
+            h = self.dt * n / ticks
+            if first:
+                self.cfl[idx] = h * smax / self.dr_min
+                self.substeps[idx] = 0
+                first = False
+            self._advance(_rows(idx), F[_rows(idx)], h, Nc)
+            self.substeps[idx] += 1
+            left[idx] -= n
+            self.t[idx] = t0[idx] + self.dt * (ticks - left[idx]) / ticks
+
+    def _advance(self, idx: slice | np.ndarray, F: np.ndarray, h: np.ndarray, Nc: np.ndarray
+                 ) -> None:
+        """One sub-step of length ``h`` (s, per flow) of the flows ``idx`` (rows), their convective
+        loads ``Nc``: BDF2/EXT2 with the step ratio's coefficients (BDF1/EXT1 after a
+        restart)."""
+        ops = self.ops
+        if self.kT:
+            scale = np.sqrt(2.0 * self.kT * self.nu / h)
+            F = F + scale[:, None, None, None] * self.noise.sample(
+                [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)
+        second = (self.order == 2) & (self._n_hist[idx] > 0)
+        w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
+        coef = np.array([bdf_ext(2 if s else 1, float(r)) for s, r in zip(second, w)])
+        b0, b1, b2, e1, e2 = coef.T
+        x = (slice(None), None, None, None)
+        u, up = self.u[idx], self._u_prev[idx]
+        rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
+        if self.convection:
+            rhs = rhs + (e1[x] * Nc + e2[x] * self._n_prev[idx])
+        h2 = b0 / h
+        p = self.p[idx]
+        u_new = np.empty_like(u)
+        groups = np.unique(h2)  # one solver per BDF coefficient over step: a few at most
+        if self.scheme == "coupled":
+            p_new = np.empty_like(p)
+            for val in groups:
+                g = slice(None) if groups.size == 1 else h2 == val
+                u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g], p0=p[g])
+        else:
+            rhs = rhs + ops.divergence_T(p)
+            for val in groups:
+                g = slice(None) if groups.size == 1 else h2 == val
+                u_new[g] = helmholtz_solver(ops, self.nu, float(val)).solve(rhs[g])
+            dp = pressure_solver(ops).solve(-h2[:, None, None] * ops.divergence(u_new))
+            u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
+            p_new = p + dp
+        self._n_hist[idx] = np.minimum(self._n_hist[idx] + 1, self.order - 1)
+        self._h_prev[idx] = h
+        if isinstance(idx, slice) and idx == slice(0, self.B):  # the whole batch: rebind
+            self._u_prev, self.u, self.p = self.u, u_new, p_new
+            if self.convection:
+                self._n_prev = Nc
+            return
+        self._u_prev[idx] = u
+        if self.convection:
+            self._n_prev[idx] = Nc
+        self.u[idx], self.p[idx] = u_new, p_new
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=self.threads)
+        return self._executor
+
+    def _finish(self, bad: np.ndarray) -> np.ndarray:
+        self.nstep += 1
+        if self.scheme == "quasi_steady":
+            self.t += self.dt
+        blown = ~(np.isfinite(self.u).all(axis=(1, 2, 3)) & np.isfinite(self.p).all(axis=(1, 2)))
+        self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
+            f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
+            f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
+        bad = bad | blown
+        if bad.any():
+            self.reset(bad)
+        return bad
+
+    def flux(self) -> np.ndarray:
+        """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
+        return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
+
+
+class FlowView:
+    """One flow of a batched stepper ``flows`` (its B = 1 case) with the interface of a
+    single flow: ``u``, ``p``, ``t``, ``nstep``, ``cfl``, ``substeps`` of that flow, and
+    ``step`` raising the flow's failure instead of reporting it. What it does not define is
+    read from ``flows`` (``ops``, ``nu``, ``dt``, ``scheme``, ``kT``, ...)."""
+
+    flows: BatchNavierStokes
+
+    def __getattr__(self, name: str):
+        if name == "flows":
+            raise AttributeError(name)
+        return getattr(self.flows, name)
+
+    @property
+    def u(self) -> np.ndarray:
+        return self.flows.u[0]
+
+    @property
+    def p(self) -> np.ndarray:
+        return self.flows.p[0]
+
+    @property
+    def t(self) -> float:
+        return float(self.flows.t[0])
+
+    @property
+    def nstep(self) -> int:
+        return int(self.flows.nstep[0])
+
+    @property
+    def cfl(self) -> float:
+        return float(self.flows.cfl[0])
+
+    @property
+    def substeps(self) -> int:
+        return int(self.flows.substeps[0])
+
+    @property
+    def rng(self) -> np.random.Generator | None:
+        return None if self.flows.rngs is None else self.flows.rngs[0]
+
+    @rng.setter
+    def rng(self, value: np.random.Generator) -> None:
+        self.flows.rngs = [value]
+
+    def get_state(self):
+        """A snapshot (copies) from which ``set_state`` continues identically."""
+        return self.flows.get_state(0)
+
+    def check_state(self, state) -> None:
+        self.flows.check_state(state)
+
+    def set_state(self, state) -> None:
+        """Continue from a ``get_state`` snapshot (of this flow, or of a flow of a batch of
+        the same configuration)."""
+        self.flows.set_state(0, state)
+
     def step(self, body_force: np.ndarray | None = None, load: np.ndarray | None = None
              ) -> np.ndarray:
         """Advance one time step. ``body_force``: (3, E2, N+1, N+1, Kz, N+1) at the GLL points
-        (um/s^2), ``load``: assembled (3, n2, nz). Both act at the new time level."""
-        ops = self.ops
-        F = ops.B[None] * self.forcing[:, None, None]
+        (um/s^2), ``load``: assembled (3, n2, nz). Both act at the new time level. Raises the
+        failure (``CFLError``, ``SimulationBlowUpError``, ``ValueError``); the flow is then
+        back at rest."""
+        F = None if load is None else np.asarray(load, dtype=float)
         if body_force is not None:
-            F = F + ops.assemble(np.asarray(body_force, dtype=float))
-        if load is not None:
-            F = F + load
-        if not np.all(np.isfinite(F)):
-            raise ValueError(f"step {self.nstep + 1}: body force contains NaN or infinite values")
-        if self.kT:
-            F = F + self.noise.sample([self.rng], noise_scale(self.kT, self.nu, self.dt))[0]
-        if self.scheme == "quasi_steady":
-            self.u, self.p = self._stokes_solver(0.0).solve(F, p0=self.p)
-            return self._finish()
-        k = min(self.order, len(self._u_hist) + 1)
-        b0, bs, es = BDF[k]
-        hist_u = [self.u] + self._u_hist[: k - 1]
-        rhs = F + ops.B[None] * (sum(b * h for b, h in zip(bs, hist_u)) / self.dt)
-        if self.convection:
-            Nc, self.cfl = self.convective_load(self.u)
-            if self.cfl > self.cfl_max:
-                raise CFLError(cfl_message(self.dt, self.nstep + 1, self.t, self.cfl,
-                                           self.cfl_max))
-            hist_n = [Nc] + self._n_hist[: k - 1]
-            rhs = rhs + sum(e * h for e, h in zip(es, hist_n))
-            self._n_hist = hist_n[: self.order - 1]
-        self._u_hist = hist_u[: self.order - 1]
-        h2 = b0 / self.dt
-        if self.scheme == "coupled":
-            self.u, self.p = self._stokes_solver(h2).solve(rhs, p0=self.p)
-        else:
-            H = helmholtz_solver(ops, self.nu, h2)
-            E = pressure_solver(ops)
-            us = H.solve(rhs + ops.divergence_T(self.p))
-            dp = E.solve(-h2 * ops.divergence(us))
-            self.u = us + ops.divergence_T(dp) / (h2 * ops.B[None])
-            self.p = self.p + dp
-        return self._finish()
-
-    def _finish(self) -> np.ndarray:
-        self.nstep += 1
-        self.t += self.dt
-        if not (np.all(np.isfinite(self.u)) and np.all(np.isfinite(self.p))):
-            raise SimulationBlowUpError(
-                f"the flow blew up at step {self.nstep} (t={self.t:.4g}): non-finite velocity "
-                f"or pressure (last CFL {self.cfl:.3g}); reduce dt or the forcing")
+            bf = self.ops.assemble(np.asarray(body_force, dtype=float))
+            F = bf if F is None else F + bf
+        if self.flows.step(load=None if F is None else F[None])[0]:
+            raise self.flows.failures[0]
         return self.u
 
     def run(self, n_steps: int) -> np.ndarray:
@@ -232,7 +534,38 @@ class NavierStokes:
 
     def flux(self) -> float:
         """Q = (1/L1) int u1 dV (um^3/s)."""
-        return self.ops.flux_volume(self.u)
+        return float(self.flows.flux()[0])
+
+
+class NavierStokes(FlowView):
+    """One flow: ``BatchNavierStokes`` with B = 1 (``FlowView``). ``u`` is (3, n2, nz) on the
+    free velocity nodes (um/s), ``p`` is on the Gauss points (um^2/s^2, rho = 1)."""
+
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
+                 forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5,
+                 kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
+        """``kT``: thermal energy per unit density (um^5/s^2), 0 for a deterministic flow;
+        ``rng``: the generator of the thermal noise (default: a fresh unseeded one)."""
+        self.flows = BatchNavierStokes(mesh, nu, dt, 1, forcing, scheme, order, convection,
+                                       cfl_max, kT=kT, rngs=None if rng is None else [rng])
+
+    def set_initial_condition(self, u: np.ndarray, p: np.ndarray | None = None,
+                              t: float = 0.0) -> None:
+        """Start from velocity u (3, n2, nz) and pressure p; the BDF history restarts."""
+        u = np.asarray(u, dtype=float)
+        if u.shape != self.u.shape:
+            raise ValueError(f"u: shape {u.shape}, expected {self.u.shape}")
+        f = self.flows
+        f.reset([0])
+        f.u[0] = u
+        if p is not None:
+            f.p[0] = np.asarray(p, dtype=float)
+        f.t[0] = float(t)
+
+    def cfl_number(self, u: np.ndarray | None = None) -> float:
+        """The CFL number of a step of dt at velocity ``u`` (default the flow's)."""
+        return float(self.flows.cfl_number(self.u if u is None else u)[0])
 
 
 def solve_stokes(mesh: ExtrudedMesh | Operators, nu: float,

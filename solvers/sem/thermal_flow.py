@@ -23,86 +23,34 @@ noise or in the quasi-steady scheme, the split one otherwise. Both have the inte
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
-from .batched import BatchNavierStokes
 from .mesh import ExtrudedMesh
-from .navier_stokes import NavierStokes
+from .navier_stokes import BatchNavierStokes, FlowState, FlowView, NavierStokes
 from .operators import Operators
 
 
-class ThermalFlow:
-    """u = u_det + u_th for one flow (module docstring); ``u``, ``p`` the totals, ``cfl`` that
-    of u_det (the advecting velocity)."""
+@dataclass
+class ThermalFlowState:
+    """A snapshot of one flow u_det + u_th: the ``FlowState`` of each part."""
 
-    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
-                 forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
-                 order: int = 2, convection: bool = True, cfl_max: float = 0.5,
-                 kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
-        self.det = NavierStokes(mesh, nu, dt, forcing, scheme, order, convection, cfl_max)
-        self.th = NavierStokes(self.det.ops, nu, dt, (0.0, 0.0, 0.0), scheme, order, False,
-                               cfl_max, kT=kT, rng=rng)
-        self.ops, self.nu, self.dt = self.det.ops, self.det.nu, self.det.dt
-        self.scheme, self.kT = scheme, self.th.kT
-        self.u = self.det.u + self.th.u
+    flow: FlowState
+    thermal: FlowState
 
-    @property
-    def rng(self) -> np.random.Generator:
-        return self.th.rng
-
-    @rng.setter
-    def rng(self, value: np.random.Generator) -> None:
-        self.th.rng = value
-
-    @property
-    def p(self) -> np.ndarray:
-        return self.det.p + self.th.p
-
-    @property
-    def t(self) -> float:
-        return self.det.t
-
-    @property
-    def nstep(self) -> int:
-        return self.det.nstep
-
-    @property
-    def cfl(self) -> float:
-        return self.det.cfl
-
-    @property
-    def cfl_max(self) -> float:
-        return self.det.cfl_max
-
-    def step(self, body_force: np.ndarray | None = None, load: np.ndarray | None = None
-             ) -> np.ndarray:
-        """Advance both parts one step (the loads act on u_det); returns the total u."""
-        self.det.step(body_force=body_force, load=load)
-        self.th.step()
-        self.u = self.det.u + self.th.u
-        return self.u
-
-    def flux(self) -> float:
-        """Q = (1/L1) int u1 dV of the total velocity (um^3/s)."""
-        return self.ops.flux_volume(self.u)
-
-    def get_state(self) -> dict:
-        """The deterministic part's snapshot (the keys of ``NavierStokes.get_state``) with
-        the thermal part's under ``"thermal"``."""
-        return {**self.det.get_state(), "thermal": self.th.get_state()}
-
-    def set_state(self, state: dict) -> None:
-        self.det.set_state(state)
-        self.th.set_state(state["thermal"])
-        self.u = self.det.u + self.th.u
+    def check(self, flows: BatchThermalFlow) -> None:
+        self.flow.check(flows.det)
+        self.thermal.check(flows.th)
 
 
 class BatchThermalFlow:
-    """u = u_det + u_th for B flows in lockstep (``BatchNavierStokes`` twice); a flow fails
-    when its deterministic part does (or its thermal part blows up) and both restart."""
+    """u = u_det + u_th for B flows in lockstep (``BatchNavierStokes`` twice; module
+    docstring); ``u``, ``p`` the totals, ``cfl`` and ``substeps`` those of u_det (the advecting
+    velocity; u_th, not advected, never needs sub-steps). A flow fails when its deterministic
+    part does (or its thermal part blows up) and both restart."""
 
-    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int = 1,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5,
                  threads: int = 1, kT: float = 0.0, rngs: list | None = None) -> None:
@@ -113,7 +61,11 @@ class BatchThermalFlow:
         self.ops, self.nu, self.dt, self.B = self.det.ops, self.det.nu, self.det.dt, batch
         self.scheme, self.kT = scheme, self.th.kT
         self.u = self.det.u + self.th.u
-        self.reasons: list[str | None] = [None] * batch
+        self.failures: list[Exception | None] = [None] * batch
+
+    @property
+    def reasons(self) -> list[str | None]:
+        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
 
     @property
     def rngs(self) -> list:
@@ -143,17 +95,21 @@ class BatchThermalFlow:
     def cfl_max(self) -> float:
         return self.det.cfl_max
 
+    @property
+    def substeps(self) -> np.ndarray:
+        return self.det.substeps
+
     def reset(self, which: np.ndarray | None = None) -> None:
         self.det.reset(which)
         self.th.reset(which)
         self.u = self.det.u + self.th.u
 
     def step(self, load: np.ndarray | None = None) -> np.ndarray:
-        """Advance every flow; returns the mask of those that failed (``reasons``)."""
+        """Advance every flow; returns the mask of those that failed (``failures``)."""
         bad = self.det.step(load=load)
         bad_th = self.th.step()
-        self.reasons = [r if r is not None else rt
-                        for r, rt in zip(self.det.reasons, self.th.reasons)]
+        self.failures = [e if e is not None else et
+                         for e, et in zip(self.det.failures, self.th.failures)]
         either = bad | bad_th
         if either.any():
             self.det.reset(either)
@@ -165,19 +121,33 @@ class BatchThermalFlow:
         """Q of every flow's total velocity (B,), um^3/s."""
         return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
 
-    def get_state(self, i: int) -> dict:
-        return {**self.det.get_state(i), "thermal": self.th.get_state(i)}
+    def get_state(self, i: int) -> ThermalFlowState:
+        return ThermalFlowState(self.det.get_state(i), self.th.get_state(i))
 
-    def set_state(self, i: int, state: dict) -> None:
-        self.det.set_state(i, state)
-        self.th.set_state(i, state["thermal"])
+    def check_state(self, state) -> None:
+        """ValueError unless ``state`` is a ``ThermalFlowState`` that fits these flows."""
+        if not isinstance(state, ThermalFlowState):
+            raise ValueError(f"snapshot: the fluid must be a ThermalFlowState (the get_state "
+                             f"of a flow with linearized fluctuations), got "
+                             f"{type(state).__name__}")
+        state.check(self)
+
+    def set_state(self, i: int, state: ThermalFlowState) -> None:
+        self.check_state(state)
+        self.det.set_state(i, state.flow)
+        self.th.set_state(i, state.thermal)
         self.u[i] = self.det.u[i] + self.th.u[i]
 
-    def set_state_from_single(self, i: int, state: dict) -> None:
-        """Continue flow ``i`` from a ``ThermalFlow.get_state`` snapshot."""
-        self.det.set_state_from_single(i, state)
-        self.th.set_state_from_single(i, state["thermal"])
-        self.u[i] = self.det.u[i] + self.th.u[i]
+
+class ThermalFlow(FlowView):
+    """One flow u = u_det + u_th: ``BatchThermalFlow`` with B = 1 (``FlowView``)."""
+
+    def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
+                 forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
+                 order: int = 2, convection: bool = True, cfl_max: float = 0.5,
+                 kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
+        self.flows = BatchThermalFlow(mesh, nu, dt, 1, forcing, scheme, order, convection,
+                                      cfl_max, kT=kT, rngs=None if rng is None else [rng])
 
 
 def fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float,
