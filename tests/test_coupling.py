@@ -159,3 +159,30 @@ def test_fused_force_kernel_matches_reference_laws(channel):
     ref += _contact_law(law, dist, 1.0)[:, None] * nrm
     np.testing.assert_allclose(F, ref, rtol=1e-12, atol=1e-12)
     assert np.abs(F[:2, 0]).max() > 1.0  # the first pair is in contact
+
+
+def test_wall_free_periodic_box_in_a_batch():
+    # a triply periodic box has no walls (infinite wall distance): the batch moves its
+    # particles as the single simulation does, with a drive, and with thermal noise
+    from solvers.fcm import BatchFCMSimulation
+    from solvers.sem import BatchNavierStokes
+
+    ops = Operators(box_mesh((8.0, 8.0, 8.0), (2, 2, 2), 4, periodic=(True, True, True)))
+    push = np.array([[50.0, 0.0, 0.0]])
+    single = FCMSimulation(NavierStokes(ops, 1.0, 0.05, scheme="quasi_steady"),
+                           Particles(Y=[[4.0, 4.0, 4.0]], a=1.0, external=push),
+                           dipole="none")
+    single.run(3)
+    batch = BatchFCMSimulation(BatchNavierStokes(ops, 1.0, 0.05, 2, scheme="quasi_steady"),
+                               Particles(Y=[[4.0, 4.0, 4.0]], a=1.0), dipole="none",
+                               drive=lambda t, Y, V: np.broadcast_to(push, Y.shape))
+    assert not batch.run(3).any()
+    assert single.p.Y[0, 0] > 4.0 + 1e-3  # driven along x1
+    assert np.allclose(batch.Y, single.p.Y[None], rtol=0, atol=1e-12)
+    rngs = [np.random.default_rng(s) for s in (0, 1)]
+    noisy = BatchFCMSimulation(BatchNavierStokes(ops, 1.0, 0.05, 2, scheme="quasi_steady",
+                                                 kT=1.0, rngs=rngs),
+                               Particles(Y=[[4.0, 4.0, 4.0]], a=1.0), dipole="none",
+                               drive=lambda t, Y, V: np.broadcast_to(push, Y.shape))
+    assert not noisy.run(3).any()
+    assert np.all(np.isfinite(noisy.Y)) and not np.allclose(noisy.Y[0], noisy.Y[1])

@@ -201,19 +201,18 @@ def test_probe_thermal_flux_json_has_no_nan(tmp_path, capsys):
 
 
 def test_probe_thermal_flux_failed_samples_exit_nonzero(tmp_path, capsys):
-    # the probe: Pe 30, 2 seeds, 2 periods at the preset's 192 steps per period
+    # the probe was Pe 30 at 192 steps a period, which the fluid's sub-steps now
+    # carry through (tests/test_substeps.py); at Pe 0.3 the thermal velocity passes even 64
+    # sub-steps, a real failure: the study says so
     out = tmp_path / "f.json"
-    rc = main(["thermal", "flux", "--peclet", "30", "--seeds", "2", "--periods", "2",
+    rc = main(["thermal", "flux", "--peclet", "0.3", "--seeds", "2", "--periods", "2",
                "--json", "--out", str(out)])
     cap = capsys.readouterr()
     res = json.loads(cap.out)
-    failed = sum(r["failed"] for r in res["rows"])
-    if failed == 0:
-        pytest.skip("no episode failed with this build (the probe needs a failing one)")
-    assert rc == 2
+    assert rc == 2 and res["rows"][0]["failed"] == 2 and res["rows"][0]["mean"] is None
     err = cap.err.strip().splitlines()[-1]
-    assert err.startswith("micropump: error: Pe 30 wave: ") and "episodes failed" in err
-    assert json.loads(out.read_text())["rows"][0]["failed"] == failed
+    assert err.startswith("micropump: error: Pe 0.3 wave: 2 of 2 episodes failed (CFLError: ")
+    assert json.loads(out.read_text())["rows"][0]["failed"] == 2
 
 
 # -- lost files -----------------------------------------------------------------------------
@@ -297,8 +296,8 @@ def test_calibration_without_a_stable_drive_is_a_value_error():
     from micropump_env.pumps import CalibrationError, PeristalticConfig, PeristalticPump
     from micropump_env.pumps.calibration import calibrate_P
 
-    # eight fluid steps a period: each drive tried breaks the CFL limit
-    cfg = PeristalticConfig(case="II", steps_per_period=8, P=1.0)
+    # four fluid steps a period: each drive tried breaks the CFL limit, even sub-stepped
+    cfg = PeristalticConfig(case="II", steps_per_period=4, P=1.0)
     with pytest.raises(CalibrationError, match="no drive amplitude P ran stably"):
         calibrate_P(cfg, PeristalticPump, iterations=0)
     assert issubclass(CalibrationError, ValueError)
@@ -349,10 +348,11 @@ def test_probe_cfl_error_names_steps_per_period():
     from micropump_env.pumps import PeristalticConfig, PeristalticPump
     from solvers.sem import CFLError
 
-    pump = PeristalticPump(PeristalticConfig(case="II", steps_per_period=24, P=376.6))
+    # 8 steps a period: past even 64 sub-steps (24 a period now runs, sub-stepped)
+    pump = PeristalticPump(PeristalticConfig(case="II", steps_per_period=8, P=376.6))
     with pytest.raises(CFLError) as info:
         pump.run_periods(2)
     msg = str(info.value)
-    assert "use dt" not in msg
-    assert "steps_per_period=24 sets dt here; steps_per_period >= 53 would pass" in msg
+    assert "use dt" not in msg and "64 sub-steps would not" in msg
+    assert "steps_per_period=8 sets dt here; steps_per_period >= 548 would pass" in msg
 

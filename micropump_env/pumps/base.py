@@ -133,12 +133,15 @@ def thermal_energy(kT: float, peclet: float | None, force: float, a: float) -> f
     return float(force * a / peclet) if peclet is not None else float(kT)
 
 
-def steps_advice(steps_per_period: int, cfl: float, cfl_max: float) -> str:
-    """What a CFL failure means for a pump's parameters: the ``steps_per_period`` (which sets
-    dt = period / steps_per_period) that would have passed the failed step."""
-    need = int(np.ceil(steps_per_period * cfl / cfl_max))
-    return (f" (steps_per_period={steps_per_period} sets dt here; steps_per_period >= {need} "
-            "would pass this step)")
+def with_steps_advice(exc: CFLError, steps_per_period: int) -> CFLError:
+    """The CFL failure ``exc`` of a pump's fluid, its message completed with what it means for
+    the pump's parameters: the ``steps_per_period`` (which sets dt = period /
+    steps_per_period) that would have passed the failed step."""
+    if exc.cfl is None or not exc.cfl_max:
+        return exc
+    need = int(np.ceil(steps_per_period * exc.cfl / exc.cfl_max))
+    return CFLError(f"{exc} (steps_per_period={steps_per_period} sets dt here; "
+                    f"steps_per_period >= {need} would pass this step)", exc.cfl, exc.cfl_max)
 
 
 class Pump:
@@ -222,9 +225,7 @@ class Pump:
                 self.sim.step()
                 self.substeps += self.sim.ns.substeps
             except CFLError as exc:
-                ns = self.sim.ns
-                raise CFLError(f"{exc}{steps_advice(self.steps_per_period, ns.cfl, ns.cfl_max)}"
-                               ) from None
+                raise with_steps_advice(exc, self.steps_per_period) from None
             out[k] = self.sim.ns.flux()
             self.t_hist.append(self.t)
             self.Q_hist.append(out[k])

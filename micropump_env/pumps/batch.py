@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from solvers.fcm import ContactLaw, Particles
-from solvers.fcm.batched import BatchFCMSimulation
-from solvers.sem import DEFAULT_THREADS, BatchNavierStokes
+from solvers.fcm import BatchFCMSimulation, ContactLaw, Particles
+from solvers.sem import DEFAULT_THREADS, BatchNavierStokes, CFLError
 from solvers.sem.thermal_flow import BatchThermalFlow, batch_fluid_stepper
 
-from .base import steps_advice
+from .base import with_steps_advice
 from .gear import GearConfig, GearPump
 from .peristaltic import PeristalticConfig, PeristalticPump
 
@@ -65,7 +64,7 @@ class BatchPump:
         """Continue pump ``i`` from a ``get_state`` snapshot of the single pump's
         configuration (e.g. ``single.settled_state()``)."""
         self.single.check_state(state)
-        self.sim.set_state_from_single(i, state["sim"])
+        self.sim.set_state(i, state["sim"])
         self._set_extra(i, state["extra"])
 
     def _set_extra(self, i: int, extra: dict) -> None:
@@ -90,10 +89,10 @@ class BatchPump:
             power[k] = self.sim.power
             new = bad & (failed_at < 0)
             for b in np.nonzero(new)[0]:
-                reasons[b] = self.sim.reasons[b]
-                if reasons[b].startswith("CFLError"):
-                    reasons[b] += steps_advice(self.single.steps_per_period,
-                                               self.ns.cfl[b], self.ns.cfl_max)
+                exc = self.sim.failures[b]
+                if isinstance(exc, CFLError):
+                    exc = with_steps_advice(exc, self.single.steps_per_period)
+                reasons[b] = f"{type(exc).__name__}: {exc}"
             failed_at[new] = k
             self._after_step()
             if bad.any():  # keep failed pumps finite until their owner resets them

@@ -3,15 +3,14 @@ eqs. 3-9): Gaussian force monopoles and dipoles spread onto the quadrature point
 velocities averaged with the same quadrature.
 
 ``envelopes`` (spreading and averaging), ``forces`` (particle state, traps, contact, penalty),
-``coupling`` (the two-way coupled step), ``batched`` (B simulations in lockstep), ``kernels``
-(numba). Units: um, s, rho = 1.
+``coupling`` (the two-way coupled step of B simulations in lockstep, and its B = 1 case),
+``kernels`` (numba). Units: um, s, rho = 1.
 """
 
-from .batched import BATCH_DIPOLES, BatchFCMSimulation
-from .coupling import DIPOLES, FCMSimulation, StepTimings
+from .coupling import DIPOLES, BatchFCMSimulation, FCMSimulation, StepTimings
 from .envelopes import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, Envelopes, sigmas, torque_dipole
 from .forces import ContactLaw, ParticleError, Particles
 
-__all__ = ["BATCH_DIPOLES", "DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A",
+__all__ = ["DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A",
            "BatchFCMSimulation", "ContactLaw", "Envelopes", "FCMSimulation", "ParticleError",
            "Particles", "StepTimings", "sigmas", "torque_dipole"]

@@ -1,13 +1,15 @@
-"""Two-way coupling of FCM particles and the spectral-element flow: one call of ``step``
-advances fluid and particles by dt.
+"""Two-way coupling of FCM particles and the spectral-element flow, batch first:
+``BatchFCMSimulation`` advances B simulations of one configuration in lockstep over a
+``BatchNavierStokes`` (or ``BatchThermalFlow``), and ``FCMSimulation`` is its B = 1 case.
 
 Per step, at the particle configuration Y^n: the monopole forces (external + trap + contact +
 penalty restoring) and dipoles (torque part, and the stresslet found by iteration) are spread
-onto the mesh; the fluid advances (any ``NavierStokes`` scheme: BDF2/EXT2 projection, coupled, or
-quasi-steady Stokes for small omega a^2/nu); V, Omega, E are averaged from the new velocity; the
-stresslet iteration repeats the fluid step until |E| < tol |V|/a (a per-particle secant on the
-self-response, starting from Batchelor's S = (20/3) pi mu a^3 E); held particles update their
-restoring force and torque (the paper's eqs. 8-9); free particles move by AB2, dY/dt = V (eq. 7).
+onto the mesh; the fluid advances (any scheme: BDF2/EXT2 projection, coupled, or quasi-steady
+Stokes for small omega a^2/nu); V, Omega, E are averaged from the new velocity; the stresslet
+iteration repeats the fluid step of the simulations whose |E| >= tol |V|/a (masked re-steps: a
+per-particle secant on the self-response, starting from Batchelor's S = (20/3) pi mu a^3 E);
+held particles update their restoring force and torque (the paper's eqs. 8-9); free particles
+move by AB2, dY/dt = V (eq. 7).
 
 Brownian motion (the fluid's ``kT`` > 0): the fluid step carries the random stress
 (``solvers.sem.fluctuations``), so V = J u fluctuates with covariance (2 kT / dt) M, M = J S J^T
@@ -17,28 +19,36 @@ Delgado-Buscalioni, Griffith & Donev (J. Chem. Phys. 140, 134110, 2014), which s
 drift kT div M without extra solves: a random finite difference (RFD) adds the force pair
 +-(kT/delta) W (W standard normal, delta = ``RFD_DELTA`` a) spread at Y + delta W and at Y (the
 J S (div J^T) part), and the velocity is averaged at the midpoint Y + (dt/2) J(Y) u (the
-(grad J) S J^T part); Y^{n+1} = Y^n + dt J(Y^{n+1/2}) u. In the unsteady schemes the particles
-follow the interpolated fluctuating velocity (AB2, no drift term).
+(grad J) S J^T part); Y^{n+1} = Y^n + dt J(Y^{n+1/2}) u. Each simulation draws from its own
+generator (``ns.rngs[b]``: first its RFD direction, then the fluid's noise). In the unsteady
+schemes the particles follow the interpolated fluctuating velocity (AB2, no drift term).
+
+The particles of all B simulations go through single kernel calls (envelopes, traps and
+contacts, wall distances), spreading and averaging through batched matrix products. A
+simulation that fails (its flow fails, or a particle leaves the fluid) is reported in the mask
+``step`` returns, with its exception in ``failures``, and the others go on.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
-from ..sem.navier_stokes import NavierStokes
+from ..sem.navier_stokes import FlowView
 from .envelopes import FCM, torque_dipole
 from .forces import ParticleError, Particles
-from .kernels import pair_distances, plane_wall_distance, trap_and_contact
+from .kernels import pair_distances, plane_wall_distance, trap_and_contact_batch
 
 DIPOLES = ("none", "torque", "stresslet")
 # Random finite difference displacement, in particle radii: the drift's bias is O(delta), its
 # round-off O(eps / delta); 1e-4 keeps both below 1e-8 of the drift (Delong et al. use 1e-4 to
 # 1e-6 of the grid spacing)
 RFD_DELTA = 1e-4
+VELOCITY_FLOOR_FRACTION = 0.1  # stresslet tolerance scale: at least this of the fluid's speed
 
 
 @dataclass
@@ -54,248 +64,451 @@ class StepTimings:
     stresslet_iterations: int = 0
 
 
-class FCMSimulation:
-    """Fluid (``NavierStokes``) plus FCM ``Particles`` on its mesh."""
+class BatchFCMSimulation:
+    """B copies of the FCM particles ``template`` (radii, traps, holds and contact law shared;
+    positions, stations, trap stiffnesses, restoring forces and averages per copy) on the flows
+    of ``ns`` (B of them).
 
-    def __init__(self, ns: NavierStokes, particles: Particles, dipole: str = "stresslet",
+    ``drive``: the external force, a callable ``f(t, Y, V) -> (B, Np, 3)`` with t (B,) the new
+    time level (s), Y and V (B, Np, 3); ``None``: the template's ``external`` (an array, or a
+    callable of one copy ``f(t, Y, V) -> (Np, 3)``, then B = 1). ``torque`` the same for
+    external torques (the template's ``torque`` by default). ``dipole``: "none" (monopoles
+    only), "torque" (plus the antisymmetric dipole) or "stresslet" (plus the stresslet
+    iteration to |E| < stresslet_tol |V|/a, at most ``stresslet_maxiter`` re-steps).
+    ``thermal_drift``: with thermal noise in the quasi-steady scheme, the midpoint scheme with
+    the RFD drift (default); False moves the particles by Euler-Maruyama without the Ito drift
+    kT div M (wrong near walls: for demonstrations)."""
+
+    def __init__(self, ns, template: Particles, dipole: str = "torque",
+                 drive: Callable | None = None, torque: Callable | None = None,
                  stresslet_tol: float = 0.01, stresslet_maxiter: int = 8,
                  velocity_floor: float | None = None, thermal_drift: bool = True) -> None:
-        """``dipole``: "none" (monopoles only), "torque" (plus the antisymmetric dipole), or
-        "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a).
-        ``thermal_drift``: with thermal noise in the quasi-steady scheme, the midpoint scheme
-        with the RFD drift (default); False moves the particles by Euler-Maruyama without the
-        Ito drift kT div M (wrong near walls: for demonstrations)."""
         if dipole not in DIPOLES:
             raise ValueError(f"dipole={dipole!r}: must be one of {DIPOLES}")
         if ns.kT and dipole == "stresslet":
             raise ValueError("dipole='stresslet' with kT > 0: the stresslet iteration is not "
                              "implemented for thermal noise; use dipole 'torque' or 'none'")
-        self.ns, self.p = ns, particles
-        self.fcm = FCM(ns.ops)
-        self.mesh = ns.ops.mesh
-        self.dipole = dipole
+        self.ns, self.template, self.dipole = ns, template, dipole
+        B, n = ns.B, template.n
+        self.B, self.n = B, n
+        self.drive = drive if drive is not None else self._copy_law(template.external,
+                                                                    "external force")
+        self.torque = torque if torque is not None else self._copy_law(template.torque,
+                                                                       "external torque")
+        self.brownian = bool(ns.kT) and ns.scheme == "quasi_steady"
         self.thermal_drift = bool(thermal_drift)
         self.tol, self.maxiter = float(stresslet_tol), int(stresslet_maxiter)
-        self.mu = ns.nu  # rho = 1
-        n = particles.n
-        self.V = np.zeros((n, 3))
-        self.Omega = np.zeros((n, 3))
-        self.E = np.zeros((n, 3, 3))
-        self.S = np.zeros((n, 3, 3))
-        self._V_prev: np.ndarray | None = None
         self.velocity_floor = velocity_floor
+        self.fcm = FCM(ns.ops)
+        self.mesh = ns.ops.mesh
+        self.mu = ns.nu  # rho = 1
+        self.a = template.a
+        self._a_all = np.tile(template.a, B)
+        rep = lambda x: np.repeat(np.asarray(x, dtype=float)[None], B, axis=0)  # noqa: E731
+        self.Y, self.stations = rep(template.Y), rep(template.stations)
+        self.trap_k = rep(template.trap_k)  # (B, Np): each simulation's trap stiffness
+        self.F_restore, self.T_restore = rep(template.F_restore), rep(template.T_restore)
+        self.V, self.Omega = np.zeros((B, n, 3)), np.zeros((B, n, 3))
+        self.E, self.S = np.zeros((B, n, 3, 3)), np.zeros((B, n, 3, 3))
+        self._V_prev = np.zeros((B, n, 3))
+        self._first = np.ones(B, dtype=bool)  # no AB2 history yet
+        self.power = np.zeros(B)
+        self.last_forces = np.zeros((B, n, 3))
         m2 = self.mesh.mesh2d
-        self.period = (self.mesh.L1 if m2.periodic[0] else None,
-                       float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else None,
-                       self.mesh.meshz.length if self.mesh.meshz.periodic else None)
-        self._period_arr = np.array([L or 0.0 for L in self.period], dtype=float)
+        self.period = np.array([self.mesh.L1 if m2.periodic[0] else 0.0,
+                                float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else 0.0,
+                                self.mesh.meshz.length if self.mesh.meshz.periodic else 0.0])
+        self._lo = np.array([m2.X.min(), m2.Y.min(), self.mesh.meshz.breakpoints[0]])
         self._planes = None if is_lobed(self.mesh) else plane_walls(self.mesh)
         self._bonded = np.zeros((n, n), dtype=np.bool_)
-        for i, j in particles.bonded:
+        for i, j in template.bonded:
             self._bonded[i, j] = self._bonded[j, i] = True
-        self._lo = (float(m2.X.min()), float(m2.Y.min()), float(self.mesh.meshz.breakpoints[0]))
+        law = template.contact
+        self._law = (law is not None, float(law.F_c) if law else 0.0,
+                     float(law.xi) if law else 0.0)
+        self._held_any = bool(template.hold_mask.any() or template.hold_rotation.any())
+        self.failures: list[Exception | None] = [None] * B
         self.timings = StepTimings()
-        self.power = 0.0
-        self.last_forces = np.zeros((n, 3))
-        self._wall_cache = None
+        self._wall_cache: tuple | None = None
         self.check_configuration(at_setup=True)
 
-    # -- state ----------------------------------------------------------------------------
-    def get_state(self) -> dict:
-        """A snapshot (copies) of fluid, particles and the particle averages, from which
-        ``set_state`` continues identically (with thermal noise, given the same state of the
-        fluid's ``rng``, which is not part of it)."""
-        return {"fluid": self.ns.get_state(), "particles": self.p.get_state(),
-                "V": self.V.copy(), "Omega": self.Omega.copy(), "E": self.E.copy(),
-                "S": self.S.copy(),
-                "V_prev": None if self._V_prev is None else self._V_prev.copy()}
+    def _copy_law(self, src, name: str) -> Callable | None:
+        """A force law of the template (an (Np, 3) array, or a callable of one copy
+        ``f(t, Y, V) -> (Np, 3)``, then B = 1) as a law of the batch, refusing non-finite
+        values (ParticleError naming the particle)."""
+        if src is None:
+            return None
+        if callable(src) and self.B != 1:
+            raise ValueError(f"template {name}: a callable of one copy; give a batched law "
+                             "(drive=, torque=) for B > 1")
 
-    def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot of a simulation of the same configuration."""
-        self.ns.set_state(state["fluid"])
-        self.p.set_state(state["particles"])
-        self.V, self.Omega = state["V"].copy(), state["Omega"].copy()
-        self.E, self.S = state["E"].copy(), state["S"].copy()
-        self._V_prev = None if state["V_prev"] is None else state["V_prev"].copy()
+        def law(t, Y, V):
+            val = (np.asarray(src(float(t[0]), Y[0], V[0]), dtype=float)[None] if callable(src)
+                   else np.asarray(src, dtype=float))
+            val = np.broadcast_to(val, Y.shape)
+            if not np.isfinite(val).all():
+                b, k = (int(v[0]) for v in np.nonzero(~np.all(np.isfinite(val), axis=2)))
+                raise ParticleError(f"particle {k}: {name} {val[b, k]} is NaN or infinite at "
+                                    f"t={float(t[b]):.4g}")
+            return val
+
+        return law
+
+    @property
+    def reasons(self) -> list[str | None]:
+        """Why each simulation failed in the last step: "ExceptionName: message", or None."""
+        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
+
+    # -- state ----------------------------------------------------------------------------
+    def reset(self, which: np.ndarray, Y: np.ndarray, stations: np.ndarray) -> None:
+        """Restart the simulations ``which`` (indices) with particles at ``Y`` and trap
+        stations ``stations`` (len(which), Np, 3); their flows restart from rest."""
+        idx = np.asarray(which)
+        self.ns.reset(idx)
+        self.Y[idx], self.stations[idx] = Y, stations
+        for arr in (self.F_restore, self.T_restore, self.V, self.Omega, self.E, self.S,
+                    self._V_prev, self.last_forces):
+            arr[idx] = 0.0
+        self.power[idx] = 0.0
+        self._first[idx] = True
+
+    def get_state(self, i: int) -> dict:
+        """A snapshot (copies) of simulation ``i``: fluid (its ``FlowState``), particles,
+        averages; ``set_state`` continues from it identically, in this batch or another of the
+        same configuration (with thermal noise: given the same generator state)."""
+        return {"fluid": self.ns.get_state(i),
+                "particles": {"Y": self.Y[i].copy(), "stations": self.stations[i].copy(),
+                              "F_restore": self.F_restore[i].copy(),
+                              "T_restore": self.T_restore[i].copy()},
+                "V": self.V[i].copy(), "Omega": self.Omega[i].copy(), "E": self.E[i].copy(),
+                "S": self.S[i].copy(),
+                "V_prev": None if self._first[i] else self._V_prev[i].copy()}
+
+    def set_state(self, i: int, state: dict) -> None:
+        """Continue simulation ``i`` from a ``get_state`` snapshot."""
+        self.ns.set_state(i, state["fluid"])
+        part = state["particles"]
+        self.Y[i], self.stations[i] = part["Y"], part["stations"]
+        self.F_restore[i], self.T_restore[i] = part["F_restore"], part["T_restore"]
+        self.V[i], self.Omega[i], self.E[i] = state["V"], state["Omega"], state["E"]
+        self.S[i] = state["S"]
+        first = state["V_prev"] is None
+        self._V_prev[i] = 0.0 if first else state["V_prev"]
+        self._first[i] = first
         self._wall_cache = None
 
-    # -- configuration checks --------------------------------------------------------------
-    def _walls(self) -> tuple[np.ndarray, np.ndarray]:
-        # the check after a move and the contact forces of the next step see the same Y
-        Y = self.p.Y
-        if self._wall_cache is None or not np.array_equal(self._wall_cache[0], Y):
-            if self._planes is not None:  # box: plane walls only, numba
-                dist = plane_wall_distance(Y, *self._planes)
-            else:
-                dist = wall_distance(self.mesh, Y)
-            self._wall_cache = (Y.copy(), *dist)
-        return self._wall_cache[1], self._wall_cache[2]
+    # -- configuration ----------------------------------------------------------------------
+    def walls(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance of every particle centre to the nearest wall (B, Np; inf without walls)
+        and the inward normal (B, Np, 3). The check after a move and the contact forces of the
+        next step see the same Y: computed once for it (positions changed in place, e.g. by a
+        reset, are noticed)."""
+        cache = self._wall_cache
+        if cache is not None and np.array_equal(cache[0], self.Y):
+            return cache[1], cache[2]
+        Yf = self.Y.reshape(-1, 3)
+        if self._planes is not None:
+            d, nrm = plane_wall_distance(Yf, *self._planes)
+        else:
+            d, nrm = wall_distance(self.mesh, Yf)
+        out = d.reshape(self.B, self.n), nrm.reshape(self.B, self.n, 3)
+        self._wall_cache = (self.Y.copy(), *out)
+        return out
 
     def check_configuration(self, at_setup: bool = False) -> None:
-        """Set-up: no particle overlaps another or a wall. During a run: every centre stays
-        inside the fluid."""
-        Y, a = self.p.Y, self.p.a
-        dist, _ = self._walls()
-        where = "at set-up" if at_setup else f"at step {self.ns.nstep} (t={self.ns.t:.4g})"
-        bad = dist < (a if at_setup else 0.0)
-        if bad.any():
-            k = int(np.nonzero(bad)[0][0])
-            if dist[k] < 0:
-                raise ParticleError(f"particle {k} at {Y[k]} is outside the fluid {where}")
-            raise ParticleError(f"particle {k} at {Y[k]} overlaps a wall {where}: centre "
-                                f"{dist[k]:.3g} um from it, radius {a[k]:.3g}")
-        if at_setup and self.p.n > 1:
-            r = pair_distances(Y, self._period_arr)
-            i, j = np.triu_indices(self.p.n, 1)
-            bad = r[i, j] < (a[i] + a[j]) * (1 - 1e-9)
+        """ParticleError naming the first particle of the first simulation that is outside
+        the fluid (during a run) or, at set-up, that overlaps a wall or another particle."""
+        d, _ = self.walls()
+        for b in range(self.B):
+            where = ("at set-up" if at_setup else
+                     f"at step {int(self.ns.nstep[b])} (t={float(self.ns.t[b]):.4g})")
+            bad = d[b] < (self.a if at_setup else 0.0)
             if bad.any():
                 k = int(np.nonzero(bad)[0][0])
-                raise ParticleError(f"particles {i[k]} and {j[k]} overlap {where}: centres "
-                                    f"{r[i[k], j[k]]:.3g} um apart, radii sum "
-                                    f"{a[i[k]] + a[j[k]]:.3g}")
+                if d[b, k] < 0:
+                    raise ParticleError(f"particle {k} at {self.Y[b, k]} is outside the fluid "
+                                        f"{where}")
+                raise ParticleError(f"particle {k} at {self.Y[b, k]} overlaps a wall {where}: "
+                                    f"centre {d[b, k]:.3g} um from it, radius {self.a[k]:.3g}")
+            if at_setup and self.n > 1:
+                r = pair_distances(self.Y[b], self.period)
+                i, j = np.triu_indices(self.n, 1)
+                over = r[i, j] < (self.a[i] + self.a[j]) * (1 - 1e-9)
+                if over.any():
+                    k = int(np.nonzero(over)[0][0])
+                    raise ParticleError(f"particles {i[k]} and {j[k]} overlap {where}: "
+                                        f"centres {r[i[k], j[k]]:.3g} um apart, radii sum "
+                                        f"{self.a[i[k]] + self.a[j[k]]:.3g}")
 
-    # -- forces ----------------------------------------------------------------------------
-    def monopole_forces(self, t: float) -> np.ndarray:
-        p = self.p
-        law = p.contact
-        d, nrm = self._walls()
-        fused = trap_and_contact(p.Y, p.a, p.stations, p.trap_k, p.trap_mask, self._period_arr,
-                                 law is not None, float(law.F_c) if law else 0.0,
-                                 float(law.xi) if law else 0.0, self._bonded, d, nrm)
-        return p.external_force(t, self.V) + fused + p.F_restore
-
-    # -- stepping --------------------------------------------------------------------------
     def _wrap(self, Y: np.ndarray) -> np.ndarray:
-        """Y (Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
-        for i, L in enumerate(self.period):
-            if L:
-                lo = self._lo[i]
-                Y[:, i] = lo + np.mod(Y[:, i] - lo, L)
+        """Y (B, Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
+        per = self.period > 0
+        if per.any():
+            Y[..., per] = self._lo[per] + np.mod(Y[..., per] - self._lo[per],
+                                                 self.period[per])
         return Y
 
-    def _after_move(self) -> None:
-        self._wrap(self.p.Y)
-        if not np.all(np.isfinite(self.p.Y)):
-            raise FloatingPointError(f"particle positions blew up at step {self.ns.nstep}")
-        self.check_configuration()
+    # -- forces ----------------------------------------------------------------------------
+    def monopole_forces(self, t: np.ndarray) -> np.ndarray:
+        """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
+        tp = self.template
+        d, nrm = self.walls()
+        F = trap_and_contact_batch(self.Y, tp.a, self.stations, self.trap_k, tp.trap_mask,
+                                   self.period, *self._law, self._bonded, d, nrm)
+        if self.drive is not None:
+            F = np.asarray(self.drive(t, self.Y, self.V), dtype=float) + F
+        return F + self.F_restore
 
-    def step(self) -> None:
-        ns, p, fcm, T = self.ns, self.p, self.fcm, self.timings
-        if ns.kT and ns.scheme == "quasi_steady":
-            return self._brownian_step()
+    def _torques(self, t: np.ndarray) -> np.ndarray:
+        if self.torque is None:
+            return self.T_restore
+        return np.asarray(self.torque(t, self.Y, self.V), dtype=float) + self.T_restore
+
+    def _envelopes(self, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Per simulation the plane (B, n2, 4 Np) and line (B, 4 Np, nz) envelope factors of
+        particles at Y (B, Np, 3; default the current positions), in the column layout of
+        ``FCM.spread``."""
+        B, n = self.B, self.n
+        Y = self.Y if Y is None else Y
+        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), self._a_all)
+        n2, nz = A.shape[0], Bc.shape[1]
+        Ab = np.ascontiguousarray(A.reshape(n2, 4, B, n).transpose(2, 0, 1, 3)).reshape(
+            B, n2, 4 * n)
+        Bb = np.ascontiguousarray(Bc.reshape(4, B, n, nz).transpose(1, 0, 2, 3)).reshape(
+            B, 4 * n, nz)
+        return Ab, Bb
+
+    def _spread(self, A: np.ndarray, Bl: np.ndarray, F: np.ndarray, G: np.ndarray | None
+                ) -> np.ndarray:
+        n = self.n
+        if G is None:
+            A1, B1 = A[:, :, :n], Bl[:, :n, :]
+            return (A1[:, None] * F.transpose(0, 2, 1)[:, :, None, :]) @ B1[:, None]
+        coef = np.concatenate([F.transpose(0, 2, 1),
+                               G.transpose(0, 2, 3, 1).reshape(len(F), 3, 3 * n)], axis=2)
+        return A[:, None] @ (coef[:, :, :, None] * Bl[:, None])
+
+    def _averages(self, A: np.ndarray, Bl: np.ndarray, u: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        B, n = len(u), self.n
+        n2, nz = u.shape[-2:]
+        M = (A.transpose(0, 2, 1) @ u.transpose(0, 2, 1, 3).reshape(B, n2, 3 * nz))
+        M = M.reshape(B, 4, n, 3, nz)
+        W = (M @ Bl.reshape(B, 4, n, nz)[..., None])[..., 0]  # (B, 4, n, 3)
+        V = W[:, 0]
+        Wd = W[:, 1:].transpose(0, 2, 1, 3)  # Wd[b, n, j, k] = int u_k d_j Delta2
+        Omega = -0.5 * np.stack([Wd[..., 1, 2] - Wd[..., 2, 1], Wd[..., 2, 0] - Wd[..., 0, 2],
+                                 Wd[..., 0, 1] - Wd[..., 1, 0]], axis=-1)
+        E = -0.5 * (np.swapaxes(Wd, -1, -2) + Wd)
+        return V, Omega, E
+
+    def _dipoles(self, torque: np.ndarray) -> np.ndarray | None:
+        if self.dipole == "none":
+            return None
+        G = torque_dipole(torque.reshape(-1, 3)).reshape(self.B, self.n, 3, 3)
+        return G + self.S if self.dipole == "stresslet" else G
+
+    # -- one step -------------------------------------------------------------------------
+    def step(self) -> np.ndarray:
+        """Advance every simulation by one time step; returns the mask (B,) of those that
+        failed in it (``failures`` says why). A failed simulation's particles are left where
+        they were; its owner restarts it (``reset``)."""
+        ns, tp, T = self.ns, self.template, self.timings
         t0 = time.perf_counter()
         t_new = ns.t + ns.dt
         F = self.monopole_forces(t_new)
-        torque = p.T_restore if p.torque is None else p.external_torque(t_new, self.V) + p.T_restore
-        t1 = time.perf_counter()
-        env = fcm.envelopes(p.Y, p.a)
-        G = torque_dipole(torque) if self.dipole != "none" else None
-        if self.dipole == "stresslet":
-            G = G + self.S
-        load = fcm.spread(env, F, G)
-        t2 = time.perf_counter()
-        snap = ns.get_state() if self.dipole == "stresslet" else None
-        ns.step(load=load)
-        t3 = time.perf_counter()
-        V, Omega, E = fcm.averages(env, ns.u)
-        t4 = time.perf_counter()
-        if self.dipole == "stresslet":
-            E = self._stresslet_iteration(env, F, torque, snap, V, E)
-            V, Omega, _ = fcm.averages(env, ns.u)
-        t5 = time.perf_counter()
-        self.power = float(np.sum(F * V) + np.sum(torque * Omega))
-        self.last_forces = F
-        self.V, self.Omega, self.E = V, Omega, E
-        p.update_penalty(V, Omega, ns.dt, self.mu)
-        Vm = V if self._V_prev is None else 1.5 * V - 0.5 * self._V_prev
-        p.Y += ns.dt * Vm * ~p.hold_mask
-        self._V_prev = V
-        self._after_move()
-        t6 = time.perf_counter()
-        T.other += (t1 - t0) + (t6 - t5)
-        T.spread += t2 - t1
-        T.fluid += t3 - t2
-        T.average += t4 - t3
-        T.stresslet_fluid += t5 - t4
-        T.steps += 1
-
-    def _brownian_step(self) -> None:
-        """One step of the midpoint scheme with the RFD drift (module docstring)."""
-        ns, p, fcm = self.ns, self.p, self.fcm
-        t0 = time.perf_counter()
-        dt = ns.dt
-        F = self.monopole_forces(ns.t + dt)
-        torque = (p.T_restore if p.torque is None
-                  else p.external_torque(ns.t + dt, self.V) + p.T_restore)
-        free = ~p.hold_mask
-        G = torque_dipole(torque) if self.dipole != "none" else None
-        n = p.n
-        if self.thermal_drift:
-            W = ns.rng.standard_normal((n, 3)) * free  # drawn before the fluid's noise
-            delta = RFD_DELTA * p.a[:, None]
+        torque = self._torques(t_new)
+        A, Bl = self._envelopes()
+        G = self._dipoles(torque)
+        free = ~tp.hold_mask
+        drift = self.brownian and self.thermal_drift
+        if drift:  # the RFD force pair (module docstring)
+            W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs]) * free
+            delta = RFD_DELTA * tp.a[:, None]
             c = (ns.kT / delta) * W
-            # the particles and their RFD images in one envelope evaluation and one spread
-            env2 = fcm.envelopes(np.concatenate([p.Y, p.Y + delta * W]), np.tile(p.a, 2))
-            G2 = None if G is None else np.concatenate([G, np.zeros_like(G)])
-            load = fcm.spread(env2, np.concatenate([F - c, c]), G2)
+            Ar, Br = self._envelopes(self.Y + delta * W)
+            load = self._spread(A, Bl, F - c, G) + self._spread(Ar, Br, c, None)
         else:
-            env = fcm.envelopes(p.Y, p.a)
-            load = fcm.spread(env, F, G)
+            load = self._spread(A, Bl, F, G)
         t1 = time.perf_counter()
-        ns.step(load=load)
+        snap = self._fluid_rows() if self.dipole == "stresslet" else None
+        failed = ns.step(load=load)
+        failures = list(ns.failures)
         t2 = time.perf_counter()
-        if self.thermal_drift:
-            V0 = fcm.velocity(env2, ns.u)[:n]
-            Y_mid = self._wrap(p.Y + 0.5 * dt * V0 * free)
-            env = fcm.envelopes(Y_mid, p.a)
-        V, Omega, E = fcm.averages(env, ns.u)
+        if drift:  # the velocity at the midpoint
+            V0 = self._averages(A, Bl, ns.u)[0]
+            Y_mid = self._wrap(self.Y + 0.5 * ns.dt * V0 * free)
+            A, Bl = self._envelopes(Y_mid)
+        V, Omega, E = self._averages(A, Bl, ns.u)
         t3 = time.perf_counter()
-        self.power = float(np.sum(F * V) + np.sum(torque * Omega))
+        if self.dipole == "stresslet":
+            E = self._stresslet_iteration(A, Bl, F, torque, snap, V, E, failed, failures)
+            V, Omega, _ = self._averages(A, Bl, ns.u)
+        t4 = time.perf_counter()
+        self.power = np.sum(F * V, axis=(1, 2)) + np.sum(torque * Omega, axis=(1, 2))
         self.last_forces = F
         self.V, self.Omega, self.E = V, Omega, E
-        p.update_penalty(V, Omega, dt, self.mu)
-        p.Y += dt * V * free
-        self._V_prev = V
-        self._after_move()
-        T = self.timings
+        if self._held_any:
+            kF = 6 * np.pi * self.mu * tp.a[:, None] / tp.tau_restore
+            kT = 8 * np.pi * self.mu * tp.a[:, None] ** 3 / tp.tau_restore
+            self.F_restore -= ns.dt * kF * V * tp.hold_mask
+            self.T_restore -= ns.dt * kT * Omega * tp.hold_rotation[:, None]
+        if self.brownian:  # Euler-Maruyama (at the midpoint velocity with the drift)
+            Vm = V
+        else:
+            Vm = np.where(self._first[:, None, None], V, 1.5 * V - 0.5 * self._V_prev)
+        Y_old = self.Y.copy()
+        self.Y += ns.dt * Vm * free  # in place: a single simulation's Particles view it
+        self._wrap(self.Y)
+        self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
+        finite = np.isfinite(self.Y).all(axis=(1, 2))
+        d, _ = self.walls()
+        outside = ~finite | (np.where(np.isnan(d), -1.0, d) < 0).any(axis=1)
+        for b in np.nonzero(outside & ~failed)[0]:
+            k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))
+            failures[b] = (ParticleError(f"particle {k} at {self.Y[b, k]} is outside the "
+                                         f"fluid at step {ns.nstep[b]} (t={ns.t[b]:.4g})")
+                           if finite[b] else FloatingPointError(
+                               f"particle positions blew up at step {ns.nstep[b]}"))
+        failed = failed | outside
+        self.Y[failed] = Y_old[failed]
+        self.failures = failures
+        t5 = time.perf_counter()
         T.spread += t1 - t0
         T.fluid += t2 - t1
         T.average += t3 - t2
-        T.other += time.perf_counter() - t3
+        T.stresslet_fluid += t4 - t3
+        T.other += t5 - t4
         T.steps += 1
+        return failed
 
-    def _stresslet_iteration(self, env, F, torque, snap, V, E) -> np.ndarray:
-        ns, fcm, p = self.ns, self.fcm, self.p
-        a = p.a
+    def _fluid_rows(self) -> list:
+        return [self.ns.get_state(b) for b in range(self.B)]
+
+    def _stresslet_iteration(self, A, Bl, F, torque, snap, V, E, failed, failures
+                             ) -> np.ndarray:
+        """The stresslets S that make every particle's strain rate vanish (to the tolerance):
+        re-steps of the simulations not yet converged, from their fluid before the step."""
+        ns, a = self.ns, self.a
         # tolerance scale |V|/a; a held particle has V -> 0, so the scale never drops below
-        # velocity_floor / a (default: 10% of the largest fluid speed)
-        floor = (self.velocity_floor if self.velocity_floor is not None
-                 else 0.1 * float(np.abs(ns.u).max()))
-        scale = np.maximum(np.linalg.norm(V, axis=1), floor) / a
-        c = -3.0 / (20 * np.pi * self.mu * a**3)  # dE/dS of an isolated sphere (Batchelor)
-        c = np.full(p.n, c)
+        # velocity_floor / a (default: VELOCITY_FLOOR_FRACTION of the largest fluid speed)
+        floor = (np.full(self.B, float(self.velocity_floor)) if self.velocity_floor is not None
+                 else VELOCITY_FLOOR_FRACTION * np.abs(ns.u).max(axis=(1, 2, 3)))
+        scale = np.maximum(np.linalg.norm(V, axis=2), floor[:, None]) / a
+        c = np.full((self.B, self.n), -3.0 / (20 * np.pi * self.mu) / a**3)  # dE/dS, Batchelor
         S_prev, E_prev = None, None
+        Gt = torque_dipole(torque.reshape(-1, 3)).reshape(self.B, self.n, 3, 3)
         for _ in range(self.maxiter):
-            err = np.linalg.norm(E, axis=(1, 2))
-            if np.all(err <= self.tol * np.maximum(scale, 1e-300)):
+            err = np.linalg.norm(E, axis=(2, 3))
+            todo = ~np.all(err <= self.tol * np.maximum(scale, 1e-300), axis=1) & ~failed
+            if not todo.any():
                 break
             if S_prev is not None:  # per-particle secant on the response E(S)
-                dS = (self.S - S_prev).reshape(p.n, -1)
-                dE = (E - E_prev).reshape(p.n, -1)
-                den = np.sum(dS * dS, axis=1)
-                est = np.where(den > 0, np.sum(dE * dS, axis=1) / np.maximum(den, 1e-300), c)
-                c = np.where(est < 0, est, c)
+                dS = (self.S - S_prev).reshape(self.B, self.n, -1)
+                dE = (E - E_prev).reshape(self.B, self.n, -1)
+                den = np.sum(dS * dS, axis=2)
+                est = np.where(den > 0, np.sum(dE * dS, axis=2) / np.maximum(den, 1e-300), c)
+                c = np.where(todo[:, None] & (est < 0), est, c)
             S_prev, E_prev = self.S.copy(), E.copy()
-            self.S = self.S - E / c[:, None, None]
-            self.S = 0.5 * (self.S + np.swapaxes(self.S, 1, 2))
-            tr = np.trace(self.S, axis1=1, axis2=2) / 3
-            self.S -= tr[:, None, None] * np.eye(3)
-            ns.set_state(snap)
-            ns.step(load=fcm.spread(env, F, torque_dipole(torque) + self.S))
-            self.timings.stresslet_iterations += 1
-            V, _, E = fcm.averages(env, ns.u)
-            scale = np.maximum(np.linalg.norm(V, axis=1), floor) / a
+            S = self.S - E / c[:, :, None, None]
+            S = 0.5 * (S + np.swapaxes(S, 2, 3))
+            S -= (np.trace(S, axis1=2, axis2=3) / 3)[:, :, None, None] * np.eye(3)
+            self.S = np.where(todo[:, None, None, None], S, self.S)
+            for b in np.nonzero(todo)[0]:
+                ns.set_state(b, snap[b])
+            bad = ns.step(load=self._spread(A, Bl, F, Gt + self.S), which=todo)
+            for b in np.nonzero(bad)[0]:
+                failures[b] = ns.failures[b]
+            failed |= bad
+            self.timings.stresslet_iterations += int(todo.sum())
+            Vn, _, En = self._averages(A, Bl, ns.u)
+            E = np.where(todo[:, None, None, None], En, E)
+            V = np.where(todo[:, None, None], Vn, V)
+            scale = np.maximum(np.linalg.norm(V, axis=2), floor[:, None]) / a
         return E
+
+    def run(self, n_steps: int, progress: bool = False) -> np.ndarray:
+        """``n_steps`` steps; returns the mask of simulations that failed in any of them."""
+        it = range(int(n_steps))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="FCM steps", leave=False)
+        failed = np.zeros(self.B, dtype=bool)
+        for _ in it:
+            failed |= self.step()
+        return failed
+
+
+class FCMSimulation:
+    """Fluid (a ``NavierStokes`` or ``ThermalFlow``: one flow) plus FCM ``Particles`` on its
+    mesh: ``BatchFCMSimulation`` with B = 1. ``particles`` stays the simulation's own: its
+    positions, stations and restoring forces are views of the batch's row, updated in place
+    by every step. ``step`` raises what fails (``ParticleError``, ``CFLError``, ...)."""
+
+    def __init__(self, ns: FlowView, particles: Particles, dipole: str = "stresslet",
+                 stresslet_tol: float = 0.01, stresslet_maxiter: int = 8,
+                 velocity_floor: float | None = None, thermal_drift: bool = True) -> None:
+        """``dipole``: "none" (monopoles only), "torque" (plus the antisymmetric dipole), or
+        "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a).
+        ``thermal_drift``: see ``BatchFCMSimulation``."""
+        self.ns, self.p = ns, particles
+        self.batch = BatchFCMSimulation(ns.flows, particles, dipole,
+                                        stresslet_tol=stresslet_tol,
+                                        stresslet_maxiter=stresslet_maxiter,
+                                        velocity_floor=velocity_floor,
+                                        thermal_drift=thermal_drift)
+        b = self.batch
+        particles.Y, particles.stations = b.Y[0], b.stations[0]
+        particles.F_restore, particles.T_restore = b.F_restore[0], b.T_restore[0]
+        particles.trap_k = b.trap_k[0]
+
+    def __getattr__(self, name: str):
+        if name == "batch":
+            raise AttributeError(name)
+        return getattr(self.batch, name)
+
+    @property
+    def V(self) -> np.ndarray:
+        return self.batch.V[0]
+
+    @property
+    def Omega(self) -> np.ndarray:
+        return self.batch.Omega[0]
+
+    @property
+    def E(self) -> np.ndarray:
+        return self.batch.E[0]
+
+    @property
+    def S(self) -> np.ndarray:
+        return self.batch.S[0]
+
+    @property
+    def power(self) -> float:
+        return float(self.batch.power[0])
+
+    @property
+    def last_forces(self) -> np.ndarray:
+        return self.batch.last_forces[0]
+
+    def monopole_forces(self, t: float) -> np.ndarray:
+        """Drive + traps + contacts + penalty restoring force (Np, 3) at time t (s)."""
+        return self.batch.monopole_forces(np.array([float(t)]))[0]
+
+    def get_state(self) -> dict:
+        """A snapshot (copies) of fluid, particles and the particle averages, from which
+        ``set_state`` continues identically (with thermal noise, given the same state of the
+        fluid's ``rng``, which is not part of it); the same as a batch's ``get_state(i)``."""
+        return self.batch.get_state(0)
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a ``get_state`` snapshot of a simulation of the same configuration."""
+        self.batch.set_state(0, state)
+
+    def step(self) -> None:
+        if self.batch.step()[0]:
+            raise self.batch.failures[0]
 
     def run(self, n_steps: int, progress: bool = False) -> None:
         it = range(int(n_steps))
@@ -305,4 +518,3 @@ class FCMSimulation:
             it = tqdm(it, desc="FCM steps", leave=False)
         for _ in it:
             self.step()
-

@@ -21,7 +21,7 @@ coefficients of the step ratio w = h / h_prev (``bdf_ext``) keep second order th
 change; the sub-steps grow back at most by w = 2 from one step to the next (the variable-step
 BDF2 is zero-stable for w < 1 + sqrt 2), and never within a step, so that its end is met
 exactly (measured on Taylor-Green flow: the error is within about 2 times that of a uniform
-step as long as the longest sub-step taken, and falls 3.6 times when cfl_max halves).
+step as long as the longest sub-step taken, and falls 3.9 times when cfl_max halves).
 ``substeps`` counts the sub-steps of the last step per flow; a flow that would need more than
 2^``MAX_SUBSTEP_LEVEL`` fails with a ``CFLError``. The decision of a flow depends on that flow
 alone: the same alone as in a batch.
@@ -77,7 +77,13 @@ def bdf_ext(order: int, w: float = 1.0) -> tuple[float, float, float, float, flo
 
 
 class CFLError(ValueError):
-    """The time step exceeds the convective stability limit."""
+    """The time step exceeds the convective stability limit: ``cfl`` the CFL number of a
+    whole step, ``cfl_max`` the limit (None where not known)."""
+
+    def __init__(self, message: str, cfl: float | None = None,
+                 cfl_max: float | None = None) -> None:
+        super().__init__(message)
+        self.cfl, self.cfl_max = cfl, cfl_max
 
 
 def cfl_message(dt: float, step: int, t: float, cfl: float, cfl_max: float) -> str:
@@ -287,32 +293,45 @@ class BatchNavierStokes:
         return np.array([self.dt * self.ops.advection_local(self.ops.to_local(v))[1].max()
                          / self.dr_min for v in u])
 
-    def step(self, load: np.ndarray | None = None) -> np.ndarray:
-        """Advance every flow one time step of ``dt`` (sub-stepped where the CFL limit asks)
-        with the assembled loads ``load`` (B, 3, n2, nz), acting at the new time level.
+    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None
+             ) -> np.ndarray:
+        """Advance the flows ``which`` (a boolean mask (B,); default all) one time step of
+        ``dt`` (sub-stepped where the CFL limit asks) with the assembled loads ``load``
+        (B, 3, n2, nz), acting at the new time level; the others are left as they are.
         Returns the mask (B,) of flows that failed in this step (``failures`` says why); they
         are restarted from rest. With ``threads`` > 1 the batch is split into that many
         contiguous parts advanced in parallel threads (the products and kernels release the
         interpreter lock)."""
         ops, B = self.ops, self.B
+        act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
+        idx = np.nonzero(act)[0]
         self.failures = [None] * B
         F = np.broadcast_to(ops.B[None] * self.forcing[:, None, None], self.u.shape)
         if load is not None:
             F = F + load
-        bad = ~np.isfinite(F).all(axis=(1, 2, 3))
+        bad = act & ~np.isfinite(F).all(axis=(1, 2, 3))
         self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
                                              "NaN or infinite values"))
         if bad.any():
             F = np.where(bad[:, None, None, None], 0.0, F)
-        self.substeps = np.ones(B, dtype=np.int64)
+        self.substeps[idx] = 1
+        if not idx.size:
+            return self._finish(bad, act)
         if self.scheme == "quasi_steady":
+            rows = _rows(idx)
+            Fq = F[rows]
             if self.kT:
-                F = F + self.noise.sample(self.rngs, noise_scale(self.kT, self.nu, self.dt))
-            self.u, self.p = self._run_parts(np.arange(B), lambda idx: self._stokes_solver(
-                0.0).solve(np.ascontiguousarray(F[_rows(idx)]), p0=self.p[_rows(idx)]))
+                Fq = Fq + self.noise.sample([self.rngs[i] for i in idx],
+                                            noise_scale(self.kT, self.nu, self.dt))
+            u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
+                0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
+            if idx.size == B:
+                self.u, self.p = u, p
+            else:
+                self.u[rows], self.p[rows] = u, p
         else:
-            bad |= self._march(F)
-        return self._finish(bad)
+            bad |= self._march(F, idx)
+        return self._finish(bad, act)
 
     def _run_parts(self, idx: np.ndarray, fn) -> tuple:
         """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
@@ -324,17 +343,19 @@ class BatchNavierStokes:
             results = list(self._pool().map(fn, parts))
         return tuple(np.concatenate([r[k] for r in results]) for k in range(len(results[0])))
 
-    def _march(self, F: np.ndarray) -> np.ndarray:
-        """The step of the unsteady schemes: sub-steps of dt / 2^k until every flow has
-        advanced dt (module docstring), the parts of the batch in parallel threads; returns
-        the mask of flows the CFL limit failed."""
+    def _march(self, F: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The step of the unsteady schemes for the flows ``idx``: sub-steps of dt / 2^k until
+        each has advanced dt (module docstring), the parts in parallel threads; returns the
+        mask of flows the CFL limit failed."""
         over = np.zeros(self.B, dtype=bool)
-        self._run_parts(np.arange(self.B), lambda idx: self._march_part(idx, F, over))
+        self._run_parts(idx, lambda part: self._march_part(part, F, over))
         return over
 
     def _march_part(self, idx: np.ndarray, F: np.ndarray, over: np.ndarray) -> tuple:
         """``_march`` of the flows ``idx`` (only their rows of this object's arrays are
         written)."""
+        if not idx.size:
+            return ()
         ticks = 2 ** MAX_SUBSTEP_LEVEL  # the step in units of its finest sub-step
         left = np.full(self.B, 0, dtype=np.int64)
         left[idx] = ticks
@@ -358,7 +379,7 @@ class BatchNavierStokes:
                 left[idx[cut]] = 0
                 self._fail(over & (cfl_now > 0), lambda i, c=cfl_now: CFLError(
                     cfl_message(self.dt, self.nstep[i] + 1, self.t[i], c[i], self.cfl_max)
-                    + f", and {ticks} sub-steps would not"))
+                    + f", and {ticks} sub-steps would not", float(c[i]), self.cfl_max))
                 keep = ~cut
                 idx, Nc, smax, level = idx[keep], Nc[keep], smax[keep], level[keep]
                 if not idx.size:
@@ -438,11 +459,12 @@ class BatchNavierStokes:
             self._executor = ThreadPoolExecutor(max_workers=self.threads)
         return self._executor
 
-    def _finish(self, bad: np.ndarray) -> np.ndarray:
-        self.nstep += 1
+    def _finish(self, bad: np.ndarray, act: np.ndarray) -> np.ndarray:
+        self.nstep += act
         if self.scheme == "quasi_steady":
-            self.t += self.dt
-        blown = ~(np.isfinite(self.u).all(axis=(1, 2, 3)) & np.isfinite(self.p).all(axis=(1, 2)))
+            self.t += np.where(act, self.dt, 0.0)
+        blown = act & ~(np.isfinite(self.u).all(axis=(1, 2, 3))
+                        & np.isfinite(self.p).all(axis=(1, 2)))
         self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
             f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
             f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))

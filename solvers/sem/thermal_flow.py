@@ -104,10 +104,12 @@ class BatchThermalFlow:
         self.th.reset(which)
         self.u = self.det.u + self.th.u
 
-    def step(self, load: np.ndarray | None = None) -> np.ndarray:
-        """Advance every flow; returns the mask of those that failed (``failures``)."""
-        bad = self.det.step(load=load)
-        bad_th = self.th.step()
+    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None
+             ) -> np.ndarray:
+        """Advance the flows ``which`` (default all); returns the mask of those that failed
+        (``failures``)."""
+        bad = self.det.step(load=load, which=which)
+        bad_th = self.th.step(which=which)
         self.failures = [e if e is not None else et
                          for e, et in zip(self.det.failures, self.th.failures)]
         either = bad | bad_th

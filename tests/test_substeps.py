@@ -1,0 +1,47 @@
+"""Robust time stepping: no action inside the action box ends an episode through the CFL limit
+(the fluid sub-steps instead, ``solvers.sem.navier_stokes``), the same alone as in a batch."""
+
+import os
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import micropump_env  # noqa: F401
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks"))
+from bang_bang import HOLD, bang_bang  # noqa: E402
+
+
+def test_probe_bang_bang_actions_end_no_episode():
+    # the probe: random +-1 actions held 4 steps ended 6 of 16 case-II episodes after 5-33
+    # steps with a CFLError; here 8 episodes of 36 steps (docs/solver.md: 64 full episodes)
+    res = bang_bang("PeristalticPump-v0", 8, seed=0, steps=36, case="II")
+    assert res["terminations"] == 0, res["reasons"]
+    assert res["control_steps_sub_stepped"] > 0  # the probe does reach the limit
+    assert res["fluid_steps_taken_max"] > res["fluid_steps_nominal"]
+
+
+def test_sub_stepped_episode_is_the_same_alone_and_in_a_batch():
+    # episode 2 of the bang-bang stream: in a batch of 4 and alone, to 1e-12
+    steps, b = 24, 2
+    rngs = [np.random.default_rng(b0) for b0 in range(4)]
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    env = gym.make("PeristalticPump-v0")
+    venv.reset(seed=0)
+    env.reset(seed=b)
+    shape = env.action_space.shape
+    cut = 0
+    for k in range(steps):
+        if k % HOLD == 0:
+            act = np.stack([r.choice([-1.0, 1.0], size=shape) for r in rngs]).astype(np.float32)
+        _, rv, tv, _, iv = venv.step(act)
+        _, r, t, _, i = env.step(act[b])
+        assert not tv.any() and not t
+        assert i["substeps"] == iv["substeps"][b]
+        cut += i["substeps"] > env.unwrapped.n_sub
+        assert r == pytest.approx(rv[b], rel=1e-12, abs=1e-14)
+    assert cut > 0
+    venv.close()
+    env.close()
