@@ -114,6 +114,37 @@ def matmul_peak(n: int = 1024, repeats: int = 5) -> float:
     return 2 * n**3 / float(np.median(ts))
 
 
+def stream_triad(n: int = 8_000_000, repeats: int = 5) -> float:
+    """Memory bandwidth (bytes/s) of a STREAM-style triad a = b + s c on arrays of n float64
+    (24 bytes moved per element, as STREAM counts them), the median over repeats."""
+    b, c = np.random.default_rng(1).standard_normal((2, n))
+    a = np.empty(n)
+    ts = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        np.multiply(c, 3.0, out=a)
+        np.add(a, b, out=a)
+        ts.append(time.perf_counter() - t0)
+    # numpy makes two passes (a = s c; a += b): 5 n doubles moved, not STREAM's 3
+    return 5 * 8 * n / float(np.median(ts[1:]))
+
+
+# full passes over a velocity-sized array (3 components x n2 x nz doubles, read + written)
+# that one projection step makes, counted from the operators it applies: a tensor-product
+# apply (kron3) reads and writes its operand once per direction (3 x 2), the fused convection
+# kernel reads u and writes the load and its local derivatives (about 5), and the BDF/EXT
+# right-hand side, the projection update and the load about 12 elementwise passes
+FIELD_PASSES = {"helmholtz": 2 * 3 * 2, "pressure": 2 * 3 * 2 / 3, "divergence": 3 * 3 * 2 / 3,
+                "gradient": 2 * 3 * 3 * 2 / 3, "convection": 5, "elementwise": 12}
+
+
+def fluid_step_bytes(ops: Operators, B: int) -> float:
+    """Bytes one batched projection step of B flows moves to and from memory, estimated from
+    the operator sizes (``FIELD_PASSES``; pressure-sized passes counted as velocity-sized)."""
+    field = 3 * ops.shape_u[0] * ops.shape_u[1] * 8
+    return float(B * field * sum(FIELD_PASSES.values()))
+
+
 def fluid_step_flops(ops: Operators, B: int) -> float:
     """Floating-point operations of one batched projection step of B flows (the tensor
     contractions of the fast-diagonalised solves, divergence and gradient, and the convection
@@ -161,7 +192,10 @@ def main() -> None:
     args = ap.parse_args()
     res: dict = {"machine": machine(), "preset": "reduced", "control_interval": "T/16",
                  "steps": args.steps, "repeats": args.repeats, "cases": {}}
-    peak = matmul_peak()
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):  # one core's peak, whatever the env
+        peak = matmul_peak()
     res["matmul_peak_gflops"] = peak / 1e9
     for name in args.cases:
         env_id, kw = CASES[name]
@@ -192,6 +226,18 @@ def main() -> None:
     res["fluid_step_B32_ms"] = 1e3 * t
     res["fluid_step_B32_gflops"] = flops / t / 1e9
     res["fluid_step_fraction_of_peak"] = flops / t / (peak * DEFAULT_THREADS)
+    # the roofline: which of the machine's two limits bounds the step
+    bw = stream_triad()
+    moved = fluid_step_bytes(ops, B)
+    res["stream_triad_gbytes_per_s"] = bw / 1e9
+    res["fluid_step_B32_gbytes_estimated"] = moved / 1e9
+    res["fluid_step_flops_per_pump"] = flops / B
+    res["fluid_step_bytes_per_pump"] = moved / B
+    res["fluid_step_arithmetic_intensity"] = flops / moved
+    res["machine_balance_flops_per_byte"] = peak * DEFAULT_THREADS / bw
+    res["fluid_step_roofline_ms"] = 1e3 * max(flops / (peak * DEFAULT_THREADS), moved / bw)
+    res["fluid_step_fraction_of_roofline"] = res["fluid_step_roofline_ms"] / res[
+        "fluid_step_B32_ms"]
     emit(res, args.out)
 
 

@@ -416,8 +416,11 @@ class BatchNavierStokes:
                 [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)
         second = (self.order == 2) & (self._n_hist[idx] > 0)
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
-        coef = np.array([bdf_ext(2 if s else 1, float(r)) for s, r in zip(second, w)])
-        b0, b1, b2, e1, e2 = coef.T
+        # bdf_ext of every flow at once (the same numbers: w = 1 gives 3/2, 2, -1/2, 2, -1)
+        b0 = np.where(second, (1 + 2 * w) / (1 + w), 1.0)
+        b1 = e1 = np.where(second, 1 + w, 1.0)
+        b2 = np.where(second, -w * w / (1 + w), 0.0)
+        e2 = np.where(second, -w, 0.0)
         x = (slice(None), None, None, None)
         u, up = self.u[idx], self._u_prev[idx]
         rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
