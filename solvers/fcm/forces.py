@@ -1,8 +1,9 @@
 """Particle state and the forces in the FCM monopole: external drive forces, the penalty
 restoring method of the paper's eqs. 8-9 for held particles, trap springs, and short-range
-contact forces between particles and with walls. The trap and contact laws are evaluated by the
-numba kernel ``solvers.fcm.kernels.trap_and_contact``; this module states them and holds their
-parameters.
+contact forces between particles and with walls. The laws are evaluated for a whole batch by
+``solvers.fcm.coupling.BatchFCMSimulation`` (traps and contacts in the numba kernel
+``solvers.fcm.kernels.trap_and_contact_batch``, the penalty of eqs. 8-9 explicit in time);
+this module states them and holds their parameters.
 
 Force laws (units: um, s, rho = 1, so forces are um^4/s^2 per unit density):
 
@@ -100,49 +101,9 @@ class Particles:
         self.hold_rotation = (self.held.copy() if self.hold_rotation is None else
                               np.broadcast_to(np.asarray(self.hold_rotation, dtype=bool),
                                               (n,)).copy())
-        self._any_held = bool(self.hold_mask.any() or self.held.any()
-                              or self.hold_rotation.any())
         self.F_restore = np.zeros((n, 3))
         self.T_restore = np.zeros((n, 3))
 
     @property
     def n(self) -> int:
         return self.Y.shape[0]
-
-    @staticmethod
-    def _evaluate(src, t: float, Y: np.ndarray, V: np.ndarray, n: int, name: str) -> np.ndarray:
-        if src is None:
-            return np.zeros((n, 3))
-        val = np.asarray(src(t, Y, V) if callable(src) else src, dtype=float)
-        if val.shape != (n, 3):
-            val = np.broadcast_to(val, (n, 3))
-        if not np.isfinite(val).all():
-            k = int(np.nonzero(~np.all(np.isfinite(val), axis=1))[0][0])
-            raise ParticleError(f"particle {k}: {name} {val[k]} is NaN or infinite at t={t:.4g}")
-        return val.copy()
-
-    def external_force(self, t: float, V: np.ndarray) -> np.ndarray:
-        return self._evaluate(self.external, t, self.Y, V, self.n, "external force")
-
-    def external_torque(self, t: float, V: np.ndarray) -> np.ndarray:
-        return self._evaluate(self.torque, t, self.Y, V, self.n, "external torque")
-
-    def get_state(self) -> dict:
-        """A snapshot (copies) of what changes during a run: positions, stations, restoring
-        force and torque."""
-        return {"Y": self.Y.copy(), "stations": self.stations.copy(),
-                "F_restore": self.F_restore.copy(), "T_restore": self.T_restore.copy()}
-
-    def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot (same particle count)."""
-        for name in ("Y", "stations", "F_restore", "T_restore"):
-            getattr(self, name)[...] = state[name]
-
-    def update_penalty(self, V: np.ndarray, Omega: np.ndarray, dt: float, mu: float) -> None:
-        """The paper's eqs. 8-9 (explicit in time): only held particles."""
-        if not self._any_held:
-            return
-        kF = 6 * np.pi * mu * self.a[:, None] / self.tau_restore
-        kT = 8 * np.pi * mu * self.a[:, None] ** 3 / self.tau_restore
-        self.F_restore -= dt * kF * V * self.hold_mask
-        self.T_restore -= dt * kT * Omega * self.hold_rotation[:, None]

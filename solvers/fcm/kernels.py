@@ -200,26 +200,14 @@ def _trap_and_contact_into(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
 
 
 @njit(cache=True)
-def trap_and_contact(Y: np.ndarray, a: np.ndarray, stations: np.ndarray, trap_k: np.ndarray,
-                     trap_mask: np.ndarray, period: np.ndarray, contact: bool, F_c: float,
-                     xi: float, bonded: np.ndarray, d: np.ndarray, nrm: np.ndarray
-                     ) -> np.ndarray:
-    """Trap springs plus particle-particle and particle-wall contact forces in one pass (the
-    laws of ``solvers.fcm.forces``); ``d``, ``nrm``: wall distances and inward normals."""
-    F = np.empty((Y.shape[0], 3))
-    _trap_and_contact_into(Y, a, stations, trap_k, trap_mask, period, contact, F_c, xi,
-                           bonded, d, nrm, F)
-    return F
-
-
-@njit(cache=True)
 def trap_and_contact_batch(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
                            trap_k: np.ndarray, trap_mask: np.ndarray, period: np.ndarray,
                            contact: bool, F_c: float, xi: float, bonded: np.ndarray,
                            d: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-    """``trap_and_contact`` of B particle sets of one configuration (Y, stations, nrm:
-    (B, Np, 3); d, trap_k: (B, Np)): (B, Np, 3). Serial: a set is a few microseconds of work,
-    less than a thread hand-off."""
+    """Trap springs plus particle-particle and particle-wall contact forces (the laws of
+    ``solvers.fcm.forces``) of B particle sets of one configuration in one pass (Y, stations,
+    nrm: (B, Np, 3); d, trap_k: (B, Np): wall distances, inward normals, stiffnesses):
+    (B, Np, 3). Serial: a set is a few microseconds of work, less than a thread hand-off."""
     nb = Y.shape[0]
     F = np.empty(Y.shape)
     for b in range(nb):

@@ -67,13 +67,16 @@ DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (meas
 _CONTROLLER = []
 
 
-def bdf_ext(order: int, w: float = 1.0) -> tuple[float, float, float, float, float]:
+def bdf_ext(order, w=1.0) -> tuple:
     """(b0, b1, b2, e1, e2) of the BDF/EXT step of ``order`` 1 or 2 after a step ratio
     w = h / h_prev: (b0 u^{n+1} - b1 u^n - b2 u^{n-1}) / h = f^{n+1}, the explicit terms
-    extrapolated as e1 N^n + e2 N^{n-1}. w = 1: BDF2 (3/2, 2, -1/2), EXT2 (2, -1)."""
-    if order == 1:
-        return 1.0, 1.0, 0.0, 1.0, 0.0
-    return (1 + 2 * w) / (1 + w), 1 + w, -w * w / (1 + w), 1 + w, -w
+    extrapolated as e1 N^n + e2 N^{n-1}. w = 1: BDF2 (3/2, 2, -1/2), EXT2 (2, -1). ``order``
+    and ``w`` may be arrays (one step per flow)."""
+    second = np.asarray(order) == 2
+    w = np.asarray(w, dtype=float)
+    b1 = np.where(second, 1 + w, 1.0)
+    return (np.where(second, (1 + 2 * w) / (1 + w), 1.0), b1,
+            np.where(second, -w * w / (1 + w), 0.0), b1, np.where(second, -w, 0.0))
 
 
 class CFLError(ValueError):
@@ -416,11 +419,7 @@ class BatchNavierStokes:
                 [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)
         second = (self.order == 2) & (self._n_hist[idx] > 0)
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
-        # bdf_ext of every flow at once (the same numbers: w = 1 gives 3/2, 2, -1/2, 2, -1)
-        b0 = np.where(second, (1 + 2 * w) / (1 + w), 1.0)
-        b1 = e1 = np.where(second, 1 + w, 1.0)
-        b2 = np.where(second, -w * w / (1 + w), 0.0)
-        e2 = np.where(second, -w, 0.0)
+        b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
         x = (slice(None), None, None, None)
         u, up = self.u[idx], self._u_prev[idx]
         rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
