@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["COUNTER_ROTATION", "CounterRotation", "SinusoidalWave", "baseline_policy", "rollout"]
+
 
 class SinusoidalWave:
     """The paper's travelling wave (eq. 11): F2_i = -P sin(omega t + phi_i), phi_i = (i-1) pi/2,

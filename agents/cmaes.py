@@ -46,6 +46,10 @@ import numpy as np
 
 from solvers.io import user_interrupts, write_atomic
 
+__all__ = ["CMAESRun", "CMAES_MANIFEST", "CheckpointError", "FAIL_PENALTY", "MAGIC",
+           "NOISE_MAXEVALS", "RESTART_MODES", "check_new_run", "is_cmaes_folder", "load_checkpoint",
+           "load_drive", "load_reported_drive", "record_reported_drive"]
+
 MAGIC = "micropump-cmaes-checkpoint-v1"
 FAIL_PENALTY = 1e3  # the value pycma minimizes for a failed evaluation (NaN flux)
 RESTART_MODES = ("ipop", "bipop")
@@ -117,8 +121,8 @@ def check_new_run(out: str) -> None:
     """FileExistsError unless ``out`` is free for a new run (no checkpoint, no result)."""
     if (os.path.exists(os.path.join(out, "checkpoint.pkl"))
             or os.path.exists(os.path.join(out, "best.json"))):
-        raise FileExistsError(f"{out!r} already holds a CMA-ES run: use --resume "
-                              "to continue it or another --out")
+        raise FileExistsError(f"{out!r} already holds a CMA-ES run: use resume= "
+                              "to continue it or another out=")
 
 
 def _fitness(score: float) -> float:
@@ -145,7 +149,7 @@ def record_reported_drive(out: str, x, result: dict, search: dict | None = None)
     write_atomic(path, json.dumps(best, indent=1).encode())
 
 
-def load_reported_drive(path: str, option: str = "--x0") -> np.ndarray:
+def load_reported_drive(path: str, option: str = "path") -> np.ndarray:
     """The drive a search reports in its ``best.json``: ``reported_x`` (the re-evaluated
     drive, e.g. the search mean under noise), else ``best_x``. A ValueError naming ``option``
     and the file if it is missing, not JSON, not an object, or holds no finite drive."""
@@ -155,8 +159,8 @@ def load_reported_drive(path: str, option: str = "--x0") -> np.ndarray:
 def _read_best(path: str, option: str) -> tuple[dict, np.ndarray]:
     """(the object of a ``best.json``, its reported drive), checked."""
     if not os.path.isfile(path):
-        raise ValueError(f"{option} {path}: no such file (a best.json of micropump optimize)")
-    what = f"{option} {path}: not a best.json of micropump optimize"
+        raise ValueError(f"{option}={path}: no such file (a best.json of micropump optimize)")
+    what = f"{option}={path}: not a best.json of micropump optimize"
     try:
         with open(path) as f:
             best = json.load(f)
@@ -179,7 +183,7 @@ def _read_best(path: str, option: str) -> tuple[dict, np.ndarray]:
 
 
 def load_drive(path: str, env_id: str, env_kwargs: dict | None = None, K: int | None = None,
-               space: str | None = None, option: str = "--drive"):
+               space: str | None = None, option: str = "drive"):
     """(drive, parameters) of the CMA-ES ``best.json`` at ``path`` for ``env_id``: the drive
     space is the one the file records (``search``: K, space), else K = 3 travelling wave (the
     shipped peristaltic searches); ``K``/``space`` override it. A ValueError naming
@@ -191,13 +195,13 @@ def load_drive(path: str, env_id: str, env_kwargs: dict | None = None, K: int | 
     try:
         K = int(search.get("K", 3)) if K is None else K
     except (TypeError, ValueError):
-        raise ValueError(f"{option} {path}: K={search.get('K')!r} in its search record is "
+        raise ValueError(f"{option}={path}: its search record's K ({search.get('K')!r}) is "
                          "not an integer") from None
     space = str(search.get("space", "wave")) if space is None else space
     drive = DriveObjective(env_id, env_kwargs or {}, K=K, space=space).drive()
     if x.shape != (drive.dim,):
-        raise ValueError(f"{option} {path}: {x.size} parameters, the {space} space with "
-                         f"K={K} has {drive.dim}")
+        raise ValueError(f"{option}={path}: {x.size} parameters, the {space} space with "
+                         f"K = {K} has {drive.dim}")
     return drive, x
 
 

@@ -31,6 +31,8 @@ from .evaluators import (
     spins_pairs,
 )
 
+__all__ = ["check_options", "default_space", "search_drive"]
+
 
 def default_space(env_id: str) -> str:
     """"wave" for force-driven particles (the peristaltic pump), "fourier" for the gear."""
@@ -60,19 +62,19 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
     check_env_id(env_id)
     check_seed(seed)
     env_kwargs = check_env_kwargs(env_id, {} if env_kwargs is None else env_kwargs)
-    preset = check_preset(one_value(env_kwargs, "preset", preset, DEFAULT_PRESET, "--preset"))
+    preset = check_preset(one_value(env_kwargs, "preset", preset, DEFAULT_PRESET, "preset"))
     env_kwargs.pop("preset", None)
     if start is not None:
         sp = default_space(env_id) if space == "auto" else space
         dim = DriveObjective(env_id, {**(env_kwargs or {}), "preset": preset}, K=K,
                              space=sp).drive().dim
         if np.shape(start) != (dim,):
-            raise ValueError(f"--x0: a drive of {dim} parameters is needed for the {sp} "
-                             f"space with K={K}, got {np.size(start)}")
+            raise ValueError(f"start: a drive of {dim} parameters is needed for the {sp} "
+                             f"space with K = {K}, got {np.size(start)}")
     check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
                   restarts=restarts, power_budget=power_budget)
     with run_folder(out, "cmaes", CMAES_MANIFEST, new=not resume, adopt=is_cmaes_folder,
-                    what="CMA-ES run", hint="use --resume to continue it or another --out"):
+                    what="CMA-ES run", hint="use resume= to continue it or another out="):
         if resume:
             load_checkpoint(os.path.join(out, "checkpoint.pkl"))  # refused before any work
         else:
@@ -89,23 +91,23 @@ def _is_int(v) -> bool:
 
 def check_options(budget: int, K: int, periods: int, sigma0: float, popsize: int | None,
                   restarts: int, power_budget: float | None) -> None:
-    """ValueError naming the command-line option of the first bad value."""
+    """ValueError naming the parameter of the first bad value (``name=value: ...``)."""
     if not _is_int(budget) or budget <= 0:
-        raise ValueError(f"--budget {budget}: must be a positive number of evaluations")
+        raise ValueError(f"budget={budget}: must be a positive number of evaluations")
     if not _is_int(K) or K < 1:
-        raise ValueError(f"--K {K}: must be a positive number of harmonics")
+        raise ValueError(f"K={K}: must be a positive number of harmonics")
     if not _is_int(periods) or periods < 2:
-        raise ValueError(f"--periods {periods}: must be an integer >= 2 (the first is "
+        raise ValueError(f"periods={periods}: must be an integer >= 2 (the first is "
                          "start-up)")
     if not (math.isfinite(sigma0) and sigma0 > 0):
-        raise ValueError(f"--sigma0 {sigma0}: must be a finite number > 0")
+        raise ValueError(f"sigma0={sigma0}: must be a finite number > 0")
     if popsize is not None and (not _is_int(popsize) or popsize < 2):
-        raise ValueError(f"--popsize {popsize}: must be an integer >= 2 (CMA-ES ranks at "
+        raise ValueError(f"popsize={popsize}: must be an integer >= 2 (CMA-ES ranks at "
                          "least two candidates per generation)")
     if not _is_int(restarts) or restarts < 0:
-        raise ValueError(f"--restarts {restarts}: must be an integer >= 0")
+        raise ValueError(f"restarts={restarts}: must be an integer >= 0")
     if power_budget is not None and not (math.isfinite(power_budget) and power_budget > 0):
-        raise ValueError(f"--power-budget {power_budget}: must be a finite number > 0 (a "
+        raise ValueError(f"power_budget={power_budget}: must be a finite number > 0 (a "
                          "multiple of the baseline's mean power)")
 
 
@@ -120,7 +122,7 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
     try:
         base_res = exact(x0)
     except TypeError as exc:  # an argument the environment does not take
-        raise ValueError(f"--env-kwargs {env_kwargs}: {str(exc).splitlines()[0]}") from None
+        raise ValueError(f"env_kwargs={env_kwargs}: {str(exc).splitlines()[0]}") from None
     base = base_res["Q_over_a3omega"]
     if power_budget is not None:
         exact = dataclasses.replace(exact, power_budget=power_budget * base_res["mean_power"])

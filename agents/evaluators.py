@@ -15,6 +15,11 @@ import numpy as np
 
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
+__all__ = ["BatchedEvaluator", "DEFAULT_PRESET", "DaskEvaluator", "DriveObjective", "EVALUATORS",
+           "PARENT_POLL_SECONDS", "PoolEvaluator", "SCHEDULER_TIMEOUT_SECONDS", "SerialEvaluator",
+           "action_dim", "check_env_id", "check_env_kwargs", "check_preset", "check_seed",
+           "env_class", "env_ids", "env_parameters", "make_evaluator", "one_value", "spins_pairs"]
+
 PARENT_POLL_SECONDS = 0.5  # how often a pool worker checks that the process that made it lives
 SCHEDULER_TIMEOUT_SECONDS = 5.0  # how long DaskEvaluator tries to reach a given scheduler
 DEFAULT_PRESET = "reduced"  # the resolution of a run that names none
@@ -74,12 +79,12 @@ def env_parameters(env_id: str) -> list[str]:
     return sorted(names - {"self", "render_mode"})
 
 
-def check_env_kwargs(env_id: str, env_kwargs, option: str = "--env-kwargs") -> dict:
+def check_env_kwargs(env_id: str, env_kwargs, option: str = "env_kwargs") -> dict:
     """``env_kwargs`` checked before any work: a JSON object (dict) whose names are
     parameters of ``env_id`` (``env_parameters``); a ValueError naming ``option`` and the
     valid names otherwise. Returns a copy."""
     if not isinstance(env_kwargs, dict):
-        raise ValueError(f"{option} {env_kwargs!r}: must be a JSON object")
+        raise ValueError(f"{option}={env_kwargs!r}: must be a JSON object")
     valid = env_parameters(env_id)
     unknown = sorted(k for k in env_kwargs if k not in valid)
     if unknown:
@@ -88,10 +93,10 @@ def check_env_kwargs(env_id: str, env_kwargs, option: str = "--env-kwargs") -> d
     return dict(env_kwargs)
 
 
-def check_seed(seed, option: str = "--seed") -> int:
+def check_seed(seed, option: str = "seed") -> int:
     """A random seed: a whole number >= 0 (what numpy's and Gymnasium's generators take)."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"{option} {seed!r}: must be an integer >= 0")
+        raise ValueError(f"{option}={seed!r}: must be an integer >= 0")
     return int(seed)
 
 
@@ -110,7 +115,7 @@ def one_value(env_kwargs: dict, name: str, value, default, option: str):
     ``env_kwargs``: one value given twice is honoured when both agree and an error when they
     differ, never silently replaced; ``default`` when neither is given."""
     if name in env_kwargs and value is not None and env_kwargs[name] != value:
-        raise ValueError(f"{option} {value!r} and --env-kwargs {name}={env_kwargs[name]!r}: "
+        raise ValueError(f"{option}={value!r} and env_kwargs={{{name!r}: {env_kwargs[name]!r}}}: "
                          f"{name} given twice with different values; give it once")
     if value is not None:
         return value

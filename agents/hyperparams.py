@@ -22,6 +22,9 @@ from __future__ import annotations
 import ast
 import os
 
+__all__ = ["ACTIVATIONS", "UNSUPPORTED", "ZOO_KEYS", "default_file", "describe", "family_entry",
+           "linear_schedule", "load_hyperparams", "parse_python_value"]
+
 # keys of a zoo entry that are not algorithm arguments
 ZOO_KEYS = ("n_envs", "n_timesteps", "policy", "normalize", "policy_kwargs", "env_kwargs")
 # zoo keys this project does not implement (refused with a message, not ignored)
@@ -88,31 +91,55 @@ def _schedule(value, where: str):
     return value
 
 
+def family_entry(env_id: str, entries: list) -> str | None:
+    """The id among ``entries`` registered with the environment class of ``env_id``, or
+    None."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401  (registers the ids)
+
+    try:
+        entry = gym.spec(env_id).entry_point
+    except gym.error.Error:
+        return None
+    for other in entries:
+        try:
+            if isinstance(other, str) and gym.spec(other).entry_point == entry:
+                return other
+        except gym.error.Error:
+            continue
+    return None
+
+
 def load_hyperparams(path: str, env_id: str) -> dict:
     """The entry of ``env_id`` in the zoo file ``path``, split into
     ``{"n_envs", "n_timesteps", "policy", "normalize" (dict of VecNormalize arguments or
-    None), "policy_kwargs", "env_kwargs", "algo_kwargs"}`` (absent keys: None / {})."""
+    None), "policy_kwargs", "env_kwargs", "algo_kwargs"}`` (absent keys: None / {}). A
+    variant id without an entry of its own (``PeristalticPumpCaseV-v0``, ...) takes the entry
+    of the id whose environment class it shares (``PeristalticPump-v0``)."""
     import yaml
 
     try:
         with open(path) as f:
             data = yaml.safe_load(f)
     except OSError as exc:
-        raise ValueError(f"--hyperparams {path}: {exc.strerror or exc}") from None
+        raise ValueError(f"hyperparams={path}: {exc.strerror or exc}") from None
     except yaml.YAMLError as exc:
-        raise ValueError(f"--hyperparams {path}: not YAML ({str(exc).splitlines()[0]})") \
+        raise ValueError(f"hyperparams={path}: not YAML ({str(exc).splitlines()[0]})") \
             from None
+    if isinstance(data, dict) and env_id not in data:
+        env_id = family_entry(env_id, list(data)) or env_id
     if not isinstance(data, dict) or env_id not in data:
         have = ", ".join(map(str, data)) if isinstance(data, dict) else "none"
-        raise ValueError(f"--hyperparams {path}: no entry for {env_id} (entries: {have})")
+        raise ValueError(f"hyperparams={path}: no entry for {env_id} (entries: {have})")
     entry = data[env_id]
     if not isinstance(entry, dict):
-        raise ValueError(f"--hyperparams {path}: the {env_id} entry must be a mapping")
+        raise ValueError(f"hyperparams={path}: the {env_id} entry must be a mapping")
     bad = [k for k in entry if k in UNSUPPORTED]
     if bad:
-        raise ValueError(f"--hyperparams {path}: {', '.join(bad)}: not supported by "
+        raise ValueError(f"hyperparams={path}: {', '.join(bad)}: not supported by "
                          "micropump train (rl_zoo3 reads them)")
-    where = f"--hyperparams {path} [{env_id}]"
+    where = f"hyperparams={path} [{env_id}]"
     norm = parse_python_value(entry.get("normalize", False), f"{where} normalize")
     if norm is True:
         norm = {}

@@ -8,6 +8,8 @@ import textwrap
 
 import numpy as np
 
+__all__ = ["CAPTION_WIDTH", "cmaes_figures", "drive_Q", "learning_curve", "obj_sign"]
+
 
 def drive_Q(obj, x) -> tuple[np.ndarray, np.ndarray]:
     """Times (s) and Q/(a^3 omega) of every fluid step of drive ``x`` under ``obj``."""

@@ -19,6 +19,9 @@ import numpy as np
 
 from .waveforms import SPACES, FourierDrive, WaveDrive
 
+__all__ = ["DEFAULT_RESIDUAL_SCALE", "ResidualDrive", "ResidualDriveVector", "check_scale",
+           "drive_from_spec", "drive_spec"]
+
 DEFAULT_RESIDUAL_SCALE = 1.0  # policy action 1 = a change of the full force bound
 
 
@@ -39,7 +42,7 @@ def drive_spec(path: str, env_id: str, env_kwargs: dict | None = None, K: int | 
 
     if space is not None and space not in SPACES:
         raise ValueError(f"space={space!r}: must be one of {SPACES}")
-    drive, x = load_drive(path, env_id, env_kwargs, K=K, space=space, option="--residual")
+    drive, x = load_drive(path, env_id, env_kwargs, K=K, space=space, option="residual")
     space = "wave" if isinstance(drive, WaveDrive) else "fourier"
     K = drive.K
     return {"path": path, "space": space, "K": int(K), "n": int(drive.n),

@@ -23,6 +23,12 @@ from solvers.io import (
 
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
+__all__ = ["ALGOS", "DEFAULT_EVAL_EPISODES", "DEFAULT_N_ENVS", "DEFAULT_STEPS", "ResumeWarning",
+           "SB3_MANIFEST", "TORCH_THREADS", "VEC_ENVS", "baseline_return", "check_n_envs",
+           "check_steps", "drive_returns", "episode_report", "evaluate", "latest_save",
+           "make_vec_env", "play", "restore_eval_history", "resume", "save_record_path",
+           "save_state", "train"]
+
 ALGOS = ("ppo", "sac")
 # what a stable-baselines3 training writes into its run folder (solvers.io.run_folder)
 SB3_MANIFEST = ("meta.json", "model.zip", "vecnormalize.pkl", "replay_buffer.pkl",
@@ -62,7 +68,7 @@ def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict |
 
     check_n_envs(n_envs)
     if vec_env not in VEC_ENVS:
-        raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
+        raise ValueError(f"vec_env={vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
     if vec_env == "batched":
         from .vec_env import make_batched_vec_env
 
@@ -80,15 +86,15 @@ def make_vec_env(env_id: str, n_envs: int = 2, seed: int = 0, env_kwargs: dict |
 
 
 def check_steps(steps) -> int:
-    """A training budget (``--steps``): a positive whole number of environment steps."""
+    """A training budget (``steps``): a positive whole number of environment steps."""
     if isinstance(steps, bool) or int(steps) != steps or steps <= 0:
-        raise ValueError(f"--steps {steps!r}: must be a positive number of environment steps")
+        raise ValueError(f"steps={steps!r}: must be a positive number of environment steps")
     return int(steps)
 
 
 def check_n_envs(n_envs) -> int:
     if isinstance(n_envs, bool) or int(n_envs) != n_envs or n_envs < 1:
-        raise ValueError(f"--n-envs {n_envs}: must be a positive number of environments")
+        raise ValueError(f"n_envs={n_envs}: must be a positive number of environments")
     return int(n_envs)
 
 
@@ -99,8 +105,9 @@ def baseline_return(env_id: str, env_kwargs: dict | None = None, seed: int = 0) 
     return play(env_id, env_kwargs or {}, baseline_policy, seed)
 
 
-DEFAULT_STEPS = 4096  # environment steps of a training run without --steps or hyperparams
+DEFAULT_STEPS = 4096  # environment steps of a training run without steps or hyperparams
 DEFAULT_N_ENVS = 2
+DEFAULT_EVAL_EPISODES = 3  # episodes of each evaluation during training
 # torch threads of the learner's updates. The networks are small (64-256 wide, batches of
 # 256): one thread does their products about as fast as two, and two fight the batched env's
 # threads and any other process for this machine's 2 cores (a SAC gradient step measured
@@ -110,7 +117,7 @@ TORCH_THREADS = 1
 
 def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | None = None,
           seed: int = 0, env_kwargs: dict | None = None, eval_freq: int | None = None,
-          n_eval: int = 1, vec_env: str = "batched", verbose: int = 0,
+          n_eval: int = DEFAULT_EVAL_EPISODES, vec_env: str = "batched", verbose: int = 0,
           hyperparams: dict | None = None, residual: dict | None = None) -> dict:
     """Train and save ``model.zip``, ``vecnormalize.pkl`` and ``meta.json`` into ``out``,
     which it holds locked (``solvers.io.exclusive_folder``). ``hyperparams``: an entry of a
@@ -130,14 +137,14 @@ def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | Non
     steps = check_steps(steps)
     n_envs = check_n_envs(n_envs if n_envs is not None else hp.get("n_envs") or DEFAULT_N_ENVS)
     if vec_env not in VEC_ENVS:
-        raise ValueError(f"--vec-env {vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
+        raise ValueError(f"vec_env={vec_env!r}: must be one of {', '.join(VEC_ENVS)}")
     for name, v in (("eval_freq", eval_freq), ("n_eval", n_eval)):
         if v is not None and (int(v) != v or v < 1):
             raise ValueError(f"{name}={v!r}: must be a positive integer")
     seed = check_seed(seed)
     env_kwargs = check_env_kwargs(env_id, {**hp.get("env_kwargs", {}), **(env_kwargs or {})})
     with run_folder(out, "sb3", SB3_MANIFEST, what="training",
-                    hint="continue it with --resume, or choose another --out"):
+                    hint="continue it with resume=, or choose another out="):
         import uuid
 
         from .hyperparams import describe
@@ -164,20 +171,20 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
                     what="training"):
         meta_path = os.path.join(out, "meta.json")
         if not os.path.isfile(meta_path):
-            raise ValueError(f"--resume {out}: no meta.json (not a folder of micropump train)")
+            raise ValueError(f"resume={out}: no meta.json (not a folder of micropump train)")
         meta = _read_meta(meta_path)
         save, skipped = latest_save(out, meta, report=True)
         for name, why in skipped:
-            warnings.warn(f"--resume {out}: {name} skipped ({why})", ResumeWarning,
+            warnings.warn(f"resume={out}: {name} skipped ({why})", ResumeWarning,
                           stacklevel=2)
         if save is None:
-            raise ValueError(f"--resume {out}: no intact checkpoint or model to continue from"
+            raise ValueError(f"resume={out}: no intact checkpoint or model to continue from"
                              + (f" ({len(skipped)} damaged or incomplete)" if skipped else ""))
         if steps is not None:
             meta["steps"] = check_steps(steps)
         if save["steps"] >= meta["steps"]:
-            raise ValueError(f"--resume {out}: already at {save['steps']} of {meta['steps']} "
-                             "steps; give a larger --steps to train further")
+            raise ValueError(f"resume={out}: already at {save['steps']} of {meta['steps']} "
+                             "steps; give a larger steps= to train further")
         meta.pop("interrupted", None)
         return _run(meta, out, save, None, verbose)
 
@@ -286,7 +293,7 @@ def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None
     if record is None:
         return "no save record: the save was cut short"
     if record.get("run_id") != run_id:
-        raise ValueError(f"--resume {out}: {save['model']!r} belongs to another training "
+        raise ValueError(f"resume={out}: {save['model']!r} belongs to another training "
                          f"(run id {record.get('run_id')!r}, not {run_id!r} of "
                          f"{os.path.join(out, 'meta.json')!r}); move it out of the folder")
     if int(record.get("steps", -1)) != save["steps"]:
@@ -308,7 +315,12 @@ def save_state(model, venv, paths: dict) -> dict:
 def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int) -> dict:
     import torch
     from stable_baselines3 import PPO, SAC
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback, EvalCallback
+    from stable_baselines3.common.callbacks import (
+        BaseCallback,
+        CallbackList,
+        CheckpointCallback,
+        EvalCallback,
+    )
     from stable_baselines3.common.vec_env import VecNormalize
 
     torch.set_num_threads(TORCH_THREADS)
@@ -357,15 +369,46 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
                 if self.training_env.norm_obs:  # share the normalization
                     self.eval_env.obs_rms = self.training_env.obs_rms
                 best = self.best_mean_reward
+                evaluating = self.eval_freq > 0 and self.n_calls % self.eval_freq == 0
                 ok = super()._on_step()
                 if os.path.isfile(self.log_path + ".npz"):
                     os.replace(self.log_path + ".npz", self.final_log)
                 if self.best_mean_reward > best:
                     replace_atomic(os.path.join(out, "best", "best_model.zip"),
                                    lambda tmp: self.model.save(tmp), suffix=".zip")
-                if self.n_calls % self.eval_freq == 0:
+                if evaluating:
                     self.logger.record("eval/baseline_return", base)
+                    self.over_baseline = (float(self.last_mean_reward) / base if base
+                                          else None)
+                    self.logger.record("eval/over_baseline", self.over_baseline)
                 return ok
+
+        class Progress(BaseCallback):
+            """A progress bar with the rate and ETA of the steps to go, and the latest
+            evaluation's mean return and its ratio to the paper's drive."""
+
+            def __init__(self, evaluation) -> None:
+                super().__init__()
+                self.evaluation, self.bar, self.shown = evaluation, None, None
+
+            def _on_training_start(self) -> None:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=steps, initial=int(self.model.num_timesteps),
+                                unit="step", desc=f"{algo} {env_id}", smoothing=0.05)
+
+            def _on_step(self) -> bool:
+                self.bar.update(int(self.model.num_timesteps) - self.bar.n)
+                ev = self.evaluation
+                if getattr(ev, "over_baseline", None) is not None and ev.n_calls != self.shown:
+                    self.shown = ev.n_calls
+                    self.bar.set_postfix(eval_return=f"{ev.last_mean_reward:.3f}",
+                                         over_baseline=f"{ev.over_baseline:.2f}", refresh=False)
+                return True
+
+            def _on_training_end(self) -> None:
+                self.bar.close()
+
 
         class RecordedCheckpoint(CheckpointCallback):
             """SB3's checkpoints (same names), each file written atomically and followed by
@@ -384,17 +427,18 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
                                        "steps": int(self.num_timesteps), "files": files})
                 return True
 
+        evaluation = BaselineEval(eval_env, n_eval_episodes=meta.get("n_eval") or 1,
+                                  eval_freq=eval_freq, best_model_save_path=None,
+                                  log_path=os.path.join(out, "eval"), deterministic=True)
         callbacks = CallbackList([
             RecordedCheckpoint(save_freq=max(eval_freq, 1),
                                save_path=os.path.join(out, "checkpoints"), name_prefix=algo),
-            BaselineEval(eval_env, n_eval_episodes=meta.get("n_eval") or 1,
-                         eval_freq=eval_freq, best_model_save_path=None,
-                         log_path=os.path.join(out, "eval"), deterministic=True)])
-        if save is None:
-            model = _new_model(cls, algo, venv, hp, seed, steps, out, verbose)
+            evaluation, *([Progress(evaluation)] if verbose else [])])
+        if save is None:  # verbose: the progress bar, not SB3's tables
+            model = _new_model(cls, algo, venv, hp, seed, steps, out, 0)
         else:
             model = cls.load(save["model"], env=venv, tensorboard_log=os.path.join(out, "tb"),
-                             verbose=verbose)
+                             verbose=0)
             if algo == "sac" and os.path.isfile(save["buffer"]):
                 model.load_replay_buffer(save["buffer"])
             meta["resumed_from"] = meta.get("resumed_from", []) + [int(save["steps"])]
@@ -414,6 +458,12 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
             raise
         meta.update({"wall_s": wall_before + time.perf_counter() - t0,
                      "steps_done": int(model.num_timesteps)})
+        if getattr(evaluation, "over_baseline", None) is not None:  # the last evaluation
+            meta["final_eval"] = {"steps": int(model.num_timesteps),
+                                  "episodes": int(evaluation.n_eval_episodes),
+                                  "mean_return": float(evaluation.last_mean_reward),
+                                  "baseline_return": base,
+                                  "over_baseline": evaluation.over_baseline}
         _save_model(model, venv, out, meta)
     finally:
         for env in (venv, eval_env):
@@ -563,10 +613,10 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
     from stable_baselines3.common.evaluation import evaluate_policy
 
     if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
-        raise ValueError(f"--episodes {episodes}: must be a positive number of episodes")
+        raise ValueError(f"episodes={episodes}: must be a positive number of episodes")
     check_seed(seed)
     if env_kwargs is not None and not isinstance(env_kwargs, dict):
-        raise ValueError(f"--env-kwargs {env_kwargs!r}: must be a JSON object")
+        raise ValueError(f"env_kwargs={env_kwargs!r}: must be a JSON object")
     zip_path, meta_path, stats_path = _find_model(model_path)
     meta = _read_meta(meta_path)
     kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}

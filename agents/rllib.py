@@ -28,12 +28,18 @@ from solvers.io import (
 
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
+__all__ = ["ADDRESS_TIMEOUT_SECONDS", "BACKENDS", "CHECKPOINT", "DEFAULT_RUNNERS",
+           "LOCAL_ADDRESSES", "MANIFEST", "MODULE_PATH", "PROGRESS", "TENSORBOARD", "check_address",
+           "evaluate_rllib", "is_rllib_folder", "latest_checkpoint", "load_policy", "make_env",
+           "ppo_config", "read_meta", "register", "resume_rllib", "train_rllib"]
+
 BACKENDS = ("sb3", "rllib")
 DEFAULT_RUNNERS = 0  # env runners besides the driver's own (0: sample in the driver process)
 CHECKPOINT = "checkpoint"
 PROGRESS = "progress.jsonl"
 # what an RLlib training writes into its run folder (solvers.io.run_folder)
-MANIFEST = ("meta.json", PROGRESS, CHECKPOINT + "/", CHECKPOINT + ".old/")
+TENSORBOARD = "tb"  # TensorBoard logs of the training (rollout/ep_rew_mean, over_baseline)
+MANIFEST = ("meta.json", PROGRESS, CHECKPOINT + "/", CHECKPOINT + ".old/", TENSORBOARD + "/")
 MODULE_PATH = ("learner_group", "learner", "rl_module", "default_policy")
 ADDRESS_TIMEOUT_SECONDS = 5.0  # how long a cluster address may take to accept a connection
 LOCAL_ADDRESSES = (None, "", "local")  # a new local Ray instance
@@ -120,19 +126,19 @@ def check_address(address: str | None, timeout: float = ADDRESS_TIMEOUT_SECONDS)
 
     if address in LOCAL_ADDRESSES or address == "auto":
         return
-    hint = "start one with `ray start --head`, or leave --address out for a local instance"
+    hint = "start one with `ray start --head`, or give no address= for a local instance"
     hostport = str(address).split("://", 1)[-1].rstrip("/")
     host, sep, port = hostport.rpartition(":")
     host = host.strip("[]")  # [::1]:6379
     if not (sep and host and port.isdigit() and 0 < int(port) < 65536):
-        raise ValueError(f"--address {address}: expected HOST:PORT of a Ray cluster's head "
+        raise ValueError(f"address={address}: expected HOST:PORT of a Ray cluster's head "
                          f"(e.g. 127.0.0.1:6379), 'auto' for the running one, or none for a "
                          f"local instance")
     try:
         with socket.create_connection((host, int(port)), timeout=timeout):
             pass
     except OSError as exc:  # refused, unreachable, unknown host, TimeoutError
-        raise ValueError(f"--address {address}: no Ray cluster answered at {host}:{port} "
+        raise ValueError(f"address={address}: no Ray cluster answered at {host}:{port} "
                          f"within {timeout:g} s ({type(exc).__name__}: {exc}); {hint}") from None
 
 
@@ -174,8 +180,8 @@ def _init_ray(address: str | None, temp_dir: str | None = None) -> None:
             with _SigtermHandlerKept():
                 ray.init(address=address, **kw)
         except ConnectionError as exc:
-            raise ValueError(f"--address {address}: no Ray cluster there ({exc}); start one "
-                             "with `ray start --head`, or leave --address out for a local "
+            raise ValueError(f"address={address}: no Ray cluster there ({exc}); start one "
+                             "with `ray start --head`, or give no address= for a local "
                              "instance") from None
 
 
@@ -205,12 +211,12 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     check_n_envs(n_envs)
     steps = check_steps(steps)
     if int(num_env_runners) != num_env_runners or num_env_runners < 0:
-        raise ValueError(f"--env-runners {num_env_runners}: must be an integer >= 0")
+        raise ValueError(f"num_env_runners={num_env_runners}: must be an integer >= 0")
     check_seed(seed)
     env_kwargs = check_env_kwargs(env_id, {} if env_kwargs is None else env_kwargs)
     check_address(address)  # before the folder is made
     with run_folder(out, "rllib", MANIFEST, what="training",
-                    hint="continue it with --resume, or choose another --out"):
+                    hint="continue it with resume=, or choose another out="):
         meta = {"algo": "ppo", "backend": "rllib", "env_id": env_id,
                 "env_kwargs": dict(env_kwargs or {}), "steps": int(steps),
                 "n_envs": int(n_envs), "num_env_runners": int(num_env_runners),
@@ -232,14 +238,14 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
         meta = read_meta(out)
         ck = latest_checkpoint(out)
         if ck is None:
-            raise ValueError(f"--resume {out}: no RLlib checkpoint to continue from")
+            raise ValueError(f"resume={out}: no RLlib checkpoint to continue from")
         if steps is not None:
             from .rl import check_steps
 
             meta["steps"] = check_steps(steps)
         if meta.get("steps_done", 0) >= meta["steps"]:
-            raise ValueError(f"--resume {out}: already at {meta['steps_done']} of "
-                             f"{meta['steps']} steps; give a larger --steps to train further")
+            raise ValueError(f"resume={out}: already at {meta['steps_done']} of "
+                             f"{meta['steps']} steps; give a larger steps= to train further")
         if address is not None:
             meta["address"] = address
         return _run(meta, out, ck, None, progress, temp_dir)
@@ -274,8 +280,16 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
         meta["resumed_from"] = meta.get("resumed_from", []) + [int(meta["steps_done"])]
     done = int(meta.get("steps_done", 0))
     wall0, t0 = float(meta.get("wall_s", 0.0)), time.perf_counter()
+    if meta.get("baseline_return") is None:  # the paper's drive on the training's first seed
+        from .rl import baseline_return
+
+        meta["baseline_return"] = baseline_return(env_id, meta["env_kwargs"], meta["seed"])
+    base = meta["baseline_return"]
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(os.path.join(out, TENSORBOARD), purge_step=done or None)
     bar = tqdm(total=meta["steps"], initial=done, unit="step", disable=not progress,
-               desc="rllib ppo")
+               desc="rllib ppo", smoothing=0.05)
     try:
         while done < meta["steps"]:
             res = algo.train()
@@ -284,19 +298,28 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
             bar.update(now - done)
             done = now
             ret = runners.get("episode_return_mean")
+            ret = None if ret is None or not np.isfinite(ret) else float(ret)
             line = {"iteration": int(res.get("training_iteration", 0)), "env_steps": done,
-                    "episode_return_mean": None if ret is None or not np.isfinite(ret)
-                    else float(ret),
+                    "episode_return_mean": ret,
+                    "over_baseline": None if ret is None or not base else ret / base,
                     "wall_s": wall0 + time.perf_counter() - t0}
+            if ret is not None:
+                writer.add_scalar("rollout/ep_rew_mean", ret, done)
+                writer.add_scalar("rollout/over_baseline", line["over_baseline"], done)
+                bar.set_postfix(episode_return=f"{ret:.3f}",
+                                over_baseline=f"{line['over_baseline']:.2f}", refresh=False)
+            writer.add_scalar("time/wall_s", line["wall_s"], done)
+            writer.flush()
             _save(algo, out)
             progress_log = os.path.join(out, PROGRESS)  # rewritten whole: never half a line
             old = open(progress_log).read() if os.path.isfile(progress_log) else ""
             write_atomic(progress_log, old + json.dumps(line) + "\n")
             meta.update({"steps_done": done, "wall_s": line["wall_s"],
-                         "episode_return_mean": line["episode_return_mean"]})
+                         "episode_return_mean": ret, "over_baseline": line["over_baseline"]})
             write_json_atomic(os.path.join(out, "meta.json"), meta)
     finally:
         bar.close()
+        writer.close()
         algo.stop()
     return meta
 

@@ -17,6 +17,9 @@ from solvers.io import is_interrupt, run_folder, user_interrupts, write_atomic
 
 from .evaluators import DriveObjective, check_env_id, env_parameters
 
+__all__ = ["CSV_NAME", "MANIFEST", "RESULT_FIELDS", "check_grid", "parse_grid", "point_label",
+           "run_sweep"]
+
 RESULT_FIELDS = ("Q_over_a3omega", "mean_power", "ok", "error")
 CSV_NAME = "sweep.csv"
 MANIFEST = (CSV_NAME, "sweep.png")  # what a sweep writes into its folder

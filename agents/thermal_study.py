@@ -19,6 +19,8 @@ from scipy import stats
 from .cmaes import load_drive
 from .waveforms import OpenLoopPolicy, WaveDrive
 
+__all__ = ["CONFIDENCE", "flux_vs_peclet", "interval", "play", "plot_flux_vs_peclet"]
+
 CONFIDENCE = 0.95  # two-sided level of the intervals
 
 
@@ -81,15 +83,15 @@ def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
     from .evaluators import check_seed
 
     if isinstance(periods, bool) or int(periods) != periods or periods < 2:
-        raise ValueError(f"--periods {periods}: must be an integer >= 2 (the first is "
+        raise ValueError(f"periods={periods}: must be an integer >= 2 (the first is "
                          "start-up, the flux is the mean over the others)")
     if len(seeds) == 0:
-        raise ValueError("--seeds: at least one episode per point")
+        raise ValueError("seeds: at least one episode per point")
     for s in seeds:
         check_seed(s)
     for pe in peclets:
         if not pe > 0:
-            raise ValueError(f"--peclet {pe}: Peclet numbers must be > 0 (inf: no noise)")
+            raise ValueError(f"peclets: {pe}: Peclet numbers must be > 0 (inf: no noise)")
     wave = WaveDrive(n=6, K=3)
     table = {n: (wave, wave.baseline() if p is None else
                  load_drive(p, "PeristalticPump-v0", {"case": case}, K=3, space="wave")[1])

@@ -15,6 +15,8 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from .evaluators import check_env_id
 
+__all__ = ["BatchedVecEnv", "make_batched_vec_env"]
+
 
 class BatchedVecEnv(VecEnv):
     """SB3 ``VecEnv`` over a Gymnasium vector env in same-step autoreset mode: a finished

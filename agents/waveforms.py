@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+__all__ = ["FourierDrive", "OpenLoopPolicy", "SPACES", "WaveDrive"]
+
 _TAU = np.linspace(0.0, 2 * np.pi, 256, endpoint=False)
 
 

@@ -5,9 +5,14 @@ them."""
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
+import re
 import sys
+
+__all__ = ["EVALUATORS", "INTERRUPT_GRACE_SECONDS", "PARAMETER_FLAGS", "RESTART_MODES", "SPACES",
+           "STOP_SIGNALS", "VEC_ENVS", "build_parser", "flag_message", "main"]
 
 # choices of the agents' options, named here so that the parser (and --help) needs no agent
 # import; tests/test_cli.py checks them against agents.cmaes, agents.waveforms, agents.evaluators
@@ -15,6 +20,58 @@ RESTART_MODES = ("ipop", "bipop")
 SPACES = ("fourier", "wave")
 VEC_ENVS = ("batched", "subproc", "dummy")
 EVALUATORS = ("serial", "pool", "dask", "batched")
+
+# The one place where the library's parameter names become this script's flags. The library's
+# messages name parameters (``steps=0: must be ...``, advice such as ``give a larger steps=``);
+# ``flag_message`` rewrites them into the flags a command-line user typed (``--steps 0: ...``,
+# ``give a larger --steps``) before main prints them.
+PARAMETER_FLAGS = {
+    "K": "--K",
+    "address": "--address",
+    "budget": "--budget",
+    "case": "--case",
+    "drive": "--drive",
+    "env_kwargs": "--env-kwargs",
+    "episodes": "--episodes",
+    "hyperparams": "--hyperparams",
+    "n_envs": "--n-envs",
+    "num_env_runners": "--env-runners",
+    "out": "--out",
+    "page": "--page",
+    "peclets": "--peclet",
+    "periods": "--periods",
+    "plot": "--plot",
+    "popsize": "--popsize",
+    "power_budget": "--power-budget",
+    "preset": "--preset",
+    "residual": "--residual",
+    "restarts": "--restarts",
+    "resume": "--resume",
+    "seed": "--seed",
+    "seeds": "--seeds",
+    "sigma0": "--sigma0",
+    "start": "--x0",
+    "steps": "--steps",
+    "t_max": "--t-max",
+    "vec_env": "--vec-env",
+}
+_NAMES = "|".join(sorted(map(re.escape, PARAMETER_FLAGS), key=len, reverse=True))
+_LEADING_NAME = re.compile(rf"^({_NAMES}):(?=\s)")  # "seeds: at least one ..."
+_NAME_IS = re.compile(rf"(?<!\S)({_NAMES})=(.?)")  # "steps=0: ...", "... with resume=, or"
+
+
+def flag_message(msg: str) -> str:
+    """A library message with its parameter mentions as this script's flags
+    (``PARAMETER_FLAGS``): ``name=value`` becomes ``--flag value``, a bare ``name=`` (advice:
+    ``continue it with resume=``) ``--flag``, and a leading ``name:`` ``--flag:``. Only names at
+    the start of the message or after white space are read as mentions."""
+    def one(m: re.Match) -> str:
+        after = m.group(2)
+        gap = " " if after and not after.isspace() and after not in ",;:.)" else ""
+        return PARAMETER_FLAGS[m.group(1)] + gap + after
+
+    msg = _LEADING_NAME.sub(lambda m: PARAMETER_FLAGS[m.group(1)] + ":", msg)
+    return _NAME_IS.sub(one, msg)
 
 
 def _emit(out: dict, as_json: bool) -> None:
@@ -121,7 +178,7 @@ def _cmd_thermal_flux(args: argparse.Namespace) -> int:
     check_seed(args.seed)
     if args.seeds < 1:
         raise ValueError(f"--seeds {args.seeds}: must be a positive number of episodes")
-    for path, option in ((args.out, "--out"), (args.plot, "--plot")):
+    for path, option in ((args.out, "out"), (args.plot, "plot")):
         if path is not None:  # refused before the work, not after it
             check_output_file(path, option)
     seeds = list(range(args.seed, args.seed + args.seeds))
@@ -232,7 +289,7 @@ def _start_drive(path: str | None):
         return None
     from agents.cmaes import load_reported_drive
 
-    return load_reported_drive(path, option="--x0")
+    return load_reported_drive(path, option="start")
 
 
 def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
@@ -334,8 +391,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     check_seed(args.seed)
     env_kwargs = check_env_kwargs(args.env, args.env_kwargs)
     env_kwargs["preset"] = check_preset(one_value(env_kwargs, "preset", args.preset,
-                                                  DEFAULT_PRESET, "--preset"))
-    case = one_value(env_kwargs, "case", args.case, None, "--case")
+                                                  DEFAULT_PRESET, "preset"))
+    case = one_value(env_kwargs, "case", args.case, None, "case")
     if case is not None:
         env_kwargs["case"] = case
     if args.backend == "rllib":
@@ -390,6 +447,50 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         line += f", {res['over_cmaes']:.3f} x the CMA-ES drive ({res['cmaes_return']:.4f})"
     print(line)
     return 0
+
+
+def _cmd_leaderboard(args: argparse.Namespace) -> int:
+    from agents.leaderboard import build
+
+    runs = [r for pattern in args.runs for r in sorted(glob.glob(pattern)) or [pattern]]
+    table = build(runs, args.out, progress=not args.json)
+    if args.variants:
+        from agents.evaluators import env_ids
+        from agents.leaderboard import Protocol, variant_references
+        from solvers.io import write_atomic
+
+        refs = variant_references(env_ids(), Protocol(), os.path.join(args.out, "evaluations"),
+                                  progress=not args.json)
+        write_atomic(os.path.join(args.out, "references.json"),
+                     json.dumps(refs, indent=1, sort_keys=True) + "\n")
+    if args.page:
+        _replace_table(args.page, os.path.join(args.out, "leaderboard.md"))
+    if args.json:
+        _print_json(table)
+        return 0
+    n = sum(len(t["entries"]) for t in table["tasks"].values())
+    print(f"{n} entries over {len(table['tasks'])} tasks ({len(table['skipped'])} runs not on "
+          f"the table): {args.out}/leaderboard.md" + (f", {args.page}" if args.page else ""))
+    return 0
+
+
+LEADERBOARD_BEGIN, LEADERBOARD_END = "<!-- leaderboard:begin -->", "<!-- leaderboard:end -->"
+
+
+def _replace_table(page: str, table_md: str) -> None:
+    """The text between the page's leaderboard markers replaced by the generated table."""
+    from solvers.io import write_atomic
+
+    with open(page) as f:
+        text = f.read()
+    if LEADERBOARD_BEGIN not in text or LEADERBOARD_END not in text:
+        raise ValueError(f"page={page}: needs the markers {LEADERBOARD_BEGIN} and "
+                         f"{LEADERBOARD_END} around the table")
+    with open(table_md) as f:
+        body = f.read()
+    head, rest = text.split(LEADERBOARD_BEGIN, 1)
+    tail = rest.split(LEADERBOARD_END, 1)[1]
+    write_atomic(page, f"{head}{LEADERBOARD_BEGIN}\n{body}{LEADERBOARD_END}{tail}")
 
 
 # -- the parser ---------------------------------------------------------------------------------
@@ -522,7 +623,7 @@ def _add_thermal(sub) -> None:
                     help="Peclet numbers (inf: no noise; default inf 300 100 30)")
     tf.add_argument("--drive", action="append", metavar="NAME=BEST.json",
                     help="also a CMA-ES drive (K = 3 wave space), e.g. "
-                         "cmaes=docs/cmaes_peristaltic_wave_K3/best.json")
+                         "cmaes=results/cmaes/wave-K3_caseII_400ev/best.json")
     tf.add_argument("--seeds", type=int, default=8, help="episodes per point (default 8)")
     tf.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     tf.add_argument("--periods", type=int, default=4, help="periods per episode, the first "
@@ -652,6 +753,19 @@ def _add_rl(sub) -> None:
                     "same episodes")
     _add_json(ev)
     ev.set_defaults(func=_cmd_evaluate)
+    lb = sub.add_parser("leaderboard", help="score training folders on the leaderboard's "
+                        "held-out episodes and write the table (docs/leaderboard.md)")
+    lb.add_argument("runs", nargs="+", metavar="RUN", help="folders written by `micropump "
+                    "train` (glob patterns are expanded)")
+    lb.add_argument("--out", required=True, help="folder for leaderboard.json, leaderboard.md "
+                    "and the evaluations (reused while model, drive and protocol are unchanged)")
+    lb.add_argument("--page", help="also put the table between the leaderboard markers of "
+                    "this Markdown page")
+    lb.add_argument("--variants", action="store_true", help="also the reference returns of "
+                    "every registered id on its held-out episodes (OUT/references.json, what "
+                    "`python -m micropump_env.task_pages --references` puts on the task pages)")
+    _add_json(lb)
+    lb.set_defaults(func=_cmd_leaderboard)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -751,8 +865,9 @@ class _StopSignals:
 def main(argv: list[str] | None = None) -> int:
     """Run the command of ``argv`` (None: ``sys.argv``, the console script); returns the exit
     status: 0, 2 for a refused input or an unwritable output (one line on stderr, no
-    traceback), 130 after Ctrl-C and 143 after SIGTERM (the same: what the command finished
-    is saved, and the line says where; see ``_StopSignals``). With ``--json``, stdout holds
+    traceback, the library's parameter names as flags: ``flag_message``), 130 after Ctrl-C
+    and 143 after SIGTERM (the same: what the command finished is saved, and the line says
+    where; see ``_StopSignals``). With ``--json``, stdout holds
     the JSON object only: whatever else the command prints goes to stderr. After an
     interruption of the console script (``argv`` None) SIGINT and SIGTERM stay ignored
     until the process exits; a call with an ``argv`` list gets its old handlers back."""
@@ -780,10 +895,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{_interrupted(args)}", file=sys.stderr)
         return stop.status()
     except (ValueError, KeyError) as exc:
-        print(_one_line(f"micropump: error: {exc}"), file=sys.stderr)
+        print(_one_line(f"micropump: error: {flag_message(str(exc))}"), file=sys.stderr)
         return 2
     except OSError as exc:  # a result in the way, an output folder below a file, read-only...
-        print(_one_line(f"micropump: error: {_os_error(exc)}"), file=sys.stderr)
+        print(_one_line(f"micropump: error: {flag_message(_os_error(exc))}"), file=sys.stderr)
         return 2
     finally:
         _json_stdout = saved_json

@@ -7,6 +7,25 @@ from __future__ import annotations
 
 import numpy as np
 
+# what an env reads from its control loop (``micropump_env.env.PumpControl``), with its doc
+CONTROL_ATTRIBUTES = {
+    "omega": "Drive frequency (rad/s).", "period": "Drive period T (s).",
+    "control_interval": "Seconds an action is held.",
+    "n_sub": "Fluid steps per control interval.", "a": "Particle radius (um).",
+    "power_scale": "The unit of the power cost (um^4/s^2 * um/s).",
+    "direction": "Pumping direction rewarded: -1 (toward -x1) or +1.",
+    "power_cost": "Weight of the mean power in the reward.",
+    "start_jitter": "Half-width (um) of the start jitter drawn at every reset.",
+    "warm_start": "Whether episodes start from the settled state of the paper's drive."}
+
+
+def control_attributes(cls: type) -> type:
+    """Class decorator: read-only properties ``CONTROL_ATTRIBUTES`` of ``cls``, read from
+    ``self.control``."""
+    for name, doc in CONTROL_ATTRIBUTES.items():
+        setattr(cls, name, property(lambda self, n=name: getattr(self.control, n), doc=doc))
+    return cls
+
 
 def observe(Y: np.ndarray, reference: np.ndarray, V: np.ndarray, t: np.ndarray,
             last_Q: np.ndarray, a: float, omega: float) -> np.ndarray:
@@ -54,3 +73,6 @@ def check_actions(action, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
     clipped = np.clip(a, -1.0, 1.0)
     was = (clipped != a).reshape(*shape[:-1], -1).any(axis=-1)
     return clipped, was
+
+
+__all__ = ["CONTROL_ATTRIBUTES", "check_actions", "control_attributes", "observe", "reward_terms"]

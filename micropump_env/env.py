@@ -1,6 +1,9 @@
-"""What the pump environments share: the control loop over an FCM pump, observation, reward,
-termination on blow-up or violated constraints, state snapshots, rendering. The env step is
-``PumpEnv.step``."""
+"""What the pump environments share: the control loop over B pumps (``PumpControl``: actions
+to drives, the fluid steps of a control interval, observation, reward, termination on
+blow-up or violated constraints, resets with seeded start jitter and drawn conditions), and
+the single Gymnasium env over it (``PumpEnv``, B = 1: snapshots, rendering). The vector envs
+(``micropump_env.vector``) run the same control loop with B pumps. The env step is
+``PumpControl.step``."""
 
 from __future__ import annotations
 
@@ -9,12 +12,13 @@ import copy
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import seeding
 
 from solvers.fcm import ParticleError
 from solvers.sem import CFLError, SimulationBlowUpError, StokesConvergenceError
 
-from .control import check_actions, observe, reward_terms
-from .pumps import Pump
+from .control import check_actions, control_attributes, observe, reward_terms
+from .pumps import BatchPump, Pump
 from .pumps.base import check_keys, first_difference, foreign_snapshot, plain
 
 FAILURES = (CFLError, SimulationBlowUpError, ParticleError, StokesConvergenceError,
@@ -23,20 +27,20 @@ CONTROL_INTERVALS_PER_PERIOD = 16  # default control interval T/16
 START_JITTER = 0.02  # um: half-width of the uniform x2 perturbation of the start positions
 
 
-class PumpEnv(gym.Env):
-    """A Gymnasium env over a ``Pump``. Subclasses pass the pump and its action count and
-    define ``_apply_action`` (how a normalized action drives the pump) and
-    ``reference_positions`` (what the observed particle offsets are measured from)."""
+class PumpControl:
+    """The control loop of B pump environments over one ``BatchPump``: each environment has
+    its own random stream (``rngs``: start jitter, drawn conditions, thermal noise), last
+    flux and clip count. Subclasses map actions to drives (``apply_actions``), say what the
+    observed particle offsets are measured from (``reference_positions``) and may draw
+    per-episode conditions (``draw_conditions``)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # RecordVideo: 8 intervals a second
-
-    def __init__(self, pump: Pump, n_actions: int, power_scale: float,
+    def __init__(self, pump: BatchPump, n_actions: int, power_scale: float,
                  control_interval: float | None = None, direction: int = -1,
                  power_cost: float = 0.0, start_jitter: float = START_JITTER,
-                 render_mode: str | None = None, warm_start: bool = False) -> None:
+                 warm_start: bool = False) -> None:
         """
         Args:
-            pump: the simulation, built and reset.
+            pump: the B simulations, built.
             n_actions: number of action channels (each in [-1, 1]).
             power_scale: the unit of the power cost (um^4/s^2 * um/s).
             control_interval: seconds an action is held; a multiple of the pump's fluid time
@@ -46,9 +50,8 @@ class PumpEnv(gym.Env):
                 subtracted from the reward, >= 0.
             start_jitter: half-width (um) of the uniform x2 perturbation of the start positions
                 drawn at every reset, >= 0.
-            render_mode: None or "rgb_array".
             warm_start: start every episode from the settled state of the paper's drive
-                (``Pump.settled_state``: after its start-up transient) instead of rest.
+                (``BatchPump.settled_state``: after its start-up transient) instead of rest.
         """
         if direction not in (-1, 1):
             raise ValueError(f"direction={direction!r}: must be -1 (toward -x1) or +1")
@@ -59,65 +62,158 @@ class PumpEnv(gym.Env):
         if not isinstance(warm_start, bool | np.bool_):
             raise ValueError(f"warm_start={warm_start!r}: must be True or False")
         self.warm_start = bool(warm_start)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r}: must be None or 'rgb_array'")
-        self.pump = pump
-        self.omega = pump.omega
-        self.period = pump.period
-        self.render_mode = render_mode
         self.direction = int(direction)
         self.power_cost = float(power_cost)
         self.start_jitter = float(start_jitter)
-        self._power_scale = float(power_scale)
-        interval = (self.period / CONTROL_INTERVALS_PER_PERIOD if control_interval is None
+        self.power_scale = float(power_scale)
+        interval = (pump.period / CONTROL_INTERVALS_PER_PERIOD if control_interval is None
                     else float(control_interval))
         n_sub = int(round(interval / pump.dt))
         if n_sub < 1 or abs(n_sub * pump.dt - interval) > 1e-9 * max(interval, 1):
             raise ValueError(f"control_interval={interval!r}: must be a positive multiple of "
                              f"the fluid time step {pump.dt:.6g} s")
         self.n_sub = n_sub
-        self.control_interval = n_sub * pump.dt
         self.action_space = spaces.Box(-1.0, 1.0, shape=(int(n_actions),), dtype=np.float32)
-        n_obs = 6 * pump.particles.n + 3
+        n_obs = 6 * pump.sim.n + 3
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
-        self.clipped_actions = 0
-        self._last_Q = 0.0
+        B = pump.B
+        self.rngs = [seeding.np_random(None)[0] for _ in range(B)]
+        self.last_Q = np.zeros(B)
+        self.clipped = np.zeros(B, dtype=np.int64)
+        self.use_pump(pump)
+
+    def use_pump(self, pump: BatchPump) -> None:
+        """Control ``pump`` (of the same batch size and particle count) from now on: its
+        thermal noise from the environments' streams, the drive frequency and the control
+        interval (``n_sub`` of its fluid steps) its own."""
+        self.pump, self.B = pump, pump.B
+        if pump.kT:
+            pump.ns.rngs = self.rngs
+        self.omega, self.period = pump.omega, pump.period
+        self.control_interval = self.n_sub * pump.dt
+        self.a = float(pump.cfg.a)
+
+    def seed(self, i: int, seed: int | None) -> None:
+        """A fresh random stream for environment ``i`` from ``seed``."""
+        self.set_rng(i, seeding.np_random(seed)[0])
+
+    def set_rng(self, i: int, rng: np.random.Generator) -> None:
+        self.rngs[i] = rng  # the same list as the pump's noise streams
 
     # -- what subclasses define -------------------------------------------------------------
-    def _apply_action(self, act: np.ndarray) -> None:
+    def apply_actions(self, act: np.ndarray) -> None:
+        """Drive the pumps with the clipped actions ``act`` (B, n_actions)."""
         raise NotImplementedError
 
     def reference_positions(self) -> np.ndarray:
         """(Np, 3) positions the observed particle offsets are measured from (um)."""
         raise NotImplementedError
 
-    # -- helpers ----------------------------------------------------------------------------
-    @property
-    def a(self) -> float:
-        return self.pump.cfg.a
+    def draw_conditions(self, idx: np.ndarray) -> dict:
+        """Arguments of the pump's reset of environments ``idx`` for their drawn episode
+        conditions (domain randomization; none by default), drawn from their streams."""
+        return {}
 
-    @property
-    def power_scale(self) -> float:
-        """The unit of the power cost (um^4/s^2 * um/s)."""
-        return self._power_scale
+    def after_warm_start(self, idx: np.ndarray) -> None:
+        """What the control needs back after a settled state is restored."""
+
+    # -- the loop ---------------------------------------------------------------------------
+    def observe(self) -> np.ndarray:
+        """The observation of every environment (B, 6 Np + 3), float32."""
+        sim = self.pump.sim
+        return observe(sim.Y, self.reference_positions(), sim.V, self.pump.t, self.last_Q,
+                       self.a, self.omega)
+
+    def reset(self, idx: np.ndarray, start_jitter: float | None = None,
+              positions: np.ndarray | None = None) -> None:
+        """Restart environments ``idx`` from their own streams: their drawn conditions, the
+        settled state with ``warm_start``, start positions ``positions`` (len(idx), Np, 3;
+        default the pump's) plus the jitter (half-width ``start_jitter``, default the
+        control's)."""
+        if idx.size == 0:
+            return
+        half = self.start_jitter if start_jitter is None else start_jitter
+        conditions = self.draw_conditions(idx)
+        if positions is not None:
+            conditions["Y0"] = positions
+        self.pump.reset(idx, **conditions)
+        if self.warm_start:
+            settled = self.pump.settled_state()
+            for i in idx:
+                self.pump.set_state(int(i), settled)
+            self.after_warm_start(idx)
+        sim = self.pump.sim
+        for i in idx:
+            jitter = self.rngs[i].uniform(-half, half, size=(sim.n,))
+            sim.Y[i, :, 1] += jitter
+            sim.stations[i, :, 1] = sim.Y[i, :, 1]
+        self.last_Q[idx] = 0.0
+        self.clipped[idx] = 0
+
+    def check_actions(self, actions) -> tuple[np.ndarray, np.ndarray]:
+        """``check_actions`` for (B, n_actions): the clipped actions and which were clipped."""
+        return check_actions(actions, (self.B, *self.action_space.shape))
+
+    def step(self, act: np.ndarray) -> dict:
+        """One control interval of every environment with the clipped actions ``act``
+        (B, n_actions): ``n_sub`` fluid steps. Returns per environment the interval-mean
+        flux ``Q_mean`` and power ``power`` over its valid steps, the reward and its terms,
+        ``Q`` (B, n_sub; NaN from a failure on), ``terminated`` and the failures' exceptions
+        (``failures``, None where none), ``substeps``."""
+        self.apply_actions(act)
+        Q, power, failed_at, failures = self.pump.advance(self.n_sub)
+        n = self.n_sub
+        count = np.where(failed_at < 0, n, failed_at)
+        valid = np.arange(n)[None, :] < count[:, None]
+        QT, PT = np.ascontiguousarray(Q.T), np.ascontiguousarray(power.T)
+        # per env the mean over its valid fluid steps
+        Qm = np.array([float(np.mean(QT[b, :c])) if c else 0.0 for b, c in enumerate(count)])
+        Pm = np.array([float(np.mean(PT[b, :c])) if c else 0.0 for b, c in enumerate(count)])
+        terminated = failed_at >= 0
+        self.last_Q = Qm.copy()
+        flux, pw = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
+                                self.control_interval / self.period, self.power_cost,
+                                self.power_scale)
+        reward = flux - pw
+        reward = np.where(terminated & ~np.isfinite(reward), 0.0, reward)
+        return {"reward": reward, "flux_term": flux, "power_term": pw, "Q_mean": Qm,
+                "power": Pm, "Q": np.where(valid, QT, np.nan), "terminated": terminated,
+                "failures": failures, "substeps": self.pump.substeps.copy()}
+
+
+@control_attributes
+class PumpEnv(gym.Env):
+    """A Gymnasium env over one pump: ``PumpControl`` with B = 1 over the single pump's
+    batch. Subclasses build the pump (a ``Pump``) and the control (``make_control``)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # RecordVideo: 8 intervals a second
+
+    def __init__(self, pump: Pump, control: PumpControl, render_mode: str | None = None
+                 ) -> None:
+        """``pump``: the simulation, built and reset; ``control``: the control loop over its
+        batch (``pump.batch``)."""
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r}: must be None or 'rgb_array'")
+        self.pump, self.control = pump, control
+        self.render_mode = render_mode
+        self.action_space = control.action_space
+        self.observation_space = control.observation_space
+        self.clipped_actions = 0
+
+    # what the control holds: omega, period, control_interval, n_sub, ... (control_attributes)
+    def reference_positions(self) -> np.ndarray:
+        """(Np, 3) positions the observed particle offsets are measured from (um)."""
+        return self.control.reference_positions()
 
     def _obs(self) -> np.ndarray:
-        return observe(self.pump.particles.Y, self.reference_positions(), self.pump.sim.V,
-                       self.pump.t, self._last_Q, self.a, self.omega)
-
-    def _check_action(self, action) -> np.ndarray:
-        clipped, was = check_actions(action, self.action_space.shape)
-        self.clipped_actions += int(was)
-        return clipped
+        return self.control.observe()[0]
 
     # -- Gymnasium API ----------------------------------------------------------------------
     RESET_OPTIONS = ("start_jitter",)  # what reset(options=...) takes (subclasses add)
 
-    def _reset_pump(self, positions) -> None:
-        self.pump.reset()
-
-    def _after_warm_start(self) -> None:
-        """What the env's control needs back after a settled state is restored."""
+    def _before_reset(self) -> None:
+        """What the env changes before the pump restarts (a rebuilt pump for drawn operator
+        conditions)."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Fluid at rest, particles at their start positions plus the seeded jitter.
@@ -131,62 +227,48 @@ class PumpEnv(gym.Env):
         half = opts.get("start_jitter", self.start_jitter)
         if not (isinstance(half, int | float) and np.isfinite(half) and half >= 0):
             raise ValueError(f"options['start_jitter']={half!r}: must be a number >= 0 (um)")
-        if self.warm_start and opts.get("positions") is not None:
+        positions = opts.get("positions")
+        if self.warm_start and positions is not None:
             raise ValueError("options['positions'] with warm_start=True: a warm start begins "
                              "at the settled state of the paper's drive")
+        if positions is not None:
+            Y = np.asarray(positions, dtype=float)
+            n = self.pump.sim.n
+            if Y.shape != (n, 3) or not np.all(np.isfinite(Y)):
+                raise ValueError(f"options['positions']: need {n} x 3 finite coordinates (um), "
+                                 f"got shape {Y.shape}")
+            positions = Y[None]
         super().reset(seed=seed)
-        self.pump.rng = self.np_random  # the thermal noise comes from the env's stream
-        self._reset_pump(opts.get("positions"))
-        if self.warm_start:
-            self.pump.set_state(self.pump.settled_state())
-            self._after_warm_start()
-        p = self.pump.particles
-        jitter = self.np_random.uniform(-half, half, size=(p.n,))
-        p.Y[:, 1] += jitter  # small seeded perturbation of the start
-        p.stations[:, 1] = p.Y[:, 1]
+        self.control.set_rng(0, self.np_random)  # jitter, conditions and noise: one stream
+        self.pump.rng = self.np_random
+        self._before_reset()
+        self.control.reset(np.array([0]), half, positions)  # checked: in the fluid, no overlaps
+        self.pump.reset_histories()
         self.clipped_actions = 0
-        self._last_Q = 0.0
+        p = self.pump.particles
         info = {"t": self.pump.t, "positions": p.Y.copy()}
         if getattr(self, "randomize", None):  # what this episode drew (domain randomization)
-            info["randomized"] = dict(self.randomized)
+            info["randomized"] = self.control.drawn(0)
         return self._obs(), info
 
     def step(self, action):
-        act = self._check_action(action)
-        self._apply_action(act)
-        Q = np.empty(self.n_sub)
-        power = np.empty(self.n_sub)
-        info: dict = {}
-        terminated = False
-        substeps = 0
-        for k in range(self.n_sub):
-            try:
-                Q[k] = self.pump.advance(1)[0]
-                substeps += self.pump.substeps
-            except FAILURES as exc:
-                terminated = True
-                info["reason"] = f"{type(exc).__name__}: {exc}"
-                Q, power = Q[:k], power[:k]
-                break
-            power[k] = self.pump.sim.power
-        Qm = float(np.mean(Q)) if Q.size else 0.0
-        Pm = float(np.mean(power)) if power.size else 0.0
-        self._last_Q = Qm
-        flux_term, power_term = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
-                                             self.control_interval / self.period,
-                                             self.power_cost, self._power_scale)
-        reward = flux_term - power_term
-        if terminated and not np.isfinite(reward):
-            reward = 0.0
+        act, was = check_actions(action, self.action_space.shape)
+        self.clipped_actions += int(was)
+        out = self.control.step(act[None])
+        info = {"reason": ""}
+        terminated = bool(out["terminated"][0])
+        if terminated:
+            exc = out["failures"][0]
+            info["reason"] = f"{type(exc).__name__}: {exc}"
         # the same keys and shapes on every step (vector envs stack them): Q has one entry per
         # fluid step of the interval, NaN after a failure
-        Q_all = np.full(self.n_sub, np.nan)
-        Q_all[:Q.size] = Q
-        info.setdefault("reason", "")
-        info.update({"t": self.pump.t, "Q": Q_all, "power": Pm, "flux_term": flux_term,
-                     "power_term": power_term, "positions": self.pump.particles.Y.copy(),
-                     "clipped_actions": self.clipped_actions, "substeps": substeps})
-        return self._obs(), float(reward), terminated, False, info
+        info.update({"t": self.pump.t, "Q": out["Q"][0], "power": float(out["power"][0]),
+                     "flux_term": float(out["flux_term"][0]),
+                     "power_term": float(out["power_term"][0]),
+                     "positions": self.pump.particles.Y.copy(),
+                     "clipped_actions": self.clipped_actions,
+                     "substeps": int(out["substeps"][0])})
+        return self._obs(), float(out["reward"][0]), terminated, False, info
 
     # -- snapshots --------------------------------------------------------------------------
     STATE_KEYS = ("config", "pump", "last_Q", "clipped", "np_random")
@@ -203,7 +285,8 @@ class PumpEnv(gym.Env):
         particles and drive, and the random generator), with the configuration it belongs
         to."""
         return copy.deepcopy({"config": self.config_record(), "pump": self.pump.get_state(),
-                              "last_Q": self._last_Q, "clipped": self.clipped_actions,
+                              "last_Q": float(self.control.last_Q[0]),
+                              "clipped": self.clipped_actions,
                               "np_random": self.np_random.bit_generator.state})
 
     def set_state(self, state: dict) -> None:
@@ -229,7 +312,7 @@ class PumpEnv(gym.Env):
             raise ValueError(f"snapshot: last_Q={s['last_Q']!r} and clipped={s['clipped']!r} "
                              "must be a number and an integer") from None
         self.pump.set_state(s["pump"])
-        self._last_Q, self.clipped_actions = last_Q, clipped
+        self.control.last_Q[0], self.clipped_actions = last_Q, clipped
         self.np_random.bit_generator.state = s["np_random"]
 
     def render(self):
@@ -238,3 +321,6 @@ class PumpEnv(gym.Env):
         from .render import render_pump
 
         return render_pump(self.pump)
+
+
+__all__ = ["CONTROL_INTERVALS_PER_PERIOD", "FAILURES", "START_JITTER", "PumpControl", "PumpEnv"]

@@ -4,8 +4,32 @@ from __future__ import annotations
 
 import numpy as np
 
-from .env import START_JITTER, PumpEnv
-from .pumps import GearConfig, GearPump
+from .env import START_JITTER, PumpControl, PumpEnv
+from .pumps import BatchGearPump, GearConfig, GearPump
+
+
+class GearControl(PumpControl):
+    """The control loop of B gear pump environments: an action is the spin rate of the upper
+    and lower pair in units of omega."""
+
+    def __init__(self, pump: BatchGearPump, control_interval: float | None = None,
+                 direction: int = -1, power_cost: float = 0.0,
+                 start_jitter: float = START_JITTER, warm_start: bool = False,
+                 randomize: dict | None = None) -> None:
+        if randomize:
+            raise ValueError("randomize: domain randomization is implemented for "
+                             "PeristalticPump-v0 (positions, trap_k, force_bound, nu, omega); "
+                             "GearPump-v0 takes randomize=None")
+        cfg = pump.cfg
+        super().__init__(pump, 2, pump.drag * (cfg.a * cfg.omega) ** 2, control_interval,
+                         direction, power_cost, start_jitter, warm_start)
+
+    def apply_actions(self, act: np.ndarray) -> None:
+        self.pump.spin = act * self.omega
+
+    def reference_positions(self) -> np.ndarray:
+        """The lobe centres, one per particle (um)."""
+        return np.repeat(self.pump.centres, 2, axis=0)
 
 
 class GearPumpEnv(PumpEnv):
@@ -45,36 +69,31 @@ class GearPumpEnv(PumpEnv):
     ## Episode End
 
     Truncation at ``max_episode_steps`` (64 = 4 periods with ``gym.make``); termination on a
-    blow-up or violated constraint with ``info["reason"]``.
+    blow-up or violated constraint with ``info["reason"]`` (a step past the CFL limit is
+    sub-stepped instead).
 
     ## Arguments
 
     ``gym.make("GearPump-v0", preset="reduced", control_interval=None, direction=-1,
-    power_cost=0.0, start_jitter=0.02, render_mode=None, **pump)``; ``pump`` overrides fields
-    of ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
+    power_cost=0.0, start_jitter=0.02, render_mode=None, warm_start=False, randomize=None,
+    **pump)``; ``randomize`` must be None (no domain randomization for the gear);
+    ``pump`` overrides fields of ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R,
+    phase_offset, ...).
     """
 
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
                  warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
-        if randomize:
-            raise ValueError("randomize: domain randomization is implemented for "
-                             "PeristalticPump-v0 (positions, trap_k, force_bound, nu, omega); "
-                             "GearPump-v0 takes randomize=None")
         gp = GearPump(GearConfig(preset=preset, **pump))
-        cfg = gp.cfg
-        super().__init__(gp, 2, gp.drag * (cfg.a * cfg.omega) ** 2, control_interval,
-                         direction, power_cost, start_jitter, render_mode, warm_start)
+        control = GearControl(gp.batch, control_interval, direction, power_cost, start_jitter,
+                              warm_start, randomize)
+        super().__init__(gp, control, render_mode)
 
     @staticmethod
     def action_dim(**kwargs) -> int:
         """Action channels: the spin rate of each of the two pairs."""
         return 2
 
-    def reference_positions(self) -> np.ndarray:
-        """The lobe centres, one per particle (um)."""
-        return np.repeat(self.pump.centres, 2, axis=0)
 
-    def _apply_action(self, act: np.ndarray) -> None:
-        self.pump.spin = act * self.omega
+__all__ = ["GearControl", "GearPumpEnv"]

@@ -6,9 +6,80 @@ from dataclasses import replace
 
 import numpy as np
 
-from .env import START_JITTER, PumpEnv
-from .pumps import PeristalticConfig, PeristalticPump
+from .env import START_JITTER, PumpControl, PumpEnv
+from .pumps import BatchPeristalticPump, PeristalticConfig, PeristalticPump
 from .randomize import OPERATOR_KEYS, check_randomize, draw
+
+
+class PeristalticControl(PumpControl):
+    """The control loop of B peristaltic pump environments: an action is the transverse force
+    F2 on each particle in units of the force bound (``force_bound`` (B,), um^4/s^2, per
+    environment: drawn with ``randomize``); ``randomize`` draws each episode's conditions
+    (``micropump_env.randomize``); ``randomized``: per key the values of every environment's
+    episode. Operator conditions (nu, omega) need ``rebuild``: a callable taking the drawn
+    configuration and returning the pump to control (a single env sets it)."""
+
+    def __init__(self, pump: BatchPeristalticPump, force_bound: float | None = None,
+                 control_interval: float | None = None, direction: int = -1,
+                 power_cost: float = 0.0, start_jitter: float = START_JITTER,
+                 warm_start: bool = False, randomize: dict | None = None) -> None:
+        self.randomize = check_randomize(randomize, batched=pump.B > 1)
+        if warm_start and set(self.randomize) - {"force_bound"}:
+            raise ValueError(f"randomize keys {sorted(set(self.randomize) - {'force_bound'})} "
+                             "with warm_start=True: a warm start begins at the settled state "
+                             "of the nominal configuration (only force_bound may vary)")
+        cfg = pump.cfg
+        bound = float(pump.P if force_bound is None else force_bound)
+        if not (np.isfinite(bound) and bound > 0):
+            raise ValueError(f"force_bound={force_bound!r}: must be > 0")
+        super().__init__(pump, cfg.n_particles, bound * cfg.a * cfg.omega, control_interval,
+                         direction, power_cost, start_jitter, warm_start)
+        self.nominal = {"cfg": cfg, "force_bound": bound, "P": pump.P}
+        self.force_bound = np.full(pump.B, bound)
+        self.randomized: dict = {}
+        self.rebuild = None
+        pump.drive_override = np.zeros((pump.B, cfg.n_particles))
+
+    def apply_actions(self, act: np.ndarray) -> None:
+        self.pump.drive_override = act * self.force_bound[:, None]
+
+    def reference_positions(self) -> np.ndarray:
+        """The stations (um)."""
+        return self.pump.stations
+
+    def after_warm_start(self, idx: np.ndarray) -> None:
+        if self.pump.drive_override is None:  # actions drive it
+            self.pump.drive_override = np.zeros((self.B, self.pump.cfg.n_particles))
+
+    def drawn(self, i: int) -> dict:
+        """What environment ``i``'s episode drew: factors, and x2 offsets (Np,)."""
+        return {k: (v[i].copy() if v.ndim > 1 else float(v[i]))
+                for k, v in self.randomized.items()}
+
+    def draw_conditions(self, idx: np.ndarray) -> dict:
+        if not self.randomize:
+            return {}
+        n = self.pump.cfg.n_particles
+        draws = [draw(self.rngs[int(i)], self.randomize, n) for i in idx]
+        for key in self.randomize:
+            shape = (self.B, n) if key == "positions" else (self.B,)
+            vals = self.randomized.setdefault(key, np.full(shape, np.nan))
+            vals[idx] = [d[key] for d in draws]
+        cfg0 = self.nominal["cfg"]
+        if set(OPERATOR_KEYS) & set(self.randomize):  # B = 1: check_randomize refuses them else
+            cfg = replace(cfg0, **{k: getattr(cfg0, k) * draws[0][k] for k in OPERATOR_KEYS
+                                   if k in draws[0]}, P=self.nominal["P"])  # not re-calibrated
+            if any(getattr(cfg, k) != getattr(self.pump.cfg, k) for k in OPERATOR_KEYS):
+                self.use_pump(self.rebuild(cfg))
+                self.pump.drive_override = np.zeros((self.B, n))
+        fb = np.array([d.get("force_bound", 1.0) for d in draws])
+        self.force_bound[idx] = self.nominal["force_bound"] * fb
+        out: dict = {}
+        if "trap_k" in self.randomize:
+            out["trap_k"] = cfg0.trap_k * np.array([d["trap_k"] for d in draws])
+        if "positions" in self.randomize:
+            out["Y0"] = np.stack([self.pump.initial_positions(d["positions"]) for d in draws])
+        return out
 
 
 class PeristalticPumpEnv(PumpEnv):
@@ -20,8 +91,9 @@ class PeristalticPumpEnv(PumpEnv):
     pushed across the channel (x2) by optical-trap-like forces. The fluid is solved by a
     spectral-element Navier-Stokes solver coupled two-way to the particles by the
     Force-Coupling Method. A travelling transverse wave of the particles pumps fluid along the
-    channel; the paper's sinusoidal wave (``agents.baselines.SinusoidalWave``) gives
-    Q/(a^3 omega) of order 0.4 in the direction of the wave.
+    channel in the direction of the wave (-x1); the paper's sinusoidal wave
+    (``agents.baselines.SinusoidalWave``) pumps a period-mean Q/(a^3 omega) of 0.67 in case II
+    at the reduced preset (the paper's Table 2 reports 0.40; docs/pumps.md).
 
     ## Action Space
 
@@ -59,11 +131,13 @@ class PeristalticPumpEnv(PumpEnv):
     ## Starting State
 
     Fluid at rest; particles at their stations with Y2 = A sin(phi_i) (phi_i = (i-1) pi/2),
-    plus a uniform jitter of +-``start_jitter`` (default 0.02 um) in x2 drawn from
-    ``reset(seed=...)``. ``reset(options={"start_jitter": w, "positions": Y})`` changes the
-    jitter of this reset and the start positions ((n, 3), um; checked inside the fluid and
-    free of overlaps). ``warm_start=True``: every episode starts instead from the settled
-    state of the paper's wave after its start-up transient (one period; four in case I),
+    clipped to keep the centres 1.12 a off the walls (+-1.32 um in the 6 um channel), their
+    trap stations at the same x2, plus a uniform jitter of +-``start_jitter`` (default
+    0.02 um) in x2 drawn from ``reset(seed=...)``.
+    ``reset(options={"start_jitter": w, "positions": Y})`` changes the jitter of this reset
+    and the start positions ((n, 3), um; checked inside the fluid and free of overlaps).
+    ``warm_start=True``: every episode starts instead from the settled state of the paper's
+    wave after its start-up transient (one period; four in case I),
     made once per configuration, plus the jitter.
 
     ``randomize={key: range}`` (domain randomization, ``micropump_env.randomize``): every
@@ -76,7 +150,9 @@ class PeristalticPumpEnv(PumpEnv):
 
     Truncation at the horizon (``max_episode_steps``, 64 intervals = 4 periods when made with
     ``gym.make``). Termination when the simulation breaks a constraint or blows up (a particle
-    leaves the fluid, CFL exceeded, non-finite flow); ``info["reason"]`` says why.
+    leaves the fluid, a non-finite flow); ``info["reason"]`` says why. A fluid step past the
+    convective CFL limit is cut into sub-steps (``info["substeps"]``), so no action in the box
+    ends an episode through it.
 
     ## Arguments
 
@@ -101,25 +177,28 @@ class PeristalticPumpEnv(PumpEnv):
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
                  warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
-        self.randomize = check_randomize(randomize)
-        if warm_start and set(self.randomize) - {"force_bound"}:
-            raise ValueError(f"randomize keys {sorted(set(self.randomize) - {'force_bound'})} "
-                             "with warm_start=True: a warm start begins at the settled state "
-                             "of the nominal configuration (only force_bound may vary)")
         pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
-        cfg = pp.cfg
-        self.force_bound = float(pp.P if force_bound is None else force_bound)
-        if not (np.isfinite(self.force_bound) and self.force_bound > 0):
-            raise ValueError(f"force_bound={force_bound!r}: must be > 0")
-        super().__init__(pp, cfg.n_particles, self.force_bound * cfg.a * cfg.omega,
-                         control_interval, direction, power_cost, start_jitter, render_mode,
-                         warm_start)
-        pp.drive_override = np.zeros(cfg.n_particles)
-        self._nominal = {"cfg": pp.cfg, "force_bound": self.force_bound, "P": pp.P}
-        self.randomized: dict = {}
+        control = PeristalticControl(pp.batch, force_bound, control_interval, direction,
+                                     power_cost, start_jitter, warm_start, randomize)
+        control.rebuild = self._rebuild
+        super().__init__(pp, control, render_mode)
+        self.randomize = control.randomize
 
-    def _after_warm_start(self) -> None:
-        self.pump.drive_override = np.zeros(self.pump.cfg.n_particles)  # actions drive it
+    def _rebuild(self, cfg: PeristalticConfig) -> BatchPeristalticPump:
+        """A pump of the drawn configuration ``cfg`` (its noise from the env's stream)."""
+        self.pump = PeristalticPump(cfg)
+        self.pump.rng = self.np_random
+        return self.pump.batch
+
+    @property
+    def force_bound(self) -> float:
+        """The force of action 1 this episode (um^4/s^2)."""
+        return float(self.control.force_bound[0])
+
+    @property
+    def randomized(self) -> dict:
+        """What this episode drew (domain randomization)."""
+        return self.control.drawn(0)
 
     @staticmethod
     def action_dim(**kwargs) -> int:
@@ -128,45 +207,5 @@ class PeristalticPumpEnv(PumpEnv):
 
     RESET_OPTIONS = ("start_jitter", "positions")
 
-    def _randomize(self) -> np.ndarray | None:
-        """Draw and apply this episode's conditions; returns the start positions (or None)."""
-        vals = draw(self.np_random, self.randomize, self.pump.cfg.n_particles)
-        self.randomized = {k: (v.copy() if isinstance(v, np.ndarray) else v)
-                           for k, v in vals.items()}
-        cfg0 = self._nominal["cfg"]
-        changes = {k: getattr(cfg0, k) * vals[k] for k in ("nu", "omega", "trap_k")
-                   if k in vals}
-        cfg = replace(cfg0, **changes)
-        if any(getattr(cfg, k) != getattr(self.pump.cfg, k) for k in OPERATOR_KEYS):
-            pp = PeristalticPump(replace(cfg, P=self._nominal["P"]))  # not re-calibrated
-            pp.rng = self.np_random
-            pp.drive_override = np.zeros(cfg.n_particles)
-            self.pump, self.omega, self.period = pp, pp.omega, pp.period
-            self.control_interval = self.n_sub * pp.dt
-        else:
-            self.pump.cfg = replace(self.pump.cfg, trap_k=cfg.trap_k)
-        self.force_bound = self._nominal["force_bound"] * vals.get("force_bound", 1.0)
-        if "positions" not in vals:
-            return None
-        return self.pump.initial_positions(vals["positions"])
 
-    def _reset_pump(self, positions) -> None:
-        drawn = self._randomize() if self.randomize else None
-        if positions is None:
-            positions = drawn
-        if positions is None:
-            self.pump.reset()
-            return
-        Y = np.asarray(positions, dtype=float)
-        n = self.pump.cfg.n_particles
-        if Y.shape != (n, 3) or not np.all(np.isfinite(Y)):
-            raise ValueError(f"options['positions']: need {n} x 3 finite coordinates (um), "
-                             f"got shape {Y.shape}")
-        self.pump.reset(Y0=Y)  # checked there: inside the fluid, no overlaps
-
-    def reference_positions(self) -> np.ndarray:
-        """The stations (um)."""
-        return self.pump.stations
-
-    def _apply_action(self, act: np.ndarray) -> None:
-        self.pump.drive_override = act * self.force_bound
+__all__ = ["PeristalticControl", "PeristalticPumpEnv"]

@@ -91,3 +91,7 @@ def draw(rng: np.random.Generator, spec: dict, n_particles: int) -> dict:
         w = spec["positions"]
         out["positions"] = rng.uniform(-w, w, size=n_particles)
     return out
+
+
+__all__ = ["FACTOR_KEYS", "KEYS", "LEVELS", "MAX_FACTOR", "MIN_FACTOR", "OPERATOR_KEYS",
+           "check_randomize", "draw"]

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["FORCE_ARROW_A", "VELOCITY_ARROW_UM", "render_pump"]
+
 VELOCITY_ARROW_UM = 1.0  # arrow length (um) of a fluid speed of a omega
 FORCE_ARROW_A = 1.5  # arrow length (particle radii) of a drive force of the pump's force scale
 

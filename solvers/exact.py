@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+__all__ = ["ManufacturedStokes", "poiseuille_duct", "poiseuille_duct_flux", "poiseuille_slit",
+           "taylor_green"]
+
 
 def poiseuille_slit(y: np.ndarray, G: float, nu: float, h: float) -> np.ndarray:
     """u1 between walls at x2 = +-h driven by the body force G (um/s^2)."""

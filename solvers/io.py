@@ -23,6 +23,12 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
+__all__ = ["FolderLockedError", "ForeignFolderError", "LOCK_NAME", "OutputFolderError",
+           "RUN_FORMAT", "RUN_MARKER", "SHOWN_NAMES", "TMP_PREFIX", "check_output_file",
+           "clean_orphans", "complete_dir", "exclusive_folder", "is_interrupt", "read_run_marker",
+           "replace_atomic", "replace_dir_atomic", "run_folder", "save_figure_atomic",
+           "sha256_file", "user_interrupts", "write_atomic", "write_json_atomic"]
+
 TMP_PREFIX = ".tmp-"
 LOCK_NAME = ".lock"
 RUN_MARKER = ".micropump-run.json"  # what makes a folder a run folder, and of which kind
@@ -120,21 +126,21 @@ def check_output_file(path: str, option: str) -> str:
     folder, a path below a regular file, a folder that is not writable. ``option`` names the
     parameter in the message. Returns ``path``."""
     if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
-        raise ValueError(f"{option} {path!r}: empty (give a file name)")
+        raise ValueError(f"{option}={path!r}: empty (give a file name)")
     full = os.path.abspath(path)
     if os.path.isdir(full):
-        raise ValueError(f"{option} {path}: is a folder (give a file name)")
+        raise ValueError(f"{option}={path}: is a folder (give a file name)")
     d = os.path.dirname(full)
     while not os.path.lexists(d):
         d = os.path.dirname(d)
     if not os.path.isdir(d):
-        raise ValueError(f"{option} {path}: {d} is not a folder")
+        raise ValueError(f"{option}={path}: {d} is not a folder")
     try:  # a real write, which os.access does not predict for root or on read-only mounts
         fd, probe = tempfile.mkstemp(dir=d, prefix=TMP_PREFIX)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        raise ValueError(f"{option} {path}: cannot write in {d} "
+        raise ValueError(f"{option}={path}: cannot write in {d} "
                          f"({exc.strerror or exc})") from None
     return path
 
@@ -211,7 +217,7 @@ def exclusive_folder(path: str) -> Iterator[str]:
     except Timeout:
         raise FolderLockedError(f"output folder {path!r} is in use by another run (it holds "
                                 f"the lock {lock_path!r}): wait for that run to end or choose "
-                                "another --out") from None
+                                "another out=") from None
     except OSError as exc:
         raise OutputFolderError(f"output folder {path!r}: cannot create or write it "
                                 f"({exc.strerror or exc})") from exc
@@ -281,7 +287,7 @@ def read_run_marker(folder: str) -> dict | None:
 @contextmanager
 def run_folder(path: str, kind: str, manifest: Sequence[str], new: bool = True,
                adopt: Callable[[str], bool] | None = None, what: str = "run",
-               hint: str = "choose another --out",
+               hint: str = "choose another out=",
                may_replace: Sequence[str] = ()) -> Iterator[str]:
     """The output folder of a run of ``kind`` (``"cmaes"``, ``"sb3"``, ...), held locked
     (``exclusive_folder``) for the block. A run writes only into a new folder, an empty one,
@@ -302,7 +308,7 @@ def run_folder(path: str, kind: str, manifest: Sequence[str], new: bool = True,
             raise ForeignFolderError(
                 f"output folder {path!r} holds files that no micropump {kind} run wrote "
                 f"({_names(held)}); a run writes only into a new or empty folder or its own "
-                "run folder: choose another --out")
+                "run folder: choose another out=")
 
     _check_path(path)
     if os.path.isdir(path) and read_run_marker(path) is None:
@@ -312,13 +318,13 @@ def run_folder(path: str, kind: str, manifest: Sequence[str], new: bool = True,
         if mark is None:
             refuse_foreign(folder)  # again under the lock: the folder may have changed
             if not new and set(os.listdir(folder)) <= {LOCK_NAME}:
-                raise ValueError(f"--resume {path}: no {what} to continue (an empty folder)")
+                raise ValueError(f"resume={path}: no {what} to continue (an empty folder)")
             mark = {"format": RUN_FORMAT, "kind": kind, "manifest": list(manifest),
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
             write_json_atomic(os.path.join(folder, RUN_MARKER), mark)
         elif mark["kind"] != kind:
             raise ForeignFolderError(f"output folder {path!r} holds a micropump "
-                                     f"{mark['kind']} run, not a {kind} one: choose another --out")
+                                     f"{mark['kind']} run, not a {kind} one: choose another out=")
         for sub in ["", *(m for m in manifest if m.endswith("/"))]:
             clean_orphans(os.path.join(folder, sub))
         held = [n for n in os.listdir(folder)

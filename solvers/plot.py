@@ -8,6 +8,8 @@ from .io import save_figure_atomic
 from .sem.mesh import Mesh2D
 from .sem.quadrature import element_basis, interpolation_matrix
 
+__all__ = ["plot_mesh2d"]
+
 
 def plot_mesh2d(m2: Mesh2D, path: str, title: str = "", points: bool = True) -> None:
     """Draw the x1-x2 elements (curved edges through the isoparametric map) and GLL points."""

@@ -24,6 +24,9 @@ from scipy import stats
 from .fcm import FCM, BatchFCMSimulation, FCMSimulation, Particles
 from .sem import BatchNavierStokes, NavierStokes, Operators, StokesSolver, bdf_ext, box_mesh
 
+__all__ = ["DUCT", "DUCT_PARTICLES", "PERIODIC_BOX", "SLIT", "equipartition", "mobility_covariance",
+           "mobility_matrix", "periodic_diffusion", "thermal_report", "wall_uniformity"]
+
 # problem sizes of the checks (small meshes; the figures they give are in docs/thermal.md)
 DUCT = {"lengths": (24.0, 6.0, 4.0), "elements": (12, 3, 2), "N": 4}  # the pump channel
 DUCT_PARTICLES = ((6.0, 0.5, 0.0), (10.0, -1.2, 0.4))

@@ -12,6 +12,8 @@ from .sem.mesh import box_mesh
 from .sem.navier_stokes import NavierStokes, solve_stokes
 from .sem.operators import Operators
 
+__all__ = ["duct_case", "poiseuille_report", "slit_case"]
+
 
 def _duct_exact(ops: Operators, G: float, nu: float, a: float, b: float) -> np.ndarray:
     # the duct flow depends on (x2, x3) only: evaluate the series on the unique nodes

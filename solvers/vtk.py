@@ -9,6 +9,8 @@ import numpy as np
 from .io import write_atomic
 from .sem.operators import Operators
 
+__all__ = ["write_vtk"]
+
 
 def write_vtk(path: str, ops: Operators, u: np.ndarray, scalars: dict | None = None,
               title: str = "micropump flow field") -> None:

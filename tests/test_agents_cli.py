@@ -45,8 +45,9 @@ def test_optimize_cmaes_power_budget_and_fourier_space(tmp_path, capsys):
 
 
 def test_shipped_drives_match_their_recorded_space():
-    recorded = [p for p in (Path(__file__).resolve().parents[1] / "docs").glob(
-        "cmaes_*/best.json") if "search" in json.loads(p.read_text())]
+    # the CMA-ES results shipped in results/cmaes (results/manifest.json)
+    recorded = [p for p in (Path(__file__).resolve().parents[1] / "results" / "cmaes").glob(
+        "*/best.json") if "search" in json.loads(p.read_text())]
     assert recorded  # the gear's search at least
     for path in recorded:
         best = json.loads(path.read_text())

@@ -262,7 +262,7 @@ def test_unwritable_plot_path(tmp_path, capsys):
 def test_reproduce_refuses_periods(n, tmp_path, capsys):
     out = tmp_path / "rep"
     assert main(["reproduce", "--periods", n, "--no-progress", "--out", str(out)]) == 2
-    assert f"periods={n}: need an integer >= 2" in one_line_err(capsys)
+    assert f"--periods {n}: need an integer >= 2" in one_line_err(capsys)
     assert not out.exists()
 
 
@@ -292,7 +292,7 @@ def test_cmaes_refuses_a_start_drive_of_another_space(tmp_path, capsys):
     out = tmp_path / "c"
     assert main(["optimize", "cmaes", "--budget", "4", "--x0", str(best), "--out",
                  str(out)]) == 2
-    assert "--x0: a drive of 11 parameters is needed for the wave space with K=1, got 3" in \
+    assert "--x0: a drive of 11 parameters is needed for the wave space with K = 1, got 3" in \
         one_line_err(capsys)
     assert not out.exists()
 

@@ -180,7 +180,7 @@ def test_malformed_snapshot_is_refused_before_anything_changes(env):
         env.unwrapped.set_state(bad_rng)
     _unchanged(env, before)
     env.unwrapped.set_state(snap)  # the genuine one still restores
-    assert env.unwrapped.pump.t == snap["pump"]["sim"]["fluid"].t
+    assert env.unwrapped.pump.t == snap["pump"]["sim"].fluid.t
 
 
 # -- 3. evaluators ---------------------------------------------------------------------------

@@ -15,7 +15,7 @@ spec.loader.exec_module(check_layers)
 def _tree(tmp_path: Path, files: dict[str, str]) -> Path:
     for pkg in check_layers.PACKAGES:
         (tmp_path / pkg).mkdir(parents=True, exist_ok=True)
-        (tmp_path / pkg / "__init__.py").write_text("")
+        (tmp_path / pkg / "__init__.py").write_text("__all__ = []\n")
     for name, text in files.items():
         p = tmp_path / name
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -44,5 +44,40 @@ def test_each_rule_fires(tmp_path, files, match):
 
 
 def test_cli_may_import_agents_inside_commands(tmp_path):
-    code = "def cmd():\n    from agents import cmaes\n    return cmaes\n"
-    assert check_layers.check(_tree(tmp_path, {"micropump_env/cli.py": code})) == []
+    code = "__all__ = ['cmd']\n\n\ndef cmd():\n    from agents import cmaes\n    return cmaes\n"
+    files = {"micropump_env/cli.py": code, "agents/cmaes.py": "__all__ = []\n"}
+    assert check_layers.check(_tree(tmp_path, files)) == []
+
+
+# a module y with a public f and a g it keeps out of its __all__; a package p re-exporting f
+PUBLIC = {"agents/y.py": "__all__ = ['f']\n\n\ndef f():\n    pass\n\n\ndef g():\n    pass\n",
+          "agents/p/__init__.py": "from ..y import f\n\n__all__ = ['f']\n",
+          "agents/p/sub.py": "__all__ = []\n"}
+
+
+@pytest.mark.parametrize("files, match", [
+    ({"agents/x.py": "from .y import g\n\n__all__ = []\n"},
+     "agents/x.py:1: imports g from agents.y, which is not in its __all__"),
+    ({"micropump_env/x.py": "from agents.y import g\n\n__all__ = []\n"},
+     "imports g from agents.y, which is not in its __all__"),
+    ({"agents/x.py": "def h():\n    from .y import g\n    return g\n\n\n__all__ = ['h']\n"},
+     "agents/x.py:2: imports g from agents.y, which is not in its __all__"),
+    ({"agents/x.py": "from .p import g\n\n__all__ = []\n"},
+     "imports g from agents.p, which is not in its __all__"),
+    ({"agents/z.py": "def f():\n    pass\n", "agents/x.py": "from .z import f\n\n__all__ = []\n"},
+     "imports f from agents.z, which declares no __all__"),
+    ({"agents/z.py": "def f():\n    pass\n"}, "agents/z.py: no __all__"),
+    ({"agents/z.py": "__all__ = ['f', 'g']\n\n\ndef f():\n    pass\n"},
+     "__all__ names g, which the module does not define"),
+    ({"agents/z.py": "__all__ = sorted(['f'])\n\n\ndef f():\n    pass\n"},
+     "agents/z.py:1: __all__ is not a literal list of strings"),
+])
+def test_public_names_rules_fire(tmp_path, files, match):
+    problems = check_layers.check(_tree(tmp_path, {**PUBLIC, **files}))
+    assert any(match in p for p in problems), problems
+
+
+def test_public_names_imports_pass(tmp_path):
+    code = ("from agents import p\nfrom agents.p import f, sub\nfrom .y import f as f2\n\n"
+            "__all__ = ['f2', 'p', 'sub']\n")
+    assert check_layers.check(_tree(tmp_path, {**PUBLIC, "agents/x.py": code})) == []

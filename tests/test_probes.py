@@ -18,6 +18,9 @@ from micropump_env.cli import main
 
 P_II = {"P": 376.6}  # case II's calibrated drive (no calibration wait in the runs below)
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# a trained SB3 folder (a copy of results/rl/ppo-gsde-std-2_caseII_65k_s0's model, statistics
+# and meta.json)
+TRAINED = os.path.join(REPO, "tests", "fixtures", "rl", "ppo-gsde-std-2_caseII_65k_s0")
 
 
 def cli_env() -> dict:
@@ -148,12 +151,12 @@ def test_replace_atomic_keeps_the_old_file_when_a_write_is_cut(tmp_path):
 @pytest.mark.parametrize("argv,message", [
     (["optimize", "cmaes", "--env-kwargs", '{"preset": "foo"}'], "preset 'foo': unknown"),
     (["optimize", "cmaes", "--env-kwargs", '{"preset": "paper"}', "--preset", "reduced"],
-     "--preset 'reduced' and --env-kwargs preset='paper': preset given twice"),
+     "--preset 'reduced' and --env-kwargs {'preset': 'paper'}: preset given twice"),
     (["train", "ppo", "--env-kwargs", '{"preset": "foo"}'], "preset 'foo': unknown"),
     (["train", "ppo", "--env-kwargs", '{"preset": "reduced"}', "--preset", "paper"],
      "preset given twice with different values"),
     (["train", "ppo", "--env-kwargs", '{"case": "II"}', "--case", "V"],
-     "--case 'V' and --env-kwargs case='II': case given twice"),
+     "--case 'V' and --env-kwargs {'case': 'II'}: case given twice"),
 ])
 def test_probe_a_value_given_twice_is_an_error(argv, message, tmp_path, capsys):
     out = tmp_path / "o"
@@ -281,8 +284,7 @@ def test_probe_negative_seed(argv, tmp_path, capsys):
 
 
 def test_probe_negative_seed_evaluate(tmp_path, capsys):
-    assert main(["evaluate", os.path.join(REPO, "docs", "rl_ppo_sde_caseII_s0"),
-                 "--seed", "-1"]) == 2
+    assert main(["evaluate", TRAINED, "--seed", "-1"]) == 2
     assert "--seed -1: must be an integer >= 0" in one_line_err(capsys)
 
 
@@ -319,8 +321,7 @@ def test_probe_best_json_that_is_no_object(content, tmp_path, capsys):
             (["optimize", "cmaes", "--x0", str(bad), "--out", str(tmp_path / "o")], "--x0"),
             (["train", "ppo", "--residual", str(bad), "--out", str(tmp_path / "t")],
              "--residual"),
-            (["evaluate", os.path.join(REPO, "docs", "rl_ppo_sde_caseII_s0"), "--drive",
-              str(bad)], "--drive"),
+            (["evaluate", TRAINED, "--drive", str(bad)], "--drive"),
             (["thermal", "flux", "--drive", f"x={bad}"], "--drive")):
         assert main(argv) == 2, argv
         err = one_line_err(capsys)

@@ -17,6 +17,7 @@ def test_pump_peristaltic_cli(capsys):
     assert main(["pump", "peristaltic", "--case", "II", "--periods", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["Q_over_a3omega"] < -0.3  # net flow toward -x1, the wave's direction
+    assert out["pumped_Q_over_a3omega"] == -out["Q_over_a3omega"]  # positive: it pumps
     assert abs(out["amplitude"] / 1.5 - 1) < 0.05 and out["P"] > 0
 
 
@@ -25,6 +26,7 @@ def test_pump_gear_cli(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["orbit_deviation"] < 0.2 * 1.5
     assert abs(out["Q_over_a3omega"]) > 0.1
+    assert out["pumped_Q_over_a3omega"] > 0.1  # the counter-rotation pumps toward -x1
 
 
 def test_calibration_reaches_amplitude_and_is_keyed_by_config(tmp_path, monkeypatch):

@@ -15,7 +15,7 @@ def test_draws_are_seeded_in_range_and_applied():
     env = gym.make("PeristalticPump-v0", randomize={**BATCHABLE, "nu": (0.5, 2.0),
                                                     "omega": (0.8, 1.25)})
     base = env.unwrapped
-    nominal = base._nominal["cfg"]
+    nominal = base.control.nominal["cfg"]
     _, info = env.reset(seed=4)
     d = info["randomized"]
     _, info2 = env.reset(seed=4)
@@ -34,9 +34,9 @@ def test_draws_are_seeded_in_range_and_applied():
         assert cfg.nu == pytest.approx(nominal.nu * d["nu"])
         assert cfg.omega == pytest.approx(nominal.omega * d["omega"])
         assert base.omega == pytest.approx(cfg.omega)
-        assert cfg.trap_k == pytest.approx(nominal.trap_k * d["trap_k"])
-        assert base.pump.P == base._nominal["P"]  # not re-calibrated
-        assert base.force_bound == pytest.approx(base._nominal["force_bound"]
+        np.testing.assert_allclose(base.pump.particles.trap_k, nominal.trap_k * d["trap_k"])
+        assert base.pump.P == base.control.nominal["P"]  # not re-calibrated
+        assert base.force_bound == pytest.approx(base.control.nominal["force_bound"]
                                                  * d["force_bound"])
         assert base.control_interval == pytest.approx(base.period / 16)
         Y0 = base.pump.initial_positions()

@@ -1,6 +1,7 @@
 """Residual policies over an open-loop drive (agents/residual.py)."""
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -10,7 +11,9 @@ import micropump_env  # noqa: F401
 from agents.residual import ResidualDrive, ResidualDriveVector, drive_from_spec, drive_spec
 from agents.rl import drive_returns
 
-BEST = "docs/cmaes_peristaltic_wave_K3/best.json"
+FIXTURES = Path(__file__).resolve().parent / "fixtures"
+# a copy of results/cmaes/wave-K3_caseII_400ev/best.json, the case-II CMA-ES drive
+BEST = str(FIXTURES / "cmaes" / "wave-K3_caseII_400ev" / "best.json")
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +84,12 @@ def test_train_and_evaluate_with_a_residual(tmp_path, spec):
 
 
 def test_shipped_residual_model_keeps_the_drives_lead(capsys):
-    # docs/rl_ppo_residual_caseII_s0 (docs/rl.md): measured 2.02x the paper's drive
-    from pathlib import Path
-
+    # results/rl/ppo-residual_caseII_32k_s0 (docs/rl.md; its model, statistics and meta.json
+    # copied into tests/fixtures): measured 2.02x the paper's drive
     pytest.importorskip("stable_baselines3")
     from micropump_env.cli import main
 
-    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_residual_caseII_s0"
+    model = FIXTURES / "rl" / "ppo-residual_caseII_32k_s0"
     assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["training_steps"] == 32768 and res["over_baseline"] >= 1.8

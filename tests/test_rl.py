@@ -162,25 +162,27 @@ def test_rl_zoo3_trains_on_the_environments(tmp_path):
 
 
 def test_shipped_model_loads_and_beats_the_paper_drive(capsys):
-    # docs/rl_ppo_caseII_s0 (docs/rl.md): the measured 1.19x on 3 seeded episodes
+    # results/rl/ppo_caseII_65k_s0 (docs/rl.md; its model, statistics and meta.json copied
+    # into tests/fixtures): the measured 1.19x on 3 seeded episodes
     from pathlib import Path
 
     from micropump_env.cli import main
 
-    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_caseII_s0"
+    model = Path(__file__).resolve().parent / "fixtures" / "rl" / "ppo_caseII_65k_s0"
     assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["training_steps"] == 65536 and res["over_baseline"] > 1.15
 
 
 def test_shipped_ppo_model_reaches_the_open_loop_optimum(capsys):
-    # docs/rl_ppo_sde65k_caseII_s0 (docs/rl.md): SB3 PPO with gSDE from scratch, measured
+    # results/rl/ppo-gsde-std-2_caseII_65k_s0 (docs/rl.md; copied into tests/fixtures): SB3
+    # PPO with gSDE (log_std_init -2) from scratch, measured
     # 2.11x the paper's drive on 3 episodes (the CMA-ES drive: 2.04x)
     from pathlib import Path
 
     from micropump_env.cli import main
 
-    model = Path(__file__).resolve().parents[1] / "docs" / "rl_ppo_sde65k_caseII_s0"
+    model = Path(__file__).resolve().parent / "fixtures" / "rl" / "ppo-gsde-std-2_caseII_65k_s0"
     assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["training_steps"] == 65536 and res["over_baseline"] >= 1.8

@@ -65,8 +65,8 @@ def test_rllib_cli_options_and_errors(tmp_path):
     assert r.returncode != 0 and "with --backend rllib only" in r.stderr
     from agents.rllib import ppo_config, train_rllib
 
-    for kw, match in (({"steps": -5}, "--steps"), ({"n_envs": 0}, "--n-envs"),
-                      ({"num_env_runners": -1}, "--env-runners")):
+    for kw, match in (({"steps": -5}, "steps=-5"), ({"n_envs": 0}, "n_envs=0"),
+                      ({"num_env_runners": -1}, "num_env_runners=-1")):
         args = {"steps": 64, "n_envs": 2, **kw}
         with pytest.raises(ValueError, match=match):
             train_rllib("PeristalticPump-v0", args.pop("steps"), str(tmp_path / "z"),
@@ -77,12 +77,13 @@ def test_rllib_cli_options_and_errors(tmp_path):
 
 
 def test_shipped_rllib_model_reaches_the_cmaes_level(capsys):
-    # docs/rl_rllib_ppo_caseII_s0 (docs/rl.md): measured 2.10x the paper's drive on 3 episodes
+    # results/rl/rllib-ppo_caseII_98k_s0 (docs/rl.md; its checkpoint and meta.json copied into
+    # tests/fixtures): measured 2.10x the paper's drive on 3 episodes
     from pathlib import Path
 
     from micropump_env.cli import main
 
-    model = Path(__file__).resolve().parents[1] / "docs" / "rl_rllib_ppo_caseII_s0"
+    model = Path(__file__).resolve().parent / "fixtures" / "rl" / "rllib-ppo_caseII_98k_s0"
     assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["backend"] == "rllib" and res["training_steps"] == 98304

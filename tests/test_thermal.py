@@ -233,7 +233,7 @@ def test_thermal_pump_snapshot_without_its_fluctuating_part_is_refused():
     pump = PeristalticPump(**CASE_II, peclet=100.0)
     pump.advance(2)
     state = pump.get_state()
-    state["sim"]["fluid"] = state["sim"]["fluid"].flow  # the deterministic part alone
+    state["sim"].fluid = state["sim"].fluid.flow  # the deterministic part alone
     before = pump.sim.ns.u.copy()
     with pytest.raises(ValueError, match="must be a ThermalFlowState"):
         pump.set_state(state)

@@ -1,9 +1,9 @@
-"""The paper's pumps over the generic numerics of ``solvers``: a small base (``Pump``: reset,
-advance, the flux history, snapshots), the peristaltic pump, the gear pump, the calibration
-of the peristaltic drive amplitude P, and B pumps of one configuration in lockstep (``batch``)."""
+"""The paper's pumps over the generic numerics of ``solvers``: a small base (``BatchPump``: B
+pumps of one configuration in lockstep, reset, advance, snapshots; ``Pump``: one pump, its
+B = 1 case, with the flux history), the peristaltic pump, the gear pump (each a batch class
+and its single view) and the calibration of the peristaltic drive amplitude P."""
 
-from .base import Pump, shared_operators
-from .batch import BatchGearPump, BatchPeristalticPump, BatchPump
+from .base import BatchPump, Pump, shared_operators
 from .calibration import (
     CalibrationError,
     cache_file,
@@ -11,12 +11,13 @@ from .calibration import (
     calibration_key,
     load_or_calibrate_P,
 )
-from .gear import GEAR_PRESETS, GearConfig, GearPump
+from .gear import GEAR_PRESETS, BatchGearPump, GearConfig, GearPump
 from .peristaltic import (
     HOLDS,
     PAPER_TABLE2,
     PERISTALTIC_CASES,
     PRESETS,
+    BatchPeristalticPump,
     PeristalticConfig,
     PeristalticPump,
     unknown_case,

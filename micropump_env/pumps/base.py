@@ -1,5 +1,8 @@
-"""What a pump is: fluid and FCM particles on a mesh, advanced step by step, with the flux
-history Q(t) and state snapshots. ``PeristalticPump`` and ``GearPump`` build on it.
+"""What a pump is: fluid and FCM particles on a mesh, advanced step by step. ``BatchPump`` is
+the implementation, B pumps of one configuration in lockstep over the batched fluid and
+particles of ``solvers`` (``BatchFCMSimulation``); ``Pump`` is one pump, its B = 1 case, with
+the flux history Q(t). ``PeristalticPump`` and ``GearPump`` (and their batches) build on them.
+Snapshots of a pump of a batch and of a single pump are the same object.
 
 Units: um, s, rho = 1 (forces in um^4/s^2). Flux Q = (1/L1) int u1 dV (um^3/s).
 """
@@ -8,12 +11,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import numbers
 from collections.abc import Callable
 
 import numpy as np
 
-from solvers.fcm import FCMSimulation, Particles
+from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
 _OPERATORS: dict = {}
@@ -144,38 +148,39 @@ def with_steps_advice(exc: CFLError, steps_per_period: int) -> CFLError:
                     f"steps_per_period >= {need} would pass this step)", exc.cfl, exc.cfl_max)
 
 
-class Pump:
-    """Base of the pumps. Subclasses set ``cfg``, ``ops``, ``dt``, ``steps_per_period`` and
-    ``omega``, build ``particles`` and ``sim`` in ``reset``, and may hook ``_before_step`` /
-    ``_after_step`` and add to the snapshot through ``_extra_state`` / ``_set_extra_state``."""
+class BatchPump:
+    """B pumps of one configuration advanced in lockstep. Each pump has its own drive, particle
+    state and time; a pump that fails in a step (blow-up, a particle leaving the fluid) is
+    reported with its exception and the others go on. Subclasses set ``cfg``, ``ops``,
+    ``dt``, ``steps_per_period``, ``kT``, ``B`` and ``sim`` (a ``BatchFCMSimulation``),
+    define ``reset``, ``force_scale`` and the drive, and may hook ``_before_step`` /
+    ``_after_step`` and add per-pump drive state to snapshots (``_extra_state`` /
+    ``_set_extra_state``). ``KIND`` names the pump in snapshots (the single pump's class)."""
 
+    KIND = "Pump"
+    B: int
     cfg: object
     ops: Operators
     dt: float
     steps_per_period: int
-    particles: Particles
-    sim: FCMSimulation
+    sim: BatchFCMSimulation
     kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: deterministic
-    rng: np.random.Generator | None = None  # the thermal noise's generator (an env sets it)
+    on_step: Callable[[np.ndarray], None] | None = None  # called after every step (B = 1 view)
+
+    @property
+    def ns(self):
+        """The batched flows (``BatchNavierStokes`` or ``BatchThermalFlow``)."""
+        return self.sim.ns
 
     @property
     def force_scale(self) -> float:
         """The drive force scale (um^4/s^2) the Peclet number is measured with."""
         raise NotImplementedError
 
-    def drive_forces(self) -> np.ndarray:
-        """The drive force on each particle now (Np, 3; um^4/s^2)."""
-        raise NotImplementedError
-
     @property
     def peclet(self) -> float:
         """Pe = force_scale a / kT (infinite without thermal noise)."""
         return float(self.force_scale * self.cfg.a / self.kT) if self.kT else float("inf")
-
-    def _thermal_rng(self) -> np.random.Generator | None:
-        if self.kT and self.rng is None:
-            self.rng = np.random.default_rng()
-        return self.rng
 
     @property
     def mesh(self) -> ExtrudedMesh:
@@ -197,13 +202,18 @@ class Pump:
         return float(self.cfg.a**3 * self.cfg.omega)
 
     @property
-    def t(self) -> float:
-        """Simulated time (s)."""
-        return self.sim.ns.t
+    def t(self) -> np.ndarray:
+        """Simulated time of each pump (B,), s."""
+        return self.ns.t
 
-    def _start_histories(self) -> None:
-        self.t_hist: list[float] = []
-        self.Q_hist: list[float] = []
+    @property
+    def transient_periods(self) -> int:
+        """Drive periods after which the paper's drive has settled (the start-up transient
+        a period-mean flux skips)."""
+        return 1
+
+    def reset(self, which: np.ndarray | None = None) -> None:
+        raise NotImplementedError
 
     # -- running ---------------------------------------------------------------------------
     def _before_step(self) -> None:
@@ -212,24 +222,209 @@ class Pump:
     def _after_step(self) -> None:
         pass
 
+    def step(self) -> np.ndarray:
+        """One fluid step of every pump; returns the mask (B,) of the pumps that failed in it
+        (``failure(b)`` says why; their state is what the failed step left). ``substeps``
+        (B,): the fluid steps each pump took (1 where none was cut)."""
+        self._before_step()
+        bad = self.sim.step()
+        self.substeps = self.ns.substeps.copy()
+        self._after_step()
+        if self.on_step is not None:
+            self.on_step(bad)
+        return bad
+
+    def failure(self, b: int) -> Exception:
+        """The exception of pump ``b``'s failure in the last step (a CFL failure completed
+        with the ``steps_per_period`` that would pass it)."""
+        exc = self.sim.failures[b]
+        if isinstance(exc, CFLError):
+            exc = with_steps_advice(exc, self.steps_per_period)
+        return exc
+
+    def advance(self, n_steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+        """Advance every pump ``n_steps`` fluid steps. Returns the flux Q (n_steps, B) and
+        power (n_steps, B) of each step, the step at which each pump failed (B,; -1 if it did
+        not) and the exceptions (a list, None where none); ``substeps`` (B,): the fluid steps
+        taken, n_steps where none was cut. A failed pump keeps running from rest (its later
+        samples are meaningless) until its owner resets it; when every pump has failed the
+        steps stop there, each left as its failed step left it."""
+        n = int(n_steps)
+        Q, power = np.empty((n, self.B)), np.empty((n, self.B))
+        failed_at = np.full(self.B, -1, dtype=np.int64)
+        failures: list = [None] * self.B
+        total = np.zeros(self.B, dtype=np.int64)
+        for k in range(n):
+            bad = self.step()
+            total += self.substeps
+            Q[k] = self.ns.flux()
+            power[k] = self.sim.power
+            for b in np.nonzero(bad & (failed_at < 0))[0]:
+                failures[b] = self.failure(b)
+                failed_at[b] = k
+            if (failed_at >= 0).all():
+                break
+            if bad.any():  # keep failed pumps finite until their owner resets them
+                self.reset(np.nonzero(bad)[0])
+        self.substeps = total
+        return Q, power, failed_at, failures
+
+    # -- snapshots -------------------------------------------------------------------------
+    STATE_KEYS = ("config", "sim", "t_hist", "Q_hist", "extra")
+
+    def config_record(self) -> dict:
+        """What a snapshot must match to be restored here: the pump kind, every field of the
+        (resolved) configuration, the mesh fingerprint, the particle count and the time
+        step."""
+        return {"pump": self.KIND, "cfg": plain(dataclasses.asdict(self.cfg)),
+                "mesh": self.ops.key, "n_particles": int(self.sim.n), "dt": float(self.dt)}
+
+    def get_state(self, i: int) -> dict:
+        """A snapshot (copies) of pump ``i`` from which ``set_state`` continues identically,
+        here or in a single pump or another batch of this configuration: the simulation (an
+        ``FCMState``), the pump's drive state and the configuration they belong to (the flux
+        history is the single pump's: empty here)."""
+        return {"config": self.config_record(), "sim": self.sim.get_state(i), "t_hist": [],
+                "Q_hist": [], "extra": copy.deepcopy(self._extra_state(i))}
+
+    def check_state(self, state) -> None:
+        """ValueError (naming the first difference) unless ``state`` is a ``get_state``
+        snapshot of a pump of this configuration; each level's snapshot checks itself."""
+        check_keys(state, self.STATE_KEYS, self.KIND)
+        diff = first_difference(self.config_record(), plain(state["config"]), "config")
+        if diff is not None:
+            raise foreign_snapshot(diff, "pump")
+        self.sim.check_state(state["sim"])
+        check_keys(state["extra"], tuple(self._extra_state(0)), self.KIND)
+
+    def set_state(self, i: int, state: dict) -> None:
+        """Continue pump ``i`` from a ``get_state`` snapshot of this configuration (of a pump
+        of a batch or of a single pump); refused (``check_state``) before anything changes."""
+        self.check_state(state)
+        self.sim.set_state(i, state["sim"])
+        self._set_extra_state(i, copy.deepcopy(state["extra"]))
+
+    def _extra_state(self, i: int) -> dict:
+        return {}
+
+    def _set_extra_state(self, i: int, extra: dict) -> None:
+        pass
+
+    # -- the settled state of the paper's drive (warm starts) ------------------------------
+    def fresh_copy(self, batch: int = 1) -> BatchPump:
+        """New pumps of this configuration (``batch`` of them), reset, with the paper's
+        drive."""
+        return type(self)(batch, self.cfg)
+
+    def settled_state(self) -> dict:
+        """A snapshot of this configuration after ``transient_periods`` periods of the paper's
+        drive from rest, with its flux history (made once per configuration in this process,
+        thermal noise from ``WARM_START_SEED``): what a warm-started episode starts from."""
+        key = json.dumps(plain(self.config_record()), sort_keys=True)
+        if key not in _SETTLED:
+            warm = self.fresh_copy()
+            if warm.kT:
+                warm.ns.rngs = [np.random.default_rng(WARM_START_SEED)]
+            t_hist, Q_hist = [], []
+            for _ in range(warm.transient_periods * warm.steps_per_period):
+                if warm.step()[0]:
+                    raise warm.failure(0)
+                t_hist.append(float(warm.t[0]))
+                Q_hist.append(float(warm.ns.flux()[0]))
+            state = warm.get_state(0)
+            state["t_hist"], state["Q_hist"] = t_hist, Q_hist
+            _SETTLED[key] = state
+        return copy.deepcopy(_SETTLED[key])
+
+
+class Pump:
+    """One pump: the B = 1 case of a ``BatchPump`` (``batch``), with the interface of a single
+    simulation (``sim`` an ``FCMSimulation``, ``particles`` its ``Particles``, ``t`` a float)
+    and the flux history Q(t). Subclasses build ``batch`` and call ``_bind``; what they do not
+    define is read from the batch (``cfg``, ``ops``, ``dt``, ``steps_per_period``, ``kT``,
+    ``force_scale``, ...)."""
+
+    batch: BatchPump
+    sim: FCMSimulation
+    particles: Particles
+    rng: np.random.Generator | None = None  # the thermal noise's generator (an env sets it)
+
+    def __getattr__(self, name: str):
+        if name == "batch":
+            raise AttributeError(name)
+        return getattr(self.batch, name)
+
+    @property
+    def cfg(self):
+        return self.batch.cfg
+
+    @cfg.setter
+    def cfg(self, value) -> None:  # an env's per-episode conditions (trap stiffness)
+        self.batch.cfg = value
+
+    @property
+    def t(self) -> float:
+        """Simulated time (s)."""
+        return float(self.batch.t[0])
+
+    def _bind(self) -> None:
+        """The single simulation over the batch's row, and empty histories."""
+        sim = self.batch.sim
+        self.particles = sim.template
+        self.sim = FCMSimulation.view(sim, self.particles)
+        self.batch.on_step = self._record
+        self.reset_histories()
+
+    def reset_histories(self) -> None:
+        """Empty flux history (and the pump's own per-step records)."""
+        self.t_hist: list[float] = []
+        self.Q_hist: list[float] = []
+
+    def _record(self, bad: np.ndarray) -> None:
+        """After each step of the batch, whoever drives it: the histories."""
+        if not bad[0]:
+            self.t_hist.append(self.t)
+            self.Q_hist.append(float(self.sim.ns.flux()))
+            self._after_step()
+
+    def _thermal_rng(self) -> np.random.Generator | None:
+        if self.kT and self.rng is None:
+            self.rng = np.random.default_rng()
+        return self.rng
+
+    def _restart(self, **kwargs) -> None:
+        """The batch's reset with this pump's noise generator, and empty histories."""
+        if self.kT:
+            ns = self.batch.ns
+            if ns.rngs is None:
+                ns.rngs = [self._thermal_rng()]
+            else:  # the list an env's control shares
+                ns.rngs[0] = self._thermal_rng()
+        self.batch.reset(**kwargs)
+        self.reset_histories()
+
+    def drive_forces(self) -> np.ndarray:
+        """The drive force on each particle now (Np, 3; um^4/s^2)."""
+        b = self.batch
+        return b.drive(b.t, b.sim.Y, b.sim.V)[0]
+
+    # -- running ---------------------------------------------------------------------------
+    def _after_step(self) -> None:
+        pass
+
     def advance(self, n_steps: int) -> np.ndarray:
         """Advance ``n_steps`` fluid steps; returns the Q samples (um^3/s) of these steps. A
         step past the CFL limit is cut into sub-steps by the fluid (``substeps``: their count
-        over these steps); one that sub-steps cannot make pass raises ``CFLError`` naming the
-        ``steps_per_period`` that would."""
+        over these steps); a failure raises its exception (``CFLError`` naming the
+        ``steps_per_period`` that would pass, ``ParticleError``, ...), leaving the pump as
+        the failed step left it."""
         out = np.empty(int(n_steps))
         self.substeps = 0
         for k in range(int(n_steps)):
-            self._before_step()
-            try:
-                self.sim.step()
-                self.substeps += self.sim.ns.substeps
-            except CFLError as exc:
-                raise with_steps_advice(exc, self.steps_per_period) from None
-            out[k] = self.sim.ns.flux()
-            self.t_hist.append(self.t)
-            self.Q_hist.append(out[k])
-            self._after_step()
+            if self.batch.step()[0]:  # recorded by _record
+                raise self.batch.failure(0)
+            self.substeps += int(self.batch.substeps[0])
+            out[k] = self.Q_hist[-1]
         return out
 
     def run_periods(self, periods: float) -> None:
@@ -252,79 +447,47 @@ class Pump:
         return self.mean_Q(last_periods) / self.a3omega
 
     # -- snapshots -------------------------------------------------------------------------
-    STATE_KEYS = ("config", "sim", "t_hist", "Q_hist", "extra")
-
     def config_record(self) -> dict:
-        """What a snapshot must match to be restored here: the pump class, every field of the
-        (resolved) configuration, the mesh fingerprint, the particle count and the time
-        step."""
-        return {"pump": type(self).__name__, "cfg": plain(dataclasses.asdict(self.cfg)),
-                "mesh": self.ops.key, "n_particles": int(self.particles.n),
-                "dt": float(self.dt)}
+        return self.batch.config_record()
 
     def get_state(self) -> dict:
         """A snapshot (copies) from which ``set_state`` continues identically: fluid, particles,
         flux history and the pump's own drive state, and the configuration they belong to
-        (with thermal noise, given the same state of ``rng``: the env's snapshot carries it)."""
-        return {"config": self.config_record(), "sim": self.sim.get_state(),
-                "t_hist": list(self.t_hist), "Q_hist": list(self.Q_hist),
-                "extra": copy.deepcopy(self._extra_state())}
+        (with thermal noise, given the same state of ``rng``: the env's snapshot carries it);
+        the object a batch's ``get_state(i)`` gives."""
+        state = self.batch.get_state(0)
+        state["t_hist"], state["Q_hist"] = list(self.t_hist), list(self.Q_hist)
+        state["extra"].update(copy.deepcopy(self._history_state()))
+        return state
 
     def check_state(self, state) -> None:
         """ValueError (naming the first difference) unless ``state`` is a ``get_state``
-        snapshot of a pump of this configuration, with the arrays this pump holds."""
-        check_keys(state, self.STATE_KEYS, "Pump")
-        diff = first_difference(self.config_record(), plain(state["config"]), "config")
-        if diff is not None:
-            raise foreign_snapshot(diff, "pump")
-        sim = state["sim"]
-        check_keys(sim, ("fluid", "particles", "V", "Omega", "E", "S", "V_prev"), "FCMSimulation")
-        self.sim.ns.check_state(sim["fluid"])  # the fluid's snapshot checks itself
-        check_keys(sim["particles"], ("Y", "stations", "F_restore", "T_restore"), "Particles")
-        shapes = {"sim.particles.Y": (sim["particles"]["Y"], self.particles.Y)}
-        for name, (theirs, ours) in shapes.items():
-            if np.shape(theirs) != np.shape(ours):
-                raise ValueError(f"snapshot: {name} has shape {np.shape(theirs)}, this pump "
-                                 f"needs {np.shape(ours)}")
-        check_keys(state["extra"], tuple(self._extra_state()), type(self).__name__)
+        snapshot of a pump of this configuration."""
+        self.batch.check_state(state)
 
     def set_state(self, state: dict) -> None:
-        """Continue from a ``get_state`` snapshot of a pump of the same configuration; a
-        foreign or malformed snapshot is refused (``check_state``) before anything changes."""
-        self.check_state(state)
-        self.sim.set_state(state["sim"])
+        """Continue from a ``get_state`` snapshot of a pump of the same configuration (single
+        or of a batch); a foreign or malformed snapshot is refused before anything changes."""
+        self.batch.set_state(0, state)
         self.t_hist, self.Q_hist = list(state["t_hist"]), list(state["Q_hist"])
-        self._set_extra_state(copy.deepcopy(state["extra"]))
+        self._set_history_state(copy.deepcopy(state["extra"]))
 
-    # -- the settled state of the paper's drive (warm starts) ------------------------------
-    @property
-    def transient_periods(self) -> int:
-        """Drive periods after which the paper's drive has settled (the start-up transient
-        a period-mean flux skips)."""
-        return 1
+    def _history_state(self) -> dict:
+        """What the single pump records beyond the batch's state (per-step histories)."""
+        return {}
+
+    def _set_history_state(self, extra: dict) -> None:
+        pass
 
     def fresh_copy(self) -> Pump:
         """A new pump of this configuration, reset, with the paper's drive."""
         return type(self)(self.cfg)
 
     def settled_state(self) -> dict:
-        """A snapshot of this configuration after ``transient_periods`` periods of the paper's
-        drive from rest (made once per configuration in this process, thermal noise from
-        ``WARM_START_SEED``): what a warm-started episode starts from."""
-        import json
+        """``BatchPump.settled_state`` of this configuration."""
+        return self.batch.settled_state()
 
-        key = json.dumps(plain(self.config_record()), sort_keys=True)
-        if key not in _SETTLED:
-            warm = self.fresh_copy()
-            if warm.kT:
-                warm.rng = np.random.default_rng(WARM_START_SEED)
-                warm.reset()
-            warm.run_periods(warm.transient_periods)
-            _SETTLED[key] = warm.get_state()
-        return copy.deepcopy(_SETTLED[key])
 
-    def _extra_state(self) -> dict:
-        return {}
-
-    def _set_extra_state(self, extra: dict) -> None:
-        pass
+__all__ = ["WARM_START_SEED", "BatchPump", "Pump", "check_choice", "check_int", "check_keys",
+           "check_real", "check_thermal", "first_difference", "foreign_snapshot", "plain",
+           "shared_operators", "thermal_energy", "with_steps_advice"]

@@ -253,3 +253,7 @@ def load_or_calibrate_P(cfg, make_pump: Callable) -> float:
         return float(known["P"])
     res = calibrate_P(cfg, make_pump)
     return float(store_calibration(key, res, path)["P"])
+
+
+__all__ = ["CalibrationCacheWarning", "CalibrationError", "cache_file", "calibrate_P",
+           "calibration_key", "load_or_calibrate_P", "store_calibration"]

@@ -16,11 +16,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
-from solvers.sem import lobed_mesh
-from solvers.sem.thermal_flow import fluid_stepper
+from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
+from solvers.sem import DEFAULT_THREADS, lobed_mesh
+from solvers.sem.thermal_flow import batch_fluid_stepper
 
 from .base import (
+    BatchPump,
     Pump,
     check_choice,
     check_int,
@@ -114,30 +115,49 @@ class GearConfig:
         return out
 
 
-class GearPump(Pump):
-    """Two counter-rotating particle pairs in the lobed channel; records Q(t) and the orbit
-    deviation from the prescribed motion."""
+class BatchGearPump(BatchPump):
+    """B gear pumps of one configuration in lockstep: two counter-rotating particle pairs in
+    the lobed channel each; ``theta`` (B, 2) the pair angles (rad), ``spin`` (B, 2) the pair
+    spin rates (rad/s), ``deviation`` (B,) the largest distance of a particle from its
+    prescribed orbit position after the last step (um)."""
 
-    def __init__(self, config: GearConfig | None = None, **overrides) -> None:
+    KIND = "GearPump"
+
+    def __init__(self, batch: int, config: GearConfig | None = None,
+                 threads: int = DEFAULT_THREADS, **overrides) -> None:
+        """``overrides``: fields of ``GearConfig`` replacing those of ``config``; ``threads``
+        as for ``BatchPeristalticPump``."""
+        if isinstance(batch, bool) or int(batch) != batch or batch < 1:
+            raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
+        self.B = int(batch)
         cfg = config or GearConfig()
         if overrides:
             cfg = GearConfig(**{**asdict(cfg), **overrides})
         self.cfg = cfg = cfg.resolved()
         p = GEAR_PRESETS[cfg.preset]
-        N = cfg.N
         self.steps_per_period = cfg.steps_per_period
         xc = cfg.L1 / 2
         self.centres = np.array([[xc, cfg.yc, 0.0], [xc, -cfg.yc, 0.0]])
         cav = ((xc, cfg.yc, cfg.R), (xc, -cfg.yc, cfg.R))
-        key = ("lobed", cfg.L1, cfg.W2, cfg.W3, cav, N, p["h1"], p["lobe_columns"], p["layers"])
-        self.ops = shared_operators(key, lambda: lobed_mesh(cfg.L1, cfg.W2, cfg.W3, cav, N,
+        key = ("lobed", cfg.L1, cfg.W2, cfg.W3, cav, cfg.N, p["h1"], p["lobe_columns"],
+               p["layers"])
+        self.ops = shared_operators(key, lambda: lobed_mesh(cfg.L1, cfg.W2, cfg.W3, cav, cfg.N,
                                                             p["h1"], p["lobe_columns"],
                                                             p["layers"], p["layers_x3"]))
         self.dt = cfg.period / self.steps_per_period
-        drag = 6 * np.pi * cfg.nu * cfg.a
+        self.drag = 6 * np.pi * cfg.nu * cfg.a
         self.spring = cfg.spring
-        self.drag = drag
         self.kT = thermal_energy(cfg.kT, cfg.peclet, self.force_scale, cfg.a)
+        self.theta = np.zeros((self.B, 2))
+        self.spin = np.zeros((self.B, 2))
+        self.deviation = np.zeros(self.B)
+        self._start_angles()
+        Y0, _ = self.target()
+        template = Particles(Y=Y0[0], a=cfg.a,
+                             contact=ContactLaw(F_c=self.drag * GEAR_CONTACT_FACTOR * cfg.omega),
+                             bonded=((0, 1), (2, 3)))
+        ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, threads=threads, kT=self.kT)
+        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
 
     @property
@@ -145,56 +165,106 @@ class GearPump(Pump):
         """The Stokes drag of the orbit speed, 6 pi mu a arm omega (um^4/s^2)."""
         return float(self.drag * self.cfg.arm * self.cfg.omega)
 
-    def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (rad;
-        default: the current ones): pair k sits at angle theta_k about its lobe centre and
-        spins at ``spin[k]`` rad/s."""
+    def _start_angles(self, idx: np.ndarray | slice = slice(None)) -> None:
         cfg = self.cfg
-        th_all = self.theta if theta is None else theta
-        Y = np.zeros((4, 3))
-        V = np.zeros((4, 3))
-        for k in range(2):
-            for j, off in enumerate((0.0, np.pi)):
-                th = th_all[k] + off
-                Y[2 * k + j] = self.centres[k] + cfg.arm * np.array([np.cos(th), np.sin(th), 0])
-                V[2 * k + j] = cfg.arm * self.spin[k] * np.array([-np.sin(th), np.cos(th), 0])
-        return Y, V
+        self.theta[idx] = (0.0, cfg.phase_offset)
+        self.spin[idx] = np.asarray(cfg.directions, dtype=float) * cfg.omega
 
-    def drive_forces(self) -> np.ndarray:
-        """The drive force on each particle at the current pair angles (4, 3; um^4/s^2)."""
-        return self._drive(self.t, self.particles.Y, self.sim.V)
+    def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Prescribed positions and velocities (B, 4, 3) of every pump's particles for the
+        pair angles ``theta`` (B, 2; rad; default the current ones): pair k sits at angle
+        theta_k about its lobe centre (its two members opposite) and spins at ``spin[k]``."""
+        arm = self.cfg.arm
+        th = (self.theta if theta is None else theta)[:, :, None] + np.array([0.0, np.pi])
+        c, s = np.cos(th), np.sin(th)  # (B, pair, member)
+        Y = np.zeros((self.B, 2, 2, 3))
+        V = np.zeros((self.B, 2, 2, 3))
+        Y[..., 0] = self.centres[None, :, None, 0] + arm * c
+        Y[..., 1] = self.centres[None, :, None, 1] + arm * s
+        Y[..., 2] = self.centres[None, :, None, 2]
+        w = arm * self.spin[:, :, None]
+        V[..., 0], V[..., 1] = -w * s, w * c
+        return Y.reshape(self.B, 4, 3), V.reshape(self.B, 4, 3)
 
-    def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
-        # called once per step at the new time level (target angles already advanced):
-        # feed-forward Stokes drag of the target velocity plus a stiff spring toward the target
+    def reset(self, which: np.ndarray | None = None) -> None:
+        """Restart pumps ``which`` (default all): fluid at rest, pairs at their starting
+        angles spinning at the baseline rates."""
+        idx = np.arange(self.B) if which is None else np.atleast_1d(which)
+        self._start_angles(idx)
+        Y0, _ = self.target()
+        self.sim.reset(idx, Y0[idx], Y0[idx])
+        self.deviation[idx] = 0.0
+
+    def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """The drive force (B, Np, 3; um^4/s^2): a stiff spring toward the target position
+        plus the feed-forward Stokes drag of the target velocity (called once per step at the
+        new time level, the target angles already advanced)."""
         Yt, Vt = self.target()
         return self.spring * (Yt - Y) + self.drag * Vt
 
-    def reset(self) -> None:
-        """Fluid at rest, pairs at their starting angles, empty histories."""
-        cfg = self.cfg
-        ns = fluid_stepper(self.ops, cfg.nu, self.dt, kT=self.kT, rng=self._thermal_rng())
-        self.theta = np.array([0.0, cfg.phase_offset])
-        self.spin = np.asarray(cfg.directions, dtype=float) * cfg.omega
-        Y0, _ = self.target()
-        self.particles = Particles(Y=Y0, a=cfg.a, external=self._drive,
-                                   contact=ContactLaw(F_c=self.drag * GEAR_CONTACT_FACTOR
-                                                      * cfg.omega),
-                                   bonded=((0, 1), (2, 3)))
-        self.sim = FCMSimulation(ns, self.particles, dipole=cfg.dipole)
-        self._start_histories()
-        self.deviation: list[float] = []
+    def _extra_state(self, i: int) -> dict:
+        return {"theta": self.theta[i].copy(), "spin": self.spin[i].copy()}
+
+    def _set_extra_state(self, i: int, extra: dict) -> None:
+        self.theta[i], self.spin[i] = extra["theta"], extra["spin"]
 
     def _before_step(self) -> None:
         self.theta = self.theta + self.spin * self.dt
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
-        self.deviation.append(float(np.linalg.norm(self.particles.Y - Yt, axis=1).max()))
+        self.deviation = np.linalg.norm(self.sim.Y - Yt, axis=2).max(axis=1)
 
-    def _extra_state(self) -> dict:
-        return {"theta": self.theta, "spin": self.spin, "deviation": self.deviation}
 
-    def _set_extra_state(self, extra: dict) -> None:
-        self.theta, self.spin = extra["theta"], extra["spin"]
-        self.deviation = extra["deviation"]
+class GearPump(Pump):
+    """One gear pump (``BatchGearPump`` with B = 1); records Q(t) and the orbit deviation
+    from the prescribed motion after every step (``deviation``, um)."""
+
+    def __init__(self, config: GearConfig | None = None, **overrides) -> None:
+        self.batch = BatchGearPump(1, config, threads=1, **overrides)
+        self._bind()
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The pair angles (2,), rad."""
+        return self.batch.theta[0]
+
+    @theta.setter
+    def theta(self, value) -> None:
+        self.batch.theta[0] = value
+
+    @property
+    def spin(self) -> np.ndarray:
+        """The pair spin rates (2,), rad/s."""
+        return self.batch.spin[0]
+
+    @spin.setter
+    def spin(self, value) -> None:
+        self.batch.spin[0] = value
+
+    def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (2,; rad;
+        default the current ones)."""
+        Y, V = self.batch.target(None if theta is None else np.asarray(theta)[None])
+        return Y[0], V[0]
+
+    def reset(self) -> None:
+        """Fluid at rest, pairs at their starting angles, empty histories."""
+        self._restart()
+
+    def _after_step(self) -> None:
+        self.deviation.append(float(self.batch.deviation[0]))
+
+    def reset_histories(self) -> None:
+        super().reset_histories()
+        self.deviation: list[float] = []
+
+    def _history_state(self) -> dict:
+        return {"deviation": self.deviation}
+
+    def _set_history_state(self, extra: dict) -> None:
+        self.deviation = extra.get("deviation", [])
+
+
+__all__ = ["GEAR_CONTACT_FACTOR", "GEAR_PRESETS", "ORBIT_SPRING_FACTOR", "BatchGearPump",
+           "GearConfig", "GearPump"]

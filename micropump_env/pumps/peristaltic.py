@@ -17,11 +17,12 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from solvers.fcm import DIPOLES, ContactLaw, FCMSimulation, Particles
-from solvers.sem import SCHEMES, box_mesh
-from solvers.sem.thermal_flow import fluid_stepper
+from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
+from solvers.sem import DEFAULT_THREADS, SCHEMES, box_mesh
+from solvers.sem.thermal_flow import batch_fluid_stepper
 
 from .base import (
+    BatchPump,
     Pump,
     check_choice,
     check_int,
@@ -226,10 +227,22 @@ class PeristalticConfig:
         return int(periods), int(periods) - 1
 
 
-class PeristalticPump(Pump):
-    """The peristaltic pump: builds mesh, fluid, particles; advances them; records Q(t)."""
+class BatchPeristalticPump(BatchPump):
+    """B peristaltic pumps of one configuration in lockstep: builds mesh, fluid and particles
+    from the configuration (P calibrated when not given), drives them and advances them.
+    ``drive_override`` (B, Np): the transverse drive forces (um^4/s^2) of every pump, or None
+    for the paper's sinusoidal drive F2 = -P sin(omega t + phi_i)."""
 
-    def __init__(self, config: PeristalticConfig | None = None, **overrides) -> None:
+    KIND = "PeristalticPump"
+
+    def __init__(self, batch: int, config: PeristalticConfig | None = None,
+                 threads: int = DEFAULT_THREADS, **overrides) -> None:
+        """``overrides``: fields of ``PeristalticConfig`` replacing those of ``config``;
+        ``threads``: parts of the batch whose fluid steps run in parallel (the results do not
+        depend on it)."""
+        if isinstance(batch, bool) or int(batch) != batch or batch < 1:
+            raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
+        self.B = int(batch)
         cfg = (config or PeristalticConfig())
         if overrides:
             cfg = PeristalticConfig(**{**asdict(cfg), **overrides})
@@ -248,13 +261,27 @@ class PeristalticPump(Pump):
             replace(cfg, kT=0.0, peclet=None), PeristalticPump)
         self.kT = thermal_energy(cfg.kT, cfg.peclet, self.P, cfg.a)
         self.drive_override: np.ndarray | None = None
+        n = cfg.n_particles
+        hold = np.zeros((n, 3), dtype=bool)
+        trap = np.zeros((n, 3), dtype=bool)
+        if cfg.hold == "trap":
+            trap[:, [0, 2]] = True
+        elif cfg.hold == "penalty":
+            hold[:, [0, 2]] = True
+        template = Particles(Y=self.initial_positions(), a=cfg.a, stations=self.stations,
+                             trap_k=cfg.trap_k, trap_mask=trap,
+                             contact=ContactLaw(F_c=cfg.contact_force), hold_mask=hold,
+                             hold_rotation=cfg.hold_rotation,
+                             tau_restore=self.dt * TAU_RESTORE_STEPS)
+        ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
+                                 threads=threads, kT=self.kT)
+        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
 
-    # -- set-up ----------------------------------------------------------------------------
     def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
         """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), plus
         ``offsets`` (Np,) in x2 (um; domain randomization), kept ``WALL_CLEARANCE`` radii off
-        the walls."""
+        the walls (Np, 3)."""
         Y = self.stations.copy()
         lim = self.cfg.W2 / 2 - self.cfg.a * WALL_CLEARANCE
         Y[:, 1] = np.clip(self.cfg.A * np.sin(self.phases), -lim, lim)
@@ -262,30 +289,21 @@ class PeristalticPump(Pump):
             Y[:, 1] = np.clip(Y[:, 1] + offsets, -lim, lim)
         return Y
 
-    def reset(self, Y0: np.ndarray | None = None) -> None:
-        """Fluid at rest, particles at ``Y0`` (default ``initial_positions``), empty
-        histories."""
-        cfg = self.cfg
-        ns = fluid_stepper(self.ops, cfg.nu, self.dt, scheme=cfg.scheme, kT=self.kT,
-                           rng=self._thermal_rng())
-        Y = self.initial_positions() if Y0 is None else np.array(Y0, dtype=float)
-        mask = np.zeros((cfg.n_particles, 3), dtype=bool)
-        trap = np.zeros((cfg.n_particles, 3), dtype=bool)
-        if cfg.hold == "trap":
-            trap[:, [0, 2]] = True
-        elif cfg.hold == "penalty":
-            mask[:, [0, 2]] = True
-        stations = self.stations.copy()
-        stations[:, 1] = Y[:, 1]
-        particles = Particles(Y=Y, a=cfg.a, external=self._drive, stations=stations,
-                              trap_k=cfg.trap_k, trap_mask=trap,
-                              contact=ContactLaw(F_c=cfg.contact_force), hold_mask=mask,
-                              hold_rotation=cfg.hold_rotation,
-                              tau_restore=self.dt * TAU_RESTORE_STEPS)
-        sim = FCMSimulation(ns, particles, dipole=cfg.dipole)  # checks Y before any change
-        self.particles, self.sim = particles, sim
-        self._start_histories()
-        self._pos_hist: list[np.ndarray] = []
+    def reset(self, which: np.ndarray | None = None, Y0: np.ndarray | None = None,
+              trap_k: np.ndarray | None = None) -> None:
+        """Restart pumps ``which`` (default all) with fluid at rest and particles at ``Y0``
+        (k, Np, 3; default ``initial_positions``; checked inside the fluid and free of
+        overlaps), their trap stations at the same x2, with the trap stiffness ``trap_k``
+        (k,) (um^3/s^2; default the configuration's)."""
+        idx = np.arange(self.B) if which is None else np.atleast_1d(which)
+        k = idx.size
+        Y = (np.repeat(self.initial_positions()[None], k, axis=0) if Y0 is None
+             else np.array(Y0, dtype=float).reshape(k, -1, 3))
+        stations = np.repeat(self.stations[None], k, axis=0)
+        stations[..., 1] = Y[..., 1]
+        self.sim.trap_k[idx] = (self.cfg.trap_k if trap_k is None
+                                else np.asarray(trap_k, dtype=float).reshape(k, 1))
+        self.sim.reset(idx, Y, stations)
 
     @property
     def force_scale(self) -> float:
@@ -298,24 +316,67 @@ class PeristalticPump(Pump):
         run, last = self.cfg.averaging(2)
         return int(run - last)
 
-    def drive_forces(self) -> np.ndarray:
-        """The drive force on each particle at the current time (Np, 3; um^4/s^2)."""
-        return self._drive(self.t, self.particles.Y, self.sim.V)
-
-    def _drive(self, t: float, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
-        F = np.zeros((self.cfg.n_particles, 3))
+    def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """The drive force (B, Np, 3; um^4/s^2) at times t (B,): F2 of ``drive_override``, or
+        the paper's -P sin(omega t + phi_i)."""
+        F = np.zeros((self.B, self.cfg.n_particles, 3))
         if self.drive_override is not None:
-            F[:, 1] = self.drive_override
+            F[..., 1] = self.drive_override
         else:
-            F[:, 1] = -self.P * np.sin(self.cfg.omega * t + self.phases)
+            F[..., 1] = -self.P * np.sin(self.cfg.omega * np.asarray(t)[:, None] + self.phases)
         return F
 
-    def _extra_state(self) -> dict:
-        return {"drive_override": self.drive_override, "pos_hist": self._pos_hist}
+    def _extra_state(self, i: int) -> dict:
+        ov = self.drive_override
+        return {"drive_override": None if ov is None else ov[i].copy()}
 
-    def _set_extra_state(self, extra: dict) -> None:
-        self.drive_override = extra["drive_override"]
-        self._pos_hist = extra["pos_hist"]
+    def _set_extra_state(self, i: int, extra: dict) -> None:
+        ov = extra["drive_override"]
+        if ov is None:
+            if self.B == 1:
+                self.drive_override = None
+            return
+        if self.drive_override is None:
+            self.drive_override = np.zeros((self.B, self.cfg.n_particles))
+        self.drive_override[i] = ov
+
+
+class PeristalticPump(Pump):
+    """One peristaltic pump (``BatchPeristalticPump`` with B = 1): builds mesh, fluid,
+    particles; advances them; records Q(t). ``drive_override`` (Np,): the transverse drive
+    forces, or None for the paper's drive."""
+
+    def __init__(self, config: PeristalticConfig | None = None, **overrides) -> None:
+        self.batch = BatchPeristalticPump(1, config, threads=1, **overrides)
+        self._bind()
+
+    @property
+    def drive_override(self) -> np.ndarray | None:
+        ov = self.batch.drive_override
+        return None if ov is None else ov[0]
+
+    @drive_override.setter
+    def drive_override(self, value) -> None:
+        self.batch.drive_override = (None if value is None
+                                     else np.asarray(value, dtype=float).reshape(1, -1).copy())
+
+    def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
+        return self.batch.initial_positions(offsets)
+
+    def reset(self, Y0: np.ndarray | None = None) -> None:
+        """Fluid at rest, particles at ``Y0`` (default ``initial_positions``; checked inside
+        the fluid and free of overlaps), empty histories."""
+        self._restart(Y0=None if Y0 is None else np.asarray(Y0, dtype=float)[None])
+
+    def reset_histories(self) -> None:
+        super().reset_histories()
+        self._pos_hist: list[np.ndarray] = []
+
+    def _history_state(self) -> dict:
+        return {"pos_hist": self._pos_hist}
+
+    def _set_history_state(self, extra: dict) -> None:
+        self._pos_hist = extra.get("pos_hist", [])
 
     # -- running ---------------------------------------------------------------------------
     def run_periods(self, periods: float, progress: bool = False) -> None:
@@ -342,3 +403,7 @@ class PeristalticPump(Pump):
             self.advance(1)
             self._pos_hist.append(self.particles.Y.copy())
         return np.array(self._pos_hist)
+
+
+__all__ = ["HOLDS", "PAPER_TABLE2", "PERISTALTIC_CASES", "PRESETS", "BatchPeristalticPump",
+           "PeristalticConfig", "PeristalticPump", "unknown_case"]

@@ -52,3 +52,6 @@ def thermal_parameters(temperature: float = 300.0, viscosity: float = 1e-3,
             "womersley_solver": cfg.womersley,
             "womersley_physical": float(cfg.omega * cfg.a**2 / nu_phys),
             "drag_factor": float(pump.P / (6 * np.pi * cfg.nu * cfg.a * cfg.A * cfg.omega))}
+
+
+__all__ = ["BOLTZMANN", "thermal_energy_per_density", "thermal_parameters"]

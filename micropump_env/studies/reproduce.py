@@ -20,6 +20,8 @@ from solvers.io import (
 from ..pumps import PAPER_TABLE2, PRESETS, PeristalticConfig
 from .runs import check_periods, run_gear, run_peristaltic
 
+__all__ = ["MANIFEST", "PARTIAL", "REPORT", "RESULTS", "WIDTHS", "peristaltic_case", "reproduce"]
+
 WIDTHS = (4.0, 6.0, 8.0, 12.0, 16.0, 20.0)
 REPORT = "report.md"
 RESULTS = "results.json"

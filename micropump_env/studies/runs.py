@@ -9,6 +9,13 @@ import numpy as np
 
 from ..pumps import GearPump, PeristalticConfig, PeristalticPump
 
+__all__ = ["PUMPING_DIRECTION", "check_periods", "run_gear", "run_peristaltic"]
+
+# The sign convention of the pumped flux: the paper's wave travels toward -x1 and so does the
+# fluid it pumps (as the gear's counter-rotation pumps it); the pumped flux is
+# PUMPING_DIRECTION x Q, positive when the drive pumps, as the envs' reward (direction=-1)
+PUMPING_DIRECTION = -1
+
 
 def check_periods(periods: int) -> int:
     """``periods`` as an int; ValueError unless it is an integer >= 2."""
@@ -22,7 +29,8 @@ def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = F
                     seed: int | None = None) -> tuple[PeristalticPump, dict]:
     """Run the peristaltic pump for a period-mean flux (``cfg.averaging``: ``periods``, the
     first skipped; inertial case I: at least 12, averaged after the fourth) and summarize:
-    Q/(a^3 omega), P, the measured and target amplitude (um), the periods run and averaged,
+    the pumped flux (``PUMPING_DIRECTION`` x Q: positive is pumping) and Q along +x1, in units
+    of a^3 omega, P, the measured and target amplitude (um), the periods run and averaged,
     and kT and the Peclet number (``seed``: of the thermal noise)."""
     periods = check_periods(periods)
     t0 = time.perf_counter()
@@ -39,8 +47,9 @@ def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = F
     else:
         pump.run_recording(run)
     c = pump.cfg
+    Q = pump.Q_over_a3omega(last)
     out = {"case": c.case, "preset": c.preset, "hold": c.hold,
-           "Q_over_a3omega": pump.Q_over_a3omega(last), "P": pump.P,
+           "pumped_Q_over_a3omega": PUMPING_DIRECTION * Q, "Q_over_a3omega": Q, "P": pump.P,
            "amplitude": pump.amplitude(1), "target_amplitude": c.A, "averaged_periods": last,
            "periods_run": run, "omega": c.omega, "nu": c.nu, "W3": c.W3, "scheme": c.scheme,
            "kT": pump.kT, "peclet": pump.peclet if pump.kT else None,
@@ -50,10 +59,11 @@ def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = F
 
 def run_gear(preset: str = "reduced", periods: int = 3, seed: int | None = None, **config
              ) -> tuple[GearPump, dict]:
-    """Run the gear pump with its baseline drive and summarize: the net Q/(a^3 omega) over all
-    periods but the first, the peak |Q|, the largest deviation from the prescribed orbit (um)
-    after the first period, and the mean flux of every period (``seed``: of the thermal
-    noise, with ``kT`` or ``peclet`` in ``config``)."""
+    """Run the gear pump with its baseline drive and summarize: the net pumped flux
+    (``PUMPING_DIRECTION`` x Q) and Q along +x1 over all periods but the first, in a^3 omega,
+    the peak |Q|, the largest deviation from the prescribed orbit (um) after the first period,
+    and the mean flux of every period (``seed``: of the thermal noise, with ``kT`` or
+    ``peclet`` in ``config``)."""
     periods = check_periods(periods)
     t0 = time.perf_counter()
     g = GearPump(preset=preset, **config)
@@ -64,7 +74,9 @@ def run_gear(preset: str = "reduced", periods: int = 3, seed: int | None = None,
     n0 = g.steps_per_period
     Q = np.asarray(g.Q_hist)
     dev = float(max(g.deviation[n0:]))
-    out = {"preset": preset, "Q_over_a3omega": g.Q_over_a3omega(periods - 1),
+    Qm = g.Q_over_a3omega(periods - 1)
+    out = {"preset": preset, "pumped_Q_over_a3omega": PUMPING_DIRECTION * Qm,
+           "Q_over_a3omega": Qm,
            "orbit_deviation": dev, "orbit_deviation_over_a": dev / g.cfg.a,
            "averaged_periods": periods - 1,
            "Q_peak_over_a3omega": float(np.abs(Q[n0:]).max() / g.a3omega),

@@ -18,6 +18,9 @@ from solvers.exact import poiseuille_slit
 from solvers.fcm import FCMSimulation, Particles, sigmas
 from solvers.sem import NavierStokes, Operators, box_mesh
 
+__all__ = ["PAPER_DNS", "PAPER_FCM", "POSITIONS", "RESOLUTIONS", "gll_points_per_sigma2",
+           "last_rel_change", "run_table1", "table1_mesh"]
+
 PAPER_FCM = {"particle_1": {"drag": -21.31, "lift": -0.50, "torque": -3.08},
              "particle_2": {"drag": -22.22, "lift": 1.66, "torque": -3.19}}
 PAPER_DNS = {"particle_1": {"drag": 20.43, "lift": 0.52, "torque": 3.18},
@@ -58,7 +61,7 @@ def run_table1(resolution: str = "default", dipole: str = "stresslet", t_max: fl
     if resolution not in RESOLUTIONS:
         raise ValueError(f"resolution={resolution!r}: must be one of {sorted(RESOLUTIONS)}")
     if isinstance(t_max, bool) or not (np.isfinite(t_max) and t_max > 0):
-        raise ValueError(f"--t-max {t_max}: must be a finite time > 0 (s)")
+        raise ValueError(f"t_max={t_max}: must be a finite time > 0 (s)")
     if not (np.isfinite(rtol_steady) and rtol_steady > 0):
         raise ValueError(f"rtol_steady={rtol_steady!r}: must be a finite number > 0")
     cfg = RESOLUTIONS[resolution]

@@ -7,10 +7,10 @@ velocities averaged with the same quadrature.
 ``kernels`` (numba). Units: um, s, rho = 1.
 """
 
-from .coupling import DIPOLES, BatchFCMSimulation, FCMSimulation, StepTimings
+from .coupling import DIPOLES, BatchFCMSimulation, FCMSimulation, FCMState, StepTimings
 from .envelopes import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, Envelopes, sigmas, torque_dipole
 from .forces import ContactLaw, ParticleError, Particles
 
 __all__ = ["DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A",
-           "BatchFCMSimulation", "ContactLaw", "Envelopes", "FCMSimulation", "ParticleError",
-           "Particles", "StepTimings", "sigmas", "torque_dipole"]
+           "BatchFCMSimulation", "ContactLaw", "Envelopes", "FCMSimulation", "FCMState",
+           "ParticleError", "Particles", "StepTimings", "sigmas", "torque_dipole"]

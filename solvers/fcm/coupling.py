@@ -39,6 +39,7 @@ import numpy as np
 
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
 from ..sem.navier_stokes import FlowView
+from ..sem.thermal_flow import flow_view
 from .envelopes import FCM, torque_dipole
 from .forces import ParticleError, Particles
 from .kernels import pair_distances, plane_wall_distance, trap_and_contact_batch
@@ -62,6 +63,46 @@ class StepTimings:
     other: float = 0.0
     steps: int = 0
     stresslet_iterations: int = 0
+
+
+@dataclass
+class FCMState:
+    """A snapshot of one simulation (copies): its fluid (a ``FlowState`` or
+    ``ThermalFlowState``), the particles' positions, trap stations and restoring force and
+    torque (Np, 3), their trap stiffnesses (Np,; um^3/s^2), the averaged V, Omega (Np, 3),
+    E and the stresslet S (Np, 3, 3), and the previous V of the AB2 step (None before the
+    first). ``check`` says whether it fits a
+    simulation."""
+
+    fluid: object
+    Y: np.ndarray
+    stations: np.ndarray
+    F_restore: np.ndarray
+    T_restore: np.ndarray
+    trap_k: np.ndarray
+    V: np.ndarray
+    Omega: np.ndarray
+    E: np.ndarray
+    S: np.ndarray
+    V_prev: np.ndarray | None
+
+    def check(self, sim: BatchFCMSimulation) -> None:
+        """ValueError naming the first entry that does not fit ``sim`` (its fluid's snapshot
+        checks itself; the particle arrays must have the shapes of ``sim``'s particles and
+        be finite)."""
+        sim.ns.check_state(self.fluid)
+        n = sim.n
+        need = {"Y": (n, 3), "stations": (n, 3), "F_restore": (n, 3), "T_restore": (n, 3),
+                "trap_k": (n,), "V": (n, 3), "Omega": (n, 3), "E": (n, 3, 3), "S": (n, 3, 3)}
+        if self.V_prev is not None:
+            need["V_prev"] = (n, 3)
+        for name, shape in need.items():
+            val = getattr(self, name)
+            if np.shape(val) != shape:
+                raise ValueError(f"snapshot: particles' {name} has shape {np.shape(val)}, this "
+                                 f"simulation needs {shape}")
+            if not np.all(np.isfinite(val)):
+                raise ValueError(f"snapshot: particles' {name} holds NaN or infinite values")
 
 
 class BatchFCMSimulation:
@@ -171,29 +212,36 @@ class BatchFCMSimulation:
             arr[idx] = 0.0
         self.power[idx] = 0.0
         self._first[idx] = True
+        self.check_configuration(at_setup=True, which=idx)
 
-    def get_state(self, i: int) -> dict:
-        """A snapshot (copies) of simulation ``i``: fluid (its ``FlowState``), particles,
-        averages; ``set_state`` continues from it identically, in this batch or another of the
-        same configuration (with thermal noise: given the same generator state)."""
-        return {"fluid": self.ns.get_state(i),
-                "particles": {"Y": self.Y[i].copy(), "stations": self.stations[i].copy(),
-                              "F_restore": self.F_restore[i].copy(),
-                              "T_restore": self.T_restore[i].copy()},
-                "V": self.V[i].copy(), "Omega": self.Omega[i].copy(), "E": self.E[i].copy(),
-                "S": self.S[i].copy(),
-                "V_prev": None if self._first[i] else self._V_prev[i].copy()}
+    def get_state(self, i: int) -> FCMState:
+        """A snapshot (copies) of simulation ``i``; ``set_state`` continues from it
+        identically, in this batch or another of the same configuration (with thermal noise:
+        given the same generator state)."""
+        return FCMState(self.ns.get_state(i), self.Y[i].copy(), self.stations[i].copy(),
+                        self.F_restore[i].copy(), self.T_restore[i].copy(),
+                        self.trap_k[i].copy(), self.V[i].copy(),
+                        self.Omega[i].copy(), self.E[i].copy(), self.S[i].copy(),
+                        None if self._first[i] else self._V_prev[i].copy())
 
-    def set_state(self, i: int, state: dict) -> None:
-        """Continue simulation ``i`` from a ``get_state`` snapshot."""
-        self.ns.set_state(i, state["fluid"])
-        part = state["particles"]
-        self.Y[i], self.stations[i] = part["Y"], part["stations"]
-        self.F_restore[i], self.T_restore[i] = part["F_restore"], part["T_restore"]
-        self.V[i], self.Omega[i], self.E[i] = state["V"], state["Omega"], state["E"]
-        self.S[i] = state["S"]
-        first = state["V_prev"] is None
-        self._V_prev[i] = 0.0 if first else state["V_prev"]
+    def check_state(self, state) -> None:
+        """ValueError unless ``state`` is an ``FCMState`` that fits these simulations."""
+        if not isinstance(state, FCMState):
+            raise ValueError(f"snapshot: the simulation must be an FCMState (the get_state of "
+                             f"an FCM simulation), got {type(state).__name__}")
+        state.check(self)
+
+    def set_state(self, i: int, state: FCMState) -> None:
+        """Continue simulation ``i`` from a ``get_state`` snapshot (refused, ValueError,
+        unless it fits)."""
+        self.check_state(state)
+        self.ns.set_state(i, state.fluid)
+        self.Y[i], self.stations[i] = state.Y, state.stations
+        self.F_restore[i], self.T_restore[i] = state.F_restore, state.T_restore
+        self.trap_k[i] = state.trap_k
+        self.V[i], self.Omega[i], self.E[i], self.S[i] = state.V, state.Omega, state.E, state.S
+        first = state.V_prev is None
+        self._V_prev[i] = 0.0 if first else state.V_prev
         self._first[i] = first
         self._wall_cache = None
 
@@ -215,11 +263,13 @@ class BatchFCMSimulation:
         self._wall_cache = (self.Y.copy(), *out)
         return out
 
-    def check_configuration(self, at_setup: bool = False) -> None:
-        """ParticleError naming the first particle of the first simulation that is outside
-        the fluid (during a run) or, at set-up, that overlaps a wall or another particle."""
+    def check_configuration(self, at_setup: bool = False, which: np.ndarray | None = None
+                            ) -> None:
+        """ParticleError naming the first particle of the first simulation (of ``which``,
+        default all) that is outside the fluid (during a run) or, at set-up, that overlaps a
+        wall or another particle."""
         d, _ = self.walls()
-        for b in range(self.B):
+        for b in (range(self.B) if which is None else np.atleast_1d(which)):
             where = ("at set-up" if at_setup else
                      f"at step {int(self.ns.nstep[b])} (t={float(self.ns.t[b]):.4g})")
             bad = d[b] < (self.a if at_setup else 0.0)
@@ -458,10 +508,24 @@ class FCMSimulation:
                                         stresslet_maxiter=stresslet_maxiter,
                                         velocity_floor=velocity_floor,
                                         thermal_drift=thermal_drift)
-        b = self.batch
-        particles.Y, particles.stations = b.Y[0], b.stations[0]
-        particles.F_restore, particles.T_restore = b.F_restore[0], b.T_restore[0]
-        particles.trap_k = b.trap_k[0]
+        self._bind()
+
+    @classmethod
+    def view(cls, batch: BatchFCMSimulation, particles: Particles) -> FCMSimulation:
+        """The one simulation of the B = 1 ``batch`` as an ``FCMSimulation``; ``particles``
+        (the batch's template) then views its row."""
+        if batch.B != 1:
+            raise ValueError(f"batch: a view needs a batch of one simulation, got B={batch.B}")
+        self = cls.__new__(cls)
+        self.ns, self.p, self.batch = flow_view(batch.ns), particles, batch
+        self._bind()
+        return self
+
+    def _bind(self) -> None:
+        b, p = self.batch, self.p
+        p.Y, p.stations = b.Y[0], b.stations[0]
+        p.F_restore, p.T_restore = b.F_restore[0], b.T_restore[0]
+        p.trap_k = b.trap_k[0]
 
     def __getattr__(self, name: str):
         if name == "batch":
@@ -496,13 +560,13 @@ class FCMSimulation:
         """Drive + traps + contacts + penalty restoring force (Np, 3) at time t (s)."""
         return self.batch.monopole_forces(np.array([float(t)]))[0]
 
-    def get_state(self) -> dict:
+    def get_state(self) -> FCMState:
         """A snapshot (copies) of fluid, particles and the particle averages, from which
         ``set_state`` continues identically (with thermal noise, given the same state of the
         fluid's ``rng``, which is not part of it); the same as a batch's ``get_state(i)``."""
         return self.batch.get_state(0)
 
-    def set_state(self, state: dict) -> None:
+    def set_state(self, state: FCMState) -> None:
         """Continue from a ``get_state`` snapshot of a simulation of the same configuration."""
         self.batch.set_state(0, state)
 
@@ -518,3 +582,6 @@ class FCMSimulation:
             it = tqdm(it, desc="FCM steps", leave=False)
         for _ in it:
             self.step()
+
+
+__all__ = ["DIPOLES", "RFD_DELTA", "BatchFCMSimulation", "FCMSimulation", "FCMState", "StepTimings"]

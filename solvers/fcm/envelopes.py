@@ -30,6 +30,9 @@ import numpy as np
 from ..sem.operators import Operators
 from .kernels import envelope_factors_unique, gaussian_1d
 
+__all__ = ["EPS", "Envelopes", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A", "SQRT_PI", "sigmas",
+           "torque_dipole"]
+
 SQRT_PI = np.sqrt(np.pi)
 SIGMA1_OVER_A = 1.0 / SQRT_PI
 SIGMA2_OVER_A = (6.0 * SQRT_PI) ** (-1.0 / 3.0)

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+__all__ = ["ContactLaw", "ParticleError", "Particles"]
+
 
 class ParticleError(ValueError):
     """Bad particle set-up: overlap, outside the fluid, bad forces."""

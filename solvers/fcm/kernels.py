@@ -10,6 +10,9 @@ import math
 import numpy as np
 from numba import njit
 
+__all__ = ["envelope_factors_unique", "gaussian_1d", "minimum_image", "pair_contact",
+           "pair_distances", "plane_wall_distance", "trap_and_contact_batch"]
+
 
 @njit(cache=True, fastmath=False)
 def gaussian_1d(x: np.ndarray, centers: np.ndarray, sigma: np.ndarray, period: float,

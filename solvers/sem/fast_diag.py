@@ -34,6 +34,11 @@ import scipy.sparse.linalg as spla
 
 from .operators import Operators, kron3_apply
 
+__all__ = ["BoxHelmholtz", "BoxPressure", "CACHE_SIZE", "ExtrudedHelmholtz", "ExtrudedPressure",
+           "HelmholtzSolver", "IMPLEMENTATIONS", "ModeSolver", "PressureSolver",
+           "ZERO_EIGENVALUE_RTOL", "clear_cache", "generalized_eigh", "helmholtz_solver",
+           "pressure_solver"]
+
 IMPLEMENTATIONS = ("auto", "box", "extruded")
 # eigenvalues below this fraction of the largest (or of 1) are the exact zeros of the constant
 # mode, perturbed by round-off

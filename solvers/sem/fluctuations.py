@@ -42,6 +42,8 @@ from .mesh import Mesh1D
 from .operators import Operators
 from .quadrature import element_basis
 
+__all__ = ["StochasticStress", "check_kT", "line_gradient", "noise_scale", "stochastic_stress"]
+
 _CACHE: dict = {}
 
 

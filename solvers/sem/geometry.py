@@ -14,6 +14,8 @@ from .memory import check_memory
 from .mesh import ExtrudedMesh, Mesh1D, graded_breakpoints, structured_mesh2d
 from .quadrature import check_order, element_basis
 
+__all__ = ["Cavity", "is_lobed", "lobed_area", "lobed_mesh", "plane_walls", "wall_distance"]
+
 
 @dataclass(frozen=True)
 class Cavity:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+__all__ = ["convective_load", "gather_rows", "scatter_add_rows"]
+
 
 @njit(cache=True, nogil=True)
 def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,

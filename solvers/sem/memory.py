@@ -57,6 +57,14 @@ import numbers
 import os
 from collections.abc import Sequence
 
+__all__ = ["ASSEMBLY_BYTES_PER_ENTRY", "BOX_FACTOR_FIELDS", "BYTES_PER_GIB", "DENSE1D_ARRAYS",
+           "DENSE_BUILD_CHUNK_FACTOR", "ELEMENT3D_ARRAYS", "FLOW_PRESSURE_FIELDS",
+           "FLOW_VELOCITY_FIELDS", "LU_BUILD_BYTES_PER_NONZERO", "LU_BYTES_PER_NONZERO",
+           "LU_FILL_EXPONENT", "LU_FILL_HELMHOLTZ", "LU_FILL_PRESSURE", "MEMORY_LIMIT_ENV",
+           "MEMORY_SAFETY_FRACTION", "MESH2D_ARRAYS", "MeshTooLargeError",
+           "SPARSE_BYTES_PER_NONZERO", "available_bytes", "check_memory", "estimate_bytes",
+           "memory_limit", "memory_terms"]
+
 # -- tuning numbers (measured: see the module docstring) -----------------------------------
 MEMORY_SAFETY_FRACTION = 0.9  # share of the available memory a configuration may plan to use
 MEMORY_LIMIT_ENV = "MICROPUMP_MEMORY_LIMIT"  # override of the limit (bytes, K/M/G/T, "off")

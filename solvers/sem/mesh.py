@@ -17,6 +17,9 @@ import numpy as np
 from .memory import check_memory
 from .quadrature import check_order, element_basis
 
+__all__ = ["ExtrudedMesh", "Mesh1D", "Mesh2D", "box_mesh", "graded_breakpoints",
+           "is_tensor_product", "structured_mesh2d"]
+
 
 def _check_breakpoints(name: str, b: Sequence[float]) -> np.ndarray:
     b = np.asarray(b, dtype=float)

@@ -61,6 +61,10 @@ from .operators import Operators
 from .quadrature import element_basis
 from .stokes import StokesSolver
 
+__all__ = ["BatchNavierStokes", "CFLError", "DEFAULT_THREADS", "FlowState", "FlowView",
+           "MAX_SUBSTEP_LEVEL", "NavierStokes", "SCHEMES", "SimulationBlowUpError", "bdf_ext",
+           "cfl_message", "operators_for", "solve_stokes"]
+
 SCHEMES = ("projection", "coupled", "quasi_steady")
 MAX_SUBSTEP_LEVEL = 6  # a step is cut into at most 2^6 = 64 sub-steps before a flow fails
 DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (measured: 2 cores)

@@ -27,6 +27,8 @@ from .kernels import convective_load, gather_rows, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
+__all__ = ["Operators", "Operators1D", "Operators2D", "kron3_apply"]
+
 
 def _assemble(rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape: tuple[int, int]
               ) -> sp.csr_matrix:

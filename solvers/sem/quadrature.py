@@ -12,6 +12,9 @@ from functools import cache
 import numpy as np
 from numpy.polynomial import legendre
 
+__all__ = ["barycentric_weights", "check_order", "derivative_matrix", "element_basis", "gauss",
+           "gll", "interpolation_matrix"]
+
 
 def check_order(N: int, minimum: int = 2, name: str = "N", what: str = "polynomial order"
                 ) -> int:

@@ -35,6 +35,10 @@ from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
 from .memory import MeshTooLargeError, check_memory
 from .operators import Operators
 
+__all__ = ["DIRECT_BUILD_CHUNK_BYTES", "DIRECT_CACHE_SIZE", "DIRECT_STOKES_MAX_BYTES", "METHODS",
+           "SchurFactor", "StokesConvergenceError", "StokesSolver", "check_direct_memory",
+           "clear_direct_cache", "direct_factor_bytes", "schur_factor"]
+
 METHODS = ("auto", "direct", "pcg")
 # Memory budget of one dense Schur-complement factor, 8 n_p^2 bytes (n_p pressure unknowns):
 # 256 MiB admits n_p <= 5792. The pumps' reduced meshes fit with a wide margin (peristaltic box,

@@ -31,6 +31,9 @@ from .mesh import ExtrudedMesh
 from .navier_stokes import BatchNavierStokes, FlowState, FlowView, NavierStokes
 from .operators import Operators
 
+__all__ = ["BatchThermalFlow", "ThermalFlow", "ThermalFlowState", "batch_fluid_stepper",
+           "flow_view", "fluid_stepper"]
+
 
 @dataclass
 class ThermalFlowState:
@@ -161,6 +164,17 @@ def fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float,
     if kT and scheme != "quasi_steady":
         return ThermalFlow(mesh, nu, dt, scheme=scheme, kT=kT, rng=rng, **kwargs)
     return NavierStokes(mesh, nu, dt, scheme=scheme, kT=kT, rng=rng, **kwargs)
+
+
+def flow_view(flows: BatchNavierStokes | BatchThermalFlow) -> NavierStokes | ThermalFlow:
+    """The single flow of the B = 1 stepper ``flows`` (``NavierStokes`` or ``ThermalFlow``,
+    sharing its arrays)."""
+    if flows.B != 1:
+        raise ValueError(f"flows: a view needs one flow, got B={flows.B}")
+    cls = ThermalFlow if isinstance(flows, BatchThermalFlow) else NavierStokes
+    view = cls.__new__(cls)  # not __init__: the view takes these flows, it builds none
+    view.flows = flows
+    return view
 
 
 def batch_fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
