@@ -3,13 +3,16 @@ and how far they reach into the walls. Case I is not time-periodic after a few p
 way cases II-V are; this shows by how much its Table 2 value depends on the window.
 
     python examples/case_I_long.py [--preset paper] [--periods 12] [--P P]
-                                   [--out docs/case_I_long_paper.json]
+                                   [--out out/case_I_long_paper.json]
+
+The shipped runs are in results/studies/ (their commands: results/manifest.json).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -25,8 +28,10 @@ def main() -> None:
     ap.add_argument("--P", type=float, help="drive amplitude (default: calibrated)")
     ap.add_argument("--contact-force", type=float,
                     help="wall/particle contact force F_c (default 6 pi mu a * 10 A omega)")
-    ap.add_argument("--out", default="docs/case_I_long_paper.json")
+    ap.add_argument("--out", metavar="FILE.json",
+                    help="the JSON file to write (default: out/case_I_long_<preset>.json)")
     args = ap.parse_args()
+    args.out = args.out or os.path.join("out", f"case_I_long_{args.preset}.json")
     t0 = time.perf_counter()
     pump = PeristalticPump(PeristalticConfig(case="I", preset=args.preset, P=args.P,
                                              contact_force=args.contact_force))

@@ -1,9 +1,10 @@
 """Confirm a CMA-ES drive found on the reduced preset at the "paper" preset: the ratio of its net
 flux to the paper baseline's on both presets (either pump: the env comes from the run).
 
-    python examples/confirm_paper.py docs/cmaes_peristaltic_wave_K3 [--periods 3]
+    python examples/confirm_paper.py results/cmaes/wave-K3_caseII_400ev [--periods 3] [--out DIR]
 
 K and the search space come from the run's checkpoint (``--K``/``--space`` override them).
+Writes ``paper_confirmation.json`` into ``--out`` (default: the run folder).
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ def main() -> None:
     ap.add_argument("--K", type=int, help="harmonics (default: the run's)")
     ap.add_argument("--space", choices=list(SPACES), help="default: the run's")
     ap.add_argument("--periods", type=int, default=3)
+    ap.add_argument("--out", metavar="DIR",
+                    help="folder for paper_confirmation.json (default: the run folder)")
     args = ap.parse_args()
     with open(os.path.join(args.run, "best.json")) as f:
         saved = json.load(f)
@@ -43,7 +46,7 @@ def main() -> None:
                        "best_over_baseline": q["Q_over_a3omega"] / b["Q_over_a3omega"],
                        "mean_power_over_baseline": q["mean_power"] / b["mean_power"]}
     print(json.dumps(out, indent=2))
-    path = os.path.join(args.run, "paper_confirmation.json")
+    path = os.path.join(args.out or args.run, "paper_confirmation.json")
     write_json_atomic(path, out)
 
 

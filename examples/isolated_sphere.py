@@ -3,7 +3,7 @@ Stokes flow. Compares V 6 pi mu a / F with Hasimoto's periodic-array result and
 Omega 8 pi mu a^3 / T with 1 (the periodic correction to rotation is about -(4 pi / 3)(a/L)^3),
 against GLL points per sigma2.
 
-    python examples/isolated_sphere.py [--out docs]
+    python examples/isolated_sphere.py [--out DIR]    # writes DIR/isolated_sphere.json
 """
 
 from __future__ import annotations
@@ -47,7 +47,8 @@ def run(N: int, K: int, L: float = 10.0) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="out", metavar="DIR",
+                    help="folder for isolated_sphere.json (default: ./out)")
     args = ap.parse_args()
     rows = [run(N, K) for N, K in ((2, 6), (3, 6), (4, 5), (4, 8), (6, 8), (8, 8))]
     path = os.path.join(args.out, "isolated_sphere.json")

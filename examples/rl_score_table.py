@@ -4,7 +4,7 @@ and spread over seeds of the return and of its ratio to the paper's drive and to
 drive), with the training steps and wall time; the per-run evaluations and the table go to a
 JSON file.
 
-    python examples/rl_score_table.py RUN [RUN ...] --out docs/rl_scores.json \
+    python examples/rl_score_table.py RUN [RUN ...] --out results/studies/rl_scores.json \
         [--drive CASE=BEST.json ...] [--drive ENV_ID=BEST.json] [--episodes 3] [--seed 123]
 
 An evaluation already in RUN_evaluation.json (beside the folder; written by this script or by

@@ -1,7 +1,10 @@
 """Measures the solver's verification figures quoted in docs/solver.md and draws the duct
 convergence plot (error against unknowns and against solve time).
 
-    python examples/solver_convergence.py [--out docs]
+    python examples/solver_convergence.py [--out DIR] [--figures DIR]
+
+Writes ``OUT/solver_verification.json`` and ``FIGURES/duct_convergence.png``; the shipped ones:
+``--out results/studies --figures docs/figures``.
 """
 
 from __future__ import annotations
@@ -132,14 +135,17 @@ def plot_duct(rows: list[dict], path: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs", help="folder for the JSON and the figure")
+    ap.add_argument("--out", default="out", metavar="DIR",
+                    help="folder for the JSON (default: ./out)")
+    ap.add_argument("--figures", metavar="DIR", help="folder for the figure (default: OUT/figures)")
     args = ap.parse_args()
+    figures = args.figures or os.path.join(args.out, "figures")
     t0 = time.time()
     res = {"manufactured_stokes": manufactured(), "bdf2_taylor_green": bdf2(),
            "poiseuille": poiseuille(), "duct_study": duct_study(), "lobed": lobed()}
     res["seconds"] = time.time() - t0
-    os.makedirs(os.path.join(args.out, "figures"), exist_ok=True)
-    plot_duct(res["duct_study"], os.path.join(args.out, "figures", "duct_convergence.png"))
+    os.makedirs(figures, exist_ok=True)
+    plot_duct(res["duct_study"], os.path.join(figures, "duct_convergence.png"))
     path = os.path.join(args.out, "solver_verification.json")
     write_json_atomic(path, res, indent=2, default=float)
     print(json.dumps(res, indent=2, default=float))

@@ -1,10 +1,11 @@
 """The paper's Table 1 and Figures 2-3: two particles held fixed in a pressure-driven channel.
 
-    python examples/table1.py [--resolution coarse|default|fine] [--out docs]
+    python examples/table1.py [--resolution coarse|default|fine] [--out DIR] [--figures DIR]
 
-Writes ``table1_<resolution>.json`` and the figures ``figures/table1_u1_vs_x2.png`` (the
+Writes ``OUT/table1_<resolution>.json`` and the figures ``FIGURES/table1_u1_vs_x2.png`` (the
 paper's Fig. 2: u1 against x2 at several x1 on the plane x3 = 0) and
-``figures/table1_u1_vs_x1.png`` (the paper's Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0).
+``FIGURES/table1_u1_vs_x1.png`` (the paper's Fig. 3: u1 against x1 at x2 = 1.5, x3 = 0). The
+shipped ones: ``--out results/studies --figures docs/figures``.
 """
 
 from __future__ import annotations
@@ -23,10 +24,14 @@ from solvers.io import save_figure_atomic, write_json_atomic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", default="default", choices=["coarse", "default", "fine"])
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="out", metavar="DIR",
+                    help="folder for the JSON (default: ./out)")
+    ap.add_argument("--figures", metavar="DIR",
+                    help="folder for the figures (default: OUT/figures)")
     args = ap.parse_args()
+    figures = args.figures or os.path.join(args.out, "figures")
     r = run_table1(args.resolution, profiles=True, progress=True)
-    os.makedirs(os.path.join(args.out, "figures"), exist_ok=True)
+    os.makedirs(figures, exist_ok=True)
     path = os.path.join(args.out, f"table1_{args.resolution}.json")
     write_json_atomic(path, r)
 
@@ -46,7 +51,7 @@ def main() -> None:
     ax.set_title(f"u1 against x2 on x3 = 0 (FCM, N = {r['N']})")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure_atomic(fig, os.path.join(args.out, "figures", "table1_u1_vs_x2.png"), dpi=120)
+    save_figure_atomic(fig, os.path.join(figures, "table1_u1_vs_x2.png"), dpi=120)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(7, 3.8))
     ax.plot(pr["x1"], pr["u1_vs_x1_at_x2_1.5"], label="FCM")
@@ -58,7 +63,7 @@ def main() -> None:
     ax.set_title("u1 against x1 at x2 = 1.5, x3 = 0 (particles shaded)")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    save_figure_atomic(fig, os.path.join(args.out, "figures", "table1_u1_vs_x1.png"), dpi=120)
+    save_figure_atomic(fig, os.path.join(figures, "table1_u1_vs_x1.png"), dpi=120)
     plt.close(fig)
     r.pop("history")
     r.pop("profiles")

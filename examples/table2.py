@@ -3,7 +3,7 @@ sinusoidal drive (P calibrated per case for A = 1.5 um), for each candidate of w
 particles in x1 and x3 (trap springs, penalty, free).
 
     python examples/table2.py [--preset reduced|paper] [--holds trap penalty free]
-                              [--periods 4] [--out docs]
+                              [--periods 4] [--out DIR]    # DIR/table2_<preset>.json
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ def main() -> None:
     ap.add_argument("--holds", nargs="+", default=["trap", "penalty", "free"])
     ap.add_argument("--cases", nargs="+", default=list(PAPER_TABLE2))
     ap.add_argument("--periods", type=int, default=4)
-    ap.add_argument("--out", default="docs")
+    ap.add_argument("--out", default="out", metavar="DIR",
+                    help="folder for table2_<preset>.json (default: ./out)")
     args = ap.parse_args()
     path = os.path.join(args.out, f"table2_{args.preset}.json")
     rows = json.loads(Path(path).read_text()) if os.path.exists(path) else []

@@ -3,7 +3,7 @@ re-calibrated for each), holding the particles' rotation (the paper's eq. 9), th
 harmonic of the motion against its half peak-to-peak excursion, and (``--mesh``) the mesh.
 
     python examples/table2_sensitivity.py [--cases II III V] [--amplitudes 0.75 1.0 1.2 1.35 1.5]
-                                          [--mesh] [--out docs/table2_sensitivity.json]
+                                          [--mesh] [--out out/table2_sensitivity.json]
 
 Every run: reduced preset unless stated, trap hold, 3 periods, Q/(a^3 omega) averaged over the
 last 2. Rows are appended as they finish (atomically), and rows already in the file are kept.
@@ -44,7 +44,10 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=["II", "III", "V"])
     ap.add_argument("--amplitudes", type=float, nargs="+", default=[0.75, 1.0, 1.2, 1.35, 1.5])
     ap.add_argument("--mesh", action="store_true", help="also refine the mesh (case V, minutes)")
-    ap.add_argument("--out", default="docs/table2_sensitivity.json")
+    ap.add_argument("--out", default=os.path.join("out", "table2_sensitivity.json"),
+                    metavar="FILE.json",
+                    help="the JSON file (rows already in it are kept; default: "
+                         "out/table2_sensitivity.json)")
     args = ap.parse_args()
     rows = json.loads(Path(args.out).read_text()) if os.path.exists(args.out) else []
     done = {json.dumps({k: r.get(k) for k in ("case", "A", "hold_rotation", "elements", "N")})

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# The leaderboard's trainings (docs/leaderboard.md): each agent's recipe on each task at the
+# 32k budget, seeds 0-4, one after another. A run cut short is resumed from its latest
+# checkpoint; a finished run is skipped, so the script can be re-run until the table is full.
+#
+#     bash results/train_leaderboard.sh [SEEDS...]     (default: 0 1 2 3 4)
+#
+# MICROPUMP_TREE=DIR runs the trainings with the package in DIR (a git worktree of a fixed
+# commit), so that editing the checkout does not change a training under way.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+RUNS=$PWD/results/runs
+TREE=${MICROPUMP_TREE:-$PWD}
+micropump() { (cd "$TREE" && PYTHONPATH="$TREE" python -m micropump_env.cli "$@"); }
+BUDGET=32768
+RANDOMIZE='{"positions": 0.5, "trap_k": [0.5, 2.0], "force_bound": [0.7, 1.3]}'
+mkdir -p "$RUNS"
+export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+finished() {  # meta.json says the run reached its steps
+  python - "$1" <<'PY'
+import json, sys
+try:
+    m = json.load(open(sys.argv[1] + "/meta.json"))
+except (OSError, ValueError):
+    sys.exit(1)
+sys.exit(0 if m.get("steps_done", 0) >= m.get("steps", 1) else 1)
+PY
+}
+for seed in "${@:-0 1 2 3 4}"; do
+  for seed1 in $seed; do
+    for case in V II; do
+      for recipe in ppo_sde sac rllib_ppo; do
+        name="lb32k_case${case}_${recipe}_s${seed1}"
+        dir="$RUNS/$name"
+        if finished "$dir"; then continue; fi
+        case $recipe in
+          ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;
+          sac) args=(sac --hyperparams default) ;;
+          rllib_ppo) args=(ppo --backend rllib --hyperparams default) ;;
+        esac
+        echo "$(date -u +%FT%TZ) start $name"
+        if [ -f "$dir/meta.json" ]; then
+          micropump train "${args[0]}" --resume "$dir" --json >> "$dir.log" 2>&1
+        else
+          micropump train "${args[@]}" --case "$case" --env-kwargs "{\"randomize\": $RANDOMIZE}" \
+            --seed "$seed1" --steps "$BUDGET" --out "$dir" --json > "$dir.log" 2>&1
+        fi
+        rc=$?
+        echo "$(date -u +%FT%TZ) end $name rc=$rc"
+      done
+    done
+  done
+done
