@@ -319,6 +319,14 @@ class BatchPeristalticPump(BatchPump):
     def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         """The drive force (B, Np, 3; um^4/s^2) at times t (B,): F2 of ``drive_override``, or
         the paper's -P sin(omega t + phi_i)."""
+        bk = self.sim.backend
+        if bk.name != "numpy":  # the same law on the backend's arrays (differentiable)
+            F2 = (self.drive_override if self.drive_override is not None else
+                  -self.P * bk.xp.sin(self.cfg.omega * bk.asarray(t)[:, None]
+                                      + bk.asarray(self.phases)))
+            F2 = bk.xp.broadcast_to(bk.asarray(F2), (self.B, self.cfg.n_particles))
+            zero = bk.xp.zeros_like(F2)
+            return bk.xp.stack([zero, F2, zero], axis=-1)
         F = np.zeros((self.B, self.cfg.n_particles, 3))
         if self.drive_override is not None:
             F[..., 1] = self.drive_override

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import Backend, array_namespace, get_backend, on_backend, to_numpy
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
@@ -171,7 +172,40 @@ class BatchFCMSimulation:
         self.failures: list[Exception | None] = [None] * B
         self.timings = StepTimings()
         self._wall_cache: tuple | None = None
+        self.backend = get_backend("numpy")
+        self._free = ~template.hold_mask
+        self._consts = None
         self.check_configuration(at_setup=True)
+
+    # the state held in the backend's arrays (the rest is bookkeeping, numpy)
+    STATE_ARRAYS = ("Y", "stations", "trap_k", "F_restore", "T_restore", "V", "Omega", "E",
+                    "S", "_V_prev", "power", "last_forces")
+
+    def use_backend(self, backend: str | Backend, device: str | None = None,
+                    dtype: str = "float64") -> None:
+        """Hold the particles' state and the fluid in ``backend``'s arrays from now on
+        (``solvers.backend``); on torch a step is differentiable in the drive forces, the
+        positions, the trap stiffness and stations. Torch steps the deterministic
+        quasi-steady scheme with monopoles and torque dipoles (ValueError otherwise)."""
+        bk = get_backend(backend, device, dtype)
+        if bk.name == "torch" and self.dipole == "stresslet":
+            raise ValueError("dipole='stresslet': the torch backend has no stresslet "
+                             "iteration yet; use dipole 'torque' or 'none'")
+        if bk.name == "torch" and self._held_any:
+            raise ValueError("hold='penalty': the torch backend holds particles by traps "
+                             "only for now")
+        self.ns.use_backend(bk)
+        self.backend = bk
+        for name in self.STATE_ARRAYS:
+            setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
+        tp = self.template
+        self.fcm = on_backend(self.fcm, bk)
+        planes = None if self._planes is None else tuple(bk.asarray(x) for x in self._planes)
+        self._consts = {"a": bk.asarray(tp.a), "a_all": bk.asarray(self._a_all),
+                        "trap_mask": bk.asarray(tp.trap_mask), "bonded": bk.asarray(self._bonded),
+                        "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
+                        "free": bk.asarray(self._free), "planes": planes}
+        self._wall_cache = None
 
     def _copy_law(self, src, name: str) -> Callable | None:
         """A force law of the template (an (Np, 3) array, or a callable of one copy
@@ -251,6 +285,8 @@ class BatchFCMSimulation:
         and the inward normal (B, Np, 3). The check after a move and the contact forces of the
         next step see the same Y: computed once for it (positions changed in place, e.g. by a
         reset, are noticed)."""
+        if self._consts is not None:
+            return self._walls_torch()
         cache = self._wall_cache
         if cache is not None and np.array_equal(cache[0], self.Y):
             return cache[1], cache[2]
@@ -263,12 +299,18 @@ class BatchFCMSimulation:
         self._wall_cache = (self.Y.copy(), *out)
         return out
 
+    def _walls_torch(self):
+        if self._consts["planes"] is None:
+            raise ValueError("the torch backend knows plane walls only (box meshes) for now")
+        from .kernels_torch import plane_wall_distance as plane_wall_distance_torch
+        return plane_wall_distance_torch(self.Y, *self._consts["planes"])
+
     def check_configuration(self, at_setup: bool = False, which: np.ndarray | None = None
                             ) -> None:
         """ParticleError naming the first particle of the first simulation (of ``which``,
         default all) that is outside the fluid (during a run) or, at set-up, that overlaps a
         wall or another particle."""
-        d, _ = self.walls()
+        d, Y = to_numpy(self.walls()[0]), to_numpy(self.Y)
         for b in (range(self.B) if which is None else np.atleast_1d(which)):
             where = ("at set-up" if at_setup else
                      f"at step {int(self.ns.nstep[b])} (t={float(self.ns.t[b]):.4g})")
@@ -276,12 +318,12 @@ class BatchFCMSimulation:
             if bad.any():
                 k = int(np.nonzero(bad)[0][0])
                 if d[b, k] < 0:
-                    raise ParticleError(f"particle {k} at {self.Y[b, k]} is outside the fluid "
+                    raise ParticleError(f"particle {k} at {Y[b, k]} is outside the fluid "
                                         f"{where}")
-                raise ParticleError(f"particle {k} at {self.Y[b, k]} overlaps a wall {where}: "
+                raise ParticleError(f"particle {k} at {Y[b, k]} overlaps a wall {where}: "
                                     f"centre {d[b, k]:.3g} um from it, radius {self.a[k]:.3g}")
             if at_setup and self.n > 1:
-                r = pair_distances(self.Y[b], self.period)
+                r = pair_distances(Y[b], self.period)
                 i, j = np.triu_indices(self.n, 1)
                 over = r[i, j] < (self.a[i] + self.a[j]) * (1 - 1e-9)
                 if over.any():
@@ -293,25 +335,40 @@ class BatchFCMSimulation:
     def _wrap(self, Y: np.ndarray) -> np.ndarray:
         """Y (B, Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
         per = self.period > 0
-        if per.any():
+        if not per.any():
+            return Y
+        if self._consts is None:
             Y[..., per] = self._lo[per] + np.mod(Y[..., per] - self._lo[per],
                                                  self.period[per])
-        return Y
+            return Y
+        c = self._consts  # torch: out of place, the positions before may be saved
+        L = array_namespace(Y).where(c["period"] > 0, c["period"], 1.0)
+        return array_namespace(Y).where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
 
     # -- forces ----------------------------------------------------------------------------
     def monopole_forces(self, t: np.ndarray) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
         tp = self.template
         d, nrm = self.walls()
-        F = trap_and_contact_batch(self.Y, tp.a, self.stations, self.trap_k, tp.trap_mask,
-                                   self.period, *self._law, self._bonded, d, nrm)
+        if self._consts is None:
+            F = trap_and_contact_batch(self.Y, tp.a, self.stations, self.trap_k, tp.trap_mask,
+                                       self.period, *self._law, self._bonded, d, nrm)
+            if self.drive is not None:
+                F = np.asarray(self.drive(t, self.Y, self.V), dtype=float) + F
+            return F + self.F_restore
+        from .kernels_torch import trap_and_contact_batch as trap_and_contact_torch
+        c = self._consts
+        F = trap_and_contact_torch(self.Y, c["a"], self.stations, self.trap_k, c["trap_mask"],
+                                   c["period"], *self._law, c["bonded"], d, nrm)
         if self.drive is not None:
-            F = np.asarray(self.drive(t, self.Y, self.V), dtype=float) + F
+            F = self.drive(t, self.Y, self.V) + F
         return F + self.F_restore
 
     def _torques(self, t: np.ndarray) -> np.ndarray:
         if self.torque is None:
             return self.T_restore
+        if self._consts is not None:
+            return self.torque(t, self.Y, self.V) + self.T_restore
         return np.asarray(self.torque(t, self.Y, self.V), dtype=float) + self.T_restore
 
     def _envelopes(self, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -320,8 +377,14 @@ class BatchFCMSimulation:
         ``FCM.spread``."""
         B, n = self.B, self.n
         Y = self.Y if Y is None else Y
-        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), self._a_all)
+        a = self._a_all if self._consts is None else self._consts["a_all"]
+        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), a)
         n2, nz = A.shape[0], Bc.shape[1]
+        if self._consts is not None:
+            xp = array_namespace(A)
+            return (xp.permute_dims(A.reshape(n2, 4, B, n), (2, 0, 1, 3)).reshape(B, n2, 4 * n),
+                    xp.permute_dims(Bc.reshape(4, B, n, nz), (1, 0, 2, 3)).reshape(
+                        B, 4 * n, nz))
         Ab = np.ascontiguousarray(A.reshape(n2, 4, B, n).transpose(2, 0, 1, 3)).reshape(
             B, n2, 4 * n)
         Bb = np.ascontiguousarray(Bc.reshape(4, B, n, nz).transpose(1, 0, 2, 3)).reshape(
@@ -331,25 +394,29 @@ class BatchFCMSimulation:
     def _spread(self, A: np.ndarray, Bl: np.ndarray, F: np.ndarray, G: np.ndarray | None
                 ) -> np.ndarray:
         n = self.n
+        xp = array_namespace(F)
+        Ft = xp.permute_dims(F, (0, 2, 1))
         if G is None:
             A1, B1 = A[:, :, :n], Bl[:, :n, :]
-            return (A1[:, None] * F.transpose(0, 2, 1)[:, :, None, :]) @ B1[:, None]
-        coef = np.concatenate([F.transpose(0, 2, 1),
-                               G.transpose(0, 2, 3, 1).reshape(len(F), 3, 3 * n)], axis=2)
+            return (A1[:, None] * Ft[:, :, None, :]) @ B1[:, None]
+        coef = xp.concat([Ft, xp.permute_dims(G, (0, 2, 3, 1)).reshape(F.shape[0], 3, 3 * n)],
+                         axis=2)
         return A[:, None] @ (coef[:, :, :, None] * Bl[:, None])
 
     def _averages(self, A: np.ndarray, Bl: np.ndarray, u: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        B, n = len(u), self.n
+        B, n = u.shape[0], self.n
         n2, nz = u.shape[-2:]
-        M = (A.transpose(0, 2, 1) @ u.transpose(0, 2, 1, 3).reshape(B, n2, 3 * nz))
+        xp = array_namespace(u)
+        M = (xp.permute_dims(A, (0, 2, 1))
+             @ xp.permute_dims(u, (0, 2, 1, 3)).reshape(B, n2, 3 * nz))
         M = M.reshape(B, 4, n, 3, nz)
         W = (M @ Bl.reshape(B, 4, n, nz)[..., None])[..., 0]  # (B, 4, n, 3)
         V = W[:, 0]
-        Wd = W[:, 1:].transpose(0, 2, 1, 3)  # Wd[b, n, j, k] = int u_k d_j Delta2
-        Omega = -0.5 * np.stack([Wd[..., 1, 2] - Wd[..., 2, 1], Wd[..., 2, 0] - Wd[..., 0, 2],
+        Wd = xp.permute_dims(W[:, 1:], (0, 2, 1, 3))  # Wd[b, n, j, k] = int u_k d_j Delta2
+        Omega = -0.5 * xp.stack([Wd[..., 1, 2] - Wd[..., 2, 1], Wd[..., 2, 0] - Wd[..., 0, 2],
                                  Wd[..., 0, 1] - Wd[..., 1, 0]], axis=-1)
-        E = -0.5 * (np.swapaxes(Wd, -1, -2) + Wd)
+        E = -0.5 * (xp.matrix_transpose(Wd) + Wd)
         return V, Omega, E
 
     def _dipoles(self, torque: np.ndarray) -> np.ndarray | None:
@@ -370,7 +437,8 @@ class BatchFCMSimulation:
         torque = self._torques(t_new)
         A, Bl = self._envelopes()
         G = self._dipoles(torque)
-        free = ~tp.hold_mask
+        free = self._free if self._consts is None else self._consts["free"]
+        xp = array_namespace(F)
         drift = self.brownian and self.thermal_drift
         if drift:  # the RFD force pair (module docstring)
             W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs]) * free
@@ -395,7 +463,7 @@ class BatchFCMSimulation:
             E = self._stresslet_iteration(A, Bl, F, torque, snap, V, E, failed, failures)
             V, Omega, _ = self._averages(A, Bl, ns.u)
         t4 = time.perf_counter()
-        self.power = np.sum(F * V, axis=(1, 2)) + np.sum(torque * Omega, axis=(1, 2))
+        self.power = xp.sum(F * V, axis=(1, 2)) + xp.sum(torque * Omega, axis=(1, 2))
         self.last_forces = F
         self.V, self.Omega, self.E = V, Omega, E
         if self._held_any:
@@ -403,25 +471,34 @@ class BatchFCMSimulation:
             kT = 8 * np.pi * self.mu * tp.a[:, None] ** 3 / tp.tau_restore
             self.F_restore -= ns.dt * kF * V * tp.hold_mask
             self.T_restore -= ns.dt * kT * Omega * tp.hold_rotation[:, None]
+        bk = self.backend
         if self.brownian:  # Euler-Maruyama (at the midpoint velocity with the drift)
             Vm = V
         else:
-            Vm = np.where(self._first[:, None, None], V, 1.5 * V - 0.5 * self._V_prev)
-        Y_old = self.Y.copy()
-        self.Y += ns.dt * Vm * free  # in place: a single simulation's Particles view it
-        self._wrap(self.Y)
+            Vm = xp.where(bk.asarray(self._first)[:, None, None], V,
+                          1.5 * V - 0.5 * self._V_prev)
+        Y_old = self.Y
+        if self._consts is None:
+            Y_old = self.Y.copy()
+            self.Y += ns.dt * Vm * free  # in place: a single simulation's Particles view it
+            self._wrap(self.Y)
+        else:  # torch: out of place, the positions before are saved for the backward pass
+            self.Y = self._wrap(self.Y + ns.dt * Vm * free)
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
-        finite = np.isfinite(self.Y).all(axis=(1, 2))
-        d, _ = self.walls()
+        finite = to_numpy(xp.all(xp.isfinite(self.Y), axis=(1, 2)))
+        d = to_numpy(self.walls()[0])
         outside = ~finite | (np.where(np.isnan(d), -1.0, d) < 0).any(axis=1)
         for b in np.nonzero(outside & ~failed)[0]:
             k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))
-            failures[b] = (ParticleError(f"particle {k} at {self.Y[b, k]} is outside the "
-                                         f"fluid at step {ns.nstep[b]} (t={ns.t[b]:.4g})")
+            failures[b] = (ParticleError(f"particle {k} at {to_numpy(self.Y[b, k])} is outside "
+                                         f"the fluid at step {ns.nstep[b]} (t={ns.t[b]:.4g})")
                            if finite[b] else FloatingPointError(
                                f"particle positions blew up at step {ns.nstep[b]}"))
         failed = failed | outside
-        self.Y[failed] = Y_old[failed]
+        if self._consts is None:
+            self.Y[failed] = Y_old[failed]
+        elif failed.any():
+            self.Y = xp.where(bk.asarray(failed)[:, None, None], Y_old, self.Y)
         self.failures = failures
         t5 = time.perf_counter()
         T.spread += t1 - t0

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import array_namespace, is_numpy_array
 from ..sem.operators import Operators
 from .kernels import envelope_factors_unique, gaussian_1d
 
@@ -66,6 +67,16 @@ class Envelopes:
 class FCM:
     """Spreading and averaging operators of the Force-Coupling Method on one mesh."""
 
+    # what a torch copy needs (``solvers.backend.on_backend``): the nodes, weights, periods and
+    # local-to-free maps of the envelope factors
+    BACKEND_ATTRIBUTES = ("ops", "w2", "wz", "z", "_ux", "_ix", "_uy", "_iy", "_l2f", "_lz2f")
+
+    def on_converted(self) -> None:
+        """The torch copy's assembly maps: the element nodes that land on free nodes."""
+        keep, keepz = self._l2f >= 0, self._lz2f >= 0
+        self._plane_map = (self._l2f[keep], self._ix[keep], self._iy[keep], self.w2[keep])
+        self._line_map = (self._lz2f[keepz], self.z[keepz], self.wz[keepz])
+
     def __init__(self, ops: Operators) -> None:
         self.ops = ops
         m2, mz = ops.mesh.mesh2d, ops.mesh.meshz
@@ -93,13 +104,38 @@ class FCM:
 
     def envelope_factors(self, Y: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The weighted, assembled plane (n2, 4 Np) and line (4 Np, nz) factors of particles
-        at Y (Np, 3) with radii a (Np,), in the layout of ``envelope_factors_unique``."""
+        at Y (Np, 3) with radii a (Np,), in the layout of ``envelope_factors_unique``. A torch
+        ``Y`` (on a torch copy of this object) gives torch factors, differentiable in Y."""
+        if not is_numpy_array(Y):
+            return self._envelope_factors_torch(Y, a)
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
         return envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
                                        self.z, self.wz, Y, np.ascontiguousarray(s1),
                                        np.ascontiguousarray(s2), self._period, self._images,
                                        self._l2f, self._n2, self._lz2f, self._nz)
+
+    def _envelope_factors_torch(self, Y, a):
+        import torch
+
+        from .kernels_torch import line_factors
+        n = Y.shape[0]
+        a = torch.broadcast_to(torch.as_tensor(a, dtype=Y.dtype, device=Y.device), (n,))
+        s1, s2 = a * SIGMA1_OVER_A, a * SIGMA2_OVER_A
+        fx = line_factors(self._ux, Y[:, 0], s1, s2, self.period[0], self.images[0])
+        fy = line_factors(self._uy, Y[:, 1], s1, s2, self.period[1], self.images[1])
+        dest, ix, iy, w = self._plane_map
+        gx, gy = fx[ix], fy[iy]  # (nodes, Np, 3)
+        vals = torch.stack([gx[..., 0] * gy[..., 0], gx[..., 2] * gy[..., 1],
+                            gx[..., 1] * gy[..., 2], gx[..., 1] * gy[..., 1]], dim=1)
+        plane = torch.zeros((self._n2, 4 * n), dtype=Y.dtype, device=Y.device).index_add(
+            0, dest, w[:, None] * vals.reshape(len(w), 4 * n))
+        destz, z, wz = self._line_map
+        fz = line_factors(z, Y[:, 2], s1, s2, self.period[2], self.images[2])
+        valz = torch.stack([fz[..., 0], fz[..., 1], fz[..., 1], fz[..., 2]], dim=1)
+        line = torch.zeros((self._nz, 4 * n), dtype=Y.dtype, device=Y.device).index_add(
+            0, destz, wz[:, None] * valz.reshape(len(wz), 4 * n))
+        return plane, line.T
 
     def envelopes(self, Y: np.ndarray, a: np.ndarray) -> Envelopes:
         """Envelope factors for particle centres Y (Np, 3) and radii a (Np,)."""
@@ -182,5 +218,9 @@ class FCM:
 
 
 def torque_dipole(T: np.ndarray) -> np.ndarray:
-    """G^A_ij = (1/2) eps_ijk T_k for torques T (Np, 3)."""
-    return 0.5 * np.einsum("ijk,nk->nij", EPS, T)
+    """G^A_ij = (1/2) eps_ijk T_k for torques T (..., 3): (..., 3, 3)."""
+    xp = array_namespace(T)
+    T0, T1, T2 = T[..., 0], T[..., 1], T[..., 2]
+    z = xp.zeros_like(T0)
+    return 0.5 * xp.stack([xp.stack([z, T2, -T1], axis=-1), xp.stack([-T2, z, T0], axis=-1),
+                           xp.stack([T1, -T0, z], axis=-1)], axis=-2)

@@ -32,6 +32,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..backend import array_namespace
 from .operators import Operators, kron3_apply
 
 __all__ = ["BoxHelmholtz", "BoxPressure", "CACHE_SIZE", "ExtrudedHelmholtz", "ExtrudedPressure",
@@ -121,7 +122,7 @@ class HelmholtzSolver:
         u = self._solve(f.reshape(-1, *self.ops.shape_u))
         if self.has_null:
             B = self.ops.B
-            u = u - (np.sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]
+            u = u - (array_namespace(u).sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]
         return u.reshape(*lead, *self.ops.shape_u)
 
     def _solve(self, F: np.ndarray) -> np.ndarray:
@@ -152,6 +153,8 @@ class PressureSolver:
 # -- box meshes: full fast diagonalisation ------------------------------------------------------
 class BoxHelmholtz(HelmholtzSolver):
     """(h1 A + h2 B)^-1 by eigen-decompositions in x1, x2 and x3."""
+
+    BACKEND_ATTRIBUTES = ("ops", "Zx", "Zy", "Zz", "ZxT", "ZyT", "ZzT", "Dinv")
 
     def __init__(self, ops: Operators, h1: float, h2: float) -> None:
         _check_helmholtz(h1, h2)

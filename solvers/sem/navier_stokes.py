@@ -53,6 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import Backend, array_namespace, get_backend, on_backend, to_numpy
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .memory import check_memory
@@ -239,6 +240,26 @@ class BatchNavierStokes:
         self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
         self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
+        self.backend = get_backend("numpy")
+        self._F0 = ops.B[None] * self.forcing[:, None, None]  # the constant body force
+
+    def use_backend(self, backend: str | Backend, device: str | None = None,
+                    dtype: str = "float64") -> None:
+        """Hold the fields in ``backend``'s arrays (``solvers.backend``: "numpy", or "torch"
+        on ``device`` in ``dtype``) from now on; the step is then differentiable in the loads.
+        The torch backend steps the quasi-steady scheme with the direct Stokes solve
+        (ValueError for the others, which are numpy only for now)."""
+        bk = get_backend(backend, device, dtype)
+        if bk.name == "torch" and self.scheme != "quasi_steady":
+            raise ValueError(f"scheme={self.scheme!r}: the torch backend steps the "
+                             "quasi_steady scheme only")
+        if bk.name == "torch" and self.kT:
+            raise ValueError("kT > 0: the torch backend has no thermal noise yet")
+        self.backend = bk
+        self.u, self.p = bk.asarray(to_numpy(self.u)), bk.asarray(to_numpy(self.p))
+        self._F0 = bk.asarray(self.ops.B[None] * self.forcing[:, None, None])
+        self._B_bk = bk.asarray(self.ops.B)
+        self._stokes = {}
 
     @property
     def reasons(self) -> list[str | None]:
@@ -249,7 +270,13 @@ class BatchNavierStokes:
     def reset(self, which: np.ndarray | None = None) -> None:
         """Restart the flows ``which`` (a boolean mask or indices; default all) from rest."""
         idx = np.arange(self.B) if which is None else np.asarray(which)
-        for arr in (self.u, self.p, self._u_prev, self._n_prev):
+        if idx.dtype == bool:
+            idx = np.nonzero(idx)[0]
+        if self.backend.name != "numpy":  # out of place (module docstring of solvers.backend)
+            at = self.backend.asarray(idx)
+            self.u, self.p = self.u.index_fill(0, at, 0.0), self.p.index_fill(0, at, 0.0)
+        for arr in ((self.u, self.p) if self.backend.name == "numpy" else ()) + (
+                self._u_prev, self._n_prev):
             arr[idx] = 0.0
         self.t[idx] = 0.0
         self.nstep[idx] = 0
@@ -283,7 +310,9 @@ class BatchNavierStokes:
     def _stokes_solver(self, h2: float) -> StokesSolver:
         s = self._stokes.get(h2)
         if s is None:
-            s = StokesSolver(self.ops, self.nu, h2)
+            s = StokesSolver(self.ops, self.nu, h2,
+                             method="auto" if self.backend.name == "numpy" else "direct")
+            s = on_backend(s, self.backend)
             self._stokes[h2] = s
         return s
 
@@ -309,18 +338,19 @@ class BatchNavierStokes:
         are restarted from rest. With ``threads`` > 1 the batch is split into that many
         contiguous parts advanced in parallel threads (the products and kernels release the
         interpreter lock)."""
-        ops, B = self.ops, self.B
+        B = self.B
         act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
         idx = np.nonzero(act)[0]
         self.failures = [None] * B
-        F = np.broadcast_to(ops.B[None] * self.forcing[:, None, None], self.u.shape)
-        if load is not None:
-            F = F + load
-        bad = act & ~np.isfinite(F).all(axis=(1, 2, 3))
+        xp = array_namespace(self.u)
+        F = self._F0 if load is None else self._F0 + load
+        if F.shape != self.u.shape:
+            F = xp.broadcast_to(F, self.u.shape)
+        bad = act & ~to_numpy(xp.all(xp.isfinite(F), axis=(1, 2, 3)))
         self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
                                              "NaN or infinite values"))
         if bad.any():
-            F = np.where(bad[:, None, None, None], 0.0, F)
+            F = xp.where(self.backend.asarray(bad)[:, None, None, None], 0.0, F)
         self.substeps[idx] = 1
         if not idx.size:
             return self._finish(bad, act)
@@ -330,12 +360,18 @@ class BatchNavierStokes:
             if self.kT:
                 Fq = Fq + self.noise.sample([self.rngs[i] for i in idx],
                                             noise_scale(self.kT, self.nu, self.dt))
-            u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
-                0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
+            if self.backend.name == "numpy":
+                u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
+                    0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
+            else:
+                u, p = self._stokes_solver(0.0).solve(Fq)
             if idx.size == B:
                 self.u, self.p = u, p
-            else:
+            elif self.backend.name == "numpy":
                 self.u[rows], self.p[rows] = u, p
+            else:  # out of place: the fields before may be saved for the backward pass
+                at = (self.backend.asarray(idx),)
+                self.u, self.p = self.u.index_put(at, u), self.p.index_put(at, p)
         else:
             bad |= self._march(F, idx)
         return self._finish(bad, act)
@@ -469,8 +505,9 @@ class BatchNavierStokes:
         self.nstep += act
         if self.scheme == "quasi_steady":
             self.t += np.where(act, self.dt, 0.0)
-        blown = act & ~(np.isfinite(self.u).all(axis=(1, 2, 3))
-                        & np.isfinite(self.p).all(axis=(1, 2)))
+        xp = array_namespace(self.u)
+        blown = act & ~to_numpy(xp.all(xp.isfinite(self.u), axis=(1, 2, 3))
+                                & xp.all(xp.isfinite(self.p), axis=(1, 2)))
         self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
             f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
             f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
@@ -481,6 +518,9 @@ class BatchNavierStokes:
 
     def flux(self) -> np.ndarray:
         """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
+        if self.backend.name != "numpy":
+            return array_namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
+                / self.ops.mesh.L1
         return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
 
 

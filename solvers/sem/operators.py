@@ -23,6 +23,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
+from ..backend import array_namespace, is_numpy_array
 from .kernels import convective_load, gather_rows, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
@@ -171,6 +172,8 @@ def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -
     m, nx, ny, nz = F.shape
     a, b, c = Ax.shape[1], Ay.shape[1], Az.shape[1]
     G = (F.reshape(-1, nz) @ Az).reshape(m, nx, ny, c)
+    if not is_numpy_array(F):  # torch: the x2 factor as one broadcast product
+        return (Ax.T @ (Ay.T @ G).reshape(m, nx, -1)).reshape(m, a, b, c)
     H = np.empty((m, nx, b, c))
     AyT = Ay.T
     for f in range(m):
@@ -197,6 +200,10 @@ def _fingerprint(mesh: ExtrudedMesh) -> str:
 class Operators:
     """All 3D operators of an ``ExtrudedMesh``. Fields: velocity ``u`` of shape
     ``(3, n2, nz)`` on free nodes, pressure ``p`` of shape ``(np2, npz)``."""
+
+    # the arrays a torch copy needs (``solvers.backend.on_backend``): the masses and the box
+    # meshes' 1D factors and pressure orderings
+    BACKEND_ATTRIBUTES = ("B", "mass_p", "kron_index", "kron_inverse", "_fx", "_fy", "_fz")
 
     def __init__(self, mesh: ExtrudedMesh) -> None:
         self.mesh = mesh
@@ -243,6 +250,7 @@ class Operators:
         e, i, j = np.meshgrid(np.arange(m2.E), np.arange(n), np.arange(n), indexing="ij")
         ex, ey = np.divmod(e, m2.Ky)
         self.kron_index = ((ex * n + i) * (m2.Ky * n) + ey * n + j).ravel()
+        self.kron_inverse = np.argsort(self.kron_index)
         self._pk = (ox.n_p, oy.n_p, self.oz.n_p)
         self._uk = (ox.n_free, oy.n_free, self.oz.n_free)
         T = np.ascontiguousarray
@@ -253,9 +261,7 @@ class Operators:
     def to_kron(self, p: np.ndarray) -> np.ndarray:
         """Pressure (..., np2, npz) in element order -> (..., npx, npy, npz) in tensor order
         (box meshes)."""
-        out = np.empty_like(p)
-        out[..., self.kron_index, :] = p
-        return out.reshape(*p.shape[:-2], *self._pk)
+        return p[..., self.kron_inverse, :].reshape(*p.shape[:-2], *self._pk)
 
     def from_kron(self, q: np.ndarray) -> np.ndarray:
         """The inverse of ``to_kron``."""
@@ -301,7 +307,7 @@ class Operators:
         if self.tensor is not None:
             (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
             q = self.to_kron(p).reshape(-1, *self._pk)
-            g = np.stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
+            g = array_namespace(q).stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
                           kron3_apply(q, Jx, Jy, Dz)], axis=1)
             return g.reshape(*lead, 3, *self.shape_u)
         o2, oz = self.o2, self.oz

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.linalg import blas
 
+from ..backend import array_namespace, device, is_numpy_array
 from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
 from .memory import MeshTooLargeError, check_memory
 from .operators import Operators
@@ -151,9 +152,20 @@ class SchurFactor:
         self.nbytes = int(self.cho[0].nbytes)
         self.build_s = time.perf_counter() - t0
 
+    BACKEND_ATTRIBUTES = ("cho",)
+
+    def on_converted(self) -> None:
+        """A torch copy keeps the factor's lower triangle (LAPACK leaves S above it)."""
+        import torch
+        self.L = torch.tril(self.cho[0])
+
     def solve(self, g: np.ndarray) -> np.ndarray:
         """g (m, n_p) -> p (m, n_p): all m right-hand sides in one triangular-solve pair (BLAS-3
-        trsm); one right side by two trsv (measured 5x faster than potrs with one column)."""
+        trsm); one right side by two trsv (measured 5x faster than potrs with one column).
+        torch: one ``cholesky_solve``, differentiable in g."""
+        if not is_numpy_array(g):
+            import torch
+            return torch.cholesky_solve(g.T, self.L).T
         L = self.cho[0]
         if g.shape[0] == 1:
             y = blas.dtrsv(L, g[0], lower=1)
@@ -181,7 +193,11 @@ class StokesSolver:
     ``method``: "direct" (dense Schur-complement Cholesky), "pcg" (Uzawa-PCG) or "auto" (direct
     when its factor, ``direct_factor_bytes(ops)``, fits ``max_direct_bytes``, which defaults to
     ``DIRECT_STOKES_MAX_BYTES``). ``self.method`` is the one chosen; ``iterations`` counts the
-    PCG iterations of the last solve (0 for direct). ``rtol`` and ``maxiter`` apply to PCG."""
+    PCG iterations of the last solve (0 for direct). ``rtol`` and ``maxiter`` apply to PCG.
+    On the torch backend (``solvers.backend.on_backend``) the direct method solves
+    differentiably; PCG is numpy only."""
+
+    BACKEND_ATTRIBUTES = ("ops", "H", "E", "factor")
 
     def __init__(self, ops: Operators, nu: float, h2: float = 0.0, rtol: float = 1e-12,
                  maxiter: int = 500, method: str = "auto", max_direct_bytes: int | None = None
@@ -235,15 +251,20 @@ class StokesSolver:
         balanced by a uniform pressure gradient (removed) and u has zero mean. Returns p with
         zero mean."""
         ops = self.ops
-        F = np.asarray(F, dtype=float)
+        if is_numpy_array(F) or not hasattr(F, "shape"):
+            F = np.asarray(F, dtype=float)
+        elif self.method != "direct":
+            raise ValueError(f"method={self.method!r}: the torch backend solves with "
+                             "method='direct' only")
+        xp = array_namespace(F)
         batched = F.ndim == 4
-        if F.shape[-3:] != (3, *ops.shape_u) or F.ndim not in (3, 4):
-            raise ValueError(f"F: shape {F.shape}, expected (3, {ops.shape_u[0]}, "
+        if tuple(F.shape[-3:]) != (3, *ops.shape_u) or F.ndim not in (3, 4):
+            raise ValueError(f"F: shape {tuple(F.shape)}, expected (3, {ops.shape_u[0]}, "
                              f"{ops.shape_u[1]}) or (B, 3, {ops.shape_u[0]}, {ops.shape_u[1]})")
-        if not np.all(np.isfinite(F)):
+        if not bool(xp.all(xp.isfinite(F))):
             raise ValueError("Stokes load F contains NaN or infinite values")
         if self.H.has_null:
-            F = F - (np.sum(F, axis=(-2, -1)) / ops.B.sum())[..., None, None] * ops.B
+            F = F - (xp.sum(F, axis=(-2, -1)) / xp.sum(ops.B))[..., None, None] * ops.B
         Fb = F if batched else F[None]
         if self.method == "direct":
             u, p = self._solve_direct(Fb)
@@ -259,15 +280,16 @@ class StokesSolver:
 
     def _solve_direct(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ops, m = self.ops, F.shape[0]
+        xp = array_namespace(F)
         if m == 0:
-            return np.zeros(F.shape), np.zeros((0, *ops.shape_p))
+            return xp.zeros_like(F), xp.zeros((0, *ops.shape_p), dtype=F.dtype,
+                                               device=device(F))
         uF = self.H.solve(F)
         g = -self.ops.divergence(uF).reshape(m, -1)
         p = self.factor.solve(g).reshape(m, *ops.shape_p)
         u = uF + self.H.solve(self.ops.divergence_T(p))
         w = ops.mass_p
-        p -= (np.sum(w * p, axis=(1, 2)) / w.sum())[:, None, None]
-        return u, p
+        return u, p - (xp.sum(w * p, axis=(1, 2)) / xp.sum(w))[:, None, None]
 
     def _solve_pcg(self, F: np.ndarray, p0: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray, int]:

@@ -1,0 +1,168 @@
+"""Array backends of the batched core: numpy (the default, with numba kernels) and torch
+(float64 or float32, CPU or CUDA, differentiable by reverse mode).
+
+The time stepper, the Stokes solves and the operators are written once; they reach the array
+library through the array-API namespace of their inputs (``array_namespace``, from the
+maintained ``array-api-compat`` package), so the same code runs on numpy arrays and on torch
+tensors. What differs per backend is where the numbers live: the factors that an object builds
+once in numpy (eigenvectors, dense Cholesky factors, index tables) are converted to the
+backend's arrays by ``on_backend``, a copy of the object whose array attributes are tensors on
+the chosen device (kept per object and backend, so a conversion happens once).
+
+    bk = get_backend("torch", device="cpu", dtype="float64")
+    solver_t = on_backend(solver, bk)       # the same solver, with tensors inside
+    u, p = solver_t.solve(bk.asarray(F))    # differentiable in F
+
+State that changes in a step (the fields, the particle positions) is updated out of place on
+torch (``x = x + dx``, ``index_put``, ``where``), in place on numpy: autograd keeps the values a
+later backward pass needs, and numpy keeps the views a single pump's objects hold.
+
+torch is optional: ``get_backend("torch")`` raises ``ImportError`` naming ``backend=`` when it
+is not installed; nothing imports it otherwise.
+"""
+
+from __future__ import annotations
+
+import copy
+import weakref
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from array_api_compat import array_namespace, device, is_numpy_array, is_torch_array
+
+__all__ = ["BACKENDS", "DTYPES", "Backend", "array_namespace", "device", "get_backend",
+           "is_numpy_array",
+           "is_torch_array", "on_backend", "to_numpy"]
+
+BACKENDS = ("numpy", "torch")
+DTYPES = ("float64", "float32")
+
+
+@dataclass(frozen=True)
+class Backend:
+    """Where the batch's numbers live: ``name`` "numpy" or "torch", ``device`` (torch: "cpu",
+    "cuda", "cuda:1", ...; numpy: "cpu") and the floating-point ``dtype`` name."""
+
+    name: str = "numpy"
+    device: str = "cpu"
+    dtype: str = "float64"
+
+    @property
+    def xp(self):
+        """The array-API namespace of this backend."""
+        if self.name == "numpy":
+            import array_api_compat.numpy as xp
+        else:
+            import array_api_compat.torch as xp
+        return xp
+
+    def asarray(self, x, dtype: str | None = None):
+        """``x`` (array-like) as this backend's array, floating point in ``dtype`` (default:
+        the backend's) unless it holds integers or booleans."""
+        if self.name == "numpy":
+            a = np.asarray(x)
+            return a.astype(dtype or self.dtype, copy=False) if a.dtype.kind in "fc" else a
+        import torch
+        if is_torch_array(x):
+            t = x.to(self.device)
+        else:
+            t = torch.as_tensor(np.asarray(x), device=self.device)
+        if t.is_floating_point():
+            t = t.to(getattr(torch, dtype or self.dtype))
+        return t
+
+
+def get_backend(backend: str | Backend = "numpy", device: str | None = None,
+                dtype: str = "float64") -> Backend:
+    """The ``Backend`` named by ``backend`` ("numpy" or "torch"), ``device`` and ``dtype``
+    ("float64" or "float32"); a clear error for any other value, for a torch backend without
+    torch, or for a CUDA device that torch cannot reach."""
+    if isinstance(backend, Backend):
+        return backend
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r}: must be one of {BACKENDS}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype={dtype!r}: must be one of {DTYPES}")
+    if backend == "numpy":
+        if device not in (None, "cpu"):
+            raise ValueError(f"device={device!r}: the numpy backend runs on 'cpu' only; "
+                             "use backend='torch' for another device")
+        if dtype != "float64":
+            raise ValueError(f"dtype={dtype!r}: the numpy backend computes in float64; "
+                             "use backend='torch' for float32")
+        return Backend("numpy", "cpu", dtype)
+    try:
+        import torch
+    except ImportError as e:  # the core runs without torch; only this backend needs it
+        raise ImportError("backend='torch' needs torch: pip install torch==2.13.0 (CPU) or a "
+                          "CUDA build from pytorch.org") from e
+    device = device or "cpu"
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device={device!r}: not a torch device ('cpu', 'cuda', 'cuda:0')"
+                         ) from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r}: torch sees no CUDA device on this machine; "
+                         "use device='cpu'")
+    return Backend("torch", str(dev), dtype)
+
+
+def to_numpy(x) -> np.ndarray:
+    """A numpy array of ``x`` (a torch tensor is detached and copied to the host)."""
+    if is_torch_array(x):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+# conversions kept per object: {id(obj): (weakref or obj, {backend: copy})}
+_CONVERTED: dict[int, tuple[Any, dict[Backend, Any]]] = {}
+
+
+def _convert_value(value, bk: Backend, memo: dict):
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind in "fciub":
+            return bk.asarray(value)
+        return value
+    if isinstance(value, tuple):
+        return tuple(_convert_value(v, bk, memo) for v in value)
+    if isinstance(value, list):
+        return [_convert_value(v, bk, memo) for v in value]
+    if getattr(value, "BACKEND_ATTRIBUTES", None) is not None:
+        return _convert_object(value, bk, memo)
+    return value
+
+
+def _convert_object(obj, bk: Backend, memo: dict):
+    if id(obj) in memo:
+        return memo[id(obj)]
+    new = copy.copy(obj)
+    memo[id(obj)] = new
+    for name in obj.BACKEND_ATTRIBUTES:
+        if hasattr(obj, name):
+            setattr(new, name, _convert_value(getattr(obj, name), bk, memo))
+    new.backend = bk
+    if hasattr(new, "on_converted"):
+        new.on_converted()
+    return new
+
+
+def on_backend(obj, backend: Backend):
+    """``obj`` (an object that lists its array attributes in ``BACKEND_ATTRIBUTES``) with those
+    attributes, and those of the objects they hold, as ``backend``'s arrays; ``obj`` itself on
+    the numpy float64 backend. Converted once per object and backend."""
+    bk = get_backend(backend)
+    if bk == Backend():
+        return obj
+    entry = _CONVERTED.get(id(obj))
+    if entry is None or entry[0]() is not obj:
+        try:
+            ref = weakref.ref(obj)
+        except TypeError:
+            ref = (lambda o: (lambda: o))(obj)
+        entry = (ref, {})
+        _CONVERTED[id(obj)] = entry
+    if bk not in entry[1]:
+        entry[1][bk] = _convert_object(obj, bk, {})
+    return entry[1][bk]

@@ -1,0 +1,122 @@
+"""The torch backend of the batched core: agreement with numpy in float64 and exact gradients
+against central finite differences of the numpy backend (case V: quasi-steady Stokes, direct
+solve). Skipped without torch; the numpy core never imports it."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from micropump_env.pumps import PeristalticConfig
+from micropump_env.pumps.peristaltic import BatchPeristalticPump
+from solvers.backend import get_backend, on_backend, to_numpy
+from solvers.fcm.envelopes import torque_dipole
+from solvers.sem import StokesSolver
+
+torch = pytest.importorskip("torch")
+
+STEPS = 12  # fluid steps of the episode checked (1/16 of a period of case V)
+
+
+def test_core_imports_without_torch():
+    code = ("import sys; import solvers.backend, solvers.sem, solvers.fcm, micropump_env; "
+            "sys.exit(int('torch' in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_backend_arguments_are_checked():
+    with pytest.raises(ValueError, match="backend='jax'"):
+        get_backend("jax")
+    with pytest.raises(ValueError, match="dtype='float16'"):
+        get_backend("torch", dtype="float16")
+    with pytest.raises(ValueError, match="device='cuda'.*numpy backend"):
+        get_backend("numpy", device="cuda")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            get_backend("torch", device="cuda")
+
+
+@pytest.fixture(scope="module")
+def pump_V():
+    return BatchPeristalticPump(2, PeristalticConfig(case="V"))
+
+
+def test_direct_stokes_solve_agrees_and_is_differentiable(pump_V):
+    ops = pump_V.ops
+    solver = StokesSolver(ops, 1000.0, 0.0, method="direct")
+    rng = np.random.default_rng(0)
+    F = rng.standard_normal((3, 3, *ops.shape_u)) * ops.B
+    u, p = solver.solve(F)
+    bk = get_backend("torch")
+    Ft = bk.asarray(F).requires_grad_(True)
+    ut, pt = on_backend(solver, bk).solve(Ft)
+    assert np.abs(to_numpy(ut) - u).max() <= 1e-12 * np.abs(u).max()
+    assert np.abs(to_numpy(pt) - p).max() <= 1e-12 * np.abs(p).max()
+    c = rng.standard_normal(u.shape)
+    (bk.asarray(c) * ut).sum().backward()
+    d = rng.standard_normal(F.shape)
+    eps = 1e-3  # J is linear in F: the central difference is exact up to round-off
+    fd = (np.sum(c * solver.solve(F + eps * d)[0]) - np.sum(c * solver.solve(F - eps * d)[0])
+          ) / (2 * eps)
+    assert np.sum(to_numpy(Ft.grad) * d) == pytest.approx(fd, rel=1e-9)
+
+
+def test_envelopes_and_dipoles_agree(pump_V):
+    sim = pump_V.sim
+    bk = get_backend("torch")
+    Y = sim.Y.reshape(-1, 3) + np.random.default_rng(2).normal(0, 0.3, (2 * sim.n, 3))
+    a = np.tile(sim.a, 2)
+    A, Bc = sim.fcm.envelope_factors(Y, a)
+    At, Bt = on_backend(sim.fcm, bk).envelope_factors(bk.asarray(Y), bk.asarray(a))
+    assert np.abs(to_numpy(At) - A).max() <= 1e-12 * np.abs(A).max()
+    assert np.abs(to_numpy(Bt) - Bc).max() <= 1e-12 * np.abs(Bc).max()
+    T = np.random.default_rng(3).standard_normal((5, 3))
+    eps = np.zeros((3, 3, 3))
+    eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+    eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+    assert np.allclose(torque_dipole(T), 0.5 * np.einsum("ijk,nk->nij", eps, T), atol=1e-15)
+
+
+def _episode(backend: str, drive=None):
+    pump = BatchPeristalticPump(2, PeristalticConfig(case="V"))
+    if backend == "torch":
+        pump.sim.use_backend("torch")
+    if drive is not None:
+        pump.drive_override = drive
+    Q, Y = [], []
+    for _ in range(STEPS):
+        assert not pump.sim.step().any()
+        Q.append(pump.sim.ns.flux())
+        Y.append(np.array(to_numpy(pump.sim.Y)))  # a copy: numpy moves Y in place
+    return Q, Y
+
+
+def test_torch_episode_agrees_with_numpy_in_float64():
+    Qn, Yn = _episode("numpy")
+    Qt, Yt = _episode("torch")
+    q_scale = np.abs(Qn).max()  # relative to the episode's flux (the first steps' is ~0)
+    for qn, qt, yn, yt in zip(Qn, Qt, Yn, Yt, strict=True):
+        assert np.abs(to_numpy(qt) - qn).max() <= 1e-10 * q_scale
+        assert np.abs(to_numpy(yt) - yn).max() <= 1e-10 * np.abs(yn).max()
+
+
+def test_gradient_of_the_pumped_volume_matches_finite_differences():
+    """d(sum of Q over the steps)/d(drive forces) by reverse mode against central differences
+    of the numpy backend in three random directions: relative error <= 1e-6."""
+    rng = np.random.default_rng(1)
+    P = BatchPeristalticPump(1, PeristalticConfig(case="V")).P
+    D0 = rng.uniform(-1, 1, (2, 6)) * P
+    Dt = torch.tensor(D0, requires_grad=True)
+    Qt, _ = _episode("torch", Dt)
+    sum(q.sum() for q in Qt).backward()
+    g = Dt.grad.numpy()
+
+    def volume(D):
+        return sum(q.sum() for q in _episode("numpy", D)[0])
+
+    for _ in range(3):
+        d = rng.standard_normal(D0.shape) * P
+        h = 1e-4
+        fd = (volume(D0 + h * d) - volume(D0 - h * d)) / (2 * h)
+        assert np.sum(g * d) == pytest.approx(fd, rel=1e-6)
