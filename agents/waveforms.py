@@ -174,7 +174,10 @@ class WaveDrive:
         return _check_params(x, self.dim)
 
     def actions(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        """Normalized actions (len(tau), n) at drive phases tau = omega t."""
+        """Normalized actions (len(tau), n) at drive phases tau = omega t. A torch ``x``
+        gives torch actions, differentiable in x (``agents.gradient_search``)."""
+        if not isinstance(x, np.ndarray) and hasattr(x, "requires_grad"):
+            return self._actions_torch(x, tau)
         x = self._check(x)
         g = float(np.clip(x[0], 0.0, 1.0))
         beta = float(max(x[2 + self.n], 1.0))
@@ -188,6 +191,25 @@ class WaveDrive:
         w = np.einsum("k,ktn->tn", coef[:, 0], np.cos(arg)) + np.einsum(
             "k,ktn->tn", coef[:, 1], np.sin(arg))
         return g * np.clip(beta * w / peak, -1.0, 1.0)
+
+    def _actions_torch(self, x, tau):
+        """``actions`` on a torch ``x`` (the same formula; the peak is the maximum over the
+        same 256-point grid, differentiable almost everywhere)."""
+        import torch
+
+        g = torch.clamp(x[0], 0.0, 1.0)
+        beta = torch.clamp(x[2 + self.n], min=1.0)
+        coef = x[3 + self.n:].reshape(self.K, 2)
+        k = torch.arange(1, self.K + 1, dtype=x.dtype)
+        grid = torch.as_tensor(_TAU, dtype=x.dtype)
+        peak = (coef[:, 0] @ torch.cos(k[:, None] * grid)
+                + coef[:, 1] @ torch.sin(k[:, None] * grid)).abs().max()
+        phases = torch.arange(self.n, dtype=x.dtype) * x[1] + x[2:2 + self.n]
+        tau = torch.as_tensor(np.atleast_1d(tau), dtype=x.dtype)
+        arg = k[:, None, None] * (tau[None, :, None] + 2 * np.pi * phases[None, None, :])
+        w = (coef[:, 0, None, None] * torch.cos(arg)).sum(0) + (
+            coef[:, 1, None, None] * torch.sin(arg)).sum(0)
+        return g * torch.clamp(beta * w / peak, -1.0, 1.0)
 
 
 SPACES = ("fourier", "wave")

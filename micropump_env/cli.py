@@ -319,6 +319,24 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_optimize_gradient(args: argparse.Namespace) -> int:
+    from agents.gradient_search import search_gradient
+
+    out = search_gradient(args.env, args.out, budget=args.budget, K=args.K,
+                          periods=args.periods, preset=args.preset, space=args.space,
+                          seed=args.seed, env_kwargs=args.env_kwargs, device=args.device,
+                          start=_start_drive(args.x0),
+                          progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"best drive: {out['best_over_baseline']:.4g} x the paper's drive "
+              f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
+              f"{out['baseline_Q_over_a3omega']:.4f}), {out['evaluations']} evaluations "
+              f"(episode + gradient), {out['wall_s']:.0f} s\nparameters: {out['best_params']}")
+    return 0
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from agents.sweep import check_grid, parse_grid, point_label, run_sweep
 
@@ -689,6 +707,30 @@ def _add_optimize(sub) -> None:
                     help="print the result as a JSON object (default: a readable summary)")
     _add_evaluator_args(oc)
     oc.set_defaults(func=_cmd_optimize_cmaes)
+    og = ops_.add_parser("gradient", help="L-BFGS-B with the exact gradient through the "
+                         "simulator (torch backend; the CMA-ES drive space and objective)")
+    og.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    og.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+                    help='environment arguments; the torch backend steps case V: '
+                         '\'{"case": "V"}\'')
+    og.add_argument("--x0", metavar="BEST.json", help="start at an earlier run's reported "
+                    "drive (default: the paper's drive)")
+    og.add_argument("--budget", type=int, default=32,
+                    help="evaluations, each an episode and its gradient (default 32)")
+    og.add_argument("--K", type=int, default=3, help="harmonics (default 3)")
+    og.add_argument("--periods", type=int, default=2, help="periods per evaluation (default 2)")
+    og.add_argument("--space", default="auto", choices=["auto", *SPACES],
+                    help="search space, as for optimize cmaes (default auto: wave for the "
+                         "peristaltic pump)")
+    _add_preset(og, default=None)
+    og.add_argument("--seed", type=int, default=1,
+                    help="seed of the start jitter of every evaluation (default 1)")
+    og.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    og.add_argument("--out", default="gradient_run", help="output folder (default "
+                    "./gradient_run)")
+    og.add_argument("--json", action="store_true",
+                    help="print the result as a JSON object (default: a readable summary)")
+    og.set_defaults(func=_cmd_optimize_gradient)
 
 
 def _add_sweep(sub) -> None:

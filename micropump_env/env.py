@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
+from solvers.backend import to_numpy
 from solvers.fcm import ParticleError
 from solvers.sem import CFLError, SimulationBlowUpError, StokesConvergenceError
 
@@ -121,8 +122,8 @@ class PumpControl:
     def observe(self) -> np.ndarray:
         """The observation of every environment (B, 6 Np + 3), float32."""
         sim = self.pump.sim
-        return observe(sim.Y, self.reference_positions(), sim.V, self.pump.t, self.last_Q,
-                       self.a, self.omega)
+        return observe(to_numpy(sim.Y), to_numpy(self.reference_positions()), to_numpy(sim.V),
+                       self.pump.t, self.last_Q, self.a, self.omega)
 
     def reset(self, idx: np.ndarray, start_jitter: float | None = None,
               positions: np.ndarray | None = None) -> None:
@@ -143,10 +144,12 @@ class PumpControl:
                 self.pump.set_state(int(i), settled)
             self.after_warm_start(idx)
         sim = self.pump.sim
-        for i in idx:
-            jitter = self.rngs[i].uniform(-half, half, size=(sim.n,))
-            sim.Y[i, :, 1] += jitter
-            sim.stations[i, :, 1] = sim.Y[i, :, 1]
+        Y, stations = np.array(to_numpy(sim.Y)[idx]), np.array(to_numpy(sim.stations)[idx])
+        for k, i in enumerate(idx):
+            Y[k, :, 1] += self.rngs[i].uniform(-half, half, size=(sim.n,))
+        stations[:, :, 1] = Y[:, :, 1]
+        sim.set_rows("Y", idx, Y)
+        sim.set_rows("stations", idx, stations)
         self.last_Q[idx] = 0.0
         self.clipped[idx] = 0
 
@@ -165,19 +168,32 @@ class PumpControl:
         n = self.n_sub
         count = np.where(failed_at < 0, n, failed_at)
         valid = np.arange(n)[None, :] < count[:, None]
-        QT, PT = np.ascontiguousarray(Q.T), np.ascontiguousarray(power.T)
-        # per env the mean over its valid fluid steps
-        Qm = np.array([float(np.mean(QT[b, :c])) if c else 0.0 for b, c in enumerate(count)])
-        Pm = np.array([float(np.mean(PT[b, :c])) if c else 0.0 for b, c in enumerate(count)])
         terminated = failed_at >= 0
-        self.last_Q = Qm.copy()
+        if isinstance(Q, np.ndarray):
+            QT, PT = np.ascontiguousarray(Q.T), np.ascontiguousarray(power.T)
+            # per env the mean over its valid fluid steps
+            Qm = np.array([float(np.mean(QT[b, :c])) if c else 0.0
+                           for b, c in enumerate(count)])
+            Pm = np.array([float(np.mean(PT[b, :c])) if c else 0.0
+                           for b, c in enumerate(count)])
+        else:  # torch: the same means as masked sums, differentiable in the actions
+            bk = self.pump.sim.backend
+            xp, mask, c = bk.xp, bk.asarray(valid), bk.asarray(np.maximum(count, 1))
+            QT, PT = Q.T, power.T
+            Qm = xp.sum(xp.where(mask, QT, 0.0), axis=1) / c
+            Pm = xp.sum(xp.where(mask, PT, 0.0), axis=1) / c
+        self.last_Q = np.array(to_numpy(Qm), dtype=float)
         flux, pw = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
                                 self.control_interval / self.period, self.power_cost,
                                 self.power_scale)
         reward = flux - pw
-        reward = np.where(terminated & ~np.isfinite(reward), 0.0, reward)
+        if isinstance(reward, np.ndarray):
+            reward = np.where(terminated & ~np.isfinite(reward), 0.0, reward)
+        elif terminated.any():
+            done = self.pump.sim.backend.asarray(terminated)
+            reward = xp.where(done & ~xp.isfinite(reward), 0.0, reward)
         return {"reward": reward, "flux_term": flux, "power_term": pw, "Q_mean": Qm,
-                "power": Pm, "Q": np.where(valid, QT, np.nan), "terminated": terminated,
+                "power": Pm, "Q": np.where(valid, to_numpy(QT), np.nan), "terminated": terminated,
                 "failures": failures, "substeps": self.pump.substeps.copy()}
 
 

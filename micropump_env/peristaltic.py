@@ -41,7 +41,10 @@ class PeristalticControl(PumpControl):
         pump.drive_override = np.zeros((pump.B, cfg.n_particles))
 
     def apply_actions(self, act: np.ndarray) -> None:
-        self.pump.drive_override = act * self.force_bound[:, None]
+        bound = self.force_bound[:, None]
+        if not isinstance(act, np.ndarray):  # torch actions: the drive keeps their gradient
+            bound = self.pump.sim.backend.asarray(bound)
+        self.pump.drive_override = act * bound
 
     def reference_positions(self) -> np.ndarray:
         """The stations (um)."""
@@ -158,11 +161,15 @@ class PeristalticPumpEnv(PumpEnv):
 
     ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
     force_bound=None, direction=-1, power_cost=0.0, start_jitter=0.02, render_mode=None,
-    warm_start=False, randomize=None,
+    warm_start=False, randomize=None, backend="numpy", device=None, dtype="float64",
     **pump)`` with ``case``
     one of I-V (the paper's Table 2), ``preset`` "reduced" (fast, for learning) or "paper"; ``pump``
     overrides any field of ``micropump_env.pumps.PeristalticConfig`` (W3, nu, omega, A, phases,
-    n_particles, hold, ...).
+    n_particles, hold, ...). ``backend="torch"`` (``device`` "cpu" or "cuda", ``dtype``
+    "float64" or "float32") holds the simulation in torch tensors: the same numbers to
+    round-off, and ``env.unwrapped.control.step(actions)`` with a torch ``actions`` (B, n)
+    returns the rewards as tensors differentiable in the actions (case V, the quasi-steady
+    scheme, for now).
 
     ```python
     import gymnasium as gym, micropump_env
@@ -176,8 +183,12 @@ class PeristalticPumpEnv(PumpEnv):
                  control_interval: float | None = None, force_bound: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
-        pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump))
+                 warm_start: bool = False, randomize: dict | None = None,
+                 backend: str = "numpy", device: str | None = None, dtype: str = "float64",
+                 **pump) -> None:
+        self._backend = {"backend": backend, "device": device, "dtype": dtype}
+        pp = PeristalticPump(PeristalticConfig(case=case, preset=preset, **pump),
+                             **self._backend)
         control = PeristalticControl(pp.batch, force_bound, control_interval, direction,
                                      power_cost, start_jitter, warm_start, randomize)
         control.rebuild = self._rebuild
@@ -186,7 +197,7 @@ class PeristalticPumpEnv(PumpEnv):
 
     def _rebuild(self, cfg: PeristalticConfig) -> BatchPeristalticPump:
         """A pump of the drawn configuration ``cfg`` (its noise from the env's stream)."""
-        self.pump = PeristalticPump(cfg)
+        self.pump = PeristalticPump(cfg, **self._backend)
         self.pump.rng = self.np_random
         return self.pump.batch
 

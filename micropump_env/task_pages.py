@@ -61,6 +61,7 @@ from micropump_env.peristaltic import PeristalticPumpEnv
 from micropump_env.pumps import GearConfig, PeristalticConfig
 from micropump_env.pumps import gear as gear_module
 from micropump_env.pumps import peristaltic as peristaltic_module
+from solvers.backend import BACKENDS, DTYPES
 from solvers.fcm import DIPOLES
 from solvers.sem import DEFAULT_THREADS, MAX_SUBSTEP_LEVEL, SCHEMES
 
@@ -281,6 +282,10 @@ ARGUMENT_RANGES: dict[type, dict[str, Range]] = {
         "force_bound": Range(low=0, low_strict=True, unit="um^4/s^2",
                              none="the calibrated drive amplitude P"),
         "randomize": Range(text=_RANDOMIZE_TEXT, none="nominal conditions"),
+        "backend": Range(choices=BACKENDS, text="where the simulation's arrays live; torch "
+                         "(differentiable) steps the quasi-steady scheme (case V)"),
+        "device": Range(text="a torch device: 'cpu', 'cuda', 'cuda:1'", none="'cpu'"),
+        "dtype": Range(choices=DTYPES, text="floating point; float32 on torch only"),
         "omega": Range(low=0, low_strict=True, unit="rad/s", none=_cases("omega", "rad/s")),
         "nu": Range(low=0, low_strict=True, unit="um^2/s", none=_cases("nu", "um^2/s")),
         **{k: Range(low=0, low_strict=True, unit=u) for k, (u, _) in _REAL.items()},

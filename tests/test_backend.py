@@ -120,3 +120,65 @@ def test_gradient_of_the_pumped_volume_matches_finite_differences():
         h = 1e-4
         fd = (volume(D0 + h * d) - volume(D0 - h * d)) / (2 * h)
         assert np.sum(g * d) == pytest.approx(fd, rel=1e-6)
+
+
+def test_env_on_torch_agrees_and_its_return_is_differentiable_in_the_actions():
+    """gym.make(..., backend="torch") gives the numpy env's observations and rewards; the
+    return of 3 control intervals through ``control.step`` is differentiable in the actions
+    (3 x 6), checked against central differences of the numpy env."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    rng = np.random.default_rng(4)
+    acts = rng.uniform(-0.9, 0.9, (3, 6))
+    envs = {bk: gym.make("PeristalticPump-v0", case="V", backend=bk).unwrapped
+            for bk in ("numpy", "torch")}
+    obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
+    assert np.array_equal(obs["numpy"], obs["torch"])
+    for a in acts:
+        (on, rn, *_), (ot, rt, *_) = (envs[bk].step(a.astype(np.float32))
+                                      for bk in ("numpy", "torch"))
+        assert abs(rt - rn) <= 1e-10 * abs(rn)
+        assert np.abs(ot - on).max() <= 1e-6  # float32 observations
+
+    def ret(env, A):
+        env.reset(seed=5)
+        return sum(env.control.step(A[k][None])["reward"][0] for k in range(len(A)))
+
+    At = torch.tensor(acts, requires_grad=True)
+    ret(envs["torch"], At).backward()
+    for _ in range(2):
+        d = rng.standard_normal(acts.shape)
+        h = 1e-5
+        fd = (ret(envs["numpy"], acts + h * d) - ret(envs["numpy"], acts - h * d)) / (2 * h)
+        assert np.sum(At.grad.numpy() * d) == pytest.approx(fd, rel=1e-6)
+
+
+def test_wave_drive_on_torch_is_the_same_drive():
+    from agents.waveforms import WaveDrive
+
+    drive = WaveDrive(6, 3)
+    x = drive.baseline() + np.random.default_rng(6).normal(0, 0.1, drive.dim)
+    tau = np.linspace(0.0, 7.0, 13)
+    got = drive.actions(torch.tensor(x), tau).numpy()
+    assert np.abs(got - drive.actions(x, tau)).max() <= 1e-14
+
+
+def test_optimize_gradient_cli_writes_a_best_json_that_evaluate_reads(tmp_path):
+    import json
+
+    from micropump_env.cli import main
+
+    out = tmp_path / "grad"
+    rc = main(["optimize", "gradient", "--env-kwargs", '{"case": "V"}', "--K", "1",
+               "--budget", "2", "--out", str(out), "--json"])
+    assert rc == 0
+    best = json.loads((out / "best.json").read_text())
+    assert best["evaluations"] == 2 and best["search"]["space"] == "wave"
+    log = json.loads((out / "log.json").read_text())
+    assert [r["periods_forward"] for r in log] == [2, 4]
+    from agents.cmaes import load_drive
+
+    drive, x = load_drive(str(out / "best.json"), "PeristalticPump-v0")
+    assert len(x) == drive.dim

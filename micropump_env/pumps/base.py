@@ -250,15 +250,20 @@ class BatchPump:
         samples are meaningless) until its owner resets it; when every pump has failed the
         steps stop there, each left as its failed step left it."""
         n = int(n_steps)
-        Q, power = np.empty((n, self.B)), np.empty((n, self.B))
+        torch_rows = self.sim.backend.name != "numpy"  # kept as tensors: differentiable
+        Q, power = ([], []) if torch_rows else (np.empty((n, self.B)), np.empty((n, self.B)))
         failed_at = np.full(self.B, -1, dtype=np.int64)
         failures: list = [None] * self.B
         total = np.zeros(self.B, dtype=np.int64)
         for k in range(n):
             bad = self.step()
             total += self.substeps
-            Q[k] = self.ns.flux()
-            power[k] = self.sim.power
+            if torch_rows:
+                Q.append(self.ns.flux())
+                power.append(self.sim.power)
+            else:
+                Q[k] = self.ns.flux()
+                power[k] = self.sim.power
             for b in np.nonzero(bad & (failed_at < 0))[0]:
                 failures[b] = self.failure(b)
                 failed_at[b] = k
@@ -267,6 +272,10 @@ class BatchPump:
             if bad.any():  # keep failed pumps finite until their owner resets them
                 self.reset(np.nonzero(bad)[0])
         self.substeps = total
+        if torch_rows:  # the steps not taken (all pumps failed: never read) as NaN
+            xp = self.sim.backend.xp
+            pad = [xp.full_like(Q[0], float("nan"))] * (n - len(Q))
+            Q, power = xp.stack(Q + pad), xp.stack(power + pad)
         return Q, power, failed_at, failures
 
     # -- snapshots -------------------------------------------------------------------------

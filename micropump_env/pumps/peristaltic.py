@@ -236,10 +236,13 @@ class BatchPeristalticPump(BatchPump):
     KIND = "PeristalticPump"
 
     def __init__(self, batch: int, config: PeristalticConfig | None = None,
-                 threads: int = DEFAULT_THREADS, **overrides) -> None:
+                 threads: int = DEFAULT_THREADS, backend: str = "numpy",
+                 device: str | None = None, dtype: str = "float64", **overrides) -> None:
         """``overrides``: fields of ``PeristalticConfig`` replacing those of ``config``;
         ``threads``: parts of the batch whose fluid steps run in parallel (the results do not
-        depend on it)."""
+        depend on it); ``backend``, ``device``, ``dtype``: where the batch's state lives
+        (``solvers.backend``: "numpy", or "torch" on a device, differentiable; torch steps
+        the quasi-steady scheme, case V)."""
         if isinstance(batch, bool) or int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
         self.B = int(batch)
@@ -277,6 +280,8 @@ class BatchPeristalticPump(BatchPump):
                                  threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
+        if backend != "numpy" or device is not None or dtype != "float64":
+            self.sim.use_backend(backend, device, dtype)
 
     def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
         """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), plus
@@ -301,8 +306,8 @@ class BatchPeristalticPump(BatchPump):
              else np.array(Y0, dtype=float).reshape(k, -1, 3))
         stations = np.repeat(self.stations[None], k, axis=0)
         stations[..., 1] = Y[..., 1]
-        self.sim.trap_k[idx] = (self.cfg.trap_k if trap_k is None
-                                else np.asarray(trap_k, dtype=float).reshape(k, 1))
+        self.sim.set_rows("trap_k", idx, self.cfg.trap_k if trap_k is None
+                          else np.asarray(trap_k, dtype=float).reshape(k, 1))
         self.sim.reset(idx, Y, stations)
 
     @property
@@ -365,6 +370,9 @@ class PeristalticPump(Pump):
 
     @drive_override.setter
     def drive_override(self, value) -> None:
+        if value is not None and not isinstance(value, np.ndarray) and hasattr(value, "reshape"):
+            self.batch.drive_override = value.reshape(1, -1)  # a tensor keeps its gradient
+            return
         self.batch.drive_override = (None if value is None
                                      else np.asarray(value, dtype=float).reshape(1, -1).copy())
 

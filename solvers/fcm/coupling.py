@@ -173,6 +173,7 @@ class BatchFCMSimulation:
         self.timings = StepTimings()
         self._wall_cache: tuple | None = None
         self.backend = get_backend("numpy")
+        self.views: list = []  # the FCMSimulation of a B = 1 batch (re-bound on torch)
         self._free = ~template.hold_mask
         self._consts = None
         self.check_configuration(at_setup=True)
@@ -206,6 +207,12 @@ class BatchFCMSimulation:
                         "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
                         "free": bk.asarray(self._free), "planes": planes}
         self._wall_cache = None
+        self._rebind()
+
+    def _rebind(self) -> None:
+        if self._consts is not None:
+            for view in self.views:
+                view.bind()
 
     def _copy_law(self, src, name: str) -> Callable | None:
         """A force law of the template (an (Np, 3) array, or a callable of one copy
@@ -240,13 +247,30 @@ class BatchFCMSimulation:
         stations ``stations`` (len(which), Np, 3); their flows restart from rest."""
         idx = np.asarray(which)
         self.ns.reset(idx)
-        self.Y[idx], self.stations[idx] = Y, stations
-        for arr in (self.F_restore, self.T_restore, self.V, self.Omega, self.E, self.S,
-                    self._V_prev, self.last_forces):
-            arr[idx] = 0.0
-        self.power[idx] = 0.0
+        if self._consts is not None:  # torch: a reset ends the episodes' graphs (all rows)
+            for name in self.STATE_ARRAYS:
+                setattr(self, name, getattr(self, name).detach())
+        self.set_rows("Y", idx, Y)
+        self.set_rows("stations", idx, stations)
+        for name in ("F_restore", "T_restore", "V", "Omega", "E", "S", "_V_prev",
+                     "last_forces", "power"):
+            self.set_rows(name, idx, 0.0)
         self._first[idx] = True
         self.check_configuration(at_setup=True, which=idx)
+
+    def set_rows(self, name: str, idx, value) -> None:
+        """Rows ``idx`` of the state array ``name`` (one of ``STATE_ARRAYS``) set to ``value``:
+        in place on numpy (the single pump's objects view the rows), out of place on torch
+        (the values before may be saved for a backward pass)."""
+        arr = getattr(self, name)
+        if self._consts is None:
+            arr[idx] = value
+            return
+        bk = self.backend
+        at = (bk.asarray(np.atleast_1d(np.asarray(idx))),)
+        value = bk.xp.broadcast_to(bk.asarray(value), (at[0].shape[0], *arr.shape[1:]))
+        setattr(self, name, arr.index_put(at, value))
+        self._rebind()
 
     def get_state(self, i: int) -> FCMState:
         """A snapshot (copies) of simulation ``i``; ``set_state`` continues from it
@@ -507,6 +531,7 @@ class BatchFCMSimulation:
         T.stresslet_fluid += t4 - t3
         T.other += t5 - t4
         T.steps += 1
+        self._rebind()
         return failed
 
     def _fluid_rows(self) -> list:
@@ -585,7 +610,7 @@ class FCMSimulation:
                                         stresslet_maxiter=stresslet_maxiter,
                                         velocity_floor=velocity_floor,
                                         thermal_drift=thermal_drift)
-        self._bind()
+        self.bind()
 
     @classmethod
     def view(cls, batch: BatchFCMSimulation, particles: Particles) -> FCMSimulation:
@@ -595,14 +620,25 @@ class FCMSimulation:
             raise ValueError(f"batch: a view needs a batch of one simulation, got B={batch.B}")
         self = cls.__new__(cls)
         self.ns, self.p, self.batch = flow_view(batch.ns), particles, batch
-        self._bind()
+        self.bind()
         return self
 
-    def _bind(self) -> None:
+    def bind(self) -> None:
+        """Point the particles at the batch's row: views on numpy (every step moves them in
+        place); on torch, whose steps replace the arrays, host copies made anew by the batch
+        after each step and reset (``BatchFCMSimulation.views``)."""
         b, p = self.batch, self.p
-        p.Y, p.stations = b.Y[0], b.stations[0]
-        p.F_restore, p.T_restore = b.F_restore[0], b.T_restore[0]
-        p.trap_k = b.trap_k[0]
+        if b.backend.name == "numpy":
+            p.Y, p.stations = b.Y[0], b.stations[0]
+            p.F_restore, p.T_restore = b.F_restore[0], b.T_restore[0]
+            p.trap_k = b.trap_k[0]
+        else:
+            p.Y, p.stations = to_numpy(b.Y[0]).copy(), to_numpy(b.stations[0]).copy()
+            p.F_restore, p.T_restore = (to_numpy(b.F_restore[0]).copy(),
+                                        to_numpy(b.T_restore[0]).copy())
+            p.trap_k = to_numpy(b.trap_k[0]).copy()
+        if self not in b.views:
+            b.views.append(self)
 
     def __getattr__(self, name: str):
         if name == "batch":

@@ -273,8 +273,9 @@ class BatchNavierStokes:
         if idx.dtype == bool:
             idx = np.nonzero(idx)[0]
         if self.backend.name != "numpy":  # out of place (module docstring of solvers.backend)
-            at = self.backend.asarray(idx)
-            self.u, self.p = self.u.index_fill(0, at, 0.0), self.p.index_fill(0, at, 0.0)
+            at = self.backend.asarray(idx)  # and ends the flows' graphs (all rows)
+            self.u = self.u.detach().index_fill(0, at, 0.0)
+            self.p = self.p.detach().index_fill(0, at, 0.0)
         for arr in ((self.u, self.p) if self.backend.name == "numpy" else ()) + (
                 self._u_prev, self._n_prev):
             arr[idx] = 0.0
@@ -602,7 +603,7 @@ class FlowView:
 
     def flux(self) -> float:
         """Q = (1/L1) int u1 dV (um^3/s)."""
-        return float(self.flows.flux()[0])
+        return float(to_numpy(self.flows.flux())[0])
 
 
 class NavierStokes(FlowView):
