@@ -51,6 +51,7 @@ nav:
       - Pumps and environments: pumps.md
       - Agents: agents.md
       - Reinforcement learning: rl.md
+      - Gradients and the torch backend: gradients.md
       - Thermal noise: thermal.md
       - Performance: performance.md
       - Reliability: reliability.md

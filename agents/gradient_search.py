@@ -144,12 +144,13 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
               "wall_s": wall, "config": {"env": env_id, "env_kwargs": env_kwargs, "K": K,
                                          "periods": periods, "preset": preset,
                                          "space": space, "seed": seed}}
-    write_atomic(os.path.join(out, "best.json"), json.dumps(result, indent=1).encode())
     base = exact(exact.baseline())
+    q0 = base["Q_over_a3omega"]
+    result["baseline_Q_over_a3omega"] = q0
+    write_atomic(os.path.join(out, "best.json"), json.dumps(result, indent=1).encode())
     confirmed = exact(np.asarray(best["x"]))  # on the numpy env, as CMA-ES reports its drive
     record_reported_drive(out, best["x"], confirmed, search={"env": env_id, "K": K,
                                                               "space": space})
-    q0 = base["Q_over_a3omega"]
     return {"best_over_baseline": confirmed["Q_over_a3omega"] / q0 if q0 else None,
             "best_Q_over_a3omega": confirmed["Q_over_a3omega"], "baseline_Q_over_a3omega": q0,
             "best_mean_power_over_baseline": confirmed["mean_power"] / base["mean_power"],

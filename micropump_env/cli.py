@@ -34,6 +34,8 @@ PARAMETER_FLAGS = {
     "env_kwargs": "--env-kwargs",
     "episodes": "--episodes",
     "hyperparams": "--hyperparams",
+    "initial": "--initial",
+    "intervals": "--intervals",
     "n_envs": "--n-envs",
     "num_env_runners": "--env-runners",
     "out": "--out",
@@ -334,6 +336,23 @@ def _cmd_optimize_gradient(args: argparse.Namespace) -> int:
               f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
               f"{out['baseline_Q_over_a3omega']:.4f}), {out['evaluations']} evaluations "
               f"(episode + gradient), {out['wall_s']:.0f} s\nparameters: {out['best_params']}")
+    return 0
+
+
+def _cmd_optimize_open_loop(args: argparse.Namespace) -> int:
+    from agents.open_loop import optimize_open_loop
+
+    out = optimize_open_loop(args.out, env_id=args.env, env_kwargs=args.env_kwargs,
+                             intervals=args.intervals, budget=args.budget, seed=args.seed,
+                             initial=args.initial, device=args.device,
+                             progress=not args.json and sys.stderr.isatty())
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"open-loop actions: return {out['return']:.4f} = {out['over_baseline']:.3g} x "
+              f"the paper's wave ({out['baseline_return']:.4f}), {out['evaluations']} "
+              f"evaluations, {out['wall_s']:.0f} s\nactions: {args.out}/actions.json, "
+              f"figure: {out['figure']}")
     return 0
 
 
@@ -731,6 +750,25 @@ def _add_optimize(sub) -> None:
     og.add_argument("--json", action="store_true",
                     help="print the result as a JSON object (default: a readable summary)")
     og.set_defaults(func=_cmd_optimize_gradient)
+    ol = ops_.add_parser("open-loop", help="a free action per particle per control interval "
+                         "of one episode, by L-BFGS-B with the exact gradient (torch backend)")
+    ol.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    ol.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+                    help='environment arguments; the torch backend steps case V: '
+                         '\'{"case": "V"}\'')
+    ol.add_argument("--intervals", type=int, default=64,
+                    help="control intervals of the episode (default 64, the horizon)")
+    ol.add_argument("--budget", type=int, default=20,
+                    help="evaluations, each an episode and its gradient (default 20)")
+    ol.add_argument("--initial", default="wave", choices=["wave", "zero"],
+                    help="initial actions: the paper's wave or zero (default wave)")
+    ol.add_argument("--seed", type=int, default=0, help="reset seed of the episode (default 0)")
+    ol.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    ol.add_argument("--out", default="open_loop_run", help="output folder (default "
+                    "./open_loop_run)")
+    ol.add_argument("--json", action="store_true",
+                    help="print the result as a JSON object (default: a readable summary)")
+    ol.set_defaults(func=_cmd_optimize_open_loop)
 
 
 def _add_sweep(sub) -> None:

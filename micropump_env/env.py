@@ -197,6 +197,12 @@ class PumpControl:
                 "failures": failures, "substeps": self.pump.substeps.copy()}
 
 
+def host_arrays(out: dict) -> dict:
+    """A ``PumpControl.step`` result with its backend arrays (torch tensors, on any device)
+    as numpy arrays: what the Gymnasium envs return."""
+    return {k: (to_numpy(v) if hasattr(v, "detach") else v) for k, v in out.items()}
+
+
 @control_attributes
 class PumpEnv(gym.Env):
     """A Gymnasium env over one pump: ``PumpControl`` with B = 1 over the single pump's
@@ -270,7 +276,7 @@ class PumpEnv(gym.Env):
     def step(self, action):
         act, was = check_actions(action, self.action_space.shape)
         self.clipped_actions += int(was)
-        out = self.control.step(act[None])
+        out = host_arrays(self.control.step(act[None]))
         info = {"reason": ""}
         terminated = bool(out["terminated"][0])
         if terminated:
@@ -339,4 +345,5 @@ class PumpEnv(gym.Env):
         return render_pump(self.pump)
 
 
-__all__ = ["CONTROL_INTERVALS_PER_PERIOD", "FAILURES", "START_JITTER", "PumpControl", "PumpEnv"]
+__all__ = ["CONTROL_INTERVALS_PER_PERIOD", "FAILURES", "START_JITTER", "PumpControl", "PumpEnv",
+           "host_arrays"]

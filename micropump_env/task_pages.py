@@ -983,7 +983,9 @@ def render_page(facts: TaskFacts, base: TaskFacts, references: dict | None = Non
         _vector_section(facts),
         _references_section(facts.env_id, references),
         "## Version history", "",
-        "- v0: first release.", "",
+        "- v0: first release.", *(["- v0, later: the `backend`, `device` and `dtype` arguments "
+                                   "(the torch backend); the dynamics of the default are "
+                                   "unchanged."] if facts.peristaltic else []), "",
     ]
     return "\n".join(parts).rstrip("\n") + "\n"
 

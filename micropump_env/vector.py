@@ -21,10 +21,11 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from solvers.backend import to_numpy
 from solvers.sem import DEFAULT_THREADS
 
 from .control import control_attributes
-from .env import START_JITTER, PumpControl
+from .env import START_JITTER, PumpControl, host_arrays
 from .gear import GearControl
 from .peristaltic import PeristalticControl
 from .pumps import BatchGearPump, BatchPeristalticPump, GearConfig, PeristalticConfig
@@ -116,7 +117,7 @@ class PumpVectorEnv(VectorEnv):
         self._reset_envs(np.nonzero(mask)[0], half)
         info = self._empty_info()
         info["t"] = self.pump.t.copy()
-        info["positions"] = self.pump.sim.Y.copy()
+        info["positions"] = np.array(to_numpy(self.pump.sim.Y))
         masks = {k: np.zeros(B, dtype=bool) for k in INFO_KEYS}
         masks["t"] = masks["positions"] = mask.copy()
         return self.control.observe(), self._with_masks(info, masks)
@@ -129,7 +130,7 @@ class PumpVectorEnv(VectorEnv):
         restarting = self._needs_reset.copy() if mode == AutoresetMode.NEXT_STEP else \
             np.zeros(B, dtype=bool)
         control.clipped += was_clipped & ~restarting
-        out = control.step(act)
+        out = host_arrays(control.step(act))
         terminated = out["terminated"] & ~restarting
         control.last_Q[restarting] = 0.0
         reward = np.where(restarting, 0.0, out["reward"])
@@ -142,7 +143,7 @@ class PumpVectorEnv(VectorEnv):
         info = self._empty_info()
         info.update({"t": self.pump.t.copy(), "Q": out["Q"], "power": out["power"],
                      "flux_term": out["flux_term"], "power_term": out["power_term"],
-                     "positions": self.pump.sim.Y.copy(),
+                     "positions": np.array(to_numpy(self.pump.sim.Y)),
                      "clipped_actions": control.clipped.copy(), "substeps": out["substeps"]})
         for b in np.nonzero(terminated)[0]:
             exc = out["failures"][b]

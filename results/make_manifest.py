@@ -33,6 +33,7 @@ FIELDS = ("name", "path", "kind", "env_id", "variant", "algo", "backend", "recip
           "old_path")
 # results/ subfolder: (kind, what it holds)
 KINDS = {"rl": ("rl", "folder"), "cmaes": ("cmaes", "folder"),
+         "gradient": ("gradient", "folder"),
          "reproduce": ("reproduce", "folder"), "benchmarks": ("benchmark", "file"),
          "studies": ("study", "file")}
 # not indexed: the leaderboard's trainings in progress (results/train_leaderboard.sh) and its
@@ -475,6 +476,24 @@ def cmaes_entry(folder: Path) -> dict:
                   command_source=d.get("command_source"), note=d.get("note"), old_path=d["old"])
 
 
+def gradient_entry(folder: Path) -> dict:
+    """A gradient drive search (agents/gradient_search.py): its best.json records the rest."""
+    best = _load(folder / "best.json")
+    cfg = best["config"]
+    kw = shlex.quote(json.dumps(cfg["env_kwargs"]))
+    command = (f"micropump optimize gradient --env {cfg['env']} --env-kwargs {kw} "
+               f"--K {cfg['K']} --budget {best['evaluations']} --out {_rel(folder)}")
+    score = best["reported_evaluation"]["Q_over_a3omega"] / best["baseline_Q_over_a3omega"]
+    return _entry(name=folder.name, path=_rel(folder), kind="gradient", env_id=cfg["env"],
+                  variant=variant_of(cfg["env"], cfg["env_kwargs"]), algo="gradient",
+                  backend="torch", recipe={"id": folder.name.split("_")[0],
+                                           "space": cfg["space"], "K": cfg["K"],
+                                           "method": best["method"]},
+                  steps=best["evaluations"], score=round(score, 3),
+                  score_source="best.json (reported_evaluation over baseline_Q_over_a3omega)",
+                  command=command, command_source="docs/gradients.md")
+
+
 def reproduce_entry(folder: Path) -> dict:
     d = REPRODUCE[folder.name]
     return _entry(name=folder.name, path=_rel(folder), kind="reproduce",
@@ -502,7 +521,7 @@ def build(results: Path = HERE) -> list[dict]:
             continue
         for p in sorted(base.iterdir()):
             if what == "folder" and p.is_dir():
-                out.append({"rl": rl_entry, "cmaes": cmaes_entry,
+                out.append({"rl": rl_entry, "cmaes": cmaes_entry, "gradient": gradient_entry,
                             "reproduce": reproduce_entry}[kind](p))
             elif what == "file" and p.suffix == ".json":
                 out.append(file_entry(p, kind))

@@ -182,3 +182,24 @@ def test_optimize_gradient_cli_writes_a_best_json_that_evaluate_reads(tmp_path):
 
     drive, x = load_drive(str(out / "best.json"), "PeristalticPump-v0")
     assert len(x) == drive.dim
+
+
+def test_gradient_in_the_trap_stiffness_matches_finite_differences():
+    """A physical parameter: d(sum of Q over 12 steps)/d(trap stiffness), the stiffness a
+    tensor in the torch state, against a central difference of the numpy backend."""
+
+    def volume(k, backend):
+        pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), backend=backend)
+        if backend == "torch":
+            pump.sim.trap_k = k.reshape(1, 1).expand(1, pump.sim.n)
+        else:
+            pump.sim.trap_k[:] = k
+        return sum(pump.sim.step() is not None and pump.sim.ns.flux().sum()
+                   for _ in range(STEPS))
+
+    k0 = float(BatchPeristalticPump(1, PeristalticConfig(case="V")).sim.trap_k[0, 0])
+    kt = torch.tensor(k0, requires_grad=True)
+    volume(kt, "torch").backward()
+    h = 1e-4 * k0
+    fd = (volume(k0 + h, "numpy") - volume(k0 - h, "numpy")) / (2 * h)
+    assert kt.grad.item() == pytest.approx(fd, rel=1e-6)

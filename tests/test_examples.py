@@ -59,3 +59,20 @@ def test_vector_env_options_through_gymnasium():
     np.testing.assert_allclose(native.step(a)[0], sync.step(a)[0], rtol=0, atol=1e-6)
     native.close()
     sync.close()
+
+
+def test_search_convergence_figure_from_two_logs(tmp_path, monkeypatch):
+    cm, gr = tmp_path / "cmaes", tmp_path / "grad"
+    cm.mkdir()
+    gr.mkdir()
+    (cm / "log.json").write_text(json.dumps([{"score": 0.3}, {"score": 0.9}, {"score": 0.5}]))
+    (gr / "log.json").write_text(json.dumps([{"Q_over_a3omega": 0.8},
+                                             {"Q_over_a3omega": float("nan")},
+                                             {"Q_over_a3omega": 1.2}]))
+    out = tmp_path / "fig.png"
+    monkeypatch.setattr(sys, "argv", ["search_convergence.py", str(cm), str(gr), "--out",
+                                      str(out)])
+    runpy.run_path(os.path.join(ROOT, "examples", "search_convergence.py"), run_name="__main__")
+    assert out.stat().st_size > 10_000
+    mod = runpy.run_path(os.path.join(ROOT, "examples", "search_convergence.py"))
+    assert list(mod["best_so_far"](str(gr))[1]) == [0.8, 0.8, 1.2]

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, array_namespace, get_backend, on_backend, to_numpy
+from ..backend import Backend, get_backend, namespace, on_backend, to_numpy
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
@@ -366,8 +366,8 @@ class BatchFCMSimulation:
                                                  self.period[per])
             return Y
         c = self._consts  # torch: out of place, the positions before may be saved
-        L = array_namespace(Y).where(c["period"] > 0, c["period"], 1.0)
-        return array_namespace(Y).where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
+        L = namespace(Y).where(c["period"] > 0, c["period"], 1.0)
+        return namespace(Y).where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
 
     # -- forces ----------------------------------------------------------------------------
     def monopole_forces(self, t: np.ndarray) -> np.ndarray:
@@ -405,7 +405,7 @@ class BatchFCMSimulation:
         A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), a)
         n2, nz = A.shape[0], Bc.shape[1]
         if self._consts is not None:
-            xp = array_namespace(A)
+            xp = namespace(A)
             return (xp.permute_dims(A.reshape(n2, 4, B, n), (2, 0, 1, 3)).reshape(B, n2, 4 * n),
                     xp.permute_dims(Bc.reshape(4, B, n, nz), (1, 0, 2, 3)).reshape(
                         B, 4 * n, nz))
@@ -418,7 +418,7 @@ class BatchFCMSimulation:
     def _spread(self, A: np.ndarray, Bl: np.ndarray, F: np.ndarray, G: np.ndarray | None
                 ) -> np.ndarray:
         n = self.n
-        xp = array_namespace(F)
+        xp = namespace(F)
         Ft = xp.permute_dims(F, (0, 2, 1))
         if G is None:
             A1, B1 = A[:, :, :n], Bl[:, :n, :]
@@ -431,7 +431,7 @@ class BatchFCMSimulation:
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         B, n = u.shape[0], self.n
         n2, nz = u.shape[-2:]
-        xp = array_namespace(u)
+        xp = namespace(u)
         M = (xp.permute_dims(A, (0, 2, 1))
              @ xp.permute_dims(u, (0, 2, 1, 3)).reshape(B, n2, 3 * nz))
         M = M.reshape(B, 4, n, 3, nz)
@@ -462,7 +462,7 @@ class BatchFCMSimulation:
         A, Bl = self._envelopes()
         G = self._dipoles(torque)
         free = self._free if self._consts is None else self._consts["free"]
-        xp = array_namespace(F)
+        xp = namespace(F)
         drift = self.brownian and self.thermal_drift
         if drift:  # the RFD force pair (module docstring)
             W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs]) * free

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import array_namespace, is_numpy_array
+from ..backend import is_numpy_array, namespace
 from ..sem.operators import Operators
 from .kernels import envelope_factors_unique, gaussian_1d
 
@@ -219,7 +219,9 @@ class FCM:
 
 def torque_dipole(T: np.ndarray) -> np.ndarray:
     """G^A_ij = (1/2) eps_ijk T_k for torques T (..., 3): (..., 3, 3)."""
-    xp = array_namespace(T)
+    if is_numpy_array(T):
+        return 0.5 * np.einsum("ijk,...k->...ij", EPS, T)
+    xp = namespace(T)
     T0, T1, T2 = T[..., 0], T[..., 1], T[..., 2]
     z = xp.zeros_like(T0)
     return 0.5 * xp.stack([xp.stack([z, T2, -T1], axis=-1), xp.stack([-T2, z, T0], axis=-1),

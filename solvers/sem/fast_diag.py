@@ -32,7 +32,7 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..backend import array_namespace
+from ..backend import namespace
 from .operators import Operators, kron3_apply
 
 __all__ = ["BoxHelmholtz", "BoxPressure", "CACHE_SIZE", "ExtrudedHelmholtz", "ExtrudedPressure",
@@ -122,7 +122,7 @@ class HelmholtzSolver:
         u = self._solve(f.reshape(-1, *self.ops.shape_u))
         if self.has_null:
             B = self.ops.B
-            u = u - (array_namespace(u).sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]
+            u = u - (namespace(u).sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]
         return u.reshape(*lead, *self.ops.shape_u)
 
     def _solve(self, F: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, array_namespace, get_backend, on_backend, to_numpy
+from ..backend import Backend, get_backend, namespace, on_backend, to_numpy
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .memory import check_memory
@@ -343,7 +343,7 @@ class BatchNavierStokes:
         act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
         idx = np.nonzero(act)[0]
         self.failures = [None] * B
-        xp = array_namespace(self.u)
+        xp = namespace(self.u)
         F = self._F0 if load is None else self._F0 + load
         if F.shape != self.u.shape:
             F = xp.broadcast_to(F, self.u.shape)
@@ -506,7 +506,7 @@ class BatchNavierStokes:
         self.nstep += act
         if self.scheme == "quasi_steady":
             self.t += np.where(act, self.dt, 0.0)
-        xp = array_namespace(self.u)
+        xp = namespace(self.u)
         blown = act & ~to_numpy(xp.all(xp.isfinite(self.u), axis=(1, 2, 3))
                                 & xp.all(xp.isfinite(self.p), axis=(1, 2)))
         self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
@@ -520,7 +520,7 @@ class BatchNavierStokes:
     def flux(self) -> np.ndarray:
         """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
         if self.backend.name != "numpy":
-            return array_namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
+            return namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
                 / self.ops.mesh.L1
         return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
 

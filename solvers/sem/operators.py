@@ -23,7 +23,7 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-from ..backend import array_namespace, is_numpy_array
+from ..backend import is_numpy_array, namespace
 from .kernels import convective_load, gather_rows, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
@@ -172,8 +172,11 @@ def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -
     m, nx, ny, nz = F.shape
     a, b, c = Ax.shape[1], Ay.shape[1], Az.shape[1]
     G = (F.reshape(-1, nz) @ Az).reshape(m, nx, ny, c)
-    if not is_numpy_array(F):  # torch: the x2 factor as one broadcast product
-        return (Ax.T @ (Ay.T @ G).reshape(m, nx, -1)).reshape(m, a, b, c)
+    if not is_numpy_array(F):  # torch: each factor as one large product (measured 6x faster
+        # at B = 64 than broadcast products, which torch runs as m nx small ones)
+        H = (G.transpose(2, 3).reshape(-1, ny) @ Ay).reshape(m, nx, c, b).transpose(2, 3)
+        out = Ax.T @ H.permute(1, 0, 2, 3).reshape(nx, -1)  # (a, m b c)
+        return out.reshape(a, m, b, c).permute(1, 0, 2, 3)
     H = np.empty((m, nx, b, c))
     AyT = Ay.T
     for f in range(m):
@@ -307,7 +310,7 @@ class Operators:
         if self.tensor is not None:
             (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
             q = self.to_kron(p).reshape(-1, *self._pk)
-            g = array_namespace(q).stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
+            g = namespace(q).stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
                           kron3_apply(q, Jx, Jy, Dz)], axis=1)
             return g.reshape(*lead, 3, *self.shape_u)
         o2, oz = self.o2, self.oz

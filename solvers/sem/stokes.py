@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.linalg import blas
 
-from ..backend import array_namespace, device, is_numpy_array
+from ..backend import device, is_numpy_array, namespace
 from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
 from .memory import MeshTooLargeError, check_memory
 from .operators import Operators
@@ -258,7 +258,7 @@ class StokesSolver:
         elif self.method != "direct":
             raise ValueError(f"method={self.method!r}: the torch backend solves with "
                              "method='direct' only")
-        xp = array_namespace(F)
+        xp = namespace(F)
         batched = F.ndim == 4
         if tuple(F.shape[-3:]) != (3, *ops.shape_u) or F.ndim not in (3, 4):
             raise ValueError(f"F: shape {tuple(F.shape)}, expected (3, {ops.shape_u[0]}, "
@@ -282,7 +282,7 @@ class StokesSolver:
 
     def _solve_direct(self, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ops, m = self.ops, F.shape[0]
-        xp = array_namespace(F)
+        xp = namespace(F)
         if m == 0:
             return xp.zeros_like(F), xp.zeros((0, *ops.shape_p), dtype=F.dtype,
                                                device=device(F))

@@ -1,0 +1,154 @@
+"""Open-loop optimal control: a free action per particle per control interval (n x T
+parameters, each in [-1, 1]: the env's action box), chosen by L-BFGS-B to maximize the env
+return of one episode from ``reset(seed)``, with the exact gradient through the simulator
+(the torch backend, ``solvers.backend``). The result is the best open-loop forcing of that
+episode, the upper bound of what any policy can reach on it without feedback; it is compared
+with the paper's drive and with closed-loop RL on the same episode.
+
+Writes ``actions.json`` (the T x n actions, the return, the paper's drive's return),
+``log.json`` (per evaluation the return, |gradient| and wall seconds) and ``actions.png``
+(the forcing of each particle against time, beside the paper's wave).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+
+from solvers.io import save_figure_atomic, write_atomic
+
+from .baselines import SinusoidalWave, rollout
+from .cmaes import check_new_run
+
+__all__ = ["optimize_open_loop"]
+
+
+def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
+                       env_kwargs: dict | None = None, intervals: int = 64, budget: int = 20,
+                       seed: int = 0, initial: str = "wave", device: str = "cpu",
+                       progress: bool = True) -> dict:
+    """L-BFGS-B over the ``intervals`` x n actions of one episode (reset with ``seed``), from
+    the paper's wave (``initial="wave"``) or zero, at most ``budget`` evaluations (episode +
+    gradient). Returns the summary (``return``, ``over_baseline``, evaluations, wall time)."""
+    import gymnasium as gym
+    import torch
+    from scipy.optimize import minimize
+
+    import micropump_env  # noqa: F401
+
+    if isinstance(budget, bool) or int(budget) != budget or budget < 2:
+        raise ValueError(f"budget={budget!r}: must be an integer >= 2 (evaluations)")
+    if isinstance(intervals, bool) or int(intervals) != intervals or intervals < 1:
+        raise ValueError(f"intervals={intervals!r}: must be an integer >= 1 (control "
+                         "intervals)")
+    if initial not in ("wave", "zero"):
+        raise ValueError(f"initial={initial!r}: must be 'wave' or 'zero'")
+    check_new_run(out)
+    env_kwargs = dict(env_kwargs or {})
+    numpy_env = gym.make(env_id, max_episode_steps=None, **env_kwargs)
+    wave = rollout(numpy_env, SinusoidalWave(numpy_env), intervals, seed=seed)["return"]
+    policy = SinusoidalWave(numpy_env)
+    wave_actions = np.stack([policy(None) for _ in range(intervals)]).astype(float)
+    env = gym.make(env_id, backend="torch", device=device, **env_kwargs).unwrapped
+    n = env.action_space.shape[0]
+    x0 = wave_actions.ravel() if initial == "wave" else np.zeros(intervals * n)
+    os.makedirs(out, exist_ok=True)
+    log: list[dict] = []
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(budget), desc="open-loop evaluations")
+
+    def fun(x):
+        if len(log) >= budget:
+            raise _BudgetSpentError
+        env.reset(seed=seed)
+        A = torch.tensor(x.reshape(intervals, 1, n), requires_grad=True)
+        ret = A.new_zeros(())
+        ok = True
+        for k in range(intervals):
+            step = env.control.step(A[k])
+            if step["terminated"][0]:
+                ok = False
+                break
+            ret = ret + step["reward"][0]
+        if not ok:
+            value, grad = float("nan"), np.zeros_like(x)
+        else:
+            ret.backward()
+            value, grad = float(ret.detach()), A.grad.numpy().ravel().copy()
+        log.append({"return": value, "grad_norm": float(np.linalg.norm(grad)),
+                    "wall_s": time.perf_counter() - t0, "x": [float(v) for v in x]})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(ret=f"{value:.4f}")
+        return (1e3, grad) if not np.isfinite(value) else (-value, -grad)
+
+    try:
+        res = minimize(fun, x0, jac=True, method="L-BFGS-B",
+                       bounds=[(-1.0, 1.0)] * x0.size,
+                       options={"maxfun": int(budget), "maxiter": int(budget)})
+        message = str(res.message)
+    except _BudgetSpentError:
+        message = "budget spent"
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    good = [r for r in log if np.isfinite(r["return"])]
+    if not good:
+        raise RuntimeError("open-loop control: no evaluation succeeded")
+    best = max(good, key=lambda r: r["return"])
+    actions = np.asarray(best["x"]).reshape(intervals, n)
+    # confirmed on the numpy env: the same episode played with the best actions
+    numpy_env.reset(seed=seed)
+    confirmed = sum(numpy_env.step(a.astype(np.float32))[1] for a in actions)
+    numpy_env.close()
+    summary = {"return": float(confirmed), "return_torch": best["return"],
+               "baseline_return": float(wave), "over_baseline": float(confirmed / wave),
+               "evaluations": len(log), "wall_s": wall, "intervals": int(intervals),
+               "parameters": int(actions.size), "seed": int(seed), "initial": initial,
+               "env": env_id, "env_kwargs": env_kwargs, "message": message}
+    write_atomic(os.path.join(out, "log.json"),
+                 json.dumps([{k: v for k, v in r.items() if k != "x"} for r in log],
+                            indent=1).encode())
+    write_atomic(os.path.join(out, "actions.json"),
+                 json.dumps({**summary, "actions": actions.tolist()}, indent=1).encode())
+    summary["figure"] = _figure(os.path.join(out, "actions.png"), actions, wave_actions,
+                                env.control_interval / env.period, summary)
+    return summary
+
+
+def _figure(path: str, actions: np.ndarray, wave: np.ndarray, dt_over_T: float,
+            summary: dict) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T, n = actions.shape
+    t = (np.arange(T) + 0.5) * dt_over_T
+    fig, axes = plt.subplots(n, 1, figsize=(7.0, 1.1 * n + 0.8), sharex=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        ax.step(t, actions[:, i], where="mid", label="optimal open loop")
+        ax.plot(t, wave[:, i], ":", color="gray", label="the paper's wave")
+        ax.set_ylim(-1.1, 1.1)
+        ax.set_ylabel(f"F2,{i + 1}", fontsize=8)
+        ax.tick_params(labelsize=7)
+    np.atleast_1d(axes)[0].legend(fontsize=7, ncol=2, loc="upper right")
+    np.atleast_1d(axes)[-1].set_xlabel("t / T")
+    fig.suptitle(f"return {summary['return']:.3f} = {summary['over_baseline']:.2f} x the "
+                 f"paper's wave ({summary['evaluations']} evaluations)", fontsize=9)
+    fig.tight_layout()
+    save_figure_atomic(fig, path, dpi=130)
+    plt.close(fig)
+    return path
+
+
+class _BudgetSpentError(Exception):
+    """The evaluation budget is spent (ends the L-BFGS-B run)."""
