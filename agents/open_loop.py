@@ -31,8 +31,10 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
                        seed: int = 0, initial: str = "wave", device: str = "cpu",
                        progress: bool = True) -> dict:
     """L-BFGS-B over the ``intervals`` x n actions of one episode (reset with ``seed``), from
-    the paper's wave (``initial="wave"``) or zero, at most ``budget`` evaluations (episode +
-    gradient). Returns the summary (``return``, ``over_baseline``, evaluations, wall time)."""
+    the paper's wave (``initial="wave"``), zero, or the actions of the open-loop drive of a
+    ``best.json`` of ``optimize cmaes/gradient`` (``initial`` its path), at most ``budget``
+    evaluations (episode + gradient). Returns the summary (``return``, ``over_baseline``,
+    ``initial_return``, evaluations, wall time)."""
     import gymnasium as gym
     import torch
     from scipy.optimize import minimize
@@ -44,8 +46,8 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     if isinstance(intervals, bool) or int(intervals) != intervals or intervals < 1:
         raise ValueError(f"intervals={intervals!r}: must be an integer >= 1 (control "
                          "intervals)")
-    if initial not in ("wave", "zero"):
-        raise ValueError(f"initial={initial!r}: must be 'wave' or 'zero'")
+    if initial not in ("wave", "zero") and not str(initial).endswith(".json"):
+        raise ValueError(f"initial={initial!r}: must be 'wave', 'zero' or a best.json")
     check_new_run(out)
     env_kwargs = dict(env_kwargs or {})
     numpy_env = gym.make(env_id, max_episode_steps=None, **env_kwargs)
@@ -54,7 +56,17 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     wave_actions = np.stack([policy(None) for _ in range(intervals)]).astype(float)
     env = gym.make(env_id, backend="torch", device=device, **env_kwargs).unwrapped
     n = env.action_space.shape[0]
-    x0 = wave_actions.ravel() if initial == "wave" else np.zeros(intervals * n)
+    if initial == "wave":
+        x0 = wave_actions.ravel()
+    elif initial == "zero":
+        x0 = np.zeros(intervals * n)
+    else:  # a searched drive, played at each interval's mid-phase as OpenLoopPolicy does
+        from .cmaes import load_drive
+        from .waveforms import OpenLoopPolicy
+
+        drive, x = load_drive(initial, env_id, env_kwargs, option="initial")
+        play = OpenLoopPolicy(numpy_env, drive, x)
+        x0 = np.stack([play() for _ in range(intervals)]).astype(float).ravel()
     os.makedirs(out, exist_ok=True)
     log: list[dict] = []
     t0 = time.perf_counter()
@@ -110,9 +122,10 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     confirmed = sum(numpy_env.step(a.astype(np.float32))[1] for a in actions)
     numpy_env.close()
     summary = {"return": float(confirmed), "return_torch": best["return"],
+               "initial_return": log[0]["return"],
                "baseline_return": float(wave), "over_baseline": float(confirmed / wave),
                "evaluations": len(log), "wall_s": wall, "intervals": int(intervals),
-               "parameters": int(actions.size), "seed": int(seed), "initial": initial,
+               "parameters": int(actions.size), "seed": int(seed), "initial": str(initial),
                "env": env_id, "env_kwargs": env_kwargs, "message": message}
     write_atomic(os.path.join(out, "log.json"),
                  json.dumps([{k: v for k, v in r.items() if k != "x"} for r in log],
@@ -135,7 +148,7 @@ def _figure(path: str, actions: np.ndarray, wave: np.ndarray, dt_over_T: float,
     t = (np.arange(T) + 0.5) * dt_over_T
     fig, axes = plt.subplots(n, 1, figsize=(7.0, 1.1 * n + 0.8), sharex=True)
     for i, ax in enumerate(np.atleast_1d(axes)):
-        ax.step(t, actions[:, i], where="mid", label="optimal open loop")
+        ax.step(t, actions[:, i], where="mid", label="open loop (L-BFGS-B)")
         ax.plot(t, wave[:, i], ":", color="gray", label="the paper's wave")
         ax.set_ylim(-1.1, 1.1)
         ax.set_ylabel(f"F2,{i + 1}", fontsize=8)

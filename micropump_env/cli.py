@@ -760,8 +760,9 @@ def _add_optimize(sub) -> None:
                     help="control intervals of the episode (default 64, the horizon)")
     ol.add_argument("--budget", type=int, default=20,
                     help="evaluations, each an episode and its gradient (default 20)")
-    ol.add_argument("--initial", default="wave", choices=["wave", "zero"],
-                    help="initial actions: the paper's wave or zero (default wave)")
+    ol.add_argument("--initial", default="wave", metavar="wave|zero|BEST.json",
+                    help="initial actions: the paper's wave, zero, or the drive of a best.json "
+                         "of optimize cmaes/gradient (default wave)")
     ol.add_argument("--seed", type=int, default=0, help="reset seed of the episode (default 0)")
     ol.add_argument("--device", default="cpu", help="torch device (default cpu)")
     ol.add_argument("--out", default="open_loop_run", help="output folder (default "

@@ -33,7 +33,7 @@ FIELDS = ("name", "path", "kind", "env_id", "variant", "algo", "backend", "recip
           "old_path")
 # results/ subfolder: (kind, what it holds)
 KINDS = {"rl": ("rl", "folder"), "cmaes": ("cmaes", "folder"),
-         "gradient": ("gradient", "folder"),
+         "gradient": ("gradient", "folder"), "open_loop": ("open_loop", "folder"),
          "reproduce": ("reproduce", "folder"), "benchmarks": ("benchmark", "file"),
          "studies": ("study", "file")}
 # not indexed: the leaderboard's trainings in progress (results/train_leaderboard.sh) and its
@@ -494,6 +494,24 @@ def gradient_entry(folder: Path) -> dict:
                   command=command, command_source="docs/gradients.md")
 
 
+def open_loop_entry(folder: Path) -> dict:
+    """Open-loop control (agents/open_loop.py): its actions.json records the rest."""
+    res = _load(folder / "actions.json")
+    kw = shlex.quote(json.dumps(res["env_kwargs"]))
+    initial = "" if res["initial"] == "wave" else f" --initial {res['initial']}"
+    command = (f"micropump optimize open-loop --env {res['env']} --env-kwargs {kw} "
+               f"--intervals {res['intervals']} --budget {res['evaluations']}{initial} "
+               f"--out {_rel(folder)}")
+    return _entry(name=folder.name, path=_rel(folder), kind="open_loop", env_id=res["env"],
+                  variant=variant_of(res["env"], res["env_kwargs"]), algo="open-loop",
+                  backend="torch", recipe={"id": folder.name.split("_")[0],
+                                           "initial": res["initial"], "method": "L-BFGS-B"},
+                  seeds=[res["seed"]], steps=res["evaluations"],
+                  score=round(res["over_baseline"], 3),
+                  score_source="actions.json (episode return over the paper's wave's)",
+                  command=command, command_source="docs/gradients.md")
+
+
 def reproduce_entry(folder: Path) -> dict:
     d = REPRODUCE[folder.name]
     return _entry(name=folder.name, path=_rel(folder), kind="reproduce",
@@ -520,9 +538,11 @@ def build(results: Path = HERE) -> list[dict]:
         if not base.is_dir():
             continue
         for p in sorted(base.iterdir()):
+            if kind == "open_loop" and not (p / "actions.json").exists():
+                continue  # a run in progress: it writes actions.json when it finishes
             if what == "folder" and p.is_dir():
                 out.append({"rl": rl_entry, "cmaes": cmaes_entry, "gradient": gradient_entry,
-                            "reproduce": reproduce_entry}[kind](p))
+                            "open_loop": open_loop_entry, "reproduce": reproduce_entry}[kind](p))
             elif what == "file" and p.suffix == ".json":
                 out.append(file_entry(p, kind))
     return out

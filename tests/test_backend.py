@@ -203,3 +203,21 @@ def test_gradient_in_the_trap_stiffness_matches_finite_differences():
     h = 1e-4 * k0
     fd = (volume(k0 + h, "numpy") - volume(k0 - h, "numpy")) / (2 * h)
     assert kt.grad.item() == pytest.approx(fd, rel=1e-6)
+
+
+def test_open_loop_cli_optimizes_free_actions(tmp_path):
+    import json
+
+    from micropump_env.cli import main
+
+    out = tmp_path / "ol"
+    assert main(["optimize", "open-loop", "--env-kwargs", '{"case": "V"}', "--intervals", "3",
+                 "--budget", "2", "--out", str(out), "--json"]) == 0
+    res = json.loads((out / "actions.json").read_text())
+    assert np.asarray(res["actions"]).shape == (3, 6)
+    assert np.all(np.abs(res["actions"]) <= 1.0)
+    # the best evaluation is at least the first (float32 actions on the numpy env: 1e-6)
+    assert res["return"] >= res["initial_return"] - 1e-6 * abs(res["initial_return"])
+    assert (out / "actions.png").stat().st_size > 10_000
+    assert main(["optimize", "open-loop", "--initial", "sideways", "--out",
+                 str(tmp_path / "bad")]) == 2
