@@ -52,7 +52,8 @@ def test_entries_have_the_fields_and_unique_names(manifest, mm):
         command = (e["command"] or "").replace("docs/figures/", "").replace("docs/figures", "")
         assert "docs/" not in command, e["name"]
     assert len({e["name"] for e in manifest}) == len(manifest)
-    assert len({e["old_path"] for e in manifest}) == len(manifest)
+    moved = [e["old_path"] for e in manifest if e["old_path"] is not None]  # from docs/
+    assert len(set(moved)) == len(moved)
 
 
 def test_every_run_folder_and_result_file_is_in_the_manifest(manifest, mm):
@@ -62,7 +63,9 @@ def test_every_run_folder_and_result_file_is_in_the_manifest(manifest, mm):
         if not sub.is_dir() or sub.name in mm.SKIP or sub.name == "__pycache__":
             continue
         assert sub.name in mm.KINDS, f"results/{sub.name}/: not a folder of the manifest"
-        found |= {p.relative_to(ROOT).as_posix() for p in sub.iterdir()}
+        # an empty folder is a run that has written nothing yet (it indexes when it finishes)
+        found |= {p.relative_to(ROOT).as_posix() for p in sub.iterdir()
+                  if not (p.is_dir() and not any(p.iterdir()))}
     assert found - listed == set()
 
 
