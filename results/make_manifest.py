@@ -196,6 +196,10 @@ _AB = ("python benchmarks/ab.py --before BEFORE --rounds 3 --out results/benchma
 _THERMAL = "micropump thermal flux "
 _CASE_I = "python examples/case_I_long.py "
 FILES = {
+    "benchmarks/gpu_cpu.json": dict(
+        command="python benchmarks/gpu.py --batches 1 64 --steps 2 --repeats 2 --backends numpy "
+                "torch-cpu torch-cuda --out results/benchmarks/gpu_cpu.json",
+        command_source="docs/performance.md", old=None),
     "benchmarks/vector_env_benchmark.json": dict(
         command=_VEC + "--batches 1 8 32 64 --steps 8 --repeats 5 "
                        "--out results/benchmarks/vector_env_benchmark.json",
@@ -527,7 +531,7 @@ def file_entry(path: Path, kind: str) -> dict:
         command = renamed(_load(path)["command"])
     return _entry(name=path.stem, path=_rel(path), kind=kind, variant=d.get("variant"),
                   command=command, command_source=d.get("command_source"), note=d.get("note"),
-                  old_path=f"docs/{path.name}")
+                  old_path=d.get("old", f"docs/{path.name}"))
 
 
 def build(results: Path = HERE) -> list[dict]:
