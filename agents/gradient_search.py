@@ -27,7 +27,7 @@ from .cmaes import check_new_run, record_reported_drive
 from .drive_search import default_space
 from .evaluators import DEFAULT_PRESET, DriveObjective, check_env_kwargs, check_preset, one_value
 
-__all__ = ["GRADIENT_METHODS", "GradientObjective", "search_gradient"]
+__all__ = ["GRADIENT_METHODS", "GradientObjective", "maximize_with_budget", "search_gradient"]
 
 GRADIENT_METHODS = ("L-BFGS-B",)
 
@@ -72,6 +72,47 @@ class GradientObjective:
         return float(J.detach()), xt.grad.numpy().copy(), {"ok": True, "reason": ""}
 
 
+def maximize_with_budget(value_and_grad, x0: np.ndarray, bounds: list, budget: int,
+                         desc: str, progress: bool = True) -> tuple[list[dict], str, float]:
+    """L-BFGS-B maximizing ``value_and_grad(x) -> (value, gradient, record)`` within
+    ``bounds`` for at most ``budget`` evaluations (a NaN value, a failed episode, counts as a
+    large loss without direction). Returns the log (per evaluation the record plus ``value``,
+    ``grad_norm``, ``wall_s`` and ``x``), the optimizer's message and the wall seconds."""
+    from scipy.optimize import minimize
+
+    log: list[dict] = []
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(budget), desc=desc)
+
+    def fun(x):
+        if len(log) >= budget:  # L-BFGS-B may ask past maxfun inside a line search
+            raise _BudgetSpentError
+        value, g, rec = value_and_grad(x)
+        log.append({**rec, "value": value, "grad_norm": float(np.linalg.norm(g)),
+                    "wall_s": time.perf_counter() - t0, "x": [float(v) for v in x]})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(value=f"{value:.4f}")
+        if not np.isfinite(value):
+            return 1e3, np.zeros_like(g)
+        return -value, -g
+
+    try:
+        res = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxfun": int(budget), "maxiter": int(budget)})
+        message = str(res.message)
+    except _BudgetSpentError:
+        message = "budget spent"
+    finally:
+        if bar is not None:
+            bar.close()
+    return log, message, time.perf_counter() - t0
+
+
 def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods: int = 2,
                     preset: str | None = None, space: str = "auto", seed: int = 1,
                     env_kwargs: dict | None = None, device: str = "cpu",
@@ -81,8 +122,6 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
     |gradient|, wall seconds, periods simulated) and ``best.json`` into ``out`` and returns
     the summary that ``optimize cmaes`` returns (``best_over_baseline``, ...) plus the
     wall time and the periods simulated."""
-    from scipy.optimize import minimize
-
     if isinstance(budget, bool) or int(budget) != budget or budget < 2:
         raise ValueError(f"budget={budget!r}: must be an integer >= 2 (evaluations)")
     if isinstance(K, bool) or int(K) != K or K < 1:
@@ -99,41 +138,13 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
     x0 = exact.baseline() if start is None else np.asarray(start, dtype=float)
     lo, hi = drive.bounds()
     os.makedirs(out, exist_ok=True)
-    log: list[dict] = []
-    t0 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=int(budget), desc="gradient evaluations")
-
-    def fun(x):
-        if len(log) >= budget:  # L-BFGS-B may ask past maxfun inside a line search
-            raise _BudgetSpentError
-        q, g, rec = grad(x)
-        log.append({"x": [float(v) for v in x], "Q_over_a3omega": q,
-                    "grad_norm": float(np.linalg.norm(g)), "ok": rec["ok"],
-                    "reason": rec["reason"], "wall_s": time.perf_counter() - t0,
-                    "periods_forward": periods * (len(log) + 1),
-                    "periods_backward": periods * (len(log) + 1)})
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(Q=f"{q:.4f}")
-        if not np.isfinite(q):  # a failed episode: a large loss, no direction
-            return 1e3, np.zeros_like(g)
-        return -q, -g
-
-    try:
-        res = minimize(fun, np.clip(x0, lo, hi), jac=True, method="L-BFGS-B",
-                       bounds=list(zip(lo, hi, strict=True)),
-                       options={"maxfun": int(budget), "maxiter": int(budget)})
-        message = str(res.message)
-    except _BudgetSpentError:
-        message = "budget spent"
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t0
+    runs, message, wall = maximize_with_budget(grad, np.clip(x0, lo, hi),
+                                               list(zip(lo, hi, strict=True)), budget,
+                                               "gradient evaluations", progress)
+    log = [{"x": r["x"], "Q_over_a3omega": r["value"], "grad_norm": r["grad_norm"],
+            "ok": r["ok"], "reason": r["reason"], "wall_s": r["wall_s"],
+            "periods_forward": periods * (k + 1), "periods_backward": periods * (k + 1)}
+           for k, r in enumerate(runs)]
     ok = [r for r in log if np.isfinite(r["Q_over_a3omega"])]
     if not ok:
         raise RuntimeError(f"gradient search: no evaluation succeeded ({log[0]['reason']})")

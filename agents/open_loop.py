@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import time
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
 from .cmaes import check_new_run
+from .gradient_search import maximize_with_budget
 
 __all__ = ["optimize_open_loop"]
 
@@ -37,7 +37,6 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     ``initial_return``, evaluations, wall time)."""
     import gymnasium as gym
     import torch
-    from scipy.optimize import minimize
 
     import micropump_env  # noqa: F401
 
@@ -68,50 +67,23 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
         play = OpenLoopPolicy(numpy_env, drive, x)
         x0 = np.stack([play() for _ in range(intervals)]).astype(float).ravel()
     os.makedirs(out, exist_ok=True)
-    log: list[dict] = []
-    t0 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=int(budget), desc="open-loop evaluations")
-
-    def fun(x):
-        if len(log) >= budget:
-            raise _BudgetSpentError
+    def value_and_grad(x):
         env.reset(seed=seed)
         A = torch.tensor(x.reshape(intervals, 1, n), requires_grad=True)
         ret = A.new_zeros(())
-        ok = True
         for k in range(intervals):
             step = env.control.step(A[k])
             if step["terminated"][0]:
-                ok = False
-                break
+                return float("nan"), np.zeros_like(x), {}
             ret = ret + step["reward"][0]
-        if not ok:
-            value, grad = float("nan"), np.zeros_like(x)
-        else:
-            ret.backward()
-            value, grad = float(ret.detach()), A.grad.numpy().ravel().copy()
-        log.append({"return": value, "grad_norm": float(np.linalg.norm(grad)),
-                    "wall_s": time.perf_counter() - t0, "x": [float(v) for v in x]})
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(ret=f"{value:.4f}")
-        return (1e3, grad) if not np.isfinite(value) else (-value, -grad)
+        ret.backward()
+        return float(ret.detach()), A.grad.numpy().ravel().copy(), {}
 
-    try:
-        res = minimize(fun, x0, jac=True, method="L-BFGS-B",
-                       bounds=[(-1.0, 1.0)] * x0.size,
-                       options={"maxfun": int(budget), "maxiter": int(budget)})
-        message = str(res.message)
-    except _BudgetSpentError:
-        message = "budget spent"
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t0
+    runs, message, wall = maximize_with_budget(value_and_grad, x0, [(-1.0, 1.0)] * x0.size,
+                                               budget, "open-loop evaluations", progress)
+    log = [{"return": r["value"], "grad_norm": r["grad_norm"], "wall_s": r["wall_s"],
+            "x": r["x"]} for r in runs]
     good = [r for r in log if np.isfinite(r["return"])]
     if not good:
         raise RuntimeError("open-loop control: no evaluation succeeded")
@@ -161,7 +133,3 @@ def _figure(path: str, actions: np.ndarray, wave: np.ndarray, dt_over_T: float,
     save_figure_atomic(fig, path, dpi=130)
     plt.close(fig)
     return path
-
-
-class _BudgetSpentError(Exception):
-    """The evaluation budget is spent (ends the L-BFGS-B run)."""
