@@ -41,11 +41,17 @@ for seed in "${@:-0 1 2 3 4}"; do
         echo "$(date -u +%FT%TZ) start $name"
         if [ -f "$dir/meta.json" ]; then
           micropump train "${args[0]}" --resume "$dir" --json >> "$dir.log" 2>&1
-        else
+          rc=$?
+          # cut before its first checkpoint: nothing to continue from, so start it again
+          if [ $rc -ne 0 ] && grep -q "no intact checkpoint" "$dir.log"; then
+            rm -rf "$dir"
+          fi
+        fi
+        if [ ! -f "$dir/meta.json" ]; then
           micropump train "${args[@]}" --case "$case" --env-kwargs "{\"randomize\": $RANDOMIZE}" \
             --seed "$seed1" --steps "$BUDGET" --out "$dir" --json > "$dir.log" 2>&1
+          rc=$?
         fi
-        rc=$?
         echo "$(date -u +%FT%TZ) end $name rc=$rc"
       done
     done
