@@ -67,7 +67,10 @@ class Backend:
         if is_torch_array(x):
             t = x.to(self.device)
         else:
-            t = torch.as_tensor(np.asarray(x), device=self.device)
+            a = np.asarray(x)
+            # a read-only array (a broadcast view, a cached factor) is copied: torch would
+            # share its memory as writable
+            t = torch.as_tensor(a if a.flags.writeable else a.copy(), device=self.device)
         if t.is_floating_point():
             t = t.to(getattr(torch, dtype or self.dtype))
         return t

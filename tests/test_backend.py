@@ -1,6 +1,7 @@
 """The torch backend of the batched core: agreement with numpy in float64 and exact gradients
-against central finite differences of the numpy backend (case V: quasi-steady Stokes, direct
-solve). Skipped without torch; the numpy core never imports it."""
+against central finite differences of the numpy backend, on case V (quasi-steady Stokes, direct
+solve) and case II (the projection scheme: convection, Helmholtz and pressure solves by fast
+diagonalisation). Skipped without torch; the numpy core never imports it."""
 
 import subprocess
 import sys
@@ -16,7 +17,8 @@ from solvers.sem import StokesSolver
 
 torch = pytest.importorskip("torch")
 
-STEPS = 12  # fluid steps of the episode checked (1/16 of a period of case V)
+STEPS = 12  # fluid steps of the episode checked (1/16 of a period of case V and case II)
+CASES = ("V", "II")
 
 
 def test_core_imports_without_torch():
@@ -78,8 +80,8 @@ def test_envelopes_and_dipoles_agree(pump_V):
     assert np.allclose(torque_dipole(T), 0.5 * np.einsum("ijk,nk->nij", eps, T), atol=1e-15)
 
 
-def _episode(backend: str, drive=None):
-    pump = BatchPeristalticPump(2, PeristalticConfig(case="V"))
+def _episode(backend: str, drive=None, case: str = "V"):
+    pump = BatchPeristalticPump(2, PeristalticConfig(case=case))
     if backend == "torch":
         pump.sim.use_backend("torch")
     if drive is not None:
@@ -92,28 +94,30 @@ def _episode(backend: str, drive=None):
     return Q, Y
 
 
-def test_torch_episode_agrees_with_numpy_in_float64():
-    Qn, Yn = _episode("numpy")
-    Qt, Yt = _episode("torch")
+@pytest.mark.parametrize("case", CASES)
+def test_torch_episode_agrees_with_numpy_in_float64(case):
+    Qn, Yn = _episode("numpy", case=case)
+    Qt, Yt = _episode("torch", case=case)
     q_scale = np.abs(Qn).max()  # relative to the episode's flux (the first steps' is ~0)
     for qn, qt, yn, yt in zip(Qn, Qt, Yn, Yt, strict=True):
         assert np.abs(to_numpy(qt) - qn).max() <= 1e-10 * q_scale
         assert np.abs(to_numpy(yt) - yn).max() <= 1e-10 * np.abs(yn).max()
 
 
-def test_gradient_of_the_pumped_volume_matches_finite_differences():
+@pytest.mark.parametrize("case", CASES)
+def test_gradient_of_the_pumped_volume_matches_finite_differences(case):
     """d(sum of Q over the steps)/d(drive forces) by reverse mode against central differences
     of the numpy backend in three random directions: relative error <= 1e-6."""
     rng = np.random.default_rng(1)
-    P = BatchPeristalticPump(1, PeristalticConfig(case="V")).P
+    P = BatchPeristalticPump(1, PeristalticConfig(case=case)).P
     D0 = rng.uniform(-1, 1, (2, 6)) * P
     Dt = torch.tensor(D0, requires_grad=True)
-    Qt, _ = _episode("torch", Dt)
+    Qt, _ = _episode("torch", Dt, case)
     sum(q.sum() for q in Qt).backward()
     g = Dt.grad.numpy()
 
     def volume(D):
-        return sum(q.sum() for q in _episode("numpy", D)[0])
+        return sum(q.sum() for q in _episode("numpy", D, case)[0])
 
     for _ in range(3):
         d = rng.standard_normal(D0.shape) * P
@@ -153,6 +157,31 @@ def test_env_on_torch_agrees_and_its_return_is_differentiable_in_the_actions():
         h = 1e-5
         fd = (ret(envs["numpy"], acts + h * d) - ret(envs["numpy"], acts - h * d)) / (2 * h)
         assert np.sum(At.grad.numpy() * d) == pytest.approx(fd, rel=1e-6)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_a_full_env_episode_on_torch_agrees_with_numpy(case):
+    """A whole episode (64 control intervals, random actions) of gym.make(..., case) on both
+    backends, float64: rewards, fluxes and positions to 1e-10 relative, the observations to
+    their float32 rounding."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    envs = {bk: gym.make("PeristalticPump-v0", case=case, backend=bk) for bk in ("numpy", "torch")}
+    first = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
+    assert np.array_equal(first["numpy"], first["torch"])
+    actions = np.random.default_rng(0).uniform(-1, 1, (64, 6)).astype(np.float32)
+    runs = {bk: [env.step(a) for a in actions] for bk, env in envs.items()}
+    assert runs["numpy"][-1][3] and runs["torch"][-1][3]  # truncated: the episode's end
+    r = {bk: np.array([step[1] for step in run]) for bk, run in runs.items()}
+    assert np.abs(r["torch"] - r["numpy"]).max() <= 1e-10 * np.abs(r["numpy"]).max()
+    for sn, st in zip(runs["numpy"], runs["torch"], strict=True):
+        assert np.abs(st[0] - sn[0]).max() <= 1e-6 * max(1.0, np.abs(sn[0]).max())
+        Qn = np.asarray(sn[4]["Q"])  # the flux at every fluid step of the interval
+        assert np.abs(np.asarray(st[4]["Q"]) - Qn).max() <= 1e-10 * np.abs(Qn).max()
+        Yn = np.asarray(sn[4]["positions"])
+        assert np.abs(np.asarray(st[4]["positions"]) - Yn).max() <= 1e-10 * np.abs(Yn).max()
 
 
 def test_wave_drive_on_torch_is_the_same_drive():

@@ -139,7 +139,7 @@ class PressureSolver:
         """g: (np2, npz) or a stack (..., np2, npz) -> p of the same shape, zero mean."""
         mass = self.ops.mass_p
         p = self._solve(g.reshape(-1, *self.ops.shape_p))
-        p = p - np.sum(mass * p, axis=(-2, -1), keepdims=True) / mass.sum()
+        p = p - namespace(p).sum(mass * p, axis=(-2, -1), keepdims=True) / mass.sum()
         return p.reshape(g.shape)
 
     def apply(self, p: np.ndarray) -> np.ndarray:
@@ -180,6 +180,8 @@ class BoxHelmholtz(HelmholtzSolver):
 class BoxPressure(PressureSolver):
     """E^-1 by eigen-decompositions in x1, x2 and x3."""
 
+    BACKEND_ATTRIBUTES = ("ops", "Yx", "Yy", "Yz", "YxT", "YyT", "YzT", "Dinv")
+
     def __init__(self, ops: Operators) -> None:
         super().__init__(ops)
         ox, oy = ops.tensor
@@ -189,11 +191,13 @@ class BoxPressure(PressureSolver):
         mz, self.Yz = generalized_eigh(oz.Ep, oz.Mp)
         D = mx[:, None, None] + my[None, :, None] + mz[None, None, :]
         self.Dinv = np.where(D == 0.0, 0.0, 1.0 / np.where(D == 0.0, 1.0, D))
+        self.YxT, self.YyT, self.YzT = (np.ascontiguousarray(Y.T) for Y in (self.Yx, self.Yy,
+                                                                             self.Yz))
 
     def _solve(self, g: np.ndarray) -> np.ndarray:
         G = self.ops.to_kron(g)  # (m, npx, npy, npz)
         w = kron3_apply(G, self.Yx, self.Yy, self.Yz) * self.Dinv
-        q = kron3_apply(w, self.Yx.T, self.Yy.T, self.Yz.T)
+        q = kron3_apply(w, self.YxT, self.YyT, self.YzT)
         return self.ops.from_kron(q)
 
 

@@ -131,6 +131,11 @@ def _check_positive(name: str, value: float, unit: str) -> float:
     return float(value)
 
 
+def _host_copy(x) -> np.ndarray:
+    """A numpy copy of ``x`` (a numpy array, or a tensor: detached, on the host)."""
+    return x.copy() if isinstance(x, np.ndarray) else to_numpy(x).copy()
+
+
 def _rows(idx: np.ndarray) -> slice | np.ndarray:
     """The rows ``idx`` (sorted indices) as a slice where they are contiguous: views of the
     batch arrays instead of copies."""
@@ -241,24 +246,28 @@ class BatchNavierStokes:
         self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
         self.backend = get_backend("numpy")
+        self._ops_bk = ops  # the operators on the backend
         self._F0 = ops.B[None] * self.forcing[:, None, None]  # the constant body force
 
     def use_backend(self, backend: str | Backend, device: str | None = None,
                     dtype: str = "float64") -> None:
         """Hold the fields in ``backend``'s arrays (``solvers.backend``: "numpy", or "torch"
         on ``device`` in ``dtype``) from now on; the step is then differentiable in the loads.
-        The torch backend steps the quasi-steady scheme with the direct Stokes solve
-        (ValueError for the others, which are numpy only for now)."""
+        The torch backend steps the projection scheme (the torch convection kernel and the
+        fast-diagonalisation solves) and the quasi-steady one (the direct Stokes solve);
+        ValueError for the coupled scheme, which is numpy only."""
         bk = get_backend(backend, device, dtype)
-        if bk.name == "torch" and self.scheme != "quasi_steady":
+        if bk.name == "torch" and self.scheme == "coupled":
             raise ValueError(f"scheme={self.scheme!r}: the torch backend steps the "
-                             "quasi_steady scheme only")
+                             "'projection' and 'quasi_steady' schemes")
         if bk.name == "torch" and self.kT:
             raise ValueError("kT > 0: the torch backend has no thermal noise yet")
         self.backend = bk
-        self.u, self.p = bk.asarray(to_numpy(self.u)), bk.asarray(to_numpy(self.p))
+        for name in ("u", "p", "_u_prev", "_n_prev"):
+            setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
         self._F0 = bk.asarray(self.ops.B[None] * self.forcing[:, None, None])
         self._B_bk = bk.asarray(self.ops.B)
+        self._ops_bk = on_backend(self.ops, bk)
         self._stokes = {}
 
     @property
@@ -274,11 +283,11 @@ class BatchNavierStokes:
             idx = np.nonzero(idx)[0]
         if self.backend.name != "numpy":  # out of place (module docstring of solvers.backend)
             at = self.backend.asarray(idx)  # and ends the flows' graphs (all rows)
-            self.u = self.u.detach().index_fill(0, at, 0.0)
-            self.p = self.p.detach().index_fill(0, at, 0.0)
-        for arr in ((self.u, self.p) if self.backend.name == "numpy" else ()) + (
-                self._u_prev, self._n_prev):
-            arr[idx] = 0.0
+            for name in ("u", "p", "_u_prev", "_n_prev"):
+                setattr(self, name, getattr(self, name).detach().index_fill(0, at, 0.0))
+        else:
+            for arr in (self.u, self.p, self._u_prev, self._n_prev):
+                arr[idx] = 0.0
         self.t[idx] = 0.0
         self.nstep[idx] = 0
         self.cfl[idx] = 0.0
@@ -286,10 +295,12 @@ class BatchNavierStokes:
         self._h_prev[idx] = 0.0
 
     def get_state(self, i: int) -> FlowState:
-        """A snapshot (copies) of flow ``i``, from which ``set_state(i, ...)`` continues."""
-        return FlowState(self.u[i].copy(), self.p[i].copy(), float(self.t[i]),
-                         int(self.nstep[i]), self._u_prev[i].copy(), self._n_prev[i].copy(),
-                         int(self._n_hist[i]), float(self._h_prev[i]))
+        """A snapshot (copies, on the host) of flow ``i``, from which ``set_state(i, ...)``
+        continues."""
+        return FlowState(_host_copy(self.u[i]), _host_copy(self.p[i]), float(self.t[i]),
+                         int(self.nstep[i]), _host_copy(self._u_prev[i]),
+                         _host_copy(self._n_prev[i]), int(self._n_hist[i]),
+                         float(self._h_prev[i]))
 
     def check_state(self, state) -> None:
         """ValueError unless ``state`` is a ``FlowState`` that fits these flows."""
@@ -302,9 +313,16 @@ class BatchNavierStokes:
         """Continue flow ``i`` from a ``get_state`` snapshot (refused, ValueError, unless it
         fits these flows)."""
         self.check_state(state)
-        self.u[i], self.p[i] = state.u, state.p
+        if self.backend.name == "numpy":
+            self.u[i], self.p[i] = state.u, state.p
+            self._u_prev[i], self._n_prev[i] = state.u_prev, state.n_prev
+        else:  # out of place, ending the graph of all rows as a reset does
+            at = (self.backend.asarray(np.array([i])),)
+            for name, value in (("u", state.u), ("p", state.p), ("_u_prev", state.u_prev),
+                                ("_n_prev", state.n_prev)):
+                setattr(self, name, getattr(self, name).detach().index_put(
+                    at, self.backend.asarray(value)[None]))
         self.t[i], self.nstep[i] = state.t, state.nstep
-        self._u_prev[i], self._n_prev[i] = state.u_prev, state.n_prev
         self._n_hist[i], self._h_prev[i] = state.n_hist, state.h_prev
 
     # -- stepping ---------------------------------------------------------------------------
@@ -380,7 +398,9 @@ class BatchNavierStokes:
     def _run_parts(self, idx: np.ndarray, fn) -> tuple:
         """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
         threads, BLAS single-threaded meanwhile), the results joined along the batch axis."""
-        parts = np.array_split(idx, min(self.threads, len(idx)))
+        # torch: one part (its state is rebound out of place, and its ops run their own threads)
+        threads = self.threads if self.backend.name == "numpy" else 1
+        parts = np.array_split(idx, min(threads, len(idx)))
         if len(parts) == 1:
             return fn(idx)
         with _blas_controller().limit(limits=1, user_api="blas"):
@@ -410,8 +430,10 @@ class BatchNavierStokes:
             idx = np.nonzero(left > 0)[0]
             if not idx.size:
                 return ()
-            Nc, smax = (self.ops.convective_load(self.u[idx]) if self.convection
-                        else (self._n_prev[idx], np.zeros(idx.size)))
+            rows = self._index(idx)
+            Nc, smax = (self._ops_bk.convective_load(self.u[rows]) if self.convection
+                        else (self._n_prev[rows], np.zeros(idx.size)))
+            smax = to_numpy(smax)
             cfl = self.dt * smax / self.dr_min  # of a whole step
             level = np.maximum(np.ceil(np.log2(np.maximum(cfl / self.cfl_max, 1.0)) - 1e-12),
                                0).astype(np.int64)
@@ -443,7 +465,7 @@ class BatchNavierStokes:
                 self.cfl[idx] = h * smax / self.dr_min
                 self.substeps[idx] = 0
                 first = False
-            self._advance(_rows(idx), F[_rows(idx)], h, Nc)
+            self._advance(_rows(idx), F[self._index(_rows(idx))], h, Nc)
             self.substeps[idx] += 1
             left[idx] -= n
             self.t[idx] = t0[idx] + self.dt * (ticks - left[idx]) / ticks
@@ -453,7 +475,8 @@ class BatchNavierStokes:
         """One sub-step of length ``h`` (s, per flow) of the flows ``idx`` (rows), their convective
         loads ``Nc``: BDF2/EXT2 with the step ratio's coefficients (BDF1/EXT1 after a
         restart)."""
-        ops = self.ops
+        ops, bk = self._ops_bk, self.backend
+        numpy = bk.name == "numpy"
         if self.kT:
             scale = np.sqrt(2.0 * self.kT * self.nu / h)
             F = F + scale[:, None, None, None] * self.noise.sample(
@@ -461,39 +484,72 @@ class BatchNavierStokes:
         second = (self.order == 2) & (self._n_hist[idx] > 0)
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
+        h2 = b0 / h
         x = (slice(None), None, None, None)
-        u, up = self.u[idx], self._u_prev[idx]
+        if not numpy:  # the per-flow coefficients as tensors (host arithmetic above)
+            b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
+        rows = self._index(idx)
+        u, up = self.u[rows], self._u_prev[rows]
         rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
         if self.convection:
-            rhs = rhs + (e1[x] * Nc + e2[x] * self._n_prev[idx])
-        h2 = b0 / h
-        p = self.p[idx]
-        u_new = np.empty_like(u)
-        groups = np.unique(h2)  # one solver per BDF coefficient over step: a few at most
+            rhs = rhs + (e1[x] * Nc + e2[x] * self._n_prev[rows])
+        p = self.p[rows]
+        # one solver per BDF coefficient over step: a few at most
+        groups = np.unique(to_numpy(h2))
         if self.scheme == "coupled":
-            p_new = np.empty_like(p)
+            u_new, p_new = np.empty_like(u), np.empty_like(p)
             for val in groups:
                 g = slice(None) if groups.size == 1 else h2 == val
                 u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g], p0=p[g])
         else:
             rhs = rhs + ops.divergence_T(p)
-            for val in groups:
-                g = slice(None) if groups.size == 1 else h2 == val
-                u_new[g] = helmholtz_solver(ops, self.nu, float(val)).solve(rhs[g])
-            dp = pressure_solver(ops).solve(-h2[:, None, None] * ops.divergence(u_new))
+            if groups.size == 1:
+                u_new = self._helmholtz(float(groups[0])).solve(rhs)
+            else:
+                u_new = namespace(rhs).zeros_like(rhs)
+                for val in groups:
+                    g = self._index(np.nonzero(to_numpy(h2) == val)[0])
+                    solved = self._helmholtz(float(val)).solve(rhs[g])
+                    if numpy:
+                        u_new[g] = solved
+                    else:
+                        u_new = u_new.index_put((g,), solved)
+            dp = self._pressure().solve(-h2[:, None, None] * ops.divergence(u_new))
             u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
             p_new = p + dp
+        idx_n = np.arange(self.B)[idx]
         self._n_hist[idx] = np.minimum(self._n_hist[idx] + 1, self.order - 1)
-        self._h_prev[idx] = h
+        self._h_prev[idx] = to_numpy(h)
         if isinstance(idx, slice) and idx == slice(0, self.B):  # the whole batch: rebind
             self._u_prev, self.u, self.p = self.u, u_new, p_new
             if self.convection:
                 self._n_prev = Nc
             return
+        if not numpy:  # out of place: the fields before may be saved for the backward pass
+            at = (bk.asarray(idx_n),)
+            self._u_prev = self._u_prev.index_put(at, u)
+            if self.convection:
+                self._n_prev = self._n_prev.index_put(at, Nc)
+            self.u, self.p = self.u.index_put(at, u_new), self.p.index_put(at, p_new)
+            return
         self._u_prev[idx] = u
         if self.convection:
             self._n_prev[idx] = Nc
         self.u[idx], self.p[idx] = u_new, p_new
+
+    def _index(self, idx):
+        """Rows ``idx`` (a slice or indices) as an index of the backend's arrays."""
+        if isinstance(idx, slice) or self.backend.name == "numpy":
+            return idx
+        return self.backend.asarray(idx)
+
+    def _helmholtz(self, h2: float):
+        """The factorized (nu A + h2 B)^-1 on this backend."""
+        return on_backend(helmholtz_solver(self.ops, self.nu, h2), self.backend)
+
+    def _pressure(self):
+        """The factorized pressure operator E^-1 on this backend."""
+        return on_backend(pressure_solver(self.ops), self.backend)
 
     def _pool(self):
         if self._executor is None:

@@ -206,7 +206,10 @@ class Operators:
 
     # the arrays a torch copy needs (``solvers.backend.on_backend``): the masses and the box
     # meshes' 1D factors and pressure orderings
-    BACKEND_ATTRIBUTES = ("B", "mass_p", "kron_index", "kron_inverse", "_fx", "_fy", "_fz")
+    BACKEND_ATTRIBUTES = ("B", "mass_p", "kron_index", "kron_inverse", "_fx", "_fy", "_fz",
+                          # and what the torch convection kernel (kernels_torch) reads
+                          "Qz", "QzT", "l2f2_padded", "D_ref", "Dz_T", "metric_local",
+                          "dtdz_local", "mass_local")
 
     def __init__(self, mesh: ExtrudedMesh) -> None:
         self.mesh = mesh
@@ -239,6 +242,11 @@ class Operators:
         self._metric_c = tuple(np.ascontiguousarray(g[:, :, :, 0, 0]) for g in
                                (self._gxr, self._gyr, self._gxs, self._gys))
         self._dtdz_c = np.ascontiguousarray(1.0 / mesh.meshz.jac)
+        # the torch kernel's tables: element nodes -> free nodes with the walls at row n2 (a
+        # zero row), the reference derivative, the metric at the element GLL points
+        self.l2f2_padded = np.where(self._l2f2 < 0, self.shape_u[0], self._l2f2)
+        self.D_ref, self.Dz_T, self.dtdz_local = self.o2.D, self._Dz_T, self._dtdz
+        self.metric_local = (self._gxr, self._gyr, self._gxs, self._gys)
 
     def _setup_tensor(self) -> None:
         """On box meshes keep the 1D factors in x1 and x2: divergence and gradient become three
@@ -369,7 +377,13 @@ class Operators:
     def convective_load(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | float]:
         """The assembled -(u . grad) u of u (3, n2, nz) or a stack (B, 3, n2, nz), and the
         largest reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (per field of a
-        stack) for the CFL number: the fused numba kernel (``kernels.convective_load``)."""
+        stack) for the CFL number: the fused numba kernel (``kernels.convective_load``), or
+        its torch form (``kernels_torch``) for a tensor on the torch copy of these operators."""
+        if not is_numpy_array(u):
+            from .kernels_torch import convective_load as convective_load_torch
+
+            out, smax = convective_load_torch(self, u.reshape(-1, 3, *self.shape_u))
+            return (out[0], smax[0]) if u.ndim == 3 else (out.reshape(u.shape), smax)
         U = np.ascontiguousarray(u.reshape(-1, 3, *self.shape_u))
         m = self._metric_c
         out, smax = convective_load(U, self._l2f2, self._lz2f, self.o2.D, *m, self._dtdz_c,
