@@ -184,6 +184,28 @@ def test_a_full_env_episode_on_torch_agrees_with_numpy(case):
         assert np.abs(np.asarray(st[4]["positions"]) - Yn).max() <= 1e-10 * np.abs(Yn).max()
 
 
+@pytest.mark.parametrize("case", CASES)
+def test_thermal_noise_on_torch_is_the_same_draws(case):
+    """Peclet 30: case V (Brownian particles, the random finite-difference drift) and case II
+    (the split deterministic + thermal flow) give the numpy rewards and positions to 1e-10
+    from the same reset seed (the noise is drawn on the host from the same generators)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (8, 6)).astype(np.float32)
+    runs = {}
+    for bk in ("numpy", "torch"):
+        env = gym.make("PeristalticPump-v0", case=case, peclet=30.0, backend=bk)
+        env.reset(seed=3)
+        runs[bk] = [env.step(a) for a in actions]
+    rn = np.array([s[1] for s in runs["numpy"]])
+    rt = np.array([s[1] for s in runs["torch"]])
+    assert np.abs(rt - rn).max() <= 1e-10 * np.abs(rn).max()
+    Yn, Yt = (np.asarray(runs[bk][-1][4]["positions"]) for bk in ("numpy", "torch"))
+    assert np.abs(Yt - Yn).max() <= 1e-10 * np.abs(Yn).max()
+
+
 def test_wave_drive_on_torch_is_the_same_drive():
     from agents.waveforms import WaveDrive
 

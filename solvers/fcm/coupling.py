@@ -465,8 +465,10 @@ class BatchFCMSimulation:
         xp = namespace(F)
         drift = self.brownian and self.thermal_drift
         if drift:  # the RFD force pair (module docstring)
-            W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs]) * free
-            delta = RFD_DELTA * tp.a[:, None]
+            W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs])
+            a = tp.a if self._consts is None else self._consts["a"]
+            W = (W if self._consts is None else self.backend.asarray(W)) * free
+            delta = RFD_DELTA * a[:, None]
             c = (ns.kT / delta) * W
             Ar, Br = self._envelopes(self.Y + delta * W)
             load = self._spread(A, Bl, F - c, G) + self._spread(Ar, Br, c, None)

@@ -260,8 +260,6 @@ class BatchNavierStokes:
         if bk.name == "torch" and self.scheme == "coupled":
             raise ValueError(f"scheme={self.scheme!r}: the torch backend steps the "
                              "'projection' and 'quasi_steady' schemes")
-        if bk.name == "torch" and self.kT:
-            raise ValueError("kT > 0: the torch backend has no thermal noise yet")
         self.backend = bk
         for name in ("u", "p", "_u_prev", "_n_prev"):
             setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
@@ -376,9 +374,9 @@ class BatchNavierStokes:
         if self.scheme == "quasi_steady":
             rows = _rows(idx)
             Fq = F[rows]
-            if self.kT:
-                Fq = Fq + self.noise.sample([self.rngs[i] for i in idx],
-                                            noise_scale(self.kT, self.nu, self.dt))
+            if self.kT:  # drawn on the host from each flow's generator: the same draws
+                Fq = Fq + self.backend.asarray(self.noise.sample(
+                    [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt)))
             if self.backend.name == "numpy":
                 u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
                     0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
@@ -477,10 +475,10 @@ class BatchNavierStokes:
         restart)."""
         ops, bk = self._ops_bk, self.backend
         numpy = bk.name == "numpy"
-        if self.kT:
+        if self.kT:  # drawn on the host from each flow's generator: the same draws
             scale = np.sqrt(2.0 * self.kT * self.nu / h)
-            F = F + scale[:, None, None, None] * self.noise.sample(
-                [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)
+            F = F + bk.asarray(scale[:, None, None, None] * self.noise.sample(
+                [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0))
         second = (self.order == 2) & (self._n_hist[idx] > 0)
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)

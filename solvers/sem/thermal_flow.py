@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..backend import Backend
 from .mesh import ExtrudedMesh
 from .navier_stokes import BatchNavierStokes, FlowState, FlowView, NavierStokes
 from .operators import Operators
@@ -69,6 +70,18 @@ class BatchThermalFlow:
     @property
     def reasons(self) -> list[str | None]:
         return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
+
+    @property
+    def backend(self) -> Backend:
+        return self.det.backend
+
+    def use_backend(self, backend: str | Backend, device: str | None = None,
+                    dtype: str = "float64") -> None:
+        """Both parts on ``backend`` (``BatchNavierStokes.use_backend``); the noise is drawn
+        on the host from the same generators, so the backends see the same draws."""
+        self.det.use_backend(backend, device, dtype)
+        self.th.use_backend(self.det.backend)
+        self.u = self.det.u + self.th.u
 
     @property
     def rngs(self) -> list:
@@ -124,7 +137,7 @@ class BatchThermalFlow:
 
     def flux(self) -> np.ndarray:
         """Q of every flow's total velocity (B,), um^3/s."""
-        return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
+        return self.det.flux() + self.th.flux()
 
     def get_state(self, i: int) -> ThermalFlowState:
         return ThermalFlowState(self.det.get_state(i), self.th.get_state(i))
@@ -141,7 +154,7 @@ class BatchThermalFlow:
         self.check_state(state)
         self.det.set_state(i, state.flow)
         self.th.set_state(i, state.thermal)
-        self.u[i] = self.det.u[i] + self.th.u[i]
+        self.u = self.det.u + self.th.u
 
 
 class ThermalFlow(FlowView):
