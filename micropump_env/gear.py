@@ -76,16 +76,21 @@ class GearPumpEnv(PumpEnv):
 
     ``gym.make("GearPump-v0", preset="reduced", control_interval=None, direction=-1,
     power_cost=0.0, start_jitter=0.02, render_mode=None, warm_start=False, randomize=None,
-    **pump)``; ``randomize`` must be None (no domain randomization for the gear);
-    ``pump`` overrides fields of ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R,
-    phase_offset, ...).
+    backend="numpy", device=None, dtype="float64", **pump)``; ``randomize`` must be None (no
+    domain randomization for the gear); ``pump`` overrides fields of
+    ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
+    ``backend="torch"`` (``device`` "cpu" or "cuda", ``dtype`` "float64" or "float32") holds
+    the pump's state in torch tensors (``solvers.backend``), as for ``PeristalticPump-v0``.
     """
 
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
                  direction: int = -1, power_cost: float = 0.0,
                  start_jitter: float = START_JITTER, render_mode: str | None = None,
-                 warm_start: bool = False, randomize: dict | None = None, **pump) -> None:
-        gp = GearPump(GearConfig(preset=preset, **pump))
+                 warm_start: bool = False, randomize: dict | None = None,
+                 backend: str = "numpy", device: str | None = None, dtype: str = "float64",
+                 **pump) -> None:
+        gp = GearPump(GearConfig(preset=preset, **pump), backend=backend, device=device,
+                      dtype=dtype)
         control = GearControl(gp.batch, control_interval, direction, power_cost, start_jitter,
                               warm_start, randomize)
         super().__init__(gp, control, render_mode)

@@ -168,8 +168,7 @@ class PeristalticPumpEnv(PumpEnv):
     n_particles, hold, ...). ``backend="torch"`` (``device`` "cpu" or "cuda", ``dtype``
     "float64" or "float32") holds the simulation in torch tensors: the same numbers to
     round-off, and ``env.unwrapped.control.step(actions)`` with a torch ``actions`` (B, n)
-    returns the rewards as tensors differentiable in the actions (case V, the quasi-steady
-    scheme, for now).
+    returns the rewards as tensors differentiable in the actions (every case).
 
     ```python
     import gymnasium as gym, micropump_env

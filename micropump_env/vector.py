@@ -208,9 +208,10 @@ class GearPumpVectorEnv(PumpVectorEnv):
                  max_episode_steps: int | None = 64,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
                  threads: int = DEFAULT_THREADS, warm_start: bool = False,
-                 randomize: dict | None = None, **pump) -> None:
+                 randomize: dict | None = None, backend: str = "numpy",
+                 device: str | None = None, dtype: str = "float64", **pump) -> None:
         batch = BatchGearPump(check_num_envs(num_envs), GearConfig(preset=preset, **pump),
-                              threads=threads)
+                              threads=threads, backend=backend, device=device, dtype=dtype)
         control = GearControl(batch, control_interval, direction, power_cost, start_jitter,
                               warm_start, randomize)
         super().__init__(control, max_episode_steps, autoreset_mode)

@@ -272,3 +272,36 @@ def test_open_loop_cli_optimizes_free_actions(tmp_path):
     assert (out / "actions.png").stat().st_size > 10_000
     assert main(["optimize", "open-loop", "--initial", "sideways", "--out",
                  str(tmp_path / "bad")]) == 2
+
+
+@pytest.mark.parametrize("case,name", [("II", "nu"), ("II", "omega"), ("V", "nu"),
+                                       ("V", "omega")])
+def test_gradient_in_viscosity_and_frequency_matches_finite_differences(case, name):
+    """d(sum of Q over 12 steps)/d(nu) and /d(omega) (at a fixed number of steps per period,
+    drive force, trap stiffness and contact force) by reverse mode, against central
+    differences of numpy pumps built at nu +- h or omega +- h: relative error <= 1e-6."""
+    base = PeristalticConfig(case=case).resolved()
+    fixed = {"P": BatchPeristalticPump(1, PeristalticConfig(case=case)).P,
+             "trap_k": base.trap_k, "contact_force": base.contact_force,
+             "steps_per_period": base.steps_per_period, "scheme": base.scheme}
+    x0 = float(getattr(base, name))
+
+    def volume(x, backend):
+        cfg = PeristalticConfig(case=case, **fixed, **{name: float(to_numpy(x))})
+        pump = BatchPeristalticPump(1, cfg, backend=backend)
+        if backend == "torch":
+            pump.differentiate_in(**{name: x})
+        total = 0.0
+        for _ in range(STEPS):
+            assert not pump.sim.step().any()
+            total = total + pump.sim.ns.flux().sum()
+        return total
+
+    xt = torch.tensor(x0, dtype=torch.float64, requires_grad=True)
+    volume(xt, "torch").backward()
+    h = 1e-5 * x0
+    fd = (volume(x0 + h, "numpy") - volume(x0 - h, "numpy")) / (2 * h)
+    print(f"d volume / d {name} (case {case}): {xt.grad.item():.10g} (reverse mode), "
+          f"{fd:.10g} (central difference), volume {volume(x0, 'numpy'):.6g}")
+    assert abs(fd) * x0 > 1e-3 * abs(volume(x0, "numpy"))  # a gradient that matters
+    assert xt.grad.item() == pytest.approx(fd, rel=1e-6)

@@ -212,6 +212,20 @@ class BatchPump:
         a period-mean flux skips)."""
         return 1
 
+    def differentiate_in(self, nu=None, omega=None) -> None:
+        """Make the pumps' steps differentiable (torch backend) in the viscosity ``nu``
+        (um^2/s) and/or the drive frequency ``omega`` (rad/s): 0-d tensors holding the
+        configuration's values. omega enters through the time step dt = 2 pi / (omega
+        steps_per_period) (the drive's phase at each step does not depend on it); the other
+        parameters (drive force, trap stiffness, contact force) are held at their resolved
+        values (``BatchNavierStokes.differentiate_in``)."""
+        if omega is not None and abs(float(omega) - self.omega) > 1e-12 * self.omega:
+            raise ValueError(f"omega={float(omega)!r}: must hold the pumps' omega "
+                             f"({self.omega!r}); build the pumps at the value to "
+                             "differentiate at")
+        dt = None if omega is None else 2 * np.pi / (omega * self.steps_per_period)
+        self.ns.differentiate_in(nu=nu, dt=dt)
+
     def reset(self, which: np.ndarray | None = None) -> None:
         raise NotImplementedError
 

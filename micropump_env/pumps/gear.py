@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from solvers.backend import to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -124,9 +125,13 @@ class BatchGearPump(BatchPump):
     KIND = "GearPump"
 
     def __init__(self, batch: int, config: GearConfig | None = None,
-                 threads: int = DEFAULT_THREADS, **overrides) -> None:
+                 threads: int = DEFAULT_THREADS, backend: str = "numpy",
+                 device: str | None = None, dtype: str = "float64", **overrides) -> None:
         """``overrides``: fields of ``GearConfig`` replacing those of ``config``; ``threads``
-        as for ``BatchPeristalticPump``."""
+        as for ``BatchPeristalticPump``; ``backend``, ``device``, ``dtype``: where the batch's
+        state lives (``solvers.backend``: "numpy", or "torch" on a device, differentiable in
+        the drive; the pair angles stay numpy until tensor spin rates are set, e.g. by
+        actions of ``PumpControl.step``)."""
         if isinstance(batch, bool) or int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
         self.B = int(batch)
@@ -159,6 +164,8 @@ class BatchGearPump(BatchPump):
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
+        if backend != "numpy" or device is not None or dtype != "float64":
+            self.sim.use_backend(backend, device, dtype)
 
     @property
     def force_scale(self) -> float:
@@ -167,6 +174,9 @@ class BatchGearPump(BatchPump):
 
     def _start_angles(self, idx: np.ndarray | slice = slice(None)) -> None:
         cfg = self.cfg
+        if not isinstance(self.theta, np.ndarray) or not isinstance(self.spin, np.ndarray):
+            # torch angles (tensor spin rates): a reset ends their graphs, as the particles'
+            self.theta, self.spin = np.array(to_numpy(self.theta)), np.array(to_numpy(self.spin))
         self.theta[idx] = (0.0, cfg.phase_offset)
         self.spin[idx] = np.asarray(cfg.directions, dtype=float) * cfg.omega
 
@@ -175,16 +185,26 @@ class BatchGearPump(BatchPump):
         pair angles ``theta`` (B, 2; rad; default the current ones): pair k sits at angle
         theta_k about its lobe centre (its two members opposite) and spins at ``spin[k]``."""
         arm = self.cfg.arm
-        th = (self.theta if theta is None else theta)[:, :, None] + np.array([0.0, np.pi])
-        c, s = np.cos(th), np.sin(th)  # (B, pair, member)
-        Y = np.zeros((self.B, 2, 2, 3))
-        V = np.zeros((self.B, 2, 2, 3))
-        Y[..., 0] = self.centres[None, :, None, 0] + arm * c
-        Y[..., 1] = self.centres[None, :, None, 1] + arm * s
-        Y[..., 2] = self.centres[None, :, None, 2]
-        w = arm * self.spin[:, :, None]
-        V[..., 0], V[..., 1] = -w * s, w * c
-        return Y.reshape(self.B, 4, 3), V.reshape(self.B, 4, 3)
+        xp, theta, spin = self._angles(self.theta if theta is None else theta, self.spin)
+        cen, pair = self.centres, np.array([0.0, np.pi])
+        if xp is not np:
+            cen, pair = self.sim.backend.asarray(cen), self.sim.backend.asarray(pair)
+        th = theta[:, :, None] + pair
+        c, s = xp.cos(th), xp.sin(th)  # (B, pair, member)
+        zero = xp.zeros_like(c)
+        Y = xp.stack([cen[None, :, None, 0] + arm * c, cen[None, :, None, 1] + arm * s,
+                      cen[None, :, None, 2] + zero], axis=-1)
+        w = arm * spin[:, :, None]
+        V = xp.stack([-w * s, w * c, zero], axis=-1)
+        return Y.reshape(th.shape[0], 4, 3), V.reshape(th.shape[0], 4, 3)
+
+    def _angles(self, theta, spin) -> tuple:
+        """(namespace, theta, spin): numpy while both are numpy arrays, else both as the
+        backend's arrays (tensor spin rates: the angles follow them differentiably)."""
+        if isinstance(theta, np.ndarray) and isinstance(spin, np.ndarray):
+            return np, theta, spin
+        bk = self.sim.backend
+        return bk.xp, bk.asarray(theta), bk.asarray(spin)
 
     def reset(self, which: np.ndarray | None = None) -> None:
         """Restart pumps ``which`` (default all): fluid at rest, pairs at their starting
@@ -200,20 +220,25 @@ class BatchGearPump(BatchPump):
         plus the feed-forward Stokes drag of the target velocity (called once per step at the
         new time level, the target angles already advanced)."""
         Yt, Vt = self.target()
+        if not isinstance(Y, np.ndarray):  # torch: the same law on the backend's arrays
+            bk = self.sim.backend
+            Yt, Vt = bk.asarray(Yt), bk.asarray(Vt)
         return self.spring * (Yt - Y) + self.drag * Vt
 
     def _extra_state(self, i: int) -> dict:
-        return {"theta": self.theta[i].copy(), "spin": self.spin[i].copy()}
+        return {"theta": np.array(to_numpy(self.theta[i])),
+                "spin": np.array(to_numpy(self.spin[i]))}
 
     def _set_extra_state(self, i: int, extra: dict) -> None:
         self.theta[i], self.spin[i] = extra["theta"], extra["spin"]
 
     def _before_step(self) -> None:
-        self.theta = self.theta + self.spin * self.dt
+        _, theta, spin = self._angles(self.theta, self.spin)
+        self.theta = theta + spin * self.dt
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
-        self.deviation = np.linalg.norm(self.sim.Y - Yt, axis=2).max(axis=1)
+        self.deviation = np.linalg.norm(to_numpy(self.sim.Y) - to_numpy(Yt), axis=2).max(axis=1)
 
 
 class GearPump(Pump):

@@ -241,8 +241,8 @@ class BatchPeristalticPump(BatchPump):
         """``overrides``: fields of ``PeristalticConfig`` replacing those of ``config``;
         ``threads``: parts of the batch whose fluid steps run in parallel (the results do not
         depend on it); ``backend``, ``device``, ``dtype``: where the batch's state lives
-        (``solvers.backend``: "numpy", or "torch" on a device, differentiable; torch steps
-        the quasi-steady scheme, case V)."""
+        (``solvers.backend``: "numpy", or "torch" on a device, differentiable; every case,
+        with the torque dipole and traps)."""
         if isinstance(batch, bool) or int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
         self.B = int(batch)

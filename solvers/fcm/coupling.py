@@ -186,26 +186,30 @@ class BatchFCMSimulation:
                     dtype: str = "float64") -> None:
         """Hold the particles' state and the fluid in ``backend``'s arrays from now on
         (``solvers.backend``); on torch a step is differentiable in the drive forces, the
-        positions, the trap stiffness and stations. Torch steps the deterministic
-        quasi-steady scheme with monopoles and torque dipoles (ValueError otherwise)."""
+        positions, the trap stiffness and stations. Torch steps monopoles and torque dipoles on
+        plane and lobed walls, with traps, contacts and Brownian motion (ValueError for the
+        stresslet iteration and the penalty hold, which are numpy only)."""
         bk = get_backend(backend, device, dtype)
         if bk.name == "torch" and self.dipole == "stresslet":
             raise ValueError("dipole='stresslet': the torch backend has no stresslet "
-                             "iteration yet; use dipole 'torque' or 'none'")
+                             "iteration; use dipole 'torque' or 'none', or backend='numpy'")
         if bk.name == "torch" and self._held_any:
             raise ValueError("hold='penalty': the torch backend holds particles by traps "
-                             "only for now")
+                             "only; use hold='trap', or backend='numpy'")
         self.ns.use_backend(bk)
         self.backend = bk
         for name in self.STATE_ARRAYS:
             setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
         tp = self.template
         self.fcm = on_backend(self.fcm, bk)
-        planes = None if self._planes is None else tuple(bk.asarray(x) for x in self._planes)
+        planes = tuple(bk.asarray(x) for x in plane_walls(self.mesh))  # a lobed mesh's x3 walls
+        info = self.mesh.info  # a lobed channel's curved x2 wall (kernels_torch.wall_distance)
+        lobes = ((float(info["W2"]), tuple(tuple(map(float, c)) for c in info["cavities"]))
+                 if is_lobed(self.mesh) else None)
         self._consts = {"a": bk.asarray(tp.a), "a_all": bk.asarray(self._a_all),
                         "trap_mask": bk.asarray(tp.trap_mask), "bonded": bk.asarray(self._bonded),
                         "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
-                        "free": bk.asarray(self._free), "planes": planes}
+                        "free": bk.asarray(self._free), "planes": planes, "lobes": lobes}
         self._wall_cache = None
         self._rebind()
 
@@ -324,10 +328,8 @@ class BatchFCMSimulation:
         return out
 
     def _walls_torch(self):
-        if self._consts["planes"] is None:
-            raise ValueError("the torch backend knows plane walls only (box meshes) for now")
-        from .kernels_torch import plane_wall_distance as plane_wall_distance_torch
-        return plane_wall_distance_torch(self.Y, *self._consts["planes"])
+        from .kernels_torch import wall_distance as wall_distance_torch
+        return wall_distance_torch(self.Y, self._consts["planes"], self._consts["lobes"])
 
     def check_configuration(self, at_setup: bool = False, which: np.ndarray | None = None
                             ) -> None:
@@ -481,7 +483,7 @@ class BatchFCMSimulation:
         t2 = time.perf_counter()
         if drift:  # the velocity at the midpoint
             V0 = self._averages(A, Bl, ns.u)[0]
-            Y_mid = self._wrap(self.Y + 0.5 * ns.dt * V0 * free)
+            Y_mid = self._wrap(self.Y + 0.5 * ns.time_step * V0 * free)
             A, Bl = self._envelopes(Y_mid)
         V, Omega, E = self._averages(A, Bl, ns.u)
         t3 = time.perf_counter()
@@ -509,7 +511,7 @@ class BatchFCMSimulation:
             self.Y += ns.dt * Vm * free  # in place: a single simulation's Particles view it
             self._wrap(self.Y)
         else:  # torch: out of place, the positions before are saved for the backward pass
-            self.Y = self._wrap(self.Y + ns.dt * Vm * free)
+            self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
         finite = to_numpy(xp.all(xp.isfinite(self.Y), axis=(1, 2)))
         d = to_numpy(self.walls()[0])

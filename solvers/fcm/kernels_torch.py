@@ -14,7 +14,8 @@ import math
 
 import torch
 
-__all__ = ["line_factors", "plane_wall_distance", "trap_and_contact_batch"]
+__all__ = ["line_factors", "lobed_wall_distance", "plane_wall_distance",
+           "trap_and_contact_batch", "wall_distance"]
 
 
 def minimum_image(d: torch.Tensor, period: torch.Tensor) -> torch.Tensor:
@@ -45,6 +46,45 @@ def plane_wall_distance(Y: torch.Tensor, axes: torch.Tensor, pos: torch.Tensor,
     d, w = dw.min(dim=-1)
     nrm = torch.zeros_like(Y).scatter(-1, axes[w][..., None], sign[w][..., None])
     return d, nrm
+
+
+def lobed_wall_distance(Y: torch.Tensor, W2: float, cavities: tuple
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance of points Y (..., 3) to the curved x2 wall of a lobed channel (the gear
+    pump's: the planes x2 = +-W2/2 united with the discs ``cavities``, (xc, yc, R) each, in
+    x1-x2; ``solvers.sem.geometry.lobed_mesh``) and its inward normal (..., 3), by the law of
+    ``solvers.sem.geometry.wall_distance``: the largest of the distances inside the planes and
+    inside each disc (the first disc of equal ones). Differentiable in Y; at a lobe centre
+    itself the disc's normal is 0, as there."""
+    y = Y[..., 1]
+    d = W2 / 2 - torch.abs(y)
+    zero = torch.zeros_like(y)
+    nrm = torch.stack([zero, -torch.sign(y), zero], dim=-1)
+    for xc, yc, R in cavities:
+        rx, ry = Y[..., 0] - xc, Y[..., 1] - yc
+        centre = (rx == 0) & (ry == 0)  # a safe hypot: no NaN gradient at the centre
+        rho = torch.where(centre, zero, torch.hypot(torch.where(centre, 1.0, rx), ry))
+        dd = R - rho
+        better = dd > d
+        d = torch.where(better, dd, d)
+        den = torch.where(centre, 1e-300, rho)
+        nn = torch.stack([-rx / den, -ry / den, zero], dim=-1)
+        nrm = torch.where(better[..., None], nn, nrm)
+    return d, nrm
+
+
+def wall_distance(Y: torch.Tensor, planes: tuple, lobes: tuple | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance of points Y (..., 3) to the nearest wall and its inward normal: the plane
+    walls ``planes`` (axes, positions, signs; ``plane_wall_distance``) and, for a lobed
+    channel, its curved x2 wall ``lobes`` = (W2, cavities) (``lobed_wall_distance``); the
+    first of equally near walls, planes before the lobed wall, as the numpy law."""
+    d, nrm = plane_wall_distance(Y, *planes)
+    if lobes is None:
+        return d, nrm
+    dl, nl = lobed_wall_distance(Y, *lobes)
+    nearer = dl < d
+    return torch.where(nearer, dl, d), torch.where(nearer[..., None], nl, nrm)
 
 
 def trap_and_contact_batch(Y: torch.Tensor, a: torch.Tensor, stations: torch.Tensor,

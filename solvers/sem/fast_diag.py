@@ -115,11 +115,14 @@ class HelmholtzSolver:
     def __init__(self, ops: Operators) -> None:
         self.ops = ops
 
-    def solve(self, f: np.ndarray) -> np.ndarray:
+    def solve(self, f: np.ndarray, h1=None, h2=None) -> np.ndarray:
         """f: (..., n2, nz) -> u of the same shape. On a singular (all-periodic, h2 = 0) problem
-        the constant is removed from u (zero mean velocity)."""
+        the constant is removed from u (zero mean velocity). ``h1``, ``h2``: 0-d tensors
+        holding this solver's coefficients, through which the solve is then differentiable
+        (the viscosity and the time step; box meshes)."""
         lead = f.shape[:-2]
-        u = self._solve(f.reshape(-1, *self.ops.shape_u))
+        F = f.reshape(-1, *self.ops.shape_u)
+        u = self._solve(F) if h1 is None and h2 is None else self._solve_in(F, h1, h2)
         if self.has_null:
             B = self.ops.B
             u = u - (namespace(u).sum(B * u, axis=(1, 2)) / B.sum())[:, None, None]
@@ -127,6 +130,10 @@ class HelmholtzSolver:
 
     def _solve(self, F: np.ndarray) -> np.ndarray:
         raise NotImplementedError
+
+    def _solve_in(self, F, h1, h2):
+        raise ValueError("a solve differentiable in the viscosity or the time step needs a box "
+                         "mesh (fast diagonalisation); this mesh is not one")
 
 
 class PressureSolver:
@@ -154,7 +161,7 @@ class PressureSolver:
 class BoxHelmholtz(HelmholtzSolver):
     """(h1 A + h2 B)^-1 by eigen-decompositions in x1, x2 and x3."""
 
-    BACKEND_ATTRIBUTES = ("ops", "Zx", "Zy", "Zz", "ZxT", "ZyT", "ZzT", "Dinv")
+    BACKEND_ATTRIBUTES = ("ops", "Zx", "Zy", "Zz", "ZxT", "ZyT", "ZzT", "Dinv", "lam")
 
     def __init__(self, ops: Operators, h1: float, h2: float) -> None:
         _check_helmholtz(h1, h2)
@@ -164,7 +171,9 @@ class BoxHelmholtz(HelmholtzSolver):
         lx, self.Zx = generalized_eigh(ox.A, np.diag(ox.B))
         ly, self.Zy = generalized_eigh(oy.A, np.diag(oy.B))
         lz, self.Zz = generalized_eigh(oz.A, np.diag(oz.B))
-        D = h1 * (lx[:, None, None] + ly[None, :, None] + lz[None, None, :]) + h2
+        self.lam = lx[:, None, None] + ly[None, :, None] + lz[None, None, :]
+        self.h1, self.h2 = float(h1), float(h2)
+        D = h1 * self.lam + h2
         self.has_null = bool(np.any(D == 0.0))
         self.Dinv = np.where(D == 0.0, 0.0, 1.0 / np.where(D == 0.0, 1.0, D))
         self.shape = (ox.n_free, oy.n_free, oz.n_free)
@@ -174,6 +183,17 @@ class BoxHelmholtz(HelmholtzSolver):
     def _solve(self, F: np.ndarray) -> np.ndarray:
         # forward: Z^T in each direction, scale, then Z back
         w = kron3_apply(F.reshape(-1, *self.shape), self.Zx, self.Zy, self.Zz) * self.Dinv
+        return kron3_apply(w, self.ZxT, self.ZyT, self.ZzT).reshape(F.shape)
+
+    def _solve_in(self, F, h1, h2):
+        """``_solve`` with the eigenvalues' scaling 1 / (h1 lam + h2) formed from the tensors
+        ``h1``, ``h2`` (default: this solver's): differentiable in both."""
+        h1 = self.h1 if h1 is None else h1
+        h2 = self.h2 if h2 is None else h2
+        D = h1 * self.lam + h2
+        xp, null = namespace(D), self.Dinv == 0.0
+        Dinv = xp.where(null, 0.0, 1.0 / xp.where(null, 1.0, D))  # no 1/0 in the backward
+        w = kron3_apply(F.reshape(-1, *self.shape), self.Zx, self.Zy, self.Zz) * Dinv
         return kron3_apply(w, self.ZxT, self.ZyT, self.ZzT).reshape(F.shape)
 
 
@@ -205,7 +225,21 @@ class BoxPressure(PressureSolver):
 class ModeSolver:
     """Factorization of the 2D matrices ``S_k = P + c_k Q`` (P, Q sparse symmetric) of all x3
     modes as one block-diagonal sparse LU: one triangular solve per call instead of one per mode
-    (measured 15-20% faster at N = 6)."""
+    (measured 15-20% faster at N = 6).
+
+    On the torch backend (``solvers.backend.on_backend``; torch has no sparse LU) every mode is
+    solved with the dense inverse of its (pinned, SPD) matrix, formed once per backend from its
+    Cholesky factor in float64 on the host (``on_converted``): one batched matrix product per
+    call, differentiable in the right side; the singular modes' mean removal and pin are those
+    of the sparse path. Measured on the gear pump's mesh (``lobed_mesh`` N = 4: 7 modes of 720
+    velocity unknowns, 6 of 432 pressure ones): relative difference to the sparse LU <= 2e-15
+    (Helmholtz, mode condition numbers ~30) and <= 2e-14 (pressure, up to 1.5e4), as with
+    dense Cholesky solves. The inverses hold 8 nk n^2 bytes: 29 and 9 MB there, 241 and 115 MB
+    at N = 6. On one CPU core the sparse LU is faster for one load (the dense product is bound
+    by memory bandwidth: the Helmholtz solve of one velocity takes 1.5 ms against 14 ms), the
+    dense product for a batch (32 velocities: 47 ms against 112 ms)."""
+
+    BACKEND_ATTRIBUTES = ()  # the torch copy builds its dense inverses (on_converted)
 
     def __init__(self, P: sp.spmatrix, Qm: sp.spmatrix, c: np.ndarray, singular: np.ndarray
                  ) -> None:
@@ -221,12 +255,33 @@ class ModeSolver:
                 S[:, 0] = 0.0
                 S[0, 0] = 1.0
             blocks.append(S)
+        self.blocks = blocks  # the (pinned) mode matrices: what another backend factorizes
         # measured: SuperLU's default COLAMD ordering is several times slower here, and dense
         # inverses lose to these sparse solves already at n ~ 500
         self.lu = spla.splu(sp.block_diag(blocks, format="csc"), permc_spec="MMD_AT_PLUS_A")
 
+    def on_converted(self) -> None:
+        """A torch copy: the dense inverse of every mode matrix (nk, n, n), and the masks that
+        remove the mean of a singular mode's right side and zero its pinned unknown."""
+        bk = self.backend
+        eye = np.eye(self.n)
+        inv = np.empty((len(self.blocks), self.n, self.n))
+        for k, S in enumerate(self.blocks):
+            cho = sla.cho_factor(S.toarray(), lower=True, check_finite=False)
+            inv[k] = sla.cho_solve(cho, eye, check_finite=False)
+        self.inv = bk.asarray(inv)
+        sing = self.singular.astype(float)[:, None, None]
+        keep = np.ones((self.singular.size, self.n, 1))
+        keep[self.singular, 0] = 0.0
+        self._mean_mask, self._keep = bk.asarray(sing), bk.asarray(keep)
+
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """rhs of shape (nk, n, m): mode k solved with matrix k."""
+        if not isinstance(rhs, np.ndarray) and hasattr(rhs, "detach"):  # torch (on_converted)
+            if self.singular.any():  # as below: mean removed, unknown 0 pinned to 0
+                mean = namespace(rhs).mean(rhs, axis=1, keepdims=True)
+                rhs = (rhs - mean * self._mean_mask) * self._keep
+            return self.inv @ rhs
         rhs = np.array(rhs, dtype=float)
         for k in np.nonzero(self.singular)[0]:
             rhs[k] -= rhs[k].mean(axis=0)
@@ -236,7 +291,10 @@ class ModeSolver:
 
 
 class ExtrudedHelmholtz(HelmholtzSolver):
-    """(h1 A + h2 B)^-1 by x3 modes and one sparse LU of the 2D blocks."""
+    """(h1 A + h2 B)^-1 by x3 modes and one sparse LU of the 2D blocks (on torch: dense
+    inverses, ``ModeSolver``)."""
+
+    BACKEND_ATTRIBUTES = ("ops", "Z", "modes")
 
     def __init__(self, ops: Operators, h1: float, h2: float) -> None:
         _check_helmholtz(h1, h2)
@@ -249,13 +307,17 @@ class ExtrudedHelmholtz(HelmholtzSolver):
         self.has_null = bool(singular.any())
 
     def _solve(self, F: np.ndarray) -> np.ndarray:
-        ft = (F @ self.Z).transpose(2, 1, 0)  # (nz modes, n2, m)
+        xp = namespace(F)
+        ft = xp.permute_dims(F @ self.Z, (2, 1, 0))  # (nz modes, n2, m)
         w = self.modes.solve(ft)
-        return w.transpose(2, 1, 0) @ self.Z.T
+        return xp.permute_dims(w, (2, 1, 0)) @ self.Z.T
 
 
 class ExtrudedPressure(PressureSolver):
-    """E^-1 by x3 modes and one sparse LU of the 2D blocks."""
+    """E^-1 by x3 modes and one sparse LU of the 2D blocks (on torch: dense inverses,
+    ``ModeSolver``)."""
+
+    BACKEND_ATTRIBUTES = ("ops", "Y", "modes")
 
     def __init__(self, ops: Operators) -> None:
         super().__init__(ops)
@@ -264,6 +326,7 @@ class ExtrudedPressure(PressureSolver):
         self.modes = ModeSolver(o2.Ep, o2.Mp, mu, mu == 0.0)
 
     def _solve(self, g: np.ndarray) -> np.ndarray:
-        gt = (g @ self.Y).transpose(2, 1, 0)  # (modes, np2, m)
+        xp = namespace(g)
+        gt = xp.permute_dims(g @ self.Y, (2, 1, 0))  # (modes, np2, m)
         w = self.modes.solve(gt)
-        return w.transpose(2, 1, 0) @ self.Y.T
+        return xp.permute_dims(w, (2, 1, 0)) @ self.Y.T

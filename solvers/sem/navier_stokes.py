@@ -247,6 +247,7 @@ class BatchNavierStokes:
         self._stokes: dict[float, StokesSolver] = {}
         self.backend = get_backend("numpy")
         self._ops_bk = ops  # the operators on the backend
+        self._nu_t = self._dt_t = None  # differentiable nu and dt (differentiate_in)
         self._F0 = ops.B[None] * self.forcing[:, None, None]  # the constant body force
 
     def use_backend(self, backend: str | Backend, device: str | None = None,
@@ -267,6 +268,37 @@ class BatchNavierStokes:
         self._B_bk = bk.asarray(self.ops.B)
         self._ops_bk = on_backend(self.ops, bk)
         self._stokes = {}
+
+    def differentiate_in(self, nu=None, dt=None) -> None:
+        """Make the steps differentiable in the viscosity and/or the time step: ``nu``
+        (um^2/s) and ``dt`` (s) are 0-d tensors of the torch backend holding the flows' own
+        ``nu`` and ``dt`` (relative 1e-12; the factorizations are built at those values), and
+        enter every step's arithmetic from now on: the Helmholtz scaling 1 / (nu lam + b0 / h)
+        and the BDF terms (projection scheme, box meshes), u ~ 1 / nu (quasi-steady Stokes),
+        and the particles' dt V (``solvers.fcm``). A drive of frequency omega at a fixed number
+        of steps per period has dt = 2 pi / (omega steps), so a tensor omega enters through
+        ``dt``."""
+        if self.backend.name == "numpy":
+            raise ValueError("differentiate_in: needs the torch backend (use_backend('torch'))")
+        for name, value in (("nu", nu), ("dt", dt)):
+            if value is None:
+                continue
+            if not hasattr(value, "requires_grad") or value.ndim != 0:
+                raise ValueError(f"{name}: must be a 0-d torch tensor, got {type(value).__name__}")
+            own = getattr(self, name)
+            if abs(float(value) - own) > 1e-12 * own:
+                raise ValueError(f"{name}={float(value)!r}: must hold the flows' {name} "
+                                 f"({own!r}); build the flows at the value to differentiate at")
+            setattr(self, f"_{name}_t", value.to(dtype=self.u.dtype, device=self.u.device))
+        if self._nu_t is not None and self.scheme != "quasi_steady" \
+                and self.ops.tensor is None:
+            raise ValueError("nu: a step differentiable in the viscosity needs a box mesh or "
+                             "the quasi-steady scheme")
+
+    @property
+    def time_step(self):
+        """``dt`` (s), as the differentiable tensor where ``differentiate_in`` gave one."""
+        return self.dt if self._dt_t is None else self._dt_t
 
     @property
     def reasons(self) -> list[str | None]:
@@ -376,12 +408,15 @@ class BatchNavierStokes:
             Fq = F[rows]
             if self.kT:  # drawn on the host from each flow's generator: the same draws
                 Fq = Fq + self.backend.asarray(self.noise.sample(
-                    [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt)))
+                    [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt))
+                ) * self._noise_factor()
             if self.backend.name == "numpy":
                 u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
                     0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
             else:
                 u, p = self._stokes_solver(0.0).solve(Fq)
+                if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
+                    u = u * (self.nu / self._nu_t)
             if idx.size == B:
                 self.u, self.p = u, p
             elif self.backend.name == "numpy":
@@ -478,7 +513,7 @@ class BatchNavierStokes:
         if self.kT:  # drawn on the host from each flow's generator: the same draws
             scale = np.sqrt(2.0 * self.kT * self.nu / h)
             F = F + bk.asarray(scale[:, None, None, None] * self.noise.sample(
-                [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0))
+                [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)) * self._noise_factor()
         second = (self.order == 2) & (self._n_hist[idx] > 0)
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
@@ -486,6 +521,9 @@ class BatchNavierStokes:
         x = (slice(None), None, None, None)
         if not numpy:  # the per-flow coefficients as tensors (host arithmetic above)
             b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
+            if self._dt_t is not None:  # h = (dt / dt_host) h: value 1, gradient in dt
+                rate = self._dt_t / self.dt
+                h, h2 = h * rate, h2 / rate
         rows = self._index(idx)
         u, up = self.u[rows], self._u_prev[rows]
         rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
@@ -502,12 +540,14 @@ class BatchNavierStokes:
         else:
             rhs = rhs + ops.divergence_T(p)
             if groups.size == 1:
-                u_new = self._helmholtz(float(groups[0])).solve(rhs)
+                u_new = self._helmholtz(float(groups[0])).solve(rhs, *self._coefficients(
+                    float(groups[0])))
             else:
                 u_new = namespace(rhs).zeros_like(rhs)
                 for val in groups:
                     g = self._index(np.nonzero(to_numpy(h2) == val)[0])
-                    solved = self._helmholtz(float(val)).solve(rhs[g])
+                    solved = self._helmholtz(float(val)).solve(rhs[g],
+                                                               *self._coefficients(float(val)))
                     if numpy:
                         u_new[g] = solved
                     else:
@@ -540,6 +580,22 @@ class BatchNavierStokes:
         if isinstance(idx, slice) or self.backend.name == "numpy":
             return idx
         return self.backend.asarray(idx)
+
+    def _coefficients(self, h2: float) -> tuple:
+        """(h1, h2) of the Helmholtz solve of BDF coefficient over step ``h2`` as the tensors
+        of ``differentiate_in`` (None where not differentiated)."""
+        h1 = self._nu_t
+        h2 = None if self._dt_t is None else h2 * self.dt / self._dt_t
+        return h1, h2
+
+    def _noise_factor(self):
+        """sqrt((nu / dt) / (nu_host / dt_host)) of the tensors of ``differentiate_in``: the
+        thermal load's scale, sqrt(2 kT nu / h), differentiable (1 otherwise)."""
+        if self._nu_t is None and self._dt_t is None:
+            return 1.0
+        nu = self.nu if self._nu_t is None else self._nu_t
+        dt = self.dt if self._dt_t is None else self._dt_t
+        return ((nu / self.nu) * (self.dt / dt)) ** 0.5
 
     def _helmholtz(self, h2: float):
         """The factorized (nu A + h2 B)^-1 on this backend."""

@@ -248,6 +248,17 @@ class Operators:
         self.D_ref, self.Dz_T, self.dtdz_local = self.o2.D, self._Dz_T, self._dtdz
         self.metric_local = (self._gxr, self._gyr, self._gxs, self._gys)
 
+    def on_converted(self) -> None:
+        """A torch copy of the operators of a curved (not box) mesh: the 2D weak divergence
+        factors Dx, Dy, J as dense matrices (torch has no product with scipy's sparse ones;
+        n_p2 x n2 entries each) and the x3 factors, for ``divergence`` / ``divergence_T``."""
+        if self.tensor is not None:
+            return
+        bk, o2, oz = self.backend, self.o2, self.oz
+        self._div2 = tuple(bk.asarray(np.asarray(M.toarray() if sp.issparse(M) else M))
+                           for M in (o2.Dx, o2.Dy, o2.J))
+        self._divz = tuple(bk.asarray(np.asarray(M)) for M in (oz.J, oz.Dw))
+
     def _setup_tensor(self) -> None:
         """On box meshes keep the 1D factors in x1 and x2: divergence and gradient become three
         small dense products per component instead of sparse products."""
@@ -307,6 +318,10 @@ class Operators:
             return self.from_kron(q).reshape(*lead, *self.shape_p)
         o2, oz = self.o2, self.oz
         U = u.reshape(-1, 3, *self.shape_u)
+        if not is_numpy_array(u):  # the torch copy's dense factors (on_converted)
+            (Dx, Dy, J2), (Jz, Dwz) = self._div2, self._divz
+            q = (Dx @ U[:, 0] + Dy @ U[:, 1]) @ Jz.T + (J2 @ U[:, 2]) @ Dwz.T
+            return q.reshape(*lead, *self.shape_p)
         q = ((_sparse_left(o2.Dx, U[:, 0]) + _sparse_left(o2.Dy, U[:, 1])) @ oz.J.T
              + _sparse_left(o2.J, U[:, 2]) @ oz.Dw.T)
         return q.reshape(*lead, *self.shape_p)
@@ -323,6 +338,11 @@ class Operators:
             return g.reshape(*lead, 3, *self.shape_u)
         o2, oz = self.o2, self.oz
         P = p.reshape(-1, *self.shape_p)
+        if not is_numpy_array(p):  # the torch copy's dense factors (on_converted)
+            (Dx, Dy, J2), (Jz, Dwz) = self._div2, self._divz
+            pJ = P @ Jz
+            g = namespace(P).stack([Dx.T @ pJ, Dy.T @ pJ, J2.T @ (P @ Dwz)], axis=1)
+            return g.reshape(*lead, 3, *self.shape_u)
         pJ = P @ oz.J
         g = np.stack([_sparse_left(o2.Dx.T, pJ), _sparse_left(o2.Dy.T, pJ),
                       _sparse_left(o2.J.T, P @ oz.Dw)], axis=1)

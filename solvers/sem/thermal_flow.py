@@ -115,6 +115,15 @@ class BatchThermalFlow:
     def substeps(self) -> np.ndarray:
         return self.det.substeps
 
+    @property
+    def time_step(self):
+        return self.det.time_step
+
+    def differentiate_in(self, nu=None, dt=None) -> None:
+        """``BatchNavierStokes.differentiate_in`` of both parts."""
+        self.det.differentiate_in(nu, dt)
+        self.th.differentiate_in(nu, dt)
+
     def reset(self, which: np.ndarray | None = None) -> None:
         self.det.reset(which)
         self.th.reset(which)
