@@ -305,3 +305,31 @@ def test_gradient_in_viscosity_and_frequency_matches_finite_differences(case, na
           f"{fd:.10g} (central difference), volume {volume(x0, 'numpy'):.6g}")
     assert abs(fd) * x0 > 1e-3 * abs(volume(x0, "numpy"))  # a gradient that matters
     assert xt.grad.item() == pytest.approx(fd, rel=1e-6)
+
+
+def test_snapshots_and_warm_starts_on_torch():
+    """get_state / set_state of a torch pump (host copies, set out of place) continue
+    identically, and a warm-started env (which restores a settled snapshot) agrees with
+    numpy."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), backend="torch")
+    for _ in range(3):
+        pump.sim.step()
+    snap = pump.get_state(0)
+    Y = []
+    for _ in range(2):
+        pump.set_state(0, snap)
+        for _ in range(3):
+            pump.sim.step()
+        Y.append(to_numpy(pump.sim.Y).copy())
+    assert np.array_equal(Y[0], Y[1])
+    envs = {bk: gym.make("PeristalticPump-v0", case="V", backend=bk, warm_start=True)
+            for bk in ("numpy", "torch")}
+    obs = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
+    assert np.array_equal(obs["numpy"], obs["torch"])
+    a = np.full(6, 0.5, dtype=np.float32)
+    rn, rt = (envs[bk].step(a)[1] for bk in ("numpy", "torch"))
+    assert abs(rt - rn) <= 1e-10 * abs(rn)

@@ -280,11 +280,13 @@ class BatchFCMSimulation:
         """A snapshot (copies) of simulation ``i``; ``set_state`` continues from it
         identically, in this batch or another of the same configuration (with thermal noise:
         given the same generator state)."""
-        return FCMState(self.ns.get_state(i), self.Y[i].copy(), self.stations[i].copy(),
-                        self.F_restore[i].copy(), self.T_restore[i].copy(),
-                        self.trap_k[i].copy(), self.V[i].copy(),
-                        self.Omega[i].copy(), self.E[i].copy(), self.S[i].copy(),
-                        None if self._first[i] else self._V_prev[i].copy())
+        def copy(x):  # on the host (a tensor detached)
+            return np.array(to_numpy(x[i]))
+
+        return FCMState(self.ns.get_state(i), copy(self.Y), copy(self.stations),
+                        copy(self.F_restore), copy(self.T_restore), copy(self.trap_k),
+                        copy(self.V), copy(self.Omega), copy(self.E), copy(self.S),
+                        None if self._first[i] else copy(self._V_prev))
 
     def check_state(self, state) -> None:
         """ValueError unless ``state`` is an ``FCMState`` that fits these simulations."""
@@ -298,12 +300,13 @@ class BatchFCMSimulation:
         unless it fits)."""
         self.check_state(state)
         self.ns.set_state(i, state.fluid)
-        self.Y[i], self.stations[i] = state.Y, state.stations
-        self.F_restore[i], self.T_restore[i] = state.F_restore, state.T_restore
-        self.trap_k[i] = state.trap_k
-        self.V[i], self.Omega[i], self.E[i], self.S[i] = state.V, state.Omega, state.E, state.S
         first = state.V_prev is None
-        self._V_prev[i] = 0.0 if first else state.V_prev
+        for name, value in (("Y", state.Y), ("stations", state.stations),
+                            ("F_restore", state.F_restore), ("T_restore", state.T_restore),
+                            ("trap_k", state.trap_k), ("V", state.V), ("Omega", state.Omega),
+                            ("E", state.E), ("S", state.S),
+                            ("_V_prev", 0.0 if first else state.V_prev)):
+            self.set_rows(name, i, value)
         self._first[i] = first
         self._wall_cache = None
 
