@@ -230,7 +230,14 @@ class BatchGearPump(BatchPump):
                 "spin": np.array(to_numpy(self.spin[i]))}
 
     def _set_extra_state(self, i: int, extra: dict) -> None:
-        self.theta[i], self.spin[i] = extra["theta"], extra["spin"]
+        for name in ("theta", "spin"):
+            arr = getattr(self, name)
+            if isinstance(arr, np.ndarray):
+                arr[i] = extra[name]
+            else:  # a tensor (torch spin rates): a copy, ending its graph
+                arr = arr.detach().clone()
+                arr[i] = self.sim.backend.asarray(extra[name])
+                setattr(self, name, arr)
 
     def _before_step(self) -> None:
         _, theta, spin = self._angles(self.theta, self.spin)

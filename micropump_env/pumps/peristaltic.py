@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from solvers.backend import to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, SCHEMES, box_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -341,7 +342,7 @@ class BatchPeristalticPump(BatchPump):
 
     def _extra_state(self, i: int) -> dict:
         ov = self.drive_override
-        return {"drive_override": None if ov is None else ov[i].copy()}
+        return {"drive_override": None if ov is None else np.array(to_numpy(ov[i]))}
 
     def _set_extra_state(self, i: int, extra: dict) -> None:
         ov = extra["drive_override"]
@@ -351,7 +352,12 @@ class BatchPeristalticPump(BatchPump):
             return
         if self.drive_override is None:
             self.drive_override = np.zeros((self.B, self.cfg.n_particles))
-        self.drive_override[i] = ov
+        if isinstance(self.drive_override, np.ndarray):
+            self.drive_override[i] = ov
+        else:  # a tensor (torch actions): a copy, ending its graph
+            new = self.drive_override.detach().clone()
+            new[i] = self.sim.backend.asarray(ov)
+            self.drive_override = new
 
 
 class PeristalticPump(Pump):

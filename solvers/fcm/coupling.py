@@ -213,6 +213,11 @@ class BatchFCMSimulation:
         self._wall_cache = None
         self._rebind()
 
+    def rebind(self) -> None:
+        """Point the single simulations' views at the state arrays again, after an owner
+        replaced them (torch: arrays are rebound, not written in place)."""
+        self._rebind()
+
     def _rebind(self) -> None:
         if self._consts is not None:
             for view in self.views:
