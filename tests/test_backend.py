@@ -123,6 +123,8 @@ def test_gradient_of_the_pumped_volume_matches_finite_differences(case):
         d = rng.standard_normal(D0.shape) * P
         h = 1e-4
         fd = (volume(D0 + h * d) - volume(D0 - h * d)) / (2 * h)
+        print(f"case {case}: directional derivative {np.sum(g * d):.10g} (reverse mode), "
+              f"{fd:.10g} (central difference), relative {abs(np.sum(g * d) / fd - 1):.1e}")
         assert np.sum(g * d) == pytest.approx(fd, rel=1e-6)
 
 
@@ -299,7 +301,7 @@ def test_gradient_in_viscosity_and_frequency_matches_finite_differences(case, na
 
     xt = torch.tensor(x0, dtype=torch.float64, requires_grad=True)
     volume(xt, "torch").backward()
-    h = 1e-5 * x0
+    h = 1e-4 * x0  # the differences: truncation O(h^2) ~ 1e-8, round-off ~ 1e-13 / h
     fd = (volume(x0 + h, "numpy") - volume(x0 - h, "numpy")) / (2 * h)
     print(f"d volume / d {name} (case {case}): {xt.grad.item():.10g} (reverse mode), "
           f"{fd:.10g} (central difference), volume {volume(x0, 'numpy'):.6g}")
