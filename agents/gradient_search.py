@@ -9,8 +9,8 @@ round-off) and one pass backward; both are counted in the log (``periods_forward
 ``evaluations``, ``reported_x`` with its evaluation on the numpy env, ``search``), so that
 ``micropump evaluate --drive`` and the score table read it.
 
-The torch backend steps the quasi-steady scheme for now (case V of the peristaltic pump,
-``--env-kwargs '{"case": "V"}'``); other configurations are refused with the reason.
+The torch backend steps every case of the peristaltic pump and the gear pump (not the
+stresslet iteration or the penalty hold: those are refused with the reason).
 """
 
 from __future__ import annotations
@@ -34,9 +34,11 @@ GRADIENT_METHODS = ("L-BFGS-B",)
 
 class GradientObjective:
     """``DriveObjective`` ``objective`` and its gradient in the drive parameters, by reverse
-    mode through one torch env (built once, reset with the objective's seed per call)."""
+    mode through one torch env (built once, reset with the objective's seed per call) on
+    ``device`` in ``dtype``."""
 
-    def __init__(self, objective: DriveObjective, device: str = "cpu") -> None:
+    def __init__(self, objective: DriveObjective, device: str = "cpu",
+                 dtype: str = "float64") -> None:
         import gymnasium as gym
 
         import micropump_env  # noqa: F401
@@ -44,7 +46,7 @@ class GradientObjective:
         if objective.seed is None:
             raise ValueError("seed=None: the gradient search needs a fixed start (seed)")
         self.objective = objective
-        kwargs = {**objective.env_kwargs, "backend": "torch", "device": device}
+        kwargs = {**objective.env_kwargs, "backend": "torch", "device": device, "dtype": dtype}
         self.env = gym.make(objective.env_id, **kwargs).unwrapped
         self.drive = objective.drive()
         self.steps_per_period = int(round(self.env.period / self.env.control_interval))
@@ -116,12 +118,14 @@ def maximize_with_budget(value_and_grad, x0: np.ndarray, bounds: list, budget: i
 def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods: int = 2,
                     preset: str | None = None, space: str = "auto", seed: int = 1,
                     env_kwargs: dict | None = None, device: str = "cpu",
-                    start: np.ndarray | None = None, progress: bool = True) -> dict:
+                    start: np.ndarray | None = None, progress: bool = True,
+                    dtype: str = "float64") -> dict:
     """L-BFGS-B from the paper's drive (or ``start``) over the drive space of CMA-ES, at most
     ``budget`` evaluations (episode + gradient); writes ``log.json`` (per evaluation x, Q,
     |gradient|, wall seconds, periods simulated) and ``best.json`` into ``out`` and returns
     the summary that ``optimize cmaes`` returns (``best_over_baseline``, ...) plus the
-    wall time and the periods simulated."""
+    wall time and the periods simulated. ``device``, ``dtype``: of the torch env that takes
+    the gradients (the reported drive is evaluated on the numpy env)."""
     if isinstance(budget, bool) or int(budget) != budget or budget < 2:
         raise ValueError(f"budget={budget!r}: must be an integer >= 2 (evaluations)")
     if isinstance(K, bool) or int(K) != K or K < 1:
@@ -133,7 +137,7 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
     check_new_run(out)
     exact = DriveObjective(env_id, {**env_kwargs, "preset": preset}, K=K, periods=periods,
                            seed=seed, space=space)
-    grad = GradientObjective(exact, device=device)
+    grad = GradientObjective(exact, device=device, dtype=dtype)
     drive = exact.drive()
     x0 = exact.baseline() if start is None else np.asarray(start, dtype=float)
     lo, hi = drive.bounds()

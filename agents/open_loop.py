@@ -29,12 +29,13 @@ __all__ = ["optimize_open_loop"]
 def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
                        env_kwargs: dict | None = None, intervals: int = 64, budget: int = 20,
                        seed: int = 0, initial: str = "wave", device: str = "cpu",
-                       progress: bool = True) -> dict:
+                       progress: bool = True, dtype: str = "float64") -> dict:
     """L-BFGS-B over the ``intervals`` x n actions of one episode (reset with ``seed``), from
     the paper's wave (``initial="wave"``), zero, or the actions of the open-loop drive of a
     ``best.json`` of ``optimize cmaes/gradient`` (``initial`` its path), at most ``budget``
-    evaluations (episode + gradient). Returns the summary (``return``, ``over_baseline``,
-    ``initial_return``, evaluations, wall time)."""
+    evaluations (episode + gradient), the gradients taken on a torch env on ``device`` in
+    ``dtype`` (the best actions confirmed on the numpy env). Returns the summary
+    (``return``, ``over_baseline``, ``initial_return``, evaluations, wall time)."""
     import gymnasium as gym
     import torch
 
@@ -53,7 +54,8 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     wave = rollout(numpy_env, SinusoidalWave(numpy_env), intervals, seed=seed)["return"]
     policy = SinusoidalWave(numpy_env)
     wave_actions = np.stack([policy(None) for _ in range(intervals)]).astype(float)
-    env = gym.make(env_id, backend="torch", device=device, **env_kwargs).unwrapped
+    env = gym.make(env_id, backend="torch", device=device, dtype=dtype,
+                   **env_kwargs).unwrapped
     n = env.action_space.shape[0]
     if initial == "wave":
         x0 = wave_actions.ravel()

@@ -74,12 +74,15 @@ def play(env_kwargs: dict, drives: dict, seeds: Sequence[int], periods: int) -> 
 
 def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
                    drives: dict[str, str | None], periods: int = 4, preset: str = "reduced",
-                   steps_per_period: int | None = None, progress: bool = False) -> dict:
+                   steps_per_period: int | None = None, progress: bool = False,
+                   env_kwargs: dict | None = None) -> dict:
     """Q/(a^3 omega) of each drive at each Peclet number (``inf``: no noise) of peristaltic
     ``case``: mean, standard error and 95 % interval over ``seeds``. ``drives``: name -> the
     path of a CMA-ES ``best.json`` over the K = 3 travelling-wave space, or None for the
     paper's wave. Every argument is checked before any episode runs; the result's
-    ``failed`` counts the episodes that stopped (their reasons in ``reasons``)."""
+    ``failed`` counts the episodes that stopped (their reasons in ``reasons``).
+    ``env_kwargs``: further arguments of every env (e.g. the backend: ``{"backend":
+    "torch"}``)."""
     from .evaluators import check_seed
 
     if isinstance(periods, bool) or int(periods) != periods or periods < 2:
@@ -96,7 +99,7 @@ def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
     table = {n: (wave, wave.baseline() if p is None else
                  load_drive(p, "PeristalticPump-v0", {"case": case}, K=3, space="wave")[1])
              for n, p in drives.items()}
-    kw = {"case": case, "preset": preset}
+    kw = {**(env_kwargs or {}), "case": case, "preset": preset}
     if steps_per_period is not None:
         kw["steps_per_period"] = int(steps_per_period)
     rows = []

@@ -11,8 +11,9 @@ import os
 import re
 import sys
 
-__all__ = ["EVALUATORS", "INTERRUPT_GRACE_SECONDS", "PARAMETER_FLAGS", "RESTART_MODES", "SPACES",
-           "STOP_SIGNALS", "VEC_ENVS", "build_parser", "flag_message", "main"]
+__all__ = ["ARRAY_BACKENDS", "DTYPES", "EVALUATORS", "INTERRUPT_GRACE_SECONDS", "PARAMETER_FLAGS",
+           "RESTART_MODES", "RL_BACKENDS", "SPACES", "STOP_SIGNALS", "VEC_ENVS", "build_parser",
+           "flag_message", "main"]
 
 # choices of the agents' options, named here so that the parser (and --help) needs no agent
 # import; tests/test_cli.py checks them against agents.cmaes, agents.waveforms, agents.evaluators
@@ -20,6 +21,11 @@ RESTART_MODES = ("ipop", "bipop")
 SPACES = ("fourier", "wave")
 VEC_ENVS = ("batched", "subproc", "dummy")
 EVALUATORS = ("serial", "pool", "dask", "batched")
+# the simulator's array backends and floating-point types (solvers.backend.BACKENDS, DTYPES;
+# tests/test_cli_backend.py checks them) and the RL libraries of `micropump train --backend`
+ARRAY_BACKENDS = ("numpy", "torch")
+DTYPES = ("float64", "float32")
+RL_BACKENDS = ("sb3", "rllib")
 
 # The one place where the library's parameter names become this script's flags. The library's
 # messages name parameters (``steps=0: must be ...``, advice such as ``give a larger steps=``);
@@ -28,9 +34,12 @@ EVALUATORS = ("serial", "pool", "dask", "batched")
 PARAMETER_FLAGS = {
     "K": "--K",
     "address": "--address",
+    "backend": "--backend",
     "budget": "--budget",
     "case": "--case",
+    "device": "--device",
     "drive": "--drive",
+    "dtype": "--dtype",
     "env_kwargs": "--env-kwargs",
     "episodes": "--episodes",
     "hyperparams": "--hyperparams",
@@ -183,16 +192,19 @@ def _cmd_thermal_flux(args: argparse.Namespace) -> int:
     for path, option in ((args.out, "out"), (args.plot, "plot")):
         if path is not None:  # refused before the work, not after it
             check_output_file(path, option)
+    backend = _backend_env_kwargs("PeristalticPump-v0", {}, args.backend, args.device,
+                                  args.dtype)
     seeds = list(range(args.seed, args.seed + args.seeds))
     res = flux_vs_peclet(args.case, args.peclet, seeds, drives, periods=args.periods,
                          preset=args.preset, steps_per_period=args.steps_per_period,
-                         progress=not args.json and sys.stderr.isatty())
+                         env_kwargs=backend, progress=not args.json and sys.stderr.isatty())
     res["command"] = " ".join(
         ["micropump thermal flux --case", args.case, "--peclet",
          *(f"{v:g}" for v in args.peclet), "--seeds", str(args.seeds), "--seed",
          str(args.seed), "--periods", str(args.periods), "--preset", args.preset,
          *(["--steps-per-period", str(args.steps_per_period)] if args.steps_per_period else []),
-         *(f"--drive {d}" for d in args.drive or [])])
+         *(f"--drive {d}" for d in args.drive or []),
+         *([_given_backend(*(backend.get(n) for n in BACKEND_DEFAULTS))] if backend else [])])
     if args.out:
         write_atomic(args.out, json.dumps(res, indent=1, allow_nan=False) + "\n")
     if args.plot:
@@ -223,6 +235,98 @@ def _pe_label(peclet: float | None) -> str:
     return "inf" if peclet is None else f"{peclet:g}"
 
 
+# -- the simulator's array backend (--backend, --device, --dtype) -----------------------------
+BACKEND_DEFAULTS = {"backend": "numpy", "device": "cpu", "dtype": "float64"}
+
+
+def _check_backend(kw: dict) -> None:
+    """The backend that ``kw`` names (``backend``, ``device``, ``dtype``), checked before any
+    work by ``solvers.backend.get_backend``: torch installed, a device it reaches, float32 on
+    torch only (a ValueError naming the parameter; a missing torch too)."""
+    if not any(name in kw for name in BACKEND_DEFAULTS):
+        return
+    from solvers.backend import get_backend
+
+    try:
+        get_backend(kw.get("backend", "numpy"), kw.get("device"), kw.get("dtype", "float64"))
+    except ImportError as exc:  # torch is optional: one line naming backend=, not a traceback
+        raise ValueError(str(exc)) from None
+
+
+def _given_backend(backend, device, dtype) -> str:
+    """The backend flags given, as typed (``--backend torch --dtype float32``)."""
+    return " ".join(f"{PARAMETER_FLAGS[n]} {v}" for n, v in
+                    (("backend", backend), ("device", device), ("dtype", dtype)) if v is not None)
+
+
+def _backend_env_kwargs(env_id: str, env_kwargs, backend: str | None, device: str | None,
+                        dtype: str | None):
+    """``env_kwargs`` (a copy) with the simulator's backend of ``--backend``, ``--device`` and
+    ``--dtype`` (None: not given) in it. A name given both as a flag and in ``env_kwargs``
+    must have one value (``agents.evaluators.one_value``); a flag at its default (numpy, cpu,
+    float64) adds nothing, so a numpy run gets the arguments it got without the flags. The
+    backend is checked before any work (``_check_backend``), and so is that ``env_id`` takes
+    the arguments given as flags (``agents.evaluators.env_parameters``)."""
+    if not isinstance(env_kwargs, dict):  # the command's own check names --env-kwargs
+        return env_kwargs
+    from agents.evaluators import check_env_id, env_parameters, one_value
+
+    kw = dict(env_kwargs)
+    flags = {"backend": backend, "device": device, "dtype": dtype}
+    for name, value in flags.items():
+        if value is None:
+            continue
+        one_value(kw, name, value, None, name)
+        if value == BACKEND_DEFAULTS[name]:
+            kw.pop(name, None)
+        else:
+            kw[name] = value
+    given = [n for n, v in flags.items() if n in kw and v is not None]
+    if given:
+        check_env_id(env_id)
+        if any(n not in env_parameters(env_id) for n in given):
+            raise ValueError(f"{_given_backend(backend, device, dtype)}: {env_id} takes no "
+                             "backend, device or dtype argument (it runs on numpy only)")
+    _check_backend(kw)
+    return kw
+
+
+def _torch_backend(args: argparse.Namespace, what: str) -> tuple[dict, str, str]:
+    """For a command that differentiates through the simulator (torch its only backend):
+    ``--env-kwargs`` without ``backend``, ``device`` and ``dtype``, and the device and dtype
+    of ``--device``/``--dtype`` or of ``--env-kwargs`` (one value each; default cpu,
+    float64), checked before any work."""
+    from agents.evaluators import one_value
+
+    kw = dict(args.env_kwargs) if isinstance(args.env_kwargs, dict) else args.env_kwargs
+    if not isinstance(kw, dict):
+        return kw, args.device or "cpu", args.dtype or "float64"
+    backend = one_value(kw, "backend", args.backend, "torch", "backend")
+    device = one_value(kw, "device", args.device, "cpu", "device")
+    dtype = one_value(kw, "dtype", args.dtype, "float64", "dtype")
+    for name in BACKEND_DEFAULTS:
+        kw.pop(name, None)
+    if backend != "torch":
+        raise ValueError(f"--backend {backend}: {what} takes the exact gradient through the "
+                         "simulator, which needs --backend torch")
+    _check_backend({"backend": "torch", "device": device, "dtype": dtype})
+    return kw, device, dtype
+
+
+def _chose_torch(args: argparse.Namespace) -> bool:
+    """Whether the command line asked for the torch backend with ``--backend torch``."""
+    b = getattr(args, "backend", None)
+    return b == "torch" or (isinstance(b, list) and "torch" in b)
+
+
+def _backend_context(args: argparse.Namespace, msg: str) -> str:
+    """A library refusal of what the torch backend does not step (``scheme='projection': the
+    torch backend steps ...``), prefixed with the flag that chose it."""
+    if _chose_torch(args) and "torch backend" in msg and "--backend" not in msg:
+        return f"--backend torch: {msg}"
+    return msg
+
+
 def _cmd_mesh_lobed(args: argparse.Namespace) -> int:
     from solvers.plot import plot_mesh2d
     from solvers.sem import lobed_mesh
@@ -251,7 +355,9 @@ def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
                               ("A", args.A), ("P", args.P)) if v is not None}
     cfg = PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
                             dipole=args.dipole, **over, **_thermal_overrides(args))
-    _, out = run_peristaltic(cfg, args.periods, seed=args.seed)
+    backend = _backend_env_kwargs("PeristalticPump-v0", {}, args.backend, args.device,
+                                  args.dtype)
+    _, out = run_peristaltic(cfg, args.periods, seed=args.seed, **backend)
     out.pop("seconds")
     _emit(out, args.json)
     return 0
@@ -260,7 +366,9 @@ def _cmd_pump_peristaltic(args: argparse.Namespace) -> int:
 def _cmd_pump_gear(args: argparse.Namespace) -> int:
     from micropump_env.studies import run_gear
 
-    _, out = run_gear(args.preset, args.periods, seed=args.seed, **_thermal_overrides(args))
+    backend = _backend_env_kwargs("GearPump-v0", {}, args.backend, args.device, args.dtype)
+    _, out = run_gear(args.preset, args.periods, seed=args.seed, **_thermal_overrides(args),
+                      **backend)
     for k in ("seconds", "period_means"):
         out.pop(k)
     _emit(out, args.json)
@@ -297,6 +405,8 @@ def _start_drive(path: str | None):
 def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     from agents.drive_search import search_drive
 
+    env_kwargs = _backend_env_kwargs(args.env, args.env_kwargs, args.backend, args.device,
+                                     args.dtype)
     ev = _evaluator(args)
     try:
         out = search_drive(args.env, args.out, ev, budget=args.budget, K=args.K,
@@ -304,7 +414,7 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
                            sigma0=args.sigma0, popsize=args.popsize, restarts=args.restarts,
                            restart_mode=args.restart_mode, power_budget=args.power_budget,
                            noise=args.noise, scales=not args.no_scales, seed=args.seed,
-                           env_kwargs=args.env_kwargs, start=_start_drive(args.x0),
+                           env_kwargs=env_kwargs, start=_start_drive(args.x0),
                            resume=args.resume,
                            progress=not args.json and sys.stderr.isatty())
     finally:
@@ -324,9 +434,10 @@ def _cmd_optimize_cmaes(args: argparse.Namespace) -> int:
 def _cmd_optimize_gradient(args: argparse.Namespace) -> int:
     from agents.gradient_search import search_gradient
 
+    env_kwargs, device, dtype = _torch_backend(args, "the gradient search")
     out = search_gradient(args.env, args.out, budget=args.budget, K=args.K,
                           periods=args.periods, preset=args.preset, space=args.space,
-                          seed=args.seed, env_kwargs=args.env_kwargs, device=args.device,
+                          seed=args.seed, env_kwargs=env_kwargs, device=device, dtype=dtype,
                           start=_start_drive(args.x0),
                           progress=not args.json and sys.stderr.isatty())
     if args.json:
@@ -342,9 +453,10 @@ def _cmd_optimize_gradient(args: argparse.Namespace) -> int:
 def _cmd_optimize_open_loop(args: argparse.Namespace) -> int:
     from agents.open_loop import optimize_open_loop
 
-    out = optimize_open_loop(args.out, env_id=args.env, env_kwargs=args.env_kwargs,
+    env_kwargs, device, dtype = _torch_backend(args, "open-loop control")
+    out = optimize_open_loop(args.out, env_id=args.env, env_kwargs=env_kwargs,
                              intervals=args.intervals, budget=args.budget, seed=args.seed,
-                             initial=args.initial, device=args.device,
+                             initial=args.initial, device=device, dtype=dtype,
                              progress=not args.json and sys.stderr.isatty())
     if args.json:
         _print_json(out)
@@ -361,11 +473,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
     grid = parse_grid(args.grid)
     check_grid(args.env, grid)
+    base = _backend_env_kwargs(args.env, {"preset": args.preset}, args.backend, args.device,
+                               args.dtype)
     ev = _evaluator(args)
     try:
         # in this process: the CSV grows point by point; in parallel: a batch per round of workers
         rows = run_sweep(args.env, grid, args.out, ev, periods=args.periods,
-                         base_kwargs={"preset": args.preset},
+                         base_kwargs=base,
                          batch=args.workers if args.evaluator in ("pool", "dask") else 1)
     finally:
         ev.close()
@@ -384,18 +498,35 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_backends(values: list[str] | None) -> tuple[str, str | None]:
+    """The RL library (default sb3) and the simulator's array backend (None: not given) of
+    train's ``--backend`` values, each of them given at most once."""
+    library = [v for v in values or [] if v in RL_BACKENDS]
+    array = [v for v in values or [] if v in ARRAY_BACKENDS]
+    for kind in (library, array):
+        if len(set(kind)) > 1:
+            raise ValueError(f"--backend {' and --backend '.join(kind)}: give one of "
+                             f"{', '.join(RL_BACKENDS if kind is library else ARRAY_BACKENDS)}")
+    return (library[0] if library else "sb3"), (array[0] if array else None)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from agents.rl import train
 
     verbose = 0 if args.json else 1
-    if args.backend == "rllib" and args.algo != "ppo":
+    library, array = _train_backends(args.backend)
+    if library == "rllib" and args.algo != "ppo":
         raise ValueError(f"--backend rllib: trains ppo only (got {args.algo})")
     from agents.rllib import is_rllib_folder
 
     rllib_resume = args.resume is not None and is_rllib_folder(args.resume)
-    if args.backend == "sb3" and not rllib_resume and (args.address is not None
-                                                       or args.env_runners):
+    if library == "sb3" and not rllib_resume and (args.address is not None
+                                                  or args.env_runners):
         raise ValueError("--address and --env-runners: with --backend rllib only")
+    if args.resume is not None and (array, args.device, args.dtype) != (None, None, None):
+        raise ValueError(f"{_given_backend(array, args.device, args.dtype)} and --resume: a "
+                         "resumed training runs on the simulator backend of its meta.json "
+                         "(env_kwargs); leave the backend flags out")
     if args.resume is not None:
         if rllib_resume:
             from agents.rllib import resume_rllib
@@ -432,7 +563,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
     case = one_value(env_kwargs, "case", args.case, None, "case")
     if case is not None:
         env_kwargs["case"] = case
-    if args.backend == "rllib":
+    env_kwargs = _backend_env_kwargs(args.env, env_kwargs, array, args.device, args.dtype)
+    if library == "rllib":
+        if env_kwargs.get("backend", "numpy") != "numpy":
+            raise ValueError("--backend rllib and --backend torch: RLlib training steps its "
+                             "env runners on the numpy simulator only; train on torch with "
+                             "stable-baselines3 (leave out --backend rllib)")
         return _train_rllib(args, env_kwargs, hp)
     residual = None
     if args.residual is not None:
@@ -472,8 +608,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         from agents.rllib import evaluate_rllib as evaluate
     else:
         from agents.rl import evaluate
-    res = evaluate(args.model, args.episodes, seed=args.seed, env_kwargs=args.env_kwargs,
-                   drive=args.drive)
+    res = evaluate(args.model, args.episodes, seed=args.seed,
+                   env_kwargs=_evaluate_env_kwargs(args), drive=args.drive)
     if args.json:
         _print_json(res)
         return 0
@@ -484,6 +620,28 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         line += f", {res['over_cmaes']:.3f} x the CMA-ES drive ({res['cmaes_return']:.4f})"
     print(line)
     return 0
+
+
+def _evaluate_env_kwargs(args: argparse.Namespace):
+    """``--env-kwargs`` of evaluate with ``--backend``, ``--device``, ``--dtype`` in it: they
+    replace the training's (``--backend`` all three: a device or dtype not given is the
+    default's), one value each where ``--env-kwargs`` names them too."""
+    flags = {"backend": args.backend, "device": args.device, "dtype": args.dtype}
+    if all(v is None for v in flags.values()) or not isinstance(args.env_kwargs,
+                                                                (dict, type(None))):
+        return args.env_kwargs
+    from agents.evaluators import one_value
+
+    kw = dict(args.env_kwargs or {})
+    for name, value in flags.items():
+        if value is not None:
+            one_value(kw, name, value, None, name)
+            kw[name] = value
+    if "backend" in kw:
+        kw.setdefault("device", None)
+        kw.setdefault("dtype", BACKEND_DEFAULTS["dtype"])
+        _check_backend(kw)
+    return kw
 
 
 def _cmd_leaderboard(args: argparse.Namespace) -> int:
@@ -548,6 +706,31 @@ def _add_evaluator_args(p: argparse.ArgumentParser) -> None:
                         "dask, or batched (a population stepped in lockstep in this process)")
     p.add_argument("--workers", type=int, default=2, help="pool / LocalCluster workers")
     p.add_argument("--scheduler", help="address of a running Dask scheduler (dask evaluator)")
+
+
+def _add_backend_args(p: argparse.ArgumentParser, gradient: bool = False,
+                      backend: bool = True) -> None:
+    """``--backend``, ``--device`` and ``--dtype``: where the simulator's numbers live
+    (``solvers.backend``), None when not given (a numpy run gets no extra argument).
+    ``gradient``: the command takes gradients through the simulator (torch its only backend);
+    ``backend`` False: the command names ``--backend`` itself (train)."""
+    if gradient:
+        p.add_argument("--backend", choices=list(ARRAY_BACKENDS),
+                       help="array backend of the simulator: torch (default and needed: the "
+                            "gradient is taken by reverse mode through it)")
+    elif backend:
+        p.add_argument("--backend", choices=list(ARRAY_BACKENDS),
+                       help="array backend of the simulator: numpy (default; numba kernels) "
+                            "or torch (differentiable, the numpy numbers to round-off, on a "
+                            "CPU or CUDA device; what it does not step yet is refused with "
+                            "the reason: docs/gradients.md)")
+    torch_note = "" if gradient else " (with --backend torch)"
+    p.add_argument("--device", metavar="DEVICE",
+                   help=f"torch device of the simulator: cpu (default), cuda, cuda:1, ..."
+                        f"{torch_note}")
+    p.add_argument("--dtype", choices=list(DTYPES),
+                   help=f"floating point of the simulator: float64 (default) or float32"
+                        f"{torch_note}")
 
 
 def _add_thermal_args(p: argparse.ArgumentParser) -> None:
@@ -627,12 +810,14 @@ def _add_pump(sub) -> None:
     pp.add_argument("--A", type=float, help="target amplitude, um (default 1.5)")
     pp.add_argument("--P", type=float, help="drive amplitude (default: calibrated for A)")
     _add_thermal_args(pp)
+    _add_backend_args(pp)
     _add_json(pp)
     pp.set_defaults(func=_cmd_pump_peristaltic)
     pg = pus.add_parser("gear", help="the gear pump (the paper's Figure 9)")
     pg.add_argument("--periods", type=int, default=3, help="drive periods (default 3)")
     _add_thermal_args(pg)
     _add_preset(pg)
+    _add_backend_args(pg)
     _add_json(pg)
     pg.set_defaults(func=_cmd_pump_gear)
 
@@ -668,6 +853,7 @@ def _add_thermal(sub) -> None:
     tf.add_argument("--steps-per-period", type=int, help="fluid steps per period (default: "
                     "the preset's)")
     _add_preset(tf)
+    _add_backend_args(tf)
     tf.add_argument("--out", help="write the result as JSON here")
     tf.add_argument("--plot", metavar="FILE.png", help="draw Q against Pe")
     _add_json(tf)
@@ -725,6 +911,7 @@ def _add_optimize(sub) -> None:
     oc.add_argument("--json", action="store_true",
                     help="print the result as a JSON object (default: a readable summary)")
     _add_evaluator_args(oc)
+    _add_backend_args(oc)
     oc.set_defaults(func=_cmd_optimize_cmaes)
     og = ops_.add_parser("gradient", help="L-BFGS-B with the exact gradient through the "
                          "simulator (torch backend; the CMA-ES drive space and objective)")
@@ -744,7 +931,7 @@ def _add_optimize(sub) -> None:
     _add_preset(og, default=None)
     og.add_argument("--seed", type=int, default=1,
                     help="seed of the start jitter of every evaluation (default 1)")
-    og.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    _add_backend_args(og, gradient=True)
     og.add_argument("--out", default="gradient_run", help="output folder (default "
                     "./gradient_run)")
     og.add_argument("--json", action="store_true",
@@ -764,7 +951,7 @@ def _add_optimize(sub) -> None:
                     help="initial actions: the paper's wave, zero, or the drive of a best.json "
                          "of optimize cmaes/gradient (default wave)")
     ol.add_argument("--seed", type=int, default=0, help="reset seed of the episode (default 0)")
-    ol.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    _add_backend_args(ol, gradient=True)
     ol.add_argument("--out", default="open_loop_run", help="output folder (default "
                     "./open_loop_run)")
     ol.add_argument("--json", action="store_true",
@@ -781,6 +968,7 @@ def _add_sweep(sub) -> None:
     _add_preset(sw)
     sw.add_argument("--out", default="sweep_run", help="output folder (default ./sweep_run)")
     _add_evaluator_args(sw)
+    _add_backend_args(sw)
     sw.set_defaults(func=_cmd_sweep)
 
 
@@ -804,9 +992,14 @@ def _add_rl(sub) -> None:
     tr.add_argument("--vec-env", default="batched", choices=list(VEC_ENVS),
                     help="how the environments run: batched (default: all pumps stepped in "
                          "lockstep in this process), subproc (one process each) or dummy")
-    tr.add_argument("--backend", default="sb3", choices=["sb3", "rllib"],
-                    help="sb3 (default: stable-baselines3 in this process) or rllib (Ray "
-                    "RLlib PPO: a local Ray instance, or a cluster with --address)")
+    tr.add_argument("--backend", action="append", choices=[*RL_BACKENDS, *ARRAY_BACKENDS],
+                    help="the RL library: sb3 (default: stable-baselines3 in this process) or "
+                    "rllib (Ray RLlib PPO: a local Ray instance, or a cluster with --address); "
+                    "and the simulator's array backend: numpy (default) or torch (with sb3; "
+                    "the numpy numbers to round-off, on a CPU or CUDA device: "
+                    "docs/gradients.md); give the flag twice for both, e.g. --backend sb3 "
+                    "--backend torch")
+    _add_backend_args(tr, backend=False)
     tr.add_argument("--address", help="with --backend rllib: 'auto' or HOST:PORT of a running "
                     "Ray cluster (default: start a local instance)")
     tr.add_argument("--env-runners", type=int, default=0, help="with --backend rllib: Ray "
@@ -832,6 +1025,14 @@ def _add_rl(sub) -> None:
     ev.add_argument("--drive", metavar="BEST.json", help="also play this CMA-ES drive (in the "
                     "search space its best.json records, else K = 3 travelling wave) on the "
                     "same episodes")
+    ev.add_argument("--backend", choices=list(ARRAY_BACKENDS),
+                    help="array backend of the simulator for these episodes: numpy or torch "
+                         "(default: the training's); a device or dtype not given with it is "
+                         "the default's (cpu, float64)")
+    ev.add_argument("--device", metavar="DEVICE", help="torch device of the simulator "
+                    "(cpu, cuda, cuda:1, ...; default: the training's)")
+    ev.add_argument("--dtype", choices=list(DTYPES), help="floating point of the simulator: "
+                    "float64 or float32 (torch only; default: the training's)")
     _add_json(ev)
     ev.set_defaults(func=_cmd_evaluate)
     lb = sub.add_parser("leaderboard", help="score training folders on the leaderboard's "
@@ -976,7 +1177,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{_interrupted(args)}", file=sys.stderr)
         return stop.status()
     except (ValueError, KeyError) as exc:
-        print(_one_line(f"micropump: error: {flag_message(str(exc))}"), file=sys.stderr)
+        msg = _backend_context(args, flag_message(str(exc)))
+        print(_one_line(f"micropump: error: {msg}"), file=sys.stderr)
         return 2
     except OSError as exc:  # a result in the way, an output folder below a file, read-only...
         print(_one_line(f"micropump: error: {flag_message(_os_error(exc))}"), file=sys.stderr)

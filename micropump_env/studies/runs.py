@@ -26,15 +26,16 @@ def check_periods(periods: int) -> int:
 
 
 def run_peristaltic(cfg: PeristalticConfig, periods: int = 3, progress: bool = False,
-                    seed: int | None = None) -> tuple[PeristalticPump, dict]:
+                    seed: int | None = None, **backend) -> tuple[PeristalticPump, dict]:
     """Run the peristaltic pump for a period-mean flux (``cfg.averaging``: ``periods``, the
     first skipped; inertial case I: at least 12, averaged after the fourth) and summarize:
     the pumped flux (``PUMPING_DIRECTION`` x Q: positive is pumping) and Q along +x1, in units
     of a^3 omega, P, the measured and target amplitude (um), the periods run and averaged,
-    and kT and the Peclet number (``seed``: of the thermal noise)."""
+    and kT and the Peclet number (``seed``: of the thermal noise). ``backend``: the pump's
+    ``backend``, ``device`` and ``dtype`` (``BatchPeristalticPump``; default numpy)."""
     periods = check_periods(periods)
     t0 = time.perf_counter()
-    pump = PeristalticPump(cfg)
+    pump = PeristalticPump(cfg, **backend)
     if pump.kT:
         pump.rng = np.random.default_rng(seed)
         pump.reset()
