@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from micropump_env.adjoint import episode_return_and_gradient
 from solvers.io import write_atomic
 
 from .cmaes import check_new_run, record_reported_drive
@@ -38,7 +39,9 @@ class GradientObjective:
     ``device`` in ``dtype``."""
 
     def __init__(self, objective: DriveObjective, device: str = "cpu",
-                 dtype: str = "float64") -> None:
+                 dtype: str = "float64", checkpoint: bool = False) -> None:
+        """``checkpoint``: the gradient with the memory of one control interval
+        (``micropump_env.adjoint``), at the cost of one more forward pass."""
         import gymnasium as gym
 
         import micropump_env  # noqa: F401
@@ -50,6 +53,7 @@ class GradientObjective:
         self.env = gym.make(objective.env_id, **kwargs).unwrapped
         self.drive = objective.drive()
         self.steps_per_period = int(round(self.env.period / self.env.control_interval))
+        self.checkpoint = bool(checkpoint)
 
     def __call__(self, x: np.ndarray) -> tuple[float, np.ndarray, dict]:
         """(Q/(a^3 omega), its gradient (dim,), the episode record ``ok``/``reason``) of drive
@@ -58,20 +62,17 @@ class GradientObjective:
 
         env, obj, spp = self.env, self.objective, self.steps_per_period
         env.reset(seed=obj.seed)
-        xt = torch.tensor(np.asarray(x, dtype=float), requires_grad=True)
-        total = xt.new_zeros(())
-        for k in range(obj.periods * spp):
+        n = obj.periods * spp
+        # the first period is the start-up transient; the mean over the others
+        weights = np.where(np.arange(n) >= spp, 1.0 / (obj.periods - 1), 0.0)
+
+        def actions(p, k):
             tau = env.omega * (k + 0.5) * env.control_interval
-            out = env.control.step(self.drive.actions(xt, np.array([tau])))
-            if out["terminated"][0]:
-                exc = out["failures"][0]
-                return float("nan"), np.zeros(len(x)), {
-                    "ok": False, "reason": f"{type(exc).__name__}: {exc}"}
-            if k >= spp:  # the first period is the start-up transient
-                total = total + out["reward"][0]
-        J = total / (obj.periods - 1)
-        J.backward()
-        return float(J.detach()), xt.grad.numpy().copy(), {"ok": True, "reason": ""}
+            return self.drive.actions(p, np.array([tau]))
+
+        return episode_return_and_gradient(env.control, actions,
+                                           torch.tensor(np.asarray(x, dtype=float)), n,
+                                           weights, checkpoint=self.checkpoint)
 
 
 def maximize_with_budget(value_and_grad, x0: np.ndarray, bounds: list, budget: int,
@@ -119,13 +120,14 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
                     preset: str | None = None, space: str = "auto", seed: int = 1,
                     env_kwargs: dict | None = None, device: str = "cpu",
                     start: np.ndarray | None = None, progress: bool = True,
-                    dtype: str = "float64") -> dict:
+                    dtype: str = "float64", checkpoint: bool = False) -> dict:
     """L-BFGS-B from the paper's drive (or ``start``) over the drive space of CMA-ES, at most
     ``budget`` evaluations (episode + gradient); writes ``log.json`` (per evaluation x, Q,
     |gradient|, wall seconds, periods simulated) and ``best.json`` into ``out`` and returns
     the summary that ``optimize cmaes`` returns (``best_over_baseline``, ...) plus the
     wall time and the periods simulated. ``device``, ``dtype``: of the torch env that takes
-    the gradients (the reported drive is evaluated on the numpy env)."""
+    the gradients (the reported drive is evaluated on the numpy env); ``checkpoint``: with
+    the memory of one control interval (``micropump_env.adjoint``)."""
     if isinstance(budget, bool) or int(budget) != budget or budget < 2:
         raise ValueError(f"budget={budget!r}: must be an integer >= 2 (evaluations)")
     if isinstance(K, bool) or int(K) != K or K < 1:
@@ -137,7 +139,7 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
     check_new_run(out)
     exact = DriveObjective(env_id, {**env_kwargs, "preset": preset}, K=K, periods=periods,
                            seed=seed, space=space)
-    grad = GradientObjective(exact, device=device, dtype=dtype)
+    grad = GradientObjective(exact, device=device, dtype=dtype, checkpoint=checkpoint)
     drive = exact.drive()
     x0 = exact.baseline() if start is None else np.asarray(start, dtype=float)
     lo, hi = drive.bounds()

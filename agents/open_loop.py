@@ -17,6 +17,7 @@ import os
 
 import numpy as np
 
+from micropump_env.adjoint import episode_return_and_gradient
 from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
@@ -29,12 +30,14 @@ __all__ = ["optimize_open_loop"]
 def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
                        env_kwargs: dict | None = None, intervals: int = 64, budget: int = 20,
                        seed: int = 0, initial: str = "wave", device: str = "cpu",
-                       progress: bool = True, dtype: str = "float64") -> dict:
+                       progress: bool = True, dtype: str = "float64",
+                       checkpoint: bool = False) -> dict:
     """L-BFGS-B over the ``intervals`` x n actions of one episode (reset with ``seed``), from
     the paper's wave (``initial="wave"``), zero, or the actions of the open-loop drive of a
     ``best.json`` of ``optimize cmaes/gradient`` (``initial`` its path), at most ``budget``
     evaluations (episode + gradient), the gradients taken on a torch env on ``device`` in
-    ``dtype`` (the best actions confirmed on the numpy env). Returns the summary
+    ``dtype`` (the best actions confirmed on the numpy env); ``checkpoint``: with the memory
+    of one control interval (``micropump_env.adjoint``). Returns the summary
     (``return``, ``over_baseline``, ``initial_return``, evaluations, wall time)."""
     import gymnasium as gym
     import torch
@@ -72,15 +75,10 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
 
     def value_and_grad(x):
         env.reset(seed=seed)
-        A = torch.tensor(x.reshape(intervals, 1, n), requires_grad=True)
-        ret = A.new_zeros(())
-        for k in range(intervals):
-            step = env.control.step(A[k])
-            if step["terminated"][0]:
-                return float("nan"), np.zeros_like(x), {}
-            ret = ret + step["reward"][0]
-        ret.backward()
-        return float(ret.detach()), A.grad.numpy().ravel().copy(), {}
+        ret, g, record = episode_return_and_gradient(
+            env.control, lambda A, k: A[k], torch.tensor(x.reshape(intervals, 1, n)),
+            intervals, checkpoint=checkpoint)
+        return ret, g.ravel(), {}
 
     runs, message, wall = maximize_with_budget(value_and_grad, x0, [(-1.0, 1.0)] * x0.size,
                                                budget, "open-loop evaluations", progress)

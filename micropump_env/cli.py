@@ -71,6 +71,10 @@ _LEADING_NAME = re.compile(rf"^({_NAMES}):(?=\s)")  # "seeds: at least one ..."
 _NAME_IS = re.compile(rf"(?<!\S)({_NAMES})=(.?)")  # "steps=0: ...", "... with resume=, or"
 
 
+CHECKPOINT_HELP = ("checkpoint the gradient at control intervals: the memory of one interval's "
+                   "graph instead of the episode's, for one more forward pass "
+                   "(micropump_env.adjoint)")
+
 def flag_message(msg: str) -> str:
     """A library message with its parameter mentions as this script's flags
     (``PARAMETER_FLAGS``): ``name=value`` becomes ``--flag value``, a bare ``name=`` (advice:
@@ -438,7 +442,7 @@ def _cmd_optimize_gradient(args: argparse.Namespace) -> int:
     out = search_gradient(args.env, args.out, budget=args.budget, K=args.K,
                           periods=args.periods, preset=args.preset, space=args.space,
                           seed=args.seed, env_kwargs=env_kwargs, device=device, dtype=dtype,
-                          start=_start_drive(args.x0),
+                          start=_start_drive(args.x0), checkpoint=args.checkpoint,
                           progress=not args.json and sys.stderr.isatty())
     if args.json:
         _print_json(out)
@@ -457,6 +461,7 @@ def _cmd_optimize_open_loop(args: argparse.Namespace) -> int:
     out = optimize_open_loop(args.out, env_id=args.env, env_kwargs=env_kwargs,
                              intervals=args.intervals, budget=args.budget, seed=args.seed,
                              initial=args.initial, device=device, dtype=dtype,
+                             checkpoint=args.checkpoint,
                              progress=not args.json and sys.stderr.isatty())
     if args.json:
         _print_json(out)
@@ -917,8 +922,7 @@ def _add_optimize(sub) -> None:
                          "simulator (torch backend; the CMA-ES drive space and objective)")
     og.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     og.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
-                    help='environment arguments; the torch backend steps case V: '
-                         '\'{"case": "V"}\'')
+                    help='environment arguments, e.g. \'{"case": "V"}\'')
     og.add_argument("--x0", metavar="BEST.json", help="start at an earlier run's reported "
                     "drive (default: the paper's drive)")
     og.add_argument("--budget", type=int, default=32,
@@ -932,6 +936,7 @@ def _add_optimize(sub) -> None:
     og.add_argument("--seed", type=int, default=1,
                     help="seed of the start jitter of every evaluation (default 1)")
     _add_backend_args(og, gradient=True)
+    og.add_argument("--checkpoint", action="store_true", help=CHECKPOINT_HELP)
     og.add_argument("--out", default="gradient_run", help="output folder (default "
                     "./gradient_run)")
     og.add_argument("--json", action="store_true",
@@ -941,8 +946,7 @@ def _add_optimize(sub) -> None:
                          "of one episode, by L-BFGS-B with the exact gradient (torch backend)")
     ol.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     ol.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
-                    help='environment arguments; the torch backend steps case V: '
-                         '\'{"case": "V"}\'')
+                    help='environment arguments, e.g. \'{"case": "V"}\'')
     ol.add_argument("--intervals", type=int, default=64,
                     help="control intervals of the episode (default 64, the horizon)")
     ol.add_argument("--budget", type=int, default=20,
@@ -952,6 +956,7 @@ def _add_optimize(sub) -> None:
                          "of optimize cmaes/gradient (default wave)")
     ol.add_argument("--seed", type=int, default=0, help="reset seed of the episode (default 0)")
     _add_backend_args(ol, gradient=True)
+    ol.add_argument("--checkpoint", action="store_true", help=CHECKPOINT_HELP)
     ol.add_argument("--out", default="open_loop_run", help="output folder (default "
                     "./open_loop_run)")
     ol.add_argument("--json", action="store_true",

@@ -43,3 +43,20 @@ def test_weights_are_checked():
     with pytest.raises(ValueError, match="weights"):
         episode_return_and_gradient(env.control, lambda p, k: p[k][None],
                                     torch.zeros(2, 6), 2, weights=np.ones(3))
+
+
+def test_gradient_search_with_checkpoint_takes_the_same_steps(tmp_path):
+    """`optimize gradient --checkpoint` evaluates the same values and gradients as without."""
+    import json
+
+    from micropump_env.cli import main
+
+    logs = []
+    for flag in ([], ["--checkpoint"]):
+        out = tmp_path / ("ck" if flag else "plain")
+        assert main(["optimize", "gradient", "--env-kwargs", '{"case": "V"}', "--K", "1",
+                     "--budget", "2", "--out", str(out), "--json", *flag]) == 0
+        logs.append(json.loads((out / "log.json").read_text()))
+    for a, b in zip(*logs, strict=True):
+        assert b["Q_over_a3omega"] == pytest.approx(a["Q_over_a3omega"], rel=1e-12)
+        assert b["grad_norm"] == pytest.approx(a["grad_norm"], rel=1e-10)
