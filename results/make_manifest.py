@@ -196,6 +196,10 @@ _AB = ("python benchmarks/ab.py --before BEFORE --rounds 3 --out results/benchma
 _THERMAL = "micropump thermal flux "
 _CASE_I = "python examples/case_I_long.py "
 FILES = {
+    "benchmarks/gradient_cost.json": dict(
+        command="python benchmarks/gradient_cost.py --cases II V gear --periods 1 --repeats 1 "
+                "--out results/benchmarks/gradient_cost.json",
+        command_source="docs/gradients.md", old=None),
     "benchmarks/gpu_cpu.json": dict(
         command="python benchmarks/gpu.py --batches 1 64 --steps 2 --repeats 2 --backends numpy "
                 "torch-cpu torch-cuda --out results/benchmarks/gpu_cpu.json",
