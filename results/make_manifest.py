@@ -201,8 +201,9 @@ FILES = {
                 "--out results/benchmarks/gradient_cost.json",
         command_source="docs/gradients.md", old=None),
     "benchmarks/gpu_cpu.json": dict(
-        command="python benchmarks/gpu.py --batches 1 64 --steps 2 --repeats 2 --backends numpy "
-                "torch-cpu torch-cuda --out results/benchmarks/gpu_cpu.json",
+        command="OMP_NUM_THREADS=1 python benchmarks/gpu.py --batches 1 16 64 --steps 2 "
+                "--repeats 3 --max-seconds 60 --profile II 16 "
+                "--out results/benchmarks/gpu_cpu.json",
         command_source="docs/performance.md", old=None),
     "benchmarks/vector_env_benchmark.json": dict(
         command=_VEC + "--batches 1 8 32 64 --steps 8 --repeats 5 "
