@@ -273,6 +273,12 @@ _STEPS = Range(integer=True, low=env_module.CONTROL_INTERVALS_PER_PERIOD,
                text="with the default `control_interval` (T/16 must be a whole number of "
                     "fluid steps; any integer >= 1 whose time step divides `control_interval`"
                     " otherwise)")
+_BACKEND_RANGES = {
+    "backend": Range(choices=BACKENDS, text="where the simulation's arrays live; torch is "
+                     "differentiable (docs/gradients.md)"),
+    "device": Range(text="a torch device: 'cpu', 'cuda', 'cuda:1'", none="'cpu'"),
+    "dtype": Range(choices=DTYPES, text="floating point; float32 on torch only"),
+}
 ARGUMENT_RANGES: dict[type, dict[str, Range]] = {
     PeristalticPumpEnv: {
         **_ENV_RANGES,
@@ -282,10 +288,7 @@ ARGUMENT_RANGES: dict[type, dict[str, Range]] = {
         "force_bound": Range(low=0, low_strict=True, unit="um^4/s^2",
                              none="the calibrated drive amplitude P"),
         "randomize": Range(text=_RANDOMIZE_TEXT, none="nominal conditions"),
-        "backend": Range(choices=BACKENDS, text="where the simulation's arrays live; torch "
-                         "(differentiable) steps the quasi-steady scheme (case V)"),
-        "device": Range(text="a torch device: 'cpu', 'cuda', 'cuda:1'", none="'cpu'"),
-        "dtype": Range(choices=DTYPES, text="floating point; float32 on torch only"),
+        **_BACKEND_RANGES,
         "omega": Range(low=0, low_strict=True, unit="rad/s", none=_cases("omega", "rad/s")),
         "nu": Range(low=0, low_strict=True, unit="um^2/s", none=_cases("nu", "um^2/s")),
         **{k: Range(low=0, low_strict=True, unit=u) for k, (u, _) in _REAL.items()},
@@ -323,6 +326,7 @@ ARGUMENT_RANGES: dict[type, dict[str, Range]] = {
     },
     GearPumpEnv: {
         **_ENV_RANGES,
+        **_BACKEND_RANGES,
         "preset": Range(choices=tuple(gear_module.GEAR_PRESETS)),
         "randomize": Range(choices=(None,), text="domain randomization is for the "
                                                  "peristaltic pump"),
