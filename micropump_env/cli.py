@@ -979,7 +979,10 @@ def _add_sweep(sub) -> None:
 
 def _add_rl(sub) -> None:
     tr = sub.add_parser("train", help="train a stable-baselines3 agent (needs the rl extra)")
-    tr.add_argument("algo", choices=["ppo", "sac"])
+    tr.add_argument("algo", choices=["ppo", "sac", "apg"],
+                    help="ppo or sac (stable-baselines3 or RLlib), or apg: an MLP policy "
+                         "trained by gradients through the simulator (torch; its own "
+                         "options: micropump train apg --help)"),
     tr.add_argument("--env", default="PeristalticPump-v0", help="environment id")
     tr.add_argument("--steps", type=int, help="environment steps (default: the "
                     "hyperparameter file's n_timesteps, else 4096; with --resume the new total)")
@@ -1149,6 +1152,35 @@ class _StopSignals:
         self._saved = {}
 
 
+def _apg_parser() -> argparse.ArgumentParser:
+    """``micropump train apg``: agents.apg's options."""
+    from agents import apg
+
+    p = argparse.ArgumentParser(prog="micropump train apg",
+                                description="train an MLP policy by backpropagation through "
+                                "the simulator (analytic policy gradient over a few control "
+                                "intervals; the torch backend; docs/gradients.md)")
+    apg.add_arguments(p)
+    p.set_defaults(func=_cmd_train_apg)
+    return p
+
+
+def _cmd_train_apg(args: argparse.Namespace) -> int:
+    from agents import apg
+
+    out = apg.run_from_args(args)
+    if args.json:
+        _print_json(out)
+    else:
+        final = out.get("final_eval") or {}
+        reached = out.get("reached")
+        print(f"APG: {out['steps_done']} env steps in {out['wall_s']:.0f} s; final "
+              f"{final.get('over_baseline', float('nan')):.3g} x the paper's drive"
+              + (f"; {reached['target']:g}x first at {reached['env_steps']} steps "
+                 f"({reached['wall_s']:.0f} s)" if reached else "") + f"\nrun: {args.out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command of ``argv`` (None: ``sys.argv``, the console script); returns the exit
     status: 0, 2 for a refused input or an unwritable output (one line on stderr, no
@@ -1163,7 +1195,11 @@ def main(argv: list[str] | None = None) -> int:
     from solvers.io import is_interrupt
 
     global _json_stdout
-    args = build_parser().parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    if words[:2] == ["train", "apg"]:  # its own options (agents.apg), as `micropump train apg`
+        args = _apg_parser().parse_args(words[2:])
+    else:
+        args = build_parser().parse_args(argv)
     stop, saved_json, interrupted = _StopSignals(), _json_stdout, False
     stop.install()
     try:

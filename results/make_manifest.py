@@ -34,6 +34,7 @@ FIELDS = ("name", "path", "kind", "env_id", "variant", "algo", "backend", "recip
 # results/ subfolder: (kind, what it holds)
 KINDS = {"rl": ("rl", "folder"), "cmaes": ("cmaes", "folder"),
          "gradient": ("gradient", "folder"), "open_loop": ("open_loop", "folder"),
+         "apg": ("apg", "folder"),
          "reproduce": ("reproduce", "folder"), "benchmarks": ("benchmark", "file"),
          "studies": ("study", "file")}
 # not indexed: the leaderboard's trainings in progress (results/train_leaderboard.sh) and its
@@ -521,6 +522,31 @@ def open_loop_entry(folder: Path) -> dict:
                   command=command, command_source="docs/gradients.md")
 
 
+def apg_entry(folder: Path) -> dict:
+    """A policy trained through the simulator (agents/apg.py): its meta.json records the
+    rest; the score is its final evaluation over the paper's drive (numpy env)."""
+    m = _load(folder / "meta.json")
+    kw = dict(m["env_kwargs"])
+    case = kw.pop("case", None)
+    command = (f"micropump train apg --env {m['env_id']}"
+               + (f" --case {case}" if case else "")
+               + (f" --env-kwargs {shlex.quote(json.dumps(kw))}" if kw else "")
+               + f" --steps {m['steps']} --num-envs {m['num_envs']} --horizon {m['horizon']}"
+               + (f" --eval-freq {m['eval_freq']}" if m.get("eval_freq") else "")
+               + f" --seed {m['seed']} --out {_rel(folder)}")
+    final = m.get("final_eval") or {}
+    score = final.get("over_baseline")
+    return _entry(name=folder.name, path=_rel(folder), kind="apg", env_id=m["env_id"],
+                  variant=variant_of(m["env_id"], m["env_kwargs"]), algo="apg",
+                  backend="torch", recipe={"id": folder.name.split("_")[0],
+                                           "horizon": m["horizon"], "lr": m["lr"],
+                                           "hidden": m["hidden"]},
+                  seeds=[m["seed"]], steps=m.get("steps_done"),
+                  score=None if score is None else round(score, 3),
+                  score_source="meta.json final_eval (mean return over the paper's drive's)",
+                  command=command, command_source="docs/gradients.md")
+
+
 def reproduce_entry(folder: Path) -> dict:
     d = REPRODUCE[folder.name]
     return _entry(name=folder.name, path=_rel(folder), kind="reproduce",
@@ -551,7 +577,8 @@ def build(results: Path = HERE) -> list[dict]:
                 continue  # a run in progress: it writes actions.json when it finishes
             if what == "folder" and p.is_dir():
                 out.append({"rl": rl_entry, "cmaes": cmaes_entry, "gradient": gradient_entry,
-                            "open_loop": open_loop_entry, "reproduce": reproduce_entry}[kind](p))
+                            "open_loop": open_loop_entry, "apg": apg_entry,
+                            "reproduce": reproduce_entry}[kind](p))
             elif what == "file" and p.suffix == ".json":
                 out.append(file_entry(p, kind))
     return out

@@ -1,0 +1,789 @@
+"""A policy trained through the simulator: analytic policy gradient (APG), backpropagation
+through time over a few control intervals.
+
+The policy is an MLP on the env's observation (normalized by running statistics), its output
+squashed by tanh onto the action box [-1, 1]. A batch of B pumps runs on the torch backend
+(``gym.make_vec(env_id, num_envs=B, backend="torch")``; the differentiable step is
+``PumpControl.step`` with torch actions). Each update rolls the batch ``horizon`` control
+intervals forward with the graph kept, the observations computed from the simulation's
+tensors (``torch_observation``: the env's observation, differentiable), takes the loss
+-(sum of the rewards)/B, backpropagates it through the simulator into the policy's
+parameters (through the actions into the flow and the particles; with ``obs_grad=True``
+also back through the observations the policy saw, the full BPTT gradient), makes an Adam
+step (gradient norm clipped), then cuts the graph (``detach_graph``) and goes on from the
+same state: truncated BPTT. The B pumps run their
+episodes in lockstep (the env's horizon, 64 intervals) and restart together (a reset ends
+the graph); an update never spans two episodes. The policy is deterministic throughout: the
+training episodes are its own returns.
+
+Every ``eval_freq`` environment steps the deterministic policy plays ``n_eval`` held-out
+episodes (reset seeds ``eval_seed + k``, by default 123-125: those of docs/rl.md's score
+table) on a torch vector env without the graph; their mean return over the paper's drive's
+on the same episodes (``agents.rl.baseline_return``) is ``over_baseline``, and the first
+evaluation at or above ``target`` (2x by default) records the environment steps and wall time
+it took (``reached``). The final evaluation plays the saved policy on the ordinary numpy env
+(``agents.rl.episode_report``: the same report as ``micropump evaluate``).
+
+A run folder (``solvers.io.run_folder``, kind ``"apg"``) holds ``meta.json`` (options,
+progress, ``reached``, ``final_eval``), ``policy.pt`` (``load_apg_policy``),
+``checkpoint.pt`` (policy, normalization statistics, Adam state, the envs' random streams and
+the counters: ``train_apg(..., resume=True)`` continues identically), ``progress.jsonl`` (one
+row per episode of the batch) and ``tb/`` (TensorBoard). Checkpoints are written at every
+episode end, atomically (a temporary file renamed over the old one).
+
+Any configuration the torch backend steps trains (case II's projection scheme, case V's
+quasi-steady Stokes, ...; docs/gradients.md); others are refused by the env with the reason.
+Results and the comparison with PPO: docs/gradients.md, "A policy trained through the
+simulator".
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from solvers.io import replace_atomic, run_folder, user_interrupts, write_atomic, write_json_atomic
+
+from .evaluators import check_env_id, check_env_kwargs, check_seed
+
+__all__ = ["APG_MANIFEST", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
+           "DEFAULT_STEPS", "APGActor", "add_arguments", "detach_graph", "evaluate_torch",
+           "load_apg_policy", "make_policy", "rollout_window", "run_from_args",
+           "torch_observation", "train_apg"]
+
+APG_KIND = "apg"
+APG_MANIFEST = ("meta.json", "policy.pt", "checkpoint.pt", "progress.jsonl", "tb/")
+POLICY_FORMAT = "micropump-apg-policy-v1"
+CHECKPOINT_FORMAT = "micropump-apg-checkpoint-v1"
+# 2 pumps: on the nominal env the B pumps differ only by their start jitter (+-0.02 um), so
+# their gradients nearly coincide and a larger B multiplies the env steps of an update
+# without adding to it (randomized conditions want more)
+DEFAULT_NUM_ENVS = 2
+DEFAULT_HORIZON = 16  # control intervals per update: one drive period at T/16
+DEFAULT_STEPS = 4096  # environment steps (B x intervals), rounded up to whole episodes
+DEFAULT_HIDDEN = (64, 64)
+DEFAULT_LR = 3e-3
+DEFAULT_OBS_GRAD = False  # faster and steadier on case V (docs/gradients.md)
+DEFAULT_GRAD_CLIP = 1.0
+DEFAULT_EVAL_SEED = 123  # the score table's episodes (docs/rl.md)
+DEFAULT_N_EVAL = 3
+DEFAULT_TARGET = 2.0  # over_baseline whose first crossing is recorded (reached)
+OBS_CLIP = 10.0  # normalized observations are clipped to +-OBS_CLIP (as VecNormalize)
+OBS_EPS = 1e-8
+TORCH_THREADS = 1  # agents.rl.TORCH_THREADS: the machine's cores are shared
+# what a session adds to the options in meta.json (dropped when a run resumes)
+SUMMARY_KEYS = ("steps_done", "updates", "episodes", "wall_s", "eval_wall_s",
+                "env_steps_per_s", "reached", "last_eval", "history", "final_eval",
+                "interrupted", "policy")
+
+
+# -- the policy ---------------------------------------------------------------------------
+_POLICY_CLASS = None
+
+
+def _policy_class():
+    """The policy module class (built on first use: torch is imported only when needed)."""
+    global _POLICY_CLASS
+    if _POLICY_CLASS is not None:
+        return _POLICY_CLASS
+    import torch
+    from torch import nn
+
+    class APGPolicy(nn.Module):
+        """obs -> tanh(MLP((obs - mean) / std)): actions in [-1, 1]. The running mean and
+        variance of the observations (``update_stats``, parallel Welford as SB3's
+        ``RunningMeanStd``) are buffers, saved with the weights; they are constants of a
+        gradient (updated between updates)."""
+
+        def __init__(self, obs_dim: int, act_dim: int, hidden=DEFAULT_HIDDEN,
+                     normalize: bool = True) -> None:
+            super().__init__()
+            self.obs_dim, self.act_dim = int(obs_dim), int(act_dim)
+            self.hidden, self.normalize = tuple(int(h) for h in hidden), bool(normalize)
+            layers, d = [], self.obs_dim
+            for h in self.hidden:
+                layers += [nn.Linear(d, h), nn.Tanh()]
+                d = h
+            self.body = nn.Sequential(*layers)
+            self.head = nn.Linear(d, self.act_dim)
+            with torch.no_grad():  # start near zero actions (as PPO's small output gain)
+                self.head.weight.mul_(0.01)
+                self.head.bias.zero_()
+            self.register_buffer("obs_mean", torch.zeros(self.obs_dim, dtype=torch.float64))
+            self.register_buffer("obs_var", torch.ones(self.obs_dim, dtype=torch.float64))
+            self.register_buffer("obs_count", torch.tensor(1e-4, dtype=torch.float64))
+
+        def normalized(self, obs):
+            if not self.normalize:
+                return obs
+            z = (obs - self.obs_mean.to(obs.dtype)) / torch.sqrt(
+                self.obs_var.to(obs.dtype) + OBS_EPS)
+            return torch.clamp(z, -OBS_CLIP, OBS_CLIP)
+
+        def forward(self, obs):
+            w = self.head.weight
+            return torch.tanh(self.head(self.body(self.normalized(obs.to(w.dtype)))))
+
+        @torch.no_grad()
+        def update_stats(self, batch) -> None:
+            """Fold ``batch`` (N, obs_dim) into the running mean and variance."""
+            if not self.normalize:
+                return
+            x = batch.detach().reshape(-1, self.obs_dim).to(torch.float64)
+            n = x.shape[0]
+            mean, var = x.mean(0), x.var(0, unbiased=False)
+            tot = self.obs_count + n
+            delta = mean - self.obs_mean
+            m2 = self.obs_var * self.obs_count + var * n + delta**2 * self.obs_count * n / tot
+            self.obs_mean.add_(delta * n / tot)
+            self.obs_var.copy_(m2 / tot)
+            self.obs_count.fill_(float(tot))
+
+        def config(self) -> dict:
+            return {"obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                    "hidden": list(self.hidden), "normalize": self.normalize,
+                    "activation": "tanh", "squash": "tanh"}
+
+    _POLICY_CLASS = APGPolicy
+    return APGPolicy
+
+
+def make_policy(obs_dim: int, act_dim: int, hidden=DEFAULT_HIDDEN, normalize: bool = True,
+                seed: int | None = None, device: str = "cpu", dtype: str = "float64"):
+    """A fresh policy module (torch ``nn.Module``; weights drawn with ``seed``)."""
+    import torch
+
+    if seed is not None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            module = _policy_class()(obs_dim, act_dim, hidden, normalize)
+    else:
+        module = _policy_class()(obs_dim, act_dim, hidden, normalize)
+    return module.to(device=device, dtype=getattr(torch, dtype))
+
+
+# -- the differentiable rollout -----------------------------------------------------------
+def torch_observation(control, last_Q):
+    """The env's observation of every pump of ``control`` (a ``PumpControl`` on the torch
+    backend), (B, 6 Np + 3), from the simulation's tensors: differentiable in the positions,
+    velocities and ``last_Q`` (the last interval's mean flux (B,), a tensor; zeros after a
+    reset). The same numbers as ``control.observe()`` (which is float32, on the host)."""
+    import torch
+
+    sim = control.pump.sim
+    bk = sim.backend
+    a, omega = control.a, control.omega
+    ref = bk.asarray(np.asarray(control.reference_positions(), dtype=float))
+    rel = (sim.Y - ref) / a
+    vel = sim.V / (a * omega)
+    ph = bk.asarray(omega * np.asarray(control.pump.t, dtype=float))
+    extra = torch.stack([torch.sin(ph), torch.cos(ph), last_Q / (a**3 * omega)], dim=-1)
+    B = rel.shape[0]
+    obs = torch.cat([rel.reshape(B, -1), vel.reshape(B, -1), extra], dim=-1)
+    return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _detached(v):
+    """(``v`` with its graph-carrying tensors detached, whether any was): tensors, and
+    tuples, lists and dicts of them one level down (a list is changed in place, so that
+    objects sharing it keep sharing it)."""
+    import torch
+
+    if torch.is_tensor(v):
+        return (v.detach(), True) if v.requires_grad else (v, False)
+    if isinstance(v, list | tuple | dict):
+        items = list(v.items()) if isinstance(v, dict) else list(enumerate(v))
+        grad = [(k, x) for k, x in items if torch.is_tensor(x) and x.requires_grad]
+        if not grad:
+            return v, False
+        if isinstance(v, list):
+            for k, x in grad:
+                v[k] = x.detach()
+            return v, False  # changed in place
+        if isinstance(v, dict):
+            return {k: (x.detach() if torch.is_tensor(x) else x) for k, x in items}, True
+        return tuple(x.detach() if torch.is_tensor(x) else x for x in v), True
+    return v, False
+
+
+def detach_graph(pump) -> None:
+    """Cut the autograd graph of the state of ``pump`` (a ``BatchPump`` on torch) without
+    changing its values: every tensor attribute of the pump, its simulation and its flows
+    that requires a gradient (also in tuples, lists and dicts one level down) is replaced by
+    its detached value, so that the pumps continue from the same state and the next window's
+    graph starts there (truncated BPTT; the core itself detaches only on a reset)."""
+    sim = pump.sim
+    parts = (getattr(sim.ns, "det", None), getattr(sim.ns, "th", None))  # a thermal flow's
+    for obj in (pump, sim, sim.ns, *(p for p in parts if p is not None)):
+        for name, value in list(vars(obj).items()):
+            new, changed = _detached(value)
+            if changed:
+                setattr(obj, name, new)
+    sim.rebind()  # the single views of a B = 1 batch
+
+
+def rollout_window(policy, control, last_Q, n: int, alive=None, obs_grad: bool = True):
+    """``n`` control intervals of the B pumps of ``control`` with ``policy``'s actions,
+    keeping the graph. ``alive`` (B,) bool: pumps whose rewards count (a pump that failed
+    earlier in its episode does not; default all). ``obs_grad``: the graph runs through the
+    observations too (else they enter the policy as constants). Returns a dict:
+    ``rewards`` (n, B) tensor (zero where not alive), ``last_Q`` (B,) tensor, ``obs``
+    (n, B, d) detached, ``alive`` (B,) after the window, ``failures`` (reasons of the pumps
+    that failed)."""
+    import torch
+
+    alive = np.ones(control.B, dtype=bool) if alive is None else np.array(alive, dtype=bool)
+    rewards, observed, failures = [], [], []
+    for _ in range(int(n)):
+        obs = torch_observation(control, last_Q)
+        if not obs_grad:
+            obs = obs.detach()
+        observed.append(obs.detach())
+        out = control.step(policy(obs))
+        mask = torch.as_tensor(alive, device=obs.device)
+        rewards.append(torch.where(mask, out["reward"], torch.zeros_like(out["reward"])))
+        last_Q = out["Q_mean"]
+        term = np.asarray(out["terminated"], dtype=bool)
+        for b in np.nonzero(term & alive)[0]:
+            exc = out["failures"][b]
+            failures.append(f"{type(exc).__name__}: {exc}")
+        alive = alive & ~term
+    return {"rewards": torch.stack(rewards), "last_Q": last_Q,
+            "obs": torch.stack(observed), "alive": alive, "failures": failures}
+
+
+def evaluate_torch(policy, venv, seed: int, episode_steps: int) -> list[float]:
+    """Returns of the deterministic ``policy`` on the B episodes of the torch vector env
+    ``venv`` reset with seeds ``seed + i`` (no graph)."""
+    import torch
+
+    control = venv.control
+    venv.reset(seed=int(seed))
+    last_Q = control.pump.sim.backend.asarray(np.zeros(control.B))
+    total = np.zeros(control.B)
+    alive = np.ones(control.B, dtype=bool)
+    with torch.no_grad():
+        for _ in range(int(episode_steps)):
+            w = rollout_window(policy, control, last_Q, 1, alive)
+            total += w["rewards"][0].cpu().numpy()
+            last_Q, alive = w["last_Q"], w["alive"]
+    return [float(r) for r in total]
+
+
+# -- loading a trained policy ---------------------------------------------------------------
+class APGActor:
+    """A trained APG policy as a callable on numpy observations: ``actor(obs)`` with obs of
+    shape (d,) (one env) or (B, d) returns float32 actions in [-1, 1] of shape (n,) or
+    (B, n). ``reset()`` does nothing (the policy has no memory): an actor fits
+    ``agents.baselines.rollout`` and ``agents.rl.play``. ``module``: the torch module;
+    ``env_id``, ``env_kwargs``: the training env; ``record``: what ``policy.pt`` holds besides
+    the weights."""
+
+    def __init__(self, module, record: dict) -> None:
+        self.module = module.eval()
+        self.record = record
+        self.env_id = record.get("env_id")
+        self.env_kwargs = dict(record.get("env_kwargs") or {})
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, obs) -> np.ndarray:
+        import torch
+
+        x = np.asarray(obs, dtype=np.float64)
+        if x.shape[-1] != self.module.obs_dim:
+            raise ValueError(f"observation of shape {x.shape}: this policy takes "
+                             f"{self.module.obs_dim} numbers per env")
+        p = next(self.module.parameters())
+        with torch.no_grad():
+            a = self.module(torch.as_tensor(x, dtype=p.dtype, device=p.device))
+        return a.cpu().numpy().astype(np.float32)
+
+
+def load_apg_policy(path: str, device: str = "cpu") -> APGActor:
+    """The policy of an APG run: ``path`` a run folder (its ``policy.pt``), a ``policy.pt``
+    or a ``checkpoint.pt``. Returns an ``APGActor`` (numpy obs -> numpy action).
+
+    >>> actor = load_apg_policy("results/apg/apg_caseV_s0")      # doctest: +SKIP
+    >>> env = gym.make(actor.env_id, **actor.env_kwargs)          # the numpy env
+    >>> obs, _ = env.reset(seed=123); action = actor(obs)
+    """
+    import torch
+
+    file = os.path.join(path, "policy.pt") if os.path.isdir(path) else path
+    if not os.path.isfile(file):
+        raise ValueError(f"APG policy {path!r}: no {file!r} (expected a run folder of "
+                         "train_apg, its policy.pt or checkpoint.pt)")
+    try:
+        rec = torch.load(file, map_location=device, weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{file!r}: not a readable torch file ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    if not isinstance(rec, dict) or rec.get("format") not in (POLICY_FORMAT, CHECKPOINT_FORMAT):
+        raise ValueError(f"{file!r}: not an APG policy or checkpoint (format "
+                         f"{rec.get('format') if isinstance(rec, dict) else type(rec)!r})")
+    cfg = rec["policy_config"]
+    module = make_policy(cfg["obs_dim"], cfg["act_dim"], cfg["hidden"], cfg["normalize"],
+                         device=device, dtype=rec.get("policy_dtype", "float64"))
+    module.load_state_dict(rec["policy"])
+    return APGActor(module, {k: v for k, v in rec.items()
+                             if k not in ("policy", "optimizer", "rngs")})
+
+
+# -- training -------------------------------------------------------------------------------
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name}={value!r}: must be an integer >= {minimum}")
+    return int(value)
+
+
+def _check_positive(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            np.isfinite(value) and value > 0):
+        raise ValueError(f"{name}={value!r}: must be a number > 0")
+    return float(value)
+
+
+def _read_meta(out: str) -> dict:
+    path = os.path.join(out, "meta.json")
+    try:
+        with open(path) as f:
+            meta = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"resume={out}: no readable meta.json ({type(exc).__name__})"
+                         ) from None
+    if not isinstance(meta, dict) or meta.get("algo") != "apg":
+        raise ValueError(f"{path!r}: not written by train_apg")
+    return meta
+
+
+def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | None = None,
+              num_envs: int = DEFAULT_NUM_ENVS, horizon: int = DEFAULT_HORIZON,
+              steps: int | None = None, lr: float = DEFAULT_LR, hidden=DEFAULT_HIDDEN,
+              grad_clip: float | None = DEFAULT_GRAD_CLIP, obs_grad: bool = DEFAULT_OBS_GRAD,
+              normalize: bool = True, episode_steps: int | None = None,
+              eval_freq: int | None = None, n_eval: int = DEFAULT_N_EVAL,
+              eval_seed: int = DEFAULT_EVAL_SEED, target: float = DEFAULT_TARGET,
+              seed: int = 0, device: str = "cpu", dtype: str = "float64",
+              resume: bool = False, progress: bool = True) -> dict:
+    """Train an MLP policy by truncated backpropagation through the simulator (module
+    docstring) and write the run folder ``out``. Returns the summary (``meta.json``):
+    ``steps_done``, ``wall_s``, ``reached`` (env steps and wall seconds of the first
+    evaluation at >= ``target`` x the paper's drive, or None), ``final_eval`` (the numpy env's
+    ``episode_report`` of the saved policy: ``mean_return``, ``baseline_return``,
+    ``over_baseline``), ``history`` (every evaluation) and the options.
+
+    Args:
+        out: the run folder (new, or with ``resume`` this run's folder).
+        env_id, env_kwargs: the env (``gym.make_vec(env_id, num_envs, backend="torch",
+            **env_kwargs)``).
+        num_envs: B, pumps in the batch.
+        horizon: control intervals per update (BPTT window), cut at episode ends.
+        steps: environment steps (B per interval), rounded up to whole episodes of the batch
+            (default 4096; with ``resume`` the run's own target, or a larger one).
+        lr, grad_clip: Adam's learning rate, the gradient-norm clip (None: none).
+        hidden: widths of the MLP's hidden layers (tanh).
+        obs_grad: differentiate through the observations too (the full BPTT gradient);
+            False (the default) treats each observation as a constant input of the policy:
+            the gradient flows through the actions into the simulation and its rewards, not
+            back through the policy's feedback.
+        normalize: normalize the observations by running statistics.
+        episode_steps: control intervals per episode (default the env's horizon, 64); the
+            evaluations play episodes of the same length.
+        eval_freq: environment steps between evaluations (default one per episode of the
+            batch), checked at episode ends; one at the start too.
+        n_eval, eval_seed: held-out evaluation episodes, reset seeds eval_seed + k.
+        target: the over_baseline whose first crossing is recorded.
+        seed: the training envs' reset seeds (seed + i) and the policy's initial weights.
+        device, dtype: the torch device and float type of the simulation and the policy.
+        resume: continue the run in ``out`` from its checkpoint (its options from its
+            ``meta.json``; only ``steps`` and ``progress`` are taken from this call).
+        progress: a tqdm bar with the rate, the training return and the last evaluation.
+    """
+    if resume:
+        with run_folder(out, APG_KIND, APG_MANIFEST, new=False, what="training"):
+            meta = _read_meta(out)
+            if steps is not None:
+                meta["steps"] = _round_steps(_check_int("steps", steps, 1), meta)
+            for key in SUMMARY_KEYS:  # what the last session reported
+                meta.pop(key, None)
+            return _run(out, meta, resume=True, progress=progress)
+    check_env_id(env_id)
+    env_kwargs = check_env_kwargs(env_id, dict(env_kwargs or {}))
+    for bad in ("backend", "device", "dtype"):
+        if bad in env_kwargs:
+            raise ValueError(f"env_kwargs[{bad!r}]: set by train_apg (backend torch; give "
+                             "device= and dtype=)")
+    num_envs = _check_int("num_envs", num_envs, 1)
+    horizon = _check_int("horizon", horizon, 1)
+    n_eval = _check_int("n_eval", n_eval, 1)
+    eval_seed = check_seed(eval_seed, "eval_seed")
+    seed = check_seed(seed)
+    lr = _check_positive("lr", lr)
+    target = _check_positive("target", target)
+    if grad_clip is not None:
+        grad_clip = _check_positive("grad_clip", grad_clip)
+    hidden = [_check_int("hidden", h, 1) for h in (hidden or ())]
+    if episode_steps is not None:
+        episode_steps = _check_int("episode_steps", episode_steps, 1)
+    if eval_freq is not None:
+        eval_freq = _check_int("eval_freq", eval_freq, 1)
+    if dtype not in ("float64", "float32"):
+        raise ValueError(f"dtype={dtype!r}: must be 'float64' or 'float32'")
+    import uuid
+
+    import torch
+
+    meta = {"algo": "apg", "env_id": env_id, "env_kwargs": env_kwargs, "num_envs": num_envs,
+            "horizon": horizon, "lr": lr, "hidden": hidden, "grad_clip": grad_clip,
+            "obs_grad": bool(obs_grad), "normalize": bool(normalize),
+            "episode_steps": episode_steps, "eval_freq": eval_freq, "n_eval": n_eval,
+            "eval_seed": eval_seed, "target": target, "seed": seed, "device": device,
+            "dtype": dtype, "torch": torch.__version__, "run_id": uuid.uuid4().hex}
+    meta["steps"] = _round_steps(_check_int("steps", DEFAULT_STEPS if steps is None
+                                            else steps, 1), meta)
+    with run_folder(out, APG_KIND, APG_MANIFEST, new=True, what="training",
+                    hint="continue it with resume=True (--resume), or choose another out="):
+        return _run(out, meta, resume=False, progress=progress)
+
+
+def _episode_steps(meta: dict) -> int:
+    if meta.get("episode_steps"):
+        return int(meta["episode_steps"])
+    import micropump_env
+
+    return int(micropump_env.MAX_EPISODE_STEPS)
+
+
+def _round_steps(steps: int, meta: dict) -> int:
+    """``steps`` rounded up to whole episodes of the batch (checkpoints sit at episode
+    ends)."""
+    per = int(meta["num_envs"]) * _episode_steps(meta)
+    return -(-int(steps) // per) * per
+
+
+def _eval_kwargs(meta: dict) -> dict:
+    """The numpy env's arguments of the evaluations (the horizon, when not the env's)."""
+    kw = dict(meta["env_kwargs"])
+    if meta.get("episode_steps"):
+        kw["max_episode_steps"] = int(meta["episode_steps"])
+    return kw
+
+
+def _make_torch_venv(meta: dict, B: int):
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    return gym.make_vec(meta["env_id"], num_envs=int(B), backend="torch",
+                        device=meta["device"], dtype=meta["dtype"],
+                        max_episode_steps=_episode_steps(meta), **meta["env_kwargs"])
+
+
+def _save_torch(path: str, obj) -> None:
+    import torch
+
+    replace_atomic(path, lambda tmp: torch.save(obj, tmp), suffix=".pt")
+
+
+def _policy_record(policy, meta: dict, steps: int) -> dict:
+    return {"format": POLICY_FORMAT, "policy_config": policy.config(),
+            "policy_dtype": meta["dtype"], "policy": policy.state_dict(),
+            "env_id": meta["env_id"], "env_kwargs": meta["env_kwargs"],
+            "episode_steps": _episode_steps(meta), "steps": int(steps),
+            "run_id": meta["run_id"]}
+
+
+def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
+    import torch
+
+    from .rl import baseline_return, episode_report
+
+    torch.set_num_threads(TORCH_THREADS)
+    T = _episode_steps(meta)
+    B = int(meta["num_envs"])
+    eval_freq = int(meta.get("eval_freq") or B * T)
+    ckpt_path = os.path.join(out, "checkpoint.pt")
+    eval_seeds = [int(meta["eval_seed"]) + k for k in range(int(meta["n_eval"]))]
+    if meta.get("baseline_returns") is None:
+        meta["baseline_returns"] = [baseline_return(meta["env_id"], _eval_kwargs(meta), s)
+                                    for s in eval_seeds]
+    base = float(np.mean(meta["baseline_returns"]))
+    meta["baseline_return"] = base
+    venv = _make_torch_venv(meta, B)
+    eval_venv = _make_torch_venv(meta, len(eval_seeds))
+    control = venv.control
+    obs_dim = venv.single_observation_space.shape[0]
+    act_dim = venv.single_action_space.shape[0]
+    policy = make_policy(obs_dim, act_dim, meta["hidden"], meta["normalize"], meta["seed"],
+                         meta["device"], meta["dtype"])
+    opt = torch.optim.Adam(policy.parameters(), lr=float(meta["lr"]))
+    state = {"env_steps": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "eval_wall_s": 0.0,
+             "history": [], "rows": [], "reached": None, "next_eval": 0}
+    if resume and os.path.isfile(ckpt_path):
+        ck = torch.load(ckpt_path, map_location=meta["device"], weights_only=True)
+        if ck.get("format") != CHECKPOINT_FORMAT or ck.get("run_id") != meta["run_id"]:
+            raise ValueError(f"resume={out}: {ckpt_path!r} is not a checkpoint of the run of "
+                             "its meta.json (run id)")
+        policy.load_state_dict(ck["policy"])
+        opt.load_state_dict(ck["optimizer"])
+        for i, s in enumerate(ck["rngs"]):
+            g = np.random.default_rng()
+            g.bit_generator.state = s
+            control.set_rng(i, g)
+        state.update(ck["state"])
+        if state["env_steps"] >= meta["steps"]:
+            raise ValueError(f"resume={out}: already at {state['env_steps']} of "
+                             f"{meta['steps']} steps; give a larger steps= to train further")
+        meta["resumed_from"] = meta.get("resumed_from", []) + [int(state["env_steps"])]
+    else:
+        write_json_atomic(os.path.join(out, "meta.json"), {**meta, "steps_done": 0})
+    writer = _tensorboard(os.path.join(out, "tb"), state["env_steps"] if resume else None)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(meta["steps"]), initial=int(state["env_steps"]), unit="step",
+                   desc=f"apg {meta['env_id']}", smoothing=0.05)
+    t0 = time.perf_counter()
+    wall0 = float(state["wall_s"])
+
+    def wall() -> float:
+        return wall0 + time.perf_counter() - t0
+
+    def evaluate() -> dict:
+        te = time.perf_counter()
+        returns = evaluate_torch(policy, eval_venv, eval_seeds[0], T)
+        mean = float(np.mean(returns))
+        row = {"env_steps": int(state["env_steps"]), "updates": int(state["updates"]),
+               "wall_s": wall(), "train_wall_s": wall() - state["eval_wall_s"],
+               "mean_return": mean, "returns": returns,
+               "over_baseline": mean / base if base else None}
+        state["eval_wall_s"] += time.perf_counter() - te
+        state["history"].append(row)
+        if writer is not None:
+            writer.add_scalar("eval/mean_return", mean, row["env_steps"])
+            writer.add_scalar("eval/baseline_return", base, row["env_steps"])
+            if row["over_baseline"] is not None:
+                writer.add_scalar("eval/over_baseline", row["over_baseline"], row["env_steps"])
+        if (state["reached"] is None and row["over_baseline"] is not None
+                and row["over_baseline"] >= float(meta["target"])):
+            state["reached"] = {"target": float(meta["target"]), **row}
+        state["next_eval"] = (row["env_steps"] // eval_freq + 1) * eval_freq
+        return row
+
+    def checkpoint() -> None:
+        state["wall_s"] = wall()
+        rec = {"format": CHECKPOINT_FORMAT, "run_id": meta["run_id"],
+               "policy": policy.state_dict(), "optimizer": opt.state_dict(),
+               "rngs": [g.bit_generator.state for g in control.rngs],
+               "state": {k: v for k, v in state.items()},
+               "policy_config": policy.config(), "policy_dtype": meta["dtype"],
+               "env_id": meta["env_id"], "env_kwargs": meta["env_kwargs"]}
+        _save_torch(ckpt_path, rec)
+        _save_torch(os.path.join(out, "policy.pt"),
+                    _policy_record(policy, meta, state["env_steps"]))
+        write_atomic(os.path.join(out, "progress.jsonl"),
+                     "".join(json.dumps(r) + "\n" for r in state["rows"]))
+        write_json_atomic(os.path.join(out, "meta.json"), _summary(meta, state))
+
+    try:
+        with user_interrupts():
+            if not resume or not state["history"]:
+                evaluate()
+            while state["env_steps"] < meta["steps"]:
+                _train_episode(policy, opt, venv, meta, state, first=state["episodes"] == 0,
+                               writer=writer, bar=bar)
+                row = state["rows"][-1]
+                if state["env_steps"] >= state["next_eval"] or \
+                        state["env_steps"] >= meta["steps"]:
+                    ev = evaluate()
+                    row.update({"eval_return": ev["mean_return"],
+                                "eval_over_baseline": ev["over_baseline"]})
+                row["wall_s"] = wall()
+                if writer is not None:
+                    writer.add_scalar("train/episode_return", row["train_return"],
+                                      row["env_steps"])
+                    writer.add_scalar("time/env_steps_per_s",
+                                      row["env_steps"] / max(row["wall_s"], 1e-9),
+                                      row["env_steps"])
+                    writer.flush()
+                if bar is not None:
+                    last = state["history"][-1]["over_baseline"]
+                    bar.set_postfix(train_return=f"{row['train_return']:.3f}",
+                                    eval_over_baseline="-" if last is None else f"{last:.2f}",
+                                    refresh=False)
+                checkpoint()
+    except KeyboardInterrupt:
+        write_json_atomic(os.path.join(out, "meta.json"),
+                          {**_summary(meta, state), "interrupted": True})
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close()
+        venv.close()
+        eval_venv.close()
+    # the saved policy on the numpy env (what `micropump evaluate` would report)
+    actor = load_apg_policy(out)
+    kw = _eval_kwargs(meta)
+    from .rl import play
+
+    returns = [play(meta["env_id"], kw, lambda env: actor, s) for s in eval_seeds]
+    report = episode_report(meta["env_id"], kw, eval_seeds, returns, None,
+                            {"algo": "apg", "model": os.path.join(out, "policy.pt"),
+                             "training_steps": int(state["env_steps"])})
+    summary = _summary(meta, state)
+    summary["final_eval"] = {k: report[k] for k in (
+        "episodes", "seeds", "mean_return", "std_return", "returns", "baseline_return",
+        "baseline_returns", "over_baseline")}
+    summary["final_eval"]["env"] = "numpy"
+    write_json_atomic(os.path.join(out, "meta.json"), summary)
+    return {**summary, "policy": os.path.join(out, "policy.pt")}
+
+
+def _summary(meta: dict, state: dict) -> dict:
+    last = state["history"][-1] if state["history"] else None
+    return {**meta, "steps_done": int(state["env_steps"]), "updates": int(state["updates"]),
+            "episodes": int(state["episodes"]), "wall_s": float(state["wall_s"]),
+            "eval_wall_s": float(state["eval_wall_s"]),
+            "env_steps_per_s": (state["env_steps"] / state["wall_s"]
+                                if state["wall_s"] else None),
+            "reached": state["reached"], "last_eval": last, "history": state["history"]}
+
+
+def _tensorboard(path: str, purge_step: int | None):
+    """A TensorBoard writer (None, with a warning, without the tensorboard package)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        import warnings
+
+        warnings.warn("no tensorboard package: the run writes no TensorBoard log",
+                      stacklevel=3)
+        return None
+    return SummaryWriter(path, purge_step=purge_step)
+
+
+def _train_episode(policy, opt, venv, meta: dict, state: dict, first: bool, writer,
+                   bar) -> None:
+    """One episode of the B pumps in lockstep: windows of ``horizon`` intervals, an Adam
+    step after each, the graph cut between them."""
+    import torch
+
+    control = venv.control
+    T, B, H = _episode_steps(meta), int(meta["num_envs"]), int(meta["horizon"])
+    venv.reset(seed=int(meta["seed"]) if first else None)
+    last_Q = control.pump.sim.backend.asarray(np.zeros(B))
+    alive = np.ones(B, dtype=bool)
+    ret = np.zeros(B)
+    norms, losses, failures = [], [], []
+    k = 0
+    while k < T:
+        n = min(H, T - k)
+        w = rollout_window(policy, control, last_Q, n, alive, bool(meta["obs_grad"]))
+        loss = -w["rewards"].sum() / B
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip = meta.get("grad_clip")
+        norm = torch.nn.utils.clip_grad_norm_(policy.parameters(),
+                                              float(clip) if clip else float("inf"))
+        opt.step()
+        policy.update_stats(w["obs"])
+        detach_graph(control.pump)
+        last_Q, alive = w["last_Q"].detach(), w["alive"]
+        ret += w["rewards"].detach().sum(0).cpu().numpy()
+        norms.append(float(norm))
+        losses.append(float(loss.detach()))
+        failures += w["failures"]
+        k += n
+        state["env_steps"] += n * B
+        state["updates"] += 1
+        if writer is not None:
+            writer.add_scalar("train/loss", losses[-1], state["env_steps"])
+            writer.add_scalar("train/grad_norm", norms[-1], state["env_steps"])
+        if bar is not None:
+            bar.update(n * B)
+    state["episodes"] += 1
+    state["rows"].append({"episode": int(state["episodes"]),
+                          "env_steps": int(state["env_steps"]),
+                          "updates": int(state["updates"]),
+                          "train_return": float(ret.mean()),
+                          "train_return_min": float(ret.min()),
+                          "train_return_max": float(ret.max()),
+                          "grad_norm": float(np.mean(norms)), "loss": float(np.sum(losses)),
+                          "failures": failures})
+
+
+# -- the command line (wired by micropump_env.cli as `micropump train apg`) -----------------
+def add_arguments(parser) -> None:
+    """The options of ``micropump train apg`` on ``parser`` (an ``argparse`` parser);
+    ``run_from_args`` runs them."""
+    p = parser
+    p.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    p.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+                   help="environment arguments, e.g. '{\"case\": \"V\"}'")
+    p.add_argument("--case", help="peristaltic case I-V (default: the env's, II)")
+    p.add_argument("--num-envs", type=int, default=DEFAULT_NUM_ENVS,
+                   help=f"pumps in the batch (default {DEFAULT_NUM_ENVS})")
+    p.add_argument("--horizon", type=int, default=DEFAULT_HORIZON,
+                   help=f"control intervals per update, the BPTT window (default "
+                        f"{DEFAULT_HORIZON})")
+    p.add_argument("--steps", type=int, help=f"environment steps, rounded up to whole "
+                   f"episodes of the batch (default {DEFAULT_STEPS}; with --resume the run's)")
+    p.add_argument("--lr", type=float, default=DEFAULT_LR,
+                   help=f"Adam learning rate (default {DEFAULT_LR})")
+    p.add_argument("--hidden", type=int, nargs="+", default=list(DEFAULT_HIDDEN),
+                   metavar="WIDTH", help="hidden layer widths (default 64 64)")
+    p.add_argument("--grad-clip", type=float, default=DEFAULT_GRAD_CLIP,
+                   help=f"gradient-norm clip, 0 for none (default {DEFAULT_GRAD_CLIP})")
+    p.add_argument("--obs-grad", action="store_true",
+                   help="differentiate through the observations too (full BPTT; default: "
+                        "observations are constant inputs of the policy)")
+    p.add_argument("--no-normalize", action="store_true",
+                   help="no running normalization of the observations")
+    p.add_argument("--episode-steps", type=int,
+                   help="control intervals per episode (default the env's horizon, 64)")
+    p.add_argument("--eval-freq", type=int, help="environment steps between evaluations "
+                   "(default one per episode of the batch)")
+    p.add_argument("--n-eval", type=int, default=DEFAULT_N_EVAL,
+                   help=f"held-out evaluation episodes (default {DEFAULT_N_EVAL})")
+    p.add_argument("--eval-seed", type=int, default=DEFAULT_EVAL_SEED,
+                   help=f"evaluation episode k is reset with seed + k (default "
+                        f"{DEFAULT_EVAL_SEED})")
+    p.add_argument("--target", type=float, default=DEFAULT_TARGET,
+                   help="record the env steps and wall time to this multiple of the "
+                        f"paper's drive (default {DEFAULT_TARGET})")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    p.add_argument("--out", default="apg_run", help="output folder (default ./apg_run)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--json", action="store_true", help="quiet training, JSON summary")
+
+
+def run_from_args(args) -> dict:
+    """``train_apg`` with the options of ``add_arguments``; returns its summary."""
+    from .evaluators import one_value
+
+    if args.resume:
+        return train_apg(args.out, steps=args.steps, resume=True,
+                         progress=not args.json and sys.stderr.isatty())
+    env_kwargs = dict(args.env_kwargs or {})
+    case = one_value(env_kwargs, "case", args.case, None, "case")
+    if case is not None:
+        env_kwargs["case"] = case
+    return train_apg(args.out, env_id=args.env, env_kwargs=env_kwargs,
+                     num_envs=args.num_envs, horizon=args.horizon, steps=args.steps,
+                     lr=args.lr, hidden=tuple(args.hidden),
+                     grad_clip=args.grad_clip or None, obs_grad=args.obs_grad,
+                     normalize=not args.no_normalize, episode_steps=args.episode_steps,
+                     eval_freq=args.eval_freq, n_eval=args.n_eval, eval_seed=args.eval_seed,
+                     target=args.target, seed=args.seed, device=args.device,
+                     dtype=args.dtype, progress=not args.json and sys.stderr.isatty())
