@@ -364,7 +364,8 @@ def _read_meta(out: str) -> dict:
 
 def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | None = None,
               num_envs: int = DEFAULT_NUM_ENVS, horizon: int = DEFAULT_HORIZON,
-              steps: int | None = None, lr: float = DEFAULT_LR, hidden=DEFAULT_HIDDEN,
+              steps: int | None = None, lr: float = DEFAULT_LR,
+              hidden: tuple[int, ...] = DEFAULT_HIDDEN,
               grad_clip: float | None = DEFAULT_GRAD_CLIP, obs_grad: bool = DEFAULT_OBS_GRAD,
               normalize: bool = True, episode_steps: int | None = None,
               eval_freq: int | None = None, n_eval: int = DEFAULT_N_EVAL,
@@ -380,13 +381,15 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
 
     Args:
         out: the run folder (new, or with ``resume`` this run's folder).
-        env_id, env_kwargs: the env (``gym.make_vec(env_id, num_envs, backend="torch",
+        env_id: the env (``gym.make_vec(env_id, num_envs, backend="torch",
             **env_kwargs)``).
+        env_kwargs: its arguments.
         num_envs: B, pumps in the batch.
         horizon: control intervals per update (BPTT window), cut at episode ends.
         steps: environment steps (B per interval), rounded up to whole episodes of the batch
             (default 4096; with ``resume`` the run's own target, or a larger one).
-        lr, grad_clip: Adam's learning rate, the gradient-norm clip (None: none).
+        lr: Adam's learning rate.
+        grad_clip: the gradient-norm clip (None: none).
         hidden: widths of the MLP's hidden layers (tanh).
         obs_grad: differentiate through the observations too (the full BPTT gradient);
             False (the default) treats each observation as a constant input of the policy:
@@ -397,10 +400,12 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
             evaluations play episodes of the same length.
         eval_freq: environment steps between evaluations (default one per episode of the
             batch), checked at episode ends; one at the start too.
-        n_eval, eval_seed: held-out evaluation episodes, reset seeds eval_seed + k.
+        n_eval: held-out evaluation episodes.
+        eval_seed: their reset seeds are eval_seed + k.
         target: the over_baseline whose first crossing is recorded.
         seed: the training envs' reset seeds (seed + i) and the policy's initial weights.
-        device, dtype: the torch device and float type of the simulation and the policy.
+        device: the torch device of the simulation and the policy.
+        dtype: their float type.
         resume: continue the run in ``out`` from its checkpoint (its options from its
             ``meta.json``; only ``steps`` and ``progress`` are taken from this call).
         progress: a tqdm bar with the rate, the training return and the last evaluation.
