@@ -197,6 +197,9 @@ _AB = ("python benchmarks/ab.py --before BEFORE --rounds 3 --out results/benchma
 _THERMAL = "micropump thermal flux "
 _CASE_I = "python examples/case_I_long.py "
 FILES = {
+    "benchmarks/agreement.json": dict(
+        command="python benchmarks/agreement.py --out results/benchmarks/agreement.json",
+        command_source="docs/gradients.md", old=None),
     "benchmarks/gradient_cost.json": dict(
         command="python benchmarks/gradient_cost.py --cases II V gear --periods 1 --repeats 1 "
                 "--out results/benchmarks/gradient_cost.json",
