@@ -335,3 +335,14 @@ def test_snapshots_and_warm_starts_on_torch():
     a = np.full(6, 0.5, dtype=np.float32)
     rn, rt = (envs[bk].step(a)[1] for bk in ("numpy", "torch"))
     assert abs(rt - rn) <= 1e-10 * abs(rn)
+
+
+def test_differentiate_in_refuses_what_it_cannot_do():
+    pump = BatchPeristalticPump(1, PeristalticConfig(case="V"))
+    with pytest.raises(ValueError, match="needs the torch backend"):
+        pump.differentiate_in(nu=torch.tensor(pump.cfg.nu, dtype=torch.float64))
+    pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), backend="torch")
+    with pytest.raises(ValueError, match="must hold the flows' nu"):
+        pump.differentiate_in(nu=torch.tensor(2 * pump.cfg.nu, dtype=torch.float64))
+    with pytest.raises(ValueError, match="must hold the pumps' omega"):
+        pump.differentiate_in(omega=torch.tensor(3 * pump.omega, dtype=torch.float64))

@@ -219,8 +219,9 @@ class BatchPump:
         steps_per_period) (the drive's phase at each step does not depend on it); the other
         parameters (drive force, trap stiffness, contact force) are held at their resolved
         values (``BatchNavierStokes.differentiate_in``)."""
-        if omega is not None and abs(float(omega) - self.omega) > 1e-12 * self.omega:
-            raise ValueError(f"omega={float(omega)!r}: must hold the pumps' omega "
+        held = None if omega is None else float(omega.detach())
+        if held is not None and abs(held - self.omega) > 1e-12 * self.omega:
+            raise ValueError(f"omega={held!r}: must hold the pumps' omega "
                              f"({self.omega!r}); build the pumps at the value to "
                              "differentiate at")
         dt = None if omega is None else 2 * np.pi / (omega * self.steps_per_period)

@@ -286,9 +286,10 @@ class BatchNavierStokes:
             if not hasattr(value, "requires_grad") or value.ndim != 0:
                 raise ValueError(f"{name}: must be a 0-d torch tensor, got {type(value).__name__}")
             own = getattr(self, name)
-            if abs(float(value) - own) > 1e-12 * own:
-                raise ValueError(f"{name}={float(value)!r}: must hold the flows' {name} "
-                                 f"({own!r}); build the flows at the value to differentiate at")
+            held = float(value.detach())
+            if abs(held - own) > 1e-12 * own:
+                raise ValueError(f"{name}={held!r}: must hold the flows' {name} ({own!r}); "
+                                 "build the flows at the value to differentiate at")
             setattr(self, f"_{name}_t", value.to(dtype=self.u.dtype, device=self.u.device))
         if self._nu_t is not None and self.scheme != "quasi_steady" \
                 and self.ops.tensor is None:
