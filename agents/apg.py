@@ -187,43 +187,10 @@ def torch_observation(control, last_Q):
     return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-def _detached(v):
-    """(``v`` with its graph-carrying tensors detached, whether any was): tensors, and
-    tuples, lists and dicts of them one level down (a list is changed in place, so that
-    objects sharing it keep sharing it)."""
-    import torch
-
-    if torch.is_tensor(v):
-        return (v.detach(), True) if v.requires_grad else (v, False)
-    if isinstance(v, list | tuple | dict):
-        items = list(v.items()) if isinstance(v, dict) else list(enumerate(v))
-        grad = [(k, x) for k, x in items if torch.is_tensor(x) and x.requires_grad]
-        if not grad:
-            return v, False
-        if isinstance(v, list):
-            for k, x in grad:
-                v[k] = x.detach()
-            return v, False  # changed in place
-        if isinstance(v, dict):
-            return {k: (x.detach() if torch.is_tensor(x) else x) for k, x in items}, True
-        return tuple(x.detach() if torch.is_tensor(x) else x for x in v), True
-    return v, False
-
-
 def detach_graph(pump) -> None:
-    """Cut the autograd graph of the state of ``pump`` (a ``BatchPump`` on torch) without
-    changing its values: every tensor attribute of the pump, its simulation and its flows
-    that requires a gradient (also in tuples, lists and dicts one level down) is replaced by
-    its detached value, so that the pumps continue from the same state and the next window's
-    graph starts there (truncated BPTT; the core itself detaches only on a reset)."""
-    sim = pump.sim
-    parts = (getattr(sim.ns, "det", None), getattr(sim.ns, "th", None))  # a thermal flow's
-    for obj in (pump, sim, sim.ns, *(p for p in parts if p is not None)):
-        for name, value in list(vars(obj).items()):
-            new, changed = _detached(value)
-            if changed:
-                setattr(obj, name, new)
-    sim.rebind()  # the single views of a B = 1 batch
+    """Cut the graph of the pumps' state, values unchanged (``BatchPump.detach``): the next
+    window's graph starts where the last one ended (truncated BPTT)."""
+    pump.detach()
 
 
 def rollout_window(policy, control, last_Q, n: int, alive=None, obs_grad: bool = True):

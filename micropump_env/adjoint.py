@@ -66,8 +66,7 @@ def _snapshot(control) -> dict:
 
 
 def _restore(control, snap: dict) -> None:
-    for (path, name), value in _state_tensors(control).items():  # end the graphs
-        setattr(_carriers(control)[path], name, value.detach())
+    control.pump.detach()  # end the graphs
     for i, state in enumerate(snap["pumps"]):
         control.pump.set_state(i, state)
     control.last_Q, control.clipped = snap["last_Q"].copy(), snap["clipped"].copy()

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from solvers.backend import is_torch_array
 from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
@@ -148,6 +149,27 @@ def with_steps_advice(exc: CFLError, steps_per_period: int) -> CFLError:
                     f"steps_per_period >= {need} would pass this step)", exc.cfl, exc.cfl_max)
 
 
+def _detached(v):
+    """(``v`` with its graph-carrying tensors detached, whether it is a new object): tensors,
+    and tuples, lists and dicts of them one level down (a list is changed in place, so that
+    objects sharing it keep sharing it)."""
+    if is_torch_array(v):
+        return (v.detach(), True) if v.requires_grad else (v, False)
+    if isinstance(v, list | tuple | dict):
+        items = list(v.items()) if isinstance(v, dict) else list(enumerate(v))
+        grad = [(k, x) for k, x in items if is_torch_array(x) and x.requires_grad]
+        if not grad:
+            return v, False
+        if isinstance(v, list):
+            for k, x in grad:
+                v[k] = x.detach()
+            return v, False  # changed in place
+        if isinstance(v, dict):
+            return {k: (x.detach() if is_torch_array(x) else x) for k, x in items}, True
+        return tuple(x.detach() if is_torch_array(x) else x for x in v), True
+    return v, False
+
+
 class BatchPump:
     """B pumps of one configuration advanced in lockstep. Each pump has its own drive, particle
     state and time; a pump that fails in a step (blow-up, a particle leaving the fluid) is
@@ -211,6 +233,24 @@ class BatchPump:
         """Drive periods after which the paper's drive has settled (the start-up transient
         a period-mean flux skips)."""
         return 1
+
+    def detach(self) -> None:
+        """Cut the autograd graph of the pumps' state (torch backend), values unchanged:
+        every tensor attribute of the pumps, their simulation and flows that requires a
+        gradient (and those in tuples, lists and dicts one level down) is replaced by its
+        detached value, so that the pumps go on from the same state and a new graph starts
+        there (truncated backpropagation through time; a reset detaches too). A no-op on
+        numpy."""
+        sim = self.sim
+        if sim.backend.name == "numpy":
+            return
+        parts = (getattr(sim.ns, "det", None), getattr(sim.ns, "th", None))  # thermal flows
+        for obj in (self, sim, sim.ns, *(p for p in parts if p is not None)):
+            for name, value in list(vars(obj).items()):
+                new, changed = _detached(value)
+                if changed:
+                    setattr(obj, name, new)
+        sim.rebind()  # the single views of a B = 1 batch
 
     def differentiate_in(self, nu=None, omega=None) -> None:
         """Make the pumps' steps differentiable (torch backend) in the viscosity ``nu``
