@@ -7,6 +7,10 @@
 #
 # MICROPUMP_TREE=DIR runs the trainings with the package in DIR (a git worktree of a fixed
 # commit), so that editing the checkout does not change a training under way.
+#
+# Several copies may run at once (one a core pair): each run is taken under a lock
+# (results/runs/.locks/NAME, flock), which a copy that finds it held skips; the lock goes with
+# the process that holds it, so a run cut short is free to resume.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 RUNS=$PWD/results/runs
@@ -14,7 +18,7 @@ TREE=${MICROPUMP_TREE:-$PWD}
 micropump() { (cd "$TREE" && PYTHONPATH="$TREE" python -m micropump_env.cli "$@"); }
 BUDGET=32768
 RANDOMIZE='{"positions": 0.5, "trap_k": [0.5, 2.0], "force_bound": [0.7, 1.3]}'
-mkdir -p "$RUNS"
+mkdir -p "$RUNS/.locks"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 finished() {  # meta.json says the run reached its steps
   python - "$1" <<'PY'
@@ -33,6 +37,9 @@ for seed in "${@:-0 1 2 3 4}"; do
         name="lb32k_case${case}_${recipe}_s${seed1}"
         dir="$RUNS/$name"
         if finished "$dir"; then continue; fi
+        exec {lock}>"$RUNS/.locks/$name"
+        if ! flock -n "$lock"; then exec {lock}>&-; continue; fi  # another copy trains it
+        if finished "$dir"; then exec {lock}>&-; continue; fi  # it finished meanwhile
         case $recipe in
           ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;
           sac) args=(sac --hyperparams default) ;;
@@ -53,6 +60,7 @@ for seed in "${@:-0 1 2 3 4}"; do
           rc=$?
         fi
         echo "$(date -u +%FT%TZ) end $name rc=$rc"
+        exec {lock}>&-
       done
     done
   done
