@@ -6,11 +6,11 @@ squashed by tanh onto the action box [-1, 1]. A batch of B pumps runs on the tor
 (``gym.make_vec(env_id, num_envs=B, backend="torch")``; the differentiable step is
 ``PumpControl.step`` with torch actions). Each update rolls the batch ``horizon`` control
 intervals forward with the graph kept, the observations computed from the simulation's
-tensors (``torch_observation``: the env's observation, differentiable), takes the loss
--(sum of the rewards)/B, backpropagates it through the simulator into the policy's
+tensors (``PumpControl.observe_on_backend``: the env's observation, differentiable), takes
+the loss -(sum of the rewards)/B, backpropagates it through the simulator into the policy's
 parameters (through the actions into the flow and the particles; with ``obs_grad=True``
 also back through the observations the policy saw, the full BPTT gradient), makes an Adam
-step (gradient norm clipped), then cuts the graph (``detach_graph``) and goes on from the
+step (gradient norm clipped), then cuts the graph (``BatchPump.detach``) and goes on from the
 same state: truncated BPTT. The B pumps run their
 episodes in lockstep (the env's horizon, 64 intervals) and restart together (a reset ends
 the graph); an update never spans two episodes. The policy is deterministic throughout: the
@@ -51,9 +51,9 @@ from solvers.io import replace_atomic, run_folder, user_interrupts, write_atomic
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
 __all__ = ["APG_MANIFEST", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
-           "DEFAULT_STEPS", "APGActor", "add_arguments", "detach_graph", "evaluate_torch",
+           "DEFAULT_STEPS", "APGActor", "add_arguments", "evaluate_torch",
            "load_apg_policy", "make_policy", "rollout_window", "run_from_args",
-           "torch_observation", "train_apg"]
+           "train_apg"]
 
 APG_KIND = "apg"
 APG_MANIFEST = ("meta.json", "policy.pt", "checkpoint.pt", "progress.jsonl", "tb/")
@@ -167,32 +167,6 @@ def make_policy(obs_dim: int, act_dim: int, hidden=DEFAULT_HIDDEN, normalize: bo
 
 
 # -- the differentiable rollout -----------------------------------------------------------
-def torch_observation(control, last_Q):
-    """The env's observation of every pump of ``control`` (a ``PumpControl`` on the torch
-    backend), (B, 6 Np + 3), from the simulation's tensors: differentiable in the positions,
-    velocities and ``last_Q`` (the last interval's mean flux (B,), a tensor; zeros after a
-    reset). The same numbers as ``control.observe()`` (which is float32, on the host)."""
-    import torch
-
-    sim = control.pump.sim
-    bk = sim.backend
-    a, omega = control.a, control.omega
-    ref = bk.asarray(np.asarray(control.reference_positions(), dtype=float))
-    rel = (sim.Y - ref) / a
-    vel = sim.V / (a * omega)
-    ph = bk.asarray(omega * np.asarray(control.pump.t, dtype=float))
-    extra = torch.stack([torch.sin(ph), torch.cos(ph), last_Q / (a**3 * omega)], dim=-1)
-    B = rel.shape[0]
-    obs = torch.cat([rel.reshape(B, -1), vel.reshape(B, -1), extra], dim=-1)
-    return torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def detach_graph(pump) -> None:
-    """Cut the graph of the pumps' state, values unchanged (``BatchPump.detach``): the next
-    window's graph starts where the last one ended (truncated BPTT)."""
-    pump.detach()
-
-
 def rollout_window(policy, control, last_Q, n: int, alive=None, obs_grad: bool = True):
     """``n`` control intervals of the B pumps of ``control`` with ``policy``'s actions,
     keeping the graph. ``alive`` (B,) bool: pumps whose rewards count (a pump that failed
@@ -206,7 +180,7 @@ def rollout_window(policy, control, last_Q, n: int, alive=None, obs_grad: bool =
     alive = np.ones(control.B, dtype=bool) if alive is None else np.array(alive, dtype=bool)
     rewards, observed, failures = [], [], []
     for _ in range(int(n)):
-        obs = torch_observation(control, last_Q)
+        obs = control.observe_on_backend(last_Q)
         if not obs_grad:
             obs = obs.detach()
         observed.append(obs.detach())
@@ -668,7 +642,7 @@ def _train_episode(policy, opt, venv, meta: dict, state: dict, first: bool, writ
                                               float(clip) if clip else float("inf"))
         opt.step()
         policy.update_stats(w["obs"])
-        detach_graph(control.pump)
+        control.pump.detach()
         last_Q, alive = w["last_Q"].detach(), w["alive"]
         ret += w["rewards"].detach().sum(0).cpu().numpy()
         norms.append(float(norm))

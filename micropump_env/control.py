@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from solvers.backend import namespace
+
 # what an env reads from its control loop (``micropump_env.env.PumpControl``), with its doc
 CONTROL_ATTRIBUTES = {
     "omega": "Drive frequency (rad/s).", "period": "Drive period T (s).",
@@ -27,19 +29,22 @@ def control_attributes(cls: type) -> type:
     return cls
 
 
-def observe(Y: np.ndarray, reference: np.ndarray, V: np.ndarray, t: np.ndarray,
-            last_Q: np.ndarray, a: float, omega: float) -> np.ndarray:
+def observe(Y, reference, V, t, last_Q, a: float, omega: float):
     """The observation of each pump: particle offsets from ``reference`` / a (Np x 3),
     velocities / (a omega) (Np x 3), sin and cos of the drive phase omega t, and the last
-    interval's mean flux / (a^3 omega). Y, reference, V: (..., Np, 3); t, last_Q: (...).
-    Returns float32 (..., 6 Np + 3), non-finite entries as 0."""
-    lead = np.shape(t)
+    interval's mean flux / (a^3 omega). Y, reference, V: (..., Np, 3) (um, um/s); t, last_Q:
+    (...) (s, um^3/s), all arrays of one backend (numpy, or torch tensors: the result is then
+    differentiable in them). Returns (..., 6 Np + 3) in their dtype, non-finite entries as 0."""
+    xp = namespace(Y, reference, V, t, last_Q)
+    lead = tuple(t.shape)
     rel = (Y - reference) / a
     vel = V / (a * omega)
-    ph = omega * np.asarray(t, dtype=float)
-    extra = np.stack([np.sin(ph), np.cos(ph), np.asarray(last_Q) / (a**3 * omega)], axis=-1)
-    obs = np.concatenate([rel.reshape(*lead, -1), vel.reshape(*lead, -1), extra], axis=-1)
-    return np.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0).astype(np.float32)
+    ph = omega * t
+    extra = xp.stack([xp.sin(ph), xp.cos(ph), last_Q / (a**3 * omega)], axis=-1)
+    obs = xp.concat([xp.reshape(rel, (*lead, -1)), xp.reshape(vel, (*lead, -1)), extra],
+                    axis=-1)
+    # a blown-up pump's state must not reach a policy as NaN (it ends its episode instead)
+    return xp.where(xp.isfinite(obs), obs, xp.zeros_like(obs))
 
 
 def reward_terms(Q_mean: np.ndarray, power_mean: np.ndarray, direction: int, a3omega: float,

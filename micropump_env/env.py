@@ -120,10 +120,20 @@ class PumpControl:
 
     # -- the loop ---------------------------------------------------------------------------
     def observe(self) -> np.ndarray:
-        """The observation of every environment (B, 6 Np + 3), float32."""
+        """The observation of every environment (B, 6 Np + 3), float32 on the host."""
+        return to_numpy(self.observe_on_backend()).astype(np.float32)
+
+    def observe_on_backend(self, last_Q=None):
+        """The observation of every environment (B, 6 Np + 3) as the pumps' backend arrays in
+        its dtype (on torch: differentiable in the positions, the velocities and ``last_Q``).
+        ``last_Q`` (B,): the last interval's mean fluxes (um^3/s), a tensor to differentiate
+        through; default the control's (constants)."""
         sim = self.pump.sim
-        return observe(to_numpy(sim.Y), to_numpy(self.reference_positions()), to_numpy(sim.V),
-                       self.pump.t, self.last_Q, self.a, self.omega)
+        bk = sim.backend
+        last_Q = self.last_Q if last_Q is None else last_Q
+        return observe(sim.Y, bk.asarray(self.reference_positions()), sim.V,
+                       bk.asarray(np.asarray(self.pump.t, dtype=float)), bk.asarray(last_Q),
+                       self.a, self.omega)
 
     def reset(self, idx: np.ndarray, start_jitter: float | None = None,
               positions: np.ndarray | None = None) -> None:

@@ -22,12 +22,10 @@ import gymnasium as gym  # noqa: E402
 import micropump_env  # noqa: E402, F401
 from agents.apg import (  # noqa: E402
     add_arguments,
-    detach_graph,
     load_apg_policy,
     make_policy,
     rollout_window,
     run_from_args,
-    torch_observation,
     train_apg,
 )
 
@@ -57,10 +55,10 @@ def _window_loss(policy, venv, n: int, seed: int = 0):
     return -w["rewards"].sum() / 2, w
 
 
-def test_torch_observation_is_the_envs(venv):
+def test_observation_on_backend_is_the_envs(venv):
     policy = _policy(50.0)
     _, w = _window_loss(policy, venv, 3)
-    ours = torch_observation(venv.control, w["last_Q"]).detach().numpy()
+    ours = venv.control.observe_on_backend(w["last_Q"]).detach().numpy()
     theirs = venv.control.observe()
     assert ours.shape == theirs.shape == (2, OBS)
     assert np.abs(ours - theirs).max() <= 1e-6 * np.abs(theirs).max()  # float32 round-off
@@ -96,7 +94,7 @@ def test_detach_cuts_the_graph_and_keeps_the_state(venv):
     venv.reset(seed=0)
     w1 = rollout_window(policy, venv.control, torch.zeros(2, dtype=torch.float64), 2)
     (-w1["rewards"].sum()).backward()
-    detach_graph(venv.control.pump)
+    venv.control.pump.detach()
     sim = venv.control.pump.sim
     assert not any(torch.is_tensor(v) and v.requires_grad
                    for obj in (venv.control.pump, sim, sim.ns) for v in vars(obj).values())
