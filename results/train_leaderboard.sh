@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# The leaderboard's trainings (docs/leaderboard.md): each agent's recipe on each task at the
-# 32k budget, seeds 0-4, one after another. A run cut short is resumed from its latest
-# checkpoint; a finished run is skipped, so the script can be re-run until the table is full.
+# The leaderboard's trainings (docs/leaderboard.md): each agent's recipe on each task at a
+# budget of the protocol, seeds 0-4, one after another. A run cut short is resumed from its
+# latest checkpoint; a finished run is skipped, so the script can be re-run until the table
+# is full.
 #
-#     bash results/train_leaderboard.sh [SEEDS...]     (default: 0 1 2 3 4)
+#     [BUDGET=32768|98304] bash results/train_leaderboard.sh [SEEDS...]   (default: 0 1 2 3 4)
+#
+# The 98k runs (lb98k_*) continue the finished 32k runs of the same recipe, task and seed (a
+# copy of the folder resumed with --steps 98304: the protocol's `--resume --steps`); a 32k run
+# not finished yet is skipped.
 #
 # MICROPUMP_TREE=DIR runs the trainings with the package in DIR (a git worktree of a fixed
 # commit), so that editing the checkout does not change a training under way.
@@ -16,7 +21,12 @@ cd "$(dirname "$0")/.."
 RUNS=$PWD/results/runs
 TREE=${MICROPUMP_TREE:-$PWD}
 micropump() { (cd "$TREE" && PYTHONPATH="$TREE" python -m micropump_env.cli "$@"); }
-BUDGET=32768
+BUDGET=${BUDGET:-32768}
+case $BUDGET in
+  32768) TAG=lb32k ;;
+  98304) TAG=lb98k ;;
+  *) echo "BUDGET=$BUDGET: the protocol's budgets are 32768 and 98304" >&2; exit 2 ;;
+esac
 RANDOMIZE='{"positions": 0.5, "trap_k": [0.5, 2.0], "force_bound": [0.7, 1.3]}'
 mkdir -p "$RUNS/.locks"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
@@ -34,12 +44,17 @@ for seed in "${@:-0 1 2 3 4}"; do
   for seed1 in $seed; do
     for case in V II; do
       for recipe in ppo_sde sac rllib_ppo; do
-        name="lb32k_case${case}_${recipe}_s${seed1}"
+        name="${TAG}_case${case}_${recipe}_s${seed1}"
         dir="$RUNS/$name"
         if finished "$dir"; then continue; fi
         exec {lock}>"$RUNS/.locks/$name"
         if ! flock -n "$lock"; then exec {lock}>&-; continue; fi  # another copy trains it
         if finished "$dir"; then exec {lock}>&-; continue; fi  # it finished meanwhile
+        if [ "$TAG" != lb32k ] && [ ! -e "$dir" ]; then
+          src="$RUNS/lb32k_case${case}_${recipe}_s${seed1}"
+          if ! finished "$src"; then exec {lock}>&-; continue; fi  # its 32k run comes first
+          rm -rf "$dir.copy" && cp -a "$src" "$dir.copy" && mv "$dir.copy" "$dir"
+        fi
         case $recipe in
           ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;
           sac) args=(sac --hyperparams default) ;;
@@ -47,7 +62,7 @@ for seed in "${@:-0 1 2 3 4}"; do
         esac
         echo "$(date -u +%FT%TZ) start $name"
         if [ -f "$dir/meta.json" ]; then
-          micropump train "${args[0]}" --resume "$dir" --json >> "$dir.log" 2>&1
+          micropump train "${args[0]}" --resume "$dir" --steps "$BUDGET" --json >> "$dir.log" 2>&1
           rc=$?
           # cut before its first checkpoint: nothing to continue from, so start it again
           if [ $rc -ne 0 ] && grep -q "no intact checkpoint" "$dir.log"; then
