@@ -4,7 +4,10 @@
 # latest checkpoint; a finished run is skipped, so the script can be re-run until the table
 # is full.
 #
-#     [BUDGET=32768|98304] bash results/train_leaderboard.sh [SEEDS...]   (default: 0 1 2 3 4)
+#     [BUDGET=32768|98304] [CASES="V II"] [RECIPES="ppo_sde sac rllib_ppo"] \
+#         bash results/train_leaderboard.sh [SEEDS...]          (default: 0 1 2 3 4)
+#
+# CASES and RECIPES pick the entries (to fill one row's seeds before the next).
 #
 # The 98k runs (lb98k_*) continue the finished 32k runs of the same recipe, task and seed (a
 # copy of the folder resumed with --steps 98304: the protocol's `--resume --steps`); a 32k run
@@ -40,10 +43,17 @@ except (OSError, ValueError):
 sys.exit(0 if m.get("steps_done", 0) >= m.get("steps", 1) else 1)
 PY
 }
+for case in ${CASES:-V II}; do
+  case $case in V|II) ;; *) echo "CASES: V or II, not $case" >&2; exit 2 ;; esac
+done
+for recipe in ${RECIPES:-ppo_sde sac rllib_ppo}; do
+  case $recipe in ppo_sde|sac|rllib_ppo) ;;
+    *) echo "RECIPES: ppo_sde, sac or rllib_ppo, not $recipe" >&2; exit 2 ;; esac
+done
 for seed in "${@:-0 1 2 3 4}"; do
   for seed1 in $seed; do
-    for case in V II; do
-      for recipe in ppo_sde sac rllib_ppo; do
+    for case in ${CASES:-V II}; do
+      for recipe in ${RECIPES:-ppo_sde sac rllib_ppo}; do
         name="${TAG}_case${case}_${recipe}_s${seed1}"
         dir="$RUNS/$name"
         if finished "$dir"; then continue; fi
