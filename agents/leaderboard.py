@@ -336,6 +336,11 @@ def evaluate_run(path: str, protocol: Protocol, cache: str) -> dict:
     if task is None:
         return {**base, "skipped": f"trained on {meta['env_id']} {meta.get('env_kwargs')}, "
                                    f"not a leaderboard task ({', '.join(TASKS)})"}
+    target = meta.get("steps")
+    if target is not None and base["steps"] < int(target):  # under way, or cut short
+        return {**base, "task": task,
+                "skipped": f"unfinished: {base['steps']} of its {int(target)} training "
+                           "steps; resume it (micropump train ALGO --resume FOLDER)"}
     if base["steps"] not in protocol.budgets:
         return {**base, "task": task,
                 "skipped": f"{base['steps']} training steps: not a budget "
@@ -423,7 +428,16 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
         entries = []
         for (_, steps), es in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[1][0]["recipe"]
                                                                   ["label"])):
-            es = sorted(es, key=lambda e: (e["seed"] is None, e["seed"]))
+            kept, seen = [], {}
+            for e in sorted(es, key=lambda e: e["run"]):  # one run a seed: a copy counts once
+                if e["seed"] is not None and e["seed"] in seen:
+                    table["skipped"].append({"run": e["run"], "why": (
+                        f"seed {e['seed']} of its entry is on the table already "
+                        f"({seen[e['seed']]}): one run a seed")})
+                    continue
+                seen[e["seed"]] = e["run"]
+                kept.append(e)
+            es = sorted(kept, key=lambda e: (e["seed"] is None, e["seed"]))
             means = np.array([np.mean(e["returns"]) for e in es])
             scores = np.array([norm(m) for m in means])
             entries.append({

@@ -268,8 +268,10 @@ def latest_save(out: str, meta: dict, report: bool = False):
             skipped.append(("model.zip", why))
         else:
             found.append(save)
-    # on a tie the final save: a checkpoint is written before its step's transition is stored
-    best = max(found, key=lambda f: (f["steps"], f["model"] == final)) if found else None
+    # on a tie one with its replay buffer, then the final save: a checkpoint is written before
+    # its step's transition is stored
+    best = max(found, key=lambda f: (f["steps"], os.path.isfile(f["buffer"]),
+                                     f["model"] == final)) if found else None
     return (best, skipped) if report else best
 
 
@@ -298,7 +300,13 @@ def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None
                          f"{os.path.join(out, 'meta.json')!r}); move it out of the folder")
     if int(record.get("steps", -1)) != save["steps"]:
         return f"its record is of {record.get('steps')} steps"
-    return _intact(folder, record["files"])
+    files = dict(record["files"])
+    buffer = os.path.basename(save.get("buffer") or "")
+    if buffer in files and not os.path.exists(os.path.join(folder, buffer)):
+        # a SAC run is shipped without its replay buffer (results/ ignores it): the model and
+        # statistics still resume, and the resume warns that the buffer starts empty
+        del files[buffer]
+    return _intact(folder, files)
 
 
 def save_state(model, venv, paths: dict) -> dict:
@@ -441,6 +449,12 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
                              verbose=0)
             if algo == "sac" and os.path.isfile(save["buffer"]):
                 model.load_replay_buffer(save["buffer"])
+            elif algo == "sac":  # a folder shipped without its buffer (it is not committed)
+                import warnings
+
+                warnings.warn(f"resume={out}: no replay buffer beside {save['model']!r}: SAC "
+                              "goes on with an empty one (a continuation that differs from "
+                              "an unbroken run)", ResumeWarning, stacklevel=2)
             meta["resumed_from"] = meta.get("resumed_from", []) + [int(save["steps"])]
             restore_eval_history(callbacks.callbacks[1], os.path.join(out, "eval"),
                                  int(save["steps"]))

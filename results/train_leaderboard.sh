@@ -63,7 +63,14 @@ for seed in "${@:-0 1 2 3 4}"; do
         if [ "$TAG" != lb32k ] && [ ! -e "$dir" ]; then
           src="$RUNS/lb32k_case${case}_${recipe}_s${seed1}"
           if ! finished "$src"; then exec {lock}>&-; continue; fi  # its 32k run comes first
-          rm -rf "$dir.copy" && cp -a "$src" "$dir.copy" && mv "$dir.copy" "$dir"
+          # the copy says its target before it is visible: never a finished 32k run twice
+          rm -rf "$dir.copy" && cp -a "$src" "$dir.copy" &&
+            python - "$dir.copy/meta.json" "$BUDGET" <<'PY' && mv "$dir.copy" "$dir"
+import json, sys
+m = json.load(open(sys.argv[1]))
+m["steps"] = int(sys.argv[2])
+json.dump(m, open(sys.argv[1], "w"), indent=1)
+PY
         fi
         case $recipe in
           ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;

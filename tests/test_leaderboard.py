@@ -42,7 +42,7 @@ def test_recipe_is_the_hyperparameters_without_the_budget():
     assert lb.recipe_of(meta)["label"].startswith("SB3 PPO gSDE (log_std_init 0)")
 
 
-def _untrained_run(folder, seed: int, steps: int = 128) -> str:
+def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = None) -> str:
     """A real SB3 training folder (an untrained PPO and its statistics) on the case II task."""
     import gymnasium as gym
     from stable_baselines3 import PPO
@@ -57,8 +57,8 @@ def _untrained_run(folder, seed: int, steps: int = 128) -> str:
     venv.save(os.path.join(folder, "vecnormalize.pkl"))
     with open(os.path.join(folder, "meta.json"), "w") as f:
         json.dump({"algo": "ppo", "env_id": "PeristalticPump-v0", "env_kwargs": kwargs,
-                   "seed": seed, "steps_done": steps, "hyperparams": {"policy": "MlpPolicy"}},
-                  f)
+                   "seed": seed, "steps_done": steps, "steps": target or steps,
+                   "hyperparams": {"policy": "MlpPolicy"}}, f)
     venv.close()
     return str(folder)
 
@@ -66,6 +66,9 @@ def _untrained_run(folder, seed: int, steps: int = 128) -> str:
 def test_table_from_run_folders_regenerates_identically(tmp_path):
     runs = [_untrained_run(tmp_path / f"ppo_s{s}", s) for s in (0, 1)]
     runs.append(_untrained_run(tmp_path / "ppo_short", 2, steps=64))  # not at a budget
+    # a training under way: at a budget's steps, not at its own target (a 98k continuation)
+    runs.append(_untrained_run(tmp_path / "ppo_going", 3, steps=128, target=256))
+    runs.append(_untrained_run(tmp_path / "ppo_s0_copy", 0))  # a seed twice: counted once
     out = tmp_path / "board"
     table = lb.build(runs, str(out), TINY)
     md = (out / "leaderboard.md").read_text()
@@ -76,8 +79,10 @@ def test_table_from_run_folders_regenerates_identically(tmp_path):
     (entry,) = task["entries"]
     assert entry["n_seeds"] == 2 and entry["seeds"] == [0, 1] and entry["budget"] == 128
     assert entry["iqm"] == pytest.approx(lb.iqm(entry["normalized"]))
-    assert [s["run"] for s in table["skipped"]] == ["ppo_short"]
+    assert [s["run"] for s in table["skipped"]] == ["ppo_short", "ppo_going", "ppo_s0_copy"]
     assert "not a budget" in table["skipped"][0]["why"]
+    assert "unfinished: 128 of its 256" in table["skipped"][1]["why"]
+    assert "seed 0 of its entry is on the table already (ppo_s0)" in table["skipped"][2]["why"]
     stamp = {p: p.stat().st_mtime_ns for p in (out / "evaluations").iterdir()}
     lb.build(runs, str(out), TINY)  # again: the same table, from the kept evaluations
     assert (out / "leaderboard.md").read_text() == md

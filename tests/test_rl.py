@@ -74,7 +74,7 @@ def test_zoo_hyperparameter_files_parse(tmp_path):
 def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
     import pickle
 
-    from agents.rl import latest_save, resume
+    from agents.rl import ResumeWarning, latest_save, resume
 
     out = tmp_path / "ppo"
     kw = {"case": "II", "P": 376.6}
@@ -112,6 +112,11 @@ def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
     model = SAC.load(sac / "model.zip")
     model.load_replay_buffer(sac / "replay_buffer.pkl")
     assert meta["steps_done"] == 96 and model.replay_buffer.size() == 96 // 2
+    # a folder without its buffer (as one is shipped) resumes with a warning that says so
+    bare = tmp_path / "sac_bare"
+    shutil.copytree(sac, bare, ignore=shutil.ignore_patterns("*replay_buffer*"))
+    with pytest.warns(ResumeWarning, match="no replay buffer"):
+        assert resume(str(bare), steps=112)["steps_done"] == 112
 
 
 def test_train_cli_takes_case_env_kwargs_and_hyperparams(tmp_path, capsys):
