@@ -46,7 +46,14 @@ import time
 
 import numpy as np
 
-from solvers.io import replace_atomic, run_folder, user_interrupts, write_atomic, write_json_atomic
+from solvers.io import (
+    read_json,
+    replace_atomic,
+    run_folder,
+    user_interrupts,
+    write_atomic,
+    write_json_atomic,
+)
 
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
@@ -292,12 +299,7 @@ def _check_positive(name: str, value) -> float:
 
 def _read_meta(out: str) -> dict:
     path = os.path.join(out, "meta.json")
-    try:
-        with open(path) as f:
-            meta = json.load(f)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"resume={out}: no readable meta.json ({type(exc).__name__})"
-                         ) from None
+    meta = read_json(path)
     if not isinstance(meta, dict) or meta.get("algo") != "apg":
         raise ValueError(f"{path!r}: not written by train_apg")
     return meta

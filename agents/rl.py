@@ -14,6 +14,7 @@ import numpy as np
 
 from solvers.io import (
     TMP_PREFIX,
+    read_json,
     replace_atomic,
     run_folder,
     sha256_file,
@@ -572,11 +573,7 @@ def _find_model(model_path: str) -> tuple[str, str, str]:
 
 
 def _read_meta(path: str) -> dict:
-    try:
-        with open(path) as f:
-            meta = json.load(f)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict) or not {"algo", "env_id"} <= set(meta):
         raise ValueError(f"{path!r}: not written by `micropump train` (needs algo and env_id)")
     if meta["algo"] not in ALGOS:

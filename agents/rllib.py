@@ -20,6 +20,7 @@ import numpy as np
 
 from solvers.io import (
     complete_dir,
+    read_json,
     replace_dir_atomic,
     run_folder,
     write_atomic,
@@ -253,11 +254,7 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
 
 def read_meta(out: str) -> dict:
     path = os.path.join(out, "meta.json")
-    try:
-        with open(path) as f:
-            meta = json.load(f)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc})") from None
+    meta = read_json(path)
     if not isinstance(meta, dict) or meta.get("backend") != "rllib":
         raise ValueError(f"{path!r}: not an RLlib training of `micropump train`")
     return meta

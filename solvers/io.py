@@ -25,7 +25,8 @@ from contextlib import contextmanager
 
 __all__ = ["FolderLockedError", "ForeignFolderError", "LOCK_NAME", "OutputFolderError",
            "RUN_FORMAT", "RUN_MARKER", "SHOWN_NAMES", "TMP_PREFIX", "check_output_file",
-           "clean_orphans", "complete_dir", "exclusive_folder", "is_interrupt", "read_run_marker",
+           "clean_orphans", "complete_dir", "exclusive_folder", "is_interrupt", "read_json",
+           "read_run_marker",
            "replace_atomic", "replace_dir_atomic", "run_folder", "save_figure_atomic",
            "sha256_file", "user_interrupts", "write_atomic", "write_json_atomic"]
 
@@ -154,6 +155,16 @@ def write_atomic(path: str, data: bytes | str) -> None:
             f.write(raw)
 
     replace_atomic(path, write)
+
+
+def read_json(path: str):
+    """The JSON document in ``path``; ValueError naming the file and why it could not be read
+    (missing, unreadable, not JSON)."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc})") from None
 
 
 def write_json_atomic(path: str, obj, indent: int | None = 1, **kw) -> None:
