@@ -2,8 +2,8 @@
 """Checks that the package layout keeps its layers (run by CI and by tests/test_layers.py).
 
 Layers, bottom to top: ``solvers`` (generic numerics) <- ``micropump_env`` (the paper's pumps,
-studies, environments) <- ``agents`` <- the console script ``micropump_env/cli.py``. Fails
-(exit 1, one line per finding) when
+studies, environments) <- ``agents`` <- the console script ``micropump_env/cli/`` (a package
+whose modules may import each other). Fails (exit 1, one line per finding) when
 
 - a module of ``solvers`` imports ``micropump_env``, ``agents`` or Gymnasium;
 - a module of ``micropump_env`` imports ``agents`` (the console script may, inside functions);
@@ -32,6 +32,12 @@ ALLOWED_IN_SOLVERS = {"__init__.py", "backend.py", "exact.py", "validation.py", 
 FORBIDDEN = {"solvers": ("micropump_env", "agents", "gymnasium"),
              "micropump_env": ("agents",), "agents": ()}
 CLI = "micropump_env.cli"
+
+
+def is_cli(mod: str) -> bool:
+    """The console script: the package ``micropump_env.cli`` and its modules (the command
+    layer and the command table), which import each other."""
+    return mod == CLI or mod.startswith(CLI + ".")
 
 
 def module_name(root: Path, path: Path) -> str:
@@ -136,11 +142,11 @@ def check_file(root: Path, path: Path, index: dict | None = None) -> list[str]:
         for src, names in targets:
             first = src.split(".")[0]
             if first in FORBIDDEN.get(top, ()):
-                if mod == CLI and first == "agents" and id(node) not in top_level:
+                if is_cli(mod) and first == "agents" and id(node) not in top_level:
                     pass  # the console script imports the agents inside its commands
                 else:
                     out.append(f"{rel}:{node.lineno}: layer: {top} imports {src}")
-            if src == CLI or (src == "micropump_env" and "cli" in names):
+            if (is_cli(src) and not is_cli(mod)) or (src == "micropump_env" and "cli" in names):
                 out.append(f"{rel}:{node.lineno}: the console script is imported")
             for n in names:
                 if _private(n):

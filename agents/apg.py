@@ -29,7 +29,16 @@ progress, ``reached``, ``final_eval``), ``policy.pt`` (``load_apg_policy``),
 ``checkpoint.pt`` (policy, normalization statistics, Adam state, the envs' random streams and
 the counters: ``train_apg(..., resume=True)`` continues identically), ``progress.jsonl`` (one
 row per episode of the batch) and ``tb/`` (TensorBoard). Checkpoints are written at every
-episode end, atomically (a temporary file renamed over the old one).
+episode end, atomically (a temporary file renamed over the old one). A resume needs that
+checkpoint (without it, or with a damaged one, it is refused and nothing is written: it never
+starts over on top of a trained ``policy.pt``) and keeps the run's options (one given with a
+different value is refused by name; only ``steps`` may change). Torch files are read with
+``weights_only=True`` (tensors and plain containers, no code).
+
+Limits: the MLP, its gradient and Adam's two moments must fit ``MAX_POLICY_BYTES``
+(``policy_bytes``; refused before anything is allocated). A run whose every training episode
+failed (a simulation error in every pump: a particle leaving the fluid, a blow-up) raises
+``AllEpisodesFailedError`` with the reasons instead of reporting a return of 0.
 
 Any configuration the torch backend steps trains (case II's projection scheme, case V's
 quasi-steady Stokes, ...; docs/gradients.md); others are refused by the env with the reason.
@@ -58,9 +67,9 @@ from solvers.io import (
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
 __all__ = ["APG_MANIFEST", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
-           "DEFAULT_STEPS", "APGActor", "add_arguments", "evaluate_torch",
-           "load_apg_policy", "make_policy", "rollout_window", "run_from_args",
-           "train_apg"]
+           "DEFAULT_STEPS", "MAX_POLICY_BYTES", "APGActor", "AllEpisodesFailedError",
+           "add_arguments", "evaluate_torch", "load_apg_policy", "make_policy", "policy_bytes",
+           "recorded_options", "rollout_window", "run_from_args", "train_apg"]
 
 APG_KIND = "apg"
 APG_MANIFEST = ("meta.json", "policy.pt", "checkpoint.pt", "progress.jsonl", "tb/")
@@ -82,6 +91,15 @@ DEFAULT_TARGET = 2.0  # over_baseline whose first crossing is recorded (reached)
 OBS_CLIP = 10.0  # normalized observations are clipped to +-OBS_CLIP (as VecNormalize)
 OBS_EPS = 1e-8
 TORCH_THREADS = 1  # agents.rl.TORCH_THREADS: the machine's cores are shared
+# the MLP's weights, their gradient and Adam's two moments (4 numbers a parameter) at most:
+# the default 64 x 64 policy is 7,110 parameters (228 kB in float64); 2 GiB is a 4096 x 4096
+# network, past which the simulation, not the policy, should be what is large
+MAX_POLICY_BYTES = 2 * 2**30
+# train_apg's options that a run records in meta.json (under the same names) and that a
+# resume keeps: given with another value, they are refused
+RUN_OPTIONS = ("env_id", "env_kwargs", "num_envs", "horizon", "lr", "hidden", "grad_clip",
+               "obs_grad", "normalize", "episode_steps", "eval_freq", "n_eval", "eval_seed",
+               "target", "seed", "device", "dtype")
 # what a session adds to the options in meta.json (dropped when a run resumes)
 SUMMARY_KEYS = ("steps_done", "updates", "episodes", "wall_s", "eval_wall_s",
                 "env_steps_per_s", "reached", "last_eval", "history", "final_eval",
@@ -157,6 +175,37 @@ def _policy_class():
 
     _POLICY_CLASS = APGPolicy
     return APGPolicy
+
+
+class AllEpisodesFailedError(ValueError):
+    """Every training episode of a run failed (``failures``: the reasons, one per failed
+    pump episode): there was nothing to learn from, and no return to report."""
+
+    def __init__(self, message: str, failures: list[str]) -> None:
+        super().__init__(message)
+        self.failures = list(failures)
+
+
+def policy_bytes(obs_dim: int, act_dim: int, hidden, dtype: str = "float64") -> int:
+    """Bytes of the policy MLP ``obs_dim -> hidden... -> act_dim`` (weights and biases) with
+    its gradient and Adam's two moments: 4 numbers of ``dtype`` a parameter."""
+    widths = [int(obs_dim), *(int(h) for h in hidden), int(act_dim)]
+    params = sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
+    return 4 * params * (8 if dtype == "float64" else 4)
+
+
+def _check_policy_size(obs_dim: int, act_dim: int, hidden, dtype: str,
+                       bound: bool = False) -> None:
+    """ValueError naming ``hidden`` and the estimate when the policy would exceed
+    ``MAX_POLICY_BYTES`` (``bound``: the dimensions are lower bounds, the env not built)."""
+    need = policy_bytes(obs_dim, act_dim, hidden, dtype)
+    if need > MAX_POLICY_BYTES:
+        params = need // (4 * (8 if dtype == "float64" else 4))
+        raise ValueError(f"hidden={list(hidden)}: an MLP of {'at least ' if bound else ''}"
+                         f"{params:,} parameters, whose weights, gradient and Adam's two "
+                         f"moments take {'at least ' if bound else ''}{need / 2**30:.3g} GiB "
+                         f"in {dtype}; the limit is {MAX_POLICY_BYTES / 2**30:g} GiB "
+                         "(MAX_POLICY_BYTES): give smaller widths")
 
 
 def make_policy(obs_dim: int, act_dim: int, hidden=DEFAULT_HIDDEN, normalize: bool = True,
@@ -354,13 +403,27 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
         progress: a tqdm bar with the rate, the training return and the last evaluation.
     """
     if resume:
+        options = {"env_id": env_id, "env_kwargs": env_kwargs, "num_envs": num_envs,
+                   "horizon": horizon, "lr": lr, "hidden": hidden, "grad_clip": grad_clip,
+                   "obs_grad": obs_grad, "normalize": normalize,
+                   "episode_steps": episode_steps, "eval_freq": eval_freq, "n_eval": n_eval,
+                   "eval_seed": eval_seed, "target": target, "seed": seed, "device": device,
+                   "dtype": dtype}
+        given = {k: v for k, v in options.items() if not _is_default(k, v)}
         with run_folder(out, APG_KIND, APG_MANIFEST, new=False, what="training"):
             meta = _read_meta(out)
+            bad = _conflicts({k: meta.get(k) for k in RUN_OPTIONS}, given)
+            if bad:
+                raise ValueError(f"resume={out}: " + "; ".join(
+                    f"{k}={v!r} differs from the run's {r!r}" for k, v, r in bad)
+                    + ": a resumed run keeps the options in its meta.json (only steps= may "
+                      "change); leave them out or give the run's")
+            ck = _read_checkpoint(out, meta)  # refused before anything is written
             if steps is not None:
                 meta["steps"] = _round_steps(_check_int("steps", steps, 1), meta)
             for key in SUMMARY_KEYS:  # what the last session reported
                 meta.pop(key, None)
-            return _run(out, meta, resume=True, progress=progress)
+            return _run(out, meta, resume=True, progress=progress, ck=ck)
     check_env_id(env_id)
     env_kwargs = check_env_kwargs(env_id, dict(env_kwargs or {}))
     for bad in ("backend", "device", "dtype"):
@@ -377,6 +440,9 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
     if grad_clip is not None:
         grad_clip = _check_positive("grad_clip", grad_clip)
     hidden = [_check_int("hidden", h, 1) for h in (hidden or ())]
+    # before the env is built: its observation and action sizes (>= 1) bound the policy's
+    _check_policy_size(1, 1, hidden, dtype if dtype in ("float64", "float32") else "float64",
+                       bound=True)
     if episode_steps is not None:
         episode_steps = _check_int("episode_steps", episode_steps, 1)
     if eval_freq is not None:
@@ -398,6 +464,88 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
     with run_folder(out, APG_KIND, APG_MANIFEST, new=True, what="training",
                     hint="continue it with resume=True (--resume), or choose another out="):
         return _run(out, meta, resume=False, progress=progress)
+
+
+def _is_default(name: str, value) -> bool:
+    """Whether ``value`` is ``train_apg``'s default of the option ``name`` (an option left at
+    its default is not a request: a resume takes the run's)."""
+    import inspect
+
+    default = inspect.signature(train_apg).parameters[name].default
+    if name == "env_kwargs":
+        return not value
+    if name == "hidden":
+        return list(value or ()) == list(default)
+    return value is default or value == default
+
+
+def _conflicts(recorded: dict, given: dict) -> list[tuple]:
+    """(name, given value, recorded value) of each given option that differs from the run's
+    recorded one (``env_kwargs``: each given key against the run's; numbers by value, lists
+    and tuples alike)."""
+    def plain(v):
+        return list(v) if isinstance(v, tuple) else v
+
+    bad = []
+    for name, value in given.items():
+        rec = recorded.get(name)
+        if isinstance(value, dict):
+            rec = rec if isinstance(rec, dict) else {}
+            diff = {k: v for k, v in value.items() if rec.get(k) != v}
+            if diff:
+                bad.append((name, diff, {k: rec.get(k) for k in diff}))
+        elif plain(value) != plain(rec):
+            bad.append((name, value, rec))
+    return bad
+
+
+def recorded_options(out: str) -> dict:
+    """The options of ``micropump train apg`` (``add_arguments``' names) that the run in
+    ``out`` recorded in its meta.json (JSON only): what options given with ``--resume`` must
+    equal."""
+    meta = _read_meta(out)
+    kw = meta.get("env_kwargs") if isinstance(meta.get("env_kwargs"), dict) else {}
+    rec = {"env": meta.get("env_id"), "env_kwargs": kw, "case": kw.get("case"),
+           "grad_clip": meta.get("grad_clip") or 0.0,
+           "no_normalize": not meta.get("normalize", True)}
+    rec.update({k: meta.get(k) for k in ("num_envs", "horizon", "lr", "hidden", "obs_grad",
+                                         "episode_steps", "eval_freq", "n_eval", "eval_seed",
+                                         "target", "seed", "device", "dtype")})
+    return rec
+
+
+def _read_checkpoint(out: str, meta: dict) -> dict:
+    """The checkpoint of the run in ``out`` (``checkpoint.pt``, ``weights_only``): refused
+    with one line when it is missing (a resume never starts over on top of the trained
+    policy), not a regular file, damaged, or another run's."""
+    import stat
+
+    import torch
+
+    path = os.path.join(out, "checkpoint.pt")
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise ValueError(f"resume={out}: no checkpoint.pt to continue from (refused: the run "
+                         "would start over and replace its policy.pt; nothing was written)"
+                         ) from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"resume={out}: {path!r} is not a regular file")
+    try:
+        ck = torch.load(path, map_location=meta.get("device", "cpu"), weights_only=True)
+    except Exception as exc:
+        first = str(exc).splitlines()[0] if str(exc) else ""
+        raise ValueError(f"resume={out}: {path!r} is damaged or not a torch file "
+                         f"({type(exc).__name__}: {first[:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT \
+            or ck.get("run_id") != meta.get("run_id"):
+        raise ValueError(f"resume={out}: {path!r} is not a checkpoint of the run of "
+                         "its meta.json (run id)")
+    types = {"policy": dict, "optimizer": dict, "rngs": list, "state": dict}
+    bad = [k for k, t in types.items() if not isinstance(ck.get(k), t)]
+    if bad:
+        raise ValueError(f"resume={out}: {path!r} is damaged (no {', '.join(bad)})")
+    return ck
 
 
 def _episode_steps(meta: dict) -> int:
@@ -447,7 +595,7 @@ def _policy_record(policy, meta: dict, steps: int) -> dict:
             "run_id": meta["run_id"]}
 
 
-def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
+def _run(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = None) -> dict:
     import torch
 
     from .rl import baseline_return, episode_report
@@ -468,22 +616,27 @@ def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
     control = venv.control
     obs_dim = venv.single_observation_space.shape[0]
     act_dim = venv.single_action_space.shape[0]
+    _check_policy_size(obs_dim, act_dim, meta["hidden"], meta["dtype"])
     policy = make_policy(obs_dim, act_dim, meta["hidden"], meta["normalize"], meta["seed"],
                          meta["device"], meta["dtype"])
     opt = torch.optim.Adam(policy.parameters(), lr=float(meta["lr"]))
     state = {"env_steps": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "eval_wall_s": 0.0,
              "history": [], "rows": [], "reached": None, "next_eval": 0}
-    if resume and os.path.isfile(ckpt_path):
-        ck = torch.load(ckpt_path, map_location=meta["device"], weights_only=True)
-        if ck.get("format") != CHECKPOINT_FORMAT or ck.get("run_id") != meta["run_id"]:
-            raise ValueError(f"resume={out}: {ckpt_path!r} is not a checkpoint of the run of "
-                             "its meta.json (run id)")
-        policy.load_state_dict(ck["policy"])
-        opt.load_state_dict(ck["optimizer"])
-        for i, s in enumerate(ck["rngs"]):
-            g = np.random.default_rng()
-            g.bit_generator.state = s
-            control.set_rng(i, g)
+    if resume:
+        if ck is None:  # train_apg reads it before the folder is touched
+            ck = _read_checkpoint(out, meta)
+        try:
+            policy.load_state_dict(ck["policy"])
+            opt.load_state_dict(ck["optimizer"])
+            for i, s in enumerate(ck["rngs"]):
+                g = np.random.default_rng()
+                g.bit_generator.state = s
+                control.set_rng(i, g)
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else ""
+            raise ValueError(f"resume={out}: {ckpt_path!r} is damaged (it does not fit the "
+                             f"run's policy and envs: {type(exc).__name__}: {first[:200]})"
+                             ) from None
         state.update(ck["state"])
         if state["env_steps"] >= meta["steps"]:
             raise ValueError(f"resume={out}: already at {state['env_steps']} of "
@@ -500,6 +653,7 @@ def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
                    desc=f"apg {meta['env_id']}", smoothing=0.05)
     t0 = time.perf_counter()
     wall0 = float(state["wall_s"])
+    first_row = len(state["rows"])
 
     def wall() -> float:
         return wall0 + time.perf_counter() - t0
@@ -578,6 +732,10 @@ def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
             writer.close()
         venv.close()
         eval_venv.close()
+    session = state["rows"][first_row:]  # this session's episodes of the batch
+    failures = [f for r in session for f in r["failures"]]
+    if session and len(failures) >= B * len(session):  # every pump failed in every episode
+        raise _all_failed(out, failures, len(session), B)
     # the saved policy on the numpy env (what `micropump evaluate` would report)
     actor = load_apg_policy(out)
     kw = _eval_kwargs(meta)
@@ -594,6 +752,21 @@ def _run(out: str, meta: dict, resume: bool, progress: bool) -> dict:
     summary["final_eval"]["env"] = "numpy"
     write_json_atomic(os.path.join(out, "meta.json"), summary)
     return {**summary, "policy": os.path.join(out, "policy.pt")}
+
+
+def _all_failed(out: str, failures: list[str], episodes: int, B: int) -> AllEpisodesFailedError:
+    """The error of a session whose every training episode failed: the distinct reasons with
+    their counts, on one line."""
+    counts: dict[str, int] = {}
+    for f in failures:
+        counts[f] = counts.get(f, 0) + 1
+    shown = "; ".join(f"{f[:160]} ({n}x)" for f, n in list(counts.items())[:3])
+    more = f"; and {len(counts) - 3} other reasons" if len(counts) > 3 else ""
+    return AllEpisodesFailedError(
+        f"every training episode failed (all {len(failures)}: {episodes} of the batch x {B} "
+        f"pumps): "
+        f"{shown}{more}; nothing was learned (the run folder {out} keeps what it wrote): "
+        "check the env's configuration (env_kwargs) and lr", failures)
 
 
 def _summary(meta: dict, state: dict) -> dict:
@@ -716,11 +889,49 @@ def add_arguments(parser) -> None:
     p.add_argument("--json", action="store_true", help="quiet training, JSON summary")
 
 
+# options of add_arguments that are not the run's (where it goes, how it reports, how long)
+_SESSION_OPTIONS = frozenset({"out", "resume", "json", "steps"})
+
+
+def _parser_defaults() -> dict:
+    """The defaults of ``add_arguments``' options (its own parser: the defaults ``--help``
+    shows)."""
+    import argparse
+
+    p = argparse.ArgumentParser(add_help=False)
+    add_arguments(p)
+    return vars(p.parse_args([]))
+
+
 def run_from_args(args) -> dict:
-    """``train_apg`` with the options of ``add_arguments``; returns its summary."""
+    """``train_apg`` with the options of ``add_arguments``; returns its summary. With
+    ``--resume``, an option given with another value than the run recorded
+    (``recorded_options``) is refused by its flag; one left at its default is not given."""
     from .evaluators import one_value
 
     if args.resume:
+        defaults = _parser_defaults()
+        given = {dest: v for dest, v in vars(args).items()
+                 if dest in defaults and dest not in _SESSION_OPTIONS
+                 and v != defaults[dest] and not (dest == "env_kwargs" and not v)}
+        if given:
+            bad = _conflicts(recorded_options(args.out), given)
+            if bad:
+                def flag(dest: str) -> str:
+                    return "--" + dest.replace("_", "-")
+
+                def shown(v) -> str:
+                    if isinstance(v, dict):
+                        return json.dumps(v)
+                    if isinstance(v, list | tuple):
+                        return " ".join(map(str, v))
+                    return str(v)
+
+                raise ValueError("--resume: " + "; ".join(
+                    f"{flag(d)} {shown(v)} differs from the run's {shown(r)}"
+                    for d, v, r in bad) + f" ({os.path.join(args.out, 'meta.json')}): a "
+                    "resumed run keeps its options (only --steps may change); leave them out "
+                    "or give the run's")
         return train_apg(args.out, steps=args.steps, resume=True,
                          progress=not args.json and sys.stderr.isatty())
     env_kwargs = dict(args.env_kwargs or {})

@@ -31,26 +31,46 @@ Every random stream (pycma's sampling, the noise handler's choices, BIPOP's draw
 the run and checkpointed, so a resumed run -- also one stopped in the middle of a generation, by
 the budget or Ctrl-C -- evaluates the same points as an uninterrupted one (for a deterministic
 objective).
+
+The checkpoint is a pickle (pycma's strategy is a Python object), and unpickling runs whatever
+code a file names: a resume unpickles ``checkpoint.pkl`` only after a check that reads JSON and
+hashes bytes, never a pickle (``check_checkpoint``). Every save writes, after the pickle, its
+record ``checkpoint.json`` (``RECORD_FORMAT``: the run's id and options, the evaluation count
+and the pickle's SHA-256 and size); a resume takes a regular file below
+``MAX_CHECKPOINT_BYTES`` whose SHA-256 is the record's, written by a run of the same options,
+and (``agents.drive_search``) in a folder that the run marked (``solvers.io.RUN_MARKER`` of
+kind cmaes). A pickle without its record, or with another one's, is refused unread. The record
+tells the run's own checkpoint from a damaged, truncated or foreign one; it is no signature:
+resume only folders you wrote.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import pickle
+import stat
 import time
 from collections.abc import Callable
 
 import numpy as np
 
-from solvers.io import user_interrupts, write_atomic
+from solvers.io import user_interrupts, write_atomic, write_json_atomic
 
-__all__ = ["CMAESRun", "CMAES_MANIFEST", "CheckpointError", "FAIL_PENALTY", "MAGIC",
-           "NOISE_MAXEVALS", "RESTART_MODES", "check_new_run", "is_cmaes_folder", "load_checkpoint",
-           "load_drive", "load_reported_drive", "record_reported_drive"]
+__all__ = ["CHECKPOINT", "CHECKPOINT_RECORD", "CMAESRun", "CMAES_MANIFEST", "CheckpointError",
+           "FAIL_PENALTY", "MAGIC", "MAX_CHECKPOINT_BYTES", "NOISE_MAXEVALS", "RECORD_FORMAT",
+           "RESTART_MODES", "check_checkpoint", "check_new_run", "is_cmaes_folder",
+           "load_checkpoint", "load_drive", "load_reported_drive", "record_reported_drive"]
 
 MAGIC = "micropump-cmaes-checkpoint-v1"
+CHECKPOINT = "checkpoint.pkl"
+CHECKPOINT_RECORD = "checkpoint.json"  # the record of checkpoint.pkl, written after it
+RECORD_FORMAT = "micropump-cmaes-checkpoint-record-v1"
+# a checkpoint above this is refused unread: it holds the strategy (a covariance of dim^2
+# numbers) and the log (~0.5 kB an evaluation): 10**5 evaluations of 43 parameters ~ 60 MB
+MAX_CHECKPOINT_BYTES = 512 * 2**20
 FAIL_PENALTY = 1e3  # the value pycma minimizes for a failed evaluation (NaN flux)
 RESTART_MODES = ("ipop", "bipop")
 NOISE_MAXEVALS = 30  # most evaluations averaged per solution under noise handling
@@ -64,17 +84,100 @@ class _BudgetExhaustedError(Exception):
     """The evaluation budget ran out in the middle of a generation."""
 
 
-def load_checkpoint(path: str) -> dict:
+def _record_path(path: str) -> str:
+    return os.path.join(os.path.dirname(path), CHECKPOINT_RECORD)
+
+
+def _json_value(v):
+    """``v`` as JSON makes it (numpy numbers as Python's, tuples as lists): a run's options
+    compare equal to their record."""
+    return json.loads(json.dumps(v, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+
+
+def check_checkpoint(path: str, config: dict | None = None) -> dict:
+    """The record of the checkpoint ``path`` after the check that decides whether it may be
+    unpickled, which reads JSON and hashes bytes only: its record (``CHECKPOINT_RECORD``
+    beside it, ``RECORD_FORMAT``) parses; the checkpoint is a regular file (not a link, a
+    device or a pipe) below ``MAX_CHECKPOINT_BYTES`` whose size and SHA-256 are the record's;
+    with ``config``, the record's options are those (``budget`` apart). CheckpointError naming
+    the first failure: a pickle without its record, or with another one's, is never read."""
+    rpath = _record_path(path)
     try:
-        with open(path, "rb") as f:
-            state = pickle.load(f)
+        rst = os.lstat(rpath)
+    except FileNotFoundError:
+        if not os.path.lexists(path):
+            raise CheckpointError(f"checkpoint {path!r}: no such file") from None
+        raise CheckpointError(f"checkpoint {path!r}: no record {CHECKPOINT_RECORD} beside it "
+                              "(a checkpoint is unpickled only with the record its run wrote "
+                              "after it; refused unread)") from None
+    if not stat.S_ISREG(rst.st_mode) or rst.st_size > 2**20:
+        raise CheckpointError(f"checkpoint record {rpath!r}: not a regular file of a record")
+    try:
+        with open(rpath, "rb") as f:
+            record = json.loads(f.read(2**20))
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint record {rpath!r}: unreadable "
+                              f"({type(exc).__name__})") from None
+    if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT or not (
+            isinstance(record.get("sha256"), str) and isinstance(record.get("bytes"), int)
+            and isinstance(record.get("run_id"), str)
+            and isinstance(record.get("config"), dict)):
+        raise CheckpointError(f"checkpoint record {rpath!r}: not a record of a micropump "
+                              f"CMA-ES checkpoint ({RECORD_FORMAT})")
+    if config is not None:
+        mine = {k: v for k, v in _json_value(config).items() if k != "budget"}
+        theirs = {k: v for k, v in record["config"].items() if k != "budget"}
+        if mine != theirs:
+            raise CheckpointError(f"checkpoint {path!r} was written by a different "
+                                  f"run: {theirs} != {mine}")
+    _checked_bytes(path, record)
+    return record
+
+
+def _checked_bytes(path: str, record: dict) -> bytes:
+    """The bytes of the checkpoint ``path``: a regular file of the record's size and SHA-256,
+    opened without following a link or blocking, read up to the limit only."""
+    try:
+        st = os.lstat(path)
     except FileNotFoundError:
         raise CheckpointError(f"checkpoint {path!r}: no such file") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise CheckpointError(f"checkpoint {path!r}: not a regular file (a link, a device or "
+                              "a pipe is refused)")
+    if st.st_size > MAX_CHECKPOINT_BYTES or st.st_size != record["bytes"]:
+        raise CheckpointError(f"checkpoint {path!r}: {st.st_size} bytes, its record says "
+                              f"{record['bytes']} (at most {MAX_CHECKPOINT_BYTES}); refused "
+                              "unread")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path!r}: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise CheckpointError(f"checkpoint {path!r}: not a regular file")
+        data = f.read(MAX_CHECKPOINT_BYTES + 1)
+    if hashlib.sha256(data).hexdigest() != record["sha256"]:
+        raise CheckpointError(f"checkpoint {path!r}: not the file its record "
+                              f"{CHECKPOINT_RECORD} names (its SHA-256 differs: damaged or "
+                              "replaced); refused unread")
+    return data
+
+
+def load_checkpoint(path: str, config: dict | None = None) -> dict:
+    """The state of the CMA-ES checkpoint ``path``, unpickled only after ``check_checkpoint``
+    (``config``: the options the run must have been written with) passed on the very bytes
+    that are then unpickled. CheckpointError for a refused or damaged checkpoint."""
+    record = check_checkpoint(path, config)
+    data = _checked_bytes(path, record)  # the bytes unpickled are the bytes checked
+    try:
+        state = pickle.loads(data)
     except Exception as exc:
         raise CheckpointError(f"checkpoint {path!r}: unreadable ({type(exc).__name__})") from exc
     if not isinstance(state, dict) or state.get("magic") != MAGIC:
         raise CheckpointError(f"checkpoint {path!r}: not a micropump CMA-ES checkpoint")
     _check_state(state, path)
+    if state.get("run_id") != record["run_id"]:
+        raise CheckpointError(f"checkpoint {path!r}: not the run of its record (run id)")
     return state
 
 
@@ -103,15 +206,16 @@ def _check_state(state: dict, path: str) -> None:
                                       f"{type(exc).__name__})") from None
 
 
-CMAES_MANIFEST = ("checkpoint.pkl", "log.json", "best.json", "convergence.png",
+CMAES_MANIFEST = (CHECKPOINT, CHECKPOINT_RECORD, "log.json", "best.json", "convergence.png",
                   "best_vs_baseline.png")  # what a CMA-ES run writes into its folder
 
 
 def is_cmaes_folder(out: str) -> bool:
-    """True for a folder with a CMA-ES checkpoint of this package (also one an earlier
-    version wrote, before run folders had a marker)."""
+    """True for a folder with a CMA-ES checkpoint of this package and its record, the
+    checkpoint of the recorded SHA-256 (``check_checkpoint``: JSON and a hash, nothing
+    unpickled)."""
     try:
-        load_checkpoint(os.path.join(out, "checkpoint.pkl"))
+        check_checkpoint(os.path.join(out, CHECKPOINT))
     except CheckpointError:
         return False
     return True
@@ -273,7 +377,8 @@ class CMAESRun:
                        "restart_mode": restart_mode, "noise_handling": self.noise_handling,
                        **({"stds": self.stds} if self.stds is not None else {}),
                        **(config or {})}
-        self.ckpt = os.path.join(out, "checkpoint.pkl")
+        self.ckpt = os.path.join(out, CHECKPOINT)
+        self.run_id: str | None = None  # drawn by a new run, read back by a resume
         self._pending: list = []
         self._encoded: list = []  # log entries as JSON text, see _save
         self._bar = None
@@ -336,8 +441,17 @@ class CMAESRun:
                 "restart": restart, "restart_state": dict(rs), "complete": len(log)}
 
     def _save(self, snap: dict, log: list) -> None:
-        state = {"magic": MAGIC, "config": self.config, **snap, "log": log}
-        write_atomic(self.ckpt, pickle.dumps(state))
+        state = {"magic": MAGIC, "run_id": self.run_id, "config": self.config, **snap,
+                 "log": log}
+        data = pickle.dumps(state)
+        write_atomic(self.ckpt, data)
+        # the record after the pickle: a record never names bytes that are not on disk (a
+        # stop between the two leaves a pickle its record refuses, never one it vouches for)
+        write_json_atomic(_record_path(self.ckpt), {
+            "format": RECORD_FORMAT, "checkpoint": CHECKPOINT, "run_id": self.run_id,
+            "evaluations": len(log), "complete": int(snap["complete"]),
+            "config": _json_value(self.config), "bytes": len(data),
+            "sha256": hashlib.sha256(data).hexdigest()})
         # one evaluation a line, each encoded once: the log only grows during a run
         enc = self._encoded
         enc += [json.dumps(e) for e in log[len(enc):]]
@@ -425,21 +539,26 @@ class CMAESRun:
 
     def _start(self) -> tuple:
         """A new run into an output folder that holds none."""
+        import uuid
+
         check_new_run(self.out)
         os.makedirs(self.out, exist_ok=True)
+        self.run_id = uuid.uuid4().hex
         log, restart, self._pending, self._rs = [], 0, [], self._initial_state()
         es = self._new_es(0, self.x0, self._rs)
         noise = self._new_noise(es, 0) if self.noise_handling else None
         return es, noise, log, restart, self._snapshot(es, noise, log, restart, self._rs)
 
     def _resume(self) -> tuple:
-        """The state of the checkpoint in ``out``, refused unless written by the same run."""
-        state = load_checkpoint(self.ckpt)
-        mine = {k: v for k, v in self.config.items() if k != "budget"}
-        theirs = {k: v for k, v in state["config"].items() if k != "budget"}
-        if mine != theirs:
+        """The state of the checkpoint in ``out``, refused unless written by the same run
+        (decided from its record before it is unpickled: ``load_checkpoint``)."""
+        state = load_checkpoint(self.ckpt, self.config)
+        mine = {k: v for k, v in _json_value(self.config).items() if k != "budget"}
+        theirs = {k: v for k, v in _json_value(state["config"]).items() if k != "budget"}
+        if mine != theirs:  # the record said so; the pickle must agree with its record
             raise CheckpointError(f"checkpoint {self.ckpt!r} was written by a different "
                                   f"run: {theirs} != {mine}")
+        self.run_id = state["run_id"]
         es = pickle.loads(state["es"])
         log, restart, complete = state["log"], state["restart"], state["complete"]
         log, self._pending = log[:complete], log[complete:]
@@ -447,7 +566,8 @@ class CMAESRun:
         noise = pickle.loads(state["noise"]) if state["noise"] else None
         snap = {k: state[k] for k in ("es", "noise", "restart")}
         snap.update(restart_state=dict(self._rs), complete=complete)
-        self.config = {**theirs, "budget": self.budget}
+        self.config = {**{k: v for k, v in state["config"].items() if k != "budget"},
+                       "budget": self.budget}
         return es, noise, log, restart, snap
 
     def _loop(self, evaluator, es, noise, log: list, restart: int, snap: dict) -> tuple:

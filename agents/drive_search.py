@@ -10,14 +10,15 @@ import os
 
 import numpy as np
 
-from solvers.io import run_folder
+from solvers.io import RUN_MARKER, read_run_marker, run_folder
 
 from .cmaes import (
+    CHECKPOINT,
     CMAES_MANIFEST,
+    CheckpointError,
     CMAESRun,
+    check_checkpoint,
     check_new_run,
-    is_cmaes_folder,
-    load_checkpoint,
     record_reported_drive,
 )
 from .evaluators import (
@@ -73,15 +74,38 @@ def search_drive(env_id: str, out: str, evaluator, budget: int = 64, K: int = 1,
                              f"space with K = {K}, got {np.size(start)}")
     check_options(budget=budget, K=K, periods=periods, sigma0=sigma0, popsize=popsize,
                   restarts=restarts, power_budget=power_budget)
-    with run_folder(out, "cmaes", CMAES_MANIFEST, new=not resume, adopt=is_cmaes_folder,
+    if resume:
+        _check_resumable(out)  # JSON only, before the folder is touched
+    # no adopt=: an unmarked folder is never resumed (deciding that it is an earlier
+    # version's run folder would mean unpickling its checkpoint)
+    with run_folder(out, "cmaes", CMAES_MANIFEST, new=not resume,
                     what="CMA-ES run", hint="use resume= to continue it or another out="):
         if resume:
-            load_checkpoint(os.path.join(out, "checkpoint.pkl"))  # refused before any work
+            _check_resumable(out)  # again under the lock (the folder may have changed)
         else:
             check_new_run(out)
         return _search(env_id, out, evaluator, budget, K, periods, preset, space, sigma0,
                        popsize, restarts, restart_mode, power_budget, noise, scales, seed,
                        resume, progress, dict(env_kwargs or {}), start)
+
+
+def _check_resumable(out: str) -> None:
+    """CheckpointError unless ``out`` is a run folder that a CMA-ES run marked
+    (``solvers.io.RUN_MARKER`` of kind cmaes) holding a checkpoint with its record, of the
+    recorded SHA-256 (``agents.cmaes.check_checkpoint``): what decides that the checkpoint may
+    be unpickled, read from JSON and a hash only."""
+    if not os.path.isdir(out):
+        raise CheckpointError(f"resume={out}: no such folder")
+    try:
+        mark = read_run_marker(out)
+    except ValueError as exc:
+        raise CheckpointError(f"resume={out}: {exc}") from None
+    if mark is None or mark["kind"] != "cmaes":
+        raise CheckpointError(
+            f"resume={out}: not the run folder of a CMA-ES run (it has "
+            + (f"no {RUN_MARKER}" if mark is None else f"the {RUN_MARKER} of a {mark['kind']} "
+               "run") + "); a checkpoint is unpickled only in a folder its run marked")
+    check_checkpoint(os.path.join(out, CHECKPOINT))
 
 
 def _is_int(v) -> bool:

@@ -16,7 +16,8 @@ import numpy as np
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
 __all__ = ["BatchedEvaluator", "DEFAULT_PRESET", "DaskEvaluator", "DriveObjective", "EVALUATORS",
-           "PARENT_POLL_SECONDS", "PoolEvaluator", "SCHEDULER_TIMEOUT_SECONDS", "SerialEvaluator",
+           "PARENT_POLL_SECONDS", "PoolEvaluator", "SCHEDULER_TIMEOUT_SECONDS", "SEED_MAX",
+           "SerialEvaluator",
            "action_dim", "check_env_id", "check_env_kwargs", "check_preset", "check_seed",
            "env_class", "env_ids", "env_parameters", "make_evaluator", "one_value", "spins_pairs"]
 
@@ -93,10 +94,15 @@ def check_env_kwargs(env_id: str, env_kwargs, option: str = "env_kwargs") -> dic
     return dict(env_kwargs)
 
 
+SEED_MAX = 2**32 - 1  # the largest seed numpy's legacy generator (SB3, pycma) takes
+
+
 def check_seed(seed, option: str = "seed") -> int:
-    """A random seed: a whole number >= 0 (what numpy's and Gymnasium's generators take)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"{option}={seed!r}: must be an integer >= 0")
+    """A random seed: a whole number 0 <= seed <= ``SEED_MAX`` (what numpy's, pycma's and
+    Gymnasium's generators all take, also the legacy ``np.random.seed`` of SB3)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not \
+            0 <= seed <= SEED_MAX:
+        raise ValueError(f"{option}={seed!r}: must be an integer from 0 to {SEED_MAX}")
     return int(seed)
 
 

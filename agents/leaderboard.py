@@ -19,9 +19,20 @@ The protocol (``Protocol``, version ``PROTOCOL_VERSION``):
   ``min_seeds`` seeds are asked of an entry, and each row says how many it has.
 
 ``build`` turns run folders of ``micropump train`` into the table (``micropump leaderboard
-RUN... --out DIR``): DIR/leaderboard.json (every number), DIR/leaderboard.md (the table) and
+RUN... --out DIR``): DIR/leaderboard.json (every number; strict JSON: ``null`` where a number
+is undefined, e.g. the interval of a one-seed entry), DIR/leaderboard.md (the table),
 DIR/evaluations/ (each run's and each reference's evaluation, reused while the model file, the
-drive and the protocol are unchanged, so the table regenerates identically without replaying).
+drive and the protocol are unchanged, so the table regenerates identically without replaying)
+and, with ``variants``, DIR/references.json. DIR is a run folder of kind ``"leaderboard"``
+(``solvers.io.run_folder``): new, empty, or one an earlier leaderboard wrote, which a later
+one reuses (its evaluations are the cache); a folder of other files is refused.
+
+Integrity (one entry per seed): each run is identified by its model's SHA-256 (SB3: the hash
+meta.json ``saved.files`` records for ``model.zip``, checked against the file; RLlib: the
+hash of the checkpoint's module files) as well as its seed. A run whose meta.json records no
+seed is not on the table; nor is a run whose model is on the table already under another
+folder (a copy, whatever its seed says), nor an SB3 run whose meta.json seed is not the seed
+its ``model.zip`` was trained with (an edited seed), nor a second run of a seed in one entry.
 """
 
 from __future__ import annotations
@@ -33,7 +44,7 @@ import os
 
 import numpy as np
 
-from solvers.io import sha256_file, write_atomic
+from solvers.io import LOCK_NAME, run_folder, sha256_file, write_atomic
 
 PROTOCOL_VERSION = "micropump-leaderboard-v1"
 BUDGETS = (32768, 98304)  # training environment steps of an entry ("32k", "98k")
@@ -52,6 +63,9 @@ TASKS = {
         "title": "case V, randomized",
         "cmaes_drive": "results/cmaes/wave-K3_caseV_400ev/best.json"},
 }
+LEADERBOARD_KIND = "leaderboard"  # the run-folder kind of an output folder (solvers.io)
+LEADERBOARD_MANIFEST = ("leaderboard.json", "leaderboard.md", "references.json", "evaluations/")
+LEADERBOARD_BEGIN, LEADERBOARD_END = "<!-- leaderboard:begin -->", "<!-- leaderboard:end -->"
 REFERENCES = ("random", "zero", "paper", "cmaes")
 REFERENCE_LABELS = {"random": "random policy (uniform actions)", "zero": "zero action",
                     "paper": "the paper's drive", "cmaes": "CMA-ES drive (open loop)"}
@@ -147,13 +161,15 @@ def _recipe_label(backend: str, algo: str, hp: dict) -> str:
 
 
 def read_run(path: str) -> dict:
-    """The meta.json of a training folder (``micropump train``, SB3 or RLlib), checked."""
+    """The meta.json of a training folder (``micropump train``, SB3 or RLlib), checked (a
+    regular file of plausible size, ``policy_files.read_json_checked``)."""
+    from .policy_files import read_json_checked
+
     try:
-        with open(os.path.join(path, "meta.json")) as f:
-            meta = json.load(f)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"run {path!r}: no readable meta.json ({type(exc).__name__}); "
-                         "expected a folder of `micropump train`") from None
+        meta = read_json_checked(os.path.join(path, "meta.json"))
+    except ValueError as exc:
+        raise ValueError(f"run {path!r}: no readable meta.json ({exc}); expected a folder "
+                         "of `micropump train`") from None
     if not isinstance(meta, dict) or not {"algo", "env_id"} <= set(meta):
         raise ValueError(f"run {path!r}: meta.json is not that of `micropump train`")
     return meta
@@ -170,12 +186,86 @@ def _model_files(path: str, meta: dict) -> list[str]:
     return [os.path.join(path, "model.zip"), os.path.join(path, "vecnormalize.pkl")]
 
 
+def _file_sha256(path: str) -> str:
+    """The SHA-256 of a run's file, read only once it is known to be a regular file of
+    plausible size (``policy_files.read_checked``: a symbolic link to an endless special file
+    would hang the hash)."""
+    from .policy_files import MAX_POLICY_FILE_BYTES, read_checked
+
+    return hashlib.sha256(read_checked(path, MAX_POLICY_FILE_BYTES)).hexdigest()
+
+
 def fingerprint(files: list[str]) -> str:
-    """SHA-256 over the contents of ``files`` (a model and its statistics)."""
+    """SHA-256 over the contents of ``files`` (a model and its statistics); ValueError naming
+    a file that is not a regular file of plausible size."""
     h = hashlib.sha256()
     for f in files:
-        h.update(sha256_file(f).encode())
+        h.update(_file_sha256(f).encode())
     return h.hexdigest()
+
+
+def _trained_seed(archive: bytes, path: str) -> int | None:
+    """The seed stable-baselines3 recorded in a ``model.zip`` (the JSON ``data`` entry: read
+    as JSON, nothing unpickled), or None where it records none."""
+    import io
+    import zipfile
+
+    from .policy_files import MAX_RECORD_BYTES
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(archive)) as z:
+            info = z.getinfo("data")
+            if info.file_size > MAX_RECORD_BYTES:
+                raise ValueError(f"its data entry is {info.file_size} bytes")
+            data = json.loads(z.read(info))
+    except (KeyError, ValueError, zipfile.BadZipFile, RuntimeError) as exc:
+        raise ValueError(f"{path!r}: not a stable-baselines3 model archive "
+                         f"({type(exc).__name__}: {exc})") from None
+    seed = data.get("seed") if isinstance(data, dict) else None
+    return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
+
+
+def model_identity(path: str, meta: dict) -> str:
+    """The SHA-256 that identifies the model of a training folder on the table: for SB3 the
+    hash meta.json ``saved.files`` records for ``model.zip``, checked against the file (and
+    the seed the archive was trained with against meta.json's ``seed``); for RLlib the hash
+    of the files of the checkpoint's policy module (``rllib.MODULE_PATH``: its weights; the
+    RLlib meta.json records no hash). ValueError saying why a folder has none (no record, a
+    file that is not the recorded one or not a regular file, an edited seed)."""
+    from .policy_files import MAX_POLICY_FILE_BYTES, read_checked
+
+    if meta.get("backend") == "rllib":
+        from .rllib import MODULE_PATH, latest_checkpoint
+
+        ck = latest_checkpoint(path)
+        if ck is None:
+            raise ValueError(f"run {path!r}: no RLlib checkpoint")
+        module = os.path.join(ck, *MODULE_PATH)
+        if os.path.islink(module) or not os.path.isdir(module):
+            raise ValueError(f"run {path!r}: its checkpoint has no policy module folder "
+                             f"{os.path.join(*MODULE_PATH)}")
+        h = hashlib.sha256()
+        for d, dirs, names in os.walk(module):
+            dirs.sort()
+            for name in sorted(names):
+                rel = os.path.relpath(os.path.join(d, name), module)
+                h.update(f"{rel}\0{_file_sha256(os.path.join(d, name))}\0".encode())
+        return h.hexdigest()
+    meta_path = os.path.join(path, "meta.json")
+    saved = meta.get("saved")
+    files = saved.get("files") if isinstance(saved, dict) else None
+    digest = files.get("model.zip") if isinstance(files, dict) else None
+    if not isinstance(digest, str) or len(digest) != 64 or \
+            any(c not in "0123456789abcdef" for c in digest):
+        raise ValueError("meta.json records no SHA-256 of model.zip (saved.files): the model "
+                         "cannot be told from another run's")
+    archive = read_checked(os.path.join(path, "model.zip"), MAX_POLICY_FILE_BYTES, digest,
+                           meta_path)
+    trained = _trained_seed(archive, os.path.join(path, "model.zip"))
+    if trained is not None and trained != meta.get("seed"):
+        raise ValueError(f"meta.json says seed {meta.get('seed')!r} but its model.zip was "
+                         f"trained with seed {trained} (an edited seed)")
+    return digest
 
 
 # -- policies of a batch of episodes ---------------------------------------------------------
@@ -241,23 +331,40 @@ def cmaes_drive(task: str) -> str:
 
 def run_policy(path: str, meta: dict) -> BatchPolicy:
     """The deterministic policy of a training folder: an SB3 model with its observation
-    normalization, or an RLlib module."""
+    normalization, or an RLlib module. An SB3 folder is loaded as data, each file checked
+    against the SHA-256 that its meta.json records (``agents.policy_files``): a submitted
+    folder runs none of its code."""
     if meta.get("backend") == "rllib":
         from .rllib import load_policy
 
         one = load_policy(path)
         return BatchPolicy(lambda obs: np.stack([one(o) for o in obs]))
-    import pickle
+    import gymnasium as gym
 
-    from stable_baselines3 import PPO, SAC
+    import micropump_env  # noqa: F401  (registers the ids)
 
-    model = {"ppo": PPO, "sac": SAC}[meta["algo"]].load(os.path.join(path, "model.zip"),
-                                                        device="cpu")
-    with open(os.path.join(path, "vecnormalize.pkl"), "rb") as f:
-        stats = pickle.load(f)  # a VecNormalize: its observation statistics
+    from .evaluators import check_env_id
+    from .policy_files import ObsNormalizer, load_run_policy, sb3_run_files
+
+    files = sb3_run_files(path)
+    try:
+        # a registered micropump id only: gym.make imports the module of a "module:Env" id
+        check_env_id(meta["env_id"])
+    except ValueError as exc:
+        raise ValueError(f"run {path!r}: {exc}") from None
+    try:  # the spaces the policy is built for: one env of the training's configuration
+        env = gym.make(meta["env_id"], **(meta.get("env_kwargs") or {}))
+    except (TypeError, gym.error.Error) as exc:
+        raise ValueError(f"run {path!r}: its env_id and env_kwargs do not make an "
+                         f"environment ({type(exc).__name__}: {exc})") from None
+    try:
+        policy, stats = load_run_policy(files, env.observation_space, env.action_space)
+    finally:
+        env.close()
+    normalize = ObsNormalizer(stats)
 
     def act(obs: np.ndarray) -> np.ndarray:
-        a, _ = model.predict(stats.normalize_obs(obs), deterministic=True)
+        a, _ = policy.predict(normalize(obs), deterministic=True)
         return np.clip(a, -1.0, 1.0)
 
     return BatchPolicy(act)
@@ -294,10 +401,11 @@ def play(task: str, make_policy, protocol: Protocol) -> dict:
 def _cached(path: str, key: dict, compute) -> dict:
     """The evaluation stored at ``path`` when its ``key`` matches, else ``compute()`` stored
     there (atomically)."""
-    try:
-        with open(path) as f:
-            old = json.load(f)
-        if old.get("key") == key:
+    from .policy_files import MAX_RECORD_BYTES, read_checked
+
+    try:  # a regular file of plausible size only: the folder may have been tampered with
+        old = json.loads(read_checked(path, MAX_RECORD_BYTES))
+        if isinstance(old, dict) and old.get("key") == key:
             return old
     except (OSError, ValueError):
         pass
@@ -306,8 +414,26 @@ def _cached(path: str, key: dict, compute) -> dict:
     return out
 
 
+def _strict(obj):
+    """``obj`` with every float that is not finite as None: JSON has no NaN."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def _json(obj) -> str:
-    return json.dumps(obj, indent=1, sort_keys=True) + "\n"
+    # strict JSON (allow_nan=False): an undefined number is null, never NaN
+    return json.dumps(_strict(obj), indent=1, sort_keys=True, allow_nan=False) + "\n"
+
+
+def _interval(ci) -> list:
+    """A bootstrap interval as JSON: [lo, hi], or [None, None] where it is undefined (fewer
+    than two values)."""
+    return [float(v) if np.isfinite(v) else None for v in ci]
 
 
 def reference_returns(task: str, protocol: Protocol, cache: str) -> dict:
@@ -324,14 +450,21 @@ def reference_returns(task: str, protocol: Protocol, cache: str) -> dict:
     return out
 
 
-def evaluate_run(path: str, protocol: Protocol, cache: str) -> dict:
-    """A training folder on its task's held-out episodes (or the reason it is not on the
-    leaderboard: ``skipped``)."""
+def inspect_run(path: str, protocol: Protocol) -> dict:
+    """What a training folder is on the table, without playing it: its name, recipe, seed,
+    task, budget and model identity (``model_sha256``, ``model_identity``), or the reason it
+    is not on the leaderboard (``skipped``)."""
     meta = read_run(path)
     name = os.path.basename(os.path.normpath(path))
+    seed = meta.get("seed")
     base = {"run": name, "path": path, "algo": meta["algo"],
-            "backend": meta.get("backend", "sb3"), "seed": meta.get("seed"),
+            "backend": meta.get("backend", "sb3"), "seed": seed,
             "steps": int(meta.get("steps_done", 0)), "recipe": recipe_of(meta)}
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        # an entry counts one run a seed: a run without its seed could be counted twice
+        return {**base, "skipped": ("meta.json records no seed" if seed is None else
+                                    f"meta.json seed {seed!r} is not an integer >= 0")
+                + ": a run is on the table by its seed"}
     task = task_of(meta["env_id"], meta.get("env_kwargs"))
     if task is None:
         return {**base, "skipped": f"trained on {meta['env_id']} {meta.get('env_kwargs')}, "
@@ -345,11 +478,27 @@ def evaluate_run(path: str, protocol: Protocol, cache: str) -> dict:
         return {**base, "task": task,
                 "skipped": f"{base['steps']} training steps: not a budget "
                            f"({', '.join(map(str, protocol.budgets))}); finish or extend it"}
-    key = {"protocol": protocol.record(), "task": task,
-           "model": fingerprint(_model_files(path, meta))}
-    res = _cached(os.path.join(cache, f"run_{name}.json"), key,
-                  lambda: play(task, lambda v: run_policy(path, meta), protocol))
-    return {**base, "task": task, "returns": res["returns"], "terminated": res["terminated"]}
+    try:
+        identity = model_identity(path, meta)
+        files = fingerprint(_model_files(path, meta))
+    except ValueError as exc:
+        return {**base, "task": task, "skipped": f"model refused: {exc}"}
+    return {**base, "task": task, "model_sha256": identity, "files_sha256": files,
+            "meta": meta}
+
+
+def evaluate_run(path: str, protocol: Protocol, cache: str,
+                 inspected: dict | None = None) -> dict:
+    """A training folder on its task's held-out episodes (or the reason it is not on the
+    leaderboard: ``skipped``); ``inspected``: its ``inspect_run``, if made already."""
+    e = inspect_run(path, protocol) if inspected is None else dict(inspected)
+    if "skipped" in e:
+        return e
+    meta = e.pop("meta")
+    key = {"protocol": protocol.record(), "task": e["task"], "model": e.pop("files_sha256")}
+    res = _cached(os.path.join(cache, f"run_{e['run']}.json"), key,
+                  lambda: play(e["task"], lambda v: run_policy(path, meta), protocol))
+    return {**e, "returns": res["returns"], "terminated": res["terminated"]}
 
 
 # reference returns of every registered id (the task pages' "Reference returns"): the CMA-ES
@@ -391,19 +540,103 @@ def variant_references(env_ids: list[str], protocol: Protocol, cache: str,
 
 
 # -- the table ------------------------------------------------------------------------------
+def is_leaderboard_folder(folder: str) -> bool:
+    """Whether ``folder`` (no run marker) is a leaderboard's output folder written before
+    output folders were marked (``build`` adopts it: marks it and reuses it): only the
+    manifest's names, and a leaderboard.json of this protocol family or an evaluations/
+    folder of evaluation files (a user's own leaderboard.md alone is not)."""
+    from .policy_files import read_json_checked
+
+    names = set(os.listdir(folder)) - {LOCK_NAME}
+    if not names or not names <= {m.rstrip("/") for m in LEADERBOARD_MANIFEST}:
+        return False
+    cache = os.path.join(folder, "evaluations")
+    if "evaluations" in names:
+        if os.path.islink(cache) or not os.path.isdir(cache):
+            return False
+        held = os.listdir(cache)
+        if not all(n.endswith(".json") and n.startswith(("run_", "reference_")) for n in held):
+            return False
+    if "leaderboard.json" in names:
+        try:
+            table = read_json_checked(os.path.join(folder, "leaderboard.json"))
+        except ValueError:
+            return False
+        version = (table.get("protocol") or {}).get("version") if isinstance(table, dict) \
+            else None
+        return isinstance(version, str) and version.startswith("micropump-leaderboard-")
+    return "evaluations" in names and bool(held)
+
+
 def build(runs: list[str], out: str, protocol: Protocol | None = None,
-          progress: bool = False) -> dict:
-    """Score the training folders ``runs`` and write the table into ``out``
-    (leaderboard.json, leaderboard.md, evaluations/). Returns the table."""
+          progress: bool = False, variants: list[str] | None = None) -> dict:
+    """Score the training folders ``runs`` and write the table into the output folder
+    ``out`` (leaderboard.json, leaderboard.md, evaluations/ and, with ``variants`` (env ids),
+    references.json: ``variant_references`` of those ids). ``out`` is a run folder of kind
+    ``LEADERBOARD_KIND`` (``solvers.io.run_folder``, locked while it is written): a new or
+    empty folder, or one a leaderboard wrote before (reused: its evaluations are the cache;
+    an unmarked one of an earlier version is recognized and marked); a folder holding other
+    files, a regular file, an empty name or another kind's run folder is refused
+    (``ForeignFolderError``, ``OutputFolderError``, ValueError) before anything is written.
+    Returns the table (with ``references`` when ``variants`` were asked)."""
+    protocol = protocol or Protocol()
+    if not isinstance(out, str | os.PathLike) or not os.fspath(out):
+        raise ValueError(f"out={out!r}: empty (give the leaderboard's output folder)")
+    out = os.fspath(out)
+    reuse = os.path.isdir(out) and bool(set(os.listdir(out)) - {LOCK_NAME})
+    with run_folder(out, LEADERBOARD_KIND, LEADERBOARD_MANIFEST, new=not reuse,
+                    adopt=is_leaderboard_folder, what="leaderboard") as folder:
+        cache = os.path.join(folder, "evaluations")
+        if os.path.islink(cache) or (os.path.lexists(cache) and not os.path.isdir(cache)):
+            raise ValueError(f"out={out}: its evaluations is not a folder of its own (a "
+                             "symbolic link or a file): refused")
+        table = _table(runs, protocol, cache, progress)
+        write_atomic(os.path.join(folder, "leaderboard.json"), _json(table))
+        write_atomic(os.path.join(folder, "leaderboard.md"), markdown(table))
+        if variants is not None:
+            refs = variant_references(list(variants), protocol, cache, progress=progress)
+            write_atomic(os.path.join(folder, "references.json"), _json(refs))
+            table = {**table, "references": refs}
+    return table
+
+
+def replace_table(page: str, table_md: str) -> None:
+    """Put the Markdown ``table_md`` (``markdown(table)``) between the leaderboard markers
+    (``LEADERBOARD_BEGIN``, ``LEADERBOARD_END``) of the page ``page``, atomically; ValueError
+    where the page lacks them."""
+    from .policy_files import MAX_RECORD_BYTES, read_checked
+
+    text = read_checked(page, MAX_RECORD_BYTES).decode()
+    if LEADERBOARD_BEGIN not in text or LEADERBOARD_END not in text:
+        raise ValueError(f"page={page}: needs the markers {LEADERBOARD_BEGIN} and "
+                         f"{LEADERBOARD_END} around the table")
+    head, rest = text.split(LEADERBOARD_BEGIN, 1)
+    tail = rest.split(LEADERBOARD_END, 1)[1]
+    write_atomic(page, f"{head}{LEADERBOARD_BEGIN}\n{table_md}{LEADERBOARD_END}{tail}")
+
+
+def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool) -> dict:
     from tqdm import tqdm
 
-    protocol = protocol or Protocol()
-    cache = os.path.join(out, "evaluations")
-    evals = [evaluate_run(r, protocol, cache) for r in tqdm(runs, desc="runs",
-                                                              disable=not progress)]
-    tasks = sorted({e["task"] for e in evals if "skipped" not in e} | set(TASKS))
-    table = {"protocol": protocol.record(), "tasks": {}, "skipped": [
-        {"run": e["run"], "why": e["skipped"]} for e in evals if "skipped" in e]}
+    found = [inspect_run(r, protocol) for r in runs]
+    skipped = [{"run": e["run"], "why": e["skipped"]} for e in found if "skipped" in e]
+    # one model, one place on the table: a copy of a run's folder (its seed edited or not)
+    # counts once, the first by name; it is not played
+    first: dict = {}
+    kept = []
+    for e in sorted((e for e in found if "skipped" not in e), key=lambda e: e["run"]):
+        other = first.setdefault(e["model_sha256"], e)
+        if other is e:
+            kept.append(e)
+        else:
+            skipped.append({"run": e["run"], "why": (
+                f"the same model (SHA-256 {e['model_sha256'][:12]}...) as {other['run']}: "
+                "a model counts once, whatever the seed its meta.json says")})
+    kept = [e for e in found if any(e is k for k in kept)]  # in the order given
+    evals = [evaluate_run(e["path"], protocol, cache, e)
+             for e in tqdm(kept, desc="runs", disable=not progress)]
+    tasks = sorted({e["task"] for e in evals} | set(TASKS))
+    table = {"protocol": protocol.record(), "tasks": {}, "skipped": skipped}
     for task in tasks:
         ref = reference_returns(task, protocol, cache)
         lo, hi = float(np.mean(ref["random"]["returns"])), float(np.mean(ref["cmaes"]["returns"]))
@@ -418,11 +651,11 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
             ci = bootstrap_interval(R, np.mean, protocol.bootstrap, protocol.ci,
                                     protocol.bootstrap_seed)
             refs[name] = {"label": REFERENCE_LABELS[name], "mean_return": float(R.mean()),
-                          "return_ci95": ci, "normalized": norm(float(R.mean())),
+                          "return_ci95": _interval(ci), "normalized": norm(float(R.mean())),
                           "over_paper": float(R.mean()) / paper,
                           "terminated": ref[name]["terminated"]}
         rows = {}
-        for e in (e for e in evals if e.get("task") == task and "skipped" not in e):
+        for e in (e for e in evals if e["task"] == task):
             k = (e["recipe"]["key"], e["steps"])
             rows.setdefault(k, []).append(e)
         entries = []
@@ -430,36 +663,35 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
                                                                   ["label"])):
             kept, seen = [], {}
             for e in sorted(es, key=lambda e: e["run"]):  # one run a seed: a copy counts once
-                if e["seed"] is not None and e["seed"] in seen:
+                if e["seed"] in seen:
                     table["skipped"].append({"run": e["run"], "why": (
                         f"seed {e['seed']} of its entry is on the table already "
                         f"({seen[e['seed']]}): one run a seed")})
                     continue
                 seen[e["seed"]] = e["run"]
                 kept.append(e)
-            es = sorted(kept, key=lambda e: (e["seed"] is None, e["seed"]))
+            es = sorted(kept, key=lambda e: e["seed"])
             means = np.array([np.mean(e["returns"]) for e in es])
             scores = np.array([norm(m) for m in means])
             entries.append({
                 "recipe": es[0]["recipe"]["label"], "algo": es[0]["algo"],
                 "backend": es[0]["backend"], "budget": steps, "seeds": [e["seed"] for e in es],
-                "runs": [e["run"] for e in es], "n_seeds": len(es),
+                "runs": [e["run"] for e in es], "models": [e["model_sha256"] for e in es],
+                "n_seeds": len(es),
                 "enough_seeds": len(es) >= protocol.min_seeds,
                 "normalized": scores.tolist(), "iqm": iqm(scores),
-                "iqm_ci95": bootstrap_interval(scores, iqm, protocol.bootstrap, protocol.ci,
-                                               protocol.bootstrap_seed),
+                "iqm_ci95": _interval(bootstrap_interval(scores, iqm, protocol.bootstrap,
+                                                         protocol.ci, protocol.bootstrap_seed)),
                 "mean_return": float(means.mean()), "over_paper": float(means.mean()) / paper,
                 "terminated": int(sum(e["terminated"] for e in es))})
         table["tasks"][task] = {"title": TASKS.get(task, {}).get("title", task),
                                 "references": refs, "entries": entries}
-    write_atomic(os.path.join(out, "leaderboard.json"), _json(table))
-    write_atomic(os.path.join(out, "leaderboard.md"), markdown(table))
     return table
 
 
 def _ci(ci) -> str:
     lo, hi = ci
-    return "-" if not np.isfinite(lo) else f"[{lo:.2f}, {hi:.2f}]"
+    return "-" if lo is None or not np.isfinite(lo) else f"[{lo:.2f}, {hi:.2f}]"
 
 
 def markdown(table: dict) -> str:
@@ -493,8 +725,10 @@ def markdown(table: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVAL_EPISODES", "EVAL_SEED0", "MIN_SEEDS",
+__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVAL_EPISODES", "EVAL_SEED0", "LEADERBOARD_BEGIN",
+           "LEADERBOARD_END", "LEADERBOARD_KIND", "LEADERBOARD_MANIFEST", "MIN_SEEDS",
            "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES", "BatchPolicy",
            "Protocol", "bootstrap_interval", "build", "cmaes_drive", "evaluate_run",
-           "fingerprint", "iqm", "markdown", "play", "read_run", "recipe_of", "reference_policy",
-           "reference_returns", "run_policy", "task_of", "variant_references"]
+           "fingerprint", "inspect_run", "iqm", "is_leaderboard_folder", "markdown",
+           "model_identity", "play", "read_run", "recipe_of", "reference_policy",
+           "reference_returns", "replace_table", "run_policy", "task_of", "variant_references"]

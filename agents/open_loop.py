@@ -5,6 +5,16 @@ return of one episode from ``reset(seed)``, with the exact gradient through the 
 episode, the upper bound of what any policy can reach on it without feedback; it is compared
 with the paper's drive and with closed-loop RL on the same episode.
 
+The paper's wave on the same episode is the baseline: ``over_baseline`` is the ratio
+return / baseline_return where the baseline return is positive, else null (a ratio of a
+negative baseline reads backwards: an improvement below 1), and ``improvement_over_abs_baseline``
+is (return - baseline_return) / |baseline_return|, > 0 exactly when the optimized actions do
+better, whatever the baseline's sign (``agents.ratios``).
+
+Memory: without ``checkpoint`` the autograd graph of every interval is kept (about 29 MiB an
+interval on case II); the estimate (``gradient_search.check_gradient_memory``) is checked
+before any episode is played, and the refusal names ``checkpoint=`` (``--checkpoint``).
+
 Writes ``actions.json`` (the T x n actions, the return, the paper's drive's return),
 ``log.json`` (per evaluation the return, |gradient| and wall seconds) and ``actions.png``
 (the forcing of each particle against time, beside the paper's wave).
@@ -22,7 +32,8 @@ from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
 from .cmaes import check_new_run
-from .gradient_search import maximize_with_budget
+from .gradient_search import check_gradient_memory, maximize_with_budget
+from .ratios import improvement, over_baseline
 
 __all__ = ["optimize_open_loop"]
 
@@ -37,8 +48,13 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     ``best.json`` of ``optimize cmaes/gradient`` (``initial`` its path), at most ``budget``
     evaluations (episode + gradient), the gradients taken on a torch env on ``device`` in
     ``dtype`` (the best actions confirmed on the numpy env); ``checkpoint``: with the memory
-    of one control interval (``micropump_env.adjoint``). Returns the summary
-    (``return``, ``over_baseline``, ``initial_return``, evaluations, wall time)."""
+    of one control interval (``micropump_env.adjoint``); without it the graph of the whole
+    episode, whose estimated memory is checked first (``MeshTooLargeError`` naming
+    ``checkpoint=``; ``intervals`` at most ``gradient_search.MAX_INTERVALS``). Returns the
+    summary (``return``, ``baseline_return`` (the paper's wave), ``over_baseline`` = return /
+    baseline_return where the baseline is positive, else None, ``improvement_over_abs_baseline``
+    = (return - baseline_return) / |baseline_return|, ``initial_return``, evaluations, wall
+    time)."""
     import gymnasium as gym
     import torch
 
@@ -54,6 +70,11 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     check_new_run(out)
     env_kwargs = dict(env_kwargs or {})
     numpy_env = gym.make(env_id, max_episode_steps=None, **env_kwargs)
+    n = numpy_env.action_space.shape[0]
+    # before any episode (the wave's below is `intervals` long too): the graph's memory
+    check_gradient_memory(numpy_env.unwrapped.control, intervals, checkpoint, budget,
+                          intervals * n, what=f"open-loop control of intervals={intervals}",
+                          lower="intervals")
     wave = rollout(numpy_env, SinusoidalWave(numpy_env), intervals, seed=seed)["return"]
     policy = SinusoidalWave(numpy_env)
     wave_actions = np.stack([policy(None) for _ in range(intervals)]).astype(float)
@@ -95,7 +116,8 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
     numpy_env.close()
     summary = {"return": float(confirmed), "return_torch": best["return"],
                "initial_return": log[0]["return"],
-               "baseline_return": float(wave), "over_baseline": float(confirmed / wave),
+               "baseline_return": float(wave), "over_baseline": over_baseline(confirmed, wave),
+               "improvement_over_abs_baseline": improvement(confirmed, wave),
                "evaluations": len(log), "wall_s": wall, "intervals": int(intervals),
                "parameters": int(actions.size), "seed": int(seed), "initial": str(initial),
                "env": env_id, "env_kwargs": env_kwargs, "message": message}
@@ -127,8 +149,12 @@ def _figure(path: str, actions: np.ndarray, wave: np.ndarray, dt_over_T: float,
         ax.tick_params(labelsize=7)
     np.atleast_1d(axes)[0].legend(fontsize=7, ncol=2, loc="upper right")
     np.atleast_1d(axes)[-1].set_xlabel("t / T")
-    fig.suptitle(f"return {summary['return']:.3f} = {summary['over_baseline']:.2f} x the "
-                 f"paper's wave ({summary['evaluations']} evaluations)", fontsize=9)
+    gain = summary["improvement_over_abs_baseline"]
+    against = ("" if gain is None else  # the gain in units of |the baseline|: any sign
+               f" against the paper's wave's {summary['baseline_return']:.3f}: "
+               f"{gain:+.0%} of its magnitude")
+    fig.suptitle(f"return {summary['return']:.3f}{against}, {summary['evaluations']} "
+                 "evaluations", fontsize=9)
     fig.tight_layout()
     save_figure_atomic(fig, path, dpi=130)
     plt.close(fig)

@@ -14,7 +14,6 @@ import numpy as np
 
 from solvers.io import (
     TMP_PREFIX,
-    read_json,
     replace_atomic,
     run_folder,
     sha256_file,
@@ -23,6 +22,15 @@ from solvers.io import (
 )
 
 from .evaluators import check_env_id, check_env_kwargs, check_seed
+from .policy_files import (
+    load_run_policy,
+    read_json_checked,
+    save_record_path,
+    sb3_run_files,
+    statistics_path,
+    vec_normalize,
+    write_statistics,
+)
 
 __all__ = ["ALGOS", "DEFAULT_EVAL_EPISODES", "DEFAULT_N_ENVS", "DEFAULT_STEPS", "ResumeWarning",
            "SB3_MANIFEST", "TORCH_THREADS", "VEC_ENVS", "baseline_return", "check_n_envs",
@@ -32,8 +40,8 @@ __all__ = ["ALGOS", "DEFAULT_EVAL_EPISODES", "DEFAULT_N_ENVS", "DEFAULT_STEPS", 
 
 ALGOS = ("ppo", "sac")
 # what a stable-baselines3 training writes into its run folder (solvers.io.run_folder)
-SB3_MANIFEST = ("meta.json", "model.zip", "vecnormalize.pkl", "replay_buffer.pkl",
-                "checkpoints/", "best/", "eval/", "tb/")
+SB3_MANIFEST = ("meta.json", "model.zip", "vecnormalize.pkl", "vecnormalize.json",
+                "replay_buffer.pkl", "checkpoints/", "best/", "eval/", "tb/")
 
 
 def _make_env(env_id: str, ignore_sigint: bool = False, **env_kwargs):
@@ -204,12 +212,6 @@ def _is_sb3_folder(out: str) -> bool:
     return meta.get("backend", "sb3") == "sb3"
 
 
-def save_record_path(model_zip: str) -> str:
-    """The record of a save (``ALGO_N_steps.json`` beside ``ALGO_N_steps.zip``): its run id,
-    steps and the SHA-256 of every file, written after them."""
-    return model_zip[:-len(".zip")] + ".json"
-
-
 def _intact(folder: str, files: dict) -> str | None:
     """None when every file of a save record is there with its recorded hash, else why not."""
     for name, digest in files.items():
@@ -311,11 +313,15 @@ def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None
 
 
 def save_state(model, venv, paths: dict) -> dict:
-    """Write the model (``paths["model"]``), the ``VecNormalize`` statistics (``"stats"``)
-    and, with ``"buffer"``, the replay buffer, each atomically (``solvers.io
-    .replace_atomic``); returns {file name: SHA-256} for the save record."""
+    """Write the model (``paths["model"]``), the ``VecNormalize`` statistics (``"stats"``, a
+    pickle for SB3's own resume, and the same statistics as data beside it,
+    ``policy_files.statistics_path``, which evaluation and the leaderboard load) and, with
+    ``"buffer"``, the replay buffer, each atomically (``solvers.io.replace_atomic``);
+    returns {file name: SHA-256} for the save record."""
+    paths = {**paths, "stats_data": statistics_path(paths["stats"])}
     replace_atomic(paths["model"], lambda tmp: model.save(tmp), suffix=".zip")
     replace_atomic(paths["stats"], venv.save, suffix=".pkl")
+    write_statistics(venv, paths["stats_data"])
     if paths.get("buffer"):
         replace_atomic(paths["buffer"], model.save_replay_buffer, suffix=".pkl")
     return {os.path.basename(p): sha256_file(p) for k, p in paths.items() if p}
@@ -383,8 +389,16 @@ def _run(meta: dict, out: str, save: dict | None, hp: dict | None, verbose: int)
                 if os.path.isfile(self.log_path + ".npz"):
                     os.replace(self.log_path + ".npz", self.final_log)
                 if self.best_mean_reward > best:
-                    replace_atomic(os.path.join(out, "best", "best_model.zip"),
-                                   lambda tmp: self.model.save(tmp), suffix=".zip")
+                    # the model, the statistics it was evaluated with and then their record,
+                    # which evaluating best/best_model.zip checks them against
+                    best_zip = os.path.join(out, "best", "best_model.zip")
+                    replace_atomic(best_zip, lambda tmp: self.model.save(tmp), suffix=".zip")
+                    best_stats = os.path.join(out, "best", "vecnormalize.json")
+                    write_statistics(self.model.get_vec_normalize_env(), best_stats)
+                    write_json_atomic(save_record_path(best_zip), {
+                        "run_id": meta.get("run_id"), "steps": int(self.num_timesteps),
+                        "files": {os.path.basename(p): sha256_file(p)
+                                  for p in (best_zip, best_stats)}})
                 if evaluating:
                     self.logger.record("eval/baseline_return", base)
                     self.over_baseline = (float(self.last_mean_reward) / base if base
@@ -539,41 +553,23 @@ def _save_model(model, venv, out: str, meta: dict) -> None:
     write_json_atomic(os.path.join(out, "meta.json"), meta)
 
 
-def _find_model(model_path: str) -> tuple[str, str, str]:
-    """(model zip, meta.json, normalization statistics) of what ``micropump evaluate`` is
-    given: a folder written by ``micropump train``, its ``model.zip``, the evaluation
-    callback's ``best/best_model.zip`` or a checkpoint ``checkpoints/ALGO_N_steps.zip``
-    (meta.json and vecnormalize.pkl from the training folder above, a checkpoint's own
-    ``ALGO_vecnormalize_N_steps.pkl`` beside it)."""
-    if os.path.isdir(model_path):
-        folder, zip_path = model_path, os.path.join(model_path, "model.zip")
-    else:
-        folder, zip_path = os.path.dirname(model_path) or ".", model_path
-    hint = ("expected a folder written by `micropump train` (model.zip, vecnormalize.pkl, "
-            "meta.json) or a model .zip in it")
-    if not os.path.isfile(zip_path):
-        raise ValueError(f"model {model_path!r}: no {zip_path!r}; {hint}")
-    home = next((d for d in (folder, os.path.dirname(os.path.abspath(folder)))
-                 if os.path.isfile(os.path.join(d, "meta.json"))), None)
-    if home is None:
-        raise ValueError(f"model {model_path!r}: no meta.json beside it or in the folder "
-                         f"above; {hint}")
-    candidates = []
-    name = os.path.basename(zip_path)
-    if name.endswith("_steps.zip") and "_" in name[:-len("_steps.zip")]:
-        prefix, n = name[:-len("_steps.zip")].rsplit("_", 1)
-        candidates.append(os.path.join(folder, f"{prefix}_vecnormalize_{n}_steps.pkl"))
-    candidates += [os.path.join(folder, "vecnormalize.pkl"), os.path.join(home,
-                                                                         "vecnormalize.pkl")]
-    stats = next((c for c in candidates if os.path.isfile(c)), None)
-    if stats is None:
-        raise ValueError(f"model {model_path!r}: no vecnormalize.pkl (the observation "
-                         f"normalization statistics) in {home!r}; {hint}")
-    return zip_path, os.path.join(home, "meta.json"), stats
+def _find_model(model_path: str):
+    """The files of what ``micropump evaluate`` is given (``policy_files.sb3_run_files``): a
+    folder written by ``micropump train``, its ``model.zip``, the evaluation callback's
+    ``best/best_model.zip`` or a checkpoint ``checkpoints/ALGO_N_steps.zip`` (meta.json from
+    the training folder above; a checkpoint's own ``ALGO_vecnormalize_N_steps.json`` beside
+    it), each with the SHA-256 the run recorded; meta.json checked (``_check_meta``)."""
+    files = sb3_run_files(model_path)
+    _check_meta(files.meta, files.meta_path)
+    return files
 
 
 def _read_meta(path: str) -> dict:
-    meta = read_json(path)
+    """meta.json of a training folder (a regular file of plausible size, JSON), checked."""
+    return _check_meta(read_json_checked(path), path)
+
+
+def _check_meta(meta, path: str) -> dict:
     if not isinstance(meta, dict) or not {"algo", "env_id"} <= set(meta):
         raise ValueError(f"{path!r}: not written by `micropump train` (needs algo and env_id)")
     if meta["algo"] not in ALGOS:
@@ -588,7 +584,9 @@ def _read_meta(path: str) -> dict:
 
 
 def _load_stats(path: str, venv):
-    """The saved ``VecNormalize`` around ``venv``, checked."""
+    """The saved ``VecNormalize`` around ``venv``, checked: for the resume of a run's own
+    folder only (its save record checked first, ``latest_save``); evaluation loads the
+    statistics as data (``policy_files``)."""
     import pickle
 
     from stable_baselines3.common.vec_env import VecNormalize
@@ -613,14 +611,14 @@ def _load_stats(path: str, venv):
 
 def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
              env_kwargs: dict | None = None, drive: str | None = None) -> dict:
-    """Reload a trained model (with its normalization statistics) and play ``episodes``
+    """Reload a trained model (its weights and normalization statistics as data, each file
+    checked against the SHA-256 the run recorded: ``agents.policy_files``) and play ``episodes``
     deterministic episodes, episode k reset with seed ``seed + k`` (stable-baselines3's
     ``evaluate_policy``), on the training configuration updated by ``env_kwargs`` (any case or
     pump field); the paper's drive plays the same seeded episodes, and so does the CMA-ES
     drive of ``drive`` (a ``best.json``, in the space it records, else K = 3 wave) when
     given. Returns the returns, their mean and standard deviation, and ``over_baseline`` (the
     mean return over the baseline's on the same episodes); ``model_path``: see ``_find_model``."""
-    from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.evaluation import evaluate_policy
 
     if isinstance(episodes, bool) or int(episodes) != episodes or episodes < 1:
@@ -628,8 +626,8 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
     check_seed(seed)
     if env_kwargs is not None and not isinstance(env_kwargs, dict):
         raise ValueError(f"env_kwargs={env_kwargs!r}: must be a JSON object")
-    zip_path, meta_path, stats_path = _find_model(model_path)
-    meta = _read_meta(meta_path)
+    files = _find_model(model_path)
+    meta, zip_path = files.meta, files.model
     kw = {**meta.get("env_kwargs", {}), **(env_kwargs or {})}
     try:
         venv = make_vec_env(meta["env_id"], 1, seed, kw, vec_env="dummy",
@@ -638,18 +636,13 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
         raise ValueError(f"env_kwargs {kw}: {str(exc).splitlines()[0]}") from None
     returns = []
     try:
-        venv = _load_stats(stats_path, venv)
-        venv.training, venv.norm_reward = False, False
-        cls = {"ppo": PPO, "sac": SAC}[meta["algo"]]
-        try:
-            model = cls.load(zip_path, env=venv)
-        except Exception as exc:
-            raise ValueError(f"{zip_path!r}: not a {meta['algo'].upper()} model of "
-                             f"{meta['env_id']} ({type(exc).__name__}: "
-                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+        # weights and statistics as data, each file checked against the run's record: a
+        # folder from elsewhere runs none of its code (agents.policy_files)
+        policy, stats = load_run_policy(files, venv.observation_space, venv.action_space)
+        venv = vec_normalize(venv, stats)
         for k in range(int(episodes)):
             venv.seed(seed + k)
-            r, _ = evaluate_policy(model, venv, n_eval_episodes=1, deterministic=True,
+            r, _ = evaluate_policy(policy, venv, n_eval_episodes=1, deterministic=True,
                                    return_episode_rewards=True)
             returns.append(float(r[0]))
     finally:
@@ -664,21 +657,29 @@ def evaluate(model_path: str, episodes: int = 1, seed: int = 123,
 def episode_report(env_id: str, env_kwargs: dict, seeds: list[int], returns: list[float],
                    drive: str | None = None, extra: dict | None = None) -> dict:
     """What ``micropump evaluate`` prints for an agent's ``returns`` on the episodes reset with
-    ``seeds``: their mean and spread, the paper's drive on the same episodes
-    (``over_baseline``) and, with ``drive`` (a CMA-ES ``best.json``), that drive too
-    (``over_cmaes``); ``extra`` entries are added."""
+    ``seeds``: their mean and spread, the paper's drive on the same episodes and, with
+    ``drive`` (a CMA-ES ``best.json``), that drive too; ``extra`` entries are added. Against
+    each reference R_ref (``agents.ratios``): ``over_baseline`` / ``over_cmaes`` = mean / R_ref
+    where R_ref > 0, else None (a ratio over a negative return reads backwards), and
+    ``improvement_over_abs_baseline`` / ``improvement_over_abs_cmaes`` = (mean - R_ref) /
+    |R_ref|, > 0 exactly when the agent does better, whatever the sign (None where R_ref is
+    0)."""
+    from .ratios import improvement, over_baseline
+
     base = [baseline_return(env_id, env_kwargs, s) for s in seeds]
     mean, mean_base = float(np.mean(returns)), float(np.mean(base))
     out = {"episodes": len(seeds), "seeds": list(seeds), "mean_return": mean,
            "std_return": float(np.std(returns)), "returns": list(returns),
            "baseline_return": mean_base, "baseline_returns": base,
-           "over_baseline": mean / mean_base if mean_base else None,
+           "over_baseline": over_baseline(mean, mean_base),
+           "improvement_over_abs_baseline": improvement(mean, mean_base),
            "env_id": env_id, "env_kwargs": env_kwargs, **(extra or {})}
     if drive is not None:
         d = drive_returns(env_id, env_kwargs, drive, out["seeds"])
-        out.update({"cmaes_drive": drive, "cmaes_returns": d,
-                    "cmaes_return": float(np.mean(d)),
-                    "over_cmaes": mean / float(np.mean(d)) if np.mean(d) else None})
+        mean_d = float(np.mean(d))
+        out.update({"cmaes_drive": drive, "cmaes_returns": d, "cmaes_return": mean_d,
+                    "over_cmaes": over_baseline(mean, mean_d),
+                    "improvement_over_abs_cmaes": improvement(mean, mean_d)})
     return out
 
 

@@ -8,19 +8,43 @@ A training folder holds ``meta.json`` (the run's options and progress), ``progre
 (one line per training iteration: env steps, mean episode return, wall time) and
 ``checkpoint/`` (RLlib's ``save_to_path``; replaced atomically after every iteration), from
 which ``resume`` continues and ``micropump evaluate`` plays the policy.
+
+Untrusted folders (``micropump evaluate``, ``micropump leaderboard``: a folder someone sent).
+RLlib's checkpoint is a tree of pickles (``class_and_ctor_args.pkl`` names the classes to
+build, ``*state.pkl`` their states): unpickling any of them runs whatever code the file
+names. ``load_policy`` unpickles none of them: it rebuilds the RL module from JSON (the
+env's spaces from the env ``meta.json`` names, the network from its hyperparameters, as
+``ppo_config`` builds it for training) and reads only the module's weights,
+``.../default_policy/module_state.pkl``, with a reader that knows nothing but plain numeric
+numpy arrays in a dict (``read_module_state``: no class or function named by the file is
+imported or called). Every file read is first checked: a regular file (not a link, a device
+or a pipe) below ``MAX_FILE_BYTES``, whose SHA-256 is the one ``meta.json`` records
+(``RECORD_KEY``: every file of the checkpoint, written by each save). ``resume`` (RLlib's
+``Algorithm.from_checkpoint``, which unpickles the whole tree) runs only in a folder that a
+run marked as an RLlib training (``solvers.io.read_run_marker``) and whose checkpoint is, file
+for file, the recorded one (``verify_checkpoint``); that check reads JSON and hashes bytes,
+nothing else. The record guards against a damaged, truncated or swapped checkpoint, not
+against a forger: who can write the folder can write its meta.json too, which is why
+evaluating a folder never unpickles.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
+import pickle
+import stat
 import time
 
 import numpy as np
 
 from solvers.io import (
+    RUN_MARKER,
     complete_dir,
-    read_json,
+    exclusive_folder,
+    read_run_marker,
     replace_dir_atomic,
     run_folder,
     write_atomic,
@@ -30,9 +54,11 @@ from solvers.io import (
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 
 __all__ = ["ADDRESS_TIMEOUT_SECONDS", "BACKENDS", "CHECKPOINT", "DEFAULT_RUNNERS",
-           "LOCAL_ADDRESSES", "MANIFEST", "MODULE_PATH", "PROGRESS", "TENSORBOARD", "check_address",
-           "evaluate_rllib", "is_rllib_folder", "latest_checkpoint", "load_policy", "make_env",
-           "ppo_config", "read_meta", "register", "resume_rllib", "train_rllib"]
+           "LOCAL_ADDRESSES", "MANIFEST", "MAX_FILE_BYTES", "MAX_META_BYTES", "MODULE_PATH",
+           "MODULE_STATE", "PENDING_KEY", "PROGRESS", "RECORD_KEY", "TENSORBOARD",
+           "check_address", "checkpoint_files", "evaluate_rllib", "is_rllib_folder",
+           "latest_checkpoint", "load_policy", "make_env", "ppo_config", "read_meta",
+           "read_module_state", "register", "resume_rllib", "train_rllib", "verify_checkpoint"]
 
 BACKENDS = ("sb3", "rllib")
 DEFAULT_RUNNERS = 0  # env runners besides the driver's own (0: sample in the driver process)
@@ -42,6 +68,17 @@ PROGRESS = "progress.jsonl"
 TENSORBOARD = "tb"  # TensorBoard logs of the training (rollout/ep_rew_mean, over_baseline)
 MANIFEST = ("meta.json", PROGRESS, CHECKPOINT + "/", CHECKPOINT + ".old/", TENSORBOARD + "/")
 MODULE_PATH = ("learner_group", "learner", "rl_module", "default_policy")
+MODULE_STATE = "module_state.pkl"  # the module's weights in MODULE_PATH (a pickle of arrays)
+# meta.json's record of the checkpoint: {path in checkpoint/ ("/"-separated): SHA-256} of
+# every file of the latest save; PENDING_KEY the same of a save being put in place (written
+# before the swap, so that a stop between the swap and the next meta.json leaves a record
+# of whichever checkpoint is there)
+RECORD_KEY = "checkpoint_files"
+PENDING_KEY = "checkpoint_files_next"
+# a checkpoint file above this is refused unread: the 64x64 policies' module state is 31 kB,
+# the learner's state with Adam's moments 64 kB; a net of 2048x2048 stays below 100 MB
+MAX_FILE_BYTES = 256 * 2**20
+MAX_META_BYTES = 16 * 2**20  # meta.json (a few kB: options, progress, the record)
 ADDRESS_TIMEOUT_SECONDS = 5.0  # how long a cluster address may take to accept a connection
 LOCAL_ADDRESSES = (None, "", "local")  # a new local Ray instance
 
@@ -186,11 +223,19 @@ def _init_ray(address: str | None, temp_dir: str | None = None) -> None:
                              "instance") from None
 
 
-def _save(algo, out: str) -> None:
+def _save(algo, out: str, meta: dict) -> None:
     """Replace ``out/checkpoint`` by a new save (``solvers.io.replace_dir_atomic``: a stop at
-    any moment leaves a complete checkpoint, ``checkpoint`` or ``checkpoint.old``)."""
-    replace_dir_atomic(os.path.join(out, CHECKPOINT),
-                       lambda tmp: algo.save_to_path(os.path.abspath(tmp)))
+    any moment leaves a complete checkpoint, ``checkpoint`` or ``checkpoint.old``) and keep
+    its record in ``meta`` (``RECORD_KEY``; the caller writes meta.json next). The new save's
+    record is written into meta.json as ``PENDING_KEY`` before the swap: whichever checkpoint
+    a stop leaves in place, meta.json records it."""
+    def write(tmp: str) -> None:
+        algo.save_to_path(os.path.abspath(tmp))
+        meta[PENDING_KEY] = checkpoint_files(tmp)
+        write_json_atomic(os.path.join(out, "meta.json"), meta)
+
+    replace_dir_atomic(os.path.join(out, CHECKPOINT), write)
+    meta[RECORD_KEY] = meta.pop(PENDING_KEY)
 
 
 def latest_checkpoint(out: str) -> str | None:
@@ -231,15 +276,20 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
 def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
                  progress: bool = True, temp_dir: str | None = None) -> dict:
     """Continue an RLlib training from its checkpoint (model, optimizer, env-runner
-    connector states and the step counter)."""
-    from solvers.io import exclusive_folder
-
+    connector states and the step counter). RLlib unpickles the checkpoint: only in a folder
+    marked as an RLlib training (``RUN_MARKER`` of kind rllib) whose checkpoint is the one its
+    meta.json records (``verify_checkpoint``), decided before anything is unpickled."""
     check_address(address)  # before the folder is locked (the recorded one: in _init_ray)
     with exclusive_folder(out):
+        mark = read_run_marker(out)
+        if mark is None or mark["kind"] != "rllib":
+            raise ValueError(f"resume={out}: not the run folder of an RLlib training (it has "
+                             + ("no " + RUN_MARKER if mark is None else
+                                f"the {RUN_MARKER} of a {mark['kind']} run")
+                             + "); a checkpoint is unpickled only in a folder its training "
+                               "marked")
         meta = read_meta(out)
-        ck = latest_checkpoint(out)
-        if ck is None:
-            raise ValueError(f"resume={out}: no RLlib checkpoint to continue from")
+        ck = verify_checkpoint(out, meta)
         if steps is not None:
             from .rl import check_steps
 
@@ -253,11 +303,247 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
 
 
 def read_meta(out: str) -> dict:
+    """The meta.json of an RLlib folder (a regular file below ``MAX_META_BYTES``, a JSON
+    object with backend rllib); ValueError otherwise."""
     path = os.path.join(out, "meta.json")
-    meta = read_json(path)
+    try:
+        meta = json.loads(_read_regular(path, out, MAX_META_BYTES))
+    except ValueError as exc:
+        raise ValueError(f"{path!r}: unreadable ({exc})") from None
     if not isinstance(meta, dict) or meta.get("backend") != "rllib":
         raise ValueError(f"{path!r}: not an RLlib training of `micropump train`")
     return meta
+
+
+# -- checked files ----------------------------------------------------------------------------
+def _read_regular(path: str, root: str, limit: int) -> bytes:
+    """The bytes of ``path``, a regular file below ``limit`` bytes reached from the folder
+    ``root`` without a symbolic link; ValueError naming the file otherwise. Opened without
+    following a link and without blocking (a pipe or device swapped in after the check is
+    seen by ``fstat``), and read only up to the limit: an endless or huge file costs
+    nothing."""
+    rel = os.path.relpath(os.path.abspath(path), os.path.abspath(root))
+    if rel.startswith(os.pardir):
+        raise ValueError(f"{path!r}: outside the folder {root!r}")
+    here = os.path.abspath(root)
+    for part in rel.split(os.sep):
+        here = os.path.join(here, part)
+        try:
+            st = os.lstat(here)
+        except OSError as exc:
+            raise ValueError(f"{path!r}: {exc.strerror or exc}") from None
+        if stat.S_ISLNK(st.st_mode):
+            raise ValueError(f"{path!r}: {here!r} is a symbolic link (refused: a run folder's "
+                             "files are its own)")
+    if not stat.S_ISREG(st.st_mode):
+        raise ValueError(f"{path!r}: not a regular file")
+    if st.st_size > limit:
+        raise ValueError(f"{path!r}: {st.st_size} bytes, more than the {limit} a file of "
+                         "an RLlib folder may have")
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    except OSError as exc:
+        raise ValueError(f"{path!r}: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ValueError(f"{path!r}: not a regular file")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise ValueError(f"{path!r}: more than the {limit} bytes a file of an RLlib folder "
+                         "may have")
+    return data
+
+
+def checkpoint_files(ck: str) -> dict:
+    """{path below ``ck`` ("/"-separated): SHA-256} of every file of the checkpoint folder
+    ``ck``: what meta.json records (``RECORD_KEY``). ValueError for a link, a special file or
+    a file above ``MAX_FILE_BYTES`` in it."""
+    files = {}
+    for d, dirs, names in os.walk(ck):  # os.walk does not enter linked folders: refused below
+        for name in sorted(dirs + names):
+            p = os.path.join(d, name)
+            if os.path.islink(p):
+                raise ValueError(f"{p!r}: a symbolic link in an RLlib checkpoint (refused)")
+        for name in names:
+            p = os.path.join(d, name)
+            rel = os.path.relpath(p, ck).replace(os.sep, "/")
+            files[rel] = hashlib.sha256(_read_regular(p, ck, MAX_FILE_BYTES)).hexdigest()
+    return dict(sorted(files.items()))
+
+
+def _records(meta: dict) -> list[dict]:
+    """The checkpoint records meta.json holds (``RECORD_KEY``, ``PENDING_KEY``): each a
+    {path: SHA-256 hex}; ValueError for a malformed one."""
+    out = []
+    for key in (RECORD_KEY, PENDING_KEY):
+        rec = meta.get(key)
+        if rec is None:
+            continue
+        if not (isinstance(rec, dict) and rec and all(
+                isinstance(k, str) and isinstance(v, str) and len(v) == 64
+                and all(c in "0123456789abcdef" for c in v) for k, v in rec.items())):
+            raise ValueError(f"meta.json: {key} is not a record of a checkpoint's files "
+                             "({path: SHA-256})")
+        out.append(rec)
+    return out
+
+
+def _no_record(out: str) -> ValueError:
+    return ValueError(f"{os.path.join(out, 'meta.json')!r}: no record of its checkpoint's "
+                      f"files ({RECORD_KEY}: their SHA-256); a training of this version writes "
+                      "it with every save (results/record_rllib_weights.py adds it to a folder "
+                      "of an earlier version that you trust)")
+
+
+def verify_checkpoint(out: str, meta: dict) -> str:
+    """The latest checkpoint of the RLlib folder ``out`` (``latest_checkpoint``) after a
+    check that it is, file for file, one that ``meta`` (its meta.json) records: the same
+    names, every one a regular file of the recorded SHA-256, no link. Reads JSON and hashes
+    bytes only: what decides whether ``Algorithm.from_checkpoint`` may unpickle it. A
+    checkpoint that matched the pending record (a stop right after its swap) becomes the
+    record in ``meta``. ValueError naming the first difference."""
+    ck = latest_checkpoint(out)
+    if ck is None:
+        raise ValueError(f"resume={out}: no RLlib checkpoint to continue from")
+    records = _records(meta)
+    if not records:
+        raise _no_record(out)
+    if os.path.islink(ck):
+        raise ValueError(f"{ck!r}: a symbolic link (refused: a run folder's files are its own)")
+    files = checkpoint_files(ck)
+    for rec in records:
+        if files == rec:
+            if rec is meta.get(PENDING_KEY):
+                meta[RECORD_KEY] = meta.pop(PENDING_KEY)
+            return ck
+    rec = records[0]
+    diff = sorted(set(files) ^ set(rec)) or sorted(k for k in files if files[k] != rec[k])
+    raise ValueError(f"{ck!r}: not the checkpoint meta.json records ({diff[0]}"
+                     + (f" and {len(diff) - 1} more" if len(diff) > 1 else "")
+                     + ": missing, added or of another SHA-256); refused before anything in "
+                       "it is read")
+
+
+# -- the module's weights without unpickling code ----------------------------------------------
+# numpy's own type codes of plain numbers (no object, string, void or structured dtype)
+_NUMERIC_CODES = frozenset(f"{k}{n}" for k, sizes in
+                           (("f", (2, 4, 8)), ("i", (1, 2, 4, 8)), ("u", (1, 2, 4, 8)),
+                            ("b", (1,))) for n in sizes)
+
+
+class _Dtype:
+    """What the state's pickle builds for ``numpy.dtype``: a plain numeric type code and the
+    byte order its state sets (numpy's dtype state of such a type is ``(3, order, None,
+    None, None, -1, -1, 0)``; anything else is refused)."""
+
+    __slots__ = ("code", "order")
+
+    def __init__(self, code, align=False, copy=False) -> None:
+        if not isinstance(code, str) or code not in _NUMERIC_CODES:
+            raise pickle.UnpicklingError(f"dtype {code!r}: not a plain numeric type")
+        self.code, self.order = code, "="
+
+    def __setstate__(self, state) -> None:
+        if not (isinstance(state, tuple) and len(state) == 8 and state[0] == 3
+                and state[1] in ("<", ">", "|", "=") and state[2:] == (None, None, None,
+                                                                        -1, -1, 0)):
+            raise pickle.UnpicklingError(f"dtype state {state!r}: not a plain numeric type")
+        self.order = state[1]
+
+    def numpy(self) -> np.dtype:
+        dt = np.dtype(self.code)
+        return dt if self.order in ("|", "=") else dt.newbyteorder(self.order)
+
+
+class _NdarrayName:
+    """What the state's pickle gets for ``numpy.ndarray`` (an argument of ``_reconstruct``)."""
+
+
+class _ArrayHolder:
+    """An array the pickle rebuilds, built by the reader from checked bytes (``value``)."""
+
+    __slots__ = ("value", "reader")
+
+    def __init__(self, reader, value=None) -> None:
+        self.reader, self.value = reader, value
+
+    def __setstate__(self, state) -> None:
+        # numpy's protocol-2-4 array state: (1, shape, dtype, is_fortran, raw bytes)
+        if self.value is not None or not (isinstance(state, tuple) and len(state) == 5
+                                          and state[0] == 1 and isinstance(state[3], bool)):
+            raise pickle.UnpicklingError("an array state that is not numpy's of plain numbers")
+        self.value = self.reader.array(state[4], state[2], state[1], "F" if state[3] else "C")
+
+
+class _StateReader(pickle.Unpickler):
+    """A pickle reader for a dict of plain numeric numpy arrays, which is what RLlib writes as
+    an RL module's state. Safe because a pickle can only run code by calling a callable it
+    names, and it can name a callable only through ``find_class``, which here hands out
+    nothing of Python's or numpy's: for the five names numpy's and collections' pickles of
+    such a dict use, it returns this module's own reconstructors (``dict``; ``_Dtype``,
+    which takes a numeric type code only; ``array``, which copies raw bytes of a checked
+    length into a new array), and refuses every other name. Building objects otherwise
+    (``BUILD``) reaches only ``_Dtype``'s and ``_ArrayHolder``'s ``__setstate__``, which
+    check what they get; the rest of the pickle language makes plain data (numbers,
+    strings, bytes, tuples, lists, dicts). The arrays built may total at most ``limit`` bytes
+    (a pickle can name one buffer many times)."""
+
+    def __init__(self, data: bytes, limit: int) -> None:
+        import io
+
+        super().__init__(io.BytesIO(data))
+        self.left = int(limit)
+
+    def find_class(self, module: str, name: str):
+        allowed = {("collections", "OrderedDict"): dict, ("builtins", "dict"): dict,
+                   ("numpy", "dtype"): _Dtype, ("numpy", "ndarray"): _NdarrayName}
+        for core in ("numpy._core", "numpy.core"):  # numpy 2's module names, and numpy 1's
+            allowed[(f"{core}.numeric", "_frombuffer")] = self.frombuffer
+            allowed[(f"{core}.multiarray", "_reconstruct")] = self.reconstruct
+        if (module, name) not in allowed:
+            raise pickle.UnpicklingError(f"{module}.{name}: not a name of a state of plain "
+                                         "arrays (refused, nothing of it imported)")
+        return allowed[(module, name)]
+
+    def array(self, buf, dtype, shape, order) -> np.ndarray:
+        if not isinstance(buf, (bytes, bytearray)) or not isinstance(dtype, _Dtype) or \
+                not (isinstance(shape, tuple) and all(type(n) is int and n >= 0
+                                                      for n in shape)) or order not in "CF":
+            raise pickle.UnpicklingError("an array that is not raw bytes of a numeric type")
+        dt = dtype.numpy()
+        if math.prod(shape) * dt.itemsize != len(buf):
+            raise pickle.UnpicklingError(f"an array of shape {shape} ({dt}) and {len(buf)} "
+                                         "bytes")
+        self.left -= len(buf)
+        if self.left < 0:
+            raise pickle.UnpicklingError("arrays larger in all than the file's limit")
+        a = np.frombuffer(bytes(buf), dtype=dt).reshape(shape, order=order)
+        return a.astype(dt.newbyteorder("="), copy=True)  # native order, writable, own memory
+
+    def frombuffer(self, buf, dtype, shape, order) -> _ArrayHolder:  # protocol 5
+        return _ArrayHolder(self, self.array(buf, dtype, shape, order))
+
+    def reconstruct(self, cls, shape, typecode) -> _ArrayHolder:  # protocols 2-4
+        if cls is not _NdarrayName:
+            raise pickle.UnpicklingError("_reconstruct of something other than an array")
+        return _ArrayHolder(self)
+
+
+def read_module_state(data: bytes, name: str = "module state") -> dict:
+    """The weights in the bytes of an RLlib ``module_state.pkl``: {parameter name: numpy
+    array}, read by a reader that builds plain numeric arrays and dicts only (``_StateReader``:
+    no class or function the file names is imported or called). ValueError naming ``name``
+    for anything else (a payload, another kind of object, a damaged file)."""
+    try:
+        state = _StateReader(data, max(len(data), 1) * 2).load()
+    except Exception as exc:
+        raise ValueError(f"{name}: not a module state of plain numeric arrays "
+                         f"({type(exc).__name__}: {exc})") from None
+    if not (type(state) is dict and state and all(
+            isinstance(k, str) and type(v) is _ArrayHolder and v.value is not None
+            for k, v in dict.items(state))):
+        raise ValueError(f"{name}: not a module state (a dict of named arrays)")
+    return {k: v.value for k, v in dict.items(state)}
 
 
 def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
@@ -307,7 +593,7 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
                                 over_baseline=f"{line['over_baseline']:.2f}", refresh=False)
             writer.add_scalar("time/wall_s", line["wall_s"], done)
             writer.flush()
-            _save(algo, out)
+            _save(algo, out, meta)
             progress_log = os.path.join(out, PROGRESS)  # rewritten whole: never half a line
             old = open(progress_log).read() if os.path.isfile(progress_log) else ""
             write_atomic(progress_log, old + json.dumps(line) + "\n")
@@ -321,17 +607,79 @@ def _run(meta: dict, out: str, checkpoint: str | None, hyperparams: dict | None,
     return meta
 
 
-def load_policy(out: str):
+def _module_spaces(meta: dict):
+    """The observation and action spaces of one env of the training (``meta``'s env id and
+    arguments), which RLlib's module was built for."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401  (registers the environments)
+
+    env_id = meta.get("env_id")
+    check_env_id(env_id)
+    kw = check_env_kwargs(env_id, meta.get("env_kwargs") or {}, "meta.json env_kwargs")
+    env = gym.make(env_id, **kw)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def _build_module(meta: dict, state: dict, name: str):
+    """RLlib's PPO module as ``ppo_config`` has training build it (the network of meta.json's
+    ``net_arch``, the spaces of its env), with the weights ``state``; ValueError when they do
+    not fit it."""
+    import torch
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    hp = meta.get("hyperparams") or {}
+    hidden = (hp.get("policy_kwargs") or {}).get("net_arch", [64, 64])
+    if not (isinstance(hidden, list) and all(type(h) is int and h > 0 for h in hidden)):
+        raise ValueError(f"meta.json net_arch={hidden!r}: not a list of layer sizes")
+    obs_space, act_space = _module_spaces(meta)
+    # the weights bound the network: one of meta.json's sizes is never allocated unless the
+    # file holds as many numbers (a planted net_arch of 10**6 x 10**6 is refused here)
+    widths = [int(np.prod(obs_space.shape)), *hidden]
+    need = sum(a * b + b for a, b in zip(widths[:-1], widths[1:]))
+    have = sum(int(v.size) for v in state.values())
+    if need > have:
+        raise ValueError(f"meta.json net_arch={hidden}: {need} parameters, {name} holds "
+                         f"{have} numbers")
+    config = ppo_config(meta["env_id"], {}, 1, 0, 0, {"policy_kwargs": {"net_arch": hidden}})
+    spec = config.get_rl_module_spec(spaces={DEFAULT_MODULE_ID: (obs_space, act_space)},
+                                     inference_only=False)
+    module = spec.build()
+    try:
+        module.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()},
+                               strict=True)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"{name}: not the weights of the module meta.json describes "
+                         f"({str(exc).splitlines()[0]})") from None
+    return module.eval()
+
+
+def load_policy(out: str, meta: dict | None = None):
     """The trained policy of an RLlib folder: a callable obs (n,) -> deterministic action (the
-    mean of the Gaussian, clipped to [-1, 1]) with ``reset()``."""
+    mean of the Gaussian, clipped to [-1, 1]) with ``reset()``. Nothing of the folder is
+    unpickled (module docstring): the module is rebuilt from meta.json (``meta``: that
+    record, default the folder's) and only its weights are read, from a checked file of the
+    recorded SHA-256 by ``read_module_state``."""
     import torch
     from ray.rllib.core.columns import Columns
-    from ray.rllib.core.rl_module.rl_module import RLModule
 
+    meta = read_meta(out) if meta is None else meta
     ck = latest_checkpoint(out)
     if ck is None:
         raise ValueError(f"{out!r}: no RLlib checkpoint")
-    module = RLModule.from_checkpoint(os.path.join(os.path.abspath(ck), *MODULE_PATH))
+    records = _records(meta)
+    if not records:
+        raise _no_record(out)
+    rel = "/".join((*MODULE_PATH, MODULE_STATE))
+    path = os.path.join(ck, *MODULE_PATH, MODULE_STATE)
+    data = _read_regular(path, out, MAX_FILE_BYTES)
+    if not any(rec.get(rel) == hashlib.sha256(data).hexdigest() for rec in records):
+        raise ValueError(f"{path!r}: not the module state meta.json records (its SHA-256 "
+                         "differs: damaged, or another run's); refused before it is read")
+    module = _build_module(meta, read_module_state(data, repr(path)), repr(path))
 
     class Policy:
         def reset(self) -> None:  # stateless (agents.baselines.rollout calls it)
@@ -367,9 +715,9 @@ def evaluate_rllib(out: str, episodes: int = 1, seed: int = 123,
 
 
 def is_rllib_folder(path: str) -> bool:
-    """Whether ``path`` is a training folder of the RLlib backend."""
+    """Whether ``path`` is a training folder of the RLlib backend (its meta.json, a regular
+    file of plausible size, says so)."""
     try:
-        with open(os.path.join(path, "meta.json")) as f:
-            return json.load(f).get("backend") == "rllib"
-    except (OSError, ValueError, AttributeError):
+        return read_meta(path) is not None
+    except ValueError:
         return False

@@ -1,4 +1,4 @@
-"""Load the policy of an RLlib training (`micropump train ppo --backend rllib`) with plain
+"""Load the policy of an RLlib training (`micropump train ppo --library rllib`) with plain
 RLlib (`RLModule.from_checkpoint`) and play one deterministic episode beside the paper's drive.
 
     python examples/load_rllib_checkpoint.py results/rl/RUN_FOLDER [--seed 123]

@@ -118,6 +118,21 @@ class PumpControl:
     def after_warm_start(self, idx: np.ndarray) -> None:
         """What the control needs back after a settled state is restored."""
 
+    # -- what a snapshot carries beyond the pump's state -------------------------------------
+    def control_state(self, i: int) -> dict:
+        """What environment ``i``'s episode holds outside the pump (the conditions its reset
+        drew that act through the control, e.g. a drawn force bound), as plain values: an env
+        snapshot carries it, so that it continues identically in another env. None by
+        default."""
+        return {}
+
+    def check_control_state(self, state) -> None:
+        """ValueError unless ``state`` is a ``control_state`` of a control of this kind."""
+        check_keys(state, tuple(self.control_state(0)), "PumpControl")
+
+    def set_control_state(self, i: int, state: dict) -> None:
+        """Environment ``i`` continues from ``state`` (a ``control_state``, checked)."""
+
     # -- the loop ---------------------------------------------------------------------------
     def observe(self) -> np.ndarray:
         """The observation of every environment (B, 6 Np + 3), float32 on the host."""
@@ -303,7 +318,10 @@ class PumpEnv(gym.Env):
         return self._obs(), float(out["reward"][0]), terminated, False, info
 
     # -- snapshots --------------------------------------------------------------------------
-    STATE_KEYS = ("config", "pump", "last_Q", "clipped", "np_random")
+    # "control": the episode's conditions held by the control (a drawn force bound, what the
+    # reset drew): without them a snapshot of a randomized episode would continue under the
+    # conditions of the env it is restored into
+    STATE_KEYS = ("config", "pump", "control", "last_Q", "clipped", "np_random")
 
     def config_record(self) -> dict:
         """What a snapshot must match to be restored in this env: the pump's configuration
@@ -314,9 +332,12 @@ class PumpEnv(gym.Env):
 
     def get_state(self) -> dict:
         """A snapshot from which ``set_state`` continues identically (the pump's fluid,
-        particles and drive, and the random generator), with the configuration it belongs
-        to."""
+        particles and drive, the conditions the episode drew (``control``: with
+        ``randomize``, the force bound and the record of the draws; the drawn trap stiffness
+        and positions are in the pump's state) and the random generator), with the
+        configuration it belongs to."""
         return copy.deepcopy({"config": self.config_record(), "pump": self.pump.get_state(),
+                              "control": self.control.control_state(0),
                               "last_Q": float(self.control.last_Q[0]),
                               "clipped": self.clipped_actions,
                               "np_random": self.np_random.bit_generator.state})
@@ -331,6 +352,7 @@ class PumpEnv(gym.Env):
         if diff is not None:
             raise foreign_snapshot(diff, "env")
         self.pump.check_state(state["pump"])
+        self.control.check_control_state(state["control"])
         s = copy.deepcopy(state)
         probe = copy.deepcopy(self.np_random.bit_generator)
         try:
@@ -344,6 +366,7 @@ class PumpEnv(gym.Env):
             raise ValueError(f"snapshot: last_Q={s['last_Q']!r} and clipped={s['clipped']!r} "
                              "must be a number and an integer") from None
         self.pump.set_state(s["pump"])
+        self.control.set_control_state(0, s["control"])
         self.control.last_Q[0], self.clipped_actions = last_Q, clipped
         self.np_random.bit_generator.state = s["np_random"]
 

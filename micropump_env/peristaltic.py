@@ -8,7 +8,7 @@ import numpy as np
 
 from .env import START_JITTER, PumpControl, PumpEnv
 from .pumps import BatchPeristalticPump, PeristalticConfig, PeristalticPump
-from .randomize import OPERATOR_KEYS, check_randomize, draw
+from .randomize import KEYS, OPERATOR_KEYS, check_randomize, draw
 
 
 class PeristalticControl(PumpControl):
@@ -58,6 +58,37 @@ class PeristalticControl(PumpControl):
         """What environment ``i``'s episode drew: factors, and x2 offsets (Np,)."""
         return {k: (v[i].copy() if v.ndim > 1 else float(v[i]))
                 for k, v in self.randomized.items()}
+
+    def control_state(self, i: int) -> dict:
+        """Environment ``i``'s force bound (um^4/s^2: drawn with ``randomize``) and the record
+        of what its episode drew (``drawn``); the drawn trap stiffness and start positions act
+        through the pump's state, which the snapshot holds already."""
+        return {"force_bound": float(self.force_bound[i]),
+                "randomized": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                               for k, v in self.drawn(i).items()}}
+
+    def check_control_state(self, state) -> None:
+        super().check_control_state(state)
+        fb = state["force_bound"]
+        if isinstance(fb, bool) or not isinstance(fb, int | float) or not (
+                np.isfinite(fb) and fb > 0):
+            raise ValueError(f"snapshot: control.force_bound={fb!r} must be a number > 0 "
+                             "(um^4/s^2)")
+        drawn = state["randomized"]
+        if not isinstance(drawn, dict) or not set(drawn) <= set(KEYS):
+            raise ValueError(f"snapshot: control.randomized={drawn!r} must be a dict of the "
+                             f"keys {', '.join(KEYS)}")
+
+    def set_control_state(self, i: int, state: dict) -> None:
+        """Environment ``i`` continues with the snapshot's force bound; its record of the draws
+        (``drawn``) becomes the snapshot's for the keys this control randomizes (NaN where the
+        snapshot's env did not draw one)."""
+        self.force_bound[i] = float(state["force_bound"])
+        n = self.pump.cfg.n_particles
+        for key in self.randomize:
+            shape = (self.B, n) if key == "positions" else (self.B,)
+            vals = self.randomized.setdefault(key, np.full(shape, np.nan))
+            vals[i] = state["randomized"].get(key, np.nan)
 
     def draw_conditions(self, idx: np.ndarray) -> dict:
         if not self.randomize:

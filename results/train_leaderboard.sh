@@ -11,7 +11,13 @@
 #
 # The 98k runs (lb98k_*) continue the finished 32k runs of the same recipe, task and seed (a
 # copy of the folder resumed with --steps 98304: the protocol's `--resume --steps`); a 32k run
-# not finished yet is skipped.
+# not finished yet is skipped. A continuation is never started again from step 0: one that
+# cannot resume (no intact checkpoint) stops the script with the reason, its folder and its
+# log kept (that would be 98,304 steps from scratch under the continuation's name). A 32k run
+# cut before its first checkpoint has nothing to continue from and is started again.
+#
+# Each run's log (results/runs/NAME.log) is appended to, never truncated: it keeps why an
+# earlier attempt ended.
 #
 # MICROPUMP_TREE=DIR runs the trainings with the package in DIR (a git worktree of a fixed
 # commit), so that editing the checkout does not change a training under way.
@@ -33,6 +39,10 @@ esac
 RANDOMIZE='{"positions": 0.5, "trap_k": [0.5, 2.0], "force_bound": [0.7, 1.3]}'
 mkdir -p "$RUNS/.locks"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
+stop() {  # a run the script must not touch on its own: say why, keep its folder and log
+  echo "$(date -u +%FT%TZ) stop: $1" | tee -a "$2" >&2
+  exit 2
+}
 finished() {  # meta.json says the run reached its steps
   python - "$1" <<'PY'
 import json, sys
@@ -60,8 +70,8 @@ for seed in "${@:-0 1 2 3 4}"; do
         exec {lock}>"$RUNS/.locks/$name"
         if ! flock -n "$lock"; then exec {lock}>&-; continue; fi  # another copy trains it
         if finished "$dir"; then exec {lock}>&-; continue; fi  # it finished meanwhile
+        src="$RUNS/lb32k_case${case}_${recipe}_s${seed1}"  # what a continuation continues
         if [ "$TAG" != lb32k ] && [ ! -e "$dir" ]; then
-          src="$RUNS/lb32k_case${case}_${recipe}_s${seed1}"
           if ! finished "$src"; then exec {lock}>&-; continue; fi  # its 32k run comes first
           # the copy says its target before it is visible: never a finished 32k run twice
           rm -rf "$dir.copy" && cp -a "$src" "$dir.copy" &&
@@ -75,20 +85,32 @@ PY
         case $recipe in
           ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;
           sac) args=(sac --hyperparams default) ;;
-          rllib_ppo) args=(ppo --backend rllib --hyperparams default) ;;
+          rllib_ppo) args=(ppo --library rllib --hyperparams default) ;;
         esac
-        echo "$(date -u +%FT%TZ) start $name"
+        log="$dir.log"
+        echo "$(date -u +%FT%TZ) start $name" | tee -a "$log"
         if [ -f "$dir/meta.json" ]; then
-          micropump train "${args[0]}" --resume "$dir" --steps "$BUDGET" --json >> "$dir.log" 2>&1
+          start=$(stat -c %s "$log")  # what this attempt writes: the log past this size
+          micropump train "${args[0]}" --resume "$dir" --steps "$BUDGET" --json >> "$log" 2>&1
           rc=$?
-          # cut before its first checkpoint: nothing to continue from, so start it again
-          if [ $rc -ne 0 ] && grep -q "no intact checkpoint" "$dir.log"; then
+          if [ $rc -ne 0 ] && tail -c +$((start + 1)) "$log" | grep -q "no intact checkpoint"; then
+            if [ "$TAG" != lb32k ]; then
+              stop "$name cannot resume (no intact checkpoint: see $log); a continuation of \
+its 32k run is not started again from step 0. Look at $dir; to continue the 32k run afresh, \
+remove the copy (rm -rf $dir) and run the script again" "$log"
+            fi
+            # a 32k run cut before its first checkpoint: nothing to continue, start it again
+            echo "$(date -u +%FT%TZ) $name: no checkpoint to continue from; started again" \
+              >> "$log"
             rm -rf "$dir"
           fi
+        elif [ "$TAG" != lb32k ]; then  # the copy of its 32k run failed: never from scratch
+          stop "$name: no meta.json in $dir after the copy of its 32k run $src; a \
+continuation is not trained from step 0" "$log"
         fi
-        if [ ! -f "$dir/meta.json" ]; then
+        if [ "$TAG" = lb32k ] && [ ! -f "$dir/meta.json" ]; then
           micropump train "${args[@]}" --case "$case" --env-kwargs "{\"randomize\": $RANDOMIZE}" \
-            --seed "$seed1" --steps "$BUDGET" --out "$dir" --json > "$dir.log" 2>&1
+            --seed "$seed1" --steps "$BUDGET" --out "$dir" --json >> "$log" 2>&1
           rc=$?
         fi
         echo "$(date -u +%FT%TZ) end $name rc=$rc"

@@ -141,7 +141,12 @@ def test_training_writes_a_run_whose_policy_loads(tiny_run):
     meta = json.loads((out / "meta.json").read_text())
     assert meta["algo"] == "apg" and meta["final_eval"]["env"] == "numpy"
     fe = meta["final_eval"]
-    assert np.isclose(fe["over_baseline"], fe["mean_return"] / fe["baseline_return"])
+    R, base = fe["mean_return"], fe["baseline_return"]
+    if base > 0:
+        assert np.isclose(fe["over_baseline"], R / base)
+    else:  # a ratio to a baseline that pumps backwards means nothing (agents.ratios)
+        assert fe["over_baseline"] is None
+        assert np.isclose(fe["improvement_over_abs_baseline"], (R - base) / abs(base))
     # the numpy env's evaluation of the saved policy is the torch evaluation's (float32 obs)
     assert np.isclose(fe["mean_return"], meta["last_eval"]["mean_return"], rtol=1e-4)
     rows = [json.loads(r) for r in (out / "progress.jsonl").read_text().splitlines()]

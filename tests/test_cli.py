@@ -31,18 +31,18 @@ def test_bad_cavity_is_a_clear_error(capsys):
     assert "does not cross" in capsys.readouterr().err
 
 
-def test_parser_choices_match_the_agents():
-    """The console script names the agents' choices without importing them; they agree."""
+def test_parser_choices_are_the_agents():
+    """The console script reads the agents' choices from them, only when a value is checked
+    (building the parser imports no agent: below)."""
     from agents.cmaes import RESTART_MODES
     from agents.evaluators import EVALUATORS
-    from agents.waveforms import SPACES
-    from micropump_env import cli
-
-    assert cli.RESTART_MODES == RESTART_MODES and cli.SPACES == SPACES
-    assert cli.EVALUATORS == EVALUATORS
     from agents.rl import VEC_ENVS
+    from agents.waveforms import SPACES
+    from micropump_env.cli import options
 
-    assert cli.VEC_ENVS == VEC_ENVS
+    assert tuple(options.RESTART_MODES) == RESTART_MODES and tuple(options.SPACES) == SPACES
+    assert tuple(options.EVALUATORS) == EVALUATORS and tuple(options.VEC_ENVS) == VEC_ENVS
+    assert tuple(options.AUTO_SPACES) == ("auto", *SPACES)
 
 
 def test_help_imports_no_agent():

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from micropump_env import cli
-from micropump_env.cli import main
+from micropump_env.cli import build_parser, commands, learn, main, options
+from micropump_env.cli.contract import parameter_flags
 
 # case V on a coarse mesh with few fluid steps per control interval: an episode of 2 periods
 # takes seconds on torch (16 steps a period are unstable)
@@ -26,41 +26,36 @@ def one_line_err(capsys) -> str:
 
 
 def subparser(path: list[str]):
-    """The parser of ``micropump PATH...``."""
-    import argparse
-
-    p = cli.build_parser()
-    for name in path:
-        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-        p = sub.choices[name]
-    return p
+    """The options of ``micropump PATH...``, from the command table."""
+    return commands()[tuple(path)]
 
 
 def test_choices_match_the_backends():
     from solvers.backend import BACKENDS, DTYPES
 
-    assert cli.ARRAY_BACKENDS == BACKENDS and cli.DTYPES == DTYPES
+    assert tuple(options.ARRAY_BACKENDS) == BACKENDS and tuple(options.DTYPES) == DTYPES
+    flags = parameter_flags(build_parser())
     for name in ("backend", "device", "dtype"):
-        assert cli.PARAMETER_FLAGS[name] == f"--{name}"
+        assert flags[name] == f"--{name}"
 
 
 @pytest.mark.parametrize("path", [["pump", "peristaltic"], ["pump", "gear"],
                                   ["optimize", "cmaes"], ["optimize", "gradient"],
                                   ["optimize", "open-loop"], ["sweep"], ["thermal", "flux"],
-                                  ["train"], ["evaluate"]])
+                                  ["train", "ppo"], ["evaluate"]])
 def test_every_env_command_takes_backend_device_and_dtype_with_help(path):
-    opts = {o: a for a in subparser(path)._actions for o in a.option_strings}
+    opts = {o: a for a in subparser(path).options for o in a.option_strings}
     for flag in ("--backend", "--device", "--dtype"):
         assert flag in opts and len(opts[flag].help) > 20, (path, flag)
         assert opts[flag].default is None  # not given: nothing passed (numpy as before)
-    assert set(cli.ARRAY_BACKENDS) <= set(opts["--backend"].choices)
-    assert tuple(opts["--dtype"].choices) == cli.DTYPES
+    assert set(options.ARRAY_BACKENDS) <= set(opts["--backend"].choices)
+    assert tuple(opts["--dtype"].choices) == tuple(options.DTYPES)
 
 
 def test_numpy_defaults_add_nothing():
     base = dict(QUICK_V)
     for flags in ((None, None, None), ("numpy", None, None), ("numpy", "cpu", "float64")):
-        assert cli._backend_env_kwargs("PeristalticPump-v0", base, *flags) == QUICK_V
+        assert options.backend_env_kwargs("PeristalticPump-v0", base, *flags) == QUICK_V
     assert base == QUICK_V  # a copy
 
 
@@ -94,12 +89,19 @@ def test_missing_torch_is_a_clean_error(monkeypatch, tmp_path, capsys):
 
 
 def test_train_backend_values(tmp_path, capsys):
+    from solvers.io import run_folder, write_json_atomic
+
     out = str(tmp_path / "rl")
-    assert main(["train", "ppo", "--backend", "sb3", "--backend", "rllib", "--out", out]) == 2
-    assert "--backend sb3 and --backend rllib" in one_line_err(capsys)
-    assert main(["train", "ppo", "--resume", out, "--backend", "torch"]) == 2
-    assert "--backend torch and --resume" in one_line_err(capsys)
+    assert main(["train", "ppo", "--library", "sb3", "--library", "rllib", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "--backend rllib is deprecated: give --library rllib" in err
+    assert "--library sb3 and rllib: give one" in err
     assert not (tmp_path / "rl").exists()
+    with run_folder(out, "sb3", ["meta.json"]):
+        write_json_atomic(f"{out}/meta.json", {"algo": "ppo", "env_id": "PeristalticPump-v0",
+                                               "env_kwargs": {}, "seed": 0})
+    assert main(["train", "ppo", "--resume", out, "--backend", "torch"]) == 2
+    assert "--backend and --resume: a resumed run keeps the options" in one_line_err(capsys)
 
 
 def test_a_torch_refusal_names_the_flag():
@@ -107,18 +109,18 @@ def test_a_torch_refusal_names_the_flag():
 
     msg = "scheme='projection': the torch backend steps the quasi_steady scheme only"
     torch_args = argparse.Namespace(backend="torch")
-    assert cli._backend_context(torch_args, msg) == f"--backend torch: {msg}"
-    assert cli._backend_context(argparse.Namespace(backend=["sb3", "torch"]), msg).startswith(
+    assert options.backend_context(torch_args, msg) == f"--backend torch: {msg}"
+    assert options.backend_context(argparse.Namespace(backend=["sb3", "torch"]), msg).startswith(
         "--backend torch: ")
     for args, m in ((torch_args, msg + "; or --backend 'numpy'"),  # names the flag already
                     (argparse.Namespace(backend=None), msg),  # torch not chosen by a flag
                     (torch_args, "budget=0: must be a positive number")):
-        assert cli._backend_context(args, m) == m
+        assert options.backend_context(args, m) == m
 
 
 def test_evaluate_replaces_the_trainings_backend():
     def kw(argv):
-        return cli._evaluate_env_kwargs(cli.build_parser().parse_args(["evaluate", "M", *argv]))
+        return learn.evaluate_env_kwargs(build_parser().parse_args(["evaluate", "M", *argv]))
 
     assert kw([]) is None  # the training's configuration as it is
     assert kw(["--env-kwargs", '{"case": "V"}']) == {"case": "V"}
@@ -229,7 +231,7 @@ def test_a_configuration_torch_does_not_step_is_refused_naming_the_flag(tmp_path
 def test_rllib_training_refuses_torch(tmp_path, capsys):
     pytest.importorskip("torch")
     out = tmp_path / "rl"
-    assert main(["train", "ppo", "--backend", "rllib", "--backend", "torch", "--case", "V",
+    assert main(["train", "ppo", "--library", "rllib", "--backend", "torch", "--case", "V",
                  "--out", str(out)]) == 2
     assert "RLlib training steps its env runners on the numpy simulator" in \
         one_line_err(capsys)

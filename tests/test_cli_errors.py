@@ -64,27 +64,7 @@ def test_evaluate_refuses_episode_count(trained, n, capsys):
     assert f"--episodes {n}: must be a positive number of episodes" in one_line_err(capsys)
 
 
-def test_evaluate_missing_vecnormalize(model_copy, capsys):
-    (model_copy / "vecnormalize.pkl").unlink()
-    assert main(["evaluate", str(model_copy)]) == 2
-    assert "no vecnormalize.pkl" in one_line_err(capsys)
-
-
-def test_evaluate_vecnormalize_not_a_pickle(model_copy, capsys):
-    (model_copy / "vecnormalize.pkl").write_bytes(b"not a pickle at all")
-    assert main(["evaluate", str(model_copy)]) == 2
-    assert "unreadable normalization statistics" in one_line_err(capsys)
-
-
-def test_evaluate_vecnormalize_of_another_observation_size(model_copy, capsys):
-    import gymnasium as gym
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
-
-    VecNormalize(DummyVecEnv([lambda: gym.make("CartPole-v1")])).save(
-        str(model_copy / "vecnormalize.pkl"))
-    assert main(["evaluate", str(model_copy)]) == 2
-    err = one_line_err(capsys)
-    assert "observations of shape (4,)" in err and "another environment" in err
+# the statistics as data (vecnormalize.json) and their refusals: tests/test_untrusted.py
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -255,7 +235,7 @@ def test_unwritable_plot_path(tmp_path, capsys):
     f.write_text("x")
     assert main(["mesh", "lobed", "--N", "2", "--plot", str(f / "m.png")]) == 2
     err = one_line_err(capsys)
-    assert str(f) in err and "Not a directory" in err
+    assert f"--plot {f / 'm.png'}: {f} is not a folder" in err
 
 
 @pytest.mark.parametrize("n", ["0", "1"])
@@ -381,7 +361,8 @@ def test_ctrl_c_in_train_saves_the_model(tmp_path, capsys, monkeypatch):
                                str(out), "--json"]) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err
-    assert err.strip().splitlines()[-1] == f"micropump: interrupted; partial results in {out}"
+    assert err.strip().splitlines()[-1] == (f"micropump: interrupted; partial results in {out} "
+                                            f"(continue with --resume {out})")
     meta = json.loads((out / "meta.json").read_text())
     assert meta["interrupted"] is True and meta["steps_done"] == 0
     assert (out / "model.zip").exists() and (out / "vecnormalize.pkl").exists()
@@ -538,7 +519,7 @@ def test_clean_orphans_and_resume_clears_them(tmp_path, capsys):
     assert clean_orphans(str(d)) == [".tmp-1", ".tmp-2.png"]
     assert sorted(os.listdir(d)) == [".lock", "keep.json"]
     assert clean_orphans(str(tmp_path / "missing")) == []
-    # a resume into the folder a killed run left: the orphan goes before anything runs
+    # a resume into a run folder with no checkpoint: refused before the lock, nothing removed
     from agents.cmaes import CMAES_MANIFEST
     from solvers.io import run_folder
 
@@ -546,5 +527,5 @@ def test_clean_orphans_and_resume_clears_them(tmp_path, capsys):
     with run_folder(str(run), "cmaes", CMAES_MANIFEST):
         (run / ".tmp-3").write_text("")
     assert main(["optimize", "cmaes", "--budget", "4", "--resume", "--out", str(run)]) == 2
-    assert "no such file" in one_line_err(capsys)
-    assert not (run / ".tmp-3").exists()
+    assert "no record checkpoint.json" in one_line_err(capsys)
+    assert (run / ".tmp-3").exists()

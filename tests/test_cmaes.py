@@ -1,4 +1,8 @@
+import hashlib
 import json
+import os
+import pickle
+import shutil
 
 import numpy as np
 import pytest
@@ -43,6 +47,12 @@ def test_existing_results_not_overwritten_and_bad_checkpoints(tmp_path):
         _run(tmp_path / "a", 16)
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "checkpoint.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(CheckpointError, match="no record checkpoint.json"):
+        _run(tmp_path / "b", 16, resume=True)
+    # a damaged pickle under a record that names it: read, and refused as unreadable
+    record = json.loads((tmp_path / "a" / "checkpoint.json").read_text())
+    record.update(bytes=12, sha256=hashlib.sha256(b"not a pickle").hexdigest())
+    (tmp_path / "b" / "checkpoint.json").write_text(json.dumps(record))
     with pytest.raises(CheckpointError, match="unreadable"):
         _run(tmp_path / "b", 16, resume=True)
     with pytest.raises(ValueError, match="budget=0"):
@@ -270,3 +280,77 @@ def test_power_budget_penalizes_score_not_flux():
     assert loose["within_power_budget"] is True and loose["score"] == free["Q_over_a3omega"]
     with pytest.raises(ValueError, match="power_budget"):
         DriveObjective(power_budget=0.0)
+
+
+class Payload:
+    """Unpickled, it makes the folder ``path``: the proof that a checkpoint's code ran."""
+
+    def __init__(self, path) -> None:
+        self.path = str(path)
+
+    def __reduce__(self):
+        return os.mkdir, (self.path,)
+
+
+def test_resume_refuses_a_planted_checkpoint_unread(tmp_path):
+    """A checkpoint.pkl that its run's record does not name is refused, and never unpickled:
+    in a folder the run did not mark, without a record, or with the record of another
+    pickle (the library's resume and `micropump optimize cmaes --resume`, exit 2)."""
+    from micropump_env.cli import main
+
+    _run(tmp_path / "real", 16)
+    marker = tmp_path / "PAYLOAD_RAN"
+    payload = pickle.dumps(Payload(marker))
+    argv = ["optimize", "cmaes", "--budget", "8", "--popsize", "4", "--resume", "--out"]
+    run_marker = {"format": "micropump-run-v1", "kind": "cmaes", "manifest": []}
+    cases = {"unmarked": (None, None), "no record": (run_marker, None),
+             "another's record": (run_marker, "real")}
+    for name, (mark, record) in cases.items():
+        d = tmp_path / name.replace(" ", "_").replace("'", "")
+        d.mkdir()
+        (d / "checkpoint.pkl").write_bytes(payload)
+        if mark is not None:
+            (d / ".micropump-run.json").write_text(json.dumps(mark))
+        if record is not None:
+            shutil.copy(tmp_path / record / "checkpoint.json", d / "checkpoint.json")
+        assert main(argv + [str(d)]) == 2, name
+        assert not marker.exists(), name
+        if record is not None:
+            with pytest.raises(CheckpointError, match="its record says .*refused unread"):
+                _run(d, 16, resume=True)
+        else:
+            with pytest.raises(CheckpointError, match="no record"):
+                _run(d, 16, resume=True)
+        assert (d / "checkpoint.pkl").read_bytes() == payload  # nothing written over it
+    assert not marker.exists()
+    # the real checkpoint with one byte changed: of the recorded size, not of its SHA-256
+    flipped = tmp_path / "flipped"
+    shutil.copytree(tmp_path / "real", flipped)
+    data = bytearray((flipped / "checkpoint.pkl").read_bytes())
+    data[-10] ^= 1
+    (flipped / "checkpoint.pkl").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="SHA-256 differs"):
+        _run(flipped, 16, resume=True)
+    # the checkpoint must be a regular file: a link to the real one is refused too
+    link = tmp_path / "link"
+    link.mkdir()
+    (link / "checkpoint.pkl").symlink_to(tmp_path / "real" / "checkpoint.pkl")
+    shutil.copy(tmp_path / "real" / "checkpoint.json", link / "checkpoint.json")
+    with pytest.raises(CheckpointError, match="not a regular file"):
+        _run(link, 16, resume=True)
+
+
+def test_search_resume_of_its_own_run_folder(tmp_path):
+    """`optimize cmaes --resume` of a run it marked and recorded: continued to the budget."""
+    from agents.drive_search import search_drive
+
+    out = tmp_path / "run"
+    kw = {"K": 1, "periods": 2, "popsize": 2, "progress": False}
+    search_drive("PeristalticPump-v0", str(out), SerialEvaluator(), budget=2, **kw)
+    record = json.loads((out / "checkpoint.json").read_text())
+    assert record["evaluations"] == 2 and record["sha256"] == hashlib.sha256(
+        (out / "checkpoint.pkl").read_bytes()).hexdigest()
+    res = search_drive("PeristalticPump-v0", str(out), SerialEvaluator(), budget=4,
+                       resume=True, **kw)
+    assert res["evaluations"] == 4
+    assert len(json.loads((out / "log.json").read_text())) == 4

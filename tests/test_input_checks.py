@@ -69,7 +69,7 @@ def test_peristaltic_env_refuses_the_same_values(kw, match):
 def test_cli_refuses_a_negative_drive_amplitude(capsys):
     assert main(["pump", "peristaltic", "--P", "-376"]) == 2
     err = capsys.readouterr().err
-    assert "P=-376.0: the drive amplitude must be a finite number > 0 (um^4/s^2)" in err
+    assert "--P -376.0: the drive amplitude must be a finite number > 0 (um^4/s^2)" in err
 
 
 @pytest.mark.parametrize("kw,match", [

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from agents import leaderboard as lb
+from agents.policy_files import write_statistics
+from solvers.io import sha256_file
 
 TINY = lb.Protocol(episodes=2, horizon=2, bootstrap=200, budgets=(128,), min_seeds=2)
 
@@ -42,7 +44,8 @@ def test_recipe_is_the_hyperparameters_without_the_budget():
     assert lb.recipe_of(meta)["label"].startswith("SB3 PPO gSDE (log_std_init 0)")
 
 
-def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = None) -> str:
+def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = None,
+                   n_steps: int = 64) -> str:
     """A real SB3 training folder (an untrained PPO and its statistics) on the case II task."""
     import gymnasium as gym
     from stable_baselines3 import PPO
@@ -53,12 +56,15 @@ def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = Non
     kwargs = {"case": "II", "randomize": micropump_env.RANDOMIZED}
     os.makedirs(folder)
     venv = VecNormalize(DummyVecEnv([lambda: gym.make("PeristalticPump-v0", **kwargs)]))
-    PPO("MlpPolicy", venv, n_steps=64, seed=seed).save(os.path.join(folder, "model.zip"))
+    PPO("MlpPolicy", venv, n_steps=n_steps, seed=seed).save(os.path.join(folder, "model.zip"))
     venv.save(os.path.join(folder, "vecnormalize.pkl"))
+    write_statistics(venv, os.path.join(folder, "vecnormalize.json"))
+    saved = {"files": {n: sha256_file(os.path.join(folder, n))  # the record training writes
+                       for n in ("model.zip", "vecnormalize.pkl", "vecnormalize.json")}}
     with open(os.path.join(folder, "meta.json"), "w") as f:
         json.dump({"algo": "ppo", "env_id": "PeristalticPump-v0", "env_kwargs": kwargs,
                    "seed": seed, "steps_done": steps, "steps": target or steps,
-                   "hyperparams": {"policy": "MlpPolicy"}}, f)
+                   "hyperparams": {"policy": "MlpPolicy"}, "saved": saved}, f)
     venv.close()
     return str(folder)
 
@@ -68,7 +74,8 @@ def test_table_from_run_folders_regenerates_identically(tmp_path):
     runs.append(_untrained_run(tmp_path / "ppo_short", 2, steps=64))  # not at a budget
     # a training under way: at a budget's steps, not at its own target (a 98k continuation)
     runs.append(_untrained_run(tmp_path / "ppo_going", 3, steps=128, target=256))
-    runs.append(_untrained_run(tmp_path / "ppo_s0_copy", 0))  # a seed twice: counted once
+    # a second run of seed 0 (another model: its n_steps differ): a seed counted once
+    runs.append(_untrained_run(tmp_path / "ppo_s0_copy", 0, n_steps=128))
     out = tmp_path / "board"
     table = lb.build(runs, str(out), TINY)
     md = (out / "leaderboard.md").read_text()
@@ -115,3 +122,114 @@ def test_cli_writes_the_page_between_its_markers(tmp_path):
     text = page.read_text()
     assert "old" not in text and text.endswith("<!-- leaderboard:end -->\nafter\n")
     assert "| random policy" in text
+
+
+def _copy_run(src: str, dst, **meta_changes) -> str:
+    """A copy of a run folder, its meta.json changed (a key set to None is removed)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    meta = json.loads((dst / "meta.json").read_text())
+    meta.update(meta_changes)
+    meta = {k: v for k, v in meta.items() if v is not None}
+    (dst / "meta.json").write_text(json.dumps(meta))
+    return str(dst)
+
+
+def test_copies_with_an_edited_or_missing_seed_count_once(tmp_path):
+    """issue 29: copies of a run with its seed edited or removed were counted as more seeds
+    (IQM 0.7513 -> 0.7932); each is refused with the reason, the entry keeps its two runs."""
+    runs = [_untrained_run(tmp_path / f"ppo_s{s}", s) for s in (0, 1)]
+    honest = lb.build(runs, str(tmp_path / "honest"), TINY)
+    runs += [_copy_run(runs[0], tmp_path / "ppo_s7", seed=7),  # the seed edited
+             _copy_run(runs[0], tmp_path / "ppo_nos", seed=None),  # no seed
+             _copy_run(runs[1], tmp_path / "ppo_s1_again")]  # the same model, the same seed
+    table = lb.build(runs, str(tmp_path / "board"), TINY)
+    (entry,) = table["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
+    (before,) = honest["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
+    assert entry["runs"] == ["ppo_s0", "ppo_s1"] and entry["seeds"] == [0, 1]
+    assert entry["iqm"] == before["iqm"]
+    assert len(set(entry["models"])) == 2  # each seed identified by its model's hash
+    why = {s["run"]: s["why"] for s in table["skipped"]}
+    assert "ppo_s7" in why and "trained with seed 0 (an edited seed)" in why["ppo_s7"]
+    assert "meta.json records no seed" in why["ppo_nos"]
+    assert "the same model" in why["ppo_s1_again"] and "as ppo_s1" in why["ppo_s1_again"]
+
+
+def test_a_model_that_is_not_the_recorded_one_is_refused(tmp_path):
+    """A folder whose model.zip is another run's (replaced, or a symbolic link to it) is not
+    scored: its meta.json's SHA-256 of model.zip does not match, or it is not a regular
+    file."""
+    runs = [_untrained_run(tmp_path / f"ppo_s{s}", s) for s in (0, 1)]
+    swapped = _untrained_run(tmp_path / "ppo_s2", 2)
+    (tmp_path / "ppo_s2" / "model.zip").write_bytes((tmp_path / "ppo_s0" / "model.zip")
+                                                    .read_bytes())
+    linked = _untrained_run(tmp_path / "ppo_s3", 3)
+    (tmp_path / "ppo_s3" / "model.zip").unlink()
+    (tmp_path / "ppo_s3" / "model.zip").symlink_to(tmp_path / "ppo_s1" / "model.zip")
+    table = lb.build([*runs, swapped, linked], str(tmp_path / "board"), TINY)
+    (entry,) = table["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
+    assert entry["runs"] == ["ppo_s0", "ppo_s1"]
+    why = {s["run"]: s["why"] for s in table["skipped"]}
+    assert "is not the" in why["ppo_s2"] and "meta.json" in why["ppo_s2"]
+    assert "symbolic link" in why["ppo_s3"]
+
+
+def test_a_one_seed_entry_writes_null_not_nan(tmp_path):
+    """issue 29: a one-seed entry wrote NaN (its bootstrap interval) into the JSON."""
+    def no_constant(name):
+        raise AssertionError(f"{name} in leaderboard.json")
+
+    out = tmp_path / "board"
+    lb.build([_untrained_run(tmp_path / "ppo_s0", 0)], str(out), TINY)
+    table = json.loads((out / "leaderboard.json").read_text(), parse_constant=no_constant)
+    (entry,) = table["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
+    assert entry["n_seeds"] == 1 and entry["iqm_ci95"] == [None, None]
+    assert "| 1 (of 2) | **" in (out / "leaderboard.md").read_text()  # the interval "-"
+
+
+def test_out_must_be_a_leaderboard_folder(tmp_path):
+    """--out: a user's folder (a leaderboard.md of their own) is refused, its bytes
+    unchanged; an empty name and a regular file are refused; a leaderboard's own folder,
+    and one of an earlier version (no marker), are reused."""
+    from solvers.io import RUN_MARKER, ForeignFolderError, OutputFolderError
+
+    runs = [_untrained_run(tmp_path / "ppo_s0", 0)]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "leaderboard.md").write_text("my notes\n")
+    with pytest.raises(ForeignFolderError, match="holds files that no micropump leaderboard"):
+        lb.build(runs, str(mine), TINY)
+    assert sorted(os.listdir(mine)) == ["leaderboard.md"]
+    assert (mine / "leaderboard.md").read_text() == "my notes\n"
+    with pytest.raises(ValueError, match="empty"):
+        lb.build(runs, "", TINY)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputFolderError, match="not a folder"):
+        lb.build(runs, str(tmp_path / "file"), TINY)
+    board = tmp_path / "board"
+    lb.build(runs, str(board), TINY)
+    assert (board / RUN_MARKER).is_file()
+    md = (board / "leaderboard.md").read_text()
+    lb.build(runs, str(board), TINY)  # its own folder: reused
+    (board / RUN_MARKER).unlink()  # as an earlier version left it
+    lb.build(runs, str(board), TINY)
+    assert (board / RUN_MARKER).is_file() and (board / "leaderboard.md").read_text() == md
+
+
+def test_an_rllib_run_is_identified_by_its_policy_module(tmp_path):
+    """RLlib meta.json records no model hash: a run is identified by the files of its
+    checkpoint's policy module, so a copy of the folder (its seed edited) is the same model."""
+    import shutil
+
+    src = os.path.join(os.path.dirname(__file__), "fixtures", "rl", "rllib-ppo_caseII_98k_s0")
+    meta = lb.read_run(src)
+    ident = lb.model_identity(src, meta)
+    copy = _copy_run(src, tmp_path / "copy", seed=7)
+    assert lb.model_identity(copy, lb.read_run(copy)) == ident
+    other = tmp_path / "other"
+    shutil.copytree(src, other)
+    weights = other / "checkpoint" / "learner_group" / "learner" / "rl_module" / \
+        "default_policy" / "module_state.pkl"
+    weights.write_bytes(weights.read_bytes() + b"\0")
+    assert lb.model_identity(str(other), meta) != ident

@@ -107,7 +107,7 @@ def test_probe_resume_takes_the_killed_run_not_another(killed_run, tmp_path):
     train("ppo", "PeristalticPump-v0", 64, str(other), n_envs=1, vec_env="dummy",
           env_kwargs={"case": "V", "P": 4.17e5}, eval_freq=64)
     stray = [p for p in os.listdir(other / "checkpoints") if "64_steps" in p]
-    assert len(stray) == 3  # model, statistics, record
+    assert len(stray) == 4  # model, statistics (pickle and data), record
     for name in stray:
         shutil.copy(other / "checkpoints" / name, ck / name.replace("64", "9999"))
     rec = json.loads((ck / "ppo_9999_steps.json").read_text())
@@ -240,7 +240,7 @@ def test_probe_empty_out_is_refused(tmp_path, capsys, monkeypatch):
     for argv in (["optimize", "cmaes", "--budget", "2"], ["sweep", "--grid", "W3=4"],
                  ["train", "ppo", "--steps", "64"], ["reproduce", "--no-progress"]):
         assert main([*argv, "--out", ""]) == 2
-        assert "output path '': empty" in one_line_err(capsys)
+        assert "--out '': empty (give a folder name)" in one_line_err(capsys)
     assert main(["thermal", "flux", "--out", ""]) == 2
     assert "--out '': empty" in one_line_err(capsys)
     assert os.listdir(tmp_path) == []
@@ -267,9 +267,9 @@ def test_probe_disk_full_names_the_path(tmp_path):
         replace_atomic(str(tmp_path / "best.json"), full)
     assert info.value.filename == str(tmp_path / "best.json")
     assert info.value.errno == errno.ENOSPC
-    from micropump_env.cli import _os_error
+    from micropump_env.cli.contract import os_error
 
-    assert _os_error(info.value) == f"{tmp_path / 'best.json'}: No space left on device"
+    assert os_error(info.value) == f"{tmp_path / 'best.json'}: No space left on device"
 
 
 # -- tracebacks where one line is due -------------------------------------------------------
@@ -280,17 +280,17 @@ def test_probe_disk_full_names_the_path(tmp_path):
 ])
 def test_probe_negative_seed(argv, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
-    assert "--seed -1: must be an integer >= 0" in one_line_err(capsys)
+    assert "--seed -1: must be an integer from 0 to 4294967295" in one_line_err(capsys)
 
 
 def test_probe_negative_seed_evaluate(tmp_path, capsys):
     assert main(["evaluate", TRAINED, "--seed", "-1"]) == 2
-    assert "--seed -1: must be an integer >= 0" in one_line_err(capsys)
+    assert "--seed -1: must be an integer from 0 to 4294967295" in one_line_err(capsys)
 
 
 def test_probe_pump_amplitude_out_of_the_channel(capsys):
     assert main(["pump", "peristaltic", "--A", "1e3"]) == 2
-    assert "A=1000: the target amplitude must be at most W2/2 - a = 1.5 um" in one_line_err(
+    assert "--A 1000: the target amplitude must be at most W2/2 - a = 1.5 um" in one_line_err(
         capsys)
 
 
@@ -342,7 +342,8 @@ def test_probe_cmaes_checkpoint_with_a_damaged_body(tmp_path, capsys):
         (d / "checkpoint.pkl").write_bytes(pickle.dumps(state))
         assert main(["optimize", "cmaes", "--resume", "--budget", "4", "--out", str(d)]) == 2
         err = one_line_err(capsys)
-        assert f"checkpoint {str(d / 'checkpoint.pkl')!r}: damaged" in err
+        # no record beside it: refused unread (a record and its hash decide, never a pickle)
+        assert f"checkpoint {str(d / 'checkpoint.pkl')!r}" in err and "refused unread" in err
 
 
 def test_probe_cfl_error_names_steps_per_period():

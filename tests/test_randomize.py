@@ -93,3 +93,40 @@ def test_operator_keys_need_single_envs_and_warm_start_rules():
 def test_gear_refuses_randomize():
     with pytest.raises(ValueError, match="PeristalticPump-v0"):
         gym.make("GearPump-v0", randomize={"trap_k": (0.5, 2.0)})
+
+
+def test_snapshot_of_a_randomized_env_carries_its_drawn_conditions():
+    """A snapshot of a randomized episode restored into another randomized env (reset with
+    another seed, so with another drawn force bound and trap stiffness) continues as the
+    original: the next rewards equal to 1e-12, the drawn conditions restored (issue 29: the
+    force bound stayed the other env's)."""
+    a = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
+    b = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
+    a.reset(seed=1)
+    b.reset(seed=2)
+    assert a.force_bound != pytest.approx(b.force_bound)  # two different draws
+    assert a.randomized["trap_k"] != pytest.approx(b.randomized["trap_k"])
+    rng = np.random.default_rng(0)
+    for _ in range(2):  # past the first interval, where the flux is still small
+        a.step(rng.uniform(-1, 1, 6).astype(np.float32))
+    b.set_state(a.get_state())
+    assert b.force_bound == a.force_bound
+    assert b.randomized["trap_k"] == a.randomized["trap_k"]
+    np.testing.assert_array_equal(b.randomized["positions"], a.randomized["positions"])
+    np.testing.assert_array_equal(b.pump.particles.trap_k, a.pump.particles.trap_k)
+    for _ in range(2):
+        act = rng.uniform(-1, 1, 6).astype(np.float32)
+        ra, rb = a.step(act)[1], b.step(act)[1]
+        assert abs(ra - rb) <= 1e-12 * max(abs(ra), 1e-30), (ra, rb)
+    np.testing.assert_allclose(b.pump.drive_override, a.pump.drive_override, rtol=1e-12)
+
+
+def test_snapshot_without_its_conditions_is_refused():
+    env = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
+    env.reset(seed=3)
+    snap = env.get_state()
+    with pytest.raises(ValueError, match="lacks the keys 'control'"):
+        env.set_state({k: v for k, v in snap.items() if k != "control"})
+    with pytest.raises(ValueError, match=r"control\.force_bound=-1\.0 must be a number > 0"):
+        env.set_state({**snap, "control": {**snap["control"], "force_bound": -1.0}})
+    env.set_state(snap)  # the genuine one restores

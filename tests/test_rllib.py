@@ -30,7 +30,15 @@ def local_ray(tmp_path, monkeypatch):
 
 
 def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
-    from agents.rllib import evaluate_rllib, latest_checkpoint, resume_rllib, train_rllib
+    from agents.rllib import (
+        RECORD_KEY,
+        checkpoint_files,
+        evaluate_rllib,
+        latest_checkpoint,
+        read_meta,
+        resume_rllib,
+        train_rllib,
+    )
 
     out = tmp_path / "rllib"
     meta = train_rllib("PeristalticPump-v0", 64, str(out), n_envs=2, num_env_runners=1,
@@ -39,6 +47,8 @@ def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
                        progress=False)
     assert meta["steps_done"] >= 64 and meta["backend"] == "rllib"
     assert latest_checkpoint(str(out)) is not None
+    # every save is recorded: the SHA-256 of each checkpoint file, in meta.json
+    assert read_meta(str(out))[RECORD_KEY] == checkpoint_files(latest_checkpoint(str(out)))
     first = meta["steps_done"]
     with pytest.raises(ValueError, match="already at"):
         resume_rllib(str(out), progress=False)
@@ -47,6 +57,7 @@ def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
     lines = [json.loads(s) for s in (out / "progress.jsonl").read_text().splitlines()]
     steps = [ln["env_steps"] for ln in lines]
     assert steps == sorted(steps) and steps[0] == first and steps[-1] == meta["steps_done"]
+    assert read_meta(str(out))[RECORD_KEY] == checkpoint_files(latest_checkpoint(str(out)))
     res = evaluate_rllib(str(out), episodes=1)
     assert res["backend"] == "rllib" and res["baseline_return"] > 0
     assert res["mean_return"] == res["mean_return"]  # finite
@@ -55,14 +66,15 @@ def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
 
 def test_rllib_cli_options_and_errors(tmp_path):
     run = [sys.executable, "-m", "micropump_env.cli"]
-    h = subprocess.run(run + ["train", "--help"], capture_output=True, text=True, check=True)
-    assert "--backend" in h.stdout and "--address" in h.stdout and "--env-runners" in h.stdout
-    r = subprocess.run(run + ["train", "sac", "--backend", "rllib", "--out",
+    h = subprocess.run(run + ["train", "ppo", "--help"], capture_output=True, text=True,
+                       check=True)
+    assert "--library" in h.stdout and "--address" in h.stdout and "--env-runners" in h.stdout
+    r = subprocess.run(run + ["train", "sac", "--library", "rllib", "--out",
                               str(tmp_path / "x")], capture_output=True, text=True)
     assert r.returncode != 0 and "trains ppo only" in r.stderr
     r = subprocess.run(run + ["train", "ppo", "--address", "auto", "--out",
                               str(tmp_path / "y")], capture_output=True, text=True)
-    assert r.returncode != 0 and "with --backend rllib only" in r.stderr
+    assert r.returncode != 0 and "with --library rllib only" in r.stderr
     from agents.rllib import ppo_config, train_rllib
 
     for kw, match in (({"steps": -5}, "steps=-5"), ({"n_envs": 0}, "n_envs=0"),

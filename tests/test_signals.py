@@ -69,7 +69,7 @@ def test_unreachable_ray_address_refused_before_the_folder(tmp_path):
 
     out = tmp_path / "rl"
     t0 = time.monotonic()
-    r = subprocess.run(CLI + ["train", "ppo", "--backend", "rllib", "--address", "127.0.0.1:1",
+    r = subprocess.run(CLI + ["train", "ppo", "--library", "rllib", "--address", "127.0.0.1:1",
                               "--steps", "64", "--out", str(out)], capture_output=True,
                        text=True, cwd=ROOT, env=cli_env(tmp_path), timeout=45)
     elapsed = time.monotonic() - t0
@@ -85,12 +85,13 @@ def test_unreachable_ray_address_refused_before_the_folder(tmp_path):
 
 def test_unreachable_ray_address_on_resume(tmp_path, capsys):
     from agents.rllib import resume_rllib
+    from solvers.io import run_folder
 
     d = tmp_path / "rl"
-    d.mkdir()
     meta = {"algo": "ppo", "backend": "rllib", "env_id": "PeristalticPump-v0", "steps": 64,
             "steps_done": 0, "address": None}
-    (d / "meta.json").write_text(json.dumps(meta))
+    with run_folder(str(d), "rllib", ["meta.json"]):  # a run folder the training marked
+        (d / "meta.json").write_text(json.dumps(meta))
     before = sorted(os.listdir(d))
     assert main(["train", "ppo", "--resume", str(d), "--steps", "128",
                  "--address", "127.0.0.1:1"]) == 2
