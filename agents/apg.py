@@ -65,6 +65,7 @@ from solvers.io import (
 )
 
 from .evaluators import check_env_id, check_env_kwargs, check_seed
+from .ratios import improvement, over_baseline
 
 __all__ = ["APG_MANIFEST", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
            "DEFAULT_STEPS", "MAX_POLICY_BYTES", "APGActor", "AllEpisodesFailedError",
@@ -665,7 +666,8 @@ def _run(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = N
         row = {"env_steps": int(state["env_steps"]), "updates": int(state["updates"]),
                "wall_s": wall(), "train_wall_s": wall() - state["eval_wall_s"],
                "mean_return": mean, "returns": returns,
-               "over_baseline": mean / base if base else None}
+               "over_baseline": over_baseline(mean, base),
+               "improvement_over_abs_baseline": improvement(mean, base)}
         state["eval_wall_s"] += time.perf_counter() - te
         state["history"].append(row)
         if writer is not None:
@@ -748,7 +750,7 @@ def _run(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = N
     summary = _summary(meta, state)
     summary["final_eval"] = {k: report[k] for k in (
         "episodes", "seeds", "mean_return", "std_return", "returns", "baseline_return",
-        "baseline_returns", "over_baseline")}
+        "baseline_returns", "over_baseline", "improvement_over_abs_baseline")}
     summary["final_eval"]["env"] = "numpy"
     write_json_atomic(os.path.join(out, "meta.json"), summary)
     return {**summary, "policy": os.path.join(out, "policy.pt")}

@@ -31,6 +31,7 @@ from .evaluators import (
     one_value,
     spins_pairs,
 )
+from .ratios import improvement, over_baseline
 
 __all__ = ["check_options", "default_space", "search_drive"]
 
@@ -147,6 +148,9 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
         base_res = exact(x0)
     except TypeError as exc:  # an argument the environment does not take
         raise ValueError(f"env_kwargs={env_kwargs}: {str(exc).splitlines()[0]}") from None
+    if not base_res["ok"]:  # the reference of every score: refused before the search
+        raise ValueError(f"env_kwargs={env_kwargs}: the paper's drive, the reference of the "
+                         f"search, fails in this configuration ({base_res['reason']})")
     base = base_res["Q_over_a3omega"]
     if power_budget is not None:
         exact = dataclasses.replace(exact, power_budget=power_budget * base_res["mean_power"])
@@ -164,9 +168,18 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
     # under noise the luckiest single evaluation is a poor answer: take the search mean
     best_x = res["mean_x"] if noise else res["best_x"]
     best = exact(np.asarray(best_x))
-    summary = {"best_over_baseline": best["Q_over_a3omega"] / base if base else None,
+    if not best["ok"]:
+        from .gradient_search import AllEvaluationsFailedError
+
+        raise AllEvaluationsFailedError(
+            f"CMA-ES: the best drive of the {res['evaluations']} evaluations fails "
+            f"({best['reason']}): every evaluation failed; the log is in "
+            f"{os.path.join(out, 'log.json')}")
+    power0 = base_res["mean_power"]
+    summary = {"best_over_baseline": over_baseline(best["Q_over_a3omega"], base),
+               "best_improvement_over_abs_baseline": improvement(best["Q_over_a3omega"], base),
                "best_Q_over_a3omega": best["Q_over_a3omega"], "baseline_Q_over_a3omega": base,
-               "best_mean_power_over_baseline": best["mean_power"] / base_res["mean_power"],
+               "best_mean_power_over_baseline": best["mean_power"] / power0 if power0 else None,
                "best_params": os.path.join(out, "best.json"),
                "evaluations": res["evaluations"], "env": env_id, "K": K, "space": space,
                "restarts_used": res["restarts_used"]}

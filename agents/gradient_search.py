@@ -46,8 +46,9 @@ from .drive_search import default_space
 from .evaluators import DEFAULT_PRESET, DriveObjective, check_env_kwargs, check_preset, one_value
 from .ratios import improvement, over_baseline
 
-__all__ = ["GRADIENT_METHODS", "GRAPH_BYTES_PER_STATE_STEP", "GRAPH_FIXED_INTERVALS",
-           "LOG_BYTES_PER_PARAMETER", "MAX_INTERVALS", "SNAPSHOT_OVERHEAD", "GradientObjective",
+__all__ = ["AllEvaluationsFailedError", "GRADIENT_METHODS", "GRAPH_BYTES_PER_STATE_STEP",
+           "GRAPH_FIXED_INTERVALS", "LOG_BYTES_PER_PARAMETER", "MAX_INTERVALS",
+           "SNAPSHOT_OVERHEAD", "GradientObjective",
            "check_gradient_memory", "gradient_memory_terms", "maximize_with_budget",
            "search_gradient", "state_bytes"]
 
@@ -60,6 +61,11 @@ LOG_BYTES_PER_PARAMETER = 32  # the log keeps each evaluation's x as Python floa
 # control intervals of one episode, whatever the memory: 62,500 periods at T/16, some hours of
 # simulation per evaluation at the measured 0.06-0.7 s an interval
 MAX_INTERVALS = 1_000_000
+
+
+class AllEvaluationsFailedError(ValueError):
+    """Every evaluation of a search failed (the simulation blew up or a particle left the
+    fluid for every candidate): there is no result to report; the reasons are in its log."""
 
 
 def _nbytes(obj, seen: set) -> int:
@@ -273,10 +279,15 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
             "periods_forward": periods * (k + 1), "periods_backward": periods * (k + 1)}
            for k, r in enumerate(runs)]
     ok = [r for r in log if np.isfinite(r["Q_over_a3omega"])]
+    # written before the check: a run whose evaluations all failed keeps why (no NaN in JSON)
+    write_atomic(os.path.join(out, "log.json"), json.dumps(
+        [{k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in r.items()}
+         for r in log], indent=1).encode())
     if not ok:
-        raise RuntimeError(f"gradient search: no evaluation succeeded ({log[0]['reason']})")
+        raise AllEvaluationsFailedError(
+            f"gradient search: every one of the {len(log)} evaluations failed "
+            f"({log[0]['reason']}); the log is in {os.path.join(out, 'log.json')}")
     best = max(ok, key=lambda r: r["Q_over_a3omega"])
-    write_atomic(os.path.join(out, "log.json"), json.dumps(log, indent=1).encode())
     result = {"best_x": best["x"], "best_score": best["Q_over_a3omega"],
               "evaluations": len(log), "method": "L-BFGS-B", "message": message,
               "wall_s": wall, "config": {"env": env_id, "env_kwargs": env_kwargs, "K": K,

@@ -32,7 +32,7 @@ from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
 from .cmaes import check_new_run
-from .gradient_search import check_gradient_memory, maximize_with_budget
+from .gradient_search import AllEvaluationsFailedError, check_gradient_memory, maximize_with_budget
 from .ratios import improvement, over_baseline
 
 __all__ = ["optimize_open_loop"]
@@ -99,15 +99,22 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
         ret, g, record = episode_return_and_gradient(
             env.control, lambda A, k: A[k], torch.tensor(x.reshape(intervals, 1, n)),
             intervals, checkpoint=checkpoint)
-        return ret, g.ravel(), {}
+        return ret, g.ravel(), {"ok": record.get("ok", True), "reason": record.get("reason")}
 
     runs, message, wall = maximize_with_budget(value_and_grad, x0, [(-1.0, 1.0)] * x0.size,
                                                budget, "open-loop evaluations", progress)
     log = [{"return": r["value"], "grad_norm": r["grad_norm"], "wall_s": r["wall_s"],
-            "x": r["x"]} for r in runs]
+            "ok": r.get("ok", True), "reason": r.get("reason"), "x": r["x"]} for r in runs]
     good = [r for r in log if np.isfinite(r["return"])]
+    # written before the check: a run whose evaluations all failed keeps why (no NaN in JSON)
+    write_atomic(os.path.join(out, "log.json"), json.dumps(
+        [{k: None if isinstance(v, float) and not np.isfinite(v) else v
+          for k, v in r.items() if k != "x"} for r in log], indent=1).encode())
     if not good:
-        raise RuntimeError("open-loop control: no evaluation succeeded")
+        raise AllEvaluationsFailedError(
+            f"open-loop control: every one of the {len(log)} evaluations failed "
+            f"({log[0].get('reason', 'no reason recorded')}); the log is in "
+            f"{os.path.join(out, 'log.json')}")
     best = max(good, key=lambda r: r["return"])
     actions = np.asarray(best["x"]).reshape(intervals, n)
     # confirmed on the numpy env: the same episode played with the best actions
@@ -121,9 +128,6 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
                "evaluations": len(log), "wall_s": wall, "intervals": int(intervals),
                "parameters": int(actions.size), "seed": int(seed), "initial": str(initial),
                "env": env_id, "env_kwargs": env_kwargs, "message": message}
-    write_atomic(os.path.join(out, "log.json"),
-                 json.dumps([{k: v for k, v in r.items() if k != "x"} for r in log],
-                            indent=1).encode())
     write_atomic(os.path.join(out, "actions.json"),
                  json.dumps({**summary, "actions": actions.tolist()}, indent=1).encode())
     summary["figure"] = _figure(os.path.join(out, "actions.png"), actions, wave_actions,

@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
-__all__ = ["BACKENDS", "DTYPES", "Backend", "array_namespace", "device", "get_backend",
-           "is_numpy_array", "namespace",
-           "is_torch_array", "on_backend", "to_numpy"]
+__all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace", "device",
+           "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
+           "to_numpy"]
 
 BACKENDS = ("numpy", "torch")
 DTYPES = ("float64", "float32")
@@ -76,6 +76,9 @@ class Backend:
         return t
 
 
+TORCH_DEVICE_TYPES = ("cpu", "cuda")  # devices with data that the torch backend runs on
+
+
 def get_backend(backend: str | Backend = "numpy", device: str | None = None,
                 dtype: str = "float64") -> Backend:
     """The ``Backend`` named by ``backend`` ("numpy" or "torch"), ``device`` and ``dtype``
@@ -106,9 +109,16 @@ def get_backend(backend: str | Backend = "numpy", device: str | None = None,
     except (RuntimeError, TypeError) as e:
         raise ValueError(f"device={device!r}: not a torch device ('cpu', 'cuda', 'cuda:0')"
                          ) from e
+    if dev.type not in TORCH_DEVICE_TYPES:  # meta, xla...: no data, or not what the kernels use
+        raise ValueError(f"device={device!r}: the simulator computes with torch on "
+                         f"{' or '.join(TORCH_DEVICE_TYPES)} devices only ('cpu', 'cuda', "
+                         "'cuda:0')")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device={device!r}: torch sees no CUDA device on this machine; "
                          "use device='cpu'")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"device={device!r}: torch sees {torch.cuda.device_count()} CUDA "
+                         "device(s) on this machine")
     return Backend("torch", str(dev), dtype)
 
 

@@ -337,7 +337,9 @@ def run_folder(path: str, kind: str, manifest: Sequence[str], new: bool = True,
             raise ForeignFolderError(f"output folder {path!r} holds a micropump "
                                      f"{mark['kind']} run, not a {kind} one: choose another out=")
         for sub in ["", *(m for m in manifest if m.endswith("/"))]:
-            clean_orphans(os.path.join(folder, sub))
+            # a subfolder that is a symbolic link leads out of the run: nothing removed there
+            if not os.path.islink(os.path.join(folder, sub.rstrip("/"))):
+                clean_orphans(os.path.join(folder, sub))
         held = [n for n in os.listdir(folder)
                 if n not in (LOCK_NAME, RUN_MARKER, *may_replace)]
         if new and held:

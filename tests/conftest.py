@@ -6,6 +6,7 @@ checkout or the home folder.
 - numba's compiled kernels go to a folder under the system's temporary directory, shared by
   test sessions so that the kernels compile once (``NUMBA_CACHE_DIR``, set before numba loads);
 - no bytecode files are written;
+- a Ray instance a test leaves running is shut down after it (`no_ray_left_running`);
 - BLAS runs single-threaded (``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS``): the tests start
   worker processes of their own, and threaded BLAS on an oversubscribed 2-core machine ran the
   solver tests many times slower.
@@ -37,3 +38,16 @@ def hermetic_caches(tmp_path_factory):
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture(autouse=True)
+def no_ray_left_running(request):
+    """A test that leaves a Ray instance connected in this worker (a training interrupted
+    before ``ray.shutdown``) would make the next test's ``ray.init`` fail: the instance is
+    shut down after it, and the test that left it is named on stderr."""
+    yield
+    ray = sys.modules.get("ray")
+    if ray is not None and getattr(ray, "is_initialized", lambda: False)():
+        print(f"\n{request.node.nodeid}: left a Ray instance running; shut down",
+              file=sys.stderr)
+        ray.shutdown()

@@ -60,7 +60,7 @@ def test_shipped_drives_match_their_recorded_space():
     (["optimize", "cmaes", "--env", "Nope-v0", "--budget", "4"], "valid ids"),
     (["optimize", "cmaes", "--budget", "0"], "--budget 0"),
     (["optimize", "cmaes", "--budget", "4", "--power-budget", "-1"], "--power-budget -1"),
-    (["optimize", "cmaes", "--env", "GearPump-v0", "--space", "wave"], "space='wave'"),
+    (["optimize", "cmaes", "--env", "GearPump-v0", "--space", "wave"], "--space 'wave'"),
     (["sweep", "--grid", "W3"], "expected NAME=v1"),
 ])
 def test_bad_agent_inputs(argv, match, capsys, tmp_path):

@@ -75,10 +75,12 @@ def test_resume_with_other_options_is_refused_by_name(trained, capsys):
     argv = ["train", "apg", "--resume", "--steps", "16", "--out", str(trained)]
     assert main(argv + ["--case", "V", "--lr", "0.5"]) == 2
     err = capsys.readouterr().err
-    assert "--lr 0.5 differs from the run's 0.003" in err and "--case" not in err
+    assert "--lr 0.5 and --resume: the run in" in err and "has 0.003" in err
+    assert "--case" not in err
     assert main(argv + ["--case", "II", "--hidden", "8"]) == 2
     err = capsys.readouterr().err
-    assert "--case II differs from the run's V" in err and "--hidden 8 differs" in err
+    # the command layer names the first option that differs (in the order of their names)
+    assert "--case II and --resume: the run in" in err and "has V" in err
     assert _files(trained) == before
     with pytest.raises(ValueError, match=r"lr=0\.5 differs from the run's 0\.003"):
         from agents.apg import train_apg

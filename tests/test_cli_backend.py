@@ -92,7 +92,7 @@ def test_train_backend_values(tmp_path, capsys):
     from solvers.io import run_folder, write_json_atomic
 
     out = str(tmp_path / "rl")
-    assert main(["train", "ppo", "--library", "sb3", "--library", "rllib", "--out", out]) == 2
+    assert main(["train", "ppo", "--library", "sb3", "--backend", "rllib", "--out", out]) == 2
     err = capsys.readouterr().err
     assert "--backend rllib is deprecated: give --library rllib" in err
     assert "--library sb3 and rllib: give one" in err
@@ -180,11 +180,13 @@ def test_pump_on_torch_matches_numpy(capsys):
 
 
 @pytest.mark.parametrize("device, says", [("foo", "not a torch device"),
-                                          ("cuda:99", "")])
+                                          ("cuda:99", ""),
+                                          ("meta", "the simulator computes with torch on "
+                                                   "cpu or cuda devices only")])
 def test_a_bad_device_is_refused_before_any_work(device, says, tmp_path, capsys):
     torch = pytest.importorskip("torch")
-    if device.startswith("cuda") and torch.cuda.is_available():
-        pytest.skip("a CUDA device is present (cuda:99 may be refused later, by torch)")
+    if device.startswith("cuda") and torch.cuda.device_count() > 99:
+        pytest.skip("a machine with 100 CUDA devices")
     out = tmp_path / "out"
     for argv in (["thermal", "flux", "--case", "V", "--backend", "torch", "--out", str(out)],
                  ["pump", "peristaltic", "--case", "V", "--backend", "torch"],

@@ -527,5 +527,5 @@ def test_clean_orphans_and_resume_clears_them(tmp_path, capsys):
     with run_folder(str(run), "cmaes", CMAES_MANIFEST):
         (run / ".tmp-3").write_text("")
     assert main(["optimize", "cmaes", "--budget", "4", "--resume", "--out", str(run)]) == 2
-    assert "no record checkpoint.json" in one_line_err(capsys)
+    assert "checkpoint.pkl': no such file" in one_line_err(capsys)
     assert (run / ".tmp-3").exists()

@@ -315,3 +315,18 @@ def test_an_output_file_that_cannot_be_written_is_refused_first(words, dest, tmp
         assert main(argv_of(words, tmp_path, flag, bad)) == 2
         assert flag in refused(capsys)
     assert sorted(os.listdir(tmp_path)) == ["file"] and f.read_text() == "x"
+
+
+def test_probe_a_checkpoints_symlink_does_not_lead_deletes_outside_the_run(tmp_path):
+    """Probe: a ``checkpoints/`` that is a symbolic link made the next run of the folder
+    remove ``.tmp-*`` files outside it."""
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / ".tmp-precious").write_text("not the run's")
+    run = tmp_path / "run"
+    with run_folder(str(run), "sb3", ["meta.json", "checkpoints/"]):
+        (run / "meta.json").write_text("{}")
+    (run / "checkpoints").symlink_to(outside)
+    with run_folder(str(run), "sb3", ["meta.json", "checkpoints/"], new=False):
+        pass
+    assert (outside / ".tmp-precious").read_text() == "not the run's"

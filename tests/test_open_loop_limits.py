@@ -156,3 +156,37 @@ def test_episode_report_against_a_negative_baseline():
     assert base < 0 and res["over_baseline"] is None
     assert res["improvement_over_abs_baseline"] == pytest.approx((0.5 - base) / abs(base))
     assert np.isfinite(res["improvement_over_abs_baseline"])
+
+
+@pytest.mark.parametrize("argv", [
+    ["optimize", "open-loop", "--intervals", "2"],
+    ["optimize", "gradient", "--periods", "2"],
+], ids=["open-loop", "gradient"])
+def test_probe_every_evaluation_failing_is_one_line_and_exit_2(argv, tmp_path, capsys):
+    """Probe: a search whose every evaluation fails (a drive that throws the particles out
+    of the channel) ended in a RuntimeError traceback; now one line, exit 2, the log kept."""
+    pytest.importorskip("torch")
+    from micropump_env.cli import main
+
+    out = tmp_path / "run"
+    assert main([*argv, "--env-kwargs", '{"case": "V", "P": 4e9}', "--budget", "2",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "evaluations failed (ParticleError" in err
+    log = json.loads((out / "log.json").read_text(), parse_constant=pytest.fail)
+    assert log and log[0]["reason"].startswith("ParticleError")
+
+
+def test_probe_cmaes_whose_reference_drive_fails_is_one_line_and_exit_2(tmp_path, capsys):
+    """Probe: CMA-ES where every evaluation fails (the paper's drive included) ended in a
+    ZeroDivisionError traceback; now refused before the search, naming the failure."""
+    from micropump_env.cli import main
+
+    out = tmp_path / "run"
+    assert main(["optimize", "cmaes", "--env-kwargs", '{"case": "V", "P": 4e9}', "--budget",
+                 "4", "--popsize", "2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert "the paper's drive, the reference of the search, fails" in err
+    assert "ParticleError" in err and not out.exists()

@@ -32,6 +32,12 @@ EPISODES = Length(MAX_EPISODES, "each episode a full simulation of the horizon")
 # environment steps of one training: SB3 keeps a record per step in its buffers, and 10**9
 # steps at the measured 200-1000 steps/s on this kind of machine are weeks
 STEPS = Length(100_000_000, "weeks of simulation at the measured 200-1000 steps/s")
+# control intervals of one APG episode: the pump keeps Q of every fluid step, and the BPTT
+# window (--horizon) keeps its graph; 10**6 intervals (62,500 drive periods) is days
+EPISODE_STEPS = Length(1_000_000, "each interval a simulated control step whose Q is kept")
+HORIZON = Length(4_096, "the graph of every interval of the window is held for the backward "
+                 "pass: about 30 MB an interval for one pump of case II")
+N_EVAL = Length(MAX_EPISODES, "each a full simulated episode")
 
 
 def _train_args(tr: argparse.ArgumentParser) -> None:
@@ -352,7 +358,9 @@ COMMANDS = (
               parameters={"num_env_runners": "env_runners"}) for algo in ("ppo", "sac")),
     Command(("train", "apg"), "train an MLP policy by backpropagation through the simulator "
             "(analytic policy gradient over a few control intervals; the torch backend; "
-            "docs/gradients.md)", _apg_args, cmd_train_apg, env="env", lengths={"steps": STEPS},
+            "docs/gradients.md)", _apg_args, cmd_train_apg, env="env",
+            lengths={"steps": STEPS, "episode_steps": EPISODE_STEPS, "horizon": HORIZON,
+                     "n_eval": N_EVAL},
             lazy=True,
             folder=RunFolder("apg", resume="resume", what="APG training",
                              recorded=_apg_recorded, resume_takes=frozenset({"steps"}),

@@ -136,7 +136,7 @@ def cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     if args.json:
         print_json(out)
     else:
-        ratio = ratio_text(out["best_over_baseline"], None)
+        ratio = ratio_text(out["best_over_baseline"], out.get("best_improvement_over_abs_baseline"))
         print(f"best drive: {ratio} the paper's drive "
               f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
               f"{out['baseline_Q_over_a3omega']:.4f}), mean power "
