@@ -57,7 +57,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.io import user_interrupts, write_atomic, write_json_atomic
+from solvers.io import (
+    UnsafeFileError,
+    read_regular_file,
+    user_interrupts,
+    write_atomic,
+    write_json_atomic,
+)
 
 __all__ = ["CHECKPOINT", "CHECKPOINT_RECORD", "CMAESRun", "CMAES_MANIFEST", "CheckpointError",
            "FAIL_PENALTY", "MAGIC", "MAX_CHECKPOINT_BYTES", "NOISE_MAXEVALS", "RECORD_FORMAT",
@@ -135,27 +141,18 @@ def check_checkpoint(path: str, config: dict | None = None) -> dict:
 
 
 def _checked_bytes(path: str, record: dict) -> bytes:
-    """The bytes of the checkpoint ``path``: a regular file of the record's size and SHA-256,
-    opened without following a link or blocking, read up to the limit only."""
+    """The bytes of the checkpoint ``path``: a regular file (``solvers.io.read_regular_file``:
+    no link, device or pipe, read up to ``MAX_CHECKPOINT_BYTES`` only) of the record's size and
+    SHA-256; else CheckpointError, the pickle unread."""
+    if not os.path.lexists(path):
+        raise CheckpointError(f"checkpoint {path!r}: no such file")
     try:
-        st = os.lstat(path)
-    except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {path!r}: no such file") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise CheckpointError(f"checkpoint {path!r}: not a regular file (a link, a device or "
-                              "a pipe is refused)")
-    if st.st_size > MAX_CHECKPOINT_BYTES or st.st_size != record["bytes"]:
-        raise CheckpointError(f"checkpoint {path!r}: {st.st_size} bytes, its record says "
-                              f"{record['bytes']} (at most {MAX_CHECKPOINT_BYTES}); refused "
-                              "unread")
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError as exc:
-        raise CheckpointError(f"checkpoint {path!r}: {exc.strerror or exc}") from None
-    with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise CheckpointError(f"checkpoint {path!r}: not a regular file")
-        data = f.read(MAX_CHECKPOINT_BYTES + 1)
+        data = read_regular_file(path, MAX_CHECKPOINT_BYTES)
+    except UnsafeFileError as exc:
+        raise CheckpointError(f"checkpoint {exc}; refused unread") from None
+    if len(data) != record["bytes"]:
+        raise CheckpointError(f"checkpoint {path!r}: {len(data)} bytes, its record says "
+                              f"{record['bytes']}; refused unread")
     if hashlib.sha256(data).hexdigest() != record["sha256"]:
         raise CheckpointError(f"checkpoint {path!r}: not the file its record "
                               f"{CHECKPOINT_RECORD} names (its SHA-256 differs: damaged or "

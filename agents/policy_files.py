@@ -27,19 +27,17 @@ Every refusal is a ValueError of one line that names the file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import inspect
 import io
 import json
 import math
 import os
 import re
-import stat
 import zipfile
 
 import numpy as np
 
-from solvers.io import write_json_atomic
+from solvers.io import read_regular_file, write_json_atomic
 
 __all__ = ["MAX_NET_WIDTH", "MAX_POLICY_FILE_BYTES", "MAX_RECORD_BYTES",
            "MAX_STATS_FILE_BYTES", "POLICY_KWARGS", "SB3_ALGORITHMS", "STATS_FORMAT",
@@ -69,54 +67,11 @@ MAX_CRITICS = 8
 
 
 # -- files ----------------------------------------------------------------------------------
-def _kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "folder"), (stat.S_ISCHR, "character device"),
-                       (stat.S_ISBLK, "block device"), (stat.S_ISFIFO, "FIFO"),
-                       (stat.S_ISSOCK, "socket")):
-        if test(mode):
-            return name
-    return "special file"
-
-
 def read_checked(path: str, limit: int, sha256: str | None = None,
                  record: str | None = None) -> bytes:
-    """The bytes of ``path`` once it is known to be a regular file (``os.lstat``: not a
-    symbolic link, device, FIFO) of at most ``limit`` bytes and, with ``sha256``, the file
-    whose SHA-256 ``record`` (the file that lists it) gives; else ValueError naming it. The
-    bytes hashed are the bytes returned: nothing is read twice."""
-    try:
-        st = os.lstat(path)
-    except OSError as exc:
-        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc.strerror})") from None
-    if stat.S_ISLNK(st.st_mode):
-        raise ValueError(f"{path!r}: a symbolic link, not a regular file: refused (a run's "
-                         "files are its own)")
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{path!r}: a {_kind(st.st_mode)}, not a regular file: refused")
-    if st.st_size > limit:
-        raise ValueError(f"{path!r}: {st.st_size} bytes, over the limit of {limit} for this "
-                         "file: refused")
-    # O_NONBLOCK: a FIFO swapped in after the lstat does not block the open; O_NOFOLLOW: nor
-    # does a symbolic link
-    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
-    try:
-        fd = os.open(path, flags)
-    except OSError as exc:
-        raise ValueError(f"{path!r}: unreadable ({type(exc).__name__}: {exc.strerror})") from None
-    with os.fdopen(fd, "rb") as f:
-        now = os.fstat(f.fileno())
-        if not stat.S_ISREG(now.st_mode) or (now.st_ino, now.st_dev) != (st.st_ino, st.st_dev):
-            raise ValueError(f"{path!r}: replaced while it was opened: refused")
-        data = f.read(limit + 1)
-    if len(data) > limit:
-        raise ValueError(f"{path!r}: over the limit of {limit} bytes for this file: refused")
-    if sha256 is not None:
-        digest = hashlib.sha256(data).hexdigest()
-        if digest != sha256:
-            raise ValueError(f"{path!r}: SHA-256 {digest[:12]}... is not the {sha256[:12]}... "
-                             f"that {record!r} lists (another run's model? a truncated or "
-                             "replaced file): refused")
-    return data
+    """The bytes of ``path``, a regular file of at most ``limit`` bytes and, with ``sha256``,
+    the one ``record`` lists (``solvers.io.read_regular_file``)."""
+    return read_regular_file(path, limit, sha256, record)
 
 
 def _loads(data: bytes, path: str):

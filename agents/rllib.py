@@ -35,7 +35,6 @@ import json
 import math
 import os
 import pickle
-import stat
 import time
 
 import numpy as np
@@ -44,6 +43,7 @@ from solvers.io import (
     RUN_MARKER,
     complete_dir,
     exclusive_folder,
+    read_regular_file,
     read_run_marker,
     replace_dir_atomic,
     run_folder,
@@ -318,40 +318,8 @@ def read_meta(out: str) -> dict:
 # -- checked files ----------------------------------------------------------------------------
 def _read_regular(path: str, root: str, limit: int) -> bytes:
     """The bytes of ``path``, a regular file below ``limit`` bytes reached from the folder
-    ``root`` without a symbolic link; ValueError naming the file otherwise. Opened without
-    following a link and without blocking (a pipe or device swapped in after the check is
-    seen by ``fstat``), and read only up to the limit: an endless or huge file costs
-    nothing."""
-    rel = os.path.relpath(os.path.abspath(path), os.path.abspath(root))
-    if rel.startswith(os.pardir):
-        raise ValueError(f"{path!r}: outside the folder {root!r}")
-    here = os.path.abspath(root)
-    for part in rel.split(os.sep):
-        here = os.path.join(here, part)
-        try:
-            st = os.lstat(here)
-        except OSError as exc:
-            raise ValueError(f"{path!r}: {exc.strerror or exc}") from None
-        if stat.S_ISLNK(st.st_mode):
-            raise ValueError(f"{path!r}: {here!r} is a symbolic link (refused: a run folder's "
-                             "files are its own)")
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{path!r}: not a regular file")
-    if st.st_size > limit:
-        raise ValueError(f"{path!r}: {st.st_size} bytes, more than the {limit} a file of "
-                         "an RLlib folder may have")
-    try:
-        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
-    except OSError as exc:
-        raise ValueError(f"{path!r}: {exc.strerror or exc}") from None
-    with os.fdopen(fd, "rb") as f:
-        if not stat.S_ISREG(os.fstat(fd).st_mode):
-            raise ValueError(f"{path!r}: not a regular file")
-        data = f.read(limit + 1)
-    if len(data) > limit:
-        raise ValueError(f"{path!r}: more than the {limit} bytes a file of an RLlib folder "
-                         "may have")
-    return data
+    ``root`` through no symbolic link (``solvers.io.read_regular_file``)."""
+    return read_regular_file(path, limit, root=root)
 
 
 def checkpoint_files(ck: str) -> dict:

@@ -18,15 +18,16 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
 __all__ = ["FolderLockedError", "ForeignFolderError", "LOCK_NAME", "OutputFolderError",
-           "RUN_FORMAT", "RUN_MARKER", "SHOWN_NAMES", "TMP_PREFIX", "check_output_file",
-           "clean_orphans", "complete_dir", "exclusive_folder", "is_interrupt", "read_json",
-           "read_run_marker",
+           "RUN_FORMAT", "RUN_MARKER", "SHOWN_NAMES", "TMP_PREFIX", "UnsafeFileError",
+           "check_output_file", "clean_orphans", "complete_dir", "exclusive_folder",
+           "is_interrupt", "read_json", "read_regular_file", "read_run_marker",
            "replace_atomic", "replace_dir_atomic", "run_folder", "save_figure_atomic",
            "sha256_file", "user_interrupts", "write_atomic", "write_json_atomic"]
 
@@ -144,6 +145,74 @@ def check_output_file(path: str, option: str) -> str:
         raise ValueError(f"{option}={path}: cannot write in {d} "
                          f"({exc.strerror or exc})") from None
     return path
+
+
+class UnsafeFileError(ValueError):
+    """A file that is not a regular file of plausible size (a symbolic link, a device, a FIFO,
+    one past its limit), or not the one its record names (another SHA-256)."""
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISLNK, "symbolic link"), (stat.S_ISDIR, "folder"),
+                       (stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"),
+                       (stat.S_ISFIFO, "FIFO"), (stat.S_ISSOCK, "socket")):
+        if test(mode):
+            return name
+    return "special file"
+
+
+def read_regular_file(path: str, limit: int, sha256: str | None = None,
+                      record: str | None = None, root: str | None = None) -> bytes:
+    """The bytes of ``path`` once it is known to be a regular file (``os.lstat``: not a
+    symbolic link, device, FIFO or socket) of at most ``limit`` bytes, reached from the folder
+    ``root`` (when given) through no symbolic link, and, with ``sha256``, the file of that
+    SHA-256 that ``record`` (the file that lists it) names; else ``UnsafeFileError`` naming
+    it. Opened without following a link and without blocking (a FIFO or link swapped in after
+    the check is seen by ``fstat``), and read only up to the limit, so an endless or huge file
+    costs nothing; the bytes hashed are the bytes returned. The one reader of the files of a
+    folder someone else handed in (docs/reliability.md, the threat model)."""
+    if root is not None:
+        rel = os.path.relpath(os.path.abspath(path), os.path.abspath(root))
+        if rel == os.pardir or rel.startswith(os.pardir + os.sep):
+            raise UnsafeFileError(f"{path!r}: outside the folder {root!r}")
+        here = os.path.abspath(root)
+        for part in rel.split(os.sep)[:-1]:
+            here = os.path.join(here, part)
+            if os.path.islink(here):
+                raise UnsafeFileError(f"{path!r}: {here!r} is a symbolic link, not a folder "
+                                      "of the run: refused")
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        raise UnsafeFileError(f"{path!r}: unreadable ({type(exc).__name__}: "
+                              f"{exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise UnsafeFileError(f"{path!r}: a {_file_kind(st.st_mode)}, not a regular file: "
+                              "refused" + (" (a run's files are its own)"
+                                           if stat.S_ISLNK(st.st_mode) else ""))
+    if st.st_size > limit:
+        raise UnsafeFileError(f"{path!r}: {st.st_size} bytes, over the limit of {limit} for "
+                              "this file: refused")
+    flags = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        raise UnsafeFileError(f"{path!r}: unreadable ({type(exc).__name__}: "
+                              f"{exc.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        now = os.fstat(f.fileno())
+        if not stat.S_ISREG(now.st_mode) or (now.st_ino, now.st_dev) != (st.st_ino, st.st_dev):
+            raise UnsafeFileError(f"{path!r}: replaced while it was opened: refused")
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise UnsafeFileError(f"{path!r}: over the limit of {limit} bytes for this file: "
+                              "refused")
+    digest = hashlib.sha256(data).hexdigest() if sha256 is not None else None
+    if digest != sha256:
+        raise UnsafeFileError(f"{path!r}: its SHA-256 differs from the one {record!r} lists "
+                              f"({digest[:12]}... against {sha256[:12]}...: another run's model "
+                              "or file? a truncated or replaced one): refused")
+    return data
 
 
 def write_atomic(path: str, data: bytes | str) -> None:

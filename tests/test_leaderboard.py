@@ -171,7 +171,7 @@ def test_a_model_that_is_not_the_recorded_one_is_refused(tmp_path):
     (entry,) = table["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
     assert entry["runs"] == ["ppo_s0", "ppo_s1"]
     why = {s["run"]: s["why"] for s in table["skipped"]}
-    assert "is not the" in why["ppo_s2"] and "meta.json" in why["ppo_s2"]
+    assert "SHA-256 differs" in why["ppo_s2"] and "meta.json" in why["ppo_s2"]
     assert "symbolic link" in why["ppo_s3"]
 
 

@@ -178,7 +178,7 @@ def test_module_state_that_is_not_a_plain_file_is_refused(tmp_path):
     state.unlink()
     with open(state, "wb") as f:  # sparse: 1 GB that takes no disk
         f.truncate(rllib.MAX_FILE_BYTES + 1)
-    with pytest.raises(ValueError, match="more than the"):
+    with pytest.raises(ValueError, match="over the limit"):
         rllib.load_policy(str(run))
     (run / "meta.json").unlink()
     (run / "meta.json").symlink_to("/dev/zero")
