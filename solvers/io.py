@@ -272,6 +272,9 @@ def clean_orphans(folder: str) -> list[str]:
     return removed
 
 
+_HELD: set = set()  # (folder, thread) pairs whose lock this process holds (exclusive_folder)
+
+
 @contextmanager
 def exclusive_folder(path: str) -> Iterator[str]:
     """Create the output folder ``path`` if needed and hold an exclusive lock on it (the file
@@ -281,11 +284,19 @@ def exclusive_folder(path: str) -> Iterator[str]:
     ``OutputFolderError`` (an ``OSError``) when the folder cannot be created or written (below
     a regular file, read-only). A folder the block created and left empty (a run that failed
     before writing anything) is removed again. The lock is released by the operating system
-    when the process dies, so a killed run does not block the next one."""
+    when the process dies, so a killed run does not block the next one. Re-entrant in one
+    thread: a block inside another block on the same folder (the library's run folder inside
+    the command layer's hold, ``micropump_env.cli.contract``) shares its lock."""
+    import threading
+
     from filelock import FileLock, Timeout
 
     _check_path(path)
     folder = os.path.abspath(path)
+    key = (folder, threading.get_ident())
+    if key in _HELD:  # this thread holds it already: the outer block keeps the lock
+        yield folder
+        return
     created = not os.path.isdir(folder)
     lock_path = os.path.join(folder, LOCK_NAME)
     if os.path.lexists(folder) and not os.path.isdir(folder):
@@ -301,9 +312,11 @@ def exclusive_folder(path: str) -> Iterator[str]:
     except OSError as exc:
         raise OutputFolderError(f"output folder {path!r}: cannot create or write it "
                                 f"({exc.strerror or exc})") from exc
+    _HELD.add(key)
     try:
         yield folder
     finally:
+        _HELD.discard(key)
         try:
             left = set(os.listdir(folder))
             if created and left <= {LOCK_NAME, RUN_MARKER}:

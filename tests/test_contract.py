@@ -330,3 +330,32 @@ def test_probe_a_checkpoints_symlink_does_not_lead_deletes_outside_the_run(tmp_p
     with run_folder(str(run), "sb3", ["meta.json", "checkpoints/"], new=False):
         pass
     assert (outside / ".tmp-precious").read_text() == "not the run's"
+
+
+def test_the_layers_lock_is_shared_by_the_library_in_its_thread_only(tmp_path):
+    """The layer locks a run folder around the library call; the library's own run folder
+    inside it shares the lock (one thread), while any other holder is refused."""
+    import threading
+
+    from solvers.io import FolderLockedError, exclusive_folder
+
+    out = tmp_path / "run"
+    seen = []
+
+    def other_thread():
+        try:
+            with exclusive_folder(str(out)):
+                seen.append("entered")
+        except FolderLockedError:
+            seen.append("refused")
+
+    with exclusive_folder(str(out)):
+        with run_folder(str(out), "sweep", ["sweep.csv"]):  # the library's, nested
+            (out / "sweep.csv").write_text("W3\n4\n")
+        t = threading.Thread(target=other_thread)
+        t.start()
+        t.join()
+        assert seen == ["refused"]
+    with exclusive_folder(str(out)):  # released once the outer block ends
+        pass
+    assert (out / "sweep.csv").read_text() == "W3\n4\n"

@@ -76,8 +76,9 @@ class RunFolder:
     resume: the option that continues a run (a flag on ``option``, or a folder of its own), or
         None when the command does not resume.
     resume_is_folder: ``resume`` names the folder itself (``train --resume DIR``).
-    held_by_library: the library call takes the folder and holds it (``solvers.io.run_folder``
-        inside it); otherwise the layer holds it around the call.
+    held_by_library: the library call marks and checks the folder itself
+        (``solvers.io.run_folder`` inside it, sharing the layer's lock); otherwise the layer
+        marks it too. The layer locks every run folder around the call.
     manifest: the names the run writes (held by the layer: its marker lists them).
     what, hint: the words of the refusal of a second run into the folder.
     kinds: more marker kinds the folder may carry (``train``: ``sb3`` or ``rllib``).
@@ -496,18 +497,24 @@ def _shown(v) -> str:
 
 @contextlib.contextmanager
 def _held_folder(cmd: Command, args: argparse.Namespace) -> Iterator[None]:
-    """The run folder held around the library call, for a command whose library does not
-    hold it itself."""
+    """The run folder of a command, locked by the layer around the library call
+    (``solvers.io.exclusive_folder``: a second run into it is refused here, and a folder the
+    call created and left empty is removed); a library that marks and checks the folder
+    itself (``run_folder`` inside it) shares the lock, the others' folder is marked here."""
     spec = cmd.folder
-    if spec is None or spec.held_by_library:
+    if spec is None:
         yield
         return
-    from solvers.io import run_folder
+    from solvers.io import exclusive_folder, run_folder
 
-    with run_folder(folder_of(spec, args), spec.kind, spec.manifest,
-                    new=not _resuming(spec, args), what=spec.what,
-                    hint=spec.hint.replace("--out", "out=")):
-        yield
+    path = folder_of(spec, args)
+    with exclusive_folder(path):
+        if spec.held_by_library:
+            yield
+            return
+        with run_folder(path, spec.kind, spec.manifest, new=not _resuming(spec, args),
+                        what=spec.what, hint=spec.hint.replace("--out", "out=")):
+            yield
 
 
 def _interrupted(cmd: Command | None, args: argparse.Namespace) -> str:
