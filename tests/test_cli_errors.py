@@ -255,7 +255,8 @@ def test_reproduce_refuses_periods(n, tmp_path, capsys):
     ("--power-budget", "nan", "--power-budget nan: must be a finite number > 0"),
     ("--sigma0", "0", "--sigma0 0.0: must be a finite number > 0"),
     ("--workers", "0", "--workers 0: must be a positive number of workers"),
-    ("--env-kwargs", "[1]", "--env-kwargs [1]: must be a JSON object"),
+    ("--env-kwargs", "[1]", "argument --env-kwargs: invalid JSON object value: '[1]'"),
+    ("--env-kwargs", '{"case": NaN}', "argument --env-kwargs: invalid JSON object value"),
     ("--x0", "missing.json", "--x0 missing.json: no such file"),
     ("--env-kwargs", '{"bogus": 1}', "--env-kwargs: 'bogus': not a parameter of "),
 ])

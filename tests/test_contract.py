@@ -359,3 +359,14 @@ def test_the_layers_lock_is_shared_by_the_library_in_its_thread_only(tmp_path):
     with exclusive_folder(str(out)):  # released once the outer block ends
         pass
     assert (out / "sweep.csv").read_text() == "W3\n4\n"
+
+
+@pytest.mark.parametrize("words", WORDS, ids=" ".join)
+def test_an_unknown_option_is_one_line_and_exit_2(words, tmp_path, capsys, monkeypatch):
+    """A command line the parser cannot read is a refusal like the others (not a usage block
+    and a SystemExit)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(argv_of(words, tmp_path, "--no-such-option")) == 2
+    err = refused(capsys)
+    assert "unrecognized arguments: --no-such-option" in err and "--help" in err
+    assert os.listdir(tmp_path) == []

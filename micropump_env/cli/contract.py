@@ -32,10 +32,10 @@ import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
 
-__all__ = ["Command", "INTERRUPT_GRACE_SECONDS", "LazyChoices", "Length", "RunFolder",
-           "STOP_SIGNALS", "StopSignals", "build_parser", "flag_message", "given_options",
-           "Leaf", "leaf_parsers", "one_line", "os_error", "parameter_flags", "print_json", "run",
-           "strict_json"]
+__all__ = ["Command", "CommandParser", "INTERRUPT_GRACE_SECONDS", "LazyChoices", "Leaf", "Length",
+           "RunFolder", "STOP_SIGNALS", "StopSignals", "UsageError", "build_parser",
+           "flag_message", "given_options", "leaf_parsers", "one_line", "os_error",
+           "parameter_flags", "print_json", "run", "strict_json"]
 
 INTERRUPT_GRACE_SECONDS = 2.0  # a repeated SIGINT/SIGTERM this soon after the first: ignored
 STOP_SIGNALS = ("SIGINT", "SIGTERM")  # both stop a command as Ctrl-C does
@@ -157,6 +157,19 @@ class Command:
 _COMMAND_KEY = "micropump_command"  # the namespace attribute that carries the Command
 
 
+class UsageError(ValueError):
+    """A command line the parser cannot read (an unknown option, a value of the wrong type):
+    a refusal like any other, one line and exit 2."""
+
+
+class CommandParser(argparse.ArgumentParser):
+    """argparse's parser whose errors are ``UsageError`` (one line, exit 2, through the
+    layer) instead of a usage block and ``SystemExit``; ``--help`` still prints and exits."""
+
+    def error(self, message: str):
+        raise UsageError(f"{message} (see {self.prog} --help)")
+
+
 class _Recorder:
     """A parser (or an argument group of one) that notes every option added to it, so that
     the layer knows each command's options without reading argparse's internals."""
@@ -201,8 +214,7 @@ def build_parser(commands: Sequence[Command], groups: dict[tuple[str, ...], str]
     listed on the parser as ``micropump_leaves`` (words -> ``Leaf``). ``select``: the words
     of a command line; a ``lazy`` command gets its options only when they select it (None:
     every command gets them)."""
-    root = argparse.ArgumentParser(prog="micropump", description=description,
-                                   allow_abbrev=False)
+    root = CommandParser(prog="micropump", description=description, allow_abbrev=False)
     subs: dict[tuple[str, ...], object] = {}
     parsers: dict[tuple[str, ...], argparse.ArgumentParser] = {(): root}
 
@@ -546,7 +558,11 @@ def run(parser: argparse.ArgumentParser | Callable[[list[str]], argparse.Argumen
     global _json_stdout
     words = sys.argv[1:] if argv is None else list(argv)
     parser = parser(words) if callable(parser) else parser
-    args = parser.parse_args(words)
+    try:
+        args = parser.parse_args(words)
+    except UsageError as exc:
+        print(one_line(f"micropump: error: {exc}"), file=sys.stderr)
+        return 2
     cmd: Command | None = getattr(args, _COMMAND_KEY, None)
     flags = parameter_flags(parser, cmd.words if cmd is not None else None)
     stop, saved_json, interrupted = StopSignals(), _json_stdout, False

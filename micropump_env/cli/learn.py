@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 import sys
 
@@ -21,6 +20,7 @@ from .options import (
     add_preset,
     backend_env_kwargs,
     check_backend,
+    json_object,
 )
 
 __all__ = ["COMMANDS", "GROUPS", "MAX_EPISODES", "TRAIN_BACKENDS", "evaluate_env_kwargs",
@@ -47,7 +47,7 @@ def _train_args(tr: argparse.ArgumentParser) -> None:
     tr.add_argument("--n-envs", type=int, help="parallel environments (default: the "
                     "hyperparameter file's n_envs, else 2)")
     tr.add_argument("--case", help="peristaltic case I-V (default: the env's, II)")
-    tr.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
+    tr.add_argument("--env-kwargs", type=json_object, default={}, metavar="JSON",
                     help='further environment arguments, e.g. \'{"peclet": 30}\'')
     tr.add_argument("--hyperparams", metavar="FILE", help="RL Baselines3 Zoo YAML file (the "
                     "entry of --env), or 'default' for the project's "
@@ -109,7 +109,7 @@ def _evaluate_args(ev: argparse.ArgumentParser) -> None:
     ev.add_argument("--episodes", type=int, default=1, help="episodes (default 1)")
     ev.add_argument("--seed", type=int, default=123, help="episode k is reset with seed + k "
                     "(default 123)")
-    ev.add_argument("--env-kwargs", type=json.loads, default=None, metavar="JSON",
+    ev.add_argument("--env-kwargs", type=json_object, default=None, metavar="JSON",
                     help="change the training configuration, e.g. '{\"case\": \"V\"}'")
     ev.add_argument("--drive", metavar="BEST.json", help="also play this CMA-ES drive (in the "
                     "search space its best.json records, else K = 3 travelling wave) on the "

@@ -8,10 +8,11 @@ import argparse
 from .contract import LazyChoices
 
 __all__ = ["ARRAY_BACKENDS", "AUTO_SPACES", "BACKEND_DEFAULTS", "CHECKPOINT_HELP", "DTYPES",
-           "EVALUATORS", "RESTART_MODES", "RL_LIBRARIES", "SPACES", "VEC_ENVS", "add_backend_args",
-           "add_evaluator_args", "add_json", "add_preset", "add_thermal_args", "backend_context",
-           "backend_env_kwargs", "check_backend", "chose_torch", "emit", "evaluator",
-           "given_backend", "start_drive", "thermal_overrides", "torch_backend"]
+           "EVALUATORS", "RESTART_MODES", "RL_LIBRARIES", "SPACES", "VEC_ENVS",
+           "add_backend_args", "add_env_args", "add_evaluator_args", "add_json", "add_preset",
+           "add_thermal_args", "backend_context", "backend_env_kwargs", "check_backend",
+           "chose_torch", "emit", "evaluator", "given_backend", "json_object", "start_drive",
+           "thermal_overrides", "torch_backend"]
 
 # the library's choices, read from it when a value is checked or --help printed
 RESTART_MODES = LazyChoices("agents.cmaes", "RESTART_MODES")
@@ -29,6 +30,30 @@ BACKEND_DEFAULTS = {"backend": "numpy", "device": "cpu", "dtype": "float64"}
 CHECKPOINT_HELP = ("checkpoint the gradient at control intervals: the memory of one interval's "
                    "graph instead of the episode's, for one more forward pass "
                    "(micropump_env.adjoint)")
+
+
+def json_object(text: str) -> dict:
+    """``--env-kwargs``' value: a JSON object, with no NaN or infinity (argparse reports the
+    ValueError as one line and exit 2)."""
+    import json
+
+    def no_constant(name: str):
+        raise ValueError(f"{name} is not a JSON number")
+
+    value = json.loads(text, parse_constant=no_constant)
+    if not isinstance(value, dict):
+        raise ValueError("not a JSON object")
+    return value
+
+
+json_object.__name__ = "JSON object"  # argparse names the type in its message
+
+
+def add_env_args(p: argparse.ArgumentParser, example: str) -> None:
+    """``--env`` (an environment id) and ``--env-kwargs`` (its arguments, a JSON object)."""
+    p.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    p.add_argument("--env-kwargs", type=json_object, default={}, metavar="JSON",
+                   help=f"environment arguments, e.g. '{example}'")
 
 
 def emit(out: dict, as_json: bool) -> None:

@@ -4,7 +4,6 @@ exact gradient) and ``optimize open-loop`` (free actions of one episode)."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from .contract import Command, Length, RunFolder, print_json
@@ -14,6 +13,7 @@ from .options import (
     CHECKPOINT_HELP,
     RESTART_MODES,
     add_backend_args,
+    add_env_args,
     add_evaluator_args,
     add_preset,
     backend_env_kwargs,
@@ -33,9 +33,7 @@ PERIODS = Length(1_000, "periods of one evaluation; a gradient keeps the graph o
 
 
 def _cmaes_args(oc: argparse.ArgumentParser) -> None:
-    oc.add_argument("--env", default="PeristalticPump-v0", help="environment id")
-    oc.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
-                    help='environment arguments, e.g. \'{"case": "II", "peclet": 30}\'')
+    add_env_args(oc, '{"case": "II", "peclet": 30}')
     oc.add_argument("--x0", metavar="BEST.json", help="start the search at an earlier run's "
                     "reported drive (default: the paper's drive)")
     oc.add_argument("--budget", type=int, default=64, help="evaluations (default 64)")
@@ -73,9 +71,7 @@ def _cmaes_args(oc: argparse.ArgumentParser) -> None:
 
 
 def _gradient_args(og: argparse.ArgumentParser) -> None:
-    og.add_argument("--env", default="PeristalticPump-v0", help="environment id")
-    og.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
-                    help='environment arguments, e.g. \'{"case": "V"}\'')
+    add_env_args(og, '{"case": "V"}')
     og.add_argument("--x0", metavar="BEST.json", help="start at an earlier run's reported "
                     "drive (default: the paper's drive)")
     og.add_argument("--budget", type=int, default=32,
@@ -97,9 +93,7 @@ def _gradient_args(og: argparse.ArgumentParser) -> None:
 
 
 def _open_loop_args(ol: argparse.ArgumentParser) -> None:
-    ol.add_argument("--env", default="PeristalticPump-v0", help="environment id")
-    ol.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
-                    help='environment arguments, e.g. \'{"case": "V"}\'')
+    add_env_args(ol, '{"case": "V"}')
     ol.add_argument("--intervals", type=int, default=64,
                     help="control intervals of the episode (default 64, the horizon)")
     ol.add_argument("--budget", type=int, default=20,
