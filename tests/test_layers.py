@@ -81,3 +81,45 @@ def test_public_names_imports_pass(tmp_path):
     code = ("from agents import p\nfrom agents.p import f, sub\nfrom .y import f as f2\n\n"
             "__all__ = ['f2', 'p', 'sub']\n")
     assert check_layers.check(_tree(tmp_path, {**PUBLIC, "agents/x.py": code})) == []
+
+
+def _import_cycles(folder) -> list:
+    """The cycles of the imports between the modules of one package folder (``from .m
+    import``, also inside functions: a lazy import hides a cycle, it does not break it)."""
+    import ast
+    from pathlib import Path
+
+    graph = {}
+    for p in Path(folder).glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 1:
+                deps |= ({node.module.split(".")[0]} if node.module
+                         else {a.name for a in node.names})
+        graph[p.stem] = deps
+    found, state = [], {}
+
+    def visit(n, path):
+        state[n] = "open"
+        for d in sorted(graph[n] & graph.keys()):
+            if state.get(d) == "open":
+                found.append(path[path.index(d):] + [d])
+            elif d not in state:
+                visit(d, [*path, d])
+        state[n] = "done"
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n, [n])
+    return found
+
+
+@pytest.mark.parametrize("package", ["solvers/sem", "solvers/fcm", "micropump_env/pumps",
+                                     "micropump_env/cli"])
+def test_no_import_cycle_inside_a_package(package):
+    """The probe found mesh -> memory -> stokes -> fast_diag -> operators -> mesh (memory
+    imported the solver for two sizes): the sizes live with the memory estimate now."""
+    import os
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    assert _import_cycles(os.path.join(root, package)) == []

@@ -33,7 +33,7 @@ called, each time before the arrays it counts are allocated:
 - ``"dense_stokes"``: the dense Cholesky factor of the Stokes pressure Schur complement
   (8 n_p^2 bytes, n_p = E (N-1)^3 pressure unknowns, growing as the square of the mesh) and
   the work arrays of its build. ``StokesSolver(method="auto")`` builds it for the quasi-steady
-  and coupled schemes only while it fits ``DIRECT_STOKES_MAX_BYTES`` (``solvers.sem.stokes``,
+  and coupled schemes only while it fits ``DIRECT_STOKES_MAX_BYTES`` (defined here for it,
   256 MiB), so on large meshes it is the other parts that grow.
 
 The tuning numbers below were measured (peak RSS over the RSS after the imports and a warm-up;
@@ -58,12 +58,12 @@ import os
 from collections.abc import Sequence
 
 __all__ = ["ASSEMBLY_BYTES_PER_ENTRY", "BOX_FACTOR_FIELDS", "BYTES_PER_GIB", "DENSE1D_ARRAYS",
-           "DENSE_BUILD_CHUNK_FACTOR", "ELEMENT3D_ARRAYS", "FLOW_PRESSURE_FIELDS",
-           "FLOW_VELOCITY_FIELDS", "LU_BUILD_BYTES_PER_NONZERO", "LU_BYTES_PER_NONZERO",
-           "LU_FILL_EXPONENT", "LU_FILL_HELMHOLTZ", "LU_FILL_PRESSURE", "MEMORY_LIMIT_ENV",
-           "MEMORY_SAFETY_FRACTION", "MESH2D_ARRAYS", "MeshTooLargeError",
-           "SPARSE_BYTES_PER_NONZERO", "available_bytes", "check_memory", "estimate_bytes",
-           "memory_limit", "memory_terms"]
+           "DENSE_BUILD_CHUNK_FACTOR", "DIRECT_BUILD_CHUNK_BYTES", "DIRECT_STOKES_MAX_BYTES",
+           "ELEMENT3D_ARRAYS", "FLOW_PRESSURE_FIELDS", "FLOW_VELOCITY_FIELDS",
+           "LU_BUILD_BYTES_PER_NONZERO", "LU_BYTES_PER_NONZERO", "LU_FILL_EXPONENT",
+           "LU_FILL_HELMHOLTZ", "LU_FILL_PRESSURE", "MEMORY_LIMIT_ENV", "MEMORY_SAFETY_FRACTION",
+           "MESH2D_ARRAYS", "MeshTooLargeError", "SPARSE_BYTES_PER_NONZERO", "available_bytes",
+           "check_memory", "estimate_bytes", "memory_limit", "memory_terms"]
 
 # -- tuning numbers (measured: see the module docstring) -----------------------------------
 MEMORY_SAFETY_FRACTION = 0.9  # share of the available memory a configuration may plan to use
@@ -103,6 +103,21 @@ class MeshTooLargeError(ValueError, MemoryError):
         return (type(self), (str(self), self.estimate, self.limit))
 
 
+# Memory budget of one dense Schur-complement factor, 8 n_p^2 bytes (n_p pressure unknowns):
+# 256 MiB admits n_p <= 5792. The pumps' reduced meshes fit with a wide margin (peristaltic box,
+# 12 x 3 x 2 elements at N = 4, n_p = 1944: 30 MB; gear channel lobed_mesh(N=4), n_p = 2592:
+# 54 MB); their "paper" presets (N = 6: n_p = 9000 and 12000) would need 648 MB and 1.15 GB and
+# use PCG. The budget also bounds the one-off cost, which grows as n_p^3 (Cholesky: n_p^3 / 3
+# flops, about 3 s on one core at the limit; 0.4 s for the reduced box), so that a single steady
+# solve on a large mesh does not wait for a factor it will not reuse. While building, the 2D work
+# arrays come on top: the x3-mode blocks (16 nz n_p2^2 bytes), one dense 2D matrix and its
+# triangular solves (8 n2 (n2 + 3 n_p2) bytes) and DIRECT_BUILD_CHUNK_BYTES; a few per cent of
+# the factor on the pump meshes (3 MB against 30 MB), comparable to it only with a single x3
+# element at N = 3.
+DIRECT_STOKES_MAX_BYTES = 256 * 2**20
+DIRECT_BUILD_CHUNK_BYTES = 32 * 2**20  # rows of S assembled at a time (temporary block)
+
+
 def _counts(elements: int | Sequence[int]) -> tuple[int, int, int]:
     if isinstance(elements, numbers.Real) and not isinstance(elements, bool):
         if elements != int(elements) or elements < 1:
@@ -113,14 +128,6 @@ def _counts(elements: int | Sequence[int]) -> tuple[int, int, int]:
     if len(ks) != 3 or min(ks) < 1:
         raise ValueError(f"elements={elements!r}: need three element counts >= 1 (x1, x2, x3)")
     return ks  # type: ignore[return-value]
-
-
-def _direct_constants() -> tuple[int, int]:
-    """``DIRECT_STOKES_MAX_BYTES`` and ``DIRECT_BUILD_CHUNK_BYTES`` of ``solvers.sem.stokes``
-    (imported here: stokes imports the mesh module, which imports this one)."""
-    from .stokes import DIRECT_BUILD_CHUNK_BYTES, DIRECT_STOKES_MAX_BYTES
-
-    return DIRECT_STOKES_MAX_BYTES, DIRECT_BUILD_CHUNK_BYTES
 
 
 def memory_terms(elements: int | Sequence[int], N: int, batch: int = 1,
@@ -175,10 +182,10 @@ def memory_terms(elements: int | Sequence[int], N: int, batch: int = 1,
     n_p = np2 * npz
     factor = 8 * n_p * n_p
     if direct is None:
-        direct = scheme in ("quasi_steady", "coupled") and factor <= _direct_constants()[0]
+        direct = scheme in ("quasi_steady", "coupled") and factor <= DIRECT_STOKES_MAX_BYTES
     dense = 0
     if direct:
-        chunk = min(_direct_constants()[1], factor)
+        chunk = min(DIRECT_BUILD_CHUNK_BYTES, factor)
         # the factor; while it is built: the 2 nz mode blocks (np2 x np2) and a copy, one dense 2D
         # Helmholtz matrix with its triangular solves (n2 x 3 np2, twice), the chunk
         build = 32 * nz * np2 * np2 + 8 * n2 * (n2 + 6 * np2) + DENSE_BUILD_CHUNK_FACTOR * chunk

@@ -33,7 +33,12 @@ from scipy.linalg import blas
 
 from ..backend import device, is_numpy_array, namespace
 from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
-from .memory import MeshTooLargeError, check_memory
+from .memory import (  # the sizes the memory estimate needs live with it
+    DIRECT_BUILD_CHUNK_BYTES,
+    DIRECT_STOKES_MAX_BYTES,
+    MeshTooLargeError,
+    check_memory,
+)
 from .operators import Operators
 
 __all__ = ["DIRECT_BUILD_CHUNK_BYTES", "DIRECT_CACHE_SIZE", "DIRECT_STOKES_MAX_BYTES", "METHODS",
@@ -41,20 +46,7 @@ __all__ = ["DIRECT_BUILD_CHUNK_BYTES", "DIRECT_CACHE_SIZE", "DIRECT_STOKES_MAX_B
            "clear_direct_cache", "direct_factor_bytes", "schur_factor"]
 
 METHODS = ("auto", "direct", "pcg")
-# Memory budget of one dense Schur-complement factor, 8 n_p^2 bytes (n_p pressure unknowns):
-# 256 MiB admits n_p <= 5792. The pumps' reduced meshes fit with a wide margin (peristaltic box,
-# 12 x 3 x 2 elements at N = 4, n_p = 1944: 30 MB; gear channel lobed_mesh(N=4), n_p = 2592:
-# 54 MB); their "paper" presets (N = 6: n_p = 9000 and 12000) would need 648 MB and 1.15 GB and
-# use PCG. The budget also bounds the one-off cost, which grows as n_p^3 (Cholesky: n_p^3 / 3
-# flops, about 3 s on one core at the limit; 0.4 s for the reduced box), so that a single steady
-# solve on a large mesh does not wait for a factor it will not reuse. While building, the 2D work
-# arrays come on top: the x3-mode blocks (16 nz n_p2^2 bytes), one dense 2D matrix and its
-# triangular solves (8 n2 (n2 + 3 n_p2) bytes) and DIRECT_BUILD_CHUNK_BYTES; a few per cent of
-# the factor on the pump meshes (3 MB against 30 MB), comparable to it only with a single x3
-# element at N = 3.
-DIRECT_STOKES_MAX_BYTES = 256 * 2**20
 DIRECT_CACHE_SIZE = 4  # dense Schur factors kept (LRU): at most 4 x the budget (1 GiB)
-DIRECT_BUILD_CHUNK_BYTES = 32 * 2**20  # rows of S assembled at a time (temporary block)
 
 _FACTORS: OrderedDict = OrderedDict()
 
