@@ -45,6 +45,7 @@ def test_weights_are_checked():
                                     torch.zeros(2, 6), 2, weights=np.ones(3))
 
 
+@pytest.mark.slow
 def test_gradient_search_with_checkpoint_takes_the_same_steps(tmp_path):
     """`optimize gradient --checkpoint` evaluates the same values and gradients as without."""
     import json

@@ -95,6 +95,7 @@ def test_evaluate_best_model_of_the_eval_callback(trained, capsys):
     assert res["model"] == str(best)
 
 
+@pytest.mark.slow
 def test_evaluate_other_case_seeded_with_baseline_and_cmaes_drive(trained, capsys):
     from agents.waveforms import WaveDrive
 

@@ -70,6 +70,7 @@ def killed_run(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_probe_fresh_train_into_a_killed_runs_folder_is_refused(killed_run, tmp_path, capsys):
     d = tmp_path / "D"
     shutil.copytree(killed_run, d)
@@ -82,6 +83,7 @@ def test_probe_fresh_train_into_a_killed_runs_folder_is_refused(killed_run, tmp_
     assert tree(d) == before  # not a byte changed
 
 
+@pytest.mark.slow
 def test_probe_resume_takes_the_killed_run_not_another(killed_run, tmp_path):
     import warnings
 

@@ -70,6 +70,7 @@ def test_drive_spec_errors(tmp_path, spec):
         ResidualDrive(gym.make("PeristalticPump-v0", n_particles=4), spec)
 
 
+@pytest.mark.slow
 def test_train_and_evaluate_with_a_residual(tmp_path, spec):
     pytest.importorskip("stable_baselines3")
     from agents.rl import evaluate, train

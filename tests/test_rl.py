@@ -10,6 +10,7 @@ pytest.importorskip("stable_baselines3")
 from agents.rl import evaluate, train  # noqa: E402
 
 
+@pytest.mark.slow
 def test_ppo_smoke_train_save_reload(tmp_path):
     out = tmp_path / "ppo"
     meta = train("ppo", "PeristalticPump-v0", 256, str(out), n_envs=2, eval_freq=64,
@@ -71,6 +72,7 @@ def test_zoo_hyperparameter_files_parse(tmp_path):
             load_hyperparams(str(f), "PeristalticPump-v0")
 
 
+@pytest.mark.slow
 def test_resume_continues_steps_normalization_and_replay_buffer(tmp_path):
     import pickle
 

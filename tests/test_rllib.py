@@ -29,6 +29,7 @@ def local_ray(tmp_path, monkeypatch):
         shutil.rmtree(temp, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
     from agents.rllib import (
         RECORD_KEY,

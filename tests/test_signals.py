@@ -225,6 +225,7 @@ def test_ray_init_keeps_the_sigterm_handler(monkeypatch):
         signal.signal(signal.SIGTERM, before)
 
 
+@pytest.mark.slow
 def test_sigterm_saves_the_checkpoint_and_exits_143(tmp_path):
     from agents.cmaes import load_checkpoint
 
@@ -323,6 +324,7 @@ def test_three_ctrl_c_under_the_pool(tmp_path):
 
 
 # -- 4. --json: stdout is the JSON only ------------------------------------------------------------
+@pytest.mark.slow
 def test_train_json_stdout_is_json(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
     out = tmp_path / "ppo"

@@ -180,6 +180,7 @@ def test_thermal_configuration_is_checked():
         PeristalticPump(**CASE_V, peclet=30.0, dipole="stresslet")
 
 
+@pytest.mark.slow
 def test_cli_validate_thermal_and_units(capsys):
     import json
 

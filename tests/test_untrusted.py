@@ -273,6 +273,7 @@ def test_folder_without_statistics_as_data_is_refused(run, capsys):
 
 
 # -- what training records -------------------------------------------------------------------
+@pytest.mark.slow
 def test_training_writes_statistics_as_data_with_their_hashes(tmp_path, capsys):
     """Beside every vecnormalize.pkl (final, checkpoints) a vecnormalize.json, its SHA-256 in
     the save's record; best/ gets its statistics and record too, and each save evaluates."""

@@ -169,6 +169,7 @@ def test_sb3_ppo_smoke_on_the_batched_env(tmp_path):
     vec.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sync", "vector_entry_point"])
 def test_gear_failure_mid_interval_stacks(mode):
     """A gear env reset with seed 7 under random actions from an action space seeded 7 meets a
