@@ -23,6 +23,7 @@ from .cmaes import (
 )
 from .evaluators import (
     DEFAULT_PRESET,
+    AllEvaluationsFailedError,
     DriveObjective,
     check_env_id,
     check_env_kwargs,
@@ -169,8 +170,6 @@ def _search(env_id: str, out: str, evaluator, budget: int, K: int, periods: int,
     best_x = res["mean_x"] if noise else res["best_x"]
     best = exact(np.asarray(best_x))
     if not best["ok"]:
-        from .gradient_search import AllEvaluationsFailedError
-
         raise AllEvaluationsFailedError(
             f"CMA-ES: the best drive of the {res['evaluations']} evaluations fails "
             f"({best['reason']}): every evaluation failed; the log is in "

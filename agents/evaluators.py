@@ -15,16 +15,20 @@ import numpy as np
 
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
-__all__ = ["BatchedEvaluator", "DEFAULT_PRESET", "DaskEvaluator", "DriveObjective", "EVALUATORS",
-           "PARENT_POLL_SECONDS", "PoolEvaluator", "SCHEDULER_TIMEOUT_SECONDS", "SEED_MAX",
-           "SerialEvaluator",
-           "action_dim", "check_env_id", "check_env_kwargs", "check_preset", "check_seed",
-           "env_class", "env_ids", "env_parameters", "make_evaluator", "one_value", "spins_pairs"]
+__all__ = ["AllEvaluationsFailedError", "BatchedEvaluator", "DEFAULT_PRESET", "DaskEvaluator",
+           "DriveObjective", "EVALUATORS", "PARENT_POLL_SECONDS", "PoolEvaluator",
+           "SCHEDULER_TIMEOUT_SECONDS", "SEED_MAX", "SerialEvaluator", "action_dim",
+           "check_env_id", "check_env_kwargs", "check_preset", "check_seed", "env_class",
+           "env_ids", "env_parameters", "make_evaluator", "one_value", "spins_pairs"]
 
 PARENT_POLL_SECONDS = 0.5  # how often a pool worker checks that the process that made it lives
 SCHEDULER_TIMEOUT_SECONDS = 5.0  # how long DaskEvaluator tries to reach a given scheduler
 DEFAULT_PRESET = "reduced"  # the resolution of a run that names none
 
+
+class AllEvaluationsFailedError(ValueError):
+    """Every evaluation of a search failed (the simulation blew up or a particle left the
+    fluid for every candidate): there is no result to report; the reasons are in its log."""
 
 def env_ids() -> list[str]:
     """The ids of the environments ``micropump_env`` registers (from the Gymnasium

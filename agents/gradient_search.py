@@ -43,7 +43,14 @@ from solvers.io import write_atomic
 
 from .cmaes import check_new_run, record_reported_drive
 from .drive_search import default_space
-from .evaluators import DEFAULT_PRESET, DriveObjective, check_env_kwargs, check_preset, one_value
+from .evaluators import (
+    DEFAULT_PRESET,
+    AllEvaluationsFailedError,
+    DriveObjective,
+    check_env_kwargs,
+    check_preset,
+    one_value,
+)
 from .ratios import improvement, over_baseline
 
 __all__ = ["AllEvaluationsFailedError", "GRADIENT_METHODS", "GRAPH_BYTES_PER_STATE_STEP",
@@ -62,10 +69,6 @@ LOG_BYTES_PER_PARAMETER = 32  # the log keeps each evaluation's x as Python floa
 # simulation per evaluation at the measured 0.06-0.7 s an interval
 MAX_INTERVALS = 1_000_000
 
-
-class AllEvaluationsFailedError(ValueError):
-    """Every evaluation of a search failed (the simulation blew up or a particle left the
-    fluid for every candidate): there is no result to report; the reasons are in its log."""
 
 
 def _nbytes(obj, seen: set) -> int:

@@ -356,11 +356,19 @@ def _records(meta: dict) -> list[dict]:
     return out
 
 
-def _no_record(out: str) -> ValueError:
-    return ValueError(f"{os.path.join(out, 'meta.json')!r}: no record of its checkpoint's "
-                      f"files ({RECORD_KEY}: their SHA-256); a training of this version writes "
-                      "it with every save (results/record_rllib_weights.py adds it to a folder "
-                      "of an earlier version that you trust)")
+def _recorded_checkpoint(out: str, meta: dict, missing: str) -> tuple[str, list]:
+    """The latest checkpoint of ``out`` and the records of its files in ``meta``; ValueError
+    ``missing`` without a checkpoint, and naming meta.json without a record."""
+    ck = latest_checkpoint(out)
+    if ck is None:
+        raise ValueError(missing)
+    records = _records(meta)
+    if not records:
+        raise ValueError(f"{os.path.join(out, 'meta.json')!r}: no record of its checkpoint's "
+                         f"files ({RECORD_KEY}: their SHA-256); a training of this version "
+                         "writes it with every save (results/record_rllib_weights.py adds it "
+                         "to a folder of an earlier version that you trust)")
+    return ck, records
 
 
 def verify_checkpoint(out: str, meta: dict) -> str:
@@ -370,12 +378,8 @@ def verify_checkpoint(out: str, meta: dict) -> str:
     bytes only: what decides whether ``Algorithm.from_checkpoint`` may unpickle it. A
     checkpoint that matched the pending record (a stop right after its swap) becomes the
     record in ``meta``. ValueError naming the first difference."""
-    ck = latest_checkpoint(out)
-    if ck is None:
-        raise ValueError(f"resume={out}: no RLlib checkpoint to continue from")
-    records = _records(meta)
-    if not records:
-        raise _no_record(out)
+    ck, records = _recorded_checkpoint(out, meta,
+                                       f"resume={out}: no RLlib checkpoint to continue from")
     if os.path.islink(ck):
         raise ValueError(f"{ck!r}: a symbolic link (refused: a run folder's files are its own)")
     files = checkpoint_files(ck)
@@ -635,12 +639,7 @@ def load_policy(out: str, meta: dict | None = None):
     from ray.rllib.core.columns import Columns
 
     meta = read_meta(out) if meta is None else meta
-    ck = latest_checkpoint(out)
-    if ck is None:
-        raise ValueError(f"{out!r}: no RLlib checkpoint")
-    records = _records(meta)
-    if not records:
-        raise _no_record(out)
+    ck, records = _recorded_checkpoint(out, meta, f"{out!r}: no RLlib checkpoint")
     rel = "/".join((*MODULE_PATH, MODULE_STATE))
     path = os.path.join(ck, *MODULE_PATH, MODULE_STATE)
     data = _read_regular(path, out, MAX_FILE_BYTES)

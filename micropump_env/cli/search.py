@@ -130,14 +130,18 @@ def cmd_optimize_cmaes(args: argparse.Namespace) -> int:
     if args.json:
         print_json(out)
     else:
-        ratio = ratio_text(out["best_over_baseline"], out.get("best_improvement_over_abs_baseline"))
-        print(f"best drive: {ratio} the paper's drive "
-              f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
-              f"{out['baseline_Q_over_a3omega']:.4f}), mean power "
+        print(f"{_best_drive(out)}, mean power "
               f"{out['best_mean_power_over_baseline']:.3g} x, {out['evaluations']} evaluations, "
               f"{out['restarts_used']} restarts\nparameters: {out['best_params']}\nplots: "
               f"{out['convergence_plot']}, {out['Q_plot']}")
     return 0
+
+
+def _best_drive(out: dict) -> str:
+    """The best drive of a search (``optimize cmaes`` or ``gradient``) against the paper's."""
+    ratio = ratio_text(out["best_over_baseline"], out.get("best_improvement_over_abs_baseline"))
+    return (f"best drive: {ratio} the paper's drive (Q/(a^3 omega) "
+            f"{out['best_Q_over_a3omega']:.4f} against {out['baseline_Q_over_a3omega']:.4f})")
 
 
 def cmd_optimize_gradient(args: argparse.Namespace) -> int:
@@ -152,10 +156,7 @@ def cmd_optimize_gradient(args: argparse.Namespace) -> int:
     if args.json:
         print_json(out)
     else:
-        ratio = ratio_text(out["best_over_baseline"], out.get("best_improvement_over_abs_baseline"))
-        print(f"best drive: {ratio} the paper's drive "
-              f"(Q/(a^3 omega) {out['best_Q_over_a3omega']:.4f} against "
-              f"{out['baseline_Q_over_a3omega']:.4f}), {out['evaluations']} evaluations "
+        print(f"{_best_drive(out)}, {out['evaluations']} evaluations "
               f"(episode + gradient), {out['wall_s']:.0f} s\nparameters: {out['best_params']}")
     return 0
 
