@@ -22,10 +22,12 @@ from _common import emit, machine
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def run_side(root: str, script: str, args: list[str]) -> dict:
-    """The JSON a benchmark script prints, run with ``root`` first on the import path."""
+def run_side(root: str, script: str, args: list[str], script_root: str | None = None) -> dict:
+    """The JSON a benchmark script prints, run with ``root`` first on the import path (the
+    script itself from ``script_root``'s benchmarks/, default ``root``'s)."""
     env = {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    out = subprocess.run([sys.executable, os.path.join(root, "benchmarks", script), *args],
+    path = os.path.join(script_root or root, "benchmarks", script)
+    out = subprocess.run([sys.executable, path, *args],
                          cwd=root, env=env, capture_output=True, text=True, check=True).stdout
     return json.loads(out[out.index("{"):])
 
@@ -44,6 +46,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--before", required=True, help="the other checkout's root folder")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--same-script", action="store_true",
+                    help="run this checkout's copy of the script on both sides (for a script "
+                         "the older checkout lacks; it must use interfaces both have)")
     ap.add_argument("--out", help="also write the JSON here")
     ap.add_argument("script", help="a benchmark script of benchmarks/, e.g. vector_env.py")
     ap.add_argument("args", nargs=argparse.REMAINDER, help="its arguments (after --)")
@@ -52,7 +57,8 @@ def main() -> None:
     after_root = os.path.dirname(HERE)
     runs: dict = {"before": [], "after": []}
     for _ in range(a.rounds):
-        runs["before"].append(run_side(os.path.abspath(a.before), a.script, args))
+        runs["before"].append(run_side(os.path.abspath(a.before), a.script, args,
+                                       after_root if a.same_script else None))
         runs["after"].append(run_side(after_root, a.script, args))
     med = {side: {k: float(np.median([leaves(r)[k] for r in rs if k in leaves(r)]))
                   for k in leaves(rs[0])} for side, rs in runs.items()}

@@ -33,7 +33,7 @@ from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace", "device",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
-           "to_numpy"]
+           "set_rows", "to_numpy"]
 
 BACKENDS = ("numpy", "torch")
 DTYPES = ("float64", "float32")
@@ -144,6 +144,30 @@ def to_numpy(x) -> np.ndarray:
     if is_torch_array(x):
         return x.detach().cpu().numpy()
     return np.asarray(x)
+
+
+def set_rows(x, rows, value):
+    """``x`` with its rows ``rows`` (a slice, indices or a boolean mask of the first axis) set to
+    ``value`` (broadcast to those rows): on numpy in place, returning ``x`` itself (the views a
+    single pump's objects hold see it); on torch out of place, a new tensor whose other rows
+    keep their autograd graph (a reset or a failure of some rows must not cut the gradients of
+    the others). Rows covering the whole batch give a fresh tensor: the old graph is
+    released, not carried along."""
+    if isinstance(x, np.ndarray):
+        x[rows] = value
+        return x
+    idx = (np.arange(x.shape[0])[rows] if isinstance(rows, slice)
+           else np.atleast_1d(np.asarray(rows)))
+    if idx.dtype == bool:
+        idx = np.nonzero(idx)[0]
+    import torch
+
+    value = (value.to(dtype=x.dtype, device=x.device) if is_torch_array(value)
+             else torch.as_tensor(np.asarray(value), dtype=x.dtype, device=x.device))
+    value = value.broadcast_to((idx.size, *x.shape[1:]))
+    if idx.size == x.shape[0] and np.array_equal(idx, np.arange(idx.size)):
+        return value.clone()
+    return x.index_put((torch.as_tensor(idx, device=x.device),), value)
 
 
 # conversions kept per object: {id(obj): (weakref or obj, {backend: copy})}

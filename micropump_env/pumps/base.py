@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.backend import is_torch_array
+from solvers.backend import is_torch_array, to_numpy
 from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
@@ -188,6 +188,7 @@ class BatchPump:
     sim: BatchFCMSimulation
     kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: deterministic
     on_step: Callable[[np.ndarray], None] | None = None  # called after every step (B = 1 view)
+    Q = None  # (B,) the flux after the last step (um^3/s), set by ``step``
 
     @property
     def ns(self):
@@ -280,10 +281,12 @@ class BatchPump:
     def step(self) -> np.ndarray:
         """One fluid step of every pump; returns the mask (B,) of the pumps that failed in it
         (``failure(b)`` says why; their state is what the failed step left). ``substeps``
-        (B,): the fluid steps each pump took (1 where none was cut)."""
+        (B,): the fluid steps each pump took (1 where none was cut); ``Q`` (B,): the flux of
+        each pump after the step (um^3/s; a tensor on torch)."""
         self._before_step()
         bad = self.sim.step()
         self.substeps = self.ns.substeps.copy()
+        self.Q = self.ns.flux()
         self._after_step()
         if self.on_step is not None:
             self.on_step(bad)
@@ -314,18 +317,19 @@ class BatchPump:
             bad = self.step()
             total += self.substeps
             if torch_rows:
-                Q.append(self.ns.flux())
+                Q.append(self.Q)
                 power.append(self.sim.power)
             else:
-                Q[k] = self.ns.flux()
+                Q[k] = self.Q
                 power[k] = self.sim.power
+            if not bad.any():
+                continue
             for b in np.nonzero(bad & (failed_at < 0))[0]:
                 failures[b] = self.failure(b)
                 failed_at[b] = k
             if (failed_at >= 0).all():
                 break
-            if bad.any():  # keep failed pumps finite until their owner resets them
-                self.reset(np.nonzero(bad)[0])
+            self.reset(np.nonzero(bad)[0])  # keep failed pumps finite until their owner resets
         self.substeps = total
         if torch_rows:  # the steps not taken (all pumps failed: never read) as NaN
             xp = self.sim.backend.xp
@@ -431,6 +435,11 @@ class Pump:
         """Simulated time (s)."""
         return float(self.batch.t[0])
 
+    @property
+    def Q(self) -> float:
+        """The flux now, Q = (1/L1) int u1 dV (um^3/s)."""
+        return float(to_numpy(self.batch.ns.flux())[0])
+
     def _bind(self) -> None:
         """The single simulation over the batch's row, and empty histories."""
         sim = self.batch.sim
@@ -448,7 +457,7 @@ class Pump:
         """After each step of the batch, whoever drives it: the histories."""
         if not bad[0]:
             self.t_hist.append(self.t)
-            self.Q_hist.append(float(self.sim.ns.flux()))
+            self.Q_hist.append(float(self.batch.Q[0]))
             self._after_step()
 
     def _thermal_rng(self) -> np.random.Generator | None:

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.backend import to_numpy
+from solvers.backend import set_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -174,11 +174,9 @@ class BatchGearPump(BatchPump):
 
     def _start_angles(self, idx: np.ndarray | slice = slice(None)) -> None:
         cfg = self.cfg
-        if not isinstance(self.theta, np.ndarray) or not isinstance(self.spin, np.ndarray):
-            # torch angles (tensor spin rates): a reset ends their graphs, as the particles'
-            self.theta, self.spin = np.array(to_numpy(self.theta)), np.array(to_numpy(self.spin))
-        self.theta[idx] = (0.0, cfg.phase_offset)
-        self.spin[idx] = np.asarray(cfg.directions, dtype=float) * cfg.omega
+        # torch angles (tensor spin rates): out of place, the other pumps keep their graphs
+        self.theta = set_rows(self.theta, idx, (0.0, cfg.phase_offset))
+        self.spin = set_rows(self.spin, idx, np.asarray(cfg.directions, dtype=float) * cfg.omega)
 
     def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Prescribed positions and velocities (B, 4, 3) of every pump's particles for the
@@ -230,14 +228,8 @@ class BatchGearPump(BatchPump):
                 "spin": np.array(to_numpy(self.spin[i]))}
 
     def _set_extra_state(self, i: int, extra: dict) -> None:
-        for name in ("theta", "spin"):
-            arr = getattr(self, name)
-            if isinstance(arr, np.ndarray):
-                arr[i] = extra[name]
-            else:  # a tensor (torch spin rates): a copy, ending its graph
-                arr = arr.detach().clone()
-                arr[i] = self.sim.backend.asarray(extra[name])
-                setattr(self, name, arr)
+        for name in ("theta", "spin"):  # a tensor: out of place (``set_rows``)
+            setattr(self, name, set_rows(getattr(self, name), [i], extra[name]))
 
     def _before_step(self) -> None:
         _, theta, spin = self._angles(self.theta, self.spin)

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from solvers.backend import to_numpy
+from solvers.backend import set_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, SCHEMES, box_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -352,12 +352,8 @@ class BatchPeristalticPump(BatchPump):
             return
         if self.drive_override is None:
             self.drive_override = np.zeros((self.B, self.cfg.n_particles))
-        if isinstance(self.drive_override, np.ndarray):
-            self.drive_override[i] = ov
-        else:  # a tensor (torch actions): a copy, ending its graph
-            new = self.drive_override.detach().clone()
-            new[i] = self.sim.backend.asarray(ov)
-            self.drive_override = new
+        # a tensor (torch actions): out of place, the other pumps keep their graphs
+        self.drive_override = set_rows(self.drive_override, [i], ov)
 
 
 class PeristalticPump(Pump):

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, get_backend, namespace, on_backend, to_numpy
+from ..backend import Backend, get_backend, namespace, on_backend, set_rows, to_numpy
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
@@ -255,10 +255,7 @@ class BatchFCMSimulation:
         """Restart the simulations ``which`` (indices) with particles at ``Y`` and trap
         stations ``stations`` (len(which), Np, 3); their flows restart from rest."""
         idx = np.asarray(which)
-        self.ns.reset(idx)
-        if self._consts is not None:  # torch: a reset ends the episodes' graphs (all rows)
-            for name in self.STATE_ARRAYS:
-                setattr(self, name, getattr(self, name).detach())
+        self.ns.reset(idx)  # the other rows keep their graphs (torch)
         self.set_rows("Y", idx, Y)
         self.set_rows("stations", idx, stations)
         for name in ("F_restore", "T_restore", "V", "Omega", "E", "S", "_V_prev",
@@ -271,14 +268,7 @@ class BatchFCMSimulation:
         """Rows ``idx`` of the state array ``name`` (one of ``STATE_ARRAYS``) set to ``value``:
         in place on numpy (the single pump's objects view the rows), out of place on torch
         (the values before may be saved for a backward pass)."""
-        arr = getattr(self, name)
-        if self._consts is None:
-            arr[idx] = value
-            return
-        bk = self.backend
-        at = (bk.asarray(np.atleast_1d(np.asarray(idx))),)
-        value = bk.xp.broadcast_to(bk.asarray(value), (at[0].shape[0], *arr.shape[1:]))
-        setattr(self, name, arr.index_put(at, value))
+        setattr(self, name, set_rows(getattr(self, name), idx, value))
         self._rebind()
 
     def get_state(self, i: int) -> FCMState:

@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, get_backend, namespace, on_backend, to_numpy
+from ..backend import Backend, get_backend, namespace, on_backend, set_rows, to_numpy
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .memory import check_memory
@@ -70,6 +70,10 @@ SCHEMES = ("projection", "coupled", "quasi_steady")
 MAX_SUBSTEP_LEVEL = 6  # a step is cut into at most 2^6 = 64 sub-steps before a flow fails
 DEFAULT_THREADS = min(os.cpu_count() or 1, 4)  # threads of a batched step (measured: 2 cores)
 _CONTROLLER = []
+
+
+_BDF1 = (1.0, 1.0, 0.0, 1.0, 0.0)  # bdf_ext(1): b0, b1, b2, e1, e2
+_BDF2 = (1.5, 2.0, -0.5, 2.0, -1.0)  # bdf_ext(2, 1)
 
 
 def bdf_ext(order, w=1.0) -> tuple:
@@ -158,7 +162,10 @@ class FlowState:
     """A snapshot of one flow (copies), from which ``set_state`` continues identically (with
     thermal noise: given the same generator state, which is not part of it). ``u_prev``,
     ``n_prev``: the velocity and convective load of the step before (the BDF/EXT history,
-    ``n_hist`` of its levels held: 0 after a restart), ``h_prev`` that step's length (s)."""
+    ``n_hist`` of its levels held: 0 after a restart), ``h_prev`` that step's length (s);
+    ``gp`` the pressure's load D^T p (the projection scheme keeps it across steps: D^T is
+    linear, so D^T p^{n+1} = D^T p^n + D^T dp costs no product; None in a snapshot of an older
+    version: then computed from ``p``)."""
 
     u: np.ndarray
     p: np.ndarray
@@ -168,11 +175,14 @@ class FlowState:
     n_prev: np.ndarray
     n_hist: int
     h_prev: float
+    gp: np.ndarray | None = None  # D^T p, the pressure's load (None: computed from p)
 
     def check(self, flows: BatchNavierStokes) -> None:
         """ValueError naming the first entry that does not fit ``flows`` (shapes, values)."""
         need = {"u": flows.u.shape[1:], "p": flows.p.shape[1:], "u_prev": flows.u.shape[1:],
                 "n_prev": flows.u.shape[1:]}
+        if self.gp is not None:
+            need["gp"] = flows.u.shape[1:]
         for name, shape in need.items():
             if np.shape(getattr(self, name)) != shape:
                 raise ValueError(f"snapshot: fluid {name} has shape "
@@ -242,6 +252,7 @@ class BatchNavierStokes:
         self.failures: list[Exception | None] = [None] * B
         self._u_prev = np.zeros_like(self.u)
         self._n_prev = np.zeros_like(self.u)
+        self._gp = np.zeros_like(self.u)  # D^T p (FlowState.gp)
         self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
         self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
@@ -249,6 +260,11 @@ class BatchNavierStokes:
         self._ops_bk = ops  # the operators on the backend
         self._nu_t = self._dt_t = None  # differentiable nu and dt (differentiate_in)
         self._F0 = ops.B[None] * self.forcing[:, None, None]  # the constant body force
+        # the one-pass step of every flow (``_step_uniform``) where it applies: the unsteady
+        # schemes without thermal noise and without a differentiable dt
+        self._uniform = self.scheme != "quasi_steady" and not self.kT
+
+    FIELDS = ("u", "p", "_u_prev", "_n_prev", "_gp")  # the state held in backend arrays
 
     def use_backend(self, backend: str | Backend, device: str | None = None,
                     dtype: str = "float64") -> None:
@@ -262,7 +278,7 @@ class BatchNavierStokes:
             raise ValueError(f"scheme={self.scheme!r}: the torch backend steps the "
                              "'projection' and 'quasi_steady' schemes")
         self.backend = bk
-        for name in ("u", "p", "_u_prev", "_n_prev"):
+        for name in self.FIELDS:
             setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
         self._F0 = bk.asarray(self.ops.B[None] * self.forcing[:, None, None])
         self._B_bk = bk.asarray(self.ops.B)
@@ -291,6 +307,8 @@ class BatchNavierStokes:
                 raise ValueError(f"{name}={held!r}: must hold the flows' {name} ({own!r}); "
                                  "build the flows at the value to differentiate at")
             setattr(self, f"_{name}_t", value.to(dtype=self.u.dtype, device=self.u.device))
+        if self._dt_t is not None:  # the coefficients carry the tensor dt: the general path
+            self._uniform = False
         if self._nu_t is not None and self.scheme != "quasi_steady" \
                 and self.ops.tensor is None:
             raise ValueError("nu: a step differentiable in the viscosity needs a box mesh or "
@@ -312,13 +330,8 @@ class BatchNavierStokes:
         idx = np.arange(self.B) if which is None else np.asarray(which)
         if idx.dtype == bool:
             idx = np.nonzero(idx)[0]
-        if self.backend.name != "numpy":  # out of place (module docstring of solvers.backend)
-            at = self.backend.asarray(idx)  # and ends the flows' graphs (all rows)
-            for name in ("u", "p", "_u_prev", "_n_prev"):
-                setattr(self, name, getattr(self, name).detach().index_fill(0, at, 0.0))
-        else:
-            for arr in (self.u, self.p, self._u_prev, self._n_prev):
-                arr[idx] = 0.0
+        for name in self.FIELDS:  # the other rows keep their graphs
+            setattr(self, name, set_rows(getattr(self, name), idx, 0.0))
         self.t[idx] = 0.0
         self.nstep[idx] = 0
         self.cfl[idx] = 0.0
@@ -331,7 +344,7 @@ class BatchNavierStokes:
         return FlowState(_host_copy(self.u[i]), _host_copy(self.p[i]), float(self.t[i]),
                          int(self.nstep[i]), _host_copy(self._u_prev[i]),
                          _host_copy(self._n_prev[i]), int(self._n_hist[i]),
-                         float(self._h_prev[i]))
+                         float(self._h_prev[i]), _host_copy(self._gp[i]))
 
     def check_state(self, state) -> None:
         """ValueError unless ``state`` is a ``FlowState`` that fits these flows."""
@@ -344,15 +357,11 @@ class BatchNavierStokes:
         """Continue flow ``i`` from a ``get_state`` snapshot (refused, ValueError, unless it
         fits these flows)."""
         self.check_state(state)
-        if self.backend.name == "numpy":
-            self.u[i], self.p[i] = state.u, state.p
-            self._u_prev[i], self._n_prev[i] = state.u_prev, state.n_prev
-        else:  # out of place, ending the graph of all rows as a reset does
-            at = (self.backend.asarray(np.array([i])),)
-            for name, value in (("u", state.u), ("p", state.p), ("_u_prev", state.u_prev),
-                                ("_n_prev", state.n_prev)):
-                setattr(self, name, getattr(self, name).detach().index_put(
-                    at, self.backend.asarray(value)[None]))
+        gp = (self.ops.divergence_T(np.asarray(state.p, dtype=float)) if state.gp is None
+              else state.gp)
+        for name, value in (("u", state.u), ("p", state.p), ("_u_prev", state.u_prev),
+                            ("_n_prev", state.n_prev), ("_gp", gp)):
+            setattr(self, name, set_rows(getattr(self, name), [i], value))
         self.t[i], self.nstep[i] = state.t, state.nstep
         self._n_hist[i], self._h_prev[i] = state.n_hist, state.h_prev
 
@@ -389,6 +398,10 @@ class BatchNavierStokes:
         contiguous parts advanced in parallel threads (the products and kernels release the
         interpreter lock)."""
         B = self.B
+        if which is None and self._uniform:
+            bad = self._step_uniform(load)
+            if bad is not None:
+                return bad
         act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
         idx = np.nonzero(act)[0]
         self.failures = [None] * B
@@ -428,6 +441,65 @@ class BatchNavierStokes:
         else:
             bad |= self._march(F, idx)
         return self._finish(bad, act)
+
+    def _step_uniform(self, load) -> np.ndarray | None:
+        """The step of every flow when all take the same single sub-step of ``dt`` with the
+        same BDF/EXT coefficients (no cut, the same history depth): the unsteady schemes'
+        common case, done with scalar coefficients and one pass over the batch (the general
+        path's arithmetic, element by element, so the two agree to the last bit). None when
+        the flows need the general path (a cut, a restart beside a running flow, a non-finite
+        load), before anything changed."""
+        F = self._F0 if load is None else self._F0 + load
+        if F.shape != self.u.shape:
+            F = namespace(F).broadcast_to(F, self.u.shape)
+        numpy = self.backend.name == "numpy"
+        if numpy and not np.isfinite(F.sum()):  # one reduction; the general path says which
+            return None
+        n_hist = self._n_hist
+        held = int(n_hist[0])
+        if (n_hist != held).any() or (held and (self._h_prev != self.dt).any()):
+            return None
+        if self.convection:
+            Nc, smax = self._ops_bk.convective_load(self.u)
+            smax = to_numpy(smax)  # the sub-step decision: the one host transfer
+            cfl = self.dt * smax / self.dr_min
+            if not (cfl <= self.cfl_max).all():  # a cut (or a NaN speed): the general path
+                return None
+        else:
+            Nc, cfl = None, np.zeros(self.B)
+        if not numpy and not to_numpy(namespace(F).all(namespace(F).isfinite(F))):
+            return None
+        self.failures = [None] * self.B
+        self._advance_uniform(F, Nc, second=self.order == 2 and held > 0)
+        self._n_hist = np.minimum(n_hist + 1, self.order - 1)
+        self._h_prev = np.full(self.B, self.dt)
+        self.t = self.t + self.dt
+        self.cfl, self.substeps = cfl, np.ones(self.B, dtype=np.int64)
+        return self._finish(np.zeros(self.B, dtype=bool), np.ones(self.B, dtype=bool))
+
+    def _advance_uniform(self, F, Nc, second: bool) -> None:
+        """``_advance`` of every flow by one step of ``dt`` with the scalar coefficients of
+        BDF2/EXT2 (``second``) or BDF1/EXT1."""
+        ops = self._ops_bk
+        b0, b1, b2, e1, e2 = _BDF2 if second else _BDF1
+        h = self.dt
+        h2 = b0 / h
+        u, up, p = self.u, self._u_prev, self.p
+        rhs = F + ops.B[None] * ((b1 * u + b2 * up if second else b1 * u) / h)
+        if self.convection:
+            rhs = rhs + (e1 * Nc + e2 * self._n_prev if second else e1 * Nc)
+        if self.scheme == "coupled":
+            u_new, p_new = self._stokes_solver(h2).solve(rhs, p0=p)
+        else:
+            rhs = rhs + self._gp
+            u_new = self._helmholtz(h2).solve(rhs, *self._coefficients(h2))
+            dp = self._pressure().solve(-h2 * ops.divergence(u_new))
+            gdp = ops.divergence_T(dp)
+            u_new = u_new + gdp / (h2 * ops.B[None, None])
+            p_new, self._gp = p + dp, self._gp + gdp
+        self._u_prev, self.u, self.p = u, u_new, p_new
+        if self.convection:
+            self._n_prev = Nc
 
     def _run_parts(self, idx: np.ndarray, fn) -> tuple:
         """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
@@ -519,6 +591,7 @@ class BatchNavierStokes:
         w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
         h2 = b0 / h
+        h_host, h2_host = h, h2
         x = (slice(None), None, None, None)
         if not numpy:  # the per-flow coefficients as tensors (host arithmetic above)
             b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
@@ -532,49 +605,51 @@ class BatchNavierStokes:
             rhs = rhs + (e1[x] * Nc + e2[x] * self._n_prev[rows])
         p = self.p[rows]
         # one solver per BDF coefficient over step: a few at most
-        groups = np.unique(to_numpy(h2))
+        groups = np.unique(h2_host)
+        gp = None  # the coupled scheme keeps no pressure load
         if self.scheme == "coupled":
             u_new, p_new = np.empty_like(u), np.empty_like(p)
             for val in groups:
                 g = slice(None) if groups.size == 1 else h2 == val
                 u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g], p0=p[g])
         else:
-            rhs = rhs + ops.divergence_T(p)
+            gp = self._gp[rows]
+            rhs = rhs + gp
             if groups.size == 1:
                 u_new = self._helmholtz(float(groups[0])).solve(rhs, *self._coefficients(
                     float(groups[0])))
             else:
                 u_new = namespace(rhs).zeros_like(rhs)
                 for val in groups:
-                    g = self._index(np.nonzero(to_numpy(h2) == val)[0])
-                    solved = self._helmholtz(float(val)).solve(rhs[g],
-                                                               *self._coefficients(float(val)))
-                    if numpy:
-                        u_new[g] = solved
-                    else:
-                        u_new = u_new.index_put((g,), solved)
+                    g = np.nonzero(h2_host == val)[0]
+                    u_new = set_rows(u_new, g, self._helmholtz(float(val)).solve(
+                        rhs[self._index(g)], *self._coefficients(float(val))))
             dp = self._pressure().solve(-h2[:, None, None] * ops.divergence(u_new))
-            u_new = u_new + ops.divergence_T(dp) / (h2[x] * ops.B[None, None])
-            p_new = p + dp
-        idx_n = np.arange(self.B)[idx]
+            gdp = ops.divergence_T(dp)
+            u_new = u_new + gdp / (h2[x] * ops.B[None, None])
+            p_new, gp = p + dp, gp + gdp
+        self._store(idx, u, Nc, u_new, p_new, gp)
         self._n_hist[idx] = np.minimum(self._n_hist[idx] + 1, self.order - 1)
-        self._h_prev[idx] = to_numpy(h)
-        if isinstance(idx, slice) and idx == slice(0, self.B):  # the whole batch: rebind
-            self._u_prev, self.u, self.p = self.u, u_new, p_new
+        self._h_prev[idx] = h_host
+
+    def _store(self, idx, u, Nc, u_new, p_new, gp) -> None:
+        """The sub-step's results in rows ``idx`` (a slice or indices): the new velocity,
+        pressure and its load ``gp`` (None: not kept, the coupled scheme), and the history
+        (``u`` and ``Nc`` of the step's start); the whole batch is rebound."""
+        if isinstance(idx, slice) and idx == slice(0, self.B):
+            self._u_prev, self.u, self.p = u, u_new, p_new
+            if gp is not None:
+                self._gp = gp
             if self.convection:
                 self._n_prev = Nc
             return
-        if not numpy:  # out of place: the fields before may be saved for the backward pass
-            at = (bk.asarray(idx_n),)
-            self._u_prev = self._u_prev.index_put(at, u)
-            if self.convection:
-                self._n_prev = self._n_prev.index_put(at, Nc)
-            self.u, self.p = self.u.index_put(at, u_new), self.p.index_put(at, p_new)
-            return
-        self._u_prev[idx] = u
+        values = [("_u_prev", u), ("u", u_new), ("p", p_new)]
+        if gp is not None:
+            values.append(("_gp", gp))
         if self.convection:
-            self._n_prev[idx] = Nc
-        self.u[idx], self.p[idx] = u_new, p_new
+            values.append(("_n_prev", Nc))
+        for name, value in values:  # torch: out of place (the backward pass may need them)
+            setattr(self, name, set_rows(getattr(self, name), idx, value))
 
     def _index(self, idx):
         """Rows ``idx`` (a slice or indices) as an index of the backend's arrays."""
@@ -618,8 +693,11 @@ class BatchNavierStokes:
         if self.scheme == "quasi_steady":
             self.t += np.where(act, self.dt, 0.0)
         xp = namespace(self.u)
-        blown = act & ~to_numpy(xp.all(xp.isfinite(self.u), axis=(1, 2, 3))
-                                & xp.all(xp.isfinite(self.p), axis=(1, 2)))
+        if xp is np and np.isfinite(self.u.sum()) and np.isfinite(self.p.sum()):
+            blown = np.zeros(self.B, dtype=bool)  # two reductions: every flow is finite
+        else:
+            blown = act & ~to_numpy(xp.all(xp.isfinite(self.u), axis=(1, 2, 3))
+                                    & xp.all(xp.isfinite(self.p), axis=(1, 2)))
         self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
             f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
             f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
@@ -741,6 +819,7 @@ class NavierStokes(FlowView):
         f.u[0] = u
         if p is not None:
             f.p[0] = np.asarray(p, dtype=float)
+            f._gp[0] = self.ops.divergence_T(f.p[0])
         f.t[0] = float(t)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
