@@ -170,6 +170,28 @@ def _detached(v):
     return v, False
 
 
+def host_later(value):
+    """``value`` (a numpy scalar, or a 0-d tensor: detached, no graph kept alive) for a
+    per-step record read by ``flushed``."""
+    return value.detach() if is_torch_array(value) else value
+
+
+def flushed(record: tuple[list, list]) -> list[float]:
+    """The list of host floats of a per-step ``record`` (values, pending): the pending values
+    (numpy scalars, or 0-d tensors of the torch backend: brought to the host together, one
+    transfer) appended to the values first."""
+    done, pending = record
+    if pending:
+        if is_torch_array(pending[0]):
+            import torch
+
+            done.extend(to_numpy(torch.stack(pending)).tolist())
+        else:
+            done.extend(float(q) for q in pending)
+        pending.clear()
+    return done
+
+
 class BatchPump:
     """B pumps of one configuration advanced in lockstep. Each pump has its own drive, particle
     state and time; a pump that fails in a step (blow-up, a particle leaving the fluid) is
@@ -451,13 +473,23 @@ class Pump:
     def reset_histories(self) -> None:
         """Empty flux history (and the pump's own per-step records)."""
         self.t_hist: list[float] = []
-        self.Q_hist: list[float] = []
+        self.Q_hist = []
+
+    @property
+    def Q_hist(self) -> list[float]:
+        """Q after every step recorded (um^3/s); the values of the torch backend come to the
+        host when this is read, not at every step."""
+        return flushed(self._Q_record)
+
+    @Q_hist.setter
+    def Q_hist(self, values) -> None:
+        self._Q_record = ([float(q) for q in values], [])
 
     def _record(self, bad: np.ndarray) -> None:
         """After each step of the batch, whoever drives it: the histories."""
         if not bad[0]:
             self.t_hist.append(self.t)
-            self.Q_hist.append(float(self.batch.Q[0]))
+            self._Q_record[1].append(host_later(self.batch.Q[0]))
             self._after_step()
 
     def _thermal_rng(self) -> np.random.Generator | None:
@@ -491,14 +523,12 @@ class Pump:
         over these steps); a failure raises its exception (``CFLError`` naming the
         ``steps_per_period`` that would pass, ``ParticleError``, ...), leaving the pump as
         the failed step left it."""
-        out = np.empty(int(n_steps))
         self.substeps = 0
-        for k in range(int(n_steps)):
+        for _ in range(int(n_steps)):
             if self.batch.step()[0]:  # recorded by _record
                 raise self.batch.failure(0)
             self.substeps += int(self.batch.substeps[0])
-            out[k] = self.Q_hist[-1]
-        return out
+        return np.array(self.Q_hist[len(self.Q_hist) - int(n_steps):], dtype=float)
 
     def run_periods(self, periods: float) -> None:
         """Advance a whole number of fluid steps closest to ``periods`` drive periods."""
@@ -562,5 +592,5 @@ class Pump:
 
 
 __all__ = ["WARM_START_SEED", "BatchPump", "Pump", "check_choice", "check_int", "check_keys",
-           "check_real", "check_thermal", "first_difference", "foreign_snapshot", "plain",
-           "shared_operators", "thermal_energy", "with_steps_advice"]
+           "check_real", "check_thermal", "first_difference", "flushed", "foreign_snapshot",
+           "host_later", "plain", "shared_operators", "thermal_energy", "with_steps_advice"]

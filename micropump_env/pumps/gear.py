@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.backend import set_rows, to_numpy
+from solvers.backend import namespace, set_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -28,6 +28,8 @@ from .base import (
     check_int,
     check_real,
     check_thermal,
+    flushed,
+    host_later,
     shared_operators,
     thermal_energy,
 )
@@ -211,7 +213,7 @@ class BatchGearPump(BatchPump):
         self._start_angles(idx)
         Y0, _ = self.target()
         self.sim.reset(idx, Y0[idx], Y0[idx])
-        self.deviation[idx] = 0.0
+        self.deviation = set_rows(self.deviation, idx, 0.0)
 
     def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         """The drive force (B, Np, 3; um^4/s^2): a stiff spring toward the target position
@@ -237,7 +239,8 @@ class BatchGearPump(BatchPump):
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
-        self.deviation = np.linalg.norm(to_numpy(self.sim.Y) - to_numpy(Yt), axis=2).max(axis=1)
+        xp, dY = namespace(self.sim.Y), self.sim.Y - self.sim.backend.asarray(Yt)
+        self.deviation = xp.max(xp.sqrt(xp.sum(dY * dY, axis=2)), axis=1)  # on the backend
 
 
 class GearPump(Pump):
@@ -277,11 +280,21 @@ class GearPump(Pump):
         self._restart()
 
     def _after_step(self) -> None:
-        self.deviation.append(float(self.batch.deviation[0]))
+        self._deviation[1].append(host_later(self.batch.deviation[0]))
 
     def reset_histories(self) -> None:
         super().reset_histories()
-        self.deviation: list[float] = []
+        self.deviation = []
+
+    @property
+    def deviation(self) -> list[float]:
+        """The orbit deviation after every step recorded (um; torch: brought to the host
+        when read)."""
+        return flushed(self._deviation)
+
+    @deviation.setter
+    def deviation(self, values) -> None:
+        self._deviation = ([float(v) for v in values], [])
 
     def _history_state(self) -> dict:
         return {"deviation": self.deviation}

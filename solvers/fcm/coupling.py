@@ -311,9 +311,13 @@ class BatchFCMSimulation:
         and the inward normal (B, Np, 3). The check after a move and the contact forces of the
         next step see the same Y: computed once for it (positions changed in place, e.g. by a
         reset, are noticed)."""
-        if self._consts is not None:
-            return self._walls_torch()
         cache = self._wall_cache
+        if self._consts is not None:  # torch: kept while Y is the same, unchanged tensor
+            if cache is not None and cache[0] is self.Y and cache[1] == self.Y._version:
+                return cache[2], cache[3]
+            d, nrm = self._walls_torch()
+            self._wall_cache = (self.Y, self.Y._version, d, nrm)
+            return d, nrm
         if cache is not None and np.array_equal(cache[0], self.Y):
             return cache[1], cache[2]
         Yf = self.Y.reshape(-1, 3)
@@ -476,8 +480,11 @@ class BatchFCMSimulation:
             load = self._spread(A, Bl, F, G)
         t1 = time.perf_counter()
         snap = self._fluid_rows() if self.dipole == "stresslet" else None
-        failed = ns.step(load=load)
-        failures = list(ns.failures)
+        # torch: the fluid's checks come to the host with the particles' below, in one
+        # transfer (a failed flow's particles move with its non-finite velocity, then go back)
+        deferred = self._consts is not None
+        failed = ns.step(load=load, defer=deferred)
+        failures = None if deferred else list(ns.failures)
         t2 = time.perf_counter()
         if drift:  # the velocity at the midpoint
             V0 = self._averages(A, Bl, ns.u)[0]
@@ -511,8 +518,16 @@ class BatchFCMSimulation:
         else:  # torch: out of place, the positions before are saved for the backward pass
             self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
-        finite = to_numpy(xp.all(xp.isfinite(self.Y), axis=(1, 2)))
-        d = to_numpy(self.walls()[0])
+        if deferred:
+            k = ns.pending.shape[1]
+            checks = to_numpy(xp.concat([ns.pending, xp.astype(xp.all(xp.isfinite(
+                self.Y), axis=(1, 2)), ns.pending.dtype)[:, None], self.walls()[0]], axis=1))
+            failed = ns.settle(checks[:, :k])
+            failures = list(ns.failures)
+            finite, d = checks[:, k] > 0, checks[:, k + 1:]
+        else:
+            finite = np.all(np.isfinite(self.Y), axis=(1, 2))
+            d = self.walls()[0]
         outside = ~finite | (np.where(np.isnan(d), -1.0, d) < 0).any(axis=1)
         for b in np.nonzero(outside & ~failed)[0]:
             k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))

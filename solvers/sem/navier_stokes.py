@@ -148,6 +148,18 @@ def _rows(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
+def _finite_rows(x, axes: tuple):
+    """Per row of ``x`` whether all its entries are finite (B,): on numpy by one reduction
+    first (a non-finite or overflowing sum), entry by entry only then; on torch a device
+    array (no transfer)."""
+    if type(x) is np.ndarray:
+        if np.isfinite(x.sum()):
+            return np.ones(x.shape[0], dtype=bool)
+        return np.all(np.isfinite(x), axis=axes)
+    xp = namespace(x)
+    return xp.all(xp.isfinite(x), axis=axes)
+
+
 def _blas_controller():
     """threadpoolctl's controller of the loaded BLAS libraries (made once)."""
     if not _CONTROLLER:
@@ -253,6 +265,7 @@ class BatchNavierStokes:
         self._u_prev = np.zeros_like(self.u)
         self._n_prev = np.zeros_like(self.u)
         self._gp = np.zeros_like(self.u)  # D^T p (FlowState.gp)
+        self._next = None  # torch: the next step's convective load (``_convection_now``)
         self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
         self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
@@ -284,6 +297,7 @@ class BatchNavierStokes:
         self._B_bk = bk.asarray(self.ops.B)
         self._ops_bk = on_backend(self.ops, bk)
         self._stokes = {}
+        self._next = None
 
     def differentiate_in(self, nu=None, dt=None) -> None:
         """Make the steps differentiable in the viscosity and/or the time step: ``nu``
@@ -330,6 +344,7 @@ class BatchNavierStokes:
         idx = np.arange(self.B) if which is None else np.asarray(which)
         if idx.dtype == bool:
             idx = np.nonzero(idx)[0]
+        self._next = None
         for name in self.FIELDS:  # the other rows keep their graphs
             setattr(self, name, set_rows(getattr(self, name), idx, 0.0))
         self.t[idx] = 0.0
@@ -357,6 +372,7 @@ class BatchNavierStokes:
         """Continue flow ``i`` from a ``get_state`` snapshot (refused, ValueError, unless it
         fits these flows)."""
         self.check_state(state)
+        self._next = None
         gp = (self.ops.divergence_T(np.asarray(state.p, dtype=float)) if state.gp is None
               else state.gp)
         for name, value in (("u", state.u), ("p", state.p), ("_u_prev", state.u_prev),
@@ -388,94 +404,132 @@ class BatchNavierStokes:
         return np.array([self.dt * self.ops.advection_local(self.ops.to_local(v))[1].max()
                          / self.dr_min for v in u])
 
-    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None
-             ) -> np.ndarray:
+    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None,
+             defer: bool = False) -> np.ndarray | None:
         """Advance the flows ``which`` (a boolean mask (B,); default all) one time step of
         ``dt`` (sub-stepped where the CFL limit asks) with the assembled loads ``load``
         (B, 3, n2, nz), acting at the new time level; the others are left as they are.
         Returns the mask (B,) of flows that failed in this step (``failures`` says why); they
         are restarted from rest. With ``threads`` > 1 the batch is split into that many
         contiguous parts advanced in parallel threads (the products and kernels release the
-        interpreter lock)."""
+        interpreter lock).
+
+        The step's checks (finite load, finite result and, on torch, the next step's CFL
+        speeds) end as one array ``pending`` (B, k) on the backend: with ``defer`` the step
+        stops there and returns None, so that a caller brings ``pending`` to the host together
+        with its own checks in one transfer and finishes with ``settle(host copy)``, which
+        returns the mask (a step on torch then costs one host synchronisation)."""
+        self._begin(load, which)
+        return None if defer else self.settle(to_numpy(self.pending))
+
+    def _begin(self, load, which) -> None:
+        """The arithmetic of ``step``; leaves ``pending`` (the checks, on the backend),
+        ``_act`` (the flows stepped) and ``_over`` (those the CFL limit failed, on the
+        host)."""
         B = self.B
-        if which is None and self._uniform:
-            bad = self._step_uniform(load)
-            if bad is not None:
-                return bad
         act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
-        idx = np.nonzero(act)[0]
         self.failures = [None] * B
-        xp = namespace(self.u)
+        self._act, self._over = act, np.zeros(B, dtype=bool)
         F = self._F0 if load is None else self._F0 + load
+        xp = namespace(F)
         if F.shape != self.u.shape:
             F = xp.broadcast_to(F, self.u.shape)
-        bad = act & ~to_numpy(xp.all(xp.isfinite(F), axis=(1, 2, 3)))
+        F_ok = _finite_rows(F, (1, 2, 3))
+        if xp is not np or not F_ok.all():  # a non-finite load steps as 0, then fails
+            F = xp.where(F_ok[:, None, None, None], F, 0.0)
+        if which is None and self._uniform and self._uniform_history():
+            Nc, smax = self._convection_now()
+            cfl = self.dt * smax / self.dr_min
+            if (cfl <= self.cfl_max).all():  # else a cut (or a NaN speed): the general path
+                self._advance_uniform(F, Nc, second=self.order == 2 and self._n_hist[0] > 0)
+                self._n_hist = np.minimum(self._n_hist + 1, self.order - 1)
+                self._h_prev = np.full(B, self.dt)
+                self.t = self.t + self.dt
+                self.cfl, self.substeps = cfl, np.ones(B, dtype=np.int64)
+                return self._end(F_ok)
+        idx = np.nonzero(act)[0]
+        self.substeps[idx] = 1
+        if idx.size and self.scheme == "quasi_steady":
+            self._stokes_step(F, idx)
+        elif idx.size:
+            self._over = self._march(F, idx)
+        self._end(F_ok)
+
+    def _uniform_history(self) -> bool:
+        """Whether every flow holds the same BDF history, its last step one of ``dt``."""
+        n_hist = self._n_hist
+        held = n_hist[0]
+        return not ((n_hist != held).any() or (held and (self._h_prev != self.dt).any()))
+
+    def _convection_now(self) -> tuple:
+        """The convective load of the current velocity and each flow's largest speed (on
+        the host: the sub-step decision). On torch, the previous step computed both with its
+        checks (``pending``), so that the decision costs no transfer of its own; they are
+        used while the velocity is that step's (the same tensor, not changed in place)."""
+        nxt = self._next
+        if (nxt is not None and nxt[3] is not None and nxt[0] is self.u
+                and nxt[1] == self.u._version):
+            return nxt[2], nxt[3]
+        Nc, smax = self._ops_bk.convective_load(self.u)
+        return Nc, to_numpy(smax)
+
+    def _end(self, F_ok) -> None:
+        """The checks of the step just taken as ``pending`` (B, k): the load finite, the
+        velocity and pressure finite, and on torch the next step's largest speeds (its
+        convective load kept for it)."""
+        up_ok = _finite_rows(self.u, (1, 2, 3)) & _finite_rows(self.p, (1, 2))
+        xp = namespace(self.u)
+        self._next = None
+        if xp is np:
+            self.pending = np.stack([F_ok, up_ok], axis=1)
+            return
+        checks = [F_ok, up_ok]
+        if self.convection and self._uniform:
+            Nc, smax = self._ops_bk.convective_load(self.u)
+            self._next = [self.u, self.u._version, Nc, None]
+            checks.append(smax)
+        self.pending = xp.stack([xp.astype(c, self.u.dtype) for c in checks], axis=1)
+
+    def settle(self, checks: np.ndarray) -> np.ndarray:
+        """Finish the step whose ``pending`` checks ``checks`` are (their host copy): the
+        failures named, the failed flows restarted; returns the mask (B,) of failed flows."""
+        act, over = self._act, self._over
+        bad = act & ~(checks[:, 0] > 0)
         self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
                                              "NaN or infinite values"))
-        if bad.any():
-            F = xp.where(self.backend.asarray(bad)[:, None, None, None], 0.0, F)
-        self.substeps[idx] = 1
-        if not idx.size:
-            return self._finish(bad, act)
+        if self._next is not None:
+            self._next[3] = np.asarray(checks[:, 2], dtype=float)
+        self.nstep += act
         if self.scheme == "quasi_steady":
-            rows = _rows(idx)
-            Fq = F[rows]
-            if self.kT:  # drawn on the host from each flow's generator: the same draws
-                Fq = Fq + self.backend.asarray(self.noise.sample(
-                    [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt))
-                ) * self._noise_factor()
-            if self.backend.name == "numpy":
-                u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
-                    0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
-            else:
-                u, p = self._stokes_solver(0.0).solve(Fq)
-                if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
-                    u = u * (self.nu / self._nu_t)
-            if idx.size == B:
-                self.u, self.p = u, p
-            elif self.backend.name == "numpy":
-                self.u[rows], self.p[rows] = u, p
-            else:  # out of place: the fields before may be saved for the backward pass
-                at = (self.backend.asarray(idx),)
-                self.u, self.p = self.u.index_put(at, u), self.p.index_put(at, p)
-        else:
-            bad |= self._march(F, idx)
-        return self._finish(bad, act)
+            self.t += np.where(act, self.dt, 0.0)
+        blown = act & ~(checks[:, 1] > 0)
+        self._fail(blown & ~bad & ~over, lambda i: SimulationBlowUpError(
+            f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
+            f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
+        bad = bad | over | blown
+        if bad.any():
+            self.reset(bad)
+        return bad
 
-    def _step_uniform(self, load) -> np.ndarray | None:
-        """The step of every flow when all take the same single sub-step of ``dt`` with the
-        same BDF/EXT coefficients (no cut, the same history depth): the unsteady schemes'
-        common case, done with scalar coefficients and one pass over the batch (the general
-        path's arithmetic, element by element, so the two agree to the last bit). None when
-        the flows need the general path (a cut, a restart beside a running flow, a non-finite
-        load), before anything changed."""
-        F = self._F0 if load is None else self._F0 + load
-        if F.shape != self.u.shape:
-            F = namespace(F).broadcast_to(F, self.u.shape)
-        numpy = self.backend.name == "numpy"
-        if numpy and not np.isfinite(F.sum()):  # one reduction; the general path says which
-            return None
-        n_hist = self._n_hist
-        held = int(n_hist[0])
-        if (n_hist != held).any() or (held and (self._h_prev != self.dt).any()):
-            return None
-        if self.convection:
-            Nc, smax = self._ops_bk.convective_load(self.u)
-            smax = to_numpy(smax)  # the sub-step decision: the one host transfer
-            cfl = self.dt * smax / self.dr_min
-            if not (cfl <= self.cfl_max).all():  # a cut (or a NaN speed): the general path
-                return None
-        else:
-            Nc, cfl = None, np.zeros(self.B)
-        if not numpy and not to_numpy(namespace(F).all(namespace(F).isfinite(F))):
-            return None
-        self.failures = [None] * self.B
-        self._advance_uniform(F, Nc, second=self.order == 2 and held > 0)
-        self._n_hist = np.minimum(n_hist + 1, self.order - 1)
-        self._h_prev = np.full(self.B, self.dt)
-        self.t = self.t + self.dt
-        self.cfl, self.substeps = cfl, np.ones(self.B, dtype=np.int64)
-        return self._finish(np.zeros(self.B, dtype=bool), np.ones(self.B, dtype=bool))
+    def _stokes_step(self, F, idx: np.ndarray) -> None:
+        """The quasi-steady step of the flows ``idx``: steady Stokes with the load ``F``."""
+        rows = _rows(idx)
+        Fq = F[rows]
+        if self.kT:  # drawn on the host from each flow's generator: the same draws
+            Fq = Fq + self.backend.asarray(self.noise.sample(
+                [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt))
+            ) * self._noise_factor()
+        if self.backend.name == "numpy":
+            u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
+                0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
+        else:  # the load is finite here (``_begin``): no check of its own
+            u, p = self._stokes_solver(0.0).solve(Fq, check=False)
+            if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
+                u = u * (self.nu / self._nu_t)
+        if idx.size == self.B:
+            self.u, self.p = u, p
+        else:  # torch: out of place, the fields before may be saved for the backward pass
+            self.u, self.p = set_rows(self.u, rows, u), set_rows(self.p, rows, p)
 
     def _advance_uniform(self, F, Nc, second: bool) -> None:
         """``_advance`` of every flow by one step of ``dt`` with the scalar coefficients of
@@ -687,24 +741,6 @@ class BatchNavierStokes:
 
             self._executor = ThreadPoolExecutor(max_workers=self.threads)
         return self._executor
-
-    def _finish(self, bad: np.ndarray, act: np.ndarray) -> np.ndarray:
-        self.nstep += act
-        if self.scheme == "quasi_steady":
-            self.t += np.where(act, self.dt, 0.0)
-        xp = namespace(self.u)
-        if xp is np and np.isfinite(self.u.sum()) and np.isfinite(self.p.sum()):
-            blown = np.zeros(self.B, dtype=bool)  # two reductions: every flow is finite
-        else:
-            blown = act & ~to_numpy(xp.all(xp.isfinite(self.u), axis=(1, 2, 3))
-                                    & xp.all(xp.isfinite(self.p), axis=(1, 2)))
-        self._fail(blown & ~bad, lambda i: SimulationBlowUpError(
-            f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
-            f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
-        bad = bad | blown
-        if bad.any():
-            self.reset(bad)
-        return bad
 
     def flux(self) -> np.ndarray:
         """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""

@@ -238,12 +238,14 @@ class StokesSolver:
             z = z + self.h2 * self.E.solve(r)
         return z - np.sum(self.ops.mass_p * z) / self.ops.mass_p.sum()
 
-    def solve(self, F: np.ndarray, p0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def solve(self, F: np.ndarray, p0: np.ndarray | None = None, check: bool = True
+              ) -> tuple[np.ndarray, np.ndarray]:
         """Solve for (u, p) given the assembled load F (3, n2, nz), or a stack (B, 3, n2, nz) of
         independent loads (u of the same shape, p (B, np2, npz)). ``p0``: the PCG initial guess
         (ignored by the direct method). On an all-periodic mesh with h2 = 0 the mean of F is
         balanced by a uniform pressure gradient (removed) and u has zero mean. Returns p with
-        zero mean."""
+        zero mean. ``check=False``: the caller has checked that F is finite (on torch the
+        check would bring a value to the host)."""
         ops = self.ops
         if is_numpy_array(F) or not hasattr(F, "shape"):
             F = np.asarray(F, dtype=float)
@@ -255,7 +257,7 @@ class StokesSolver:
         if tuple(F.shape[-3:]) != (3, *ops.shape_u) or F.ndim not in (3, 4):
             raise ValueError(f"F: shape {tuple(F.shape)}, expected (3, {ops.shape_u[0]}, "
                              f"{ops.shape_u[1]}) or (B, 3, {ops.shape_u[0]}, {ops.shape_u[1]})")
-        if not bool(xp.all(xp.isfinite(F))):
+        if check and not bool(xp.all(xp.isfinite(F))):
             raise ValueError("Stokes load F contains NaN or infinite values")
         if self.H.has_null:
             F = F - (xp.sum(F, axis=(-2, -1)) / xp.sum(ops.B))[..., None, None] * ops.B
