@@ -80,7 +80,6 @@ def _make_leaves(control) -> dict:
         leaf = value.detach().requires_grad_(True)
         setattr(carriers[path], name, leaf)
         leaves[path, name] = leaf
-    control.pump.sim.rebind()  # the single pumps' views of the batch rows
     return leaves
 
 

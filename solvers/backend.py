@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
-__all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace", "device",
+__all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
+           "array_version", "device",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
            "set_rows", "to_numpy"]
 
@@ -144,6 +145,13 @@ def to_numpy(x) -> np.ndarray:
     if is_torch_array(x):
         return x.detach().cpu().numpy()
     return np.asarray(x)
+
+
+def array_version(x) -> int | None:
+    """The in-place change counter of a tensor (torch counts every in-place operation on a
+    tensor: a value kept beside it, e.g. the next step's convective load of a velocity, is
+    that velocity's while the tensor and its counter are the same); None for numpy arrays."""
+    return getattr(x, "_version", None)  # torch names it privately; no public accessor
 
 
 def set_rows(x, rows, value):

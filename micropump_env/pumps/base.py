@@ -273,7 +273,6 @@ class BatchPump:
                 new, changed = _detached(value)
                 if changed:
                     setattr(obj, name, new)
-        sim.rebind()  # the single views of a B = 1 batch
 
     def differentiate_in(self, nu=None, omega=None) -> None:
         """Make the pumps' steps differentiable (torch backend) in the viscosity ``nu``

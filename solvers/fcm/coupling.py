@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, get_backend, namespace, on_backend, set_rows, to_numpy
+from ..backend import Backend, array_version, get_backend, namespace, on_backend, set_rows, to_numpy
 from ..sem.geometry import is_lobed, plane_walls, wall_distance
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
@@ -173,7 +173,6 @@ class BatchFCMSimulation:
         self.timings = StepTimings()
         self._wall_cache: tuple | None = None
         self.backend = get_backend("numpy")
-        self.views: list = []  # the FCMSimulation of a B = 1 batch (re-bound on torch)
         self._free = ~template.hold_mask
         self._consts = None
         self.check_configuration(at_setup=True)
@@ -211,17 +210,6 @@ class BatchFCMSimulation:
                         "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
                         "free": bk.asarray(self._free), "planes": planes, "lobes": lobes}
         self._wall_cache = None
-        self._rebind()
-
-    def rebind(self) -> None:
-        """Point the single simulations' views at the state arrays again, after an owner
-        replaced them (torch: arrays are rebound, not written in place)."""
-        self._rebind()
-
-    def _rebind(self) -> None:
-        if self._consts is not None:
-            for view in self.views:
-                view.bind()
 
     def _copy_law(self, src, name: str) -> Callable | None:
         """A force law of the template (an (Np, 3) array, or a callable of one copy
@@ -269,7 +257,6 @@ class BatchFCMSimulation:
         in place on numpy (the single pump's objects view the rows), out of place on torch
         (the values before may be saved for a backward pass)."""
         setattr(self, name, set_rows(getattr(self, name), idx, value))
-        self._rebind()
 
     def get_state(self, i: int) -> FCMState:
         """A snapshot (copies) of simulation ``i``; ``set_state`` continues from it
@@ -313,10 +300,10 @@ class BatchFCMSimulation:
         reset, are noticed)."""
         cache = self._wall_cache
         if self._consts is not None:  # torch: kept while Y is the same, unchanged tensor
-            if cache is not None and cache[0] is self.Y and cache[1] == self.Y._version:
+            if cache is not None and cache[0] is self.Y and cache[1] == array_version(self.Y):
                 return cache[2], cache[3]
             d, nrm = self._walls_torch()
-            self._wall_cache = (self.Y, self.Y._version, d, nrm)
+            self._wall_cache = (self.Y, array_version(self.Y), d, nrm)
             return d, nrm
         if cache is not None and np.array_equal(cache[0], self.Y):
             return cache[1], cache[2]
@@ -548,7 +535,6 @@ class BatchFCMSimulation:
         T.stresslet_fluid += t4 - t3
         T.other += t5 - t4
         T.steps += 1
-        self._rebind()
         return failed
 
     def _fluid_rows(self) -> list:
@@ -609,6 +595,31 @@ class BatchFCMSimulation:
         return failed
 
 
+def _row_field(name: str) -> property:
+    def get(self):
+        x = getattr(self.batch, name)[0]
+        return x if type(x) is np.ndarray else to_numpy(x).copy()
+
+    def put(self, value) -> None:
+        self.batch.set_rows(name, [0], value)
+
+    return property(get, put, doc=f"``{name}`` of the batch's row (Particles)")
+
+
+class RowParticles(Particles):
+    """The ``Particles`` of a B = 1 batch (``FCMSimulation.view``): the positions, stations,
+    restoring forces and trap stiffness are the batch's row, read when asked: a view of the
+    row on numpy (every step moves it in place), a host copy on torch made when read (no copy
+    at every step: the steps stay on the device)."""
+
+    batch: BatchFCMSimulation  # the batch of one whose row these are
+    Y = _row_field("Y")
+    stations = _row_field("stations")
+    F_restore = _row_field("F_restore")
+    T_restore = _row_field("T_restore")
+    trap_k = _row_field("trap_k")
+
+
 class FCMSimulation:
     """Fluid (a ``NavierStokes`` or ``ThermalFlow``: one flow) plus FCM ``Particles`` on its
     mesh: ``BatchFCMSimulation`` with B = 1. ``particles`` stays the simulation's own: its
@@ -641,21 +652,9 @@ class FCMSimulation:
         return self
 
     def bind(self) -> None:
-        """Point the particles at the batch's row: views on numpy (every step moves them in
-        place); on torch, whose steps replace the arrays, host copies made anew by the batch
-        after each step and reset (``BatchFCMSimulation.views``)."""
-        b, p = self.batch, self.p
-        if b.backend.name == "numpy":
-            p.Y, p.stations = b.Y[0], b.stations[0]
-            p.F_restore, p.T_restore = b.F_restore[0], b.T_restore[0]
-            p.trap_k = b.trap_k[0]
-        else:
-            p.Y, p.stations = to_numpy(b.Y[0]).copy(), to_numpy(b.stations[0]).copy()
-            p.F_restore, p.T_restore = (to_numpy(b.F_restore[0]).copy(),
-                                        to_numpy(b.T_restore[0]).copy())
-            p.trap_k = to_numpy(b.trap_k[0]).copy()
-        if self not in b.views:
-            b.views.append(self)
+        """Make the particles read the batch's row (``RowParticles``)."""
+        self.p.__class__ = RowParticles
+        self.p.batch = self.batch
 
     def __getattr__(self, name: str):
         if name == "batch":
@@ -714,4 +713,5 @@ class FCMSimulation:
             self.step()
 
 
-__all__ = ["DIPOLES", "RFD_DELTA", "BatchFCMSimulation", "FCMSimulation", "FCMState", "StepTimings"]
+__all__ = ["DIPOLES", "RFD_DELTA", "BatchFCMSimulation", "FCMSimulation", "FCMState",
+           "RowParticles", "StepTimings"]

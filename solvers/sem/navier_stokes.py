@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, get_backend, namespace, on_backend, set_rows, to_numpy
+from ..backend import Backend, array_version, get_backend, namespace, on_backend, set_rows, to_numpy
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .memory import check_memory
@@ -353,6 +353,17 @@ class BatchNavierStokes:
         self._n_hist[idx] = 0
         self._h_prev[idx] = 0.0
 
+    def start_from(self, i: int, u, p=None, t: float = 0.0) -> None:
+        """Restart flow ``i`` from the velocity ``u`` (3, n2, nz) and pressure ``p``
+        (default 0) at time ``t`` (s); its BDF history restarts."""
+        self.reset([i])
+        self.u = set_rows(self.u, [i], u)
+        if p is not None:
+            p = np.asarray(p, dtype=float)
+            self.p = set_rows(self.p, [i], p)
+            self._gp = set_rows(self._gp, [i], self.ops.divergence_T(p))
+        self.t[i] = float(t)
+
     def get_state(self, i: int) -> FlowState:
         """A snapshot (copies, on the host) of flow ``i``, from which ``set_state(i, ...)``
         continues."""
@@ -468,7 +479,7 @@ class BatchNavierStokes:
         used while the velocity is that step's (the same tensor, not changed in place)."""
         nxt = self._next
         if (nxt is not None and nxt[3] is not None and nxt[0] is self.u
-                and nxt[1] == self.u._version):
+                and nxt[1] == array_version(self.u)):
             return nxt[2], nxt[3]
         Nc, smax = self._ops_bk.convective_load(self.u)
         return Nc, to_numpy(smax)
@@ -486,7 +497,7 @@ class BatchNavierStokes:
         checks = [F_ok, up_ok]
         if self.convection and self._uniform:
             Nc, smax = self._ops_bk.convective_load(self.u)
-            self._next = [self.u, self.u._version, Nc, None]
+            self._next = [self.u, array_version(self.u), Nc, None]
             checks.append(smax)
         self.pending = xp.stack([xp.astype(c, self.u.dtype) for c in checks], axis=1)
 
@@ -850,13 +861,7 @@ class NavierStokes(FlowView):
         u = np.asarray(u, dtype=float)
         if u.shape != self.u.shape:
             raise ValueError(f"u: shape {u.shape}, expected {self.u.shape}")
-        f = self.flows
-        f.reset([0])
-        f.u[0] = u
-        if p is not None:
-            f.p[0] = np.asarray(p, dtype=float)
-            f._gp[0] = self.ops.divergence_T(f.p[0])
-        f.t[0] = float(t)
+        self.flows.start_from(0, u, p, t)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
         """The CFL number of a step of dt at velocity ``u`` (default the flow's)."""
