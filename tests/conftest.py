@@ -10,6 +10,10 @@ checkout or the home folder.
 - BLAS runs single-threaded (``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS``): the tests start
   worker processes of their own, and threaded BLAS on an oversubscribed 2-core machine ran the
   solver tests many times slower.
+
+Shared fixtures for tests that need a real model folder but not a good model:
+``tiny_env_kwargs`` (the cheapest case-II pump, ``TINY_ENV_KWARGS``) and ``tiny_ppo_run`` (a
+PPO folder that ``agents.rl.train`` writes in a few seconds on it).
 """
 
 import os
@@ -51,3 +55,35 @@ def no_ray_left_running(request):
         print(f"\n{request.node.nodeid}: left a Ray instance running; shut down",
               file=sys.stderr)
         ray.shutdown()
+
+
+# The cheapest configuration of PeristalticPump-v0 (case II) that the tests train on: spectral
+# order N = 2 and 32 fluid steps per period instead of the reduced preset's N = 4 and 192. An
+# episode of 64 control intervals took 0.15-0.2 s against 1.4-2.2 s (no episode of 30 under
+# random actions ended early); P = 306.3 um^4/s^2 is the drive amplitude calibrated at this
+# resolution (given: no calibration wait). For fixtures whose model folder only has to be a
+# real one: the refusals they test do not depend on the flow's resolution.
+TINY_ENV_KWARGS = {"N": 2, "steps_per_period": 32, "P": 306.3}
+
+
+@pytest.fixture(scope="session")
+def tiny_env_kwargs() -> dict:
+    """A copy of ``TINY_ENV_KWARGS`` (env kwargs of the cheapest case-II pump)."""
+    return dict(TINY_ENV_KWARGS)
+
+
+@pytest.fixture(scope="session")
+def tiny_ppo_run(tmp_path_factory, tiny_env_kwargs):
+    """A real stable-baselines3 PPO folder written by ``agents.rl.train``, as small as the
+    training allows: 64 environment steps (one rollout of the default n_steps = 64), one
+    environment stepped in-process, an evaluation (one episode) and a checkpoint every 32
+    steps, on ``TINY_ENV_KWARGS``: model.zip, vecnormalize.pkl/.json, meta.json with its
+    record, best/ with its record, checkpoints/ (32 and 64 steps) with theirs. Built once per
+    test process; shared, so a test that changes it works on a copy."""
+    pytest.importorskip("stable_baselines3")
+    from agents.rl import train
+
+    out = tmp_path_factory.mktemp("tiny_ppo") / "ppo"
+    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, vec_env="dummy",
+          env_kwargs=tiny_env_kwargs, eval_freq=32, n_eval=1)
+    return out

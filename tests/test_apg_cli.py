@@ -2,6 +2,7 @@
 that writes a loadable policy, and a refused option as a one-line error."""
 
 import json
+import shutil
 
 import pytest
 
@@ -32,16 +33,25 @@ def test_train_apg_refuses_a_bad_option(tmp_path, capsys):
     assert "--steps" in capsys.readouterr().err
 
 
+# 32 fluid steps a period (a third of case V's 96 at the reduced preset) and the drive
+# amplitude given (um^4/s^2: no calibration wait), as tests/test_apg.py trains
 TINY_RUN = ["--case", "V", "--num-envs", "1", "--episode-steps", "4", "--horizon", "2",
-            "--n-eval", "1"]
+            "--n-eval", "1", "--env-kwargs", '{"steps_per_period": 32, "P": 4.0e5}']
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    """A finished tiny run (8 steps, case V), trained once for the module."""
+    out = tmp_path_factory.mktemp("apg") / "apg"
+    assert main(["train", "apg", *TINY_RUN, "--steps", "8", "--out", str(out), "--json"]) == 0
+    return out
 
 
 @pytest.fixture
-def trained(tmp_path, capsys):
-    """A finished tiny run (8 steps, case V) and the bytes of its files."""
+def trained(finished_run, tmp_path):
+    """A copy of the finished tiny run, for a test to change."""
     out = tmp_path / "apg"
-    assert main(["train", "apg", *TINY_RUN, "--steps", "8", "--out", str(out), "--json"]) == 0
-    capsys.readouterr()
+    shutil.copytree(finished_run, out)
     return out
 
 

@@ -39,16 +39,11 @@ def read_csv(path):
 
 
 # -- 1. evaluate ------------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    """A tiny PPO model (64 steps, one env): model.zip, vecnormalize.pkl, meta.json, best/,
-    checkpoints/."""
-    pytest.importorskip("stable_baselines3")
-    from agents.rl import train
-
-    out = tmp_path_factory.mktemp("trained") / "ppo"
-    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, vec_env="dummy")
-    return out
+@pytest.fixture
+def trained(tiny_ppo_run):
+    """A tiny PPO model (64 steps, one env, the tiny pump of conftest.py): model.zip,
+    vecnormalize.pkl, meta.json, best/, checkpoints/. Shared by the session: read only."""
+    return tiny_ppo_run
 
 
 @pytest.fixture
@@ -95,14 +90,16 @@ def test_evaluate_best_model_of_the_eval_callback(trained, capsys):
     assert res["model"] == str(best)
 
 
-@pytest.mark.slow
-def test_evaluate_other_case_seeded_with_baseline_and_cmaes_drive(trained, capsys):
+def test_evaluate_other_case_seeded_with_baseline_and_cmaes_drive(trained, tmp_path, capsys):
     from agents.waveforms import WaveDrive
 
-    best = trained.parent / "best.json"
+    best = tmp_path / "best.json"
     best.write_text(json.dumps({"best_x": WaveDrive(n=6, K=3).baseline().tolist()}))
+    # case V on the training's order N = 2 (its 32 steps a period are too few for case V's
+    # Stokes flow: the case's own number instead)
     argv = ["evaluate", str(trained), "--episodes", "2", "--seed", "5", "--env-kwargs",
-            '{"case": "V", "P": 4.17e5}', "--drive", str(best), "--json"]
+            '{"case": "V", "P": 4.17e5, "steps_per_period": null}', "--drive", str(best),
+            "--json"]
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["seeds"] == [5, 6] and len(res["returns"]) == 2

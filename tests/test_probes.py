@@ -16,7 +16,6 @@ from test_cli_errors import one_line_err
 
 from micropump_env.cli import main
 
-P_II = {"P": 376.6}  # case II's calibrated drive (no calibration wait in the runs below)
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # a trained SB3 folder (a copy of results/rl/ppo-gsde-std-2_caseII_65k_s0's model, statistics
 # and meta.json)
@@ -29,7 +28,9 @@ def cli_env() -> dict:
     return env
 
 
-def wait_for(pred, proc, timeout: float = 240.0) -> None:
+def wait_for(pred, proc, timeout: float = 240.0, poll: float = 0.2) -> None:
+    """Poll ``pred`` every ``poll`` seconds until it holds (failing if ``proc`` ends first or
+    after ``timeout`` seconds)."""
     t0 = time.monotonic()
     while not pred():
         if proc.poll() is not None:
@@ -37,7 +38,7 @@ def wait_for(pred, proc, timeout: float = 240.0) -> None:
         if time.monotonic() - t0 > timeout:
             proc.kill()
             raise AssertionError("timed out")
-        time.sleep(0.2)
+        time.sleep(poll)
 
 
 def tree(folder) -> dict:
@@ -53,24 +54,25 @@ def tree(folder) -> dict:
 
 # -- silent wrong results -------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def killed_run(tmp_path_factory):
-    """Probe 1: `train ppo --steps 512 --n-envs 1 --out D` killed (SIGKILL) after its
-    256-step checkpoint."""
+def killed_run(tmp_path_factory, tiny_env_kwargs):
+    """Probe 1: `train ppo --steps 512 --n-envs 1 --out D` (on conftest.py's tiny pump)
+    killed (SIGKILL) after its 256-step checkpoint."""
     pytest.importorskip("stable_baselines3")
     d = tmp_path_factory.mktemp("killed") / "D"
     proc = subprocess.Popen(
         [sys.executable, "-m", "micropump_env.cli", "train", "ppo", "--steps", "512",
          "--n-envs", "1", "--case", "II", "--vec-env", "dummy", "--env-kwargs",
-         json.dumps(P_II), "--out",
+         json.dumps(tiny_env_kwargs), "--out",
          str(d), "--json"], env=cli_env(), stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL)
-    wait_for(lambda: (d / "checkpoints" / "ppo_256_steps.json").exists(), proc)
+    # the next checkpoint (384 steps: an evaluation and 128 steps later) came 0.9 s after it
+    wait_for(lambda: (d / "checkpoints" / "ppo_256_steps.json").exists(), proc, poll=0.01)
     proc.kill()
     proc.wait()
+    assert not (d / "checkpoints" / "ppo_384_steps.zip").exists(), "killed too late"
     return d
 
 
-@pytest.mark.slow
 def test_probe_fresh_train_into_a_killed_runs_folder_is_refused(killed_run, tmp_path, capsys):
     d = tmp_path / "D"
     shutil.copytree(killed_run, d)
@@ -83,7 +85,6 @@ def test_probe_fresh_train_into_a_killed_runs_folder_is_refused(killed_run, tmp_
     assert tree(d) == before  # not a byte changed
 
 
-@pytest.mark.slow
 def test_probe_resume_takes_the_killed_run_not_another(killed_run, tmp_path):
     import warnings
 
@@ -107,7 +108,7 @@ def test_probe_resume_takes_the_killed_run_not_another(killed_run, tmp_path):
     # a checkpoint of another training copied into the folder: refused, naming it
     other = tmp_path / "other"
     train("ppo", "PeristalticPump-v0", 64, str(other), n_envs=1, vec_env="dummy",
-          env_kwargs={"case": "V", "P": 4.17e5}, eval_freq=64)
+          env_kwargs={"case": "V", "P": 4.17e5, "N": 2}, eval_freq=64)
     stray = [p for p in os.listdir(other / "checkpoints") if "64_steps" in p]
     assert len(stray) == 4  # model, statistics (pickle and data), record
     for name in stray:
@@ -176,14 +177,15 @@ def test_a_value_given_twice_and_equal_or_once_is_honoured():
     assert one_value({}, "preset", None, "reduced", "--preset") == "reduced"
 
 
-def test_probe_train_takes_the_preset_of_env_kwargs(tmp_path, capsys):
+def test_probe_train_takes_the_preset_of_env_kwargs(tmp_path, capsys, tiny_env_kwargs):
     pytest.importorskip("stable_baselines3")
     out = tmp_path / "t"
     # --preset reduced given twice, equal: honoured (the paper preset is honoured the same
     # way, test_a_value_given_twice_and_equal_or_once_is_honoured; it is too slow to train)
+    kw = {**tiny_env_kwargs, "preset": "reduced"}  # N, steps_per_period: the tiny pump's
     assert main(["train", "ppo", "--steps", "64", "--n-envs", "1", "--vec-env", "dummy",
-                 "--env-kwargs", json.dumps({**P_II, "preset": "reduced"}), "--preset",
-                 "reduced", "--out", str(out), "--json"]) == 0
+                 "--env-kwargs", json.dumps(kw), "--preset", "reduced", "--out", str(out),
+                 "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["env_kwargs"]["preset"] == "reduced"
 
 

@@ -324,12 +324,12 @@ def test_three_ctrl_c_under_the_pool(tmp_path):
 
 
 # -- 4. --json: stdout is the JSON only ------------------------------------------------------------
-@pytest.mark.slow
-def test_train_json_stdout_is_json(tmp_path, capsys):
+def test_train_json_stdout_is_json(tmp_path, capsys, tiny_env_kwargs):
     pytest.importorskip("stable_baselines3")
     out = tmp_path / "ppo"
     assert main(["train", "ppo", "--steps", "64", "--n-envs", "1", "--vec-env", "dummy",
-                 "--json", "--out", str(out)]) == 0
+                 "--env-kwargs", json.dumps(tiny_env_kwargs), "--json", "--out",
+                 str(out)]) == 0
     cap = capsys.readouterr()
     res = json.loads(cap.out)
     assert res["model"] == f"{out}/model.zip" and res["steps_done"] >= 64

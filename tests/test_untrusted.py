@@ -273,16 +273,12 @@ def test_folder_without_statistics_as_data_is_refused(run, capsys):
 
 
 # -- what training records -------------------------------------------------------------------
-@pytest.mark.slow
-def test_training_writes_statistics_as_data_with_their_hashes(tmp_path, capsys):
+def test_training_writes_statistics_as_data_with_their_hashes(tiny_ppo_run, tmp_path, capsys):
     """Beside every vecnormalize.pkl (final, checkpoints) a vecnormalize.json, its SHA-256 in
-    the save's record; best/ gets its statistics and record too, and each save evaluates."""
-    from agents.rl import train
-
+    the save's record; best/ gets its statistics and record too, and each save evaluates.
+    The training: conftest.py's tiny_ppo_run (64 steps, a save and an evaluation every 32)."""
     out = tmp_path / "ppo"
-    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, vec_env="dummy",
-          eval_freq=32)
-    capsys.readouterr()  # SB3's evaluation callback prints its lines
+    shutil.copytree(tiny_ppo_run, out)  # the shared folder: its best/ record is removed below
     meta = json.loads((out / "meta.json").read_text())
     assert meta["saved"]["files"]["vecnormalize.json"] == sha(out / "vecnormalize.json")
     stats = json.loads((out / "vecnormalize.json").read_text())
