@@ -1,7 +1,8 @@
 """Counts the backend branches of the core: every ``if``, conditional expression and ``while``
 outside ``solvers/backend.py`` and the kernel modules (``kernels*.py``) whose test asks which
 array library holds the numbers (``backend.name``, ``is_torch_array``, ``isinstance(x,
-np.ndarray)``, ``xp is np``, the torch constants ``_consts``, ``hasattr(x, "detach")``, ...),
+np.ndarray)``, ``xp is np``, ``hasattr(x, "detach")``, ``requires_grad``, or a name bound to
+such a test, e.g. ``numpy = bk.name == "numpy"``),
 in the packages ``solvers`` and ``micropump_env``. Prints JSON: the total and each branch's
 place and test; ``--max N`` exits 1 when there are more than N.
 
@@ -19,23 +20,53 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PACKAGES = ("solvers", "micropump_env")
+# a conversion of containers to plain values, not a choice of array library
+CONVERSION = re.compile(r"list \| tuple \| np\.ndarray")
 EXEMPT = re.compile(r"(^solvers/backend\.py$|/kernels[^/]*\.py$)")
 # what a test that asks for the array library reads
 MARKERS = re.compile(r"backend\.name|\bbk\.name|is_torch_array|is_numpy_array|np\.ndarray|"
-                     r"\bxp is (not )?np\b|_consts is|\"detach\"|requires_grad|\bnumpy\b|"
-                     r"torch_rows")
+                     r"\bxp is (not )?np\b|_consts is|\"detach\"|requires_grad|"
+                     r"backend(\s*|\.get\(\"backend\", \"numpy\"\)\s*)[!=]= \"numpy\"")
 
 
 def branches(path: pathlib.Path) -> list[dict]:
     """The backend branches of one file: line and the source of the test."""
     src = path.read_text()
+    seg = lambda node: ast.get_source_segment(src, node) or ""  # noqa: E731
     out = []
-    for node in ast.walk(ast.parse(src)):
-        if isinstance(node, ast.If | ast.IfExp | ast.While):
-            test = ast.get_source_segment(src, node.test) or ""
-            if MARKERS.search(test):
-                out.append({"line": node.lineno, "test": " ".join(test.split())})
-    return out
+
+    def visit(scope: ast.AST, flags: frozenset) -> None:
+        # names this function binds to such a test (``numpy = bk.name == "numpy"``) mark the
+        # tests that read them
+        own = {t.id for node in _own_nodes(scope) if isinstance(node, ast.Assign)
+               and MARKERS.search(seg(node.value)) and not isinstance(node.value, ast.Call)
+               for t in node.targets if isinstance(t, ast.Name)}
+        flags = flags | own
+        named = re.compile(r"\b(" + "|".join(map(re.escape, sorted(flags))) + r")\b") \
+            if flags else None
+        for node in _own_nodes(scope):
+            if isinstance(node, ast.If | ast.IfExp | ast.While):
+                test = seg(node.test)
+                if (MARKERS.search(test) and not CONVERSION.search(test)) or (
+                        named is not None and named.search(test)):
+                    out.append({"line": node.lineno, "test": " ".join(test.split())})
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda) \
+                    and node is not scope:
+                visit(node, frozenset())
+
+    visit(ast.parse(src), frozenset())
+    return sorted(out, key=lambda b: b["line"])
+
+
+def _own_nodes(scope: ast.AST):
+    """The nodes of ``scope`` outside the functions it defines (those included, not their
+    bodies)."""
+    stack = list(ast.iter_child_nodes(scope))
+    while stack:
+        node = stack.pop()
+        yield node
+        if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+            stack.extend(ast.iter_child_nodes(node))
 
 
 def main() -> None:

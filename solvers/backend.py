@@ -32,7 +32,8 @@ import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
-           "array_version", "device",
+           "array_version", "device", "finite_rows", "same_as", "snapshot_of",
+           "TORCH_CANNOT", "require_support",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
            "set_rows", "to_numpy"]
 
@@ -145,6 +146,56 @@ def to_numpy(x) -> np.ndarray:
     if is_torch_array(x):
         return x.detach().cpu().numpy()
     return np.asarray(x)
+
+
+# what the torch backend does not step, with the reason and the way out: the one table the
+# refusals read (``require_support``), the tests skip by and docs/gradients.md lists
+TORCH_CANNOT = {
+    "stresslet": "dipole='stresslet': the torch backend has no stresslet iteration; use "
+                 "dipole 'torque' or 'none', or backend='numpy'",
+    "penalty": "hold='penalty': the torch backend holds particles by traps only; use "
+               "hold='trap', or backend='numpy'",
+    "coupled": "scheme='coupled': the torch backend steps the 'projection' and "
+               "'quasi_steady' schemes",
+    "pcg": "method='pcg': the torch backend solves Stokes with method='direct' only",
+}
+
+
+def require_support(backend: Backend, feature: str) -> None:
+    """ValueError with the reason unless ``backend`` steps ``feature`` (a key of
+    ``TORCH_CANNOT``; numpy steps everything)."""
+    if backend.name == "torch" and feature in TORCH_CANNOT:
+        raise ValueError(TORCH_CANNOT[feature])
+
+
+def finite_rows(x, axes: tuple):
+    """Per row of ``x`` whether all its entries are finite (B,): on numpy by one reduction
+    first (a non-finite or overflowing sum), entry by entry only then; on torch a device
+    array (no transfer to the host)."""
+    if type(x) is np.ndarray:
+        if np.isfinite(x.sum()):
+            return np.ones(x.shape[0], dtype=bool)
+        return np.all(np.isfinite(x), axis=axes)
+    xp = array_namespace(x)
+    return xp.all(xp.isfinite(x), axis=axes)
+
+
+def snapshot_of(x) -> tuple:
+    """What ``same_as`` compares ``x`` with later: a copy of a numpy array (which may be
+    changed in place), the tensor itself and its change counter on torch (no copy)."""
+    if type(x) is np.ndarray:
+        return (x.copy(), None)
+    return (x, array_version(x))
+
+
+def same_as(snapshot: tuple | None, x) -> bool:
+    """Whether ``x`` holds the values it held at ``snapshot_of`` (numpy: compared; torch: the
+    same tensor, not changed in place since)."""
+    if snapshot is None:
+        return False
+    if type(x) is np.ndarray:
+        return type(snapshot[0]) is np.ndarray and np.array_equal(snapshot[0], x)
+    return snapshot[0] is x and snapshot[1] == array_version(x)
 
 
 def array_version(x) -> int | None:

@@ -37,13 +37,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, array_version, get_backend, namespace, on_backend, set_rows, to_numpy
-from ..sem.geometry import is_lobed, plane_walls, wall_distance
+from ..backend import (
+    Backend,
+    finite_rows,
+    get_backend,
+    namespace,
+    on_backend,
+    require_support,
+    same_as,
+    set_rows,
+    snapshot_of,
+    to_numpy,
+)
+from ..sem.geometry import is_lobed, plane_walls
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
 from .envelopes import FCM, torque_dipole
 from .forces import ParticleError, Particles
-from .kernels import pair_distances, plane_wall_distance, trap_and_contact_batch
+from .kernels import pair_distances, trap_and_contact, wall_distances
 
 DIPOLES = ("none", "torque", "stresslet")
 # Random finite difference displacement, in particle radii: the drift's bias is O(delta), its
@@ -161,7 +172,6 @@ class BatchFCMSimulation:
                                 float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else 0.0,
                                 self.mesh.meshz.length if self.mesh.meshz.periodic else 0.0])
         self._lo = np.array([m2.X.min(), m2.Y.min(), self.mesh.meshz.breakpoints[0]])
-        self._planes = None if is_lobed(self.mesh) else plane_walls(self.mesh)
         self._bonded = np.zeros((n, n), dtype=np.bool_)
         for i, j in template.bonded:
             self._bonded[i, j] = self._bonded[j, i] = True
@@ -174,7 +184,7 @@ class BatchFCMSimulation:
         self._wall_cache: tuple | None = None
         self.backend = get_backend("numpy")
         self._free = ~template.hold_mask
-        self._consts = None
+        self._consts = self._constants(self.backend)
         self.check_configuration(at_setup=True)
 
     # the state held in the backend's arrays (the rest is bookkeeping, numpy)
@@ -189,27 +199,29 @@ class BatchFCMSimulation:
         plane and lobed walls, with traps, contacts and Brownian motion (ValueError for the
         stresslet iteration and the penalty hold, which are numpy only)."""
         bk = get_backend(backend, device, dtype)
-        if bk.name == "torch" and self.dipole == "stresslet":
-            raise ValueError("dipole='stresslet': the torch backend has no stresslet "
-                             "iteration; use dipole 'torque' or 'none', or backend='numpy'")
-        if bk.name == "torch" and self._held_any:
-            raise ValueError("hold='penalty': the torch backend holds particles by traps "
-                             "only; use hold='trap', or backend='numpy'")
+        if self.dipole == "stresslet":
+            require_support(bk, "stresslet")
+        if self._held_any:
+            require_support(bk, "penalty")
         self.ns.use_backend(bk)
         self.backend = bk
         for name in self.STATE_ARRAYS:
             setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
-        tp = self.template
         self.fcm = on_backend(self.fcm, bk)
-        planes = tuple(bk.asarray(x) for x in plane_walls(self.mesh))  # a lobed mesh's x3 walls
+        self._consts = self._constants(bk)
+        self._wall_cache = None
+
+    def _constants(self, bk: Backend) -> dict:
+        """The configuration's arrays the step reads, as ``bk``'s arrays (held once)."""
+        tp = self.template
         info = self.mesh.info  # a lobed channel's curved x2 wall (kernels_torch.wall_distance)
         lobes = ((float(info["W2"]), tuple(tuple(map(float, c)) for c in info["cavities"]))
                  if is_lobed(self.mesh) else None)
-        self._consts = {"a": bk.asarray(tp.a), "a_all": bk.asarray(self._a_all),
-                        "trap_mask": bk.asarray(tp.trap_mask), "bonded": bk.asarray(self._bonded),
-                        "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
-                        "free": bk.asarray(self._free), "planes": planes, "lobes": lobes}
-        self._wall_cache = None
+        return {"a": bk.asarray(tp.a), "a_all": bk.asarray(self._a_all),
+                "trap_mask": bk.asarray(tp.trap_mask), "bonded": bk.asarray(self._bonded),
+                "period": bk.asarray(self.period), "lo": bk.asarray(self._lo),
+                "free": bk.asarray(self._free), "lobes": lobes,
+                "planes": tuple(bk.asarray(x) for x in plane_walls(self.mesh))}
 
     def _copy_law(self, src, name: str) -> Callable | None:
         """A force law of the template (an (Np, 3) array, or a callable of one copy
@@ -299,26 +311,12 @@ class BatchFCMSimulation:
         next step see the same Y: computed once for it (positions changed in place, e.g. by a
         reset, are noticed)."""
         cache = self._wall_cache
-        if self._consts is not None:  # torch: kept while Y is the same, unchanged tensor
-            if cache is not None and cache[0] is self.Y and cache[1] == array_version(self.Y):
-                return cache[2], cache[3]
-            d, nrm = self._walls_torch()
-            self._wall_cache = (self.Y, array_version(self.Y), d, nrm)
-            return d, nrm
-        if cache is not None and np.array_equal(cache[0], self.Y):
+        if cache is not None and same_as(cache[0], self.Y):
             return cache[1], cache[2]
-        Yf = self.Y.reshape(-1, 3)
-        if self._planes is not None:
-            d, nrm = plane_wall_distance(Yf, *self._planes)
-        else:
-            d, nrm = wall_distance(self.mesh, Yf)
-        out = d.reshape(self.B, self.n), nrm.reshape(self.B, self.n, 3)
-        self._wall_cache = (self.Y.copy(), *out)
-        return out
-
-    def _walls_torch(self):
-        from .kernels_torch import wall_distance as wall_distance_torch
-        return wall_distance_torch(self.Y, self._consts["planes"], self._consts["lobes"])
+        c = self._consts
+        d, nrm = wall_distances(self.Y, c["planes"], c["lobes"], self.mesh)
+        self._wall_cache = (snapshot_of(self.Y), d, nrm)
+        return d, nrm
 
     def check_configuration(self, at_setup: bool = False, which: np.ndarray | None = None
                             ) -> None:
@@ -348,43 +346,29 @@ class BatchFCMSimulation:
                                         f"{self.a[i[k]] + self.a[j[k]]:.3g}")
 
     def _wrap(self, Y: np.ndarray) -> np.ndarray:
-        """Y (B, Np, 3) with periodic coordinates brought into the periodic cell (in place)."""
-        per = self.period > 0
-        if not per.any():
+        """Y (B, Np, 3) with periodic coordinates brought into the periodic cell (a new
+        array: the positions before may be needed, by a failure or the backward pass)."""
+        if not (self.period > 0).any():
             return Y
-        if self._consts is None:
-            Y[..., per] = self._lo[per] + np.mod(Y[..., per] - self._lo[per],
-                                                 self.period[per])
-            return Y
-        c = self._consts  # torch: out of place, the positions before may be saved
-        L = namespace(Y).where(c["period"] > 0, c["period"], 1.0)
-        return namespace(Y).where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
+        c, xp = self._consts, namespace(Y)
+        L = xp.where(c["period"] > 0, c["period"], 1.0)
+        return xp.where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
 
     # -- forces ----------------------------------------------------------------------------
     def monopole_forces(self, t: np.ndarray) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
-        tp = self.template
+        c, bk = self._consts, self.backend
         d, nrm = self.walls()
-        if self._consts is None:
-            F = trap_and_contact_batch(self.Y, tp.a, self.stations, self.trap_k, tp.trap_mask,
-                                       self.period, *self._law, self._bonded, d, nrm)
-            if self.drive is not None:
-                F = np.asarray(self.drive(t, self.Y, self.V), dtype=float) + F
-            return F + self.F_restore
-        from .kernels_torch import trap_and_contact_batch as trap_and_contact_torch
-        c = self._consts
-        F = trap_and_contact_torch(self.Y, c["a"], self.stations, self.trap_k, c["trap_mask"],
-                                   c["period"], *self._law, c["bonded"], d, nrm)
+        F = trap_and_contact(self.Y, c["a"], self.stations, self.trap_k, c["trap_mask"],
+                             c["period"], *self._law, c["bonded"], d, nrm)
         if self.drive is not None:
-            F = self.drive(t, self.Y, self.V) + F
+            F = bk.asarray(self.drive(t, self.Y, self.V)) + F
         return F + self.F_restore
 
     def _torques(self, t: np.ndarray) -> np.ndarray:
         if self.torque is None:
             return self.T_restore
-        if self._consts is not None:
-            return self.torque(t, self.Y, self.V) + self.T_restore
-        return np.asarray(self.torque(t, self.Y, self.V), dtype=float) + self.T_restore
+        return self.backend.asarray(self.torque(t, self.Y, self.V)) + self.T_restore
 
     def _envelopes(self, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Per simulation the plane (B, n2, 4 Np) and line (B, 4 Np, nz) envelope factors of
@@ -392,19 +376,12 @@ class BatchFCMSimulation:
         ``FCM.spread``."""
         B, n = self.B, self.n
         Y = self.Y if Y is None else Y
-        a = self._a_all if self._consts is None else self._consts["a_all"]
-        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), a)
+        A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), self._consts["a_all"])
         n2, nz = A.shape[0], Bc.shape[1]
-        if self._consts is not None:
-            xp = namespace(A)
-            return (xp.permute_dims(A.reshape(n2, 4, B, n), (2, 0, 1, 3)).reshape(B, n2, 4 * n),
-                    xp.permute_dims(Bc.reshape(4, B, n, nz), (1, 0, 2, 3)).reshape(
-                        B, 4 * n, nz))
-        Ab = np.ascontiguousarray(A.reshape(n2, 4, B, n).transpose(2, 0, 1, 3)).reshape(
-            B, n2, 4 * n)
-        Bb = np.ascontiguousarray(Bc.reshape(4, B, n, nz).transpose(1, 0, 2, 3)).reshape(
-            B, 4 * n, nz)
-        return Ab, Bb
+        xp = namespace(A)
+        return (xp.reshape(xp.permute_dims(A.reshape(n2, 4, B, n), (2, 0, 1, 3)), (B, n2, 4 * n)),
+                xp.reshape(xp.permute_dims(Bc.reshape(4, B, n, nz), (1, 0, 2, 3)),
+                           (B, 4 * n, nz)))
 
     def _spread(self, A: np.ndarray, Bl: np.ndarray, F: np.ndarray, G: np.ndarray | None
                 ) -> np.ndarray:
@@ -452,13 +429,13 @@ class BatchFCMSimulation:
         torque = self._torques(t_new)
         A, Bl = self._envelopes()
         G = self._dipoles(torque)
-        free = self._free if self._consts is None else self._consts["free"]
+        free = self._consts["free"]
         xp = namespace(F)
         drift = self.brownian and self.thermal_drift
         if drift:  # the RFD force pair (module docstring)
             W = np.stack([rng.standard_normal((self.n, 3)) for rng in ns.rngs])
-            a = tp.a if self._consts is None else self._consts["a"]
-            W = (W if self._consts is None else self.backend.asarray(W)) * free
+            a = self._consts["a"]
+            W = self.backend.asarray(W) * free
             delta = RFD_DELTA * a[:, None]
             c = (ns.kT / delta) * W
             Ar, Br = self._envelopes(self.Y + delta * W)
@@ -467,9 +444,10 @@ class BatchFCMSimulation:
             load = self._spread(A, Bl, F, G)
         t1 = time.perf_counter()
         snap = self._fluid_rows() if self.dipole == "stresslet" else None
-        # torch: the fluid's checks come to the host with the particles' below, in one
-        # transfer (a failed flow's particles move with its non-finite velocity, then go back)
-        deferred = self._consts is not None
+        # the fluid's checks come to the host with the particles' below, in one transfer (a
+        # failed flow's particles move with its non-finite velocity, then go back); the
+        # stresslet iteration needs the fluid's failures before it
+        deferred = self.dipole != "stresslet"
         failed = ns.step(load=load, defer=deferred)
         failures = None if deferred else list(ns.failures)
         t2 = time.perf_counter()
@@ -497,25 +475,19 @@ class BatchFCMSimulation:
         else:
             Vm = xp.where(bk.asarray(self._first)[:, None, None], V,
                           1.5 * V - 0.5 * self._V_prev)
-        Y_old = self.Y
-        if self._consts is None:
-            Y_old = self.Y.copy()
-            self.Y += ns.dt * Vm * free  # in place: a single simulation's Particles view it
-            self._wrap(self.Y)
-        else:  # torch: out of place, the positions before are saved for the backward pass
-            self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
+        Y_old = self.Y  # a new array replaces it: kept for a failure and the backward pass
+        self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
         if deferred:
             k = ns.pending.shape[1]
-            checks = to_numpy(xp.concat([ns.pending, xp.astype(xp.all(xp.isfinite(
-                self.Y), axis=(1, 2)), ns.pending.dtype)[:, None], self.walls()[0]], axis=1))
+            checks = to_numpy(xp.concat([xp.astype(ns.pending, self.Y.dtype), xp.astype(
+                finite_rows(self.Y, (1, 2)), self.Y.dtype)[:, None], self.walls()[0]], axis=1))
             failed = ns.settle(checks[:, :k])
             failures = list(ns.failures)
             finite, d = checks[:, k] > 0, checks[:, k + 1:]
-        else:
-            finite = np.all(np.isfinite(self.Y), axis=(1, 2))
-            d = self.walls()[0]
-        outside = ~finite | (np.where(np.isnan(d), -1.0, d) < 0).any(axis=1)
+        else:  # numpy (the stresslet iteration)
+            finite, d = finite_rows(self.Y, (1, 2)), self.walls()[0]
+        outside = ~finite | ~(d >= 0).all(axis=1)  # a NaN distance is outside
         for b in np.nonzero(outside & ~failed)[0]:
             k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))
             failures[b] = (ParticleError(f"particle {k} at {to_numpy(self.Y[b, k])} is outside "
@@ -523,9 +495,7 @@ class BatchFCMSimulation:
                            if finite[b] else FloatingPointError(
                                f"particle positions blew up at step {ns.nstep[b]}"))
         failed = failed | outside
-        if self._consts is None:
-            self.Y[failed] = Y_old[failed]
-        elif failed.any():
+        if failed.any():
             self.Y = xp.where(bk.asarray(failed)[:, None, None], Y_old, self.Y)
         self.failures = failures
         t5 = time.perf_counter()

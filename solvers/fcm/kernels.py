@@ -10,8 +10,11 @@ import math
 import numpy as np
 from numba import njit
 
+from ..sem.geometry import wall_distance
+
 __all__ = ["envelope_factors_unique", "gaussian_1d", "minimum_image", "pair_contact",
-           "pair_distances", "plane_wall_distance", "trap_and_contact_batch"]
+           "pair_distances", "plane_wall_distance", "trap_and_contact", "trap_and_contact_batch",
+           "wall_distances"]
 
 
 @njit(cache=True, fastmath=False)
@@ -217,3 +220,31 @@ def trap_and_contact_batch(Y: np.ndarray, a: np.ndarray, stations: np.ndarray,
         _trap_and_contact_into(Y[b], a, stations[b], trap_k[b], trap_mask, period, contact,
                                F_c, xi, bonded, d[b], nrm[b], F[b])
     return F
+
+
+def trap_and_contact(Y, a, stations, trap_k, trap_mask, period, contact: bool, F_c: float,
+                     xi: float, bonded, d, nrm):
+    """``trap_and_contact_batch`` of numpy arrays (numba), or its torch form for tensors."""
+    if isinstance(Y, np.ndarray):
+        return trap_and_contact_batch(Y, a, stations, trap_k, trap_mask, period, contact, F_c,
+                                      xi, bonded, d, nrm)
+    from .kernels_torch import trap_and_contact_batch as torch_form
+
+    return torch_form(Y, a, stations, trap_k, trap_mask, period, contact, F_c, xi, bonded, d,
+                      nrm)
+
+
+def wall_distances(Y, planes: tuple, lobes: tuple | None, mesh) -> tuple:
+    """Distance of the particle centres Y (B, Np, 3) to the nearest wall (B, Np; um) and the
+    inward normal (B, Np, 3): the plane walls ``planes`` (axes, positions, signs) and a
+    lobed channel's curved wall (``lobes``, its (W2, cavities); None for a box), by the
+    numba kernel and ``solvers.sem.geometry.wall_distance`` for numpy arrays, by the torch
+    form for tensors."""
+    if not isinstance(Y, np.ndarray):
+        from .kernels_torch import wall_distance as torch_form
+
+        return torch_form(Y, planes, lobes)
+    Yf = Y.reshape(-1, 3)
+    d, nrm = (wall_distance(mesh, Yf) if lobes is not None
+              else plane_wall_distance(Yf, *planes))
+    return d.reshape(Y.shape[:2]), nrm.reshape(Y.shape)

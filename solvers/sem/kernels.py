@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["convective_load", "gather_rows", "scatter_add_rows"]
+__all__ = ["bdf_rhs", "convective_load", "gather_rows", "projected", "scatter_add_rows"]
 
 
 @njit(cache=True, nogil=True)
@@ -123,3 +123,44 @@ def scatter_add_rows(f: np.ndarray, index: np.ndarray, n: int) -> np.ndarray:
                 for c in range(nc):
                     out[m, j, c] += f[m, i, c]
     return out
+
+
+@njit(cache=True, nogil=True)
+def bdf_rhs(F: np.ndarray, B: np.ndarray, u: np.ndarray, u_prev: np.ndarray, Nc: np.ndarray,
+            N_prev: np.ndarray, gp: np.ndarray, b1: np.ndarray, b2: np.ndarray, h: np.ndarray,
+            e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+    """The right-hand side of a BDF/EXT step of a stack of flows (nb, 3, n2, nz), in one
+    pass: F + B (b1 u + b2 u_prev) / h + (e1 Nc + e2 N_prev) + gp, with the coefficients per
+    flow (nb,) and the mass B (n2, nz); each entry computed in the order of the separate
+    array operations it replaces (the same numbers to the last bit)."""
+    nb, nc, n2, nz = u.shape
+    out = np.empty((nb, nc, n2, nz))
+    for f in range(nb):
+        c1, c2, hf, d1, d2 = b1[f], b2[f], h[f], e1[f], e2[f]
+        for c in range(nc):
+            for i in range(n2):
+                for j in range(nz):
+                    r = F[f, c, i, j] + B[i, j] * ((c1 * u[f, c, i, j] + c2 * u_prev[f, c, i, j])
+                                                   / hf)
+                    r = r + (d1 * Nc[f, c, i, j] + d2 * N_prev[f, c, i, j])
+                    out[f, c, i, j] = r + gp[f, c, i, j]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def projected(u_star: np.ndarray, gdp: np.ndarray, h2: np.ndarray, B: np.ndarray,
+              gp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The end of a projection step of a stack of flows (nb, 3, n2, nz), in one pass: the
+    velocity u* + D^T dp / (h2 B) and the pressure load gp + D^T dp (h2 per flow (nb,), the
+    mass B (n2, nz)), in the order of the array operations they replace."""
+    nb, nc, n2, nz = u_star.shape
+    u = np.empty((nb, nc, n2, nz))
+    g = np.empty((nb, nc, n2, nz))
+    for f in range(nb):
+        for c in range(nc):
+            for i in range(n2):
+                for j in range(nz):
+                    d = gdp[f, c, i, j]
+                    u[f, c, i, j] = u_star[f, c, i, j] + d / (h2[f] * B[i, j])
+                    g[f, c, i, j] = gp[f, c, i, j] + d
+    return u, g

@@ -11,7 +11,7 @@ intermediates that the numba kernel avoids: on a GPU the few large products are 
 
 from __future__ import annotations
 
-__all__ = ["convective_load"]
+__all__ = ["bdf_rhs", "convective_load", "projected"]
 
 
 def convective_load(ops, u) -> tuple:
@@ -44,3 +44,19 @@ def convective_load(ops, u) -> tuple:
     out = out.index_add(1, ops.l2f2_padded, local)[:, :n2] @ ops.Qz
     return out.reshape(u.shape), speed
 
+
+
+_ROWS = (slice(None), None, None, None)  # a per-flow coefficient against (B, 3, n2, nz)
+
+
+def bdf_rhs(F, B, u, u_prev, Nc, N_prev, gp, b1, b2, h, e1, e2):
+    """``kernels.bdf_rhs``: F + B (b1 u + b2 u_prev) / h + (e1 Nc + e2 N_prev) + gp, the
+    coefficients per flow (B,)."""
+    x = _ROWS
+    rhs = F + B[None] * ((b1[x] * u + b2[x] * u_prev) / h[x])
+    return rhs + (e1[x] * Nc + e2[x] * N_prev) + gp
+
+
+def projected(u_star, gdp, h2, B, gp) -> tuple:
+    """``kernels.projected``: u* + D^T dp / (h2 B) and gp + D^T dp."""
+    return u_star + gdp / (h2[_ROWS] * B[None, None]), gp + gdp

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..backend import Backend, array_version, get_backend, namespace, on_backend, set_rows, to_numpy
+from . import kernels
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .memory import check_memory
@@ -146,6 +147,16 @@ def _rows(idx: np.ndarray) -> slice | np.ndarray:
     if idx.size and idx[-1] - idx[0] + 1 == idx.size:
         return slice(int(idx[0]), int(idx[-1]) + 1)
     return idx
+
+
+def _kernels(x):
+    """The module of the fused step kernels for arrays like ``x``: numba (numpy arrays) or
+    their torch forms."""
+    if type(x) is np.ndarray:
+        return kernels
+    from . import kernels_torch
+
+    return kernels_torch
 
 
 def _finite_rows(x, axes: tuple):
@@ -266,6 +277,7 @@ class BatchNavierStokes:
         self._n_prev = np.zeros_like(self.u)
         self._gp = np.zeros_like(self.u)  # D^T p (FlowState.gp)
         self._next = None  # torch: the next step's convective load (``_convection_now``)
+        self._coef: dict = {}  # the uniform step's coefficients per (order, backend)
         self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
         self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
@@ -449,7 +461,8 @@ class BatchNavierStokes:
         if xp is not np or not F_ok.all():  # a non-finite load steps as 0, then fails
             F = xp.where(F_ok[:, None, None, None], F, 0.0)
         if which is None and self._uniform and self._uniform_history():
-            Nc, smax = self._convection_now()
+            # no convection: no CFL limit (the step is implicit in everything it has)
+            Nc, smax = self._convection_now() if self.convection else (None, np.zeros(B))
             cfl = self.dt * smax / self.dr_min
             if (cfl <= self.cfl_max).all():  # else a cut (or a NaN speed): the general path
                 self._advance_uniform(F, Nc, second=self.order == 2 and self._n_hist[0] > 0)
@@ -543,25 +556,32 @@ class BatchNavierStokes:
             self.u, self.p = set_rows(self.u, rows, u), set_rows(self.p, rows, p)
 
     def _advance_uniform(self, F, Nc, second: bool) -> None:
-        """``_advance`` of every flow by one step of ``dt`` with the scalar coefficients of
-        BDF2/EXT2 (``second``) or BDF1/EXT1."""
+        """``_advance`` of every flow by one step of ``dt`` with the coefficients of BDF2/EXT2
+        (``second``) or BDF1/EXT1 (kept per batch: no per-step arithmetic of its own)."""
         ops = self._ops_bk
-        b0, b1, b2, e1, e2 = _BDF2 if second else _BDF1
-        h = self.dt
-        h2 = b0 / h
-        u, up, p = self.u, self._u_prev, self.p
-        rhs = F + ops.B[None] * ((b1 * u + b2 * up if second else b1 * u) / h)
-        if self.convection:
-            rhs = rhs + (e1 * Nc + e2 * self._n_prev if second else e1 * Nc)
+        key = (second, self.backend)
+        coef = self._coef.get(key)
+        if coef is None:
+            b0, b1, b2, e1, e2 = _BDF2 if second else _BDF1
+            if not self.convection:
+                e1 = e2 = 0.0
+            B, bk = self.B, self.backend
+            coef = tuple(bk.asarray(np.full(B, c)) for c in (b1, b2, self.dt, e1, e2,
+                                                                b0 / self.dt))
+            self._coef[key] = coef = (*coef, b0 / self.dt)
+        b1, b2, h, e1, e2, h2_rows, h2 = coef
+        K = _kernels(self.u)
+        u, p = self.u, self.p
+        rhs = K.bdf_rhs(F, ops.B, u, self._u_prev, Nc if self.convection else self._n_prev,
+                        self._n_prev, self._gp, b1, b2, h, e1, e2)
         if self.scheme == "coupled":
             u_new, p_new = self._stokes_solver(h2).solve(rhs, p0=p)
         else:
-            rhs = rhs + self._gp
-            u_new = self._helmholtz(h2).solve(rhs, *self._coefficients(h2))
-            dp = self._pressure().solve(-h2 * ops.divergence(u_new))
-            gdp = ops.divergence_T(dp)
-            u_new = u_new + gdp / (h2 * ops.B[None, None])
-            p_new, self._gp = p + dp, self._gp + gdp
+            u_star = self._helmholtz(h2).solve(rhs, *self._coefficients(h2))
+            dp = self._pressure().solve(-h2 * ops.divergence(u_star))
+            u_new, self._gp = K.projected(u_star, ops.divergence_T(dp), h2_rows, ops.B,
+                                          self._gp)
+            p_new = p + dp
         self._u_prev, self.u, self.p = u, u_new, p_new
         if self.convection:
             self._n_prev = Nc
@@ -657,29 +677,28 @@ class BatchNavierStokes:
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
         h2 = b0 / h
         h_host, h2_host = h, h2
-        x = (slice(None), None, None, None)
         if not numpy:  # the per-flow coefficients as tensors (host arithmetic above)
             b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
             if self._dt_t is not None:  # h = (dt / dt_host) h: value 1, gradient in dt
                 rate = self._dt_t / self.dt
                 h, h2 = h * rate, h2 / rate
         rows = self._index(idx)
-        u, up = self.u[rows], self._u_prev[rows]
-        rhs = F + ops.B[None] * ((b1[x] * u + b2[x] * up) / h[x])
-        if self.convection:
-            rhs = rhs + (e1[x] * Nc + e2[x] * self._n_prev[rows])
+        u, up, n_prev, gp = self.u[rows], self._u_prev[rows], self._n_prev[rows], self._gp[rows]
+        if not self.convection:
+            e1, e2 = 0.0 * e1, 0.0 * e2
+        K = _kernels(u)
+        rhs = K.bdf_rhs(F, ops.B, u, up, Nc if self.convection else n_prev, n_prev,
+                        gp if self.scheme != "coupled" else 0.0 * gp, b1, b2, h, e1, e2)
         p = self.p[rows]
         # one solver per BDF coefficient over step: a few at most
         groups = np.unique(h2_host)
-        gp = None  # the coupled scheme keeps no pressure load
         if self.scheme == "coupled":
+            gp = None  # the coupled scheme keeps no pressure load
             u_new, p_new = np.empty_like(u), np.empty_like(p)
             for val in groups:
                 g = slice(None) if groups.size == 1 else h2 == val
                 u_new[g], p_new[g] = self._stokes_solver(float(val)).solve(rhs[g], p0=p[g])
         else:
-            gp = self._gp[rows]
-            rhs = rhs + gp
             if groups.size == 1:
                 u_new = self._helmholtz(float(groups[0])).solve(rhs, *self._coefficients(
                     float(groups[0])))
@@ -690,9 +709,8 @@ class BatchNavierStokes:
                     u_new = set_rows(u_new, g, self._helmholtz(float(val)).solve(
                         rhs[self._index(g)], *self._coefficients(float(val))))
             dp = self._pressure().solve(-h2[:, None, None] * ops.divergence(u_new))
-            gdp = ops.divergence_T(dp)
-            u_new = u_new + gdp / (h2[x] * ops.B[None, None])
-            p_new, gp = p + dp, gp + gdp
+            u_new, gp = K.projected(u_new, ops.divergence_T(dp), h2, ops.B, gp)
+            p_new = p + dp
         self._store(idx, u, Nc, u_new, p_new, gp)
         self._n_hist[idx] = np.minimum(self._n_hist[idx] + 1, self.order - 1)
         self._h_prev[idx] = h_host
