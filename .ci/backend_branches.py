@@ -25,7 +25,7 @@ CONVERSION = re.compile(r"list \| tuple \| np\.ndarray")
 EXEMPT = re.compile(r"(^solvers/backend\.py$|/kernels[^/]*\.py$)")
 # what a test that asks for the array library reads
 MARKERS = re.compile(r"backend\.name|\bbk\.name|is_torch_array|is_numpy_array|np\.ndarray|"
-                     r"\bxp is (not )?np\b|_consts is|\"detach\"|requires_grad|"
+                     r"\bxp is (not )?np\b|_consts is|\"detach\"|requires_grad|\bsupports\(|"
                      r"backend(\s*|\.get\(\"backend\", \"numpy\"\)\s*)[!=]= \"numpy\"")
 
 

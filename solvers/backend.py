@@ -33,7 +33,8 @@ from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
            "array_version", "device", "finite_rows", "same_as", "snapshot_of",
-           "TORCH_CANNOT", "require_support",
+           "TORCH_CANNOT", "all_known_true", "check_scalar_tensor", "require_gradients",
+           "require_support", "supports",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
            "set_rows", "to_numpy"]
 
@@ -158,7 +159,32 @@ TORCH_CANNOT = {
     "coupled": "scheme='coupled': the torch backend steps the 'projection' and "
                "'quasi_steady' schemes",
     "pcg": "method='pcg': the torch backend solves Stokes with method='direct' only",
+    # not refusals: what the numpy backend does that torch does its own way
+    "threads": "the torch backend runs its own threads (no batch split into thread parts)",
 }
+
+
+def supports(backend: Backend, feature: str) -> bool:
+    """Whether ``backend`` steps ``feature`` (a key of ``TORCH_CANNOT``)."""
+    return not (backend.name == "torch" and feature in TORCH_CANNOT)
+
+
+def require_gradients(backend: Backend, what: str) -> None:
+    """ValueError unless ``backend`` differentiates (torch)."""
+    if backend.name == "numpy":
+        raise ValueError(f"{what}: needs the torch backend (use_backend('torch'))")
+
+
+def check_scalar_tensor(name: str, value) -> None:
+    """ValueError naming ``name`` unless ``value`` is a 0-d torch tensor."""
+    if not is_torch_array(value) or value.ndim != 0:
+        raise ValueError(f"{name}: must be a 0-d torch tensor, got {type(value).__name__}")
+
+
+def all_known_true(mask) -> bool:
+    """Whether ``mask`` is known on the host to be all True (a numpy mask; a tensor's values
+    are not brought to the host for it: False)."""
+    return type(mask) is np.ndarray and bool(mask.all())
 
 
 def require_support(backend: Backend, feature: str) -> None:
@@ -208,11 +234,14 @@ def array_version(x) -> int | None:
 def set_rows(x, rows, value):
     """``x`` with its rows ``rows`` (a slice, indices or a boolean mask of the first axis) set to
     ``value`` (broadcast to those rows): on numpy in place, returning ``x`` itself (the views a
-    single pump's objects hold see it); on torch out of place, a new tensor whose other rows
+    single pump's objects hold see it; a read-only array is copied first); on torch out of
+    place, a new tensor whose other rows
     keep their autograd graph (a reset or a failure of some rows must not cut the gradients of
     the others). Rows covering the whole batch give a fresh tensor: the old graph is
     released, not carried along."""
     if isinstance(x, np.ndarray):
+        if not x.flags.writeable:  # a state array the step replaces (read-only): a copy
+            x = x.copy()
         x[rows] = value
         return x
     idx = (np.arange(x.shape[0])[rows] if isinstance(rows, slice)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["bdf_rhs", "convective_load", "gather_rows", "projected", "scatter_add_rows"]
+__all__ = ["bdf_rhs", "convective_load", "gather_rows", "projected", "scatter_add_rows",
+           "step_kernels"]
 
 
 @njit(cache=True, nogil=True)
@@ -164,3 +165,15 @@ def projected(u_star: np.ndarray, gdp: np.ndarray, h2: np.ndarray, B: np.ndarray
                     u[f, c, i, j] = u_star[f, c, i, j] + d / (h2[f] * B[i, j])
                     g[f, c, i, j] = gp[f, c, i, j] + d
     return u, g
+
+
+def step_kernels(x):
+    """The module of the fused step kernels (``bdf_rhs``, ``projected``) for arrays like
+    ``x``: this one (numba) for numpy arrays, ``kernels_torch`` for tensors."""
+    if isinstance(x, np.ndarray):
+        import sys
+
+        return sys.modules[__name__]
+    from . import kernels_torch
+
+    return kernels_torch

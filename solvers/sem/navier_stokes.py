@@ -53,10 +53,24 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, array_version, get_backend, namespace, on_backend, set_rows, to_numpy
-from . import kernels
+from ..backend import (
+    Backend,
+    all_known_true,
+    array_version,
+    check_scalar_tensor,
+    finite_rows,
+    get_backend,
+    namespace,
+    on_backend,
+    require_gradients,
+    require_support,
+    set_rows,
+    supports,
+    to_numpy,
+)
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
+from .kernels import step_kernels
 from .memory import check_memory
 from .mesh import ExtrudedMesh
 from .operators import Operators
@@ -138,7 +152,7 @@ def _check_positive(name: str, value: float, unit: str) -> float:
 
 def _host_copy(x) -> np.ndarray:
     """A numpy copy of ``x`` (a numpy array, or a tensor: detached, on the host)."""
-    return x.copy() if isinstance(x, np.ndarray) else to_numpy(x).copy()
+    return np.array(to_numpy(x))
 
 
 def _rows(idx: np.ndarray) -> slice | np.ndarray:
@@ -149,26 +163,11 @@ def _rows(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-def _kernels(x):
-    """The module of the fused step kernels for arrays like ``x``: numba (numpy arrays) or
-    their torch forms."""
+def _read_only(x) -> None:
+    """Make a numpy array read-only (a tensor is left as it is: torch counts its in-place
+    changes, ``array_version``)."""
     if type(x) is np.ndarray:
-        return kernels
-    from . import kernels_torch
-
-    return kernels_torch
-
-
-def _finite_rows(x, axes: tuple):
-    """Per row of ``x`` whether all its entries are finite (B,): on numpy by one reduction
-    first (a non-finite or overflowing sum), entry by entry only then; on torch a device
-    array (no transfer)."""
-    if type(x) is np.ndarray:
-        if np.isfinite(x.sum()):
-            return np.ones(x.shape[0], dtype=bool)
-        return np.all(np.isfinite(x), axis=axes)
-    xp = namespace(x)
-    return xp.all(xp.isfinite(x), axis=axes)
+        x.flags.writeable = False
 
 
 def _blas_controller():
@@ -285,6 +284,7 @@ class BatchNavierStokes:
         self._ops_bk = ops  # the operators on the backend
         self._nu_t = self._dt_t = None  # differentiable nu and dt (differentiate_in)
         self._F0 = ops.B[None] * self.forcing[:, None, None]  # the constant body force
+        self._B_bk = ops.B  # the mass on the backend
         # the one-pass step of every flow (``_step_uniform``) where it applies: the unsteady
         # schemes without thermal noise and without a differentiable dt
         self._uniform = self.scheme != "quasi_steady" and not self.kT
@@ -299,9 +299,8 @@ class BatchNavierStokes:
         fast-diagonalisation solves) and the quasi-steady one (the direct Stokes solve);
         ValueError for the coupled scheme, which is numpy only."""
         bk = get_backend(backend, device, dtype)
-        if bk.name == "torch" and self.scheme == "coupled":
-            raise ValueError(f"scheme={self.scheme!r}: the torch backend steps the "
-                             "'projection' and 'quasi_steady' schemes")
+        if self.scheme == "coupled":
+            require_support(bk, "coupled")
         self.backend = bk
         for name in self.FIELDS:
             setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
@@ -320,13 +319,11 @@ class BatchNavierStokes:
         and the particles' dt V (``solvers.fcm``). A drive of frequency omega at a fixed number
         of steps per period has dt = 2 pi / (omega steps), so a tensor omega enters through
         ``dt``."""
-        if self.backend.name == "numpy":
-            raise ValueError("differentiate_in: needs the torch backend (use_backend('torch'))")
+        require_gradients(self.backend, "differentiate_in")
         for name, value in (("nu", nu), ("dt", dt)):
             if value is None:
                 continue
-            if not hasattr(value, "requires_grad") or value.ndim != 0:
-                raise ValueError(f"{name}: must be a 0-d torch tensor, got {type(value).__name__}")
+            check_scalar_tensor(name, value)
             own = getattr(self, name)
             held = float(value.detach())
             if abs(held - own) > 1e-12 * own:
@@ -409,7 +406,7 @@ class BatchNavierStokes:
         s = self._stokes.get(h2)
         if s is None:
             s = StokesSolver(self.ops, self.nu, h2,
-                             method="auto" if self.backend.name == "numpy" else "direct")
+                             method="auto" if supports(self.backend, "pcg") else "direct")
             s = on_backend(s, self.backend)
             self._stokes[h2] = s
         return s
@@ -457,8 +454,8 @@ class BatchNavierStokes:
         xp = namespace(F)
         if F.shape != self.u.shape:
             F = xp.broadcast_to(F, self.u.shape)
-        F_ok = _finite_rows(F, (1, 2, 3))
-        if xp is not np or not F_ok.all():  # a non-finite load steps as 0, then fails
+        F_ok = finite_rows(F, (1, 2, 3))
+        if not all_known_true(F_ok):  # a non-finite load steps as 0, then fails
             F = xp.where(F_ok[:, None, None, None], F, 0.0)
         if which is None and self._uniform and self._uniform_history():
             # no convection: no CFL limit (the step is implicit in everything it has)
@@ -501,17 +498,17 @@ class BatchNavierStokes:
         """The checks of the step just taken as ``pending`` (B, k): the load finite, the
         velocity and pressure finite, and on torch the next step's largest speeds (its
         convective load kept for it)."""
-        up_ok = _finite_rows(self.u, (1, 2, 3)) & _finite_rows(self.p, (1, 2))
+        up_ok = finite_rows(self.u, (1, 2, 3)) & finite_rows(self.p, (1, 2))
         xp = namespace(self.u)
         self._next = None
-        if xp is np:
-            self.pending = np.stack([F_ok, up_ok], axis=1)
-            return
         checks = [F_ok, up_ok]
         if self.convection and self._uniform:
             Nc, smax = self._ops_bk.convective_load(self.u)
             self._next = [self.u, array_version(self.u), Nc, None]
             checks.append(smax)
+            # the velocity is not written in place from now on (the load kept for it would
+            # no longer be its own): a numpy array is made read-only, a tensor counts changes
+            _read_only(self.u)
         self.pending = xp.stack([xp.astype(c, self.u.dtype) for c in checks], axis=1)
 
     def settle(self, checks: np.ndarray) -> np.ndarray:
@@ -543,13 +540,11 @@ class BatchNavierStokes:
             Fq = Fq + self.backend.asarray(self.noise.sample(
                 [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt))
             ) * self._noise_factor()
-        if self.backend.name == "numpy":
-            u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(
-                0.0).solve(np.ascontiguousarray(Fq[_rows(k)]), p0=self.p[rows][_rows(k)]))
-        else:  # the load is finite here (``_begin``): no check of its own
-            u, p = self._stokes_solver(0.0).solve(Fq, check=False)
-            if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
-                u = u * (self.nu / self._nu_t)
+        # the load is finite here (``_begin``): no check of its own; the parts in threads
+        u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(0.0).solve(
+            Fq[_rows(k)], p0=self.p[rows][_rows(k)], check=False))
+        if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
+            u = u * (self.nu / self._nu_t)
         if idx.size == self.B:
             self.u, self.p = u, p
         else:  # torch: out of place, the fields before may be saved for the backward pass
@@ -570,7 +565,7 @@ class BatchNavierStokes:
                                                                 b0 / self.dt))
             self._coef[key] = coef = (*coef, b0 / self.dt)
         b1, b2, h, e1, e2, h2_rows, h2 = coef
-        K = _kernels(self.u)
+        K = step_kernels(self.u)
         u, p = self.u, self.p
         rhs = K.bdf_rhs(F, ops.B, u, self._u_prev, Nc if self.convection else self._n_prev,
                         self._n_prev, self._gp, b1, b2, h, e1, e2)
@@ -589,8 +584,7 @@ class BatchNavierStokes:
     def _run_parts(self, idx: np.ndarray, fn) -> tuple:
         """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
         threads, BLAS single-threaded meanwhile), the results joined along the batch axis."""
-        # torch: one part (its state is rebound out of place, and its ops run their own threads)
-        threads = self.threads if self.backend.name == "numpy" else 1
+        threads = self.threads if supports(self.backend, "threads") else 1
         parts = np.array_split(idx, min(threads, len(idx)))
         if len(parts) == 1:
             return fn(idx)
@@ -667,7 +661,6 @@ class BatchNavierStokes:
         loads ``Nc``: BDF2/EXT2 with the step ratio's coefficients (BDF1/EXT1 after a
         restart)."""
         ops, bk = self._ops_bk, self.backend
-        numpy = bk.name == "numpy"
         if self.kT:  # drawn on the host from each flow's generator: the same draws
             scale = np.sqrt(2.0 * self.kT * self.nu / h)
             F = F + bk.asarray(scale[:, None, None, None] * self.noise.sample(
@@ -677,16 +670,16 @@ class BatchNavierStokes:
         b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
         h2 = b0 / h
         h_host, h2_host = h, h2
-        if not numpy:  # the per-flow coefficients as tensors (host arithmetic above)
-            b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
-            if self._dt_t is not None:  # h = (dt / dt_host) h: value 1, gradient in dt
-                rate = self._dt_t / self.dt
-                h, h2 = h * rate, h2 / rate
+        # the per-flow coefficients as the backend's arrays (host arithmetic above)
+        b1, b2, e1, e2, h, h2 = (bk.asarray(c) for c in (b1, b2, e1, e2, h, h2))
+        if self._dt_t is not None:  # h = (dt / dt_host) h: value 1, gradient in dt
+            rate = self._dt_t / self.dt
+            h, h2 = h * rate, h2 / rate
         rows = self._index(idx)
         u, up, n_prev, gp = self.u[rows], self._u_prev[rows], self._n_prev[rows], self._gp[rows]
         if not self.convection:
             e1, e2 = 0.0 * e1, 0.0 * e2
-        K = _kernels(u)
+        K = step_kernels(u)
         rhs = K.bdf_rhs(F, ops.B, u, up, Nc if self.convection else n_prev, n_prev,
                         gp if self.scheme != "coupled" else 0.0 * gp, b1, b2, h, e1, e2)
         p = self.p[rows]
@@ -736,9 +729,7 @@ class BatchNavierStokes:
 
     def _index(self, idx):
         """Rows ``idx`` (a slice or indices) as an index of the backend's arrays."""
-        if isinstance(idx, slice) or self.backend.name == "numpy":
-            return idx
-        return self.backend.asarray(idx)
+        return idx if isinstance(idx, slice) else self.backend.asarray(idx)
 
     def _coefficients(self, h2: float) -> tuple:
         """(h1, h2) of the Helmholtz solve of BDF coefficient over step ``h2`` as the tensors
@@ -773,10 +764,8 @@ class BatchNavierStokes:
 
     def flux(self) -> np.ndarray:
         """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
-        if self.backend.name != "numpy":
-            return namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
-                / self.ops.mesh.L1
-        return np.sum(self.ops.B * self.u[:, 0], axis=(-2, -1)) / self.ops.mesh.L1
+        return namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
+            / self.ops.mesh.L1
 
 
 class FlowView:
