@@ -12,12 +12,12 @@ gradient in the parameters and the adjoint of the state at the interval's start.
 interval's graph; cost: one forward without graph more than the plain pass (measured in
 docs/gradients.md).
 
-The carried state is found, not listed: every floating-point tensor attribute of the pump, its
-simulation and flows (``CARRIERS``) is made a leaf at the start of an interval's re-run, so the
-adjoints flow through whatever state the next interval reads. Parameters must enter through
-the actions (``actions_of(params, k)``): a physical parameter held in the state (trap
-stiffness, ``differentiate_in``) would be replaced by its snapshot; use the plain pass for
-those.
+The carried state is the pumps' own value, ``BatchPump.tensors()`` (the fluid's fields, the
+particles' state, a gear's angles: what a step reads and replaces): each of its arrays is
+made a leaf at the start of an interval's re-run (``set_tensors``), so the adjoints flow
+through whatever state the next interval reads. Parameters must enter through the actions
+(``actions_of(params, k)``): a physical parameter held in the state (trap stiffness,
+``differentiate_in``) would be replaced by its snapshot; use the plain pass for those.
 """
 
 from __future__ import annotations
@@ -27,35 +27,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.backend import is_torch_array, to_numpy
+from solvers.backend import to_numpy
 
-__all__ = ["CARRIERS", "episode_return_and_gradient"]
-
-# the objects whose tensor attributes carry the state from one interval to the next
-CARRIERS = ("pump", "pump.sim", "pump.sim.ns", "pump.sim.ns.det", "pump.sim.ns.th")
-
-
-def _carriers(control) -> dict:
-    out = {}
-    for path in CARRIERS:
-        obj = control
-        for name in path.split("."):
-            obj = getattr(obj, name, None)
-            if obj is None:
-                break
-        if obj is not None:
-            out[path] = obj
-    return out
-
-
-def _state_tensors(control) -> dict:
-    """{(carrier, attribute): tensor} of the floating-point tensor attributes."""
-    found = {}
-    for path, obj in _carriers(control).items():
-        for name, value in vars(obj).items():
-            if is_torch_array(value) and value.is_floating_point():
-                found[path, name] = value
-    return found
+__all__ = ["episode_return_and_gradient"]
 
 
 def _snapshot(control) -> dict:
@@ -75,11 +49,9 @@ def _restore(control, snap: dict) -> None:
 
 
 def _make_leaves(control) -> dict:
-    carriers, leaves = _carriers(control), {}
-    for (path, name), value in _state_tensors(control).items():
-        leaf = value.detach().requires_grad_(True)
-        setattr(carriers[path], name, leaf)
-        leaves[path, name] = leaf
+    """The pumps' state arrays replaced by leaf copies (requiring gradients), returned."""
+    leaves = {k: v.detach().requires_grad_(True) for k, v in control.pump.tensors().items()}
+    control.pump.set_tensors(leaves)
     return leaves
 
 
@@ -136,10 +108,9 @@ def episode_return_and_gradient(control, actions_of: Callable, params, n_interva
         p = p0.clone().requires_grad_(True)
         out = control.step(actions_of(p, k))
         L = float(w[k]) * out["reward"].sum()
+        state = control.pump.tensors()
         for key, lam in adjoint.items():  # the gradient arriving from the later intervals
-            value = _state_tensors(control).get(key)
-            if value is not None and value.requires_grad:
-                L = L + (lam * value).sum()
+            L = L + (lam * state[key]).sum()
         inputs = [p, *leaves.values()]
         grads = torch.autograd.grad(L, inputs, allow_unused=True)
         if grads[0] is not None:

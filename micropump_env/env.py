@@ -14,7 +14,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from solvers.backend import to_numpy
+from solvers.backend import namespace, to_numpy
 from solvers.fcm import ParticleError
 from solvers.sem import CFLError, SimulationBlowUpError, StokesConvergenceError
 
@@ -194,29 +194,20 @@ class PumpControl:
         count = np.where(failed_at < 0, n, failed_at)
         valid = np.arange(n)[None, :] < count[:, None]
         terminated = failed_at >= 0
-        if isinstance(Q, np.ndarray):
-            QT, PT = np.ascontiguousarray(Q.T), np.ascontiguousarray(power.T)
-            # per env the mean over its valid fluid steps
-            Qm = np.array([float(np.mean(QT[b, :c])) if c else 0.0
-                           for b, c in enumerate(count)])
-            Pm = np.array([float(np.mean(PT[b, :c])) if c else 0.0
-                           for b, c in enumerate(count)])
-        else:  # torch: the same means as masked sums, differentiable in the actions
-            bk = self.pump.sim.backend
-            xp, mask, c = bk.xp, bk.asarray(valid), bk.asarray(np.maximum(count, 1))
-            QT, PT = Q.T, power.T
-            Qm = xp.sum(xp.where(mask, QT, 0.0), axis=1) / c
-            Pm = xp.sum(xp.where(mask, PT, 0.0), axis=1) / c
+        # per env the mean over its valid fluid steps, as masked sums (on torch
+        # differentiable in the actions)
+        bk = self.pump.sim.backend
+        xp, mask, c = namespace(Q), bk.asarray(valid), bk.asarray(np.maximum(count, 1))
+        QT, PT = Q.T, power.T
+        Qm = xp.sum(xp.where(mask, QT, 0.0), axis=1) / c
+        Pm = xp.sum(xp.where(mask, PT, 0.0), axis=1) / c
         self.last_Q = np.array(to_numpy(Qm), dtype=float)
         flux, pw = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
                                 self.control_interval / self.period, self.power_cost,
                                 self.power_scale)
         reward = flux - pw
-        if isinstance(reward, np.ndarray):
-            reward = np.where(terminated & ~np.isfinite(reward), 0.0, reward)
-        elif terminated.any():
-            done = self.pump.sim.backend.asarray(terminated)
-            reward = xp.where(done & ~xp.isfinite(reward), 0.0, reward)
+        if terminated.any():  # a failed interval's reward: 0 where it is not finite
+            reward = xp.where(bk.asarray(terminated) & ~xp.isfinite(reward), 0.0, reward)
         return {"reward": reward, "flux_term": flux, "power_term": pw, "Q_mean": Qm,
                 "power": Pm, "Q": np.where(valid, to_numpy(QT), np.nan), "terminated": terminated,
                 "failures": failures, "substeps": self.pump.substeps.copy()}
@@ -225,7 +216,7 @@ class PumpControl:
 def host_arrays(out: dict) -> dict:
     """A ``PumpControl.step`` result with its backend arrays (torch tensors, on any device)
     as numpy arrays: what the Gymnasium envs return."""
-    return {k: (to_numpy(v) if hasattr(v, "detach") else v) for k, v in out.items()}
+    return {k: (v if k == "failures" else to_numpy(v)) for k, v in out.items()}
 
 
 @control_attributes

@@ -25,7 +25,7 @@ class GearControl(PumpControl):
                          direction, power_cost, start_jitter, warm_start)
 
     def apply_actions(self, act: np.ndarray) -> None:
-        self.pump.spin = act * self.omega
+        self.pump.spin = self.pump.sim.backend.asarray(act) * self.omega
 
     def reference_positions(self) -> np.ndarray:
         """The lobe centres, one per particle (um)."""

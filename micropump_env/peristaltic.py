@@ -8,6 +8,7 @@ import numpy as np
 
 from .env import START_JITTER, PumpControl, PumpEnv
 from .pumps import BatchPeristalticPump, PeristalticConfig, PeristalticPump
+from .pumps.base import plain
 from .randomize import KEYS, OPERATOR_KEYS, check_randomize, draw
 
 
@@ -41,10 +42,8 @@ class PeristalticControl(PumpControl):
         pump.drive_override = np.zeros((pump.B, cfg.n_particles))
 
     def apply_actions(self, act: np.ndarray) -> None:
-        bound = self.force_bound[:, None]
-        if not isinstance(act, np.ndarray):  # torch actions: the drive keeps their gradient
-            bound = self.pump.sim.backend.asarray(bound)
-        self.pump.drive_override = act * bound
+        bk = self.pump.sim.backend  # torch actions: the drive keeps their gradient
+        self.pump.drive_override = bk.asarray(act) * bk.asarray(self.force_bound[:, None])
 
     def reference_positions(self) -> np.ndarray:
         """The stations (um)."""
@@ -64,8 +63,7 @@ class PeristalticControl(PumpControl):
         of what its episode drew (``drawn``); the drawn trap stiffness and start positions act
         through the pump's state, which the snapshot holds already."""
         return {"force_bound": float(self.force_bound[i]),
-                "randomized": {k: (v.tolist() if isinstance(v, np.ndarray) else v)
-                               for k, v in self.drawn(i).items()}}
+                "randomized": plain(self.drawn(i))}
 
     def check_control_state(self, state) -> None:
         super().check_control_state(state)

@@ -32,9 +32,9 @@ import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
-           "array_version", "device", "finite_rows", "same_as", "snapshot_of",
+           "array_version", "device", "freeze", "finite_rows", "same_as", "snapshot_of",
            "TORCH_CANNOT", "all_known_true", "check_scalar_tensor", "require_gradients",
-           "require_support", "supports",
+           "require_support", "supports", "detached", "host_floats",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
            "set_rows", "to_numpy"]
 
@@ -194,6 +194,21 @@ def require_support(backend: Backend, feature: str) -> None:
         raise ValueError(TORCH_CANNOT[feature])
 
 
+def detached(x):
+    """``x`` without its autograd graph (a tensor detached; a numpy array as it is)."""
+    return x.detach() if is_torch_array(x) else x
+
+
+def host_floats(values: list) -> list[float]:
+    """Python floats of a list of scalars (numpy scalars, or 0-d tensors of one device:
+    brought to the host together, in one transfer)."""
+    if values and is_torch_array(values[0]):
+        import torch
+
+        return torch.stack(values).detach().cpu().tolist()
+    return [float(v) for v in values]
+
+
 def finite_rows(x, axes: tuple):
     """Per row of ``x`` whether all its entries are finite (B,): on numpy by one reduction
     first (a non-finite or overflowing sum), entry by entry only then; on torch a device
@@ -222,6 +237,13 @@ def same_as(snapshot: tuple | None, x) -> bool:
     if type(x) is np.ndarray:
         return type(snapshot[0]) is np.ndarray and np.array_equal(snapshot[0], x)
     return snapshot[0] is x and snapshot[1] == array_version(x)
+
+
+def freeze(x) -> None:
+    """Make a numpy array read-only (a value kept beside it stays its own; writes raise). A
+    tensor is left as it is: torch counts its in-place changes (``array_version``)."""
+    if type(x) is np.ndarray:
+        x.flags.writeable = False
 
 
 def array_version(x) -> int | None:

@@ -17,6 +17,11 @@ import pytest
 from micropump_env.cli import commands, main
 from solvers.io import LOCK_NAME, run_folder, write_json_atomic
 
+try:  # imported before any timer: a signal landing inside a command's lazy `import torch`
+    import torch  # noqa: F401  would leave torch half-imported for the rest of this process
+except ImportError:
+    pass
+
 LEAVES = commands()
 WORDS = sorted(LEAVES)
 

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.backend import is_torch_array, to_numpy
+from solvers.backend import detached, host_floats, namespace, to_numpy
 from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
@@ -149,31 +149,10 @@ def with_steps_advice(exc: CFLError, steps_per_period: int) -> CFLError:
                     f"steps_per_period >= {need} would pass this step)", exc.cfl, exc.cfl_max)
 
 
-def _detached(v):
-    """(``v`` with its graph-carrying tensors detached, whether it is a new object): tensors,
-    and tuples, lists and dicts of them one level down (a list is changed in place, so that
-    objects sharing it keep sharing it)."""
-    if is_torch_array(v):
-        return (v.detach(), True) if v.requires_grad else (v, False)
-    if isinstance(v, list | tuple | dict):
-        items = list(v.items()) if isinstance(v, dict) else list(enumerate(v))
-        grad = [(k, x) for k, x in items if is_torch_array(x) and x.requires_grad]
-        if not grad:
-            return v, False
-        if isinstance(v, list):
-            for k, x in grad:
-                v[k] = x.detach()
-            return v, False  # changed in place
-        if isinstance(v, dict):
-            return {k: (x.detach() if is_torch_array(x) else x) for k, x in items}, True
-        return tuple(x.detach() if is_torch_array(x) else x for x in v), True
-    return v, False
-
-
 def host_later(value):
     """``value`` (a numpy scalar, or a 0-d tensor: detached, no graph kept alive) for a
     per-step record read by ``flushed``."""
-    return value.detach() if is_torch_array(value) else value
+    return detached(value)
 
 
 def flushed(record: tuple[list, list]) -> list[float]:
@@ -182,12 +161,7 @@ def flushed(record: tuple[list, list]) -> list[float]:
     transfer) appended to the values first."""
     done, pending = record
     if pending:
-        if is_torch_array(pending[0]):
-            import torch
-
-            done.extend(to_numpy(torch.stack(pending)).tolist())
-        else:
-            done.extend(float(q) for q in pending)
+        done.extend(host_floats(pending))
         pending.clear()
     return done
 
@@ -257,22 +231,35 @@ class BatchPump:
         a period-mean flux skips)."""
         return 1
 
+    def tensors(self) -> dict:
+        """The pumps' state as the backend's arrays by name: the simulation's
+        (``BatchFCMSimulation.tensors``, as "sim.NAME") and the pump's own drive state
+        (``_own_tensors``): on torch, what carries gradients from one step to the next."""
+        out = {f"sim.{k}": v for k, v in self.sim.tensors().items()}
+        out.update(self._own_tensors())
+        return out
+
+    def set_tensors(self, values: dict) -> None:
+        """Replace parts of the state by ``values`` (names of ``tensors``)."""
+        self.sim.set_tensors({k[4:]: v for k, v in values.items() if k.startswith("sim.")})
+        own = {k: v for k, v in values.items() if not k.startswith("sim.")}
+        unknown = sorted(set(own) - set(self._own_tensors()))
+        if unknown:
+            raise ValueError(f"{unknown}: not part of the pumps' state")
+        for name, value in own.items():
+            setattr(self, name, value)
+
+    def _own_tensors(self) -> dict:
+        """The pump's own arrays beside the simulation's: the last flux (and in subclasses
+        the drive's state)."""
+        return {} if self.Q is None else {"Q": self.Q}
+
     def detach(self) -> None:
         """Cut the autograd graph of the pumps' state (torch backend), values unchanged:
-        every tensor attribute of the pumps, their simulation and flows that requires a
-        gradient (and those in tuples, lists and dicts one level down) is replaced by its
-        detached value, so that the pumps go on from the same state and a new graph starts
-        there (truncated backpropagation through time; a reset detaches too). A no-op on
-        numpy."""
-        sim = self.sim
-        if sim.backend.name == "numpy":
-            return
-        parts = (getattr(sim.ns, "det", None), getattr(sim.ns, "th", None))  # thermal flows
-        for obj in (self, sim, sim.ns, *(p for p in parts if p is not None)):
-            for name, value in list(vars(obj).items()):
-                new, changed = _detached(value)
-                if changed:
-                    setattr(obj, name, new)
+        every array of ``tensors`` replaced by its detached value, so that the pumps go on
+        from the same state and a new graph starts there (truncated backpropagation through
+        time). Nothing changes on numpy."""
+        self.set_tensors({k: detached(v) for k, v in self.tensors().items()})
 
     def differentiate_in(self, nu=None, omega=None) -> None:
         """Make the pumps' steps differentiable (torch backend) in the viscosity ``nu``
@@ -329,20 +316,15 @@ class BatchPump:
         samples are meaningless) until its owner resets it; when every pump has failed the
         steps stop there, each left as its failed step left it."""
         n = int(n_steps)
-        torch_rows = self.sim.backend.name != "numpy"  # kept as tensors: differentiable
-        Q, power = ([], []) if torch_rows else (np.empty((n, self.B)), np.empty((n, self.B)))
+        Q, power = [], []  # the backend's arrays (on torch: differentiable)
         failed_at = np.full(self.B, -1, dtype=np.int64)
         failures: list = [None] * self.B
         total = np.zeros(self.B, dtype=np.int64)
         for k in range(n):
             bad = self.step()
             total += self.substeps
-            if torch_rows:
-                Q.append(self.Q)
-                power.append(self.sim.power)
-            else:
-                Q[k] = self.Q
-                power[k] = self.sim.power
+            Q.append(self.Q)
+            power.append(self.sim.power)
             if not bad.any():
                 continue
             for b in np.nonzero(bad & (failed_at < 0))[0]:
@@ -352,11 +334,9 @@ class BatchPump:
                 break
             self.reset(np.nonzero(bad)[0])  # keep failed pumps finite until their owner resets
         self.substeps = total
-        if torch_rows:  # the steps not taken (all pumps failed: never read) as NaN
-            xp = self.sim.backend.xp
-            pad = [xp.full_like(Q[0], float("nan"))] * (n - len(Q))
-            Q, power = xp.stack(Q + pad), xp.stack(power + pad)
-        return Q, power, failed_at, failures
+        xp = namespace(Q[0])  # the steps not taken (all pumps failed: never read) as NaN
+        pad = [xp.full_like(Q[0], float("nan"))] * (n - len(Q))
+        return xp.stack(Q + pad), xp.stack(power + pad), failed_at, failures
 
     # -- snapshots -------------------------------------------------------------------------
     STATE_KEYS = ("config", "sim", "t_hist", "Q_hist", "extra")

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.backend import namespace, set_rows, to_numpy
+from solvers.backend import device, namespace, set_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -166,8 +166,10 @@ class BatchGearPump(BatchPump):
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
-        if backend != "numpy" or device is not None or dtype != "float64":
-            self.sim.use_backend(backend, device, dtype)
+        self.sim.use_backend(backend, device, dtype)
+        bk = self.sim.backend  # the angles on the backend (tensor spin rates: differentiable)
+        self.theta, self.spin = bk.asarray(self.theta), bk.asarray(self.spin)
+        self.deviation = bk.asarray(self.deviation)
 
     @property
     def force_scale(self) -> float:
@@ -185,10 +187,10 @@ class BatchGearPump(BatchPump):
         pair angles ``theta`` (B, 2; rad; default the current ones): pair k sits at angle
         theta_k about its lobe centre (its two members opposite) and spins at ``spin[k]``."""
         arm = self.cfg.arm
-        xp, theta, spin = self._angles(self.theta if theta is None else theta, self.spin)
-        cen, pair = self.centres, np.array([0.0, np.pi])
-        if xp is not np:
-            cen, pair = self.sim.backend.asarray(cen), self.sim.backend.asarray(pair)
+        theta = self.theta if theta is None else theta
+        spin, xp = self.spin, namespace(theta)
+        at = {"dtype": theta.dtype, "device": device(theta)}
+        cen, pair = xp.asarray(self.centres, **at), xp.asarray(np.array([0.0, np.pi]), **at)
         th = theta[:, :, None] + pair
         c, s = xp.cos(th), xp.sin(th)  # (B, pair, member)
         zero = xp.zeros_like(c)
@@ -197,14 +199,6 @@ class BatchGearPump(BatchPump):
         w = arm * spin[:, :, None]
         V = xp.stack([-w * s, w * c, zero], axis=-1)
         return Y.reshape(th.shape[0], 4, 3), V.reshape(th.shape[0], 4, 3)
-
-    def _angles(self, theta, spin) -> tuple:
-        """(namespace, theta, spin): numpy while both are numpy arrays, else both as the
-        backend's arrays (tensor spin rates: the angles follow them differentiably)."""
-        if isinstance(theta, np.ndarray) and isinstance(spin, np.ndarray):
-            return np, theta, spin
-        bk = self.sim.backend
-        return bk.xp, bk.asarray(theta), bk.asarray(spin)
 
     def reset(self, which: np.ndarray | None = None) -> None:
         """Restart pumps ``which`` (default all): fluid at rest, pairs at their starting
@@ -220,9 +214,6 @@ class BatchGearPump(BatchPump):
         plus the feed-forward Stokes drag of the target velocity (called once per step at the
         new time level, the target angles already advanced)."""
         Yt, Vt = self.target()
-        if not isinstance(Y, np.ndarray):  # torch: the same law on the backend's arrays
-            bk = self.sim.backend
-            Yt, Vt = bk.asarray(Yt), bk.asarray(Vt)
         return self.spring * (Yt - Y) + self.drag * Vt
 
     def _extra_state(self, i: int) -> dict:
@@ -233,13 +224,15 @@ class BatchGearPump(BatchPump):
         for name in ("theta", "spin"):  # a tensor: out of place (``set_rows``)
             setattr(self, name, set_rows(getattr(self, name), [i], extra[name]))
 
+    def _own_tensors(self) -> dict:
+        return {**super()._own_tensors(), "theta": self.theta, "spin": self.spin}
+
     def _before_step(self) -> None:
-        _, theta, spin = self._angles(self.theta, self.spin)
-        self.theta = theta + spin * self.dt
+        self.theta = self.theta + self.spin * self.dt
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
-        xp, dY = namespace(self.sim.Y), self.sim.Y - self.sim.backend.asarray(Yt)
+        xp, dY = namespace(self.sim.Y), self.sim.Y - Yt
         self.deviation = xp.max(xp.sqrt(xp.sum(dY * dY, axis=2)), axis=1)  # on the backend
 
 
@@ -272,7 +265,8 @@ class GearPump(Pump):
     def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (2,; rad;
         default the current ones)."""
-        Y, V = self.batch.target(None if theta is None else np.asarray(theta)[None])
+        bk = self.batch.sim.backend
+        Y, V = self.batch.target(None if theta is None else bk.asarray(np.asarray(theta))[None])
         return Y[0], V[0]
 
     def reset(self) -> None:

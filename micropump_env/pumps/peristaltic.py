@@ -281,8 +281,7 @@ class BatchPeristalticPump(BatchPump):
                                  threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
         self.reset()
-        if backend != "numpy" or device is not None or dtype != "float64":
-            self.sim.use_backend(backend, device, dtype)
+        self.sim.use_backend(backend, device, dtype)
 
     def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
         """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), plus
@@ -325,20 +324,19 @@ class BatchPeristalticPump(BatchPump):
     def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
         """The drive force (B, Np, 3; um^4/s^2) at times t (B,): F2 of ``drive_override``, or
         the paper's -P sin(omega t + phi_i)."""
-        bk = self.sim.backend
-        if bk.name != "numpy":  # the same law on the backend's arrays (differentiable)
-            F2 = (self.drive_override if self.drive_override is not None else
-                  -self.P * bk.xp.sin(self.cfg.omega * bk.asarray(t)[:, None]
-                                      + bk.asarray(self.phases)))
-            F2 = bk.xp.broadcast_to(bk.asarray(F2), (self.B, self.cfg.n_particles))
-            zero = bk.xp.zeros_like(F2)
-            return bk.xp.stack([zero, F2, zero], axis=-1)
-        F = np.zeros((self.B, self.cfg.n_particles, 3))
-        if self.drive_override is not None:
-            F[..., 1] = self.drive_override
-        else:
-            F[..., 1] = -self.P * np.sin(self.cfg.omega * np.asarray(t)[:, None] + self.phases)
-        return F
+        bk = self.sim.backend  # on the backend's arrays (torch: differentiable)
+        F2 = (self.drive_override if self.drive_override is not None else
+              -self.P * bk.xp.sin(self.cfg.omega * bk.asarray(t)[:, None]
+                                  + bk.asarray(self.phases)))
+        F2 = bk.xp.broadcast_to(bk.asarray(F2), (self.B, self.cfg.n_particles))
+        zero = bk.xp.zeros_like(F2)
+        return bk.xp.stack([zero, F2, zero], axis=-1)
+
+    def _own_tensors(self) -> dict:
+        own = super()._own_tensors()
+        if self.drive_override is not None:  # the actions' drive (replaced every interval)
+            own["drive_override"] = self.drive_override
+        return own
 
     def _extra_state(self, i: int) -> dict:
         ov = self.drive_override
@@ -372,11 +370,11 @@ class PeristalticPump(Pump):
 
     @drive_override.setter
     def drive_override(self, value) -> None:
-        if value is not None and not isinstance(value, np.ndarray) and hasattr(value, "reshape"):
-            self.batch.drive_override = value.reshape(1, -1)  # a tensor keeps its gradient
-            return
-        self.batch.drive_override = (None if value is None
-                                     else np.asarray(value, dtype=float).reshape(1, -1).copy())
+        # the backend's array, a new one (a tensor keeps its gradient; a numpy array is not
+        # the caller's, which the pump's row updates would otherwise write into)
+        bk = self.batch.sim.backend
+        self.batch.drive_override = (None if value is None else
+                                     bk.asarray(value).reshape(1, -1) * 1.0)
 
     def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
         return self.batch.initial_positions(offsets)

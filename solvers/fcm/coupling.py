@@ -211,6 +211,26 @@ class BatchFCMSimulation:
         self._consts = self._constants(bk)
         self._wall_cache = None
 
+    def tensors(self) -> dict:
+        """The state the steps carry (``STATE_ARRAYS``, and the flows' as "ns.NAME") by name:
+        the backend's arrays (on torch what carries gradients from one step to the next)."""
+        out = {name: getattr(self, name) for name in self.STATE_ARRAYS}
+        out.update({f"ns.{k}": v for k, v in self.ns.tensors().items()})
+        return out
+
+    def set_tensors(self, values: dict) -> None:
+        """Replace parts of the state by ``values`` (names of ``tensors``)."""
+        fluid = {k[3:]: v for k, v in values.items() if k.startswith("ns.")}
+        for name, value in values.items():
+            if name.startswith("ns."):
+                continue
+            if name not in self.STATE_ARRAYS:
+                raise ValueError(f"{name!r}: not part of the simulations' state")
+            setattr(self, name, value)
+        if fluid:
+            self.ns.set_tensors(fluid)
+        self._wall_cache = None
+
     def _constants(self, bk: Backend) -> dict:
         """The configuration's arrays the step reads, as ``bk``'s arrays (held once)."""
         tp = self.template
@@ -566,9 +586,8 @@ class BatchFCMSimulation:
 
 
 def _row_field(name: str) -> property:
-    def get(self):
-        x = getattr(self.batch, name)[0]
-        return x if type(x) is np.ndarray else to_numpy(x).copy()
+    def get(self):  # numpy: a view of the row; torch: a host copy
+        return to_numpy(getattr(self.batch, name)[0])
 
     def put(self, value) -> None:
         self.batch.set_rows(name, [0], value)

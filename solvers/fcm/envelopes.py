@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import is_numpy_array, namespace
+from ..backend import namespace
 from ..sem.operators import Operators
 from .kernels import envelope_factors_unique, gaussian_1d
 
@@ -76,6 +76,7 @@ class FCM:
         keep, keepz = self._l2f >= 0, self._lz2f >= 0
         self._plane_map = (self._l2f[keep], self._ix[keep], self._iy[keep], self.w2[keep])
         self._line_map = (self._lz2f[keepz], self.z[keepz], self.wz[keepz])
+        self.envelope_factors = self._envelope_factors_torch  # the copy's own form
 
     def __init__(self, ops: Operators) -> None:
         self.ops = ops
@@ -106,8 +107,6 @@ class FCM:
         """The weighted, assembled plane (n2, 4 Np) and line (4 Np, nz) factors of particles
         at Y (Np, 3) with radii a (Np,), in the layout of ``envelope_factors_unique``. A torch
         ``Y`` (on a torch copy of this object) gives torch factors, differentiable in Y."""
-        if not is_numpy_array(Y):
-            return self._envelope_factors_torch(Y, a)
         Y = np.ascontiguousarray(Y, dtype=float)
         s1, s2 = sigmas(np.broadcast_to(a, (Y.shape[0],)))
         return envelope_factors_unique(self._ux, self._ix, self._uy, self._iy, self.w2,
@@ -219,8 +218,6 @@ class FCM:
 
 def torque_dipole(T: np.ndarray) -> np.ndarray:
     """G^A_ij = (1/2) eps_ijk T_k for torques T (..., 3): (..., 3, 3)."""
-    if is_numpy_array(T):
-        return 0.5 * np.einsum("ijk,...k->...ij", EPS, T)
     xp = namespace(T)
     T0, T1, T2 = T[..., 0], T[..., 1], T[..., 2]
     z = xp.zeros_like(T0)

@@ -274,14 +274,17 @@ class ModeSolver:
         keep = np.ones((self.singular.size, self.n, 1))
         keep[self.singular, 0] = 0.0
         self._mean_mask, self._keep = bk.asarray(sing), bk.asarray(keep)
+        self.solve = self._solve_dense  # the copy's own form
+
+    def _solve_dense(self, rhs):
+        """``solve`` of the torch copy: the dense inverses (differentiable)."""
+        if self.singular.any():  # as ``solve``: mean removed, unknown 0 pinned to 0
+            mean = namespace(rhs).mean(rhs, axis=1, keepdims=True)
+            rhs = (rhs - mean * self._mean_mask) * self._keep
+        return self.inv @ rhs
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """rhs of shape (nk, n, m): mode k solved with matrix k."""
-        if not isinstance(rhs, np.ndarray) and hasattr(rhs, "detach"):  # torch (on_converted)
-            if self.singular.any():  # as below: mean removed, unknown 0 pinned to 0
-                mean = namespace(rhs).mean(rhs, axis=1, keepdims=True)
-                rhs = (rhs - mean * self._mean_mask) * self._keep
-            return self.inv @ rhs
         rhs = np.array(rhs, dtype=float)
         for k in np.nonzero(self.singular)[0]:
             rhs[k] -= rhs[k].mean(axis=0)

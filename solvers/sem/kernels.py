@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["bdf_rhs", "convective_load", "gather_rows", "projected", "scatter_add_rows",
-           "step_kernels"]
+__all__ = ["bdf_rhs", "convective_load", "gather_rows", "kron3_apply", "projected",
+           "scatter_add_rows", "step_kernels"]
 
 
 @njit(cache=True, nogil=True)
@@ -177,3 +177,22 @@ def step_kernels(x):
     from . import kernels_torch
 
     return kernels_torch
+
+
+def kron3_apply(F, Ax, Ay, Az):
+    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] of a stack F (m, nx, ny, nz) by three
+    matrix products: the x3 factor as one product over the whole stack, the x2 factor per
+    field, the x1 factor per field (measured fastest on stacks of 1 to 96 fields of the pump
+    meshes); a tensor by ``kernels_torch.kron3_apply``."""
+    if not isinstance(F, np.ndarray):
+        from .kernels_torch import kron3_apply as torch_form
+
+        return torch_form(F, Ax, Ay, Az)
+    m, nx, ny, nz = F.shape
+    a, b, c = Ax.shape[1], Ay.shape[1], Az.shape[1]
+    G = (F.reshape(-1, nz) @ Az).reshape(m, nx, ny, c)
+    H = np.empty((m, nx, b, c))
+    AyT = Ay.T
+    for f in range(m):
+        np.matmul(AyT, G[f], out=H[f])
+    return (Ax.T @ H.reshape(m, nx, -1)).reshape(m, a, b, c)

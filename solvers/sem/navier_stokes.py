@@ -59,6 +59,7 @@ from ..backend import (
     array_version,
     check_scalar_tensor,
     finite_rows,
+    freeze,
     get_backend,
     namespace,
     on_backend,
@@ -161,13 +162,6 @@ def _rows(idx: np.ndarray) -> slice | np.ndarray:
     if idx.size and idx[-1] - idx[0] + 1 == idx.size:
         return slice(int(idx[0]), int(idx[-1]) + 1)
     return idx
-
-
-def _read_only(x) -> None:
-    """Make a numpy array read-only (a tensor is left as it is: torch counts its in-place
-    changes, ``array_version``)."""
-    if type(x) is np.ndarray:
-        x.flags.writeable = False
 
 
 def _blas_controller():
@@ -362,6 +356,20 @@ class BatchNavierStokes:
         self._n_hist[idx] = 0
         self._h_prev[idx] = 0.0
 
+    def tensors(self) -> dict:
+        """The fields of the state (``FIELDS``: velocity, pressure, the BDF/EXT history, the
+        pressure load) by name: the backend's arrays a step reads and replaces (on torch
+        what carries gradients from one step to the next)."""
+        return {name: getattr(self, name) for name in self.FIELDS}
+
+    def set_tensors(self, values: dict) -> None:
+        """Replace fields of the state by ``values`` (names of ``tensors``; same shapes)."""
+        for name, value in values.items():
+            if name not in self.FIELDS:
+                raise ValueError(f"{name!r}: not a field of the flows' state {self.FIELDS}")
+            setattr(self, name, value)
+        self._next = None
+
     def start_from(self, i: int, u, p=None, t: float = 0.0) -> None:
         """Restart flow ``i`` from the velocity ``u`` (3, n2, nz) and pressure ``p``
         (default 0) at time ``t`` (s); its BDF history restarts."""
@@ -508,7 +516,7 @@ class BatchNavierStokes:
             checks.append(smax)
             # the velocity is not written in place from now on (the load kept for it would
             # no longer be its own): a numpy array is made read-only, a tensor counts changes
-            _read_only(self.u)
+            freeze(self.u)
         self.pending = xp.stack([xp.astype(c, self.u.dtype) for c in checks], axis=1)
 
     def settle(self, checks: np.ndarray) -> np.ndarray:

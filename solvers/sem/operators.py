@@ -23,8 +23,8 @@ import hashlib
 import numpy as np
 import scipy.sparse as sp
 
-from ..backend import is_numpy_array, namespace
-from .kernels import convective_load, gather_rows, scatter_add_rows
+from ..backend import namespace
+from .kernels import convective_load, gather_rows, kron3_apply, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
@@ -165,30 +165,16 @@ def _tensor_factors(ops: Operators) -> tuple[Operators1D, Operators1D] | None:
     return Operators1D(mx), Operators1D(my)
 
 
-def kron3_apply(F: np.ndarray, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> np.ndarray:
-    """sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] by three matrix products: the x3
-    factor as one product over the whole stack, the x2 factor per field, the x1 factor per
-    field (measured fastest on stacks of 1 to 96 fields of the pump meshes)."""
-    m, nx, ny, nz = F.shape
-    a, b, c = Ax.shape[1], Ay.shape[1], Az.shape[1]
-    G = (F.reshape(-1, nz) @ Az).reshape(m, nx, ny, c)
-    if not is_numpy_array(F):  # torch: each factor as one large product (measured 6x faster
-        # at B = 64 than broadcast products, which torch runs as m nx small ones)
-        H = (G.transpose(2, 3).reshape(-1, ny) @ Ay).reshape(m, nx, c, b).transpose(2, 3)
-        out = Ax.T @ H.permute(1, 0, 2, 3).reshape(nx, -1)  # (a, m b c)
-        return out.reshape(a, m, b, c).permute(1, 0, 2, 3)
-    H = np.empty((m, nx, b, c))
-    AyT = Ay.T
-    for f in range(m):
-        np.matmul(AyT, G[f], out=H[f])
-    return (Ax.T @ H.reshape(m, nx, -1)).reshape(m, a, b, c)
-
-
 def _sparse_left(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
     """A @ X[k] for every k of a stack X (m, n, c), as one sparse product: (m, r, c)."""
     m, n, c = X.shape
     Y = A @ X.transpose(1, 0, 2).reshape(n, m * c)
     return Y.reshape(A.shape[0], m, c).transpose(1, 0, 2)
+
+
+def _dense_left(A, X):
+    """A @ X[k] for every k of a stack X (m, n, c), A dense (a torch copy's factor)."""
+    return A @ X
 
 
 def _fingerprint(mesh: ExtrudedMesh) -> str:
@@ -232,6 +218,7 @@ class Operators:
         self._lz2f = np.ascontiguousarray(mesh.meshz.l2f.ravel().astype(np.int64))
         self._mass_local_c = np.ascontiguousarray(self.mass_local)
         self._setup_tensor()
+        self._setup_div()
         ext = (slice(None), slice(None), slice(None), None, None)
         J = m2.jac[ext]
         # d/dx1 = (ys d_r - yr d_s)/J, d/dx2 = (-xs d_r + xr d_s)/J at the GLL points
@@ -249,15 +236,24 @@ class Operators:
         self.metric_local = (self._gxr, self._gyr, self._gxs, self._gys)
 
     def on_converted(self) -> None:
-        """A torch copy of the operators of a curved (not box) mesh: the 2D weak divergence
-        factors Dx, Dy, J as dense matrices (torch has no product with scipy's sparse ones;
-        n_p2 x n2 entries each) and the x3 factors, for ``divergence`` / ``divergence_T``."""
+        """A torch copy: its convection kernel, and on a curved (not box) mesh the 2D weak
+        divergence factors Dx, Dy, J as dense matrices (torch has no product with scipy's
+        sparse ones; n_p2 x n2 entries each) and the x3 factors, for ``divergence`` /
+        ``divergence_T``."""
+        self.convective_load = self._convective_load_torch
         if self.tensor is not None:
             return
         bk, o2, oz = self.backend, self.o2, self.oz
         self._div2 = tuple(bk.asarray(np.asarray(M.toarray() if sp.issparse(M) else M))
                            for M in (o2.Dx, o2.Dy, o2.J))
         self._divz = tuple(bk.asarray(np.asarray(M)) for M in (oz.J, oz.Dw))
+        self._left = _dense_left
+
+    def _setup_div(self) -> None:
+        """The curved mesh's divergence factors: sparse 2D (Dx, Dy, J) and dense x3 (J, Dw),
+        with the product that applies a 2D factor to a stack (``_sparse_left``)."""
+        o2, oz = self.o2, self.oz
+        self._div2, self._divz, self._left = (o2.Dx, o2.Dy, o2.J), (oz.J, oz.Dw), _sparse_left
 
     def _setup_tensor(self) -> None:
         """On box meshes keep the 1D factors in x1 and x2: divergence and gradient become three
@@ -316,14 +312,9 @@ class Operators:
             q = (kron3_apply(U[:, 0], DxT, JyT, JzT) + kron3_apply(U[:, 1], JxT, DyT, JzT)
                  + kron3_apply(U[:, 2], JxT, JyT, DzT))
             return self.from_kron(q).reshape(*lead, *self.shape_p)
-        o2, oz = self.o2, self.oz
         U = u.reshape(-1, 3, *self.shape_u)
-        if not is_numpy_array(u):  # the torch copy's dense factors (on_converted)
-            (Dx, Dy, J2), (Jz, Dwz) = self._div2, self._divz
-            q = (Dx @ U[:, 0] + Dy @ U[:, 1]) @ Jz.T + (J2 @ U[:, 2]) @ Dwz.T
-            return q.reshape(*lead, *self.shape_p)
-        q = ((_sparse_left(o2.Dx, U[:, 0]) + _sparse_left(o2.Dy, U[:, 1])) @ oz.J.T
-             + _sparse_left(o2.J, U[:, 2]) @ oz.Dw.T)
+        (Dx, Dy, J2), (Jz, Dwz), left = self._div2, self._divz, self._left
+        q = (left(Dx, U[:, 0]) + left(Dy, U[:, 1])) @ Jz.T + left(J2, U[:, 2]) @ Dwz.T
         return q.reshape(*lead, *self.shape_p)
 
     def divergence_T(self, p: np.ndarray) -> np.ndarray:
@@ -336,16 +327,10 @@ class Operators:
             g = namespace(q).stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
                           kron3_apply(q, Jx, Jy, Dz)], axis=1)
             return g.reshape(*lead, 3, *self.shape_u)
-        o2, oz = self.o2, self.oz
         P = p.reshape(-1, *self.shape_p)
-        if not is_numpy_array(p):  # the torch copy's dense factors (on_converted)
-            (Dx, Dy, J2), (Jz, Dwz) = self._div2, self._divz
-            pJ = P @ Jz
-            g = namespace(P).stack([Dx.T @ pJ, Dy.T @ pJ, J2.T @ (P @ Dwz)], axis=1)
-            return g.reshape(*lead, 3, *self.shape_u)
-        pJ = P @ oz.J
-        g = np.stack([_sparse_left(o2.Dx.T, pJ), _sparse_left(o2.Dy.T, pJ),
-                      _sparse_left(o2.J.T, P @ oz.Dw)], axis=1)
+        (Dx, Dy, J2), (Jz, Dwz), left = self._div2, self._divz, self._left
+        pJ = P @ Jz
+        g = namespace(P).stack([left(Dx.T, pJ), left(Dy.T, pJ), left(J2.T, P @ Dwz)], axis=1)
         return g.reshape(*lead, 3, *self.shape_u)
 
     def pressure_operator(self, p: np.ndarray) -> np.ndarray:
@@ -398,12 +383,7 @@ class Operators:
         """The assembled -(u . grad) u of u (3, n2, nz) or a stack (B, 3, n2, nz), and the
         largest reference-space speed |u.grad r| + |u.grad s| + |u.grad t| (per field of a
         stack) for the CFL number: the fused numba kernel (``kernels.convective_load``), or
-        its torch form (``kernels_torch``) for a tensor on the torch copy of these operators."""
-        if not is_numpy_array(u):
-            from .kernels_torch import convective_load as convective_load_torch
-
-            out, smax = convective_load_torch(self, u.reshape(-1, 3, *self.shape_u))
-            return (out[0], smax[0]) if u.ndim == 3 else (out.reshape(u.shape), smax)
+        its torch form on the torch copy of these operators (``_convective_load_torch``)."""
         U = np.ascontiguousarray(u.reshape(-1, 3, *self.shape_u))
         m = self._metric_c
         out, smax = convective_load(U, self._l2f2, self._lz2f, self.o2.D, *m, self._dtdz_c,
@@ -411,6 +391,13 @@ class Operators:
         if u.ndim == 3:
             return out[0], float(smax[0])
         return out.reshape(u.shape), smax
+
+    def _convective_load_torch(self, u):
+        """``convective_load`` of the torch copy (``kernels_torch.convective_load``)."""
+        from .kernels_torch import convective_load as convective_load_torch
+
+        out, smax = convective_load_torch(self, u.reshape(-1, 3, *self.shape_u))
+        return (out[0], smax[0]) if u.ndim == 3 else (out.reshape(u.shape), smax)
 
     def advection_local(self, ul: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u . grad) u at the element GLL points for local velocity ``ul`` (3, E2, n1, n1, Kz,

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg as sla
 from scipy.linalg import blas
 
-from ..backend import device, is_numpy_array, namespace
+from ..backend import device, namespace, require_support
 from .fast_diag import generalized_eigh, helmholtz_solver, pressure_solver
 from .memory import (  # the sizes the memory estimate needs live with it
     DIRECT_BUILD_CHUNK_BYTES,
@@ -150,16 +150,19 @@ class SchurFactor:
         """A torch copy keeps the factor's lower triangle (LAPACK leaves S above it)."""
         import torch
         self.L = torch.tril(self.cho[0])
+        self.solve = self._solve_torch  # the copy's own form
+
+    def _solve_torch(self, g):
+        """``solve`` of the torch copy: two triangular solves (measured 4x faster than
+        ``cholesky_solve``, LAPACK's potrs, on the pump meshes), differentiable in g."""
+        import torch
+        y = torch.linalg.solve_triangular(self.L, g.T, upper=False)
+        return torch.linalg.solve_triangular(self.L.T, y, upper=True).T
 
     def solve(self, g: np.ndarray) -> np.ndarray:
         """g (m, n_p) -> p (m, n_p): all m right-hand sides in one triangular-solve pair (BLAS-3
         trsm); one right side by two trsv (measured 5x faster than potrs with one column).
-        torch: two triangular solves (measured 4x faster than ``cholesky_solve``, LAPACK's
-        potrs, on the pump meshes), differentiable in g."""
-        if not is_numpy_array(g):
-            import torch
-            y = torch.linalg.solve_triangular(self.L, g.T, upper=False)
-            return torch.linalg.solve_triangular(self.L.T, y, upper=True).T
+        The torch copy solves by ``_solve_torch``."""
         L = self.cho[0]
         if g.shape[0] == 1:
             y = blas.dtrsv(L, g[0], lower=1)
@@ -181,6 +184,11 @@ def schur_factor(ops: Operators, nu: float, h2: float) -> SchurFactor:
     return factor
 
 
+def _as_given(F):
+    """A load as it is (a torch copy's ``StokesSolver._load``)."""
+    return F
+
+
 class StokesSolver:
     """Coupled Stokes solver for one (mesh, nu, h2); factorizations are cached.
 
@@ -192,6 +200,13 @@ class StokesSolver:
     differentiably; PCG is numpy only."""
 
     BACKEND_ATTRIBUTES = ("ops", "H", "E", "factor")
+
+    def on_converted(self) -> None:
+        """A copy on another backend takes the loads as they come (its arrays) and solves
+        directly (``solvers.backend.require_support``: no PCG on torch)."""
+        if self.method != "direct":
+            require_support(self.backend, "pcg")
+        self._load = _as_given
 
     def __init__(self, ops: Operators, nu: float, h2: float = 0.0, rtol: float = 1e-12,
                  maxiter: int = 500, method: str = "auto", max_direct_bytes: int | None = None
@@ -232,6 +247,11 @@ class StokesSolver:
                     raise
                 self.method = "pcg"  # S + s w w^T not numerically SPD: keep the iteration
 
+    @staticmethod
+    def _load(F):
+        """The load as this solver's arrays (numpy; a torch copy replaces it)."""
+        return np.asarray(F, dtype=float)
+
     def _precond(self, r: np.ndarray) -> np.ndarray:
         z = self.nu * r / self.ops.mass_p
         if self.E is not None:
@@ -247,11 +267,7 @@ class StokesSolver:
         zero mean. ``check=False``: the caller has checked that F is finite (on torch the
         check would bring a value to the host)."""
         ops = self.ops
-        if is_numpy_array(F) or not hasattr(F, "shape"):
-            F = np.asarray(F, dtype=float)
-        elif self.method != "direct":
-            raise ValueError(f"method={self.method!r}: the torch backend solves with "
-                             "method='direct' only")
+        F = self._load(F)
         xp = namespace(F)
         batched = F.ndim == 4
         if tuple(F.shape[-3:]) != (3, *ops.shape_u) or F.ndim not in (3, 4):

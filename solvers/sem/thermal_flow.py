@@ -124,6 +124,19 @@ class BatchThermalFlow:
         self.det.differentiate_in(nu, dt)
         self.th.differentiate_in(nu, dt)
 
+    def tensors(self) -> dict:
+        """Both parts' fields (``BatchNavierStokes.tensors``), as "det.NAME" and "th.NAME"."""
+        return {f"{part}.{k}": v for part in ("det", "th")
+                for k, v in getattr(self, part).tensors().items()}
+
+    def set_tensors(self, values: dict) -> None:
+        """Replace fields of either part (names of ``tensors``)."""
+        for part in ("det", "th"):
+            own = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith(part + ".")}
+            if own:
+                getattr(self, part).set_tensors(own)
+        self.u = self.det.u + self.th.u
+
     def reset(self, which: np.ndarray | None = None) -> None:
         self.det.reset(which)
         self.th.reset(which)
