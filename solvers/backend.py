@@ -34,7 +34,7 @@ from array_api_compat import array_namespace, device, is_torch_array
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
            "array_version", "device", "freeze", "finite_rows", "same_as", "snapshot_of",
            "TORCH_CANNOT", "all_known_true", "check_scalar_tensor", "require_gradients",
-           "require_support", "supports", "detached", "host_floats",
+           "require_support", "supports", "detached", "host_floats", "to_host",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
            "set_rows", "to_numpy"]
 
@@ -207,6 +207,27 @@ def host_floats(values: list) -> list[float]:
 
         return torch.stack(values).detach().cpu().tolist()
     return [float(v) for v in values]
+
+
+def to_host(*arrays) -> tuple:
+    """The arrays (each with the batch as its first axis) on the host: numpy arrays as they
+    are; tensors in one transfer (flattened per row and joined, in the first one's floating
+    dtype, then split back), so that a step's checks cost one synchronisation. Flags come back
+    as numbers on torch: read them with ``> 0``."""
+    if all(type(x) is np.ndarray for x in arrays):
+        return arrays
+    import torch
+
+    B = arrays[0].shape[0]
+    dtype = next((x.dtype for x in arrays if x.is_floating_point()), torch.float64)
+    flat = torch.cat([x.detach().reshape(B, -1).to(dtype) for x in arrays], dim=1)
+    host = flat.cpu().numpy()
+    out, k = [], 0
+    for x in arrays:
+        n = int(np.prod(x.shape[1:], dtype=np.int64))
+        out.append(host[:, k:k + n].reshape(x.shape))
+        k += n
+    return tuple(out)
 
 
 def finite_rows(x, axes: tuple):

@@ -328,9 +328,10 @@ class BatchPeristalticPump(BatchPump):
         F2 = (self.drive_override if self.drive_override is not None else
               -self.P * bk.xp.sin(self.cfg.omega * bk.asarray(t)[:, None]
                                   + bk.asarray(self.phases)))
-        F2 = bk.xp.broadcast_to(bk.asarray(F2), (self.B, self.cfg.n_particles))
-        zero = bk.xp.zeros_like(F2)
-        return bk.xp.stack([zero, F2, zero], axis=-1)
+        F = bk.xp.zeros((self.B, self.cfg.n_particles, 3), dtype=getattr(
+            bk.xp, bk.dtype), device=bk.device)
+        F[..., 1] = F2  # torch: a copy into a fresh tensor, differentiable in F2
+        return F
 
     def _own_tensors(self) -> dict:
         own = super()._own_tensors()

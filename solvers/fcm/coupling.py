@@ -39,6 +39,7 @@ import numpy as np
 
 from ..backend import (
     Backend,
+    device,
     finite_rows,
     get_backend,
     namespace,
@@ -47,12 +48,13 @@ from ..backend import (
     same_as,
     set_rows,
     snapshot_of,
+    to_host,
     to_numpy,
 )
 from ..sem.geometry import is_lobed, plane_walls
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
-from .envelopes import FCM, torque_dipole
+from .envelopes import FCM, EPS_9x3, torque_dipole
 from .forces import ParticleError, Particles
 from .kernels import pair_distances, trap_and_contact, wall_distances
 
@@ -179,6 +181,7 @@ class BatchFCMSimulation:
         self._law = (law is not None, float(law.F_c) if law else 0.0,
                      float(law.xi) if law else 0.0)
         self._held_any = bool(template.hold_mask.any() or template.hold_rotation.any())
+        self._torque_free = self.torque is None and not self._held_any  # torques stay 0
         self.failures: list[Exception | None] = [None] * B
         self.timings = StepTimings()
         self._wall_cache: tuple | None = None
@@ -426,13 +429,15 @@ class BatchFCMSimulation:
         W = (M @ Bl.reshape(B, 4, n, nz)[..., None])[..., 0]  # (B, 4, n, 3)
         V = W[:, 0]
         Wd = xp.permute_dims(W[:, 1:], (0, 2, 1, 3))  # Wd[b, n, j, k] = int u_k d_j Delta2
-        Omega = -0.5 * xp.stack([Wd[..., 1, 2] - Wd[..., 2, 1], Wd[..., 2, 0] - Wd[..., 0, 2],
-                                 Wd[..., 0, 1] - Wd[..., 1, 0]], axis=-1)
+        # Omega_i = -1/2 eps_ijk Wd_jk: one product with the Levi-Civita symbol
+        eps = xp.asarray(EPS_9x3, dtype=u.dtype, device=device(u))
+        Omega = -0.5 * (xp.reshape(Wd, (B, n, 9)) @ eps)
         E = -0.5 * (xp.matrix_transpose(Wd) + Wd)
         return V, Omega, E
 
     def _dipoles(self, torque: np.ndarray) -> np.ndarray | None:
-        if self.dipole == "none":
+        # no torque law and no penalty hold: the torques, so their dipoles, stay 0
+        if self.dipole == "none" or (self.dipole == "torque" and self._torque_free):
             return None
         G = torque_dipole(torque.reshape(-1, 3)).reshape(self.B, self.n, 3, 3)
         return G + self.S if self.dipole == "stresslet" else G
@@ -481,7 +486,9 @@ class BatchFCMSimulation:
             E = self._stresslet_iteration(A, Bl, F, torque, snap, V, E, failed, failures)
             V, Omega, _ = self._averages(A, Bl, ns.u)
         t4 = time.perf_counter()
-        self.power = xp.sum(F * V, axis=(1, 2)) + xp.sum(torque * Omega, axis=(1, 2))
+        self.power = xp.sum(F * V, axis=(1, 2))
+        if not self._torque_free:
+            self.power = self.power + xp.sum(torque * Omega, axis=(1, 2))
         self.last_forces = F
         self.V, self.Omega, self.E = V, Omega, E
         if self._held_any:
@@ -493,22 +500,22 @@ class BatchFCMSimulation:
         if self.brownian:  # Euler-Maruyama (at the midpoint velocity with the drift)
             Vm = V
         else:
-            Vm = xp.where(bk.asarray(self._first)[:, None, None], V,
-                          1.5 * V - 0.5 * self._V_prev)
+            Vm = 1.5 * V - 0.5 * self._V_prev  # AB2; Euler where there is no history yet
+            if self._first.any():
+                Vm = xp.where(bk.asarray(self._first)[:, None, None], V, Vm)
         Y_old = self.Y  # a new array replaces it: kept for a failure and the backward pass
         self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
         self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
         if deferred:
-            k = ns.pending.shape[1]
-            checks = to_numpy(xp.concat([xp.astype(ns.pending, self.Y.dtype), xp.astype(
-                finite_rows(self.Y, (1, 2)), self.Y.dtype)[:, None], self.walls()[0]], axis=1))
-            failed = ns.settle(checks[:, :k])
+            *checks, finite, d = to_host(*ns.pending, finite_rows(self.Y, (1, 2)),
+                                         self.walls()[0])
+            failed = ns.settle(checks)
             failures = list(ns.failures)
-            finite, d = checks[:, k] > 0, checks[:, k + 1:]
+            finite = finite > 0
         else:  # numpy (the stresslet iteration)
             finite, d = finite_rows(self.Y, (1, 2)), self.walls()[0]
         outside = ~finite | ~(d >= 0).all(axis=1)  # a NaN distance is outside
-        for b in np.nonzero(outside & ~failed)[0]:
+        for b in np.nonzero(outside & ~failed)[0] if outside.any() else ():
             k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))
             failures[b] = (ParticleError(f"particle {k} at {to_numpy(self.Y[b, k])} is outside "
                                          f"the fluid at step {ns.nstep[b]} (t={ns.t[b]:.4g})")

@@ -27,11 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import namespace
+from ..backend import device, namespace
 from ..sem.operators import Operators
 from .kernels import envelope_factors_unique, gaussian_1d
 
-__all__ = ["EPS", "Envelopes", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A", "SQRT_PI", "sigmas",
+__all__ = ["EPS", "EPS_9x3", "Envelopes", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A", "SQRT_PI",
+           "sigmas",
            "torque_dipole"]
 
 SQRT_PI = np.sqrt(np.pi)
@@ -40,6 +41,7 @@ SIGMA2_OVER_A = (6.0 * SQRT_PI) ** (-1.0 / 3.0)
 EPS = np.zeros((3, 3, 3))
 EPS[0, 1, 2] = EPS[1, 2, 0] = EPS[2, 0, 1] = 1.0
 EPS[0, 2, 1] = EPS[2, 1, 0] = EPS[1, 0, 2] = -1.0
+EPS_9x3 = EPS.reshape(9, 3)  # eps_(ij)k: a vector to its antisymmetric matrix, one product
 
 
 def sigmas(a: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
@@ -217,9 +219,8 @@ class FCM:
 
 
 def torque_dipole(T: np.ndarray) -> np.ndarray:
-    """G^A_ij = (1/2) eps_ijk T_k for torques T (..., 3): (..., 3, 3)."""
+    """G^A_ij = (1/2) eps_ijk T_k for torques T (..., 3): (..., 3, 3), one product with the
+    Levi-Civita symbol (each entry has one term: the numbers of the sum)."""
     xp = namespace(T)
-    T0, T1, T2 = T[..., 0], T[..., 1], T[..., 2]
-    z = xp.zeros_like(T0)
-    return 0.5 * xp.stack([xp.stack([z, T2, -T1], axis=-1), xp.stack([-T2, z, T0], axis=-1),
-                           xp.stack([T1, -T0, z], axis=-1)], axis=-2)
+    eps = xp.asarray(EPS_9x3, dtype=T.dtype, device=device(T))
+    return 0.5 * xp.reshape(T @ eps.T, (*T.shape[:-1], 3, 3))

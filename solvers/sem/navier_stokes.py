@@ -67,6 +67,7 @@ from ..backend import (
     require_support,
     set_rows,
     supports,
+    to_host,
     to_numpy,
 )
 from .fast_diag import helmholtz_solver, pressure_solver
@@ -443,12 +444,13 @@ class BatchNavierStokes:
         interpreter lock).
 
         The step's checks (finite load, finite result and, on torch, the next step's CFL
-        speeds) end as one array ``pending`` (B, k) on the backend: with ``defer`` the step
-        stops there and returns None, so that a caller brings ``pending`` to the host together
+        speeds) end as the arrays ``pending`` (each (B,)) on the backend: with ``defer`` the
+        step stops there and returns None, so that a caller brings ``pending`` to the host
+        together
         with its own checks in one transfer and finishes with ``settle(host copy)``, which
         returns the mask (a step on torch then costs one host synchronisation)."""
         self._begin(load, which)
-        return None if defer else self.settle(to_numpy(self.pending))
+        return None if defer else self.settle(to_host(*self.pending))
 
     def _begin(self, load, which) -> None:
         """The arithmetic of ``step``; leaves ``pending`` (the checks, on the backend),
@@ -503,11 +505,10 @@ class BatchNavierStokes:
         return Nc, to_numpy(smax)
 
     def _end(self, F_ok) -> None:
-        """The checks of the step just taken as ``pending`` (B, k): the load finite, the
+        """The checks of the step just taken as ``pending`` (arrays (B,)): the load finite, the
         velocity and pressure finite, and on torch the next step's largest speeds (its
         convective load kept for it)."""
         up_ok = finite_rows(self.u, (1, 2, 3)) & finite_rows(self.p, (1, 2))
-        xp = namespace(self.u)
         self._next = None
         checks = [F_ok, up_ok]
         if self.convection and self._uniform:
@@ -517,21 +518,21 @@ class BatchNavierStokes:
             # the velocity is not written in place from now on (the load kept for it would
             # no longer be its own): a numpy array is made read-only, a tensor counts changes
             freeze(self.u)
-        self.pending = xp.stack([xp.astype(c, self.u.dtype) for c in checks], axis=1)
+        self.pending = tuple(checks)
 
     def settle(self, checks: np.ndarray) -> np.ndarray:
         """Finish the step whose ``pending`` checks ``checks`` are (their host copy): the
         failures named, the failed flows restarted; returns the mask (B,) of failed flows."""
         act, over = self._act, self._over
-        bad = act & ~(checks[:, 0] > 0)
+        bad = act & ~(checks[0] > 0)
         self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
                                              "NaN or infinite values"))
         if self._next is not None:
-            self._next[3] = np.asarray(checks[:, 2], dtype=float)
+            self._next[3] = np.asarray(checks[2], dtype=float)
         self.nstep += act
         if self.scheme == "quasi_steady":
             self.t += np.where(act, self.dt, 0.0)
-        blown = act & ~(checks[:, 1] > 0)
+        blown = act & ~(checks[1] > 0)
         self._fail(blown & ~bad & ~over, lambda i: SimulationBlowUpError(
             f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
             f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))

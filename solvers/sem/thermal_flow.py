@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..backend import Backend, namespace, to_numpy
+from ..backend import Backend, to_host
 from .mesh import ExtrudedMesh
 from .navier_stokes import BatchNavierStokes, FlowState, FlowView, NavierStokes
 from .operators import Operators
@@ -150,16 +150,15 @@ class BatchThermalFlow:
         self.det.step(load=load, which=which, defer=True)
         self.th.step(which=which, defer=True)
         self.u = self.det.u + self.th.u
-        xp = namespace(self.det.pending)
-        self._split = self.det.pending.shape[1]
-        self.pending = xp.concat([self.det.pending, self.th.pending], axis=1)
-        return None if defer else self.settle(to_numpy(self.pending))
+        self._split = len(self.det.pending)
+        self.pending = (*self.det.pending, *self.th.pending)
+        return None if defer else self.settle(to_host(*self.pending))
 
     def settle(self, checks: np.ndarray) -> np.ndarray:
         """Finish the step of both parts from the host copy of ``pending``; returns the mask
         of the flows that failed in either (both parts restart them)."""
         k = self._split
-        bad, bad_th = self.det.settle(checks[:, :k]), self.th.settle(checks[:, k:])
+        bad, bad_th = self.det.settle(checks[:k]), self.th.settle(checks[k:])
         self.failures = [e if e is not None else et
                          for e, et in zip(self.det.failures, self.th.failures)]
         either = bad | bad_th
