@@ -27,7 +27,8 @@ import sys
 from pathlib import Path
 
 PACKAGES = ("solvers", "micropump_env", "agents")
-ALLOWED_IN_SOLVERS = {"__init__.py", "backend.py", "exact.py", "validation.py", "thermal.py",
+ALLOWED_IN_SOLVERS = {"__init__.py", "backend.py", "delegate.py", "exact.py", "validation.py",
+                      "thermal.py",
                       "io.py", "vtk.py", "plot.py", "sem", "fcm", "__pycache__"}
 FORBIDDEN = {"solvers": ("micropump_env", "agents", "gymnasium"),
              "micropump_env": ("agents",), "agents": ()}

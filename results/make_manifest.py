@@ -227,6 +227,18 @@ FILES = {
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of the commit before the fluid and particle layers' "
              "merge; the script and its arguments are recorded in the file"),
+    "benchmarks/ab_state_value_d8b99d4.json": dict(
+        command="python benchmarks/ab.py --before BEFORE --rounds 7 --same-script "
+                "--out results/benchmarks/ab_state_value_d8b99d4.json -- core_speed.py "
+                "--parts single fluid --repeats 5",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of d8b99d4 (before the one core); AFTER: d20baa1"),
+    "benchmarks/ab_state_value_c9ec9b5.json": dict(
+        command="python benchmarks/ab.py --before BEFORE --rounds 5 --same-script "
+                "--out results/benchmarks/ab_state_value_c9ec9b5.json -- core_speed.py "
+                "--parts batch --repeats 5",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of c9ec9b5; AFTER: d20baa1"),
     "benchmarks/bang_bang_caseII.json": dict(
         command="python benchmarks/bang_bang.py --env PeristalticPump-v0 --episodes 64 "
                 "> results/benchmarks/bang_bang_caseII.json",

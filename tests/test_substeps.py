@@ -45,3 +45,21 @@ def test_sub_stepped_episode_is_the_same_alone_and_in_a_batch():
     assert cut > 0
     venv.close()
     env.close()
+
+
+def test_a_flow_without_convection_is_never_cut():
+    """The CFL limit is the explicit convection's: a flow stepped without it (Stokes with
+    inertia, ``convection=False``) takes whole steps at any speed, and matches the same flow
+    stepped with a smaller cfl_max."""
+    from solvers.sem import box_mesh
+    from solvers.sem.navier_stokes import NavierStokes
+
+    mesh = box_mesh((4.0, 2.0, 2.0), (2, 2, 2), 4)
+    flows = [NavierStokes(mesh, nu=1.0, dt=0.5, forcing=(1e4, 0.0, 0.0), convection=False,
+                          cfl_max=c) for c in (0.5, 0.01)]
+    for _ in range(4):
+        for ns in flows:
+            ns.step()
+            assert ns.substeps == 1
+    assert np.abs(flows[0].u).max() * 0.5 / 0.05 > 1.0  # the speed would cut a convected step
+    np.testing.assert_array_equal(flows[0].u, flows[1].u)

@@ -18,6 +18,7 @@ from collections.abc import Callable
 import numpy as np
 
 from solvers.backend import detached, host_floats, namespace, to_numpy
+from solvers.delegate import delegate
 from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
@@ -406,22 +407,20 @@ class BatchPump:
         return copy.deepcopy(_SETTLED[key])
 
 
+@delegate("batch", ("P", "a3omega", "centres", "detach", "differentiate_in", "drag", "dt",
+                    "force_scale", "kT", "mesh", "ns", "omega", "ops", "peclet", "period",
+                    "phases", "spring", "stations", "steps_per_period", "transient_periods"))
 class Pump:
     """One pump: the B = 1 case of a ``BatchPump`` (``batch``), with the interface of a single
     simulation (``sim`` an ``FCMSimulation``, ``particles`` its ``Particles``, ``t`` a float)
-    and the flux history Q(t). Subclasses build ``batch`` and call ``_bind``; what they do not
-    define is read from the batch (``cfg``, ``ops``, ``dt``, ``steps_per_period``, ``kT``,
-    ``force_scale``, ...)."""
+    and the flux history Q(t). Subclasses build ``batch`` and call ``_bind``; the
+    configuration they show (``DELEGATED``: ``ops``, ``dt``, ``steps_per_period``, ``kT``,
+    ``force_scale``, ...) is the batch's, and ``cfg`` is the batch's configuration."""
 
     batch: BatchPump
     sim: FCMSimulation
     particles: Particles
     rng: np.random.Generator | None = None  # the thermal noise's generator (an env sets it)
-
-    def __getattr__(self, name: str):
-        if name == "batch":
-            raise AttributeError(name)
-        return getattr(self.batch, name)
 
     @property
     def cfg(self):

@@ -51,6 +51,7 @@ from ..backend import (
     to_host,
     to_numpy,
 )
+from ..delegate import delegate
 from ..sem.geometry import is_lobed, plane_walls
 from ..sem.navier_stokes import FlowView
 from ..sem.thermal_flow import flow_view
@@ -616,6 +617,10 @@ class RowParticles(Particles):
     trap_k = _row_field("trap_k")
 
 
+@delegate("batch", ("F_restore", "T_restore", "Y", "a", "backend", "brownian",
+                    "check_configuration", "dipole", "drive", "fcm", "maxiter", "mesh", "mu",
+                    "n", "period", "stations", "template", "thermal_drift", "timings", "tol",
+                    "torque", "trap_k", "use_backend", "velocity_floor", "walls"))
 class FCMSimulation:
     """Fluid (a ``NavierStokes`` or ``ThermalFlow``: one flow) plus FCM ``Particles`` on its
     mesh: ``BatchFCMSimulation`` with B = 1. ``particles`` stays the simulation's own: its
@@ -651,11 +656,6 @@ class FCMSimulation:
         """Make the particles read the batch's row (``RowParticles``)."""
         self.p.__class__ = RowParticles
         self.p.batch = self.batch
-
-    def __getattr__(self, name: str):
-        if name == "batch":
-            raise AttributeError(name)
-        return getattr(self.batch, name)
 
     @property
     def V(self) -> np.ndarray:

@@ -70,6 +70,7 @@ from ..backend import (
     to_host,
     to_numpy,
 )
+from ..delegate import delegate
 from .fast_diag import helmholtz_solver, pressure_solver
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .kernels import step_kernels
@@ -777,18 +778,16 @@ class BatchNavierStokes:
             / self.ops.mesh.L1
 
 
+@delegate("flows", ("backend", "cfl_max", "convection", "differentiate_in", "dr_min", "dt",
+                    "forcing", "kT", "noise", "nu", "ops", "order", "scheme", "time_step",
+                    "use_backend"))
 class FlowView:
     """One flow of a batched stepper ``flows`` (its B = 1 case) with the interface of a
     single flow: ``u``, ``p``, ``t``, ``nstep``, ``cfl``, ``substeps`` of that flow, and
-    ``step`` raising the flow's failure instead of reporting it. What it does not define is
-    read from ``flows`` (``ops``, ``nu``, ``dt``, ``scheme``, ``kT``, ...)."""
+    ``step`` raising the flow's failure instead of reporting it; the configuration
+    (``DELEGATED``: ``ops``, ``nu``, ``dt``, ``scheme``, ``kT``, ...) is that of ``flows``."""
 
     flows: BatchNavierStokes
-
-    def __getattr__(self, name: str):
-        if name == "flows":
-            raise AttributeError(name)
-        return getattr(self.flows, name)
 
     @property
     def u(self) -> np.ndarray:
