@@ -271,8 +271,31 @@ def test_every_json_command_is_known():
         assert "print(json.dumps" not in src and "allow_nan=True" not in src
 
 
+@pytest.fixture(scope="module")
+def compiled_kernels():
+    """The numba kernels compiled before any timer: a signal landing inside a kernel's first
+    compile (a fresh clone has no numba cache) leaves that kernel unusable for the rest of
+    this process; a command in its own process just exits."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+    from solvers.sem import box_mesh
+    from solvers.sem.navier_stokes import NavierStokes
+
+    for env_id, kw in (("PeristalticPump-v0", {"case": "II"}),
+                       ("PeristalticPump-v0", {"case": "V"}), ("GearPump-v0", {})):
+        env = gym.make(env_id, **kw)
+        env.reset(seed=0)
+        env.step(env.action_space.sample())
+        env.close()
+    # a flow without a load of its own (the constant forcing, read-only) and with convection
+    NavierStokes(box_mesh((4.0, 2.0, 2.0), (2, 2, 2), 4), 1.0, 0.01,
+                 forcing=(1.0, 0.0, 0.0)).run(2)
+
+
 @pytest.mark.parametrize("words", sorted(LONG), ids=" ".join)
-def test_sigint_and_sigterm_stop_with_130_and_143(words, tmp_path, capsys, monkeypatch):
+def test_sigint_and_sigterm_stop_with_130_and_143(words, tmp_path, capsys, monkeypatch,
+                                                 compiled_kernels):
     """The first signal stops the command: one line saying what it left, exit 128 + the
     signal, no traceback; a run folder holds no half-written file."""
     monkeypatch.chdir(tmp_path)
