@@ -16,6 +16,7 @@ Shared fixtures for tests that need a real model folder but not a good model:
 PPO folder that ``agents.rl.train`` writes in a few seconds on it).
 """
 
+import importlib.util
 import os
 import sys
 import tempfile
@@ -64,6 +65,24 @@ def no_ray_left_running(request):
 # resolution (given: no calibration wait). For fixtures whose model folder only has to be a
 # real one: the refusals they test do not depend on the flow's resolution.
 TINY_ENV_KWARGS = {"N": 2, "steps_per_period": 32, "P": 306.3}
+
+
+_NEEDS_TORCH = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
+                                  reason="torch is not installed")
+# the backends a number-comparing test runs on: env/pump keyword arguments, and the relative
+# tolerance of an agreement between two computations on that backend
+BACKENDS = [pytest.param({"name": "numpy", "kwargs": {}, "rtol": 1e-10}, id="numpy"),
+            pytest.param({"name": "torch", "kwargs": {"backend": "torch"}, "rtol": 1e-10},
+                         id="torch-float64", marks=_NEEDS_TORCH),
+            pytest.param({"name": "torch", "kwargs": {"backend": "torch", "dtype": "float32"},
+                          "rtol": 1e-4}, id="torch-float32", marks=_NEEDS_TORCH)]
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request) -> dict:
+    """One backend of ``BACKENDS``: its ``name``, ``kwargs`` for ``gym.make`` / the pumps,
+    and ``rtol``, the agreement to expect between two computations on it."""
+    return {**request.param, "kwargs": dict(request.param["kwargs"])}
 
 
 @pytest.fixture(scope="session")

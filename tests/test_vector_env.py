@@ -45,11 +45,15 @@ def _rel(pairs):
     ("PeristalticPump-v0", {"case": "V", "P": 4.0e5}, 24),  # quasi-steady Stokes
     ("GearPump-v0", KW["GearPump-v0"], 16),
 ])
-def test_batched_agrees_with_single_envs(env_id, kw, steps):
-    out = _run_pair(env_id, kw, 2, steps)
-    assert _rel(out["obs"]) < 1e-6  # float32 observations
-    assert _rel(out["rew"]) < 1e-10
-    assert _rel(out["Q"]) < 1e-10
+def test_batched_agrees_with_single_envs(env_id, kw, steps, backend):
+    """B pumps in lockstep are B single pumps, on every backend (torch: a quarter of the
+    steps)."""
+    if backend["name"] == "torch":
+        steps = max(4, steps // 4)
+    out = _run_pair(env_id, {**kw, **backend["kwargs"]}, 2, steps)
+    assert _rel(out["obs"]) < max(1e-6, backend["rtol"])  # float32 observations
+    assert _rel(out["rew"]) < backend["rtol"]
+    assert _rel(out["Q"]) < backend["rtol"]
 
 
 def test_vector_conventions_spaces_seeding_infos_autoreset():
@@ -105,10 +109,10 @@ def test_same_step_autoreset_gives_final_obs():
     assert not np.allclose(info["final_obs"], obs)  # obs is already the reset one
 
 
-def test_one_failing_pump_ends_only_its_episode():
+def test_one_failing_pump_ends_only_its_episode(backend):
     """A drive far beyond the force bound slams env 0's particles into the wall (CFL limit):
-    env 0 terminates with the reason, env 1 runs on unchanged."""
-    kw = dict(KW["PeristalticPump-v0"], force_bound=376.6 * 60)
+    env 0 terminates with the reason, env 1 runs on unchanged, on every backend."""
+    kw = dict(KW["PeristalticPump-v0"], force_bound=376.6 * 60, **backend["kwargs"])
     venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **kw)
     ref = gym.make("PeristalticPump-v0", **kw)
     venv.reset(seed=0)
@@ -118,7 +122,7 @@ def test_one_failing_pump_ends_only_its_episode():
         a = np.stack([np.where(np.arange(6) % 2, 1.0, -1.0).astype(np.float32), calm])
         obs, rew, term, trunc, info = venv.step(a)
         r_obs, r_rew, *_ = ref.step(calm)
-        np.testing.assert_allclose(obs[1], r_obs, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(obs[1], r_obs, rtol=max(1e-6, backend["rtol"]), atol=1e-7)
         if term[0]:
             break
     assert term[0] and not term[1] and info["_reason"][0] and info["reason"][0]
