@@ -83,6 +83,15 @@ class PumpVectorEnv(VectorEnv):
                 "positions": np.zeros((B, n, 3)), "clipped_actions": np.zeros(B, np.int64),
                 "substeps": np.zeros(B, np.int64), "reason": np.full(B, "", dtype=object)}
 
+    def _add_randomized(self, info: dict, reset: np.ndarray) -> None:
+        """With domain randomization, what the episodes of the sub-environments ``reset``
+        (B,) drew: ``info["randomized"]`` (per key the values of every sub-environment, as
+        the single env's reset info has them for its one) and the mask ``_randomized``."""
+        drawn = getattr(self.control, "randomized", None)
+        if drawn and reset.any():
+            info["randomized"] = {k: np.array(v) for k, v in drawn.items()}
+            info["_randomized"] = reset.copy()
+
     @staticmethod
     def _with_masks(info: dict, masks: dict) -> dict:
         out = dict(info)
@@ -120,6 +129,7 @@ class PumpVectorEnv(VectorEnv):
         info["positions"] = np.array(to_numpy(self.pump.sim.Y))
         masks = {k: np.zeros(B, dtype=bool) for k in INFO_KEYS}
         masks["t"] = masks["positions"] = mask.copy()
+        self._add_randomized(info, mask)
         return self.control.observe(), self._with_masks(info, masks)
 
     def step(self, actions):
@@ -158,9 +168,11 @@ class PumpVectorEnv(VectorEnv):
             info["final_obs"] = np.where(done[:, None], obs, 0.0).astype(np.float32)
             info["_final_obs"] = done.copy()
             self._reset_envs(np.nonzero(done)[0])
+            self._add_randomized(info, done)
             obs = control.observe()
         else:
             self._needs_reset = done
+            self._add_randomized(info, restarting)
         return (obs, reward.astype(np.float64), terminated, truncated,
                 self._with_masks(info, masks))
 

@@ -64,6 +64,26 @@ def test_batched_randomized_env_equals_single_envs():
                                [e.unwrapped.randomized["trap_k"] for e in singles])
 
 
+def test_vector_reset_info_says_what_each_episode_drew():
+    """``info["randomized"]`` of the vector env's reset (and of an autoreset) holds, per key,
+    every sub-environment's draws, those of the single env with the same seed."""
+    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, randomize=BATCHABLE,
+                        max_episode_steps=1)
+    _, info = venv.reset(seed=20)
+    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(2)]
+    drawn = [e.reset(seed=20 + i)[1]["randomized"] for i, e in enumerate(singles)]
+    assert info["_randomized"].tolist() == [True, True]
+    for k in BATCHABLE:
+        np.testing.assert_array_equal(info["randomized"][k], np.stack([d[k] for d in drawn]))
+    a = np.zeros(venv.action_space.shape, np.float32)
+    _, _, _, trunc, info = venv.step(a)  # the episodes end (one interval)
+    assert trunc.all() and "randomized" not in info
+    _, _, _, _, info = venv.step(a)  # next-step autoreset: new draws, reported
+    assert info["_randomized"].tolist() == [True, True]
+    assert not np.array_equal(info["randomized"]["positions"],
+                              np.stack([d["positions"] for d in drawn]))
+
+
 @pytest.mark.parametrize("spec, match", [
     ({"viscosity": (1, 2)}, "unknown"),
     ({"nu": (0.1, 2)}, "lo"),
