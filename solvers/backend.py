@@ -32,7 +32,7 @@ import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
-           "array_version", "device", "freeze", "finite_rows", "same_as", "snapshot_of",
+           "array_version", "device", "freeze", "writable", "finite_rows", "same_as", "snapshot_of",
            "TORCH_CANNOT", "all_known_true", "check_scalar_tensor", "require_gradients",
            "require_support", "supports", "detached", "host_floats", "to_host",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
@@ -265,6 +265,12 @@ def freeze(x) -> None:
     tensor is left as it is: torch counts its in-place changes (``array_version``)."""
     if type(x) is np.ndarray:
         x.flags.writeable = False
+
+
+def writable(x):
+    """``x`` itself, or a writable copy of a read-only numpy array (``freeze``): rows of it
+    may then be written in place, e.g. by parts of a batch in parallel threads."""
+    return x.copy() if type(x) is np.ndarray and not x.flags.writeable else x
 
 
 def array_version(x) -> int | None:

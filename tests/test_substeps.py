@@ -63,3 +63,26 @@ def test_a_flow_without_convection_is_never_cut():
             assert ns.substeps == 1
     assert np.abs(flows[0].u).max() * 0.5 / 0.05 > 1.0  # the speed would cut a convected step
     np.testing.assert_array_equal(flows[0].u, flows[1].u)
+
+
+def test_cut_steps_in_thread_parts_keep_every_part():
+    """A step that needs the general path (here a cut: a CFL limit below the flow's) after
+    steps of the one-pass path, its batch split into parts in threads: every part's rows are
+    written (the parts write rows of the same arrays; a state array kept read-only must not
+    turn those writes into copies that overwrite each other), the same as without threads."""
+    from solvers.sem import box_mesh
+    from solvers.sem.navier_stokes import BatchNavierStokes
+
+    mesh = box_mesh((4.0, 2.0, 2.0), (2, 2, 2), 4)
+    rng = np.random.default_rng(0)
+    load = rng.standard_normal((4, 3, *BatchNavierStokes(mesh, 1.0, 0.01).u.shape[2:])) * 0.2
+    runs = []
+    for threads in (1, 2):
+        flows = BatchNavierStokes(mesh, nu=1.0, dt=0.01, batch=4, threads=threads)
+        for _ in range(3):  # the one-pass path: whole steps (CFL about 0.05)
+            assert not flows.step(load=load).any()
+        flows.cfl_max = 0.01  # every flow must now cut its step: the general path
+        assert not flows.step(load=load).any()
+        assert (flows.substeps > 1).all()
+        runs.append(flows.u.copy())
+    np.testing.assert_array_equal(runs[0], runs[1])

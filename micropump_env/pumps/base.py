@@ -150,12 +150,6 @@ def with_steps_advice(exc: CFLError, steps_per_period: int) -> CFLError:
                     f"steps_per_period >= {need} would pass this step)", exc.cfl, exc.cfl_max)
 
 
-def host_later(value):
-    """``value`` (a numpy scalar, or a 0-d tensor: detached, no graph kept alive) for a
-    per-step record read by ``flushed``."""
-    return detached(value)
-
-
 def flushed(record: tuple[list, list]) -> list[float]:
     """The list of host floats of a per-step ``record`` (values, pending): the pending values
     (numpy scalars, or 0-d tensors of the torch backend: brought to the host together, one
@@ -467,7 +461,7 @@ class Pump:
         """After each step of the batch, whoever drives it: the histories."""
         if not bad[0]:
             self.t_hist.append(self.t)
-            self._Q_record[1].append(host_later(self.batch.Q[0]))
+            self._Q_record[1].append(detached(self.batch.Q[0]))  # no graph kept alive
             self._after_step()
 
     def _thermal_rng(self) -> np.random.Generator | None:
@@ -571,4 +565,4 @@ class Pump:
 
 __all__ = ["WARM_START_SEED", "BatchPump", "Pump", "check_choice", "check_int", "check_keys",
            "check_real", "check_thermal", "first_difference", "flushed", "foreign_snapshot",
-           "host_later", "plain", "shared_operators", "thermal_energy", "with_steps_advice"]
+           "plain", "shared_operators", "thermal_energy", "with_steps_advice"]

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.backend import device, namespace, set_rows, to_numpy
+from solvers.backend import detached, device, namespace, set_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -29,7 +29,6 @@ from .base import (
     check_real,
     check_thermal,
     flushed,
-    host_later,
     shared_operators,
     thermal_energy,
 )
@@ -274,7 +273,7 @@ class GearPump(Pump):
         self._restart()
 
     def _after_step(self) -> None:
-        self._deviation[1].append(host_later(self.batch.deviation[0]))
+        self._deviation[1].append(detached(self.batch.deviation[0]))  # no graph kept alive
 
     def reset_histories(self) -> None:
         super().reset_histories()

@@ -69,6 +69,7 @@ from ..backend import (
     supports,
     to_host,
     to_numpy,
+    writable,
 )
 from ..delegate import delegate
 from .fast_diag import helmholtz_solver, pressure_solver
@@ -468,9 +469,11 @@ class BatchNavierStokes:
         F_ok = finite_rows(F, (1, 2, 3))
         if not all_known_true(F_ok):  # a non-finite load steps as 0, then fails
             F = xp.where(F_ok[:, None, None, None], F, 0.0)
+        kept = self._kept_convection()
         if which is None and self._uniform and self._uniform_history():
             # no convection: no CFL limit (the step is implicit in everything it has)
-            Nc, smax = self._convection_now() if self.convection else (None, np.zeros(B))
+            Nc, smax = (kept or self._convection_now()) if self.convection else (
+                None, np.zeros(B))
             cfl = self.dt * smax / self.dr_min
             if (cfl <= self.cfl_max).all():  # else a cut (or a NaN speed): the general path
                 self._advance_uniform(F, Nc, second=self.order == 2 and self._n_hist[0] > 0)
@@ -481,10 +484,14 @@ class BatchNavierStokes:
                 return self._end(F_ok)
         idx = np.nonzero(act)[0]
         self.substeps[idx] = 1
+        # the general path writes rows in place, parts of the batch in parallel threads: the
+        # fields writable first (once, here), or each part's write would copy the whole array
+        for name in self.FIELDS:
+            setattr(self, name, writable(getattr(self, name)))
         if idx.size and self.scheme == "quasi_steady":
             self._stokes_step(F, idx)
         elif idx.size:
-            self._over = self._march(F, idx)
+            self._over = self._march(F, idx, kept if self.convection else None)
         self._end(F_ok)
 
     def _uniform_history(self) -> bool:
@@ -493,22 +500,26 @@ class BatchNavierStokes:
         held = n_hist[0]
         return not ((n_hist != held).any() or (held and (self._h_prev != self.dt).any()))
 
-    def _convection_now(self) -> tuple:
-        """The convective load of the current velocity and each flow's largest speed (on
-        the host: the sub-step decision). On torch, the previous step computed both with its
-        checks (``pending``), so that the decision costs no transfer of its own; they are
-        used while the velocity is that step's (the same tensor, not changed in place)."""
+    def _kept_convection(self) -> tuple | None:
+        """The convective load of the current velocity and each flow's largest speed (on the
+        host), as the previous step computed them with its checks (``pending``: on torch the
+        sub-step decision then costs no transfer of its own), while the velocity is that
+        step's (the same array, not changed in place); None otherwise."""
         nxt = self._next
         if (nxt is not None and nxt[3] is not None and nxt[0] is self.u
                 and nxt[1] == array_version(self.u)):
             return nxt[2], nxt[3]
+        return None
+
+    def _convection_now(self) -> tuple:
+        """The convective load of the current velocity and each flow's largest speed."""
         Nc, smax = self._ops_bk.convective_load(self.u)
         return Nc, to_numpy(smax)
 
     def _end(self, F_ok) -> None:
         """The checks of the step just taken as ``pending`` (arrays (B,)): the load finite, the
-        velocity and pressure finite, and on torch the next step's largest speeds (its
-        convective load kept for it)."""
+        velocity and pressure finite, and, with convection, the next step's largest speeds
+        (its convective load kept for it, ``_kept_convection``)."""
         up_ok = finite_rows(self.u, (1, 2, 3)) & finite_rows(self.p, (1, 2))
         self._next = None
         checks = [F_ok, up_ok]
@@ -521,7 +532,7 @@ class BatchNavierStokes:
             freeze(self.u)
         self.pending = tuple(checks)
 
-    def settle(self, checks: np.ndarray) -> np.ndarray:
+    def settle(self, checks: tuple) -> np.ndarray:
         """Finish the step whose ``pending`` checks ``checks`` are (their host copy): the
         failures named, the failed flows restarted; returns the mask (B,) of failed flows."""
         act, over = self._act, self._over
@@ -602,17 +613,19 @@ class BatchNavierStokes:
             results = list(self._pool().map(fn, parts))
         return tuple(np.concatenate([r[k] for r in results]) for k in range(len(results[0])))
 
-    def _march(self, F: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    def _march(self, F: np.ndarray, idx: np.ndarray, kept: tuple | None = None) -> np.ndarray:
         """The step of the unsteady schemes for the flows ``idx``: sub-steps of dt / 2^k until
         each has advanced dt (module docstring), the parts in parallel threads; returns the
         mask of flows the CFL limit failed."""
         over = np.zeros(self.B, dtype=bool)
-        self._run_parts(idx, lambda part: self._march_part(part, F, over))
+        self._run_parts(idx, lambda part: self._march_part(part, F, over, kept))
         return over
 
-    def _march_part(self, idx: np.ndarray, F: np.ndarray, over: np.ndarray) -> tuple:
+    def _march_part(self, idx: np.ndarray, F: np.ndarray, over: np.ndarray,
+                    kept: tuple | None = None) -> tuple:
         """``_march`` of the flows ``idx`` (only their rows of this object's arrays are
-        written)."""
+        written); ``kept``: the convective load and speeds of the step's start, all rows
+        (``_kept_convection``), for its first sub-step."""
         if not idx.size:
             return ()
         ticks = 2 ** MAX_SUBSTEP_LEVEL  # the step in units of its finest sub-step
@@ -626,9 +639,12 @@ class BatchNavierStokes:
             if not idx.size:
                 return ()
             rows = self._index(idx)
-            Nc, smax = (self._ops_bk.convective_load(self.u[rows]) if self.convection
-                        else (self._n_prev[rows], np.zeros(idx.size)))
-            smax = to_numpy(smax)
+            if first and kept is not None:  # the load the last step computed for this start
+                Nc, smax = kept[0][rows], kept[1][idx]
+            else:
+                Nc, smax = (self._ops_bk.convective_load(self.u[rows]) if self.convection
+                            else (self._n_prev[rows], np.zeros(idx.size)))
+                smax = to_numpy(smax)
             cfl = self.dt * smax / self.dr_min  # of a whole step
             level = np.maximum(np.ceil(np.log2(np.maximum(cfl / self.cfl_max, 1.0)) - 1e-12),
                                0).astype(np.int64)
