@@ -14,13 +14,9 @@ import signal
 
 import pytest
 
+import micropump_env
 from micropump_env.cli import commands, main
 from solvers.io import LOCK_NAME, run_folder, write_json_atomic
-
-try:  # imported before any timer: a signal landing inside a command's lazy `import torch`
-    import torch  # noqa: F401  would leave torch half-imported for the rest of this process
-except ImportError:
-    pass
 
 LEAVES = commands()
 WORDS = sorted(LEAVES)
@@ -271,14 +267,40 @@ def test_every_json_command_is_known():
         assert "print(json.dumps" not in src and "allow_nan=True" not in src
 
 
+# what the commands import lazily (besides the project's own modules)
+LAZY = ("torch", "matplotlib.pyplot", "tqdm", "stable_baselines3", "cma", "scipy.optimize",
+        "yaml")
+
+
 @pytest.fixture(scope="module")
 def compiled_kernels():
-    """The numba kernels compiled before any timer: a signal landing inside a kernel's first
-    compile (a fresh clone has no numba cache) leaves that kernel unusable for the rest of
-    this process; a command in its own process just exits."""
+    """Everything a command imports lazily imported, and the numba kernels compiled, before
+    any timer: a signal landing inside a first import or a kernel's first compile (a fresh
+    clone has no numba cache) leaves that module or kernel broken for the rest of this
+    process (torch half-imported, matplotlib's "PolyCollection:kwdoc", numba's "no compiled
+    object yet"); a command in its own process just exits."""
+    import importlib
+    import pkgutil
+
     import gymnasium as gym
 
-    import micropump_env  # noqa: F401
+    import agents
+    import solvers
+
+    for name in LAZY:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional extra not installed: its commands say so
+            pass
+    for pkg in (agents, micropump_env, solvers):
+        for mod in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            if mod.name.endswith("__main__"):  # runs the console script
+                continue
+            try:
+                importlib.import_module(mod.name)
+            except ImportError:  # a module of an optional extra (RLlib without ray)
+                pass
+
     from solvers.sem import box_mesh
     from solvers.sem.navier_stokes import NavierStokes
 
