@@ -35,6 +35,13 @@ starts over on top of a trained ``policy.pt``) and keeps the run's options (one 
 different value is refused by name; only ``steps`` may change). Torch files are read with
 ``weights_only=True`` (tensors and plain containers, no code).
 
+Reruns: a run pins torch's and BLAS's thread counts (``TORCH_THREADS``, ``BLAS_THREADS``)
+while it runs and records in meta.json ``reproducibility`` (the thread counts, numpy's
+version and the drive amplitude P the pumps got, from the calibration cache when the env
+arguments give none): with the same options, code, library builds and P, a rerun on the CPU
+repeats the run bit for bit; a last-digit difference (another version, another P) grows to
+the size of the return within about ten episodes (docs/gradients.md, "Reproducibility").
+
 Limits: the MLP, its gradient and Adam's two moments must fit ``MAX_POLICY_BYTES``
 (``policy_bytes``; refused before anything is allocated). A run whose every training episode
 failed (a simulation error in every pump: a particle leaving the fluid, a blow-up) raises
@@ -67,7 +74,7 @@ from solvers.io import (
 from .evaluators import check_env_id, check_env_kwargs, check_seed
 from .ratios import improvement, over_baseline
 
-__all__ = ["APG_MANIFEST", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
+__all__ = ["APG_MANIFEST", "BLAS_THREADS", "DEFAULT_HIDDEN", "DEFAULT_HORIZON", "DEFAULT_NUM_ENVS",
            "DEFAULT_STEPS", "MAX_POLICY_BYTES", "APGActor", "AllEpisodesFailedError",
            "add_arguments", "evaluate_torch", "load_apg_policy", "make_policy", "policy_bytes",
            "recorded_options", "rollout_window", "run_from_args", "train_apg"]
@@ -92,6 +99,12 @@ DEFAULT_TARGET = 2.0  # over_baseline whose first crossing is recorded (reached)
 OBS_CLIP = 10.0  # normalized observations are clipped to +-OBS_CLIP (as VecNormalize)
 OBS_EPS = 1e-8
 TORCH_THREADS = 1  # agents.rl.TORCH_THREADS: the machine's cores are shared
+# BLAS threads of numpy/scipy during a run (threadpoolctl): the numpy side of a run (the
+# pumps' setup, the calibration, the paper's drive and the final evaluation on the numpy env)
+# sums in an order that depends on BLAS's thread count (measured: OMP_NUM_THREADS unset, 2
+# threads, against 1 moved the first episode's return by 1e-15, which training amplifies), so
+# a run pins it as it pins torch's; meta.json records both
+BLAS_THREADS = 1
 # the MLP's weights, their gradient and Adam's two moments (4 numbers a parameter) at most:
 # the default 64 x 64 policy is 7,110 parameters (228 kB in float64); 2 GiB is a 4096 x 4096
 # network, past which the simulation, not the policy, should be what is large
@@ -454,12 +467,15 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
 
     import torch
 
+    from micropump_env import run_provenance
+
     meta = {"algo": "apg", "env_id": env_id, "env_kwargs": env_kwargs, "num_envs": num_envs,
             "horizon": horizon, "lr": lr, "hidden": hidden, "grad_clip": grad_clip,
             "obs_grad": bool(obs_grad), "normalize": bool(normalize),
             "episode_steps": episode_steps, "eval_freq": eval_freq, "n_eval": n_eval,
             "eval_seed": eval_seed, "target": target, "seed": seed, "device": device,
-            "dtype": dtype, "torch": torch.__version__, "run_id": uuid.uuid4().hex}
+            "dtype": dtype, "torch": torch.__version__, "run_id": uuid.uuid4().hex,
+            "provenance": run_provenance(env_id, env_kwargs)}
     meta["steps"] = _round_steps(_check_int("steps", DEFAULT_STEPS if steps is None
                                             else steps, 1), meta)
     with run_folder(out, APG_KIND, APG_MANIFEST, new=True, what="training",
@@ -597,11 +613,36 @@ def _policy_record(policy, meta: dict, steps: int) -> dict:
 
 
 def _run(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = None) -> dict:
+    """``_train`` with torch's and BLAS's thread counts pinned (``TORCH_THREADS``,
+    ``BLAS_THREADS``: the sums of a run do not depend on the machine's or the caller's
+    settings), the caller's restored afterwards."""
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(TORCH_THREADS)
+    try:
+        with threadpool_limits(limits=BLAS_THREADS):
+            return _train(out, meta, resume, progress, ck)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _reproducibility(control) -> dict:
+    """What a rerun must share to repeat a run bit for bit, beside its options and the code:
+    the thread counts, the numerical libraries, and the drive amplitude P the pumps got (from
+    the calibration cache, ``MICROPUMP_CACHE``, when the env arguments give none: a cache
+    filled by another version or machine can hold a P that differs in its last digits)."""
+    P = getattr(control.pump, "P", None)
+    return {"threads": {"torch": TORCH_THREADS, "blas": BLAS_THREADS},
+            "numpy": np.__version__, "P": None if P is None else float(P)}
+
+
+def _train(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = None) -> dict:
     import torch
 
     from .rl import baseline_return, episode_report
 
-    torch.set_num_threads(TORCH_THREADS)
     T = _episode_steps(meta)
     B = int(meta["num_envs"])
     eval_freq = int(meta.get("eval_freq") or B * T)
@@ -643,7 +684,16 @@ def _run(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None = N
             raise ValueError(f"resume={out}: already at {state['env_steps']} of "
                              f"{meta['steps']} steps; give a larger steps= to train further")
         meta["resumed_from"] = meta.get("resumed_from", []) + [int(state["env_steps"])]
+        now, then = _reproducibility(control), meta.get("reproducibility")
+        if then is not None and now != then:
+            import warnings
+
+            warnings.warn(f"resume={out}: this process differs from the run's start in "
+                          f"{', '.join(k for k in now if now[k] != then.get(k))} ({now} "
+                          f"against {then}): the run continues, not bit for bit as an "
+                          "uninterrupted one would", stacklevel=3)
     else:
+        meta["reproducibility"] = _reproducibility(control)
         write_json_atomic(os.path.join(out, "meta.json"), {**meta, "steps_done": 0})
     writer = _tensorboard(os.path.join(out, "tb"), state["env_steps"] if resume else None)
     bar = None

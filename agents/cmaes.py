@@ -527,10 +527,14 @@ class CMAESRun:
         self._pending = []
         self._save(snap, log)
         best = max(log, key=_score_key)
+        from micropump_env.provenance import run_provenance
+
         result = {"best_x": best["x"], "best_score": best["score"], "evaluations": len(log),
                   "restarts_used": restart, "generations": int(max(r["generation"] for r in log)
                                                                + 1),
-                  "mean_x": [float(v) for v in es.result.xfavorite]}
+                  "mean_x": [float(v) for v in es.result.xfavorite],
+                  "provenance": run_provenance(self.config.get("env"),
+                                               self.config.get("env_kwargs"))}
         write_atomic(os.path.join(self.out, "best.json"), json.dumps(result, indent=1).encode())
         return result
 

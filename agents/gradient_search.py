@@ -39,6 +39,7 @@ import time
 import numpy as np
 
 from micropump_env.adjoint import episode_return_and_gradient
+from micropump_env.provenance import run_provenance
 from solvers.io import write_atomic
 
 from .cmaes import check_new_run, record_reported_drive
@@ -295,7 +296,8 @@ def search_gradient(env_id: str, out: str, budget: int = 32, K: int = 3, periods
               "evaluations": len(log), "method": "L-BFGS-B", "message": message,
               "wall_s": wall, "config": {"env": env_id, "env_kwargs": env_kwargs, "K": K,
                                          "periods": periods, "preset": preset,
-                                         "space": space, "seed": seed}}
+                                         "space": space, "seed": seed},
+              "provenance": run_provenance(env_id, env_kwargs)}
     base = exact(exact.baseline())
     q0 = base["Q_over_a3omega"]
     result["baseline_Q_over_a3omega"] = q0

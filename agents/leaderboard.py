@@ -6,7 +6,13 @@ The protocol (``Protocol``, version ``PROTOCOL_VERSION``):
 
 - tasks: ``TASKS`` (the randomized peristaltic pumps of cases II and V: every episode draws
   its start offsets, trap stiffness and force bound from its seed);
-- budgets: ``BUDGETS`` environment steps of training (a run counts at the budget it finished);
+- budgets: ``BUDGETS`` environment steps of interaction ("at most N steps"): a run is placed
+  at the smallest budget its ``steps_done`` does not exceed (``Protocol.placement``; a
+  2,048-step run competes at 4,096), and a run over every budget is refused with them named.
+  Interaction is counted as ``agents.submissions.interaction`` says: every environment step
+  the training simulated (each of a batch's environments; for a gradient method every
+  forward control interval and every re-run), with the backward passes through the
+  simulator and the wall time beside it in each entry's ``interaction``;
 - evaluation: ``episodes`` held-out episodes reset with seeds ``seed0 + k`` (training seeds
   are small integers, so these are episodes the agent never trained on), each the full
   registered horizon, deterministic actions; the return of a run is the mean over them;
@@ -16,20 +22,39 @@ The protocol (``Protocol``, version ``PROTOCOL_VERSION``):
   normalized scores of its seeds and its 95 % percentile bootstrap interval (resampling
   seeds, ``bootstrap`` resamples from ``bootstrap_seed``), as rliable's
   ``get_interval_estimates`` computes them for one task (Agarwal et al., NeurIPS 2021);
-  ``min_seeds`` seeds are asked of an entry, and each row says how many it has.
+  ``min_seeds`` seeds are asked of an entry, and each row says how many it has (a row with
+  fewer is not in bold and shows its seeds' range, ``score_range``);
+- over the tasks (``aggregate``, ``improvement``; the statistics are
+  ``agents.leaderboard_stats``): per (recipe, budget) with runs on every task, the IQM of all
+  its runs pooled with a stratified bootstrap interval, and per budget the probability of
+  improvement P(X > Y) of the top aggregate over each other with ``min_seeds`` on every task;
+  each entry keeps its runs' learning curves (``curves``), which
+  ``agents.leaderboard_figures`` draws with the aggregate and the performance profiles.
 
-``build`` turns run folders of ``micropump train`` into the table (``micropump leaderboard
-RUN... --out DIR``): DIR/leaderboard.json (every number; strict JSON: ``null`` where a number
-is undefined, e.g. the interval of a one-seed entry), DIR/leaderboard.md (the table),
-DIR/evaluations/ (each run's and each reference's evaluation, reused while the model file, the
-drive and the protocol are unchanged, so the table regenerates identically without replaying)
+Version 1 (``PROTOCOL_V1``, the same evaluation) had the budgets 32,768 and 98,304 only and
+counted a run only at the budget it finished exactly; version 2 places runs at the smallest
+budget they do not exceed and adds 4,096.
+
+What is scored: a run folder of any kind of ``agents.submissions`` (stable-baselines3 and
+sb3-contrib models of any algorithm, RLlib checkpoints, APG runs, plain callables), each read
+as data.
+
+``build`` turns run folders into the table (``micropump leaderboard RUN... --out DIR``):
+DIR/leaderboard.json (every number; strict JSON: ``null`` where a number is undefined, e.g.
+the interval of a one-seed entry), DIR/leaderboard.md (the table), DIR/evaluations/ (each
+run's and each reference's evaluation, reused while what the evaluation depends on is
+unchanged: the held-out episodes (``Protocol.evaluation``), the task, the files the policy is
+loaded from, the drive; not the budgets nor the statistics, so the table regenerates
+identically without replaying; an evaluation version 1 stored, whose key held the whole
+protocol, is reused where its episodes are these and rewritten with the new key)
 and, with ``variants``, DIR/references.json. DIR is a run folder of kind ``"leaderboard"``
 (``solvers.io.run_folder``): new, empty, or one an earlier leaderboard wrote, which a later
 one reuses (its evaluations are the cache); a folder of other files is refused.
 
 Integrity (one entry per seed): each run is identified by its model's SHA-256 (SB3: the hash
 meta.json ``saved.files`` records for ``model.zip``, checked against the file; RLlib: the
-hash of the checkpoint's module files) as well as its seed. A run whose meta.json records no
+hash of the checkpoint's module files; APG: of ``policy.pt``; a callable: of its name, module
+file, weights and arguments) as well as its seed. A run whose meta.json records no
 seed is not on the table; nor is a run whose model is on the table already under another
 folder (a copy, whatever its seed says), nor an SB3 run whose meta.json seed is not the seed
 its ``model.zip`` was trained with (an edited seed), nor a second run of a seed in one entry.
@@ -46,22 +71,30 @@ import numpy as np
 
 from solvers.io import LOCK_NAME, run_folder, sha256_file, write_atomic
 
-PROTOCOL_VERSION = "micropump-leaderboard-v1"
-BUDGETS = (32768, 98304)  # training environment steps of an entry ("32k", "98k")
+from .leaderboard_stats import bootstrap_interval, iqm
+
+PROTOCOL_VERSION = "micropump-leaderboard-v2"
+PROTOCOL_V1 = "micropump-leaderboard-v1"  # budgets 32k and 98k, a run at its exact budget
+# steps of interaction an entry may take at most ("4k", "32k", "98k")
+BUDGETS = (4096, 32768, 98304)
+# how the held-out episodes are played (``play``); a change to it gets a new name, so that
+# stored evaluations are not reused across it (version 1 of the protocol played them so)
+EVALUATION_VERSION = "micropump-evaluation-v1"
 MIN_SEEDS = 5
 EVAL_EPISODES = 16
 EVAL_SEED0 = 10_000  # held-out episodes: reset seeds EVAL_SEED0 + k
 BOOTSTRAP_RESAMPLES = 2000
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tasks, each with the CMA-ES drive (K = 3 travelling wave, searched on the nominal case)
-# that sets the top of the normalized score
+# that sets the top of the normalized score: a drive shipped with the package
+# (micropump_env.reference_drives, copies of results/cmaes/NAME/best.json)
 TASKS = {
     "PeristalticPumpRandomized-v0": {
         "title": "case II, randomized",
-        "cmaes_drive": "results/cmaes/wave-K3_caseII_400ev/best.json"},
+        "cmaes_drive": "wave-K3_caseII_400ev"},
     "PeristalticPumpRandomizedCaseV-v0": {
         "title": "case V, randomized",
-        "cmaes_drive": "results/cmaes/wave-K3_caseV_400ev/best.json"},
+        "cmaes_drive": "wave-K3_caseV_400ev"},
 }
 LEADERBOARD_KIND = "leaderboard"  # the run-folder kind of an output folder (solvers.io)
 LEADERBOARD_MANIFEST = ("leaderboard.json", "leaderboard.md", "references.json", "evaluations/")
@@ -85,6 +118,13 @@ class Protocol:
     min_seeds: int = MIN_SEEDS
     version: str = PROTOCOL_VERSION
 
+    def __post_init__(self) -> None:
+        b = self.budgets
+        if not isinstance(b, tuple | list) or not b or any(
+                isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in b) or \
+                list(b) != sorted(set(b)):
+            raise ValueError(f"budgets={b!r}: must be increasing positive integers (steps)")
+
     @property
     def seeds(self) -> list[int]:
         return [self.seed0 + k for k in range(self.episodes)]
@@ -92,28 +132,17 @@ class Protocol:
     def record(self) -> dict:
         return {**dataclasses.asdict(self), "budgets": list(self.budgets)}
 
+    def evaluation(self) -> dict:
+        """What an evaluation depends on (the key of a stored one, with the task and the
+        model): the held-out episodes and how they are played; not the budgets, the seeds
+        asked or the bootstrap."""
+        return {"version": EVALUATION_VERSION, "episodes": self.episodes, "seed0": self.seed0,
+                "horizon": self.horizon}
 
-# -- statistics -----------------------------------------------------------------------------
-def iqm(x) -> float:
-    """Interquartile mean: the mean of the middle 50 % (scipy's trim_mean at 25 %, as
-    rliable)."""
-    from scipy.stats import trim_mean
-
-    return float(trim_mean(np.asarray(x, dtype=float), 0.25))
-
-
-def bootstrap_interval(x, stat=iqm, resamples: int = BOOTSTRAP_RESAMPLES, ci: float = 0.95,
-                       seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap interval of ``stat`` over the entries of ``x`` (``resamples``
-    resamples with replacement from a generator seeded ``seed``)."""
-    x = np.asarray(x, dtype=float)
-    if x.size < 2:
-        return (float("nan"), float("nan"))
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, x.size, size=(int(resamples), x.size))
-    stats = np.array([stat(x[i]) for i in idx])
-    lo, hi = np.quantile(stats, [(1 - ci) / 2, 1 - (1 - ci) / 2])
-    return float(lo), float(hi)
+    def placement(self, steps: int) -> int | None:
+        """The budget a run of ``steps`` steps of interaction competes at: the smallest that
+        ``steps`` does not exceed ("at most N steps"), or None over every budget."""
+        return next((b for b in self.budgets if steps <= b), None)
 
 
 # -- what a run is --------------------------------------------------------------------------
@@ -139,21 +168,37 @@ def task_of(env_id: str, env_kwargs: dict | None) -> str | None:
 
 def recipe_of(meta: dict) -> dict:
     """The agent recipe of a training (its meta.json): backend, algorithm and every
-    hyperparameter except the budget; ``key`` a short fingerprint of them, ``label`` a name
-    (the project's hyperparameter file it equals, if any)."""
-    hp = dict(meta.get("hyperparams") or {})
+    hyperparameter except the budget (an APG run's training options, ``APG_RECIPE_KEYS``; a
+    callable's name beside its hyperparameters); ``key`` a short fingerprint of them,
+    ``label`` a name (the project's hyperparameter file it equals, if any)."""
+    from .submissions import APG_RECIPE_KEYS
+
+    hp = meta.get("hyperparams")
+    hp = dict(hp) if isinstance(hp, dict) else {}
     hp.pop("n_timesteps", None)
     backend = meta.get("backend", "sb3")
+    if meta["algo"] == "apg" and backend == "sb3":  # APG's meta.json records no backend
+        backend = "apg"
+        hp = {k: meta.get(k) for k in APG_RECIPE_KEYS}
     body = {"backend": backend, "algo": meta["algo"], "hyperparams": hp,
             "residual": bool(meta.get("residual"))}
+    if backend == "callable":
+        body["callable"] = meta.get("callable")
     key = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:10]
     return {"key": key, "label": _recipe_label(backend, meta["algo"], hp) + f" [{key}]",
             **body}
 
 
 def _recipe_label(backend: str, algo: str, hp: dict) -> str:
+    from .policy_files import SB3_CONTRIB_ALGORITHMS
+
     kw = hp.get("algo_kwargs") or {}
-    name = {"sb3": "SB3", "rllib": "RLlib"}.get(backend, backend) + " " + algo.upper()
+    if backend == "callable":  # the agent's own name (submissions.ALGO_NAME)
+        return algo
+    if backend == "sb3" and algo.lower() in SB3_CONTRIB_ALGORITHMS:
+        backend = "sb3-contrib"
+    name = {"sb3": "SB3", "rllib": "RLlib", "apg": "APG"}.get(backend, backend)
+    name += "" if backend == "apg" else " " + algo.upper()
     if kw.get("use_sde"):
         std = (hp.get("policy_kwargs") or {}).get("log_std_init")
         name += " gSDE" + ("" if std is None else f" (log_std_init {std:g})")
@@ -161,8 +206,9 @@ def _recipe_label(backend: str, algo: str, hp: dict) -> str:
 
 
 def read_run(path: str) -> dict:
-    """The meta.json of a training folder (``micropump train``, SB3 or RLlib), checked (a
-    regular file of plausible size, ``policy_files.read_json_checked``)."""
+    """The meta.json of a run folder (``micropump train``, SB3 or RLlib, ``micropump train
+    apg``, or any kind of ``agents.submissions``), checked (a regular file of plausible
+    size, ``policy_files.read_json_checked``)."""
     from .policy_files import read_json_checked
 
     try:
@@ -170,12 +216,16 @@ def read_run(path: str) -> dict:
     except ValueError as exc:
         raise ValueError(f"run {path!r}: no readable meta.json ({exc}); expected a folder "
                          "of `micropump train`") from None
-    if not isinstance(meta, dict) or not {"algo", "env_id"} <= set(meta):
-        raise ValueError(f"run {path!r}: meta.json is not that of `micropump train`")
+    if not isinstance(meta, dict) or not {"algo", "env_id"} <= set(meta) or \
+            not isinstance(meta["algo"], str) or not isinstance(meta["env_id"], str):
+        raise ValueError(f"run {path!r}: meta.json is not that of a run (algo and env_id, "
+                         "docs/leaderboard.md, How to submit)")
     return meta
 
 
-def _model_files(path: str, meta: dict) -> list[str]:
+def _model_files(path: str, meta: dict, legacy: bool = False) -> list[str]:
+    """The files an SB3 or RLlib run's evaluation loads (``legacy``: those version 1 of the
+    protocol keyed its evaluations by: an SB3 run's model.zip and vecnormalize.pkl)."""
     if meta.get("backend") == "rllib":
         from .rllib import latest_checkpoint
 
@@ -183,7 +233,23 @@ def _model_files(path: str, meta: dict) -> list[str]:
         if ck is None:
             raise ValueError(f"run {path!r}: no RLlib checkpoint")
         return sorted(os.path.join(d, f) for d, _, fs in os.walk(ck) for f in fs)
-    return [os.path.join(path, "model.zip"), os.path.join(path, "vecnormalize.pkl")]
+    return [os.path.join(path, "model.zip"),
+            os.path.join(path, "vecnormalize.pkl" if legacy else "vecnormalize.json")]
+
+
+def _evaluated_files(path: str, meta: dict, kind: str, identity: str) -> tuple[str, str | None]:
+    """(the fingerprint of what a run's evaluation loads, the one version 1 of the protocol
+    stored its evaluation under, or None where there is none): for APG and callable runs
+    their identity covers it all."""
+    if kind in ("apg", "callable"):
+        return identity, None
+    now = fingerprint(_model_files(path, meta))
+    if kind == "rllib":
+        return now, now
+    try:
+        return now, fingerprint(_model_files(path, meta, legacy=True))
+    except ValueError:  # no vecnormalize.pkl (a run not of `micropump train`): none stored
+        return now, None
 
 
 def _file_sha256(path: str) -> str:
@@ -225,16 +291,27 @@ def _trained_seed(archive: bytes, path: str) -> int | None:
     return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
 
 
-def model_identity(path: str, meta: dict) -> str:
-    """The SHA-256 that identifies the model of a training folder on the table: for SB3 the
+def model_identity(path: str, meta: dict, resolved=None) -> str:
+    """The SHA-256 that identifies the model of a run folder on the table: for SB3 the
     hash meta.json ``saved.files`` records for ``model.zip``, checked against the file (and
     the seed the archive was trained with against meta.json's ``seed``); for RLlib the hash
     of the files of the checkpoint's policy module (``rllib.MODULE_PATH``: its weights; the
-    RLlib meta.json records no hash). ValueError saying why a folder has none (no record, a
-    file that is not the recorded one or not a regular file, an edited seed)."""
+    RLlib meta.json records no hash); for APG the hash of ``policy.pt`` (a record of the same
+    training); for a callable run the hash of its callable (``resolved``, a
+    ``submissions.ResolvedCallable``; default: located with no grants), module file, weights
+    and arguments. ValueError saying why a folder has none (no record, a file that is not
+    the recorded one or not a regular file, an edited seed, a callable not allowed)."""
     from .policy_files import MAX_POLICY_FILE_BYTES, read_checked
+    from .submissions import apg_identity, callable_identity, kind_of, resolve_callable
 
-    if meta.get("backend") == "rllib":
+    kind = kind_of(meta)
+    if kind == "apg":
+        return apg_identity(path, meta)
+    if kind == "callable":
+        if resolved is None:
+            resolved = resolve_callable(meta.get("callable"), (), (path,))
+        return callable_identity(path, meta, resolved)
+    if kind == "rllib":
         from .rllib import MODULE_PATH, latest_checkpoint
 
         ck = latest_checkpoint(path)
@@ -325,49 +402,85 @@ def reference_policy(name: str, venv, task: str, protocol: Protocol,
 
 
 def cmaes_drive(task: str) -> str:
-    """The path of the CMA-ES drive (best.json) that tops the normalized score of ``task``."""
-    return os.path.join(REPO, TASKS[task]["cmaes_drive"])
+    """The path of the CMA-ES drive (best.json) that tops the normalized score of ``task``:
+    the package's copy (``micropump_env.reference_drives``), so that scoring works from an
+    installed wheel."""
+    from micropump_env.reference_drives import reference_drive
+
+    return reference_drive(TASKS[task]["cmaes_drive"])
 
 
-def run_policy(path: str, meta: dict) -> BatchPolicy:
-    """The deterministic policy of a training folder: an SB3 model with its observation
-    normalization, or an RLlib module. An SB3 folder is loaded as data, each file checked
-    against the SHA-256 that its meta.json records (``agents.policy_files``): a submitted
-    folder runs none of its code."""
-    if meta.get("backend") == "rllib":
-        from .rllib import load_policy
-
-        one = load_policy(path)
-        return BatchPolicy(lambda obs: np.stack([one(o) for o in obs]))
+def _spaces(path: str, meta: dict):
+    """(observation space, action space) of one env of a run's training configuration: the
+    spaces its policy is built for."""
     import gymnasium as gym
 
     import micropump_env  # noqa: F401  (registers the ids)
 
     from .evaluators import check_env_id
-    from .policy_files import ObsNormalizer, load_run_policy, sb3_run_files
 
-    files = sb3_run_files(path)
     try:
         # a registered micropump id only: gym.make imports the module of a "module:Env" id
         check_env_id(meta["env_id"])
     except ValueError as exc:
         raise ValueError(f"run {path!r}: {exc}") from None
-    try:  # the spaces the policy is built for: one env of the training's configuration
-        env = gym.make(meta["env_id"], **(meta.get("env_kwargs") or {}))
+    kw = meta.get("env_kwargs") or {}
+    try:
+        if not isinstance(kw, dict):
+            raise TypeError(f"env_kwargs {kw!r} is not a JSON object")
+        env = gym.make(meta["env_id"], **kw)
     except (TypeError, gym.error.Error) as exc:
         raise ValueError(f"run {path!r}: its env_id and env_kwargs do not make an "
                          f"environment ({type(exc).__name__}: {exc})") from None
     try:
-        policy, stats = load_run_policy(files, env.observation_space, env.action_space)
+        return env.observation_space, env.action_space
     finally:
         env.close()
+
+
+def run_policy(path: str, meta: dict, resolved=None, num_envs: int = 1) -> BatchPolicy:
+    """The deterministic policy of a run folder (``agents.submissions``, each kind read as
+    data, each file checked against the SHA-256 that the run's record lists: a submitted
+    folder runs none of its code): an SB3 or sb3-contrib model with its observation
+    normalization (a recurrent one with its state, reset at the episodes' start), an RLlib
+    module, an APG policy, or a callable (``resolved``: its ``ResolvedCallable``, default
+    located with no grants; one policy a sub-environment, ``num_envs`` made at once)."""
+    from .submissions import kind_of, load_apg, load_callable, resolve_callable
+
+    kind = kind_of(meta)
+    if kind == "rllib":
+        from .rllib import load_policy
+
+        one = load_policy(path)
+        return BatchPolicy(lambda obs: np.stack([one(o) for o in obs]))
+    if kind == "callable":
+        if resolved is None:
+            resolved = resolve_callable(meta.get("callable"), (), (path,))
+        act, reset = load_callable(path, meta, resolved, *_spaces(path, meta), int(num_envs))
+        return BatchPolicy(act, reset)
+    if kind == "apg":
+        actor = load_apg(path, meta, *_spaces(path, meta))
+        return BatchPolicy(lambda obs: np.clip(actor(obs), -1.0, 1.0))
+    from .policy_files import ObsNormalizer, load_run_policy, sb3_run_files
+
+    files = sb3_run_files(path)
+    obs_space, act_space = _spaces(path, meta)
+    policy, stats = load_run_policy(files, obs_space, act_space)
     normalize = ObsNormalizer(stats)
+    # a recurrent policy's state (RecurrentPPO's LSTM; None for the others, which ignore it)
+    memory: dict = {"state": None, "start": True}
 
     def act(obs: np.ndarray) -> np.ndarray:
-        a, _ = policy.predict(normalize(obs), deterministic=True)
+        start = np.full(len(obs), memory["start"])
+        a, memory["state"] = policy.predict(normalize(obs), state=memory["state"],
+                                            episode_start=start, deterministic=True)
+        memory["start"] = False
         return np.clip(a, -1.0, 1.0)
 
-    return BatchPolicy(act)
+    def reset() -> None:
+        memory.update(state=None, start=True)
+
+    return BatchPolicy(act, reset)
 
 
 def play(task: str, make_policy, protocol: Protocol) -> dict:
@@ -398,18 +511,48 @@ def play(task: str, make_policy, protocol: Protocol) -> dict:
 
 
 # -- evaluations, cached --------------------------------------------------------------------
-def _cached(path: str, key: dict, compute) -> dict:
+def _evaluation_key(protocol: Protocol, **fields) -> dict:
+    """The key of a stored evaluation: what it depends on (``Protocol.evaluation``, the task,
+    the model or reference) and nothing else."""
+    return {"evaluation": protocol.evaluation(), **fields}
+
+
+def _v1_key_matches(old: dict, evaluation: dict, fields: dict) -> bool:
+    """Whether a key that version 1 of the protocol wrote (the whole protocol record in it)
+    is of the same evaluation: its episodes, start seed and horizon are those of
+    ``evaluation`` (``Protocol.evaluation``; version 1 played them as
+    ``EVALUATION_VERSION`` does), its other fields ``fields`` (the v1 model fingerprint,
+    the task, the reference and drive)."""
+    p = old.get("protocol")
+    if not isinstance(p, dict) or p.get("version") != PROTOCOL_V1 or \
+            set(old) != {"protocol", *fields} or evaluation.get("version") != EVALUATION_VERSION:
+        return False
+    return all(p.get(k) == evaluation[k] for k in ("episodes", "seed0", "horizon")) and \
+        all(old[k] == v for k, v in fields.items())
+
+
+def _cached(path: str, key: dict, compute, v1: dict | None = None) -> dict:
     """The evaluation stored at ``path`` when its ``key`` matches, else ``compute()`` stored
-    there (atomically)."""
+    there (atomically). ``v1``: the fields of the key version 1 of the protocol stored the
+    same evaluation under (``_v1_key_matches``); such a stored evaluation is reused and
+    rewritten with ``key``."""
+    from micropump_env import run_provenance
+
     from .policy_files import MAX_RECORD_BYTES, read_checked
 
     try:  # a regular file of plausible size only: the folder may have been tampered with
         old = json.loads(read_checked(path, MAX_RECORD_BYTES))
         if isinstance(old, dict) and old.get("key") == key:
             return old
+        if v1 is not None and isinstance(old, dict) and isinstance(old.get("key"), dict) and \
+                _v1_key_matches(old["key"], key["evaluation"], v1) and \
+                {"returns", "terminated"} <= set(old):
+            out = {**old, "key": key}
+            write_atomic(path, _json(out))
+            return out
     except (OSError, ValueError):
         pass
-    out = {"key": key, **compute()}
+    out = {"key": key, **compute(), "provenance": run_provenance(key.get("task"))}
     write_atomic(path, _json(out))
     return out
 
@@ -441,74 +584,117 @@ def reference_returns(task: str, protocol: Protocol, cache: str) -> dict:
     evaluations as ``variant_references``, shared through the cache)."""
     out = {}
     for name in REFERENCES:
-        key = {"protocol": protocol.record(), "task": task, "reference": name,
-               "drive": sha256_file(cmaes_drive(task)) if name == "cmaes" else None}
-        out[name] = _cached(os.path.join(cache, f"reference_{task}_{name}.json"), key,
+        fields = {"task": task, "reference": name,
+                  "drive": sha256_file(cmaes_drive(task)) if name == "cmaes" else None}
+        out[name] = _cached(os.path.join(cache, f"reference_{task}_{name}.json"),
+                            _evaluation_key(protocol, **fields),
                             lambda n=name: play(task, lambda v: reference_policy(n, v, task,
                                                                                  protocol),
-                                                protocol))
+                                                protocol), v1=fields)
     return out
 
 
-def inspect_run(path: str, protocol: Protocol) -> dict:
-    """What a training folder is on the table, without playing it: its name, recipe, seed,
-    task, budget and model identity (``model_sha256``, ``model_identity``), or the reason it
-    is not on the leaderboard (``skipped``)."""
+def _budgets_text(budgets) -> str:
+    return ", ".join(f"{b:,}" for b in budgets)
+
+
+def inspect_run(path: str, protocol: Protocol, callables=(), untrusted=None) -> dict:
+    """What a run folder is on the table, without playing it: its name, kind, recipe, seed,
+    task, steps of interaction (``steps``, ``interaction``), the budget it is placed at
+    (``budget``, ``Protocol.placement``) and model identity (``model_sha256``,
+    ``model_identity``), or the reason it is not on the leaderboard (``skipped``).
+    ``callables``: the ``module:function`` names the caller allows a callable run to import
+    (``submissions.resolve_callable``); ``untrusted``: the handed-in folders no imported
+    module may lie in (default: this run's)."""
+    from .evaluators import env_ids
+    from .submissions import check_algo_name, interaction, kind_of, resolve_callable
+
     meta = read_run(path)
     name = os.path.basename(os.path.normpath(path))
     seed = meta.get("seed")
     base = {"run": name, "path": path, "algo": meta["algo"],
-            "backend": meta.get("backend", "sb3"), "seed": seed,
-            "steps": int(meta.get("steps_done", 0)), "recipe": recipe_of(meta)}
+            "backend": meta.get("backend", "sb3"), "seed": seed}
+    try:
+        kind = kind_of(meta)
+        check_algo_name(meta["algo"])  # a name the table can show
+    except ValueError as exc:
+        return {**base, "skipped": str(exc)}
+    steps = meta.get("steps_done")
+    base.update(kind=kind, recipe=recipe_of(meta), interaction=interaction(meta, kind))
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         # an entry counts one run a seed: a run without its seed could be counted twice
         return {**base, "skipped": ("meta.json records no seed" if seed is None else
                                     f"meta.json seed {seed!r} is not an integer >= 0")
                 + ": a run is on the table by its seed"}
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+        return {**base, "skipped": f"meta.json steps_done={steps!r}: must be the steps of "
+                                   "interaction the training took (an integer >= 0): a run "
+                                   "is placed at a budget by them"}
+    base["steps"] = steps
+    if meta["env_id"] not in env_ids():  # (gym.spec of another id: gymnasium's error)
+        return {**base, "skipped": f"trained on {meta['env_id']!r}, not a micropump id"}
     task = task_of(meta["env_id"], meta.get("env_kwargs"))
     if task is None:
         return {**base, "skipped": f"trained on {meta['env_id']} {meta.get('env_kwargs')}, "
                                    f"not a leaderboard task ({', '.join(TASKS)})"}
     target = meta.get("steps")
-    if target is not None and base["steps"] < int(target):  # under way, or cut short
+    if isinstance(target, int) and not isinstance(target, bool) and steps < target:
+        how = {"apg": "micropump train apg --out FOLDER --resume",
+               "callable": "your training"}.get(kind, "micropump train ALGO --resume FOLDER")
+        return {**base, "task": task,  # under way, or cut short
+                "skipped": f"unfinished: {steps} of its {target} training steps; resume it "
+                           f"({how})"}
+    budget = protocol.placement(steps)
+    if budget is None:
         return {**base, "task": task,
-                "skipped": f"unfinished: {base['steps']} of its {int(target)} training "
-                           "steps; resume it (micropump train ALGO --resume FOLDER)"}
-    if base["steps"] not in protocol.budgets:
-        return {**base, "task": task,
-                "skipped": f"{base['steps']} training steps: not a budget "
-                           f"({', '.join(map(str, protocol.budgets))}); finish or extend it"}
+                "skipped": f"{steps:,} steps of interaction: over every budget of the "
+                           f"protocol (at most {_budgets_text(protocol.budgets)} steps)"}
     try:
-        identity = model_identity(path, meta)
-        files = fingerprint(_model_files(path, meta))
+        resolved = None
+        if kind == "callable":
+            resolved = resolve_callable(meta.get("callable"), callables,
+                                        (path,) if untrusted is None else untrusted)
+        identity = model_identity(path, meta, resolved)
+        files, v1_files = _evaluated_files(path, meta, kind, identity)
     except ValueError as exc:
         return {**base, "task": task, "skipped": f"model refused: {exc}"}
-    return {**base, "task": task, "model_sha256": identity, "files_sha256": files,
-            "meta": meta}
+    return {**base, "task": task, "budget": budget, "model_sha256": identity,
+            "files_sha256": files, "v1_files_sha256": v1_files, "meta": meta,
+            "resolved": resolved}
 
 
 def evaluate_run(path: str, protocol: Protocol, cache: str,
-                 inspected: dict | None = None) -> dict:
-    """A training folder on its task's held-out episodes (or the reason it is not on the
-    leaderboard: ``skipped``); ``inspected``: its ``inspect_run``, if made already."""
-    e = inspect_run(path, protocol) if inspected is None else dict(inspected)
+                 inspected: dict | None = None, callables=()) -> dict:
+    """A run folder on its task's held-out episodes (or the reason it is not on the
+    leaderboard: ``skipped``, also for a policy that its loader refuses or that fails while
+    it plays); ``inspected``: its ``inspect_run``, if made already; ``callables``: as
+    ``inspect_run``'s. The evaluation is stored in ``cache`` under the key of what it
+    depends on (``_evaluation_key``; one that version 1 stored is reused)."""
+    e = inspect_run(path, protocol, callables) if inspected is None else dict(inspected)
     if "skipped" in e:
         return e
-    meta = e.pop("meta")
-    key = {"protocol": protocol.record(), "task": e["task"], "model": e.pop("files_sha256")}
-    res = _cached(os.path.join(cache, f"run_{e['run']}.json"), key,
-                  lambda: play(e["task"], lambda v: run_policy(path, meta), protocol))
+    meta, resolved = e.pop("meta"), e.pop("resolved")
+    files, v1_files = e.pop("files_sha256"), e.pop("v1_files_sha256")
+    key = _evaluation_key(protocol, task=e["task"], model=files)
+    try:
+        res = _cached(os.path.join(cache, f"run_{e['run']}.json"), key,
+                      lambda: play(e["task"], lambda v: run_policy(path, meta, resolved,
+                                                                   v.num_envs), protocol),
+                      v1=None if v1_files is None else {"task": e["task"], "model": v1_files})
+    except ValueError as exc:
+        return {**e, "skipped": f"model refused: {exc}"}
     return {**e, "returns": res["returns"], "terminated": res["terminated"]}
 
 
 # reference returns of every registered id (the task pages' "Reference returns"): the CMA-ES
-# drive searched on the same pump (K = 3 wave on case II or V, the gear's Fourier K = 1)
+# drive searched on the same pump (K = 3 wave on case II or V, the gear's Fourier K = 1), by
+# its name in micropump_env.reference_drives
 VARIANT_DRIVES = {
-    "PeristalticPump-v0": "results/cmaes/wave-K3_caseII_400ev/best.json",
-    "PeristalticPumpRandomized-v0": "results/cmaes/wave-K3_caseII_400ev/best.json",
-    "PeristalticPumpCaseV-v0": "results/cmaes/wave-K3_caseV_400ev/best.json",
-    "PeristalticPumpRandomizedCaseV-v0": "results/cmaes/wave-K3_caseV_400ev/best.json",
-    "GearPump-v0": "results/cmaes/fourier-K1-bipop_gear_160ev/best.json",
+    "PeristalticPump-v0": "wave-K3_caseII_400ev",
+    "PeristalticPumpRandomized-v0": "wave-K3_caseII_400ev",
+    "PeristalticPumpCaseV-v0": "wave-K3_caseV_400ev",
+    "PeristalticPumpRandomizedCaseV-v0": "wave-K3_caseV_400ev",
+    "GearPump-v0": "fourier-K1-bipop_gear_160ev",
 }
 
 
@@ -519,18 +705,22 @@ def variant_references(env_ids: list[str], protocol: Protocol, cache: str,
     the form ``python -m micropump_env.task_pages --references`` reads."""
     from tqdm import tqdm
 
+    from micropump_env.reference_drives import reference_drive
+
     out: dict = {}
     for env_id in tqdm(env_ids, desc="variants", disable=not progress):
         drive = VARIANT_DRIVES.get(env_id)
         names = [n for n in REFERENCES if n != "cmaes" or drive]
         out[env_id] = {}
         for name in names:
-            path = os.path.join(REPO, drive) if name == "cmaes" else None
-            key = {"protocol": protocol.record(), "task": env_id, "reference": name,
-                   "drive": sha256_file(path) if path else None}
-            res = _cached(os.path.join(cache, f"reference_{env_id}_{name}.json"), key,
+            path = reference_drive(drive) if name == "cmaes" else None
+            fields = {"task": env_id, "reference": name,
+                      "drive": sha256_file(path) if path else None}
+            res = _cached(os.path.join(cache, f"reference_{env_id}_{name}.json"),
+                          _evaluation_key(protocol, **fields),
                           lambda n=name, p=path, e=env_id: play(
-                              e, lambda v: reference_policy(n, v, e, protocol, p), protocol))
+                              e, lambda v: reference_policy(n, v, e, protocol, p), protocol),
+                          v1=fields)
             R = np.asarray(res["returns"])
             out[env_id][REFERENCE_LABELS[name]] = {
                 "mean": float(R.mean()), "episodes": int(R.size),
@@ -569,7 +759,8 @@ def is_leaderboard_folder(folder: str) -> bool:
 
 
 def build(runs: list[str], out: str, protocol: Protocol | None = None,
-          progress: bool = False, variants: list[str] | None = None) -> dict:
+          progress: bool = False, variants: list[str] | None = None,
+          callables=()) -> dict:
     """Score the training folders ``runs`` and write the table into the output folder
     ``out`` (leaderboard.json, leaderboard.md, evaluations/ and, with ``variants`` (env ids),
     references.json: ``variant_references`` of those ids). ``out`` is a run folder of kind
@@ -578,7 +769,9 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
     an unmarked one of an earlier version is recognized and marked); a folder holding other
     files, a regular file, an empty name or another kind's run folder is refused
     (``ForeignFolderError``, ``OutputFolderError``, ValueError) before anything is written.
-    Returns the table (with ``references`` when ``variants`` were asked)."""
+    ``callables``: the ``module:function`` names a callable run may import (the person
+    running the leaderboard names them: ``submissions.resolve_callable``). Returns the table
+    (with ``references`` when ``variants`` were asked)."""
     protocol = protocol or Protocol()
     if not isinstance(out, str | os.PathLike) or not os.fspath(out):
         raise ValueError(f"out={out!r}: empty (give the leaderboard's output folder)")
@@ -590,7 +783,7 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
         if os.path.islink(cache) or (os.path.lexists(cache) and not os.path.isdir(cache)):
             raise ValueError(f"out={out}: its evaluations is not a folder of its own (a "
                              "symbolic link or a file): refused")
-        table = _table(runs, protocol, cache, progress)
+        table = _table(runs, protocol, cache, progress, tuple(callables))
         write_atomic(os.path.join(folder, "leaderboard.json"), _json(table))
         write_atomic(os.path.join(folder, "leaderboard.md"), markdown(table))
         if variants is not None:
@@ -615,10 +808,14 @@ def replace_table(page: str, table_md: str) -> None:
     write_atomic(page, f"{head}{LEADERBOARD_BEGIN}\n{table_md}{LEADERBOARD_END}{tail}")
 
 
-def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool) -> dict:
+def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
+           callables=()) -> dict:
     from tqdm import tqdm
 
-    found = [inspect_run(r, protocol) for r in runs]
+    from .leaderboard_figures import learning_curve
+
+    # a callable's module may lie in none of the handed-in folders
+    found = [inspect_run(r, protocol, callables, untrusted=tuple(runs)) for r in runs]
     skipped = [{"run": e["run"], "why": e["skipped"]} for e in found if "skipped" in e]
     # one model, one place on the table: a copy of a run's folder (its seed edited or not)
     # counts once, the first by name; it is not played
@@ -633,8 +830,11 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool) -> d
                 f"the same model (SHA-256 {e['model_sha256'][:12]}...) as {other['run']}: "
                 "a model counts once, whatever the seed its meta.json says")})
     kept = [e for e in found if any(e is k for k in kept)]  # in the order given
+    metas = {e["run"]: e["meta"] for e in kept}  # (for the learning curves)
     evals = [evaluate_run(e["path"], protocol, cache, e)
              for e in tqdm(kept, desc="runs", disable=not progress)]
+    skipped += [{"run": e["run"], "why": e["skipped"]} for e in evals if "skipped" in e]
+    evals = [e for e in evals if "skipped" not in e]
     tasks = sorted({e["task"] for e in evals} | set(TASKS))
     table = {"protocol": protocol.record(), "tasks": {}, "skipped": skipped}
     for task in tasks:
@@ -656,11 +856,11 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool) -> d
                           "terminated": ref[name]["terminated"]}
         rows = {}
         for e in (e for e in evals if e["task"] == task):
-            k = (e["recipe"]["key"], e["steps"])
+            k = (e["recipe"]["key"], e["budget"])  # placed: at most that many steps
             rows.setdefault(k, []).append(e)
         entries = []
-        for (_, steps), es in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[1][0]["recipe"]
-                                                                  ["label"])):
+        for (_, budget), es in sorted(rows.items(), key=lambda kv: (kv[0][1], kv[1][0]["recipe"]
+                                                                   ["label"])):
             kept, seen = [], {}
             for e in sorted(es, key=lambda e: e["run"]):  # one run a seed: a copy counts once
                 if e["seed"] in seen:
@@ -674,19 +874,90 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool) -> d
             means = np.array([np.mean(e["returns"]) for e in es])
             scores = np.array([norm(m) for m in means])
             entries.append({
-                "recipe": es[0]["recipe"]["label"], "algo": es[0]["algo"],
-                "backend": es[0]["backend"], "budget": steps, "seeds": [e["seed"] for e in es],
+                "recipe": es[0]["recipe"]["label"], "recipe_key": es[0]["recipe"]["key"],
+                "algo": es[0]["algo"],
+                "backend": es[0]["backend"], "budget": budget, "seeds": [e["seed"] for e in es],
                 "runs": [e["run"] for e in es], "models": [e["model_sha256"] for e in es],
+                # steps of interaction of each seed's run, with the backward passes through
+                # the simulator and the wall time (submissions.interaction)
+                "steps": [e["steps"] for e in es],
+                "interaction": [e["interaction"] for e in es],
                 "n_seeds": len(es),
                 "enough_seeds": len(es) >= protocol.min_seeds,
                 "normalized": scores.tolist(), "iqm": iqm(scores),
                 "iqm_ci95": _interval(bootstrap_interval(scores, iqm, protocol.bootstrap,
                                                          protocol.ci, protocol.bootstrap_seed)),
+                # what the page shows for an entry under min_seeds: with 2 or 3 seeds the
+                # percentile bootstrap is the range of the seeds anyway
+                "score_range": _interval((scores.min(), scores.max()) if len(es) > 1 else
+                                         (np.nan, np.nan)),
                 "mean_return": float(means.mean()), "over_paper": float(means.mean()) / paper,
-                "terminated": int(sum(e["terminated"] for e in es))})
+                "terminated": int(sum(e["terminated"] for e in es)),
+                # what each run recorded while it trained (the page's learning curves)
+                "curves": [learning_curve(e["path"], metas[e["run"]], e["kind"])
+                           for e in es]})
         table["tasks"][task] = {"title": TASKS.get(task, {}).get("title", task),
                                 "references": refs, "entries": entries}
+    table["aggregate"] = aggregate(table, protocol)
+    table["improvement"] = improvement(table["aggregate"], protocol)
     return table
+
+
+def aggregate(table: dict, protocol: Protocol) -> list[dict]:
+    """The aggregate over the tasks of each (recipe, budget) that has runs on every task of
+    ``table`` (``_table``'s, before this is added): the IQM of the normalized scores of its
+    runs on all tasks pooled and its percentile interval over stratified resamples (runs
+    resampled within each task, keeping each task's count: ``leaderboard_stats``), as
+    rliable's ``get_interval_estimates`` with ``aggregate_iqm``. ``enough_seeds``: at least
+    ``min_seeds`` runs on every task. Sorted by budget, then recipe."""
+    from .leaderboard_stats import pooled_iqm, stratified_bootstrap
+
+    tasks = list(table["tasks"])
+    found: dict = {}
+    for task in tasks:
+        for e in table["tasks"][task]["entries"]:
+            found.setdefault((e["budget"], e["recipe"]), {})[task] = e
+    out = []
+    for (budget, recipe), per_task in sorted(found.items()):
+        if set(per_task) != set(tasks):
+            continue
+        scores = [per_task[t]["normalized"] for t in tasks]
+        n = [len(s) for s in scores]
+        out.append({
+            "recipe": recipe, "recipe_key": per_task[tasks[0]].get("recipe_key"),
+            "budget": budget, "tasks": tasks, "n_seeds": n,
+            "enough_seeds": min(n) >= protocol.min_seeds, "normalized": scores,
+            "iqm": pooled_iqm(scores),
+            "iqm_ci95": _interval(stratified_bootstrap(scores, protocol.bootstrap, protocol.ci,
+                                                       protocol.bootstrap_seed))})
+    return out
+
+
+def improvement(aggregates: list[dict], protocol: Protocol) -> list[dict]:
+    """The probability of improvement between the top entries, per budget: the aggregate of
+    the highest IQM among those with ``min_seeds`` runs on every task (``x``) against each
+    other such aggregate (``y``): P(X > Y) over the tasks, ties one half, with its interval
+    (X's and Y's runs resampled independently within each task) and per task
+    (``leaderboard_stats.probability_of_improvement``). A budget with fewer than two such
+    aggregates has none."""
+    from .leaderboard_stats import improvement_interval, probability_of_improvement
+
+    out = []
+    for budget in sorted({a["budget"] for a in aggregates}):
+        full = [a for a in aggregates if a["budget"] == budget and a["enough_seeds"]]
+        if len(full) < 2:
+            continue
+        top = max(full, key=lambda a: (a["iqm"], a["recipe"]))
+        for other in sorted((a for a in full if a is not top), key=lambda a: -a["iqm"]):
+            x, y = top["normalized"], other["normalized"]
+            out.append({
+                "budget": budget, "x": top["recipe"], "y": other["recipe"],
+                "tasks": top["tasks"], "probability": probability_of_improvement(x, y),
+                "ci95": _interval(improvement_interval(x, y, protocol.bootstrap, protocol.ci,
+                                                       protocol.bootstrap_seed)),
+                "per_task": [probability_of_improvement([a], [b])
+                             for a, b in zip(x, y, strict=True)]})
+    return out
 
 
 def _ci(ci) -> str:
@@ -694,41 +965,129 @@ def _ci(ci) -> str:
     return "-" if lo is None or not np.isfinite(lo) else f"[{lo:.2f}, {hi:.2f}]"
 
 
+def _interaction_text(runs: list[dict]) -> str:
+    """An entry's interaction as the table shows it: the median over its seeds of the steps,
+    the backward passes through the simulator and the training's wall time ("-" where a run
+    does not record one)."""
+    def median(key: str):
+        v = [r[key] for r in runs if r.get(key) is not None]
+        return None if len(v) < len(runs) or not v else float(np.median(v))
+
+    steps, back, wall = median("env_steps"), median("backward_passes"), median("wall_s")
+    if steps is None:
+        return "-"
+    return (f"{steps:,.0f} steps, " + ("-" if back is None else f"{back:,.0f}")
+            + " backward, " + ("-" if wall is None else f"{wall / 60:.1f} min"))
+
+
+def _score_text(score: float, enough: bool, n: int, ci, spread) -> str:
+    """The score cell of an entry (or an aggregate) of ``n`` seeds: bold with its bootstrap
+    interval ``ci`` where it has the seeds asked (``enough``); otherwise plain, with the
+    range ``spread`` of its scores (what a percentile bootstrap of 2 or 3 seeds is), and so
+    labelled."""
+    if enough:
+        return f"**{score:.2f}** {_ci(ci)}"
+    if n < 2 or spread[0] is None:
+        return f"{score:.2f} (one seed)"
+    return f"{score:.2f} (range of the seeds {_ci(spread)})"
+
+
 def markdown(table: dict) -> str:
-    """The leaderboard as Markdown tables, one per task: the reference rows, then the
-    entries by budget."""
+    """The leaderboard as Markdown tables, one per task (the reference rows, then the
+    entries by budget), then the aggregate over the tasks and the probability of
+    improvement between the top entries (where the table has them: ``aggregate``,
+    ``improvement``)."""
     p = table["protocol"]
     lines = [f"Protocol {p['version']}: {p['episodes']} held-out episodes (reset seeds "
              f"{p['seed0']}-{p['seed0'] + p['episodes'] - 1}), score normalized between the "
              f"random policy (0) and the CMA-ES drive (1); IQM over seeds with its "
              f"{p['ci']:.0%} bootstrap interval ({p['bootstrap']} resamples); "
-             f"{p['min_seeds']} seeds asked per entry.", ""]
+             f"{p['min_seeds']} seeds asked per entry: a row with fewer is in plain type and "
+             f"shows the range of its seeds' scores instead of an interval (with 2 or 3 seeds "
+             f"a percentile bootstrap is that range); a run is placed at the smallest "
+             f"budget its steps of interaction do not exceed "
+             f"({_budgets_text(p['budgets'])}).", ""]
     for task, t in table["tasks"].items():
         lines += [f"### {task} ({t['title']})", "",
-                  "| agent | budget (steps) | seeds | normalized score, IQM [95% CI] | "
-                  "mean return | over the paper's drive | terminated episodes |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| agent | budget (steps, at most) | seeds | normalized score, IQM [95% CI] | "
+                  "mean return | over the paper's drive | terminated episodes | "
+                  "interaction (median of the seeds) |",
+                  "|---|---|---|---|---|---|---|---|"]
         for ref in t["references"].values():
             lines.append(f"| {ref['label']} | - | - | {ref['normalized']:.2f} | "
                          f"{ref['mean_return']:.3f} {_ci(ref['return_ci95'])} | "
-                         f"{ref['over_paper']:.2f} | {ref['terminated']} |")
+                         f"{ref['over_paper']:.2f} | {ref['terminated']} | - |")
         for e in t["entries"]:
             seeds = f"{e['n_seeds']}" + ("" if e["enough_seeds"] else
                                          f" (of {p['min_seeds']})")
-            lines.append(f"| {e['recipe']} | {e['budget']} | {seeds} | **{e['iqm']:.2f}** "
-                         f"{_ci(e['iqm_ci95'])} | {e['mean_return']:.3f} | "
-                         f"{e['over_paper']:.2f} | {e['terminated']} |")
+            score = _score_text(e["iqm"], e["enough_seeds"], e["n_seeds"], e["iqm_ci95"],
+                                e.get("score_range") or [None, None])
+            lines.append(f"| {e['recipe']} | {e['budget']} | {seeds} | {score} | "
+                         f"{e['mean_return']:.3f} | "
+                         f"{e['over_paper']:.2f} | {e['terminated']} | "
+                         f"{_interaction_text(e.get('interaction') or [])} |")
         lines.append("")
+    if "aggregate" in table:
+        lines += _aggregate_markdown(table)
     if table["skipped"]:
         lines += ["Not on the table: " + "; ".join(f"`{s['run']}` ({s['why']})"
                                                     for s in table["skipped"]), ""]
     return "\n".join(lines)
 
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVAL_EPISODES", "EVAL_SEED0", "LEADERBOARD_BEGIN",
-           "LEADERBOARD_END", "LEADERBOARD_KIND", "LEADERBOARD_MANIFEST", "MIN_SEEDS",
-           "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES", "BatchPolicy",
-           "Protocol", "bootstrap_interval", "build", "cmaes_drive", "evaluate_run",
-           "fingerprint", "inspect_run", "iqm", "is_leaderboard_folder", "markdown",
-           "model_identity", "play", "read_run", "recipe_of", "reference_policy",
+def _aggregate_markdown(table: dict) -> list[str]:
+    """The sections of the aggregate over the tasks and of the probability of improvement."""
+    p = table["protocol"]
+    titles = {task: t["title"] for task, t in table["tasks"].items()}
+    aggs = table["aggregate"]
+    lines = ["### Aggregate over the tasks", "",
+             f"Per agent and budget with runs on every task ({', '.join(titles)}): the IQM of "
+             f"the normalized scores of all its runs on all the tasks, with its {p['ci']:.0%} "
+             f"stratified bootstrap interval ({p['bootstrap']} resamples, the runs resampled "
+             f"within each task).", ""]
+    if not aggs:
+        lines += ["No agent and budget has runs on every task yet.", ""]
+    else:
+        lines += ["| agent | budget (steps, at most) | seeds per task | "
+                  "IQM over the tasks [95% CI] |", "|---|---|---|---|"]
+        for a in aggs:
+            pooled = [v for s in a["normalized"] for v in s]
+            spread = [min(pooled), max(pooled)]
+            seeds = ", ".join(map(str, a["n_seeds"])) + (
+                "" if a["enough_seeds"] else f" (of {p['min_seeds']})")
+            score = _score_text(a["iqm"], a["enough_seeds"], len(pooled), a["iqm_ci95"], spread)
+            lines.append(f"| {a['recipe']} | {a['budget']} | {seeds} | {score} |")
+        lines.append("")
+    lines += ["### Probability of improvement", "",
+              f"Per budget, the agent of the highest aggregate IQM among those with "
+              f"{p['min_seeds']} seeds or more on every task (X) against each other such agent "
+              f"(Y): P(X > Y), the probability that a run of X scores above a run of Y on a "
+              f"task (a tie counting one half), averaged over the tasks, with its "
+              f"{p['ci']:.0%} bootstrap interval (the runs of X and of Y resampled "
+              f"independently within each task).", ""]
+    rows = table.get("improvement") or []
+    if rows:
+        lines += ["| budget (steps, at most) | X | Y | P(X > Y) [95% CI] | per task |",
+                  "|---|---|---|---|---|"]
+        for r in rows:
+            per = "; ".join(f"{titles.get(t, t)}: {v:.2f}"
+                            for t, v in zip(r["tasks"], r["per_task"], strict=True))
+            lines.append(f"| {r['budget']} | {r['x']} | {r['y']} | {r['probability']:.2f} "
+                         f"{_ci(r['ci95'])} | {per} |")
+        lines.append("")
+    missing = [b for b in p["budgets"] if not any(r["budget"] == b for r in rows)]
+    if missing:
+        budgets = " and ".join(f"{b:,}" for b in missing)
+        lines += [f"At most {budgets} steps: fewer than two agents with {p['min_seeds']} "
+                  "seeds on every task, no comparison.", ""]
+    return lines
+
+
+__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVALUATION_VERSION", "EVAL_EPISODES", "EVAL_SEED0",
+           "LEADERBOARD_BEGIN", "LEADERBOARD_END", "LEADERBOARD_KIND", "LEADERBOARD_MANIFEST",
+           "MIN_SEEDS", "PROTOCOL_V1", "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES",
+           "BatchPolicy", "Protocol", "aggregate", "bootstrap_interval", "build", "cmaes_drive",
+           "evaluate_run", "fingerprint", "improvement", "inspect_run", "iqm",
+           "is_leaderboard_folder", "markdown", "model_identity", "play", "read_run",
+           "recipe_of", "reference_policy",
            "reference_returns", "replace_table", "run_policy", "task_of", "variant_references"]

@@ -28,6 +28,7 @@ import os
 import numpy as np
 
 from micropump_env.adjoint import episode_return_and_gradient
+from micropump_env.provenance import run_provenance
 from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
@@ -127,7 +128,8 @@ def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
                "improvement_over_abs_baseline": improvement(confirmed, wave),
                "evaluations": len(log), "wall_s": wall, "intervals": int(intervals),
                "parameters": int(actions.size), "seed": int(seed), "initial": str(initial),
-               "env": env_id, "env_kwargs": env_kwargs, "message": message}
+               "env": env_id, "env_kwargs": env_kwargs, "message": message,
+               "provenance": run_provenance(env_id, env_kwargs)}
     write_atomic(os.path.join(out, "actions.json"),
                  json.dumps({**summary, "actions": actions.tolist()}, indent=1).encode())
     summary["figure"] = _figure(os.path.join(out, "actions.png"), actions, wave_actions,

@@ -7,7 +7,9 @@ What is read, and how (the threat model of docs/reliability.md, "Untrusted folde
 - ``model.zip``: opened here, not by SB3's ``load``. Its ``data`` entry is read as JSON and
   its ``":serialized:"`` entries (cloudpickled objects: the policy class, the spaces, the
   schedules) are never decoded; the policy is built from its algorithm's policy class
-  (``algorithm_class``, the policy name of meta.json), the spaces of the environment the
+  (``algorithm_class``: any algorithm class of stable-baselines3 or, where it is installed,
+  sb3-contrib, by the name meta.json's ``algo`` records; the policy name of meta.json), the
+  spaces of the environment the
   evaluation makes and the JSON ``policy_kwargs`` (only the keys of ``POLICY_KWARGS``), and
   its weights are ``policy.pth`` read by ``torch.load(weights_only=True)`` (tensors only)
   into it with ``load_state_dict(strict=True)``.
@@ -40,11 +42,11 @@ import numpy as np
 from solvers.io import read_regular_file, write_json_atomic
 
 __all__ = ["MAX_NET_WIDTH", "MAX_POLICY_FILE_BYTES", "MAX_RECORD_BYTES",
-           "MAX_STATS_FILE_BYTES", "POLICY_KWARGS", "SB3_ALGORITHMS", "STATS_FORMAT",
-           "ObsNormalizer", "SB3RunFiles", "algorithm_class", "load_policy", "load_run_policy",
-           "read_checked", "read_json_checked", "read_statistics", "save_record_path",
-           "sb3_run_files", "statistics_path", "statistics_record", "vec_normalize",
-           "write_statistics"]
+           "MAX_STATS_FILE_BYTES", "POLICY_KWARGS", "SB3_ALGORITHMS", "SB3_CONTRIB_ALGORITHMS",
+           "STATS_FORMAT", "ObsNormalizer", "SB3RunFiles", "algorithm_class", "load_policy",
+           "load_run_policy", "read_checked", "read_json_checked", "read_statistics",
+           "sb3_algorithms", "save_record_path", "sb3_run_files", "statistics_path",
+           "statistics_record", "vec_normalize", "write_statistics"]
 
 # the largest file read whole into memory: a model archive (the largest shipped, SAC with
 # 256x256 actor and critics, is 3.5 MB; a policy that needs more is not a pump controller)
@@ -53,8 +55,12 @@ MAX_STATS_FILE_BYTES = 4 * 2**20  # vecnormalize.json (39 observations: 2 kB)
 MAX_RECORD_BYTES = 4 * 2**20  # meta.json, a save record, model.zip's data entry (26 kB)
 MAX_NET_WIDTH = 1 << 16  # a layer of net_arch wider than this is refused before it is built
 STATS_FORMAT = "micropump-vecnormalize-v1"
-# stable-baselines3's algorithms, by the name meta.json records (lower case)
+# stable-baselines3's algorithms and sb3-contrib's (an optional package), by the name
+# meta.json records (the class name in lower case); ``sb3_algorithms()`` lists the installed
+# ones, read from the packages themselves
 SB3_ALGORITHMS = ("a2c", "ddpg", "dqn", "ppo", "sac", "td3")
+SB3_CONTRIB_ALGORITHMS = ("ars", "crossq", "maskableppo", "qrdqn", "recurrentppo", "tqc",
+                          "trpo")
 # the policy_kwargs (of model.zip's data, JSON) a policy is built with; others are refused:
 # a JSON value of any other key (an extractor or optimizer class given as a string, a count
 # of networks) would be a way to make construction allocate or run what the file says
@@ -62,8 +68,18 @@ POLICY_KWARGS = {"net_arch": "list", "log_std_init": "number", "use_sde": "bool"
                  "ortho_init": "bool", "full_std": "bool", "use_expln": "bool",
                  "squash_output": "bool", "share_features_extractor": "bool",
                  "normalize_images": "bool", "clip_mean": "number", "n_critics": "count",
-                 "optimizer_kwargs": "numbers"}
+                 "optimizer_kwargs": "numbers",
+                 # sb3-contrib: TQC and QR-DQN's quantiles, CrossQ's batch normalization,
+                 # ARS's linear policy, RecurrentPPO's LSTM
+                 "n_quantiles": "quantiles", "batch_norm": "bool",
+                 "batch_norm_momentum": "number", "batch_norm_eps": "number",
+                 "renorm_warmup_steps": "steps", "with_bias": "bool",
+                 "lstm_hidden_size": "width", "n_lstm_layers": "layers", "shared_lstm": "bool",
+                 "enable_critic_lstm": "bool"}
 MAX_CRITICS = 8
+MAX_QUANTILES = 1024  # TQC's default is 25 a critic, QR-DQN's 200
+MAX_LSTM_LAYERS = 8
+MAX_WARMUP_STEPS = 10**9
 
 
 # -- files ----------------------------------------------------------------------------------
@@ -220,14 +236,54 @@ def vec_normalize(venv, stats: dict):
 
 
 # -- the policy -----------------------------------------------------------------------------
-def algorithm_class(name: str):
-    """The stable-baselines3 algorithm class of meta.json's ``algo`` (``SB3_ALGORITHMS``)."""
-    if name not in SB3_ALGORITHMS:
-        raise ValueError(f"algorithm {name!r}: must be one of {', '.join(SB3_ALGORITHMS)} "
-                         "(stable-baselines3)")
-    import stable_baselines3
+def _algorithm_classes(package: str) -> dict:
+    """{name in lower case: class} of the algorithms a package exports (its ``__all__``
+    names that are ``BaseAlgorithm`` subclasses); {} where it is not installed."""
+    import importlib
+    import importlib.util
 
-    return getattr(stable_baselines3, name.upper())
+    if importlib.util.find_spec(package) is None:
+        return {}
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    mod = importlib.import_module(package)
+    out = {}
+    for attr in getattr(mod, "__all__", ()):
+        cls = getattr(mod, attr, None)
+        if inspect.isclass(cls) and issubclass(cls, BaseAlgorithm):
+            out[attr.lower()] = cls
+    return out
+
+
+def sb3_algorithms() -> dict:
+    """{package: names}: the algorithms ``algorithm_class`` finds, per installed package
+    (``stable_baselines3``, and ``sb3_contrib`` where it is installed)."""
+    return {p: tuple(sorted(c)) for p in ("stable_baselines3", "sb3_contrib")
+            if (c := _algorithm_classes(p))}
+
+
+def algorithm_class(name: str):
+    """The algorithm class of meta.json's ``algo``: the class of that name (in any case:
+    ``td3``, ``TQC``) that stable-baselines3 or, where it is installed, sb3-contrib exports.
+    Only those packages' algorithm classes are found: a name is never imported as a module.
+    ValueError naming the algorithms there are, and saying when sb3-contrib, which holds the
+    one asked for, is not installed."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"algorithm {name!r}: must be the name of a stable-baselines3 or "
+                         "sb3-contrib algorithm")
+    key = name.lower()
+    for package in ("stable_baselines3", "sb3_contrib"):
+        cls = _algorithm_classes(package).get(key)
+        if cls is not None:
+            return cls
+    found = sb3_algorithms()
+    if key in SB3_CONTRIB_ALGORITHMS and "sb3_contrib" not in found:
+        raise ValueError(f"algorithm {name!r}: an algorithm of sb3-contrib, which is not "
+                         "installed (pip install sb3-contrib)")
+    listed = "; ".join(f"{p}: {', '.join(n)}" for p, n in found.items())
+    missing = "" if "sb3_contrib" in found else " (sb3-contrib is not installed)"
+    raise ValueError(f"algorithm {name!r}: not an algorithm class of stable-baselines3 or "
+                     f"sb3-contrib ({listed}){missing}")
 
 
 def _member(z: zipfile.ZipFile, name: str, limit: int, path: str) -> bytes:
@@ -273,16 +329,51 @@ def _kwarg_ok(kind: str | None, v, path: str) -> bool:
     if kind == "numbers":
         return isinstance(v, dict) and all(
             isinstance(x, (int, float)) and math.isfinite(x) for x in v.values())
+    bounds = {"quantiles": MAX_QUANTILES, "width": MAX_NET_WIDTH, "layers": MAX_LSTM_LAYERS,
+              "steps": MAX_WARMUP_STEPS}
+    if kind in bounds:
+        low = 0 if kind == "steps" else 1
+        return isinstance(v, int) and not isinstance(v, bool) and low <= v <= bounds[kind]
     return False
+
+
+def _activation_classes() -> dict:
+    """{the text SB3 writes for the class (``str(cls)``): the class} of the activations a
+    policy may be built with (a fixed table: a name in a file is never imported)."""
+    from torch import nn
+
+    return {str(c): c for c in (nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SELU, nn.GELU,
+                                nn.SiLU, nn.Sigmoid, nn.Softplus, nn.Identity)}
 
 
 def _policy_kwargs(data: dict, policy_cls, path: str) -> dict:
     kw = data.get("policy_kwargs", {})
     if kw is None:
         kw = {}
+    classes: dict = {}
     if isinstance(kw, dict) and ":serialized:" in kw:
-        raise ValueError(f"{path!r}: its policy_kwargs are a pickled object (':serialized:' "
-                         "in data), which is not loaded: only JSON policy_kwargs are")
+        # a class among them (an activation, A2C's RMSprop optimizer): SB3 pickles the whole
+        # dict and writes a readable copy beside it (JSON values as they are, a class as its
+        # str); the copy is read, the pickle never
+        if kw.get(":type:") != str(dict):
+            raise ValueError(f"{path!r}: its policy_kwargs are a pickled object (':serialized:' "
+                             "in data), which is not loaded: only JSON policy_kwargs are")
+        kw = {k: v for k, v in kw.items() if k not in (":type:", ":serialized:")}
+        known = _activation_classes()
+        if "activation_fn" in kw:
+            if kw["activation_fn"] not in known:
+                raise ValueError(f"{path!r}: policy_kwargs activation_fn={kw['activation_fn']!r}"
+                                 f": not one of the activations built from data ("
+                                 f"{', '.join(c.__name__ for c in known.values())})")
+            classes["activation_fn"] = known[kw.pop("activation_fn")]
+        opt = kw.get("optimizer_class")
+        if opt is not None and not (isinstance(opt, str) and
+                                    opt.startswith("<class 'torch.optim.")):
+            raise ValueError(f"{path!r}: policy_kwargs optimizer_class={opt!r}: not a torch "
+                             "optimizer")
+        if opt is not None:  # the optimizer is not used to act: built with the default
+            kw.pop("optimizer_class")
+            kw.pop("optimizer_kwargs", None)
     if not isinstance(kw, dict):
         raise ValueError(f"{path!r}: policy_kwargs in data must be a JSON object")
     kw = dict(kw)
@@ -294,7 +385,7 @@ def _policy_kwargs(data: dict, policy_cls, path: str) -> dict:
     # the on-policy algorithms pass use_sde beside policy_kwargs (SAC puts it inside)
     if "use_sde" in params and "use_sde" not in kw and isinstance(data.get("use_sde"), bool):
         kw["use_sde"] = data["use_sde"]
-    return kw
+    return {**kw, **classes}
 
 
 def _constant(_progress: float) -> float:
@@ -302,16 +393,20 @@ def _constant(_progress: float) -> float:
 
 
 def load_policy(archive: bytes, path: str, algo: str, observation_space, action_space,
-                policy: str = "MlpPolicy"):
+                policy: str | None = "MlpPolicy"):
     """The policy (a stable-baselines3 ``BasePolicy``, in evaluation mode, on the CPU) of the
     model archive ``archive`` (the bytes of ``path``, checked by ``read_checked``), trained
-    by ``algo`` (``SB3_ALGORITHMS``) with the policy ``policy`` of that algorithm, for an
-    environment of ``observation_space`` and ``action_space``. Nothing is unpickled: see the
-    module's docstring. ``policy.predict(obs, deterministic=True)`` plays it."""
+    by ``algo`` (``algorithm_class``: stable-baselines3's or sb3-contrib's) with the policy
+    ``policy`` of that algorithm (None: ``MlpPolicy``, or the algorithm's first where it has
+    none), for an environment of ``observation_space`` and ``action_space``. Nothing is
+    unpickled: see the module's docstring. ``policy.predict(obs, state, episode_start,
+    deterministic=True)`` plays it (``state``: a recurrent policy's, else None)."""
     import torch
 
     cls = algorithm_class(algo)
     aliases = getattr(cls, "policy_aliases", {})
+    if policy is None:  # the algorithm's first policy (MlpPolicy; RecurrentPPO's MlpLstmPolicy)
+        policy = "MlpPolicy" if "MlpPolicy" in aliases else next(iter(aliases), "MlpPolicy")
     if policy not in aliases:
         raise ValueError(f"{path!r}: policy {policy!r}: must be one of "
                          f"{', '.join(sorted(aliases))} of {cls.__name__}")
@@ -343,10 +438,19 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
         if need > held:
             raise ValueError(f"{path!r}: policy_kwargs net_arch {kw['net_arch']} needs "
                              f"{need} weights, but policy.pth holds {held}: not this model")
+    if "lstm_hidden_size" in kw:  # an LSTM's four gates, its input and recurrent weights
+        h = kw["lstm_hidden_size"]
+        need = 4 * h * (n_obs + h) * kw.get("n_lstm_layers", 1)
+        if need > held:
+            raise ValueError(f"{path!r}: policy_kwargs lstm_hidden_size {h} needs {need} "
+                             f"weights, but policy.pth holds {held}: not this model")
     what = f"a {algo.upper()} model"
+    # ARS's policies take no learning rate schedule (they are not trained by gradients)
+    args = (_constant,) if "lr_schedule" in inspect.signature(policy_cls.__init__).parameters \
+        else ()
     try:
         with torch.no_grad():
-            pol = policy_cls(observation_space, action_space, _constant, **kw)
+            pol = policy_cls(observation_space, action_space, *args, **kw)
             pol.load_state_dict(state, strict=True)
     except Exception as exc:
         raise ValueError(f"{path!r}: not {what} of this environment ({type(exc).__name__}: "
@@ -462,8 +566,8 @@ def load_run_policy(files: SB3RunFiles, observation_space, action_space):
                             files.stats, observation_space.shape)
     archive = read_checked(files.model, MAX_POLICY_FILE_BYTES, files.model_sha256, files.record)
     hp = meta.get("hyperparams") if isinstance(meta.get("hyperparams"), dict) else {}
-    name = hp.get("policy", "MlpPolicy")
-    if not isinstance(name, str):
+    name = hp.get("policy")  # None: the algorithm's first (load_policy)
+    if name is not None and not isinstance(name, str):
         raise ValueError(f"{files.meta_path!r}: hyperparams policy={name!r}: must be a "
                          "policy name such as MlpPolicy")
     policy = load_policy(archive, files.model, str(meta.get("algo")), observation_space,

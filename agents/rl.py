@@ -156,13 +156,15 @@ def train(algo: str, env_id: str, steps: int | None, out: str, n_envs: int | Non
                     hint="continue it with resume=, or choose another out="):
         import uuid
 
+        from micropump_env.provenance import run_provenance
+
         from .hyperparams import describe
 
         meta = {"algo": algo, "env_id": env_id, "env_kwargs": env_kwargs, "steps": int(steps),
                 "n_envs": n_envs, "vec_env": vec_env, "seed": seed,
                 "eval_freq": eval_freq, "n_eval": n_eval,
                 "hyperparams": describe(hp) if hp else None, "residual": residual,
-                "run_id": uuid.uuid4().hex}
+                "run_id": uuid.uuid4().hex, "provenance": run_provenance(env_id, env_kwargs)}
         return _run(meta, out, None, hp, verbose)
 
 
@@ -195,6 +197,11 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
             raise ValueError(f"resume={out}: already at {save['steps']} of {meta['steps']} "
                              "steps; give a larger steps= to train further")
         meta.pop("interrupted", None)
+        from micropump_env.provenance import run_provenance
+
+        # the code each resume ran (the run's start is "provenance"; older runs lack both)
+        meta["resumed_provenance"] = [*meta.get("resumed_provenance", []), run_provenance(
+            meta["env_id"], meta.get("env_kwargs"))]
         return _run(meta, out, save, None, verbose)
 
 

@@ -250,6 +250,8 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
     """Train PPO on RLlib until ``steps`` env steps are sampled; returns the meta record
     (also in ``out/meta.json``). ``address``: None for a local Ray instance, "auto" or
     "HOST:PORT" for a running cluster."""
+    from micropump_env.provenance import run_provenance
+
     from .hyperparams import describe
     from .rl import check_n_envs, check_steps
 
@@ -268,7 +270,8 @@ def train_rllib(env_id: str, steps: int, out: str, n_envs: int, seed: int = 0,
                 "n_envs": int(n_envs), "num_env_runners": int(num_env_runners),
                 "seed": int(seed), "address": address,
                 "hyperparams": describe(hyperparams) if hyperparams else None,
-                "steps_done": 0, "wall_s": 0.0}
+                "steps_done": 0, "wall_s": 0.0,
+                "provenance": run_provenance(env_id, dict(env_kwargs or {}))}
         write_json_atomic(os.path.join(out, "meta.json"), meta)
         return _run(meta, out, None, hyperparams, progress, temp_dir)
 
@@ -299,6 +302,11 @@ def resume_rllib(out: str, steps: int | None = None, address: str | None = None,
                              f"{meta['steps']} steps; give a larger steps= to train further")
         if address is not None:
             meta["address"] = address
+        from micropump_env.provenance import run_provenance
+
+        # the code each resume ran (the run's start is "provenance"; older runs lack both)
+        meta["resumed_provenance"] = [*meta.get("resumed_provenance", []), run_provenance(
+            meta["env_id"], meta.get("env_kwargs"))]
         return _run(meta, out, ck, None, progress, temp_dir)
 
 

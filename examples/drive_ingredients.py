@@ -19,7 +19,7 @@ from agents.evaluators import DriveObjective
 
 
 def main() -> None:
-    obj = DriveObjective("PeristalticPump-v0", {}, K=1, periods=3, space="wave")
+    obj = DriveObjective("PeristalticPump-v1", {}, K=1, periods=3, space="wave")
     x0 = obj.baseline()
     base = obj(x0)
     out = {"baseline_Q_over_a3omega": base["Q_over_a3omega"]}

@@ -26,7 +26,7 @@ ROLLOUT_STEPS = 64  # PPO's n_steps per env: one episode of 64 control intervals
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="folder for model.zip and vecnormalize.pkl")
-    ap.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    ap.add_argument("--env", default="PeristalticPump-v1", help="environment id")
     ap.add_argument("--steps", type=int, default=4096, help="environment steps (default 4096)")
     ap.add_argument("--n-envs", type=int, default=8, help="pumps in the batch (default 8)")
     ap.add_argument("--seed", type=int, default=0)

@@ -14,18 +14,42 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from solvers.backend import namespace, to_numpy
+from solvers.backend import BACKENDS, DTYPES, namespace, to_numpy
 from solvers.fcm import ParticleError
 from solvers.sem import CFLError, SimulationBlowUpError, StokesConvergenceError
 
+from .arguments import Range
 from .control import check_actions, control_attributes, observe, reward_terms
 from .pumps import BatchPump, Pump
 from .pumps.base import check_keys, first_difference, foreign_snapshot, plain
+from .registration import TaskSpec
 
 FAILURES = (CFLError, SimulationBlowUpError, ParticleError, StokesConvergenceError,
             FloatingPointError)
 CONTROL_INTERVALS_PER_PERIOD = 16  # default control interval T/16
 START_JITTER = 0.02  # um: half-width of the uniform x2 perturbation of the start positions
+
+# The allowed values of the control loop's arguments (``PumpControl`` checks them, the task
+# pages state them): declared once here
+CONTROL_ARGUMENTS = {
+    "control_interval": Range(what="the control interval", low=0, low_strict=True, unit="s",
+                              text="a whole multiple of the fluid time step "
+                                   "dt = T / steps_per_period",
+                              none=f"T / {CONTROL_INTERVALS_PER_PERIOD}"),
+    "direction": Range(choices=(-1, 1), text="the rewarded pumping direction along x1; -1: "
+                                             "toward -x1"),
+    "power_cost": Range(what="the weight of the mean power in the reward", low=0),
+    "start_jitter": Range(what="the half-width of the start jitter", low=0, unit="um"),
+    "warm_start": Range(choices=(True, False)),
+}
+# where the simulation's arrays live (checked by solvers.backend, from the same tuples)
+BACKEND_ARGUMENTS = {
+    "backend": Range(choices=BACKENDS, text="where the simulation's arrays live; torch is "
+                                            "differentiable (docs/gradients.md)"),
+    "device": Range(text="a torch device: 'cpu', 'cuda', 'cuda:1'", none="'cpu'"),
+    "dtype": Range(choices=DTYPES, text="floating point; float32 on torch only"),
+}
+RENDER_MODE = Range(choices=("rgb_array",), none="no rendering")
 
 
 class PumpControl:
@@ -54,21 +78,15 @@ class PumpControl:
             warm_start: start every episode from the settled state of the paper's drive
                 (``BatchPump.settled_state``: after its start-up transient) instead of rest.
         """
-        if direction not in (-1, 1):
-            raise ValueError(f"direction={direction!r}: must be -1 (toward -x1) or +1")
-        if not (np.isfinite(power_cost) and power_cost >= 0):
-            raise ValueError(f"power_cost={power_cost!r}: must be >= 0")
-        if not (np.isfinite(start_jitter) and start_jitter >= 0):
-            raise ValueError(f"start_jitter={start_jitter!r}: must be >= 0 (um)")
-        if not isinstance(warm_start, bool | np.bool_):
-            raise ValueError(f"warm_start={warm_start!r}: must be True or False")
-        self.warm_start = bool(warm_start)
-        self.direction = int(direction)
-        self.power_cost = float(power_cost)
-        self.start_jitter = float(start_jitter)
+        arg = CONTROL_ARGUMENTS
+        self.direction = int(arg["direction"].check("direction", direction))
+        self.power_cost = arg["power_cost"].check("power_cost", power_cost)
+        self.start_jitter = arg["start_jitter"].check("start_jitter", start_jitter)
+        self.warm_start = bool(arg["warm_start"].check("warm_start", warm_start))
         self.power_scale = float(power_scale)
-        interval = (pump.period / CONTROL_INTERVALS_PER_PERIOD if control_interval is None
-                    else float(control_interval))
+        interval = arg["control_interval"].check("control_interval", control_interval)
+        if interval is None:
+            interval = pump.period / CONTROL_INTERVALS_PER_PERIOD
         n_sub = int(round(interval / pump.dt))
         if n_sub < 1 or abs(n_sub * pump.dt - interval) > 1e-9 * max(interval, 1):
             raise ValueError(f"control_interval={interval!r}: must be a positive multiple of "
@@ -225,13 +243,17 @@ class PumpEnv(gym.Env):
     batch. Subclasses build the pump (a ``Pump``) and the control (``make_control``)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 8}  # RecordVideo: 8 intervals a second
+    # the allowed values of the constructor's arguments that are not pump configuration
+    # fields (those declare theirs in the configuration dataclass): checked by the control
+    # and the constructor, stated by the task pages
+    ARGUMENTS = {**CONTROL_ARGUMENTS, "render_mode": RENDER_MODE, **BACKEND_ARGUMENTS}
+    spec = TaskSpec()  # gym.make sets it; a deprecated id warns (micropump_env.registration)
 
     def __init__(self, pump: Pump, control: PumpControl, render_mode: str | None = None
                  ) -> None:
         """``pump``: the simulation, built and reset; ``control``: the control loop over its
         batch (``pump.batch``)."""
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r}: must be None or 'rgb_array'")
+        RENDER_MODE.check("render_mode", render_mode)
         self.pump, self.control = pump, control
         self.render_mode = render_mode
         self.action_space = control.action_space
@@ -369,5 +391,5 @@ class PumpEnv(gym.Env):
         return render_pump(self.pump)
 
 
-__all__ = ["CONTROL_INTERVALS_PER_PERIOD", "FAILURES", "START_JITTER", "PumpControl", "PumpEnv",
-           "host_arrays"]
+__all__ = ["BACKEND_ARGUMENTS", "CONTROL_ARGUMENTS", "CONTROL_INTERVALS_PER_PERIOD", "FAILURES",
+           "RENDER_MODE", "START_JITTER", "PumpControl", "PumpEnv", "host_arrays"]

@@ -1,11 +1,16 @@
-"""``GearPump-v0``: two counter-rotating particle pairs in a lobed microchannel."""
+"""``GearPump-v1``: two counter-rotating particle pairs in a lobed microchannel."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from .arguments import Range
 from .env import START_JITTER, PumpControl, PumpEnv
 from .pumps import BatchGearPump, GearConfig, GearPump
+
+# domain randomization is for the peristaltic pump
+RANDOMIZE_NONE = Range(none="no randomization, the only value (domain randomization is for "
+                            "the peristaltic pump)")
 
 
 class GearControl(PumpControl):
@@ -17,9 +22,9 @@ class GearControl(PumpControl):
                  start_jitter: float = START_JITTER, warm_start: bool = False,
                  randomize: dict | None = None) -> None:
         if randomize:
-            raise ValueError("randomize: domain randomization is implemented for "
-                             "PeristalticPump-v0 (positions, trap_k, force_bound, nu, omega); "
-                             "GearPump-v0 takes randomize=None")
+            raise ValueError(f"randomize={randomize!r}: domain randomization is implemented "
+                             "for PeristalticPump-v1 and its variants (positions, trap_k, "
+                             "force_bound, nu, omega); GearPump-v1 takes randomize=None")
         cfg = pump.cfg
         super().__init__(pump, 2, pump.drag * (cfg.a * cfg.omega) ** 2, control_interval,
                          direction, power_cost, start_jitter, warm_start)
@@ -57,7 +62,7 @@ class GearPumpEnv(PumpEnv):
 
     ## Rewards
 
-    As ``PeristalticPump-v0``: interval-mean Q/(a^3 omega) in the pumping ``direction``
+    As ``PeristalticPump-v1``: interval-mean Q/(a^3 omega) in the pumping ``direction``
     (default -1, the baseline's), times interval / T, minus ``power_cost`` times the mean power
     spent in units of 6 pi mu a (a omega)^2.
 
@@ -74,13 +79,13 @@ class GearPumpEnv(PumpEnv):
 
     ## Arguments
 
-    ``gym.make("GearPump-v0", preset="reduced", control_interval=None, direction=-1,
+    ``gym.make("GearPump-v1", preset="reduced", control_interval=None, direction=-1,
     power_cost=0.0, start_jitter=0.02, render_mode=None, warm_start=False, randomize=None,
     backend="numpy", device=None, dtype="float64", **pump)``; ``randomize`` must be None (no
     domain randomization for the gear); ``pump`` overrides fields of
     ``micropump_env.pumps.GearConfig`` (W3, nu, period, yc, R, phase_offset, ...).
     ``backend="torch"`` (``device`` "cpu" or "cuda", ``dtype`` "float64" or "float32") holds
-    the pump's state in torch tensors (``solvers.backend``), as for ``PeristalticPump-v0``.
+    the pump's state in torch tensors (``solvers.backend``), as for ``PeristalticPump-v1``.
     """
 
     def __init__(self, preset: str = "reduced", control_interval: float | None = None,
@@ -95,10 +100,12 @@ class GearPumpEnv(PumpEnv):
                               warm_start, randomize)
         super().__init__(gp, control, render_mode)
 
+    ARGUMENTS = {**PumpEnv.ARGUMENTS, "randomize": RANDOMIZE_NONE}
+
     @staticmethod
     def action_dim(**kwargs) -> int:
         """Action channels: the spin rate of each of the two pairs."""
         return 2
 
 
-__all__ = ["GearControl", "GearPumpEnv"]
+__all__ = ["RANDOMIZE_NONE", "GearControl", "GearPumpEnv"]

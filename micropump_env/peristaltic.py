@@ -1,4 +1,4 @@
-"""``PeristalticPump-v0``: six colloidal particles driven across a microchannel."""
+"""``PeristalticPump-v1``: six colloidal particles driven across a microchannel."""
 
 from __future__ import annotations
 
@@ -6,10 +6,15 @@ from dataclasses import replace
 
 import numpy as np
 
+from .arguments import Range
 from .env import START_JITTER, PumpControl, PumpEnv
 from .pumps import BatchPeristalticPump, PeristalticConfig, PeristalticPump
 from .pumps.base import plain
 from .randomize import KEYS, OPERATOR_KEYS, check_randomize, draw
+from .randomize import RANGE as RANDOMIZE_RANGE
+
+FORCE_BOUND = Range(what="the force bound", low=0, low_strict=True, unit="um^4/s^2",
+                    none="the calibrated drive amplitude P")
 
 
 class PeristalticControl(PumpControl):
@@ -30,9 +35,8 @@ class PeristalticControl(PumpControl):
                              "with warm_start=True: a warm start begins at the settled state "
                              "of the nominal configuration (only force_bound may vary)")
         cfg = pump.cfg
-        bound = float(pump.P if force_bound is None else force_bound)
-        if not (np.isfinite(bound) and bound > 0):
-            raise ValueError(f"force_bound={force_bound!r}: must be > 0")
+        bound = FORCE_BOUND.check("force_bound", force_bound)
+        bound = float(pump.P) if bound is None else bound
         super().__init__(pump, cfg.n_particles, bound * cfg.a * cfg.omega, control_interval,
                          direction, power_cost, start_jitter, warm_start)
         self.nominal = {"cfg": cfg, "force_bound": bound, "P": pump.P}
@@ -188,7 +192,7 @@ class PeristalticPumpEnv(PumpEnv):
 
     ## Arguments
 
-    ``gym.make("PeristalticPump-v0", case="II", preset="reduced", control_interval=None,
+    ``gym.make("PeristalticPump-v1", case="II", preset="reduced", control_interval=None,
     force_bound=None, direction=-1, power_cost=0.0, start_jitter=0.02, render_mode=None,
     warm_start=False, randomize=None, backend="numpy", device=None, dtype="float64",
     **pump)`` with ``case``
@@ -201,7 +205,7 @@ class PeristalticPumpEnv(PumpEnv):
 
     ```python
     import gymnasium as gym, micropump_env
-    env = gym.make("PeristalticPump-v0", case="II")
+    env = gym.make("PeristalticPump-v1", case="II")
     obs, info = env.reset(seed=0)
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     ```
@@ -245,6 +249,7 @@ class PeristalticPumpEnv(PumpEnv):
         return int(kwargs.get("n_particles", PeristalticConfig.n_particles))
 
     RESET_OPTIONS = ("start_jitter", "positions")
+    ARGUMENTS = {**PumpEnv.ARGUMENTS, "force_bound": FORCE_BOUND, "randomize": RANDOMIZE_RANGE}
 
 
-__all__ = ["PeristalticControl", "PeristalticPumpEnv"]
+__all__ = ["FORCE_BOUND", "PeristalticControl", "PeristalticPumpEnv"]

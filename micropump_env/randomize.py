@@ -1,4 +1,4 @@
-"""Domain randomization of ``PeristalticPump-v0`` (``randomize=`` of the env and of its vector
+"""Domain randomization of ``PeristalticPump-v1`` (``randomize=`` of the env and of its vector
 env): at every reset each episode draws its own conditions from the env's seeded generator, so
 that a policy can be judged on conditions it has not seen.
 
@@ -32,11 +32,21 @@ from __future__ import annotations
 
 import numpy as np
 
+from .arguments import Range
+
 KEYS = ("nu", "omega", "trap_k", "force_bound", "positions")
 FACTOR_KEYS = ("nu", "omega", "trap_k", "force_bound")
 OPERATOR_KEYS = ("nu", "omega")  # change the fluid operator: single envs only
 MIN_FACTOR, MAX_FACTOR = 0.25, 4.0
 LEVELS = 9  # discrete log-spaced values of nu and omega factors in their range
+# what check_randomize takes, in words (the env's `randomize` argument on the task pages)
+RANGE = Range(
+    text="a dict of ranges: `positions`: w >= 0 (um, x2 start offsets uniform in [-w, w]); "
+    + ", ".join(f"`{k}`" for k in FACTOR_KEYS)
+    + f": (lo, hi) factors of the nominal value with {MIN_FACTOR:g} <= lo <= hi <= "
+    f"{MAX_FACTOR:g}; " + " and ".join(f"`{k}`" for k in OPERATOR_KEYS)
+    + " not with the native vector env; with `warm_start=True` only `force_bound`",
+    none="nominal conditions")
 
 
 def check_randomize(randomize, batched: bool = False) -> dict:
@@ -93,5 +103,5 @@ def draw(rng: np.random.Generator, spec: dict, n_particles: int) -> dict:
     return out
 
 
-__all__ = ["FACTOR_KEYS", "KEYS", "LEVELS", "MAX_FACTOR", "MIN_FACTOR", "OPERATOR_KEYS",
+__all__ = ["FACTOR_KEYS", "KEYS", "LEVELS", "MAX_FACTOR", "MIN_FACTOR", "OPERATOR_KEYS", "RANGE",
            "check_randomize", "draw"]

@@ -1,5 +1,5 @@
-"""Native vector environments: ``gym.make_vec("PeristalticPump-v0", num_envs=B)`` and
-``gym.make_vec("GearPump-v0", num_envs=B)`` step B pumps of one configuration in lockstep
+"""Native vector environments: ``gym.make_vec("PeristalticPump-v1", num_envs=B)`` and
+``gym.make_vec("GearPump-v1", num_envs=B)`` step B pumps of one configuration in lockstep
 (``micropump_env.pumps``: ``BatchPeristalticPump``, ``BatchGearPump``), one batched fluid and
 particle step for all of them, instead of B environments one after another.
 
@@ -29,6 +29,7 @@ from .env import START_JITTER, PumpControl, host_arrays
 from .gear import GearControl
 from .peristaltic import PeristalticControl
 from .pumps import BatchGearPump, BatchPeristalticPump, GearConfig, PeristalticConfig
+from .registration import TaskSpec
 
 INFO_KEYS = ("t", "Q", "power", "flux_term", "power_term", "positions", "clipped_actions",
              "substeps", "reason")
@@ -40,6 +41,7 @@ class PumpVectorEnv(VectorEnv):
     Subclasses build the control."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+    spec = TaskSpec()  # gym.make_vec sets it; a deprecated id warns (micropump_env.registration)
 
     def __init__(self, control: PumpControl, max_episode_steps: int | None,
                  autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP) -> None:
@@ -181,7 +183,7 @@ class PumpVectorEnv(VectorEnv):
 
 
 class PeristalticPumpVectorEnv(PumpVectorEnv):
-    """``PeristalticPump-v0`` x ``num_envs`` on batched pumps (the single env's arguments)."""
+    """``PeristalticPump-v1`` x ``num_envs`` on batched pumps (the single env's arguments)."""
 
     def __init__(self, num_envs: int = 1, case: str = "II", preset: str = "reduced",
                  control_interval: float | None = None, force_bound: float | None = None,
@@ -212,7 +214,7 @@ class PeristalticPumpVectorEnv(PumpVectorEnv):
 
 
 class GearPumpVectorEnv(PumpVectorEnv):
-    """``GearPump-v0`` x ``num_envs`` on batched pumps (the single env's arguments)."""
+    """``GearPump-v1`` x ``num_envs`` on batched pumps (the single env's arguments)."""
 
     def __init__(self, num_envs: int = 1, preset: str = "reduced",
                  control_interval: float | None = None, direction: int = -1,

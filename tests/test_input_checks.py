@@ -27,7 +27,7 @@ P = 376.6  # a drive amplitude given explicitly: no calibration
 # -- 1. pump configurations ------------------------------------------------------------------
 PERISTALTIC_BAD = [
     ({"P": -376.0}, r"P=-376\.0: the drive amplitude must be a finite number > 0 \(um\^4/s\^2\)"
-                    r", or None to calibrate it"),
+                    r", or None \(calibrated for the amplitude A"),
     ({"P": float("nan")}, r"P=nan: the drive amplitude must be a finite number > 0"),
     ({"P": float("inf")}, r"P=inf: the drive amplitude must be a finite number > 0"),
     ({"P": 0.0}, r"P=0\.0: the drive amplitude must be a finite number > 0"),

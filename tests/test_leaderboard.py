@@ -71,7 +71,9 @@ def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = Non
 
 def test_table_from_run_folders_regenerates_identically(tmp_path):
     runs = [_untrained_run(tmp_path / f"ppo_s{s}", s) for s in (0, 1)]
-    runs.append(_untrained_run(tmp_path / "ppo_short", 2, steps=64))  # not at a budget
+    # under the budget: placed at it (at most 128 steps), beside the runs that took 128
+    runs.append(_untrained_run(tmp_path / "ppo_short", 2, steps=64))
+    runs.append(_untrained_run(tmp_path / "ppo_long", 4, steps=256))  # over every budget
     # a training under way: at a budget's steps, not at its own target (a 98k continuation)
     runs.append(_untrained_run(tmp_path / "ppo_going", 3, steps=128, target=256))
     # a second run of seed 0 (another model: its n_steps differ): a seed counted once
@@ -84,10 +86,13 @@ def test_table_from_run_folders_regenerates_identically(tmp_path):
     assert refs["random"]["normalized"] == pytest.approx(0.0)
     assert refs["cmaes"]["normalized"] == pytest.approx(1.0)
     (entry,) = task["entries"]
-    assert entry["n_seeds"] == 2 and entry["seeds"] == [0, 1] and entry["budget"] == 128
+    assert entry["n_seeds"] == 3 and entry["seeds"] == [0, 1, 2] and entry["budget"] == 128
+    assert entry["steps"] == [128, 128, 64]
+    assert [i["backward_passes"] for i in entry["interaction"]] == [0, 0, 0]  # model-free
     assert entry["iqm"] == pytest.approx(lb.iqm(entry["normalized"]))
-    assert [s["run"] for s in table["skipped"]] == ["ppo_short", "ppo_going", "ppo_s0_copy"]
-    assert "not a budget" in table["skipped"][0]["why"]
+    assert [s["run"] for s in table["skipped"]] == ["ppo_long", "ppo_going", "ppo_s0_copy"]
+    assert table["skipped"][0]["why"] == ("256 steps of interaction: over every budget of the "
+                                          "protocol (at most 128 steps)")
     assert "unfinished: 128 of its 256" in table["skipped"][1]["why"]
     assert "seed 0 of its entry is on the table already (ppo_s0)" in table["skipped"][2]["why"]
     stamp = {p: p.stat().st_mtime_ns for p in (out / "evaluations").iterdir()}
@@ -185,7 +190,8 @@ def test_a_one_seed_entry_writes_null_not_nan(tmp_path):
     table = json.loads((out / "leaderboard.json").read_text(), parse_constant=no_constant)
     (entry,) = table["tasks"]["PeristalticPumpRandomized-v0"]["entries"]
     assert entry["n_seeds"] == 1 and entry["iqm_ci95"] == [None, None]
-    assert "| 1 (of 2) | **" in (out / "leaderboard.md").read_text()  # the interval "-"
+    (row,) = [r for r in (out / "leaderboard.md").read_text().splitlines() if "| 1 (of 2) |" in r]
+    assert "**" not in row and "(one seed)" in row  # under the seeds asked: plain, no interval
 
 
 def test_out_must_be_a_leaderboard_folder(tmp_path):

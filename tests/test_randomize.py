@@ -111,7 +111,7 @@ def test_operator_keys_need_single_envs_and_warm_start_rules():
 
 
 def test_gear_refuses_randomize():
-    with pytest.raises(ValueError, match="PeristalticPump-v0"):
+    with pytest.raises(ValueError, match="PeristalticPump-v1"):
         gym.make("GearPump-v0", randomize={"trap_k": (0.5, 2.0)})
 
 

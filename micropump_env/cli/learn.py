@@ -126,15 +126,24 @@ def _evaluate_args(ev: argparse.ArgumentParser) -> None:
 
 
 def _leaderboard_args(lb: argparse.ArgumentParser) -> None:
-    lb.add_argument("runs", nargs="+", metavar="RUN", help="folders written by `micropump "
-                    "train` (glob patterns are expanded)")
+    lb.add_argument("runs", nargs="+", metavar="RUN", help="run folders: of `micropump train` "
+                    "(SB3, RLlib, APG) or of any code in the layout of docs/leaderboard.md "
+                    "(any SB3 or sb3-contrib algorithm, a plain callable; glob patterns are "
+                    "expanded)")
     lb.add_argument("--out", required=True, help="folder for leaderboard.json, leaderboard.md "
-                    "and the evaluations (reused while model, drive and protocol are unchanged)")
+                    "and the evaluations (reused while the episodes, model and drive are "
+                    "unchanged)")
+    lb.add_argument("--callable", action="append", default=[], dest="callables",
+                    metavar="MODULE:FUNCTION", help="allow runs whose meta.json names this "
+                    "installed policy factory to be scored (repeatable; code a folder names is "
+                    "imported only when named here; agents.submissions:mlp_policy needs no "
+                    "--callable)")
     lb.add_argument("--page", help="also put the table between the leaderboard markers of "
-                    "this Markdown page")
+                    "this Markdown page and draw its figures (aggregate, performance profiles, "
+                    "learning curves) into figures/ beside it (leaderboard_*.png)")
     lb.add_argument("--variants", action="store_true", help="also the reference returns of "
                     "every registered id on its held-out episodes (OUT/references.json, what "
-                    "`python -m micropump_env.task_pages --references` puts on the task pages)")
+                    "`python docs/_scripts/gen_task_pages.py --references` puts on the task pages)")
     add_json(lb)
 
 
@@ -294,15 +303,30 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 
         variants = env_ids()
     runs = [r for pattern in args.runs for r in sorted(glob.glob(pattern)) or [pattern]]
-    table = build(runs, args.out, progress=not args.json, variants=variants)
+    if args.page:  # the figures beside the page: refused before the work if not writable
+        from agents.leaderboard_figures import FIGURES
+        from solvers.io import check_output_file
+
+        for name in FIGURES:
+            check_output_file(os.path.join(os.path.dirname(args.page), "figures", name),
+                              "page (its figures/)")
+    table = build(runs, args.out, progress=not args.json, variants=variants,
+                  callables=args.callables)
+    figures = []
     if args.page:
+        from agents.leaderboard_figures import write_figures
+
         replace_table(args.page, markdown(table))
+        figures = write_figures(table, os.path.join(os.path.dirname(args.page), "figures"))
     if args.json:
         print_json(table)
         return 0
+    for s in table["skipped"]:  # each run that is not on the table, with the reason
+        print(f"not on the table: {s['run']}: {s['why']}", file=sys.stderr)
     n = sum(len(t["entries"]) for t in table["tasks"].values())
     print(f"{n} entries over {len(table['tasks'])} tasks ({len(table['skipped'])} runs not on "
-          f"the table): {args.out}/leaderboard.md" + (f", {args.page}" if args.page else ""))
+          f"the table): {args.out}/leaderboard.md" + (f", {args.page}" if args.page else "")
+          + (f"; figures: {', '.join(figures)}" if figures else ""))
     return 0
 
 

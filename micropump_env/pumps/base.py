@@ -22,6 +22,8 @@ from solvers.delegate import delegate
 from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
 
+from ..arguments import check_field
+
 _OPERATORS: dict = {}
 _SETTLED: dict = {}
 WARM_START_SEED = 0  # seed of the thermal noise while a settled state is made (kT > 0)
@@ -122,15 +124,13 @@ def check_keys(state, keys: tuple, what: str) -> None:
                          f"the dict returned by {what}.get_state (keys {', '.join(keys)})")
 
 
-def check_thermal(kT, peclet) -> None:
-    """ValueError unless ``kT`` (>= 0, um^5/s^2) and ``peclet`` (> 0 or None) are valid and not
-    both set."""
-    check_real("kT", kT, "the thermal energy per unit density", 0, unit="um^5/s^2")
-    check_real("peclet", peclet, "the Peclet number (drive force x a / kT)", 0, strict=True,
-               none_means="for kT as given")
+def check_thermal(config) -> None:
+    """ValueError unless the ``kT`` and ``peclet`` of the pump configuration ``config`` are
+    in the ranges its fields declare and not both set."""
+    kT, peclet = check_field(config, "kT"), check_field(config, "peclet")
     if peclet is not None and kT:
-        raise ValueError(f"kT={kT!r} and peclet={peclet!r}: give one of them (peclet sets "
-                         "kT = force x a / peclet)")
+        raise ValueError(f"kT={config.kT!r} and peclet={config.peclet!r}: give one of them "
+                         "(peclet sets kT = force x a / peclet)")
 
 
 def thermal_energy(kT: float, peclet: float | None, force: float, a: float) -> float:

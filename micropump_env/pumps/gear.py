@@ -21,11 +21,10 @@ from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
 
+from ..arguments import check_field, ranged
 from .base import (
     BatchPump,
     Pump,
-    check_choice,
-    check_int,
     check_real,
     check_thermal,
     flushed,
@@ -44,28 +43,53 @@ ORBIT_SPRING_FACTOR = 50.0  # orbit-tracking spring 6 pi mu a * 50 omega
 GEAR_CONTACT_FACTOR = 10.0  # contact force 6 pi mu a * 10 omega (um^4/s^2 with a = 1.5)
 
 
+def _presets(key: str) -> str:
+    return "the preset's (" + ", ".join(f"{p} {v[key]}" for p, v in GEAR_PRESETS.items()) + ")"
+
+
+def _positive(default: float, what: str, unit: str):
+    return ranged(default, what=what, low=0, low_strict=True, unit=unit)
+
+
 @dataclass
 class GearConfig:
-    """Every parameter of the gear pump (defaults: a feasible version of the paper's)."""
+    """Every parameter of the gear pump (defaults: a feasible version of the paper's). Each
+    field declares its allowed values (``micropump_env.arguments.Range`` in its metadata),
+    which ``resolved()`` checks and the task pages state."""
 
-    preset: str = "reduced"
-    L1: float = 19.0
-    W2: float = 6.0
-    W3: float = 4.0
-    R: float = 3.5  # lobe radius
-    yc: float = 2.25  # lobe centres at x2 = +-yc
-    a: float = 1.5
-    arm: float = 1.5  # distance of each particle from its lobe centre
-    period: float = 4.0
-    nu: float = 1.0
-    phase_offset: float = np.pi / 2
-    directions: tuple = (1.0, -1.0)  # rotation sense of the upper and lower pair
-    spring: float | None = None  # orbit-tracking spring (default ORBIT_SPRING_FACTOR)
-    N: int | None = None
-    steps_per_period: int | None = None
-    dipole: str = "torque"
-    kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: no Brownian motion
-    peclet: float | None = None  # instead of kT: Pe = (6 pi mu a arm omega) a / kT
+    preset: str = ranged("reduced", choices=tuple(GEAR_PRESETS))
+    L1: float = _positive(19.0, "the channel length", "um")
+    W2: float = _positive(6.0, "the channel width in x2", "um")
+    W3: float = _positive(4.0, "the channel width in x3", "um")
+    R: float = _positive(3.5, "the lobe radius", "um")
+    yc: float = ranged(2.25, what="the lobe centre offset", real=True, unit="um")  # +-yc in x2
+    a: float = _positive(1.5, "the particle radius", "um")
+    # distance of each particle from its lobe centre
+    arm: float = _positive(1.5, "the orbit radius", "um")
+    period: float = _positive(4.0, "the drive period", "s")
+    nu: float = _positive(1.0, "the kinematic viscosity", "um^2/s")
+    phase_offset: float = ranged(np.pi / 2, what="the phase of the lower pair", real=True,
+                                 unit="rad")
+    directions: tuple = ranged((1.0, -1.0), text="two finite numbers (rotation sense of the "
+                               "upper and lower pair: the pump's own drive, which `warm_start` "
+                               "settles with; in an episode the actions set the spins)")
+    spring: float | None = ranged(None, what="the orbit-tracking spring", low=0,
+                                  unit="um^3/s^2", none=f"6 pi mu a x {ORBIT_SPRING_FACTOR:g} "
+                                                        "omega")
+    N: int | None = ranged(None, what="the polynomial order", integer=True, low=2,
+                           none=_presets("N"))
+    steps_per_period: int | None = ranged(
+        None, what="the number of fluid steps per drive period", integer=True, low=1,
+        text="with the default `control_interval` (T / 16) a multiple of 16: a control "
+             "interval is a whole number of fluid steps", none=_presets("steps_per_period"))
+    dipole: str = ranged("torque", choices=DIPOLES)
+    # thermal energy per unit density; 0: no Brownian motion
+    kT: float = ranged(0.0, what="the thermal energy per unit density", low=0,
+                       unit="um^5/s^2", text="not together with `peclet`")
+    # instead of kT: Pe = (6 pi mu a arm omega) a / kT
+    peclet: float | None = ranged(None, what="the Peclet number (drive force x a / kT)", low=0,
+                                  low_strict=True, none="kT as given",
+                                  text="Pe = drive force x a / kT; not together with kT > 0")
 
     @property
     def omega(self) -> float:
@@ -73,28 +97,19 @@ class GearConfig:
 
     def resolved(self) -> GearConfig:
         """A copy with the preset's N, steps per period and the default spring filled in and
-        every value checked (ValueError naming the parameter and its allowed range)."""
-        check_choice("preset", self.preset, tuple(GEAR_PRESETS))
-        check_choice("dipole", self.dipole, DIPOLES)
-        check_thermal(self.kT, self.peclet)
+        every value checked (ValueError naming the parameter and its allowed range: the
+        ranges its fields declare)."""
+        check_field(self, "preset")
+        check_field(self, "dipole")
+        check_thermal(self)
         p = GEAR_PRESETS[self.preset]
         out = GearConfig(**asdict(self))
         out.kT = float(self.kT)
         out.peclet = None if self.peclet is None else float(self.peclet)
-        for name, what, unit in (("L1", "the channel length", "um"),
-                                 ("W2", "the channel width in x2", "um"),
-                                 ("W3", "the channel width in x3", "um"),
-                                 ("R", "the lobe radius", "um"), ("a", "the particle radius", "um"),
-                                 ("arm", "the orbit radius", "um"),
-                                 ("period", "the drive period", "s"),
-                                 ("nu", "the kinematic viscosity", "um^2/s")):
-            setattr(out, name, check_real(name, getattr(self, name), what, 0, strict=True,
-                                          unit=unit))
-        out.yc = check_real("yc", self.yc, "the lobe centre offset", unit="um")
-        out.phase_offset = check_real("phase_offset", self.phase_offset,
-                                      "the phase of the lower pair", unit="rad")
-        bad = (f"directions={self.directions!r}: must be two finite numbers (the rotation "
-               "sense of the upper and lower pair, e.g. (1.0, -1.0))")
+        for name in ("L1", "W2", "W3", "R", "a", "arm", "period", "nu", "yc", "phase_offset"):
+            setattr(out, name, check_field(self, name))
+        bad = f"directions={self.directions!r}: must be two finite numbers (the rotation " \
+              "sense of the upper and lower pair, e.g. (1.0, -1.0))"
         if isinstance(self.directions, str | bytes | dict):
             raise ValueError(bad)
         try:
@@ -104,14 +119,12 @@ class GearConfig:
             out.directions = tuple(check_real("directions", v, "a direction") for v in values)
         except (TypeError, ValueError):
             raise ValueError(bad) from None
-        out.N = check_int("N", p["N"] if self.N is None else self.N, 2, "the polynomial order")
-        out.steps_per_period = check_int(
-            "steps_per_period", p["steps_per_period"] if self.steps_per_period is None
-            else self.steps_per_period, 1, "the number of fluid steps per drive period")
+        out.N = check_field(self, "N", p["N"] if self.N is None else self.N)
+        out.steps_per_period = check_field(
+            self, "steps_per_period", p["steps_per_period"] if self.steps_per_period is None
+            else self.steps_per_period)
         drag = 6 * np.pi * out.nu * out.a
-        out.spring = check_real("spring", self.spring, "the orbit-tracking spring", 0,
-                                unit="um^3/s^2, force per um",
-                                none_means=f"for 6 pi mu a * {ORBIT_SPRING_FACTOR:g} omega")
+        out.spring = check_field(self, "spring")
         if out.spring is None:
             out.spring = float(drag * ORBIT_SPRING_FACTOR * out.omega)
         return out

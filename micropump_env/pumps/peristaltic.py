@@ -22,10 +22,10 @@ from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, SCHEMES, box_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
 
+from ..arguments import check_field, field_range, ranged
 from .base import (
     BatchPump,
     Pump,
-    check_choice,
     check_int,
     check_real,
     check_thermal,
@@ -68,90 +68,110 @@ def unknown_case(case: str) -> ValueError:
                       f"{', '.join(PERISTALTIC_CASES)}")
 
 
+def _cases(key: str, unit: str) -> str:
+    return ("the case's (" + ", ".join(f"{c} {v[key]:.4g}" for c, v in PERISTALTIC_CASES.items())
+            + f" {unit})")
+
+
+def _presets(key: str) -> str:
+    return "the preset's (" + ", ".join(f"{p} {v[key]}" for p, v in PRESETS.items()) + ")"
+
+
+STEPS_TEXT = ("with the default `control_interval` (T / 16) a multiple of 16: a control "
+              "interval is a whole number of fluid steps")
+
+
 @dataclass
 class PeristalticConfig:
-    """Every parameter of the peristaltic pump (defaults: the paper's case II)."""
+    """Every parameter of the peristaltic pump (defaults: the paper's case II). Each field
+    declares its allowed values (``micropump_env.arguments.Range`` in its metadata), which
+    ``resolved()`` checks and the task pages state."""
 
-    case: str = "II"
-    preset: str = "reduced"
-    omega: float | None = None  # rad/s (default: the case's)
-    nu: float | None = None  # um^2/s (default: the case's)
-    L1: float = 24.0
-    W2: float = 6.0
-    W3: float = 4.0
-    a: float = 1.5
-    n_particles: int = 6
-    A: float = 1.5  # target amplitude of the transverse motion (um)
-    phases: tuple | None = None  # default (i - 1) pi / 2
-    P: float | None = None  # drive amplitude; None: calibrated for A
-    hold: str = "trap"
-    trap_k: float | None = None  # default: 6 pi mu a * TRAP_STIFFNESS_FACTOR omega
-    contact_force: float | None = None  # default: 6 pi mu a * CONTACT_FACTOR A omega
-    elements: tuple | None = None
-    N: int | None = None
-    steps_per_period: int | None = None
-    scheme: str | None = None  # default: quasi_steady when omega a^2 / nu < 0.05
-    dipole: str = "torque"
-    hold_rotation: bool = False  # restoring torques (eq. 9) keep the particles from turning
-    kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: no Brownian motion
-    peclet: float | None = None  # instead of kT: Pe = P a / kT (P the drive amplitude)
+    case: str = ranged("II", choices=tuple(PERISTALTIC_CASES), text="the paper's Table 2 case")
+    preset: str = ranged("reduced", choices=tuple(PRESETS))
+    omega: float | None = ranged(None, what="the drive frequency", low=0, low_strict=True,
+                                 unit="rad/s", none=_cases("omega", "rad/s"))
+    nu: float | None = ranged(None, what="the kinematic viscosity", low=0, low_strict=True,
+                              unit="um^2/s", none=_cases("nu", "um^2/s"))
+    L1: float = ranged(24.0, what="the channel length", low=0, low_strict=True, unit="um")
+    W2: float = ranged(6.0, what="the channel width in x2", low=0, low_strict=True, unit="um")
+    W3: float = ranged(4.0, what="the channel width in x3", low=0, low_strict=True, unit="um")
+    a: float = ranged(1.5, what="the particle radius", low=0, low_strict=True, unit="um")
+    n_particles: int = ranged(6, what="the particle count", integer=True, low=1,
+                              high=lambda c: c["L1"] / (2 * c["a"]), high_text="L1 / (2 a)",
+                              high_why="stations L1 / n_particles apart must hold particles "
+                                       "of radius a")
+    # the target amplitude of the transverse motion
+    A: float = ranged(1.5, what="the target amplitude", low=0, low_strict=True,
+                      high=lambda c: c["W2"] / 2 - c["a"], high_text="W2/2 - a",
+                      high_why="a particle of radius a swinging by more would pass the walls",
+                      unit="um")
+    phases: tuple | None = ranged(None, text="n_particles finite numbers (rad, one per "
+                                             "particle)", none="(i - 1) pi / 2")
+    P: float | None = ranged(None, what="the drive amplitude", low=0, low_strict=True,
+                             unit="um^4/s^2", none="calibrated for the amplitude A (cached)")
+    hold: str = ranged("trap", choices=HOLDS)
+    trap_k: float | None = ranged(None, what="the trap stiffness", low=0, unit="um^3/s^2",
+                                  none=f"6 pi mu a x {TRAP_STIFFNESS_FACTOR:g} omega")
+    contact_force: float | None = ranged(None, what="the contact force", low=0,
+                                         unit="um^4/s^2",
+                                         none=f"6 pi mu a x {CONTACT_FACTOR:g} A omega")
+    elements: tuple | None = ranged(None, text="three integers >= 1 (elements along x1, x2, "
+                                               "x3)", none=_presets("elements"))
+    N: int | None = ranged(None, what="the polynomial order", integer=True, low=2,
+                           none=_presets("N"))
+    steps_per_period: int | None = ranged(
+        None, what="the number of fluid steps per drive period", integer=True, low=1,
+        text=STEPS_TEXT, none=_presets("steps_per_period")
+        + f"; x{INERTIAL_STEP_FACTOR} when omega a^2 / nu > {INERTIAL_WOMERSLEY:g}, "
+        f"x{QUASI_STEADY_STEP_FACTOR:g} for quasi_steady")
+    scheme: str | None = ranged(None, choices=SCHEMES,
+                                none=f"quasi_steady when omega a^2 / nu < "
+                                     f"{QUASI_STEADY_WOMERSLEY:g}, else projection")
+    dipole: str = ranged("torque", choices=DIPOLES)
+    # restoring torques (eq. 9) keep the particles from turning
+    hold_rotation: bool = ranged(False, choices=(True, False))
+    # thermal energy per unit density; 0: no Brownian motion
+    kT: float = ranged(0.0, what="the thermal energy per unit density", low=0,
+                       unit="um^5/s^2", text="not together with `peclet`")
+    # instead of kT: Pe = P a / kT (P the drive amplitude)
+    peclet: float | None = ranged(None, what="the Peclet number (drive force x a / kT)", low=0,
+                                  low_strict=True, none="kT as given",
+                                  text="Pe = drive force x a / kT; not together with kT > 0")
 
     def resolved(self) -> PeristalticConfig:
         """A copy with every default filled in and every value checked (ValueError naming the
-        parameter and its allowed range)."""
+        parameter and its allowed range: the ranges its fields declare)."""
         if not (isinstance(self.case, str) and self.case in PERISTALTIC_CASES):
             raise unknown_case(self.case)
-        check_choice("preset", self.preset, tuple(PRESETS))
-        check_choice("hold", self.hold, HOLDS)
-        check_choice("scheme", self.scheme, SCHEMES,
-                     default=f"quasi_steady when omega a^2 / nu < {QUASI_STEADY_WOMERSLEY:g}, "
-                             "else projection")
-        check_choice("dipole", self.dipole, DIPOLES)
-        if not isinstance(self.hold_rotation, bool | np.bool_):
-            raise ValueError(f"hold_rotation={self.hold_rotation!r}: must be True or False")
-        check_thermal(self.kT, self.peclet)
+        for name in ("preset", "hold", "scheme", "dipole", "hold_rotation"):
+            check_field(self, name)
+        check_thermal(self)
         c = PERISTALTIC_CASES[self.case]
         p = PRESETS[self.preset]
         out = PeristalticConfig(**asdict(self))
         out.hold_rotation = bool(self.hold_rotation)
         out.kT = float(self.kT)
         out.peclet = None if self.peclet is None else float(self.peclet)
-        out.omega = check_real("omega", c["omega"] if self.omega is None else self.omega,
-                               "the drive frequency", 0, strict=True, unit="rad/s")
-        out.nu = check_real("nu", c["nu"] if self.nu is None else self.nu,
-                            "the kinematic viscosity", 0, strict=True, unit="um^2/s")
-        for name, what in (("L1", "the channel length"), ("W2", "the channel width in x2"),
-                           ("W3", "the channel width in x3"), ("a", "the particle radius"),
-                           ("A", "the target amplitude")):
-            setattr(out, name, check_real(name, getattr(out, name), what, 0, strict=True,
-                                          unit="um"))
-        room = out.W2 / 2 - out.a  # the centre's reach before the particle touches a wall
-        if out.A > room:
-            raise ValueError(f"A={out.A:g}: the target amplitude must be at most W2/2 - a = "
-                             f"{room:g} um (a particle of radius {out.a:g} swinging by more "
-                             f"would pass the walls of the {out.W2:g} um channel)")
-        out.P = check_real("P", self.P, "the drive amplitude", 0, strict=True, unit="um^4/s^2",
-                           none_means="to calibrate it")
-        out.n_particles = check_int("n_particles", self.n_particles, 1, "the particle count")
-        if out.L1 / out.n_particles < 2 * out.a:
-            raise ValueError(f"n_particles={out.n_particles}: stations {out.L1 / out.n_particles}"
-                             f" um apart cannot hold particles of radius {out.a}")
+        out.omega = check_field(out, "omega", c["omega"] if self.omega is None else self.omega)
+        out.nu = check_field(out, "nu", c["nu"] if self.nu is None else self.nu)
+        for name in ("L1", "W2", "W3", "a"):
+            setattr(out, name, check_field(out, name))
+        out.A = check_field(out, "A")  # at most W2/2 - a: checked with the resolved sizes
+        out.P = check_field(out, "P")
+        out.n_particles = check_field(out, "n_particles")
         out.elements = self._elements(p)
-        out.N = check_int("N", p["N"] if self.N is None else self.N, 2, "the polynomial order")
+        out.N = check_field(out, "N", p["N"] if self.N is None else self.N)
         if out.scheme is None:
             out.scheme = ("quasi_steady" if out.womersley < QUASI_STEADY_WOMERSLEY
                           else "projection")
         out.steps_per_period = self._steps_per_period(out, p)
         out.phases = self._phases(out.n_particles)
         drag = 6 * np.pi * out.nu * out.a
-        out.trap_k = check_real("trap_k", self.trap_k, "the trap stiffness", 0,
-                                unit="um^3/s^2, force per um",
-                                none_means=f"for 6 pi mu a * {TRAP_STIFFNESS_FACTOR:g} omega")
+        out.trap_k = check_field(out, "trap_k")
         if out.trap_k is None:
             out.trap_k = float(drag * TRAP_STIFFNESS_FACTOR * out.omega)
-        out.contact_force = check_real("contact_force", self.contact_force,
-                                       "the contact force", 0, unit="um^4/s^2",
-                                       none_means=f"for 6 pi mu a * {CONTACT_FACTOR:g} A omega")
+        out.contact_force = check_field(out, "contact_force")
         if out.contact_force is None:
             out.contact_force = float(drag * CONTACT_FACTOR * out.A * out.omega)
         return out
@@ -159,8 +179,9 @@ class PeristalticConfig:
     def _elements(self, preset: dict) -> tuple:
         if self.elements is None:
             return tuple(preset["elements"])
-        bad = ValueError(f"elements={self.elements!r}: must be three integers >= 1 (elements "
-                         "along x1, x2, x3), or None for the preset's")
+        rng = field_range(PeristalticConfig, "elements")
+        bad = ValueError(f"elements={self.elements!r}: must be {rng.text}, or None "
+                         f"({rng.none})")
         if isinstance(self.elements, str | bytes | dict):
             raise bad
         try:
@@ -177,7 +198,8 @@ class PeristalticConfig:
     def _phases(self, n: int) -> tuple:
         if self.phases is None:
             return tuple(float(i * np.pi / 2) for i in range(n))
-        bad = f"phases={self.phases!r}: need {n} finite numbers (rad, one per particle)"
+        bad = (f"phases={self.phases!r}: need {n} finite numbers (rad, one per particle), or "
+               f"None ({field_range(PeristalticConfig, 'phases').none})")
         if isinstance(self.phases, str | bytes | dict):
             raise ValueError(bad)
         try:
@@ -193,8 +215,7 @@ class PeristalticConfig:
 
     def _steps_per_period(self, out: PeristalticConfig, preset: dict) -> int:
         if self.steps_per_period is not None:
-            return check_int("steps_per_period", self.steps_per_period, 1,
-                             "the number of fluid steps per drive period")
+            return check_field(self, "steps_per_period")
         # the CFL number per period is set by A/h, not by omega, but inertia sharpens the flow
         # around the particles; quasi-steady Stokes has no CFL limit
         factor = INERTIAL_STEP_FACTOR if out.inertial else 1

@@ -1,10 +1,12 @@
 """Task pages of the registered environments, generated from the environments themselves.
 
-One Markdown page per environment id that importing ``micropump_env`` registers
-(``PeristalticPump-v0``, ``GearPump-v0`` and every id of ``micropump_env.VARIANTS``), in the
-style of Gymnasium's MuJoCo pages, and an index page with the difficulty ladder::
+One Markdown page per environment id that importing ``micropump_env`` registers (the pumps
+``PeristalticPump-v1`` and ``GearPump-v1``, every id of ``micropump_env.VARIANTS`` and a short
+page for each deprecated id), in the style of Gymnasium's MuJoCo pages, and an index page with
+the difficulty ladder. Like Gymnasium's ``docs/_scripts/gen_mds.py`` it lives outside the
+installed package; run it from the checkout::
 
-    python -m micropump_env.task_pages --out docs/envs [--references REFS.json] [--calibrate]
+    python docs/_scripts/gen_task_pages.py --out docs/envs [--references REFS.json] [--calibrate]
 
 Every page is read off the environment as ``gym.make`` builds it: the action and observation
 spaces, the registered ``gym.spec(id).kwargs``, the constructor's signature (types and
@@ -12,32 +14,29 @@ defaults of the environment arguments), the fields of the pump configuration dat
 (``PeristalticConfig`` / ``GearConfig``: every ``**pump`` override, with its annotation and
 default) and the resolved configuration (frequency, viscosity, scheme, time step, start
 positions, ...); the native vector env is built too (``gym.make_vec(id, num_envs=2)``) and its
-single spaces checked against the env's. What the code cannot say, the allowed range of each
-argument, comes from ``ARGUMENT_RANGES``, which mirrors the checks of the configurations'
-``resolved()`` and of the env constructors (``tests/test_task_pages.py`` tries a value just
-outside and one inside a number of these ranges with ``gym.make``). The generator refuses to
-write pages when an argument has no range, so a new argument cannot go undocumented.
+single spaces checked against the env's. The allowed range of each argument is the one the
+checks use (``micropump_env.arguments.Range``): the configuration fields declare theirs in
+their dataclass metadata, the other arguments in their env class's ``ARGUMENTS``. The
+generator refuses to write pages when an argument declares no range, so a new argument cannot
+go undocumented. The version history of each id is ``micropump_env.registration.HISTORY``.
 
 The peristaltic pumps calibrate their drive amplitude P on first construction (cached in
 ``$MICROPUMP_CACHE``; about 45 s for case I when not cached). Nothing on the pages depends on
 the value of P (they show no force, power or kT in absolute units), so by default the
 peristaltic envs are built with ``P=PLACEHOLDER_P`` and nothing is calibrated;
 ``--calibrate`` builds them exactly as ``gym.make(id)`` does (the same pages; the test checks
-this for ``PeristalticPump-v0``).
+this for ``PeristalticPump-v1``).
 
 Reference returns: ``--references PATH`` fills the "Reference returns" section of each page
-from a JSON file ``{env_id: {policy: {"mean": x, "ci95": [lo, hi], "episodes": n}}}``;
-without it (or for an id the file lacks) the section says "not measured yet".
-
-The module is also the MkDocs hook of the site (``hooks:`` in ``mkdocs.yml``): ``on_files``
-adds one API reference page per package (``api/solvers.md``, ``api/micropump_env.md``,
-``api/agents.md``: every public module, rendered by mkdocstrings from its docstrings).
+from a JSON file ``{env_id: {policy: {"mean": x, "ci95": [lo, hi], "episodes": n}}}``
+(``micropump leaderboard --variants`` writes it); an id the file lacks takes the entry of the
+deprecated id that makes the same environment (``PeristalticPump-v0`` for ``-v1``), and
+otherwise the section says "not measured yet".
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import enum
 import inspect
@@ -45,7 +44,8 @@ import json
 import math
 import re
 import sys
-from collections.abc import Callable, Sequence
+import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,26 +56,35 @@ from gymnasium.envs.registration import load_env_creator
 import micropump_env
 from micropump_env import env as env_module
 from micropump_env import randomize as randomize_module
+from micropump_env import registration
+from micropump_env.arguments import Range, config_ranges
 from micropump_env.gear import GearPumpEnv
 from micropump_env.peristaltic import PeristalticPumpEnv
 from micropump_env.pumps import GearConfig, PeristalticConfig
-from micropump_env.pumps import gear as gear_module
 from micropump_env.pumps import peristaltic as peristaltic_module
-from solvers.backend import BACKENDS, DTYPES
-from solvers.fcm import DIPOLES
-from solvers.sem import DEFAULT_THREADS, MAX_SUBSTEP_LEVEL, SCHEMES
+from solvers.sem import DEFAULT_THREADS, MAX_SUBSTEP_LEVEL
 
-BASE_ID = "PeristalticPump-v0"  # the task every variant of the ladder changes
+BASE_ID = registration.BASE_ID  # the task every variant of the ladder changes
+GEAR_ID = registration.GEAR_ID
 PLACEHOLDER_P = 1.0  # drive amplitude the pages' peristaltic envs are built with (no calibration)
-GENERATOR = "python -m micropump_env.task_pages --out docs/envs"
+GENERATOR = "python docs/_scripts/gen_task_pages.py --out docs/envs"
 VECTOR_PROBE_ENVS = 2  # sub-environments of the vector env built to check its spaces
 CONFIGS = {PeristalticPumpEnv: PeristalticConfig, GearPumpEnv: GearConfig}
-API_PACKAGES = ("solvers", "micropump_env", "agents")
+
+
+def current_ids() -> list[str]:
+    """The ids to use, in page order: the two pumps, then the ladder (``VARIANTS``)."""
+    return [BASE_ID, GEAR_ID, *micropump_env.VARIANTS]
 
 
 def task_ids() -> list[str]:
-    """The registered ids, in page order: the two pumps, then the ladder (``VARIANTS``)."""
-    return [BASE_ID, "GearPump-v0", *micropump_env.VARIANTS]
+    """Every registered id with a page: ``current_ids``, then the deprecated ids."""
+    return [*current_ids(), *micropump_env.DEPRECATED]
+
+
+def anchor(title: str) -> str:
+    """The anchor MkDocs gives a heading (lower case, spaces as hyphens, no punctuation)."""
+    return re.sub(r"[^a-z0-9 _-]", "", title.lower()).strip().replace(" ", "-")
 
 
 # -- formatting ------------------------------------------------------------------------------
@@ -142,216 +151,6 @@ def docstring_sections(cls: type) -> dict[str, str]:
     return out
 
 
-# -- allowed ranges --------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Range:
-    """The values ``gym.make`` accepts for one argument, mirroring the checks of the
-    configuration's ``resolved()`` and of the env constructor.
-
-    ``low``/``high``: numeric bounds (``high`` may be a function of the configuration
-    defaults, ``high_text`` its formula); ``low_strict``/``high_strict``: the bound itself is
-    refused; ``integer``: whole numbers only; ``multiple``: a multiple of this integer;
-    ``choices``: the allowed values; ``none``: what None means when it is allowed; ``unit``;
-    ``text``: a further condition in words (not probed by the tests)."""
-
-    low: float | None = None
-    low_strict: bool = False
-    high: float | Callable[[dict], float] | None = None
-    high_strict: bool = False
-    high_text: str = ""
-    integer: bool = False
-    multiple: int | None = None
-    choices: tuple | None = None
-    none: str | None = None
-    unit: str = ""
-    text: str = ""
-
-    def high_value(self, defaults: dict) -> float | None:
-        """The upper bound at the configuration ``defaults`` (None: unbounded)."""
-        return self.high(defaults) if callable(self.high) else self.high
-
-    def describe(self, defaults: dict) -> str:
-        """The range in words, for the pages."""
-        parts: list[str] = []
-        if self.choices is not None:
-            vals = [fmt(c) for c in self.choices]
-            parts.append(" or ".join(vals) if len(vals) <= 2 else "one of " + ", ".join(vals))
-        else:
-            kind = "integer" if self.integer else ("finite number" if self.low is not None
-                                                   or self.high is not None else "")
-            bounds = []
-            if self.low is not None:
-                bounds.append(f"{'>' if self.low_strict else '>='} {num(self.low)}")
-            high = self.high_value(defaults)
-            if high is not None:
-                at = (f"{self.high_text} = {num(high)} at the defaults" if self.high_text
-                      else "")
-                bounds.append(f"{'<' if self.high_strict else '<='} "
-                              f"{at or num(high)}")
-            if kind or bounds:
-                parts.append(" ".join([kind, " and ".join(bounds)]).strip())
-            if self.multiple is not None:
-                parts.append(f"a multiple of {self.multiple}")
-        out = ", ".join(parts)
-        if self.unit:
-            out += f" ({self.unit})"
-        if self.text:
-            out = f"{out}; {self.text}" if out else self.text
-        if self.none is not None:
-            out += f"; None: {self.none}"
-        return out
-
-
-def boundary_probes(rng: Range, defaults: dict) -> list[tuple[object, bool]]:
-    """Values just outside (False) and just inside (True) the numeric bounds of ``rng``, for
-    the test that ``gym.make`` refuses and accepts them as the pages say."""
-    out: list[tuple[object, bool]] = []
-    if rng.choices is not None:
-        return out
-    step_in, step_out = 1e-3, 1e-9
-    if rng.low is not None:
-        low = rng.low
-        if rng.integer:
-            first = math.floor(low) + 1 if rng.low_strict else math.ceil(low)
-            if rng.multiple:
-                first = rng.multiple * math.ceil(first / rng.multiple)
-                out.append((first + rng.multiple // 2, False))
-            out += [(first - (rng.multiple or 1), False), (first, True)]
-        elif rng.low_strict:
-            out += [(low, False), (low + step_in * max(1.0, abs(low)), True)]
-        else:
-            out += [(low - step_out * max(1.0, abs(low)), False), (low, True)]
-    high = rng.high_value(defaults)
-    if high is not None:
-        if rng.integer:
-            last = math.ceil(high) - 1 if rng.high_strict else math.floor(high)
-            out += [(last + 1, False), (last, True)]
-        elif rng.high_strict:
-            out += [(high, False), (high - step_in * max(1.0, abs(high)), True)]
-        else:
-            out += [(high + step_out * max(1.0, abs(high)), False), (high, True)]
-    return out
-
-
-def _cases(key: str, unit: str) -> str:
-    cases = peristaltic_module.PERISTALTIC_CASES
-    return "the case's (" + ", ".join(f"{c} {num(v[key])}" for c, v in cases.items()) + f" {unit})"
-
-
-def _presets(presets: dict, key: str) -> str:
-    return "the preset's (" + ", ".join(f"{p} {v[key]}" for p, v in presets.items()) + ")"
-
-
-_RANDOMIZE_TEXT = (
-    "a dict of ranges: `positions`: w >= 0 (um, x2 start offsets uniform in [-w, w]); "
-    + ", ".join(f"`{k}`" for k in randomize_module.FACTOR_KEYS)
-    + f": (lo, hi) factors of the nominal value with {num(randomize_module.MIN_FACTOR)} <= lo"
-    f" <= hi <= {num(randomize_module.MAX_FACTOR)}; "
-    + " and ".join(f"`{k}`" for k in randomize_module.OPERATOR_KEYS)
-    + " not with the native vector env; with `warm_start=True` only `force_bound`")
-_ENV_RANGES = {
-    "preset": None,  # per pump, below
-    "control_interval": Range(low=0, low_strict=True, unit="s",
-                              text="a whole multiple of the fluid time step "
-                                   "dt = T / steps_per_period",
-                              none=f"T / {env_module.CONTROL_INTERVALS_PER_PERIOD}"),
-    "direction": Range(choices=(-1, 1), text="the rewarded pumping direction along x1"),
-    "power_cost": Range(low=0, text="weight of the mean power in the reward"),
-    "start_jitter": Range(low=0, unit="um"),
-    "render_mode": Range(choices=("rgb_array",), none="no rendering"),
-    "warm_start": Range(choices=(True, False)),
-}
-_REAL = {"L1": ("um", "channel length"), "W2": ("um", "channel width in x2"),
-         "W3": ("um", "channel width in x3"), "a": ("um", "particle radius")}
-_THERMAL = {
-    "kT": Range(low=0, unit="um^5/s^2", text="not together with `peclet`"),
-    "peclet": Range(low=0, low_strict=True, none="kT as given",
-                    text="Pe = drive force x a / kT; not together with kT > 0"),
-}
-_STEPS = Range(integer=True, low=env_module.CONTROL_INTERVALS_PER_PERIOD,
-               multiple=env_module.CONTROL_INTERVALS_PER_PERIOD,
-               text="with the default `control_interval` (T/16 must be a whole number of "
-                    "fluid steps; any integer >= 1 whose time step divides `control_interval`"
-                    " otherwise)")
-_BACKEND_RANGES = {
-    "backend": Range(choices=BACKENDS, text="where the simulation's arrays live; torch is "
-                     "differentiable (docs/gradients.md)"),
-    "device": Range(text="a torch device: 'cpu', 'cuda', 'cuda:1'", none="'cpu'"),
-    "dtype": Range(choices=DTYPES, text="floating point; float32 on torch only"),
-}
-ARGUMENT_RANGES: dict[type, dict[str, Range]] = {
-    PeristalticPumpEnv: {
-        **_ENV_RANGES,
-        "case": Range(choices=tuple(peristaltic_module.PERISTALTIC_CASES),
-                      text="the paper's Table 2 case"),
-        "preset": Range(choices=tuple(peristaltic_module.PRESETS)),
-        "force_bound": Range(low=0, low_strict=True, unit="um^4/s^2",
-                             none="the calibrated drive amplitude P"),
-        "randomize": Range(text=_RANDOMIZE_TEXT, none="nominal conditions"),
-        **_BACKEND_RANGES,
-        "omega": Range(low=0, low_strict=True, unit="rad/s", none=_cases("omega", "rad/s")),
-        "nu": Range(low=0, low_strict=True, unit="um^2/s", none=_cases("nu", "um^2/s")),
-        **{k: Range(low=0, low_strict=True, unit=u) for k, (u, _) in _REAL.items()},
-        "n_particles": Range(integer=True, low=1, high=lambda d: d["L1"] / (2 * d["a"]),
-                             high_text="L1 / (2 a)"),
-        "A": Range(low=0, low_strict=True, high=lambda d: d["W2"] / 2 - d["a"],
-                   high_text="W2 / 2 - a", unit="um"),
-        "phases": Range(text="n_particles finite numbers (rad)", none="(i - 1) pi / 2"),
-        "P": Range(low=0, low_strict=True, unit="um^4/s^2",
-                   none="calibrated for the amplitude A (cached)"),
-        "hold": Range(choices=peristaltic_module.HOLDS),
-        "trap_k": Range(low=0, unit="um^3/s^2",
-                        none=f"6 pi mu a x {num(peristaltic_module.TRAP_STIFFNESS_FACTOR)} "
-                             "omega"),
-        "contact_force": Range(low=0, unit="um^4/s^2",
-                               none=f"6 pi mu a x {num(peristaltic_module.CONTACT_FACTOR)} "
-                                    "A omega"),
-        "elements": Range(text="three integers >= 1 (elements along x1, x2, x3)",
-                          none=_presets(peristaltic_module.PRESETS, "elements")),
-        "N": Range(integer=True, low=2, text="the polynomial order",
-                   none=_presets(peristaltic_module.PRESETS, "N")),
-        "steps_per_period": dataclasses.replace(
-            _STEPS, none="the preset's (" + ", ".join(
-                f"{p} {v['steps_per_period']}" for p, v in peristaltic_module.PRESETS.items())
-            + f"; x{peristaltic_module.INERTIAL_STEP_FACTOR} when omega a^2 / nu > "
-            f"{num(peristaltic_module.INERTIAL_WOMERSLEY)}, "
-            f"x{num(peristaltic_module.QUASI_STEADY_STEP_FACTOR)} for quasi_steady)"),
-        "scheme": Range(choices=SCHEMES,
-                        none=f"quasi_steady when omega a^2 / nu < "
-                             f"{num(peristaltic_module.QUASI_STEADY_WOMERSLEY)}, "
-                             "else projection"),
-        "dipole": Range(choices=DIPOLES),
-        "hold_rotation": Range(choices=(True, False)),
-        **_THERMAL,
-    },
-    GearPumpEnv: {
-        **_ENV_RANGES,
-        **_BACKEND_RANGES,
-        "preset": Range(choices=tuple(gear_module.GEAR_PRESETS)),
-        "randomize": Range(choices=(None,), text="domain randomization is for the "
-                                                 "peristaltic pump"),
-        **{k: Range(low=0, low_strict=True, unit=u) for k, (u, _) in _REAL.items()},
-        "R": Range(low=0, low_strict=True, unit="um"),
-        "arm": Range(low=0, low_strict=True, unit="um"),
-        "period": Range(low=0, low_strict=True, unit="s"),
-        "nu": Range(low=0, low_strict=True, unit="um^2/s"),
-        "yc": Range(text="a finite number (um)"),
-        "phase_offset": Range(text="a finite number (rad)"),
-        "directions": Range(text="two finite numbers (rotation sense of the upper and lower "
-                                 "pair: the pump's own drive, which `warm_start` settles "
-                                 "with; in an episode the actions set the spins)"),
-        "spring": Range(low=0, unit="um^3/s^2",
-                        none=f"6 pi mu a x {num(gear_module.ORBIT_SPRING_FACTOR)} omega"),
-        "N": Range(integer=True, low=2, text="the polynomial order",
-                   none=_presets(gear_module.GEAR_PRESETS, "N")),
-        "steps_per_period": dataclasses.replace(
-            _STEPS, none=_presets(gear_module.GEAR_PRESETS, "steps_per_period")),
-        "dipole": Range(choices=DIPOLES),
-        **_THERMAL,
-    },
-}
-
-
 # -- what the pages are built from -----------------------------------------------------------
 @dataclass
 class TaskFacts:
@@ -414,13 +213,15 @@ def build(env_id: str, calibrate: bool = False) -> TaskFacts:
     config_class = CONFIGS[env_class]
     fields = {f.name for f in dataclasses.fields(config_class)}
     extra = {} if calibrate or "P" not in fields else {"P": PLACEHOLDER_P}
-    env = gym.make(env_id, **extra)
+    with warnings.catch_warnings():  # a deprecated id warns; its page says why
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(env_id, **extra)
+        venv = gym.make_vec(env_id, num_envs=VECTOR_PROBE_ENVS, **extra)
     u = env.unwrapped
     cfg = u.pump.cfg
     if type(cfg) is not config_class:
         raise TypeError(f"{env_id}: pump configuration {type(cfg).__name__}, expected "
                         f"{config_class.__name__}")
-    venv = gym.make_vec(env_id, num_envs=VECTOR_PROBE_ENVS, **extra)
     try:
         if (venv.single_action_space != env.action_space
                 or venv.single_observation_space != env.observation_space):
@@ -459,15 +260,47 @@ def config_defaults(config_class: type) -> dict:
 
 
 def ranges_for(facts: TaskFacts) -> dict[str, Range]:
-    """``ARGUMENT_RANGES`` of the env's class, checked to cover every argument and field."""
-    ranges = ARGUMENT_RANGES[facts.env_class]
+    """The allowed range of every constructor argument and configuration field of the env,
+    as the checks use them: the configuration dataclass's field metadata and the env class's
+    ``ARGUMENTS``; KeyError naming what declares none."""
+    ranges = {**config_ranges(facts.config_class), **facts.env_class.ARGUMENTS}
     names = [p.name for p in constructor_arguments(facts.env_class)]
     names += [f.name for f in dataclasses.fields(facts.config_class)]
     missing = [n for n in names if ranges.get(n) is None]
     if missing:
-        raise KeyError(f"{facts.env_id}: no allowed range for {', '.join(missing)}; add them "
-                       "to micropump_env.task_pages.ARGUMENT_RANGES")
+        raise KeyError(f"{facts.env_id}: no allowed range for {', '.join(missing)}; declare "
+                       f"them (micropump_env.arguments.ranged in "
+                       f"{facts.config_class.__name__}, or {facts.env_class.__name__}"
+                       ".ARGUMENTS)")
     return ranges
+
+
+def boundary_probes(rng: Range, defaults: dict) -> list[tuple[object, bool]]:
+    """Values just outside (False) and just inside (True) the numeric bounds of ``rng``, for
+    the test that ``gym.make`` refuses and accepts them as the pages say."""
+    out: list[tuple[object, bool]] = []
+    if rng.choices is not None:
+        return out
+    step_in, step_out = 1e-3, 1e-9
+    if rng.low is not None:
+        low = rng.low
+        if rng.integer:
+            first = math.floor(low) + 1 if rng.low_strict else math.ceil(low)
+            out += [(first - 1, False), (first, True)]
+        elif rng.low_strict:
+            out += [(low, False), (low + step_in * max(1.0, abs(low)), True)]
+        else:
+            out += [(low - step_out * max(1.0, abs(low)), False), (low, True)]
+    high = rng.high_value(defaults)
+    if high is not None:
+        if rng.integer:
+            last = math.ceil(high) - 1 if rng.high_strict else math.floor(high)
+            out += [(last + 1, False), (last, True)]
+        elif rng.high_strict:
+            out += [(high, False), (high - step_in * max(1.0, abs(high)), True)]
+        else:
+            out += [(high + step_out * max(1.0, abs(high)), False), (high, True)]
+    return out
 
 
 # -- the page --------------------------------------------------------------------------------
@@ -528,7 +361,8 @@ def _description(facts: TaskFacts, base: TaskFacts) -> str:
         lines += [f"This task is `{BASE_ID}` with "
                   + ", ".join(f"`{k}={fmt(b)}`" for k, _, b in variant_changes(facts, base))
                   + " (its entry in `micropump_env.VARIANTS`); "
-                    "[what changes and why it matters](#relative-to-peristalticpump-v0).", ""]
+                    f"[what changes and why it matters](#{anchor('Relative to ' + BASE_ID)}).",
+                  ""]
     c = facts.cfg
     if facts.peristaltic:
         geometry = (f"{num(c.L1)} x {num(c.W2)} x {num(c.W3)} um channel, "
@@ -895,6 +729,9 @@ def _reasons(facts: TaskFacts, base: TaskFacts) -> list[str]:
             "force bound what action 1 means, so the best drive differs between episodes; "
             "a policy must be robust to them or infer them from the particles' response. "
             "Harder; evaluate it on held-out seeds.")
+    for old, dep in micropump_env.DEPRECATED.items():  # an id dropped as a copy of this one
+        if dep.replacement == facts.env_id and not dep.same_env:
+            out.append(f"`{old}` (deprecated, not a rung): {dep.why}")
     if c.case == "I" and c.inertial:
         out.append(
             "Known limitations ([docs/pumps.md](../pumps.md)): case I is not "
@@ -941,9 +778,22 @@ def _vector_section(facts: TaskFacts) -> str:
     return "\n".join(lines)
 
 
+def references_of(env_id: str, references: dict | None) -> tuple[dict | None, str | None]:
+    """The reference returns of ``env_id`` in ``references`` and the id they were measured
+    under: its own entry, else that of a deprecated id that makes the same environment
+    (``Deprecation.same_env``), else (None, None)."""
+    refs = references or {}
+    if refs.get(env_id):
+        return refs[env_id], env_id
+    for old, dep in micropump_env.DEPRECATED.items():
+        if dep.replacement == env_id and dep.same_env and refs.get(old):
+            return refs[old], old
+    return None, None
+
+
 def _references_section(env_id: str, references: dict | None) -> str:
     lines = ["## Reference returns", ""]
-    entry = (references or {}).get(env_id)
+    entry, measured = references_of(env_id, references)
     if not entry:
         lines += ["Not measured yet. (The generator fills this section from "
                   "`--references FILE`: per policy the mean return of full episodes, its 95 % "
@@ -951,15 +801,66 @@ def _references_section(env_id: str, references: dict | None) -> str:
         return "\n".join(lines)
     rows = [[cell(policy), num(r["mean"]), f"[{num(r['ci95'][0])}, {num(r['ci95'][1])}]",
              str(int(r["episodes"]))] for policy, r in entry.items()]
+    under = ("" if measured == env_id else
+             f" (measured under the id `{measured}`, which makes the same environment)")
     lines += ["Returns of full episodes (the sum of the rewards over "
               f"{gym.spec(env_id).max_episode_steps} intervals), mean and 95 % confidence "
-              "interval:", "",
+              f"interval{under}:", "",
               table(["policy", "mean return", "95 % CI", "episodes"], rows), ""]
     return "\n".join(lines)
 
 
+def _history_section(env_id: str) -> str:
+    """The version history of ``env_id``'s name (``micropump_env.registration.HISTORY``)."""
+    lines = ["## Version history", ""]
+    name = registration.family(env_id)
+    for ch in registration.history(env_id):
+        when = ch.date + (f", {ch.commit}" if ch.commit else "")
+        lines.append(f"- {name}-{ch.version} ({when}): {ch.text}.")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def _deprecation_note(env_id: str) -> str:
+    dep = micropump_env.DEPRECATED.get(env_id)
+    if dep is None:
+        return ""
+    return (
+        f"**Deprecated: use [{dep.replacement}]({dep.replacement}.md).** "
+        + (f"`gym.make({json.dumps(env_id)})` makes the same environment as "
+           f"`{dep.replacement}` (the same entry point and arguments) and warns "
+           "(`micropump_env.DeprecatedTaskWarning`). " if dep.same_env else
+           f"`gym.make({json.dumps(env_id)})` still makes it, and warns "
+           "(`micropump_env.DeprecatedTaskWarning`). ") + dep.why)
+
+
+def render_deprecated_page(facts: TaskFacts, references: dict | None = None) -> str:
+    """The short page of a deprecated id: what to use instead and why, its registered
+    arguments, its reference returns and the version history."""
+    s = facts.spec
+    header = table(["", ""], [
+        ["Action space", code(facts.action_space)],
+        ["Observation space", code(facts.observation_space)],
+        ["Make", code(f"gym.make({json.dumps(facts.env_id)})") + " (warns)"],
+        ["Entry point", code(s.entry_point)],
+        ["Registered arguments", code(fmt(dict(s.kwargs)))],
+    ])
+    parts = [
+        f"# {facts.env_id}", "",
+        f"<!-- generated by `{GENERATOR}` from the registered environment; do not edit -->", "",
+        _deprecation_note(facts.env_id), "",
+        header, "",
+        _references_section(facts.env_id, references),
+        _history_section(facts.env_id),
+    ]
+    return "\n".join(parts).rstrip("\n") + "\n"
+
+
 def render_page(facts: TaskFacts, base: TaskFacts, references: dict | None = None) -> str:
-    """The Markdown page of one environment id."""
+    """The Markdown page of one environment id (``render_deprecated_page`` for a deprecated
+    one)."""
+    if facts.env_id in micropump_env.DEPRECATED:
+        return render_deprecated_page(facts, references)
     s = facts.spec
     header = table(["", ""], [
         ["Action space", code(facts.action_space)],
@@ -986,24 +887,27 @@ def render_page(facts: TaskFacts, base: TaskFacts, references: dict | None = Non
         _relative_section(facts, base),
         _vector_section(facts),
         _references_section(facts.env_id, references),
-        "## Version history", "",
-        "- v0: first release.", *(["- v0, later: the `backend`, `device` and `dtype` arguments "
-                                   "(the torch backend); the dynamics of the default are "
-                                   "unchanged."] if facts.peristaltic else []), "",
+        _history_section(facts.env_id),
     ]
     return "\n".join(parts).rstrip("\n") + "\n"
 
 
 def render_index(all_facts: list[TaskFacts], base: TaskFacts) -> str:
-    """The index page: every id with a one-line summary, and the ladder."""
-    rows = [[f"[{f.env_id}]({f.env_id}.md)", cell(summary(f, base))] for f in all_facts]
-    ladder = [f for f in all_facts if f.peristaltic]
+    """The index page: every current id with a one-line summary, the ladder, and the
+    deprecated ids."""
+    current = [f for f in all_facts if f.env_id not in micropump_env.DEPRECATED]
+    rows = [[f"[{f.env_id}]({f.env_id}.md)", cell(summary(f, base))] for f in current]
+    ladder = [f for f in current if f.peristaltic]
     lrows = []
     for rung, f in enumerate(ladder):
         lrows.append([str(rung), f"[{f.env_id}]({f.env_id}.md)", f"case {f.cfg.case}",
                       num(f.womersley), f"{regime(f)}", str(f.u.n_sub),
                       "none" if f.peclet is None else f"Pe = {num(f.peclet)}",
                       ", ".join(f.randomize) or "none"])
+    drows = [[f"[{i}]({i}.md)", f"[{d.replacement}]({d.replacement}.md)",
+              "the same environment" if d.same_env else "a copy of it (its page says why)"]
+             for i, d in micropump_env.DEPRECATED.items()]
+    case_iv = micropump_env.DEPRECATED[registration.CASE_IV_ID]
     return "\n".join([
         "# Environments", "",
         f"<!-- generated by `{GENERATOR}` from the registered environments; do not edit -->",
@@ -1018,13 +922,30 @@ def render_index(all_facts: list[TaskFacts], base: TaskFacts) -> str:
         "inertia (the Womersley number omega a^2 / nu: quasi-steady Stokes flow holds no "
         "state of its own, inertial flow remembers many control intervals and is not "
         "observed), the drive frequency, the viscosity, thermal noise (the Peclet number) "
-        "and unobserved per-episode conditions. `GearPump-v0` is a different pump, not on "
+        f"and unobserved per-episode conditions. `{GEAR_ID}` is a different pump, not on "
         "the ladder.", "",
         table(["rung", "id", "case", "Wo", "flow", "fluid steps per env step", "noise",
                "randomized"], lrows), "",
         "Each page says what its rung changes and why it should be harder or easier; the "
         "reference returns on the pages are the measurement of the ordering "
-        "(\"not measured yet\" until a reference file is given to the generator).", "",
+        "(\"not measured yet\" until a reference file is given to the generator). "
+        "`tests/test_rungs.py` checks that every two rungs give different returns for the "
+        "same actions and seeds.", "",
+        f"**The paper's case IV is not a rung.** {case_iv.why}", "",
+        "## Versions and deprecated ids", "",
+        "An id's version changes when a change can alter its results (its dynamics, spaces "
+        "or rewards); each page lists its id's history. These ids stay registered and warn "
+        "when made (`micropump_env.DeprecatedTaskWarning`; for an older version also "
+        "Gymnasium's \"out of date\" warning):", "",
+        table(["deprecated id", "use", "what it makes"], drows), "",
+        "Runs of a v0 id and of its v1 id with the same arguments are runs of one task: the "
+        "leaderboard matches a run to its task by entry point and arguments (`micropump "
+        "leaderboard`), which the two ids share, and scores both on the same held-out "
+        "episodes of the current dynamics. What differs is only how a v0 run trained if it "
+        "ran before 2026-12-17 (episodes that passed the CFL limit ended); a run records the "
+        "package version, the commit and the env's spec it ran with in its meta.json "
+        "(`provenance`; `micropump_env.run_provenance`), so that no later run is ambiguous.",
+        "",
         "## Regenerating", "",
         "```bash",
         f"{GENERATOR}                 # every page and this index",
@@ -1117,7 +1038,7 @@ def write_pages(out: str | Path, references: str | Path | None = None,
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line (``--help``)."""
     parser = argparse.ArgumentParser(
-        prog="python -m micropump_env.task_pages",
+        prog="python docs/_scripts/gen_task_pages.py",
         description="Write the task page of every registered micropump_env environment (and "
                     "an index with the difficulty ladder) as Markdown, read off the "
                     "environments as gym.make builds them.")
@@ -1150,53 +1071,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-# -- the MkDocs hook: API reference pages ----------------------------------------------------
-def public_modules(root: str | Path, package: str) -> list[tuple[str, str]]:
-    """(dotted name, first line of its docstring) of every public module of ``package``
-    under ``root`` (no name part starting with an underscore except ``__init__``, which
-    stands for its package), read without importing."""
-    out = []
-    base = Path(root)
-    for path in sorted((base / package).rglob("*.py")):
-        parts = list(path.relative_to(base).with_suffix("").parts)
-        if parts[-1] == "__init__":
-            parts = parts[:-1]
-        if any(p.startswith("_") for p in parts):
-            continue
-        doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
-        out.append((".".join(parts), doc.strip().split("\n\n")[0].replace("\n", " ")))
-    return out
-
-
-def api_page(root: str | Path, package: str) -> str:
-    """The API reference page of ``package``: a table of its public modules, then each
-    module's docstrings (mkdocstrings)."""
-    mods = public_modules(root, package)
-    rows = [[f"[`{m}`](#{m})", cell(doc.replace("``", "`"))] for m, doc in mods]
-    lines = [f"# `{package}` API reference", "",
-             "Generated from the docstrings of every public module (the names in each "
-             "module's `__all__`).", "", table(["module", "summary"], rows), ""]
-    for m, _ in mods:
-        lines += [f"::: {m}", ""]
-    return "\n".join(lines)
-
-
-def on_files(files, config):
-    """MkDocs hook: add ``api/<package>.md`` for each of ``API_PACKAGES``."""
-    from mkdocs.structure.files import File
-
-    root = Path(config.config_file_path).parent
-    for package in API_PACKAGES:
-        files.append(File.generated(config, f"api/{package}.md",
-                                    content=api_page(root, package)))
-    return files
-
-
-__all__ = ["API_PACKAGES", "ARGUMENT_RANGES", "BASE_ID", "CONFIGS", "PLACEHOLDER_P", "Range",
-           "TaskFacts", "api_page", "boundary_probes", "build", "config_defaults",
-           "constructor_arguments", "load_references", "main", "on_files", "public_modules",
-           "ranges_for", "render_all", "render_index", "render_page", "task_ids",
-           "write_pages"]
+__all__ = ["BASE_ID", "CONFIGS", "GEAR_ID", "GENERATOR", "PLACEHOLDER_P", "TaskFacts", "anchor",
+           "boundary_probes", "build", "config_defaults", "constructor_arguments",
+           "current_ids", "load_references", "main", "ranges_for", "references_of",
+           "render_all", "render_deprecated_page", "render_index", "render_page",
+           "stale_pages", "task_ids", "write_pages"]
 
 
 if __name__ == "__main__":
