@@ -33,7 +33,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..backend import namespace
-from .operators import Operators, kron3_apply
+from .kernels import Kron3
+from .operators import Operators
 
 __all__ = ["BoxHelmholtz", "BoxPressure", "CACHE_SIZE", "ExtrudedHelmholtz", "ExtrudedPressure",
            "HelmholtzSolver", "IMPLEMENTATIONS", "ModeSolver", "PressureSolver",
@@ -161,7 +162,8 @@ class PressureSolver:
 class BoxHelmholtz(HelmholtzSolver):
     """(h1 A + h2 B)^-1 by eigen-decompositions in x1, x2 and x3."""
 
-    BACKEND_ATTRIBUTES = ("ops", "Zx", "Zy", "Zz", "ZxT", "ZyT", "ZzT", "Dinv", "lam")
+    BACKEND_ATTRIBUTES = ("ops", "Zx", "Zy", "Zz", "ZxT", "ZyT", "ZzT", "Dinv", "lam", "_fwd",
+                          "_bwd")
 
     def __init__(self, ops: Operators, h1: float, h2: float) -> None:
         _check_helmholtz(h1, h2)
@@ -179,11 +181,14 @@ class BoxHelmholtz(HelmholtzSolver):
         self.shape = (ox.n_free, oy.n_free, oz.n_free)
         self.ZxT, self.ZyT, self.ZzT = (np.ascontiguousarray(Z.T) for Z in (self.Zx, self.Zy,
                                                                              self.Zz))
+        # Z^T in each direction, and Z back
+        self._fwd, self._bwd = Kron3(self.Zx, self.Zy, self.Zz), Kron3(self.ZxT, self.ZyT,
+                                                                       self.ZzT)
 
     def _solve(self, F: np.ndarray) -> np.ndarray:
-        # forward: Z^T in each direction, scale, then Z back
-        w = kron3_apply(F.reshape(-1, *self.shape), self.Zx, self.Zy, self.Zz) * self.Dinv
-        return kron3_apply(w, self.ZxT, self.ZyT, self.ZzT).reshape(F.shape)
+        # forward transform, scale by the eigenvalues, transform back
+        w = self._fwd(F.reshape(-1, *self.shape)) * self.Dinv
+        return self._bwd(w).reshape(F.shape)
 
     def _solve_in(self, F, h1, h2):
         """``_solve`` with the eigenvalues' scaling 1 / (h1 lam + h2) formed from the tensors
@@ -193,14 +198,14 @@ class BoxHelmholtz(HelmholtzSolver):
         D = h1 * self.lam + h2
         xp, null = namespace(D), self.Dinv == 0.0
         Dinv = xp.where(null, 0.0, 1.0 / xp.where(null, 1.0, D))  # no 1/0 in the backward
-        w = kron3_apply(F.reshape(-1, *self.shape), self.Zx, self.Zy, self.Zz) * Dinv
-        return kron3_apply(w, self.ZxT, self.ZyT, self.ZzT).reshape(F.shape)
+        w = self._fwd(F.reshape(-1, *self.shape)) * Dinv
+        return self._bwd(w).reshape(F.shape)
 
 
 class BoxPressure(PressureSolver):
     """E^-1 by eigen-decompositions in x1, x2 and x3."""
 
-    BACKEND_ATTRIBUTES = ("ops", "Yx", "Yy", "Yz", "YxT", "YyT", "YzT", "Dinv")
+    BACKEND_ATTRIBUTES = ("ops", "Yx", "Yy", "Yz", "YxT", "YyT", "YzT", "Dinv", "_fwd", "_bwd")
 
     def __init__(self, ops: Operators) -> None:
         super().__init__(ops)
@@ -213,11 +218,13 @@ class BoxPressure(PressureSolver):
         self.Dinv = np.where(D == 0.0, 0.0, 1.0 / np.where(D == 0.0, 1.0, D))
         self.YxT, self.YyT, self.YzT = (np.ascontiguousarray(Y.T) for Y in (self.Yx, self.Yy,
                                                                              self.Yz))
+        self._fwd, self._bwd = Kron3(self.Yx, self.Yy, self.Yz), Kron3(self.YxT, self.YyT,
+                                                                       self.YzT)
 
     def _solve(self, g: np.ndarray) -> np.ndarray:
         G = self.ops.to_kron(g)  # (m, npx, npy, npz)
-        w = kron3_apply(G, self.Yx, self.Yy, self.Yz) * self.Dinv
-        q = kron3_apply(w, self.YxT, self.YyT, self.YzT)
+        w = self._fwd(G) * self.Dinv
+        q = self._bwd(w)
         return self.ops.from_kron(q)
 
 

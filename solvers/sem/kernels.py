@@ -5,66 +5,92 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["bdf_rhs", "convective_load", "gather_rows", "kron3_apply", "projected",
-           "scatter_add_rows", "step_kernels"]
+__all__ = ["CONVECTION_BLOCK", "Kron3", "bdf_rhs", "convective_load", "gather_rows",
+           "kron3_apply", "projected", "scatter_add_rows", "step_kernels"]
+
+
+# elements per block of the convection kernel: its four work arrays (4 x 48 kB at N = 4) stay
+# in the L2 cache, and an allocation of that size does not go to mmap (page faults at every
+# call, which made an all-elements layout slower under load); the fastest of 4-16 measured on
+# the case-II mesh (72 elements, N = 4)
+CONVECTION_BLOCK = 16
 
 
 @njit(cache=True, nogil=True)
 def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.ndarray,
                           gxr: np.ndarray, gyr: np.ndarray, gxs: np.ndarray, gys: np.ndarray,
-                          dtdz: np.ndarray, mass: np.ndarray, out: np.ndarray) -> float:
+                          dtdz: np.ndarray, mass: np.ndarray, out: np.ndarray,
+                          eb: int) -> float:
     """-(assembled (u . grad) u) of one free-node field u (3, n2, nz) into ``out`` (same
-    shape); returns the largest reference-space speed. Element by element: the element's
-    nodes are gathered from the free nodes (zero on walls), the three reference derivatives
-    formed with unit-stride inner loops, the convection term weighted by the element
-    quadrature and summed back onto the free nodes, with no element-sized intermediate."""
-    E, n1 = gxr.shape[0], gxr.shape[1]
+    shape); returns the largest reference-space speed. Elements go in blocks of ``eb``: the
+    block's nodes are gathered from the free nodes (zero on walls) into a layout with the
+    element and the component innermost, (n1, n1, n1, eb, 3), so that each of the three
+    reference derivatives is a sum of long unit-stride vector updates (not loops of n1 = 5
+    trips); the convection term is weighted by the element quadrature and summed back onto
+    the free nodes element by element, in the order of an element-by-element loop (the
+    same numbers to the last bit)."""
+    E2, n1 = gxr.shape[0], gxr.shape[1]
     K = dtdz.shape[0]
-    U = np.empty((3, n1, n1, n1))
-    dr = np.empty((3, n1, n1, n1))
-    ds = np.empty((3, n1, n1, n1))
-    dt = np.empty((3, n1, n1, n1))
+    E = E2 * K
+    U = np.empty((n1, n1, n1, eb, 3))
+    dr = np.empty((n1, n1, n1, eb, 3))
+    ds = np.empty((n1, n1, n1, eb, 3))
+    dt = np.empty((n1, n1, n1, eb, 3))
+    L, M, P = n1 * n1 * eb * 3, n1 * eb * 3, eb * 3
+    U_r, dr_r = U.reshape(n1, L), dr.reshape(n1, L)  # d/dr: along the first axis
+    U_s, ds_s = U.reshape(n1, n1, M), ds.reshape(n1, n1, M)  # d/ds: the second
+    U_t, dt_t = U.reshape(n1, n1, n1, P), dt.reshape(n1, n1, n1, P)  # d/dt: the third
     out[:] = 0.0
     smax = 0.0
-    for e in range(E):
-        for k in range(K):
+    for e0 in range(0, E, eb):
+        ne = min(eb, E - e0)
+        U[:] = 0.0
+        for q in range(ne):
+            e, k = (e0 + q) // K, (e0 + q) % K
             for a in range(n1):
                 for b in range(n1):
                     j = l2f2[(e * n1 + a) * n1 + b]
+                    if j < 0:
+                        continue
                     for c in range(n1):
                         z = lz2f[k * n1 + c]
-                        for i in range(3):
-                            U[i, a, b, c] = u[i, j, z] if (j >= 0 and z >= 0) else 0.0
-            dr[:] = 0.0
-            ds[:] = 0.0
-            for i in range(3):
-                for a in range(n1):
+                        if z >= 0:
+                            for i in range(3):
+                                U[a, b, c, q, i] = u[i, j, z]
+        dr[:] = 0.0
+        ds[:] = 0.0
+        dt[:] = 0.0
+        for a in range(n1):
+            for m in range(n1):
+                Dam = D[a, m]
+                for r in range(L):
+                    dr_r[a, r] += Dam * U_r[m, r]
+        for a in range(n1):
+            for b in range(n1):
+                for m in range(n1):
+                    Dbm = D[b, m]
+                    for r in range(M):
+                        ds_s[a, b, r] += Dbm * U_s[a, m, r]
+        for a in range(n1):
+            for b in range(n1):
+                for c in range(n1):
                     for m in range(n1):
-                        Dam = D[a, m]
-                        for b in range(n1):
-                            for c in range(n1):
-                                dr[i, a, b, c] += Dam * U[i, m, b, c]
-                    for b in range(n1):
-                        for m in range(n1):
-                            Dbm = D[b, m]
-                            for c in range(n1):
-                                ds[i, a, b, c] += Dbm * U[i, a, m, c]
-                        for c in range(n1):
-                            acc = 0.0
-                            for m in range(n1):
-                                acc += D[c, m] * U[i, a, b, m]
-                            dt[i, a, b, c] = acc
+                        Dcm = D[c, m]
+                        for r in range(P):
+                            dt_t[a, b, c, r] += Dcm * U_t[a, b, m, r]
+        for q in range(ne):
+            e, k = (e0 + q) // K, (e0 + q) % K
             tz = dtdz[k]
             for a in range(n1):
                 for b in range(n1):
                     Gxr, Gyr, Gxs, Gys = gxr[e, a, b], gyr[e, a, b], gxs[e, a, b], gys[e, a, b]
                     j = l2f2[(e * n1 + a) * n1 + b]
                     for c in range(n1):
-                        u0 = U[0, a, b, c]
-                        u1 = U[1, a, b, c]
+                        u0 = U[a, b, c, q, 0]
+                        u1 = U[a, b, c, q, 1]
                         Ur = u0 * Gxr + u1 * Gyr
                         Us = u0 * Gxs + u1 * Gys
-                        Ut = U[2, a, b, c] * tz
+                        Ut = U[a, b, c, q, 2] * tz
                         s = abs(Ur) + abs(Us) + abs(Ut)
                         if s > smax:
                             smax = s
@@ -72,8 +98,8 @@ def _convective_load_into(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: 
                         if j >= 0 and z >= 0:
                             w = mass[e, a, b, k, c]
                             for i in range(3):
-                                out[i, j, z] -= (Ur * dr[i, a, b, c] + Us * ds[i, a, b, c]
-                                                 + Ut * dt[i, a, b, c]) * w
+                                out[i, j, z] -= (Ur * dr[a, b, c, q, i] + Us * ds[a, b, c, q, i]
+                                                 + Ut * dt[a, b, c, q, i]) * w
     return smax
 
 
@@ -92,7 +118,7 @@ def convective_load(u: np.ndarray, l2f2: np.ndarray, lz2f: np.ndarray, D: np.nda
     smax = np.empty(nb)
     for f in range(nb):
         smax[f] = _convective_load_into(u[f], l2f2, lz2f, D, gxr, gyr, gxs, gys, dtdz, mass,
-                                        out[f])
+                                        out[f], CONVECTION_BLOCK)
     return out, smax
 
 
@@ -196,3 +222,25 @@ def kron3_apply(F, Ax, Ay, Az):
     for f in range(m):
         np.matmul(AyT, G[f], out=H[f])
     return (Ax.T @ H.reshape(m, nx, -1)).reshape(m, a, b, c)
+
+
+class Kron3:
+    """The tensor-product operator F -> sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] of a
+    stack F (m, nx, ny, nz), with its x2-x3 factors formed once as one Kronecker matrix
+    ``Kyz`` (ny nz, b c): two matrix products per call, (m nx, ny nz) @ Kyz and Ax^T from the
+    left, instead of three of which the middle one runs as m nx small products. More
+    arithmetic (the Kronecker matrix is dense), less time: on the pump meshes (N = 4) 15 % to
+    30 % faster than ``kron3_apply`` per call at B = 1, the same form on numpy and torch (its
+    matrices are converted with the object that holds it, ``BACKEND_ATTRIBUTES``)."""
+
+    BACKEND_ATTRIBUTES = ("AxT", "Kyz")
+
+    def __init__(self, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> None:
+        self.AxT = np.ascontiguousarray(np.asarray(Ax).T)
+        self.Kyz = np.kron(Ay, Az)
+        self.shape_out = (Ax.shape[1], Ay.shape[1], Az.shape[1])
+
+    def __call__(self, F):
+        m, nx = F.shape[0], F.shape[1]
+        T = F.reshape(m * nx, -1) @ self.Kyz
+        return (self.AxT @ T.reshape(m, nx, -1)).reshape(m, *self.shape_out)

@@ -24,7 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..backend import namespace
-from .kernels import convective_load, gather_rows, kron3_apply, scatter_add_rows
+from .kernels import Kron3, convective_load, gather_rows, kron3_apply, scatter_add_rows
 from .mesh import ExtrudedMesh, Mesh1D, Mesh2D
 from .quadrature import derivative_matrix, element_basis, gauss, interpolation_matrix
 
@@ -193,6 +193,7 @@ class Operators:
     # the arrays a torch copy needs (``solvers.backend.on_backend``): the masses and the box
     # meshes' 1D factors and pressure orderings
     BACKEND_ATTRIBUTES = ("B", "mass_p", "kron_index", "kron_inverse", "_fx", "_fy", "_fz",
+                          "_div_k", "_grad_k",
                           # and what the torch convection kernel (kernels_torch) reads
                           "Qz", "QzT", "l2f2_padded", "D_ref", "Dz_T", "metric_local",
                           "dtdz_local", "mass_local")
@@ -275,6 +276,10 @@ class Operators:
         self._fx = (T(ox.Dw.T), T(ox.J.T), T(ox.Dw), T(ox.J))
         self._fy = (T(oy.Dw.T), T(oy.J.T), T(oy.Dw), T(oy.J))
         self._fz = (T(self.oz.Dw.T), T(self.oz.J.T), T(self.oz.Dw), T(self.oz.J))
+        (DxT, JxT, Dx, Jx), (DyT, JyT, Dy, Jy), (DzT, JzT, Dz, Jz) = self._fx, self._fy, self._fz
+        # the divergence's three terms (d/dx1 u1, ...) and the pressure gradient's components
+        self._div_k = (Kron3(DxT, JyT, JzT), Kron3(JxT, DyT, JzT), Kron3(JxT, JyT, DzT))
+        self._grad_k = (Kron3(Dx, Jy, Jz), Kron3(Jx, Dy, Jz), Kron3(Jx, Jy, Dz))
 
     def to_kron(self, p: np.ndarray) -> np.ndarray:
         """Pressure (..., np2, npz) in element order -> (..., npx, npy, npz) in tensor order
@@ -307,10 +312,9 @@ class Operators:
         shape (3, n2, nz) or a stack (..., 3, n2, nz)."""
         lead = u.shape[:-3]
         if self.tensor is not None:
-            (DxT, JxT, _, _), (DyT, JyT, _, _), (DzT, JzT, _, _) = self._fx, self._fy, self._fz
+            k1, k2, k3 = self._div_k
             U = u.reshape(-1, 3, *self._uk)
-            q = (kron3_apply(U[:, 0], DxT, JyT, JzT) + kron3_apply(U[:, 1], JxT, DyT, JzT)
-                 + kron3_apply(U[:, 2], JxT, JyT, DzT))
+            q = k1(U[:, 0]) + k2(U[:, 1]) + k3(U[:, 2])
             return self.from_kron(q).reshape(*lead, *self.shape_p)
         U = u.reshape(-1, 3, *self.shape_u)
         (Dx, Dy, J2), (Jz, Dwz), left = self._div2, self._divz, self._left
@@ -322,10 +326,8 @@ class Operators:
         of shape (np2, npz) or a stack (..., np2, npz)."""
         lead = p.shape[:-2]
         if self.tensor is not None:
-            (_, _, Dx, Jx), (_, _, Dy, Jy), (_, _, Dz, Jz) = self._fx, self._fy, self._fz
             q = self.to_kron(p).reshape(-1, *self._pk)
-            g = namespace(q).stack([kron3_apply(q, Dx, Jy, Jz), kron3_apply(q, Jx, Dy, Jz),
-                          kron3_apply(q, Jx, Jy, Dz)], axis=1)
+            g = namespace(q).stack([k(q) for k in self._grad_k], axis=1)
             return g.reshape(*lead, 3, *self.shape_u)
         P = p.reshape(-1, *self.shape_p)
         (Dx, Dy, J2), (Jz, Dwz), left = self._div2, self._divz, self._left
