@@ -58,14 +58,16 @@ class BatchedVecEnv(VecEnv):
             infos.append(d)
         return obs, rew.astype(np.float32), dones, infos
 
-    @staticmethod
-    def _info_at(info: dict, i: int) -> dict:
-        """Sub-environment i's entries of a vector info (those its mask marks valid)."""
+    @classmethod
+    def _info_at(cls, info: dict, i: int) -> dict:
+        """Sub-environment i's entries of a vector info (those its mask marks valid); a
+        nested info (``info["randomized"]``: per key the draws of every sub-environment) is
+        taken apart the same way, as Gymnasium's vector envs build it."""
         out = {}
         for k, v in info.items():
             mask = info.get("_" + k)
             if not k.startswith("_") and k != "final_obs" and (mask is None or mask[i]):
-                out[k] = v[i]
+                out[k] = cls._info_at(v, i) if isinstance(v, dict) else v[i]
         return out
 
     def close(self) -> None:

@@ -150,3 +150,22 @@ def test_snapshot_without_its_conditions_is_refused():
     with pytest.raises(ValueError, match=r"control\.force_bound=-1\.0 must be a number > 0"):
         env.set_state({**snap, "control": {**snap["control"], "force_bound": -1.0}})
     env.set_state(snap)  # the genuine one restores
+
+
+def test_sb3_batched_vec_env_takes_the_randomized_info_apart():
+    """stable-baselines3 over the batched vector env of a randomized task: each
+    sub-environment's reset info holds its own draws (the nested ``info["randomized"]`` taken
+    apart per key), those of the single env with the same seed; a step runs."""
+    pytest.importorskip("stable_baselines3")
+    from agents.vec_env import make_batched_vec_env
+
+    vec = make_batched_vec_env("PeristalticPump-v0", 2, seed=20,
+                               env_kwargs={"randomize": BATCHABLE, "max_episode_steps": 2})
+    vec.reset()
+    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(2)]
+    for i, (env, info) in enumerate(zip(singles, vec.venv.reset_infos)):  # under VecMonitor
+        drawn = env.reset(seed=20 + i)[1]["randomized"]
+        assert set(info["randomized"]) == set(BATCHABLE)
+        for k in BATCHABLE:
+            np.testing.assert_array_equal(info["randomized"][k], drawn[k])
+    vec.step(np.zeros((2, *vec.action_space.shape), np.float32))
