@@ -4,14 +4,16 @@
 # latest checkpoint; a finished run is skipped, so the script can be re-run until the table
 # is full.
 #
-#     [BUDGET=32768|98304] [CASES="V II"] [RECIPES="ppo_sde sac rllib_ppo"] \
+#     [BUDGET=4096|32768|98304] [CASES="V II"] [RECIPES="ppo_sde sac rllib_ppo apg"] \
 #         bash results/train_leaderboard.sh [SEEDS...]          (default: 0 1 2 3 4)
 #
-# CASES and RECIPES pick the entries (to fill one row's seeds before the next).
+# CASES and RECIPES pick the entries (to fill one row's seeds before the next); RECIPES
+# defaults to the SB3 and RLlib recipes (apg, the analytic policy gradient, on request).
 #
-# The 98k runs (lb98k_*) continue the finished 32k runs of the same recipe, task and seed (a
-# copy of the folder resumed with --steps 98304: the protocol's `--resume --steps`); a 32k run
-# not finished yet is skipped. A continuation is never started again from step 0: one that
+# A run of a larger budget continues the finished run of the same recipe, task and seed at
+# the budget below it, where there is one (a copy of the folder resumed with --steps BUDGET:
+# the protocol's `--resume --steps`): every 98k run (lb98k_*) continues its 32k run, and an
+# APG 32k run its 4k run; a run to continue from that is not finished yet is skipped. A continuation is never started again from step 0: one that
 # cannot resume (no intact checkpoint) stops the script with the reason, its folder and its
 # log kept (that would be 98,304 steps from scratch under the continuation's name). A 32k run
 # cut before its first checkpoint has nothing to continue from and is started again.
@@ -32,10 +34,17 @@ TREE=${MICROPUMP_TREE:-$PWD}
 micropump() { (cd "$TREE" && PYTHONPATH="$TREE" python -m micropump_env.cli "$@"); }
 BUDGET=${BUDGET:-32768}
 case $BUDGET in
+  4096) TAG=lb4k ;;
   32768) TAG=lb32k ;;
   98304) TAG=lb98k ;;
-  *) echo "BUDGET=$BUDGET: the protocol's budgets are 32768 and 98304" >&2; exit 2 ;;
+  *) echo "BUDGET=$BUDGET: the protocol's budgets are 4096, 32768 and 98304" >&2; exit 2 ;;
 esac
+continues() {  # the tag of the runs a run of this budget and recipe continues (none: empty)
+  case "$TAG:$1" in
+    lb98k:*) echo lb32k ;;
+    lb32k:apg) echo lb4k ;;
+  esac
+}
 RANDOMIZE='{"positions": 0.5, "trap_k": [0.5, 2.0], "force_bound": [0.7, 1.3]}'
 mkdir -p "$RUNS/.locks"
 export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMBA_NUM_THREADS=1
@@ -57,8 +66,8 @@ for case in ${CASES:-V II}; do
   case $case in V|II) ;; *) echo "CASES: V or II, not $case" >&2; exit 2 ;; esac
 done
 for recipe in ${RECIPES:-ppo_sde sac rllib_ppo}; do
-  case $recipe in ppo_sde|sac|rllib_ppo) ;;
-    *) echo "RECIPES: ppo_sde, sac or rllib_ppo, not $recipe" >&2; exit 2 ;; esac
+  case $recipe in ppo_sde|sac|rllib_ppo|apg) ;;
+    *) echo "RECIPES: ppo_sde, sac, rllib_ppo or apg, not $recipe" >&2; exit 2 ;; esac
 done
 for seed in "${@:-0 1 2 3 4}"; do
   for seed1 in $seed; do
@@ -70,8 +79,9 @@ for seed in "${@:-0 1 2 3 4}"; do
         exec {lock}>"$RUNS/.locks/$name"
         if ! flock -n "$lock"; then exec {lock}>&-; continue; fi  # another copy trains it
         if finished "$dir"; then exec {lock}>&-; continue; fi  # it finished meanwhile
-        src="$RUNS/lb32k_case${case}_${recipe}_s${seed1}"  # what a continuation continues
-        if [ "$TAG" != lb32k ] && [ ! -e "$dir" ]; then
+        from=$(continues "$recipe")
+        src="$RUNS/${from}_case${case}_${recipe}_s${seed1}"  # what a continuation continues
+        if [ -n "$from" ] && [ ! -e "$dir" ]; then
           if ! finished "$src"; then exec {lock}>&-; continue; fi  # its 32k run comes first
           # the copy says its target before it is visible: never a finished 32k run twice
           rm -rf "$dir.copy" && cp -a "$src" "$dir.copy" &&
@@ -86,29 +96,32 @@ PY
           ppo_sde) args=(ppo --hyperparams agents/hyperparams/ppo_sde.yml) ;;
           sac) args=(sac --hyperparams default) ;;
           rllib_ppo) args=(ppo --library rllib --hyperparams default) ;;
+          apg) args=(apg) ;;  # its defaults: 2 pumps, 16-interval windows, lr 3e-3
         esac
         log="$dir.log"
         echo "$(date -u +%FT%TZ) start $name" | tee -a "$log"
         if [ -f "$dir/meta.json" ]; then
           start=$(stat -c %s "$log")  # what this attempt writes: the log past this size
-          micropump train "${args[0]}" --resume "$dir" --steps "$BUDGET" --json >> "$log" 2>&1
+          resume=(--resume "$dir")
+          [ "$recipe" = apg ] && resume=(--out "$dir" --resume)  # its --resume is a flag
+          micropump train "${args[0]}" "${resume[@]}" --steps "$BUDGET" --json >> "$log" 2>&1
           rc=$?
           if [ $rc -ne 0 ] && tail -c +$((start + 1)) "$log" | grep -q "no intact checkpoint"; then
-            if [ "$TAG" != lb32k ]; then
+            if [ -n "$from" ]; then
               stop "$name cannot resume (no intact checkpoint: see $log); a continuation of \
-its 32k run is not started again from step 0. Look at $dir; to continue the 32k run afresh, \
+its ${from} run is not started again from step 0. Look at $dir; to continue the ${from} run afresh, \
 remove the copy (rm -rf $dir) and run the script again" "$log"
             fi
-            # a 32k run cut before its first checkpoint: nothing to continue, start it again
+            # a run cut before its first checkpoint: nothing to continue, start it again
             echo "$(date -u +%FT%TZ) $name: no checkpoint to continue from; started again" \
               >> "$log"
             rm -rf "$dir"
           fi
-        elif [ "$TAG" != lb32k ]; then  # the copy of its 32k run failed: never from scratch
-          stop "$name: no meta.json in $dir after the copy of its 32k run $src; a \
+        elif [ -n "$from" ]; then  # the copy of the run it continues failed: never from scratch
+          stop "$name: no meta.json in $dir after the copy of its ${from} run $src; a \
 continuation is not trained from step 0" "$log"
         fi
-        if [ "$TAG" = lb32k ] && [ ! -f "$dir/meta.json" ]; then
+        if [ -z "$from" ] && [ ! -f "$dir/meta.json" ]; then
           micropump train "${args[@]}" --case "$case" --env-kwargs "{\"randomize\": $RANDOMIZE}" \
             --seed "$seed1" --steps "$BUDGET" --out "$dir" --json >> "$log" 2>&1
           rc=$?
