@@ -239,6 +239,19 @@ FILES = {
                 "--parts batch --repeats 5",
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of c9ec9b5; AFTER: d20baa1"),
+    "benchmarks/ab_kernels_d8b99d4.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_kernels_d8b99d4.json -- "
+                "core_speed.py --parts single fluid",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of d8b99d4 (before the one core); AFTER: 886340d "
+             "(the convection kernel in blocks, Kron3, the Schur inverse)"),
+    "benchmarks/ab_kernels_c9ec9b5.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_kernels_c9ec9b5.json -- "
+                "core_speed.py --parts batch",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of c9ec9b5; AFTER: 886340d"),
     "benchmarks/bang_bang_caseII.json": dict(
         command="python benchmarks/bang_bang.py --env PeristalticPump-v0 --episodes 64 "
                 "> results/benchmarks/bang_bang_caseII.json",
