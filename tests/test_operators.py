@@ -101,3 +101,21 @@ def test_numba_convective_load_matches_numpy(lobed_ops):
     g = ops.gradient_local(ul)
     adv = np.einsum("jeabkc,ijeabkc->ieabkc", ul, g)
     assert np.abs(ops.assemble(adv) + Nc).max() < 1e-9 * np.abs(Nc).max()
+
+
+@pytest.mark.parametrize("shape, out", [((3, 6, 5, 4), (6, 4, 3)),  # Kyz formed: 240 entries
+                                        ((2, 3, 40, 30), (3, 20, 10))])  # too large: 3 factors
+def test_kron3_equals_the_three_factor_products(shape, out):
+    """``Kron3`` (the x2-x3 factors as one Kronecker matrix where it is small) applies the same
+    operator as ``kron3_apply``; a large cross-section keeps the separate factors (its
+    Kronecker matrix would be 4.3 MB here), so the memory of the solvers stays that of the
+    1D factors."""
+    from solvers.sem.kernels import KRON_MAX_ENTRIES, Kron3, kron3_apply
+
+    rng = np.random.default_rng(5)
+    F = rng.standard_normal(shape)
+    Ax, Ay, Az = (rng.standard_normal((n, o)) for n, o in zip(shape[1:], out))
+    k = Kron3(Ax, Ay, Az)
+    assert (k.Kyz is None) == (shape[2] * shape[3] * out[1] * out[2] > KRON_MAX_ENTRIES)
+    ref = kron3_apply(F, Ax, Ay, Az)
+    assert np.abs(k(F) - ref).max() < 1e-13 * np.abs(ref).max()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-__all__ = ["CONVECTION_BLOCK", "Kron3", "bdf_rhs", "convective_load", "gather_rows",
-           "kron3_apply", "projected", "scatter_add_rows", "step_kernels"]
+__all__ = ["CONVECTION_BLOCK", "KRON_MAX_ENTRIES", "Kron3", "bdf_rhs", "convective_load",
+           "gather_rows", "kron3_apply", "projected", "scatter_add_rows", "step_kernels"]
 
 
 # elements per block of the convection kernel: its four work arrays (4 x 48 kB at N = 4) stay
@@ -224,23 +224,36 @@ def kron3_apply(F, Ax, Ay, Az):
     return (Ax.T @ H.reshape(m, nx, -1)).reshape(m, a, b, c)
 
 
+# the largest Kronecker matrix of the x2-x3 factors ``Kron3`` forms (entries; 128 kB): its
+# product costs (ny nz) / (ny + nz) times the arithmetic of the two separate factors, which
+# the fewer, larger calls repay on the pump meshes' small cross-sections (77 velocity nodes:
+# 4158-5929 entries), not on large ones (a 47 x 31 cross-section: 2.1 M entries, 17 MB, and
+# 19x the arithmetic)
+KRON_MAX_ENTRIES = 1 << 14
+
+
 class Kron3:
     """The tensor-product operator F -> sum_ijk F[m, i, j, k] Ax[i, a] Ay[j, b] Az[k, c] of a
-    stack F (m, nx, ny, nz), with its x2-x3 factors formed once as one Kronecker matrix
-    ``Kyz`` (ny nz, b c): two matrix products per call, (m nx, ny nz) @ Kyz and Ax^T from the
-    left, instead of three of which the middle one runs as m nx small products. More
-    arithmetic (the Kronecker matrix is dense), less time: on the pump meshes (N = 4) 15 % to
-    30 % faster than ``kron3_apply`` per call at B = 1, the same form on numpy and torch (its
-    matrices are converted with the object that holds it, ``BACKEND_ATTRIBUTES``)."""
+    stack F (m, nx, ny, nz). Where the x2-x3 factors' Kronecker matrix ``Kyz`` (ny nz, b c)
+    has at most ``KRON_MAX_ENTRIES`` entries it is formed once, and a call is two matrix
+    products, (m nx, ny nz) @ Kyz and Ax^T from the left, instead of three of which the
+    middle one runs as m nx small products: more arithmetic, less time (on the pump meshes,
+    N = 4, 15 % to 30 % faster per call at B = 1); larger ones apply the three factors
+    (``kron3_apply``). The same forms on numpy and torch (the matrices are converted with
+    the object that holds this one, ``BACKEND_ATTRIBUTES``)."""
 
-    BACKEND_ATTRIBUTES = ("AxT", "Kyz")
+    BACKEND_ATTRIBUTES = ("Ax", "Ay", "Az", "AxT", "Kyz")
 
     def __init__(self, Ax: np.ndarray, Ay: np.ndarray, Az: np.ndarray) -> None:
-        self.AxT = np.ascontiguousarray(np.asarray(Ax).T)
-        self.Kyz = np.kron(Ay, Az)
+        self.Ax, self.Ay, self.Az = Ax, Ay, Az
         self.shape_out = (Ax.shape[1], Ay.shape[1], Az.shape[1])
+        small = Ay.shape[0] * Az.shape[0] * Ay.shape[1] * Az.shape[1] <= KRON_MAX_ENTRIES
+        self.AxT = np.ascontiguousarray(np.asarray(Ax).T) if small else None
+        self.Kyz = np.kron(Ay, Az) if small else None
 
     def __call__(self, F):
+        if self.Kyz is None:
+            return kron3_apply(F, self.Ax, self.Ay, self.Az)
         m, nx = F.shape[0], F.shape[1]
         T = F.reshape(m * nx, -1) @ self.Kyz
         return (self.AxT @ T.reshape(m, nx, -1)).reshape(m, *self.shape_out)
