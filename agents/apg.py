@@ -25,7 +25,9 @@ it took (``reached``). The final evaluation plays the saved policy on the ordina
 (``agents.rl.episode_report``: the same report as ``micropump evaluate``).
 
 A run folder (``solvers.io.run_folder``, kind ``"apg"``) holds ``meta.json`` (options,
-progress, ``reached``, ``final_eval``), ``policy.pt`` (``load_apg_policy``),
+progress, ``reached``, ``final_eval``, ``provenance`` and per resume ``resumed_provenance``
+(``micropump_env.run_provenance``), ``saved``: the SHA-256 of ``policy.pt`` as of the last
+checkpoint, which the leaderboard checks the file against), ``policy.pt`` (``load_apg_policy``),
 ``checkpoint.pt`` (policy, normalization statistics, Adam state, the envs' random streams and
 the counters: ``train_apg(..., resume=True)`` continues identically), ``progress.jsonl`` (one
 row per episode of the batch) and ``tb/`` (TensorBoard). Checkpoints are written at every
@@ -62,10 +64,12 @@ import time
 
 import numpy as np
 
+from micropump_env.registration import BASE_ID
 from solvers.io import (
     read_json,
     replace_atomic,
     run_folder,
+    sha256_file,
     user_interrupts,
     write_atomic,
     write_json_atomic,
@@ -368,7 +372,7 @@ def _read_meta(out: str) -> dict:
     return meta
 
 
-def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | None = None,
+def train_apg(out: str, env_id: str = BASE_ID, env_kwargs: dict | None = None,
               num_envs: int = DEFAULT_NUM_ENVS, horizon: int = DEFAULT_HORIZON,
               steps: int | None = None, lr: float = DEFAULT_LR,
               hidden: tuple[int, ...] = DEFAULT_HIDDEN,
@@ -437,6 +441,12 @@ def train_apg(out: str, env_id: str = "PeristalticPump-v0", env_kwargs: dict | N
                 meta["steps"] = _round_steps(_check_int("steps", steps, 1), meta)
             for key in SUMMARY_KEYS:  # what the last session reported
                 meta.pop(key, None)
+            from micropump_env import run_provenance
+
+            # the code each resume ran (the run's start is "provenance"; older runs lack
+            # both), as agents.rl and agents.rllib record it
+            meta["resumed_provenance"] = [*meta.get("resumed_provenance", []), run_provenance(
+                meta["env_id"], meta.get("env_kwargs"))]
             return _run(out, meta, resume=True, progress=progress, ck=ck)
     check_env_id(env_id)
     env_kwargs = check_env_kwargs(env_id, dict(env_kwargs or {}))
@@ -742,6 +752,11 @@ def _train(out: str, meta: dict, resume: bool, progress: bool, ck: dict | None =
         _save_torch(ckpt_path, rec)
         _save_torch(os.path.join(out, "policy.pt"),
                     _policy_record(policy, meta, state["env_steps"]))
+        # the record of the policy file, as an SB3 run's meta.json has it: the leaderboard
+        # checks policy.pt against this SHA-256 (agents.submissions), so a replaced or
+        # truncated file is told from the one the training saved
+        meta["saved"] = {"run_id": meta["run_id"], "steps": int(state["env_steps"]),
+                         "files": {"policy.pt": sha256_file(os.path.join(out, "policy.pt"))}}
         write_atomic(os.path.join(out, "progress.jsonl"),
                      "".join(json.dumps(r) + "\n" for r in state["rows"]))
         write_json_atomic(os.path.join(out, "meta.json"), _summary(meta, state))
@@ -899,7 +914,7 @@ def add_arguments(parser) -> None:
     """The options of ``micropump train apg`` on ``parser`` (an ``argparse`` parser);
     ``run_from_args`` runs them."""
     p = parser
-    p.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    p.add_argument("--env", default=BASE_ID, help=f"environment id (default {BASE_ID})")
     p.add_argument("--env-kwargs", type=json.loads, default={}, metavar="JSON",
                    help="environment arguments, e.g. '{\"case\": \"V\"}'")
     p.add_argument("--case", help="peristaltic case I-V (default: the env's, II)")

@@ -9,7 +9,7 @@ __all__ = ["COUNTER_ROTATION", "CounterRotation", "SinusoidalWave", "baseline_po
 
 class SinusoidalWave:
     """The paper's travelling wave (eq. 11): F2_i = -P sin(omega t + phi_i), phi_i = (i-1) pi/2,
-    as normalized actions of ``PeristalticPump-v0`` (P = the env's force bound by default).
+    as normalized actions of ``PeristalticPump-v1`` (P = the env's force bound by default).
     The force is evaluated at the middle of each control interval."""
 
     def __init__(self, env, amplitude: float = 1.0, phases: np.ndarray | None = None) -> None:

@@ -13,12 +13,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from micropump_env.registration import BASE_ID
+
 from .waveforms import SPACES, FourierDrive, OpenLoopPolicy, WaveDrive
 
 __all__ = ["AllEvaluationsFailedError", "BatchedEvaluator", "DEFAULT_PRESET", "DaskEvaluator",
            "DriveObjective", "EVALUATORS", "PARENT_POLL_SECONDS", "PoolEvaluator",
            "SCHEDULER_TIMEOUT_SECONDS", "SEED_MAX", "SerialEvaluator", "action_dim",
-           "check_env_id", "check_env_kwargs", "check_preset", "check_seed", "env_class",
+           "check_env_id", "check_env_kwargs", "check_preset", "check_seed", "current_id",
+           "env_class",
            "env_ids", "env_parameters", "make_evaluator", "one_value", "spins_pairs"]
 
 PARENT_POLL_SECONDS = 0.5  # how often a pool worker checks that the process that made it lives
@@ -46,6 +49,18 @@ def check_env_id(env_id: str) -> None:
     ids = env_ids()
     if env_id not in ids:
         raise ValueError(f"env id {env_id!r}: unknown; valid ids: {', '.join(ids)}")
+
+
+def current_id(env_id: str) -> str:
+    """The id to read a recorded run's environment under: the replacement of a deprecated id
+    that makes the same environment (``micropump_env.DEPRECATED``: ``PeristalticPump-v0`` ->
+    ``PeristalticPump-v1``, the same entry point and arguments), else ``env_id``. For what
+    needs only the environment's spaces or task (the leaderboard, a policy's loader), so that
+    reading a run trained on a v0 id makes no deprecated id; a run is played on its own id."""
+    from micropump_env.registration import DEPRECATED
+
+    dep = DEPRECATED.get(env_id)
+    return dep.replacement if dep is not None and dep.same_env else env_id
 
 
 def env_class(env_id: str) -> type:
@@ -153,7 +168,7 @@ class DriveObjective:
     above it keeps its true ``Q_over_a3omega`` but scores ``score = Q - 10 (p / budget - 1)
     |Q|``, which is what the search maximizes."""
 
-    env_id: str = "PeristalticPump-v0"
+    env_id: str = BASE_ID
     env_kwargs: dict = field(default_factory=dict)
     K: int = 1
     periods: int = 2

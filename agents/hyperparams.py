@@ -2,7 +2,7 @@
 one entry per environment id, read by ``micropump train --hyperparams FILE`` and by
 ``python -m rl_zoo3.train -conf FILE``.
 
-    PeristalticPump-v0:
+    PeristalticPump-v1:
       n_envs: 16
       n_timesteps: !!float 2e5
       policy: 'MlpPolicy'
@@ -116,7 +116,7 @@ def load_hyperparams(path: str, env_id: str) -> dict:
     ``{"n_envs", "n_timesteps", "policy", "normalize" (dict of VecNormalize arguments or
     None), "policy_kwargs", "env_kwargs", "algo_kwargs"}`` (absent keys: None / {}). A
     variant id without an entry of its own (``PeristalticPumpCaseV-v0``, ...) takes the entry
-    of the id whose environment class it shares (``PeristalticPump-v0``)."""
+    of the first id in the file whose environment class it shares (``PeristalticPump-v1``)."""
     import yaml
 
     try:

@@ -72,6 +72,7 @@ import numpy as np
 from solvers.io import LOCK_NAME, run_folder, sha256_file, write_atomic
 
 from .leaderboard_stats import bootstrap_interval, iqm
+from .policy_files import finite_number, shown
 
 PROTOCOL_VERSION = "micropump-leaderboard-v2"
 PROTOCOL_V1 = "micropump-leaderboard-v1"  # budgets 32k and 98k, a run at its exact budget
@@ -84,6 +85,7 @@ MIN_SEEDS = 5
 EVAL_EPISODES = 16
 EVAL_SEED0 = 10_000  # held-out episodes: reset seeds EVAL_SEED0 + k
 BOOTSTRAP_RESAMPLES = 2000
+MAX_REASON_CHARS = 600  # a refusal on the table: one line of at most this many characters
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tasks, each with the CMA-ES drive (K = 3 travelling wave, searched on the nominal case)
 # that sets the top of the normalized score: a drive shipped with the package
@@ -157,7 +159,14 @@ def task_of(env_id: str, env_kwargs: dict | None) -> str | None:
 
     import micropump_env  # noqa: F401  (registers the ids)
 
-    spec = gym.spec(env_id)
+    from .evaluators import current_id
+
+    # the leaderboard plays its tasks' ids, never a run's: a run of a deprecated id is read
+    # under the id of the same environment (the runs trained before v1 existed record v0)
+    spec = gym.spec(current_id(env_id))
+    if env_kwargs is not None and not isinstance(env_kwargs, dict):
+        raise ValueError(f"env_kwargs={shown(env_kwargs)}: must be a JSON object of the "
+                         "environment's arguments")
     full = _plain({**spec.kwargs, **(env_kwargs or {})})
     for task in TASKS:
         ts = gym.spec(task)
@@ -175,6 +184,14 @@ def recipe_of(meta: dict) -> dict:
 
     hp = meta.get("hyperparams")
     hp = dict(hp) if isinstance(hp, dict) else {}
+    for key in ("algo_kwargs", "policy_kwargs"):  # what the label reads: JSON objects
+        if hp.get(key) is not None and not isinstance(hp[key], dict):
+            raise ValueError(f"meta.json hyperparams {key}={shown(hp[key])}: must be a JSON "
+                             "object (the algorithm's or the policy's keyword arguments)")
+    std = (hp.get("policy_kwargs") or {}).get("log_std_init")
+    if std is not None and finite_number(std) is None:
+        raise ValueError(f"meta.json hyperparams policy_kwargs log_std_init={shown(std)}: "
+                         "must be a finite number")
     hp.pop("n_timesteps", None)
     backend = meta.get("backend", "sb3")
     if meta["algo"] == "apg" and backend == "sb3":  # APG's meta.json records no backend
@@ -270,9 +287,10 @@ def fingerprint(files: list[str]) -> str:
     return h.hexdigest()
 
 
-def _trained_seed(archive: bytes, path: str) -> int | None:
-    """The seed stable-baselines3 recorded in a ``model.zip`` (the JSON ``data`` entry: read
-    as JSON, nothing unpickled), or None where it records none."""
+def _trained_record(archive: bytes, path: str) -> tuple[int | None, int | None]:
+    """(the seed, the steps ``num_timesteps``) stable-baselines3 recorded in a ``model.zip``
+    (the JSON ``data`` entry: read as JSON, nothing unpickled), each None where it records
+    none."""
     import io
     import zipfile
 
@@ -287,14 +305,18 @@ def _trained_seed(archive: bytes, path: str) -> int | None:
     except (KeyError, ValueError, zipfile.BadZipFile, RuntimeError) as exc:
         raise ValueError(f"{path!r}: not a stable-baselines3 model archive "
                          f"({type(exc).__name__}: {exc})") from None
-    seed = data.get("seed") if isinstance(data, dict) else None
-    return seed if isinstance(seed, int) and not isinstance(seed, bool) else None
+    def count(key: str) -> int | None:
+        v = data.get(key) if isinstance(data, dict) else None
+        return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+    return count("seed"), count("num_timesteps")
 
 
 def model_identity(path: str, meta: dict, resolved=None) -> str:
     """The SHA-256 that identifies the model of a run folder on the table: for SB3 the
     hash meta.json ``saved.files`` records for ``model.zip``, checked against the file (and
-    the seed the archive was trained with against meta.json's ``seed``); for RLlib the hash
+    the seed and the steps the archive was trained with against meta.json's ``seed`` and
+    ``steps_done``); for RLlib the hash
     of the files of the checkpoint's policy module (``rllib.MODULE_PATH``: its weights; the
     RLlib meta.json records no hash); for APG the hash of ``policy.pt`` (a record of the same
     training); for a callable run the hash of its callable (``resolved``, a
@@ -338,10 +360,18 @@ def model_identity(path: str, meta: dict, resolved=None) -> str:
                          "cannot be told from another run's")
     archive = read_checked(os.path.join(path, "model.zip"), MAX_POLICY_FILE_BYTES, digest,
                            meta_path)
-    trained = _trained_seed(archive, os.path.join(path, "model.zip"))
+    trained, steps = _trained_record(archive, os.path.join(path, "model.zip"))
     if trained is not None and trained != meta.get("seed"):
-        raise ValueError(f"meta.json says seed {meta.get('seed')!r} but its model.zip was "
-                         f"trained with seed {trained} (an edited seed)")
+        raise ValueError(f"meta.json says seed {shown(meta.get('seed'))} but its model.zip "
+                         f"was trained with seed {trained} (an edited seed)")
+    # the steps place a run at a budget: meta.json's must be the model's own (SB3 counts
+    # every environment step of the training in num_timesteps, as steps_done counts them)
+    if steps is None or steps != meta.get("steps_done"):
+        raise ValueError(f"meta.json says steps_done {shown(meta.get('steps_done'))} but its "
+                         "model.zip was trained for "
+                         f"{'an unrecorded number of' if steps is None else f'{steps:,}'} "
+                         "steps (num_timesteps in its data): a run is placed at a budget by "
+                         "the steps its model took")
     return digest
 
 
@@ -417,7 +447,7 @@ def _spaces(path: str, meta: dict):
 
     import micropump_env  # noqa: F401  (registers the ids)
 
-    from .evaluators import check_env_id
+    from .evaluators import check_env_id, current_id
 
     try:
         # a registered micropump id only: gym.make imports the module of a "module:Env" id
@@ -428,7 +458,7 @@ def _spaces(path: str, meta: dict):
     try:
         if not isinstance(kw, dict):
             raise TypeError(f"env_kwargs {kw!r} is not a JSON object")
-        env = gym.make(meta["env_id"], **kw)
+        env = gym.make(current_id(meta["env_id"]), **kw)
     except (TypeError, gym.error.Error) as exc:
         raise ValueError(f"run {path!r}: its env_id and env_kwargs do not make an "
                          f"environment ({type(exc).__name__}: {exc})") from None
@@ -598,45 +628,67 @@ def _budgets_text(budgets) -> str:
     return ", ".join(f"{b:,}" for b in budgets)
 
 
-def inspect_run(path: str, protocol: Protocol, callables=(), untrusted=None) -> dict:
+def inspect_run(path: str, protocol: Protocol, callables=(), untrusted=None,
+                name: str | None = None) -> dict:
     """What a run folder is on the table, without playing it: its name, kind, recipe, seed,
     task, steps of interaction (``steps``, ``interaction``), the budget it is placed at
-    (``budget``, ``Protocol.placement``) and model identity (``model_sha256``,
-    ``model_identity``), or the reason it is not on the leaderboard (``skipped``).
-    ``callables``: the ``module:function`` names the caller allows a callable run to import
-    (``submissions.resolve_callable``); ``untrusted``: the handed-in folders no imported
-    module may lie in (default: this run's)."""
+    (``budget``, ``Protocol.placement``), model identity (``model_sha256``,
+    ``model_identity``) and a ``note`` where it is scored with one
+    (``submissions.unrecorded_weights``), or the reason it is not on the leaderboard
+    (``skipped``: a folder whose meta.json is unreadable or not a run's among them; a path
+    that is not a folder is a ValueError). ``callables``: the ``module:function`` names the
+    caller allows a callable run to import (``submissions.resolve_callable``);
+    ``untrusted``: the handed-in folders no imported module may lie in or beside (default:
+    this run's); ``name``: the run's name on the table (default: its folder's name;
+    ``run_names``)."""
     from .evaluators import env_ids
-    from .submissions import check_algo_name, interaction, kind_of, resolve_callable
+    from .submissions import (
+        check_algo_name,
+        interaction,
+        kind_of,
+        resolve_callable,
+        unrecorded_weights,
+    )
 
-    meta = read_run(path)
-    name = os.path.basename(os.path.normpath(path))
+    if name is None:
+        name = os.path.basename(os.path.normpath(path))
+    if not os.path.isdir(path):  # the caller's argument, not a folder's data
+        raise ValueError(f"run {path!r}: not a folder (expected a run folder of `micropump "
+                         "train` or of docs/leaderboard.md, How to submit)")
+    try:  # one folder's meta.json (a FIFO, a folder, not a run's) refuses that run alone
+        meta = read_run(path)
+    except ValueError as exc:
+        return {"run": name, "path": path, "skipped": str(exc)}
     seed = meta.get("seed")
     base = {"run": name, "path": path, "algo": meta["algo"],
             "backend": meta.get("backend", "sb3"), "seed": seed}
     try:
         kind = kind_of(meta)
         check_algo_name(meta["algo"])  # a name the table can show
+        base.update(kind=kind, recipe=recipe_of(meta), interaction=interaction(meta, kind))
     except ValueError as exc:
         return {**base, "skipped": str(exc)}
     steps = meta.get("steps_done")
-    base.update(kind=kind, recipe=recipe_of(meta), interaction=interaction(meta, kind))
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         # an entry counts one run a seed: a run without its seed could be counted twice
         return {**base, "skipped": ("meta.json records no seed" if seed is None else
-                                    f"meta.json seed {seed!r} is not an integer >= 0")
+                                    f"meta.json seed {shown(seed)} is not an integer >= 0")
                 + ": a run is on the table by its seed"}
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
-        return {**base, "skipped": f"meta.json steps_done={steps!r}: must be the steps of "
-                                   "interaction the training took (an integer >= 0): a run "
-                                   "is placed at a budget by them"}
+        return {**base, "skipped": f"meta.json steps_done={shown(steps)}: must be the steps "
+                                   "of interaction the training took (an integer >= 0): a "
+                                   "run is placed at a budget by them"}
     base["steps"] = steps
     if meta["env_id"] not in env_ids():  # (gym.spec of another id: gymnasium's error)
-        return {**base, "skipped": f"trained on {meta['env_id']!r}, not a micropump id"}
-    task = task_of(meta["env_id"], meta.get("env_kwargs"))
+        return {**base, "skipped": f"trained on {shown(meta['env_id'])}, not a micropump id"}
+    try:
+        task = task_of(meta["env_id"], meta.get("env_kwargs"))
+    except ValueError as exc:
+        return {**base, "skipped": f"meta.json {exc}"}
     if task is None:
-        return {**base, "skipped": f"trained on {meta['env_id']} {meta.get('env_kwargs')}, "
-                                   f"not a leaderboard task ({', '.join(TASKS)})"}
+        return {**base, "skipped": f"trained on {meta['env_id']} "
+                                   f"{shown(meta.get('env_kwargs'))}, not a leaderboard task "
+                                   f"({', '.join(TASKS)})"}
     target = meta.get("steps")
     if isinstance(target, int) and not isinstance(target, bool) and steps < target:
         how = {"apg": "micropump train apg --out FOLDER --resume",
@@ -660,7 +712,7 @@ def inspect_run(path: str, protocol: Protocol, callables=(), untrusted=None) -> 
         return {**base, "task": task, "skipped": f"model refused: {exc}"}
     return {**base, "task": task, "budget": budget, "model_sha256": identity,
             "files_sha256": files, "v1_files_sha256": v1_files, "meta": meta,
-            "resolved": resolved}
+            "resolved": resolved, "note": unrecorded_weights(meta, kind)}
 
 
 def evaluate_run(path: str, protocol: Protocol, cache: str,
@@ -677,7 +729,7 @@ def evaluate_run(path: str, protocol: Protocol, cache: str,
     files, v1_files = e.pop("files_sha256"), e.pop("v1_files_sha256")
     key = _evaluation_key(protocol, task=e["task"], model=files)
     try:
-        res = _cached(os.path.join(cache, f"run_{e['run']}.json"), key,
+        res = _cached(os.path.join(cache, _cache_name(e["run"])), key,
                       lambda: play(e["task"], lambda v: run_policy(path, meta, resolved,
                                                                    v.num_envs), protocol),
                       v1=None if v1_files is None else {"task": e["task"], "model": v1_files})
@@ -688,21 +740,43 @@ def evaluate_run(path: str, protocol: Protocol, cache: str,
 
 # reference returns of every registered id (the task pages' "Reference returns"): the CMA-ES
 # drive searched on the same pump (K = 3 wave on case II or V, the gear's Fourier K = 1), by
-# its name in micropump_env.reference_drives
+# its name in micropump_env.reference_drives; a deprecated id that makes the same environment
+# as its replacement (PeristalticPump-v0 of -v1) has the replacement's drive
 VARIANT_DRIVES = {
-    "PeristalticPump-v0": "wave-K3_caseII_400ev",
+    "PeristalticPump-v1": "wave-K3_caseII_400ev",
     "PeristalticPumpRandomized-v0": "wave-K3_caseII_400ev",
     "PeristalticPumpCaseV-v0": "wave-K3_caseV_400ev",
     "PeristalticPumpRandomizedCaseV-v0": "wave-K3_caseV_400ev",
+    "GearPump-v1": "fourier-K1-bipop_gear_160ev",
+    "PeristalticPump-v0": "wave-K3_caseII_400ev",
     "GearPump-v0": "fourier-K1-bipop_gear_160ev",
 }
+
+
+def reference_ids(env_id: str) -> tuple[str, str]:
+    """(the id whose episodes are played, the id the evaluation is stored under) for the
+    reference returns of ``env_id``. A deprecated id that makes the same environment as its
+    replacement (``micropump_env.DEPRECATED``: ``PeristalticPump-v0`` and ``-v1``) shares one
+    evaluation with it: played on the replacement (the current id: no deprecation warning)
+    and stored under the deprecated id, where the evaluations of the v0 ids were stored
+    before their v1 ids existed, so that those are reused, not replayed. Any other id: itself
+    twice."""
+    from micropump_env import DEPRECATED
+
+    from .evaluators import current_id
+
+    played = current_id(env_id)
+    stored = [old for old, dep in DEPRECATED.items() if dep.same_env and
+              dep.replacement == played]
+    return played, (stored[0] if stored else played)
 
 
 def variant_references(env_ids: list[str], protocol: Protocol, cache: str,
                        progress: bool = False) -> dict:
     """{env_id: {reference label: {"mean", "ci95", "episodes"}}}: the reference policies on
     the held-out episodes of each id (the CMA-ES drive where ``VARIANT_DRIVES`` has one), in
-    the form ``python -m micropump_env.task_pages --references`` reads."""
+    the form ``docs/_scripts/gen_task_pages.py --references`` reads. An id and the deprecated
+    id that makes the same environment share one evaluation (``reference_ids``)."""
     from tqdm import tqdm
 
     from micropump_env.reference_drives import reference_drive
@@ -711,14 +785,15 @@ def variant_references(env_ids: list[str], protocol: Protocol, cache: str,
     for env_id in tqdm(env_ids, desc="variants", disable=not progress):
         drive = VARIANT_DRIVES.get(env_id)
         names = [n for n in REFERENCES if n != "cmaes" or drive]
+        played, stored = reference_ids(env_id)
         out[env_id] = {}
         for name in names:
             path = reference_drive(drive) if name == "cmaes" else None
-            fields = {"task": env_id, "reference": name,
+            fields = {"task": stored, "reference": name,
                       "drive": sha256_file(path) if path else None}
-            res = _cached(os.path.join(cache, f"reference_{env_id}_{name}.json"),
+            res = _cached(os.path.join(cache, f"reference_{stored}_{name}.json"),
                           _evaluation_key(protocol, **fields),
-                          lambda n=name, p=path, e=env_id: play(
+                          lambda n=name, p=path, e=played: play(
                               e, lambda v: reference_policy(n, v, e, protocol, p), protocol),
                           v1=fields)
             R = np.asarray(res["returns"])
@@ -793,19 +868,68 @@ def build(runs: list[str], out: str, protocol: Protocol | None = None,
     return table
 
 
+def check_page(page: str) -> str:
+    """The text of the Markdown page ``page`` that the table goes into (``replace_table``),
+    checked so that a page the table cannot go into is refused before any run is played: a
+    regular file (not a symbolic link: the page is replaced by a file of its own) of at most
+    ``MAX_RECORD_BYTES``, UTF-8, holding both markers (``LEADERBOARD_BEGIN``,
+    ``LEADERBOARD_END``, in that order). ValueError naming ``page=``."""
+    from .policy_files import MAX_RECORD_BYTES, read_checked
+
+    try:
+        text = read_checked(page, MAX_RECORD_BYTES).decode("utf-8")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"page={page}: {exc}") from None
+    begin = text.find(LEADERBOARD_BEGIN)
+    if begin < 0 or text.find(LEADERBOARD_END, begin) < 0:
+        raise ValueError(f"page={page}: needs the markers {LEADERBOARD_BEGIN} and "
+                         f"{LEADERBOARD_END} around the table")
+    return text
+
+
 def replace_table(page: str, table_md: str) -> None:
     """Put the Markdown ``table_md`` (``markdown(table)``) between the leaderboard markers
     (``LEADERBOARD_BEGIN``, ``LEADERBOARD_END``) of the page ``page``, atomically; ValueError
-    where the page lacks them."""
-    from .policy_files import MAX_RECORD_BYTES, read_checked
-
-    text = read_checked(page, MAX_RECORD_BYTES).decode()
-    if LEADERBOARD_BEGIN not in text or LEADERBOARD_END not in text:
-        raise ValueError(f"page={page}: needs the markers {LEADERBOARD_BEGIN} and "
-                         f"{LEADERBOARD_END} around the table")
+    where the page is not one the table can go into (``check_page``)."""
+    text = check_page(page)
     head, rest = text.split(LEADERBOARD_BEGIN, 1)
     tail = rest.split(LEADERBOARD_END, 1)[1]
     write_atomic(page, f"{head}{LEADERBOARD_BEGIN}\n{table_md}{LEADERBOARD_END}{tail}")
+
+
+def run_names(paths: list[str]) -> list[str]:
+    """The name of each run folder of ``paths`` on the table (its entries, its stored
+    evaluation ``_cache_name``, the learning curves): the folder's name, or where runs of
+    one name are handed in (``alice/s0``, ``bob/s0``), as many of the last parts of its
+    path as tell it from the others. A folder given twice has one name twice (the second is
+    a copy: ``_table`` counts a model once)."""
+    parts = [os.path.abspath(p).split(os.sep) for p in paths]
+    out = []
+    for k, (path, mine) in enumerate(zip(paths, parts, strict=True)):
+        base = os.path.basename(os.path.normpath(path))
+        others = [q for j, q in enumerate(parts) if j != k and q != mine]
+        if not any(q[-1] == mine[-1] for q in others):
+            out.append(base)  # the name it always had: its stored evaluation is reused
+            continue
+        n = 2
+        while n < len(mine) and any(q[-n:] == mine[-n:] for q in others):
+            n += 1
+        out.append("/".join(mine[-n:]))
+    return out
+
+
+def _cache_name(run: str) -> str:
+    """The file of a run's stored evaluation in evaluations/: ``run_NAME.json`` (a name of
+    several path parts, ``run_names``, with ``/`` written ``%2F``)."""
+    return f"run_{run.replace('/', '%2F')}.json"
+
+
+def _reason(text: str) -> str:
+    """A refusal as the table lists it: one line, at most ``MAX_REASON_CHARS`` (a value a
+    folder holds may be of any size)."""
+    line = " ".join(part.strip() for part in str(text).splitlines() if part.strip())
+    return line if len(line) <= MAX_REASON_CHARS else \
+        f"{line[:MAX_REASON_CHARS]}... ({len(line)} characters)"
 
 
 def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
@@ -814,8 +938,9 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
 
     from .leaderboard_figures import learning_curve
 
-    # a callable's module may lie in none of the handed-in folders
-    found = [inspect_run(r, protocol, callables, untrusted=tuple(runs)) for r in runs]
+    # a callable's module may lie in none of the handed-in folders (nor beside one)
+    found = [inspect_run(r, protocol, callables, untrusted=tuple(runs), name=n)
+             for r, n in zip(runs, run_names(runs), strict=True)]
     skipped = [{"run": e["run"], "why": e["skipped"]} for e in found if "skipped" in e]
     # one model, one place on the table: a copy of a run's folder (its seed edited or not)
     # counts once, the first by name; it is not played
@@ -895,9 +1020,12 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
                 "terminated": int(sum(e["terminated"] for e in es)),
                 # what each run recorded while it trained (the page's learning curves)
                 "curves": [learning_curve(e["path"], metas[e["run"]], e["kind"])
-                           for e in es]})
+                           for e in es],
+                # runs scored with a note (an APG run with no record of its weights)
+                "notes": {e["run"]: e["note"] for e in es if e.get("note")}})
         table["tasks"][task] = {"title": TASKS.get(task, {}).get("title", task),
                                 "references": refs, "entries": entries}
+    table["skipped"] = [{"run": k["run"], "why": _reason(k["why"])} for k in table["skipped"]]
     table["aggregate"] = aggregate(table, protocol)
     table["improvement"] = improvement(table["aggregate"], protocol)
     return table
@@ -1032,6 +1160,15 @@ def markdown(table: dict) -> str:
     if table["skipped"]:
         lines += ["Not on the table: " + "; ".join(f"`{s['run']}` ({s['why']})"
                                                     for s in table["skipped"]), ""]
+    notes: dict = {}  # note: runs scored with it (an APG run with no record of its weights)
+    for t in table["tasks"].values():
+        for e in t["entries"]:
+            for run, note in (e.get("notes") or {}).items():
+                notes.setdefault(note, []).append(run)
+    if notes:
+        lines += ["Scored with a note: " + "; ".join(
+            f"{', '.join(f'`{r}`' for r in sorted(runs))} ({note})"
+            for note, runs in sorted(notes.items())), ""]
     return "\n".join(lines)
 
 
@@ -1083,11 +1220,12 @@ def _aggregate_markdown(table: dict) -> list[str]:
     return lines
 
 
-__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVALUATION_VERSION", "EVAL_EPISODES", "EVAL_SEED0",
-           "LEADERBOARD_BEGIN", "LEADERBOARD_END", "LEADERBOARD_KIND", "LEADERBOARD_MANIFEST",
-           "MIN_SEEDS", "PROTOCOL_V1", "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES",
-           "BatchPolicy", "Protocol", "aggregate", "bootstrap_interval", "build", "cmaes_drive",
+__all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVALUATION_VERSION", "EVAL_EPISODES",
+           "EVAL_SEED0", "LEADERBOARD_BEGIN", "LEADERBOARD_END", "LEADERBOARD_KIND",
+           "LEADERBOARD_MANIFEST", "MAX_REASON_CHARS", "MIN_SEEDS", "PROTOCOL_V1",
+           "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES", "BatchPolicy",
+           "Protocol", "aggregate", "bootstrap_interval", "build", "check_page", "cmaes_drive",
            "evaluate_run", "fingerprint", "improvement", "inspect_run", "iqm",
            "is_leaderboard_folder", "markdown", "model_identity", "play", "read_run",
-           "recipe_of", "reference_policy",
-           "reference_returns", "replace_table", "run_policy", "task_of", "variant_references"]
+           "recipe_of", "reference_ids", "reference_policy", "reference_returns",
+           "replace_table", "run_names", "run_policy", "task_of", "variant_references"]

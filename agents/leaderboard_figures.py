@@ -27,13 +27,13 @@ from __future__ import annotations
 import io
 import json
 import os
-import zipfile
 
 import numpy as np
 
 from solvers.io import write_atomic
 
 from .leaderboard_stats import curve_iqm, performance_profile, profile_band
+from .policy_files import finite_number, shown
 
 FIGURES = ("leaderboard_aggregate.png", "leaderboard_profiles.png", "leaderboard_curves.png")
 # what each kind of run records while it trains (the learning curve the figures draw)
@@ -52,21 +52,44 @@ CURVE_RECORDS = {"sb3": "evaluation episodes", "rllib": "training episodes",
                  "apg": "evaluation episodes", "callable": "its history"}
 MAX_CURVE_POINTS = 100_000  # points of one run's record; a longer one is not drawn
 MAX_CURVE_BYTES = 16 * 2**20  # a record file (an SB3 evaluations.npz of 98k steps: 2 kB)
+MAX_WHY_CHARS = 600  # why a run has no curve: one line of at most this many characters
 DPI = 110
 PROFILE_TAUS = 201  # thresholds of a performance profile
 PANEL_W, PANEL_H = 5.2, 3.6  # inches of one panel
+# a learning curve is drawn where its normalized scores stay within +-this (0 the random
+# policy, 1 the CMA-ES drive): beyond it the panel would show nothing else, and the IQM band
+# of scores near 1e308 overflows
+MAX_CURVE_SCORE = 1e6
+# the width of a character of the figures' sans-serif font, as a fraction of its size: a
+# title is wrapped to the figure's width by it (DejaVu Sans averages about 0.55)
+CHAR_WIDTH = 0.6
 
-__all__ = ["CURVE_RECORDS", "CURVE_SOURCES", "DPI", "FIGURES", "MAX_CURVE_BYTES",
-           "MAX_CURVE_POINTS", "PROFILE_TAUS", "learning_curve", "normalized_curves",
-           "write_figures"]
+__all__ = ["CHAR_WIDTH", "CURVE_RECORDS", "CURVE_SOURCES", "DPI", "FIGURES", "MAX_CURVE_BYTES",
+           "MAX_CURVE_POINTS", "MAX_CURVE_SCORE", "MAX_WHY_CHARS", "PROFILE_TAUS",
+           "learning_curve", "normalized_curves", "write_figures"]
 
 
 # -- learning curves from the runs' records -------------------------------------------------
+def _numbers(values, where: str, what: str) -> np.ndarray:
+    """``values`` (a list of JSON values or a real numeric array) as a flat float array;
+    ValueError naming ``where`` for anything else (a dict, a string, an integer too large for
+    a float, an array of complex numbers or dates)."""
+    if isinstance(values, np.ndarray):
+        if values.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: {what} of dtype {values.dtype}: not real numbers")
+        return values.astype(float).ravel()
+    out = [finite_number(x) for x in values]
+    if any(x is None for x in out):
+        bad = next(x for x, f in zip(values, out, strict=True) if f is None)
+        raise ValueError(f"{where}: {what} {shown(bad)}: not a finite number")
+    return np.asarray(out, dtype=float)
+
+
 def _points(steps, values, where: str) -> dict:
     """A record's points as {"env_steps", "returns"} (sorted by steps, the last of repeated
     steps kept: a resumed run may evaluate a step again); ValueError naming ``where``."""
-    s = np.asarray(steps, dtype=float).ravel()
-    v = np.asarray(values, dtype=float).ravel()
+    s = _numbers(steps, where, "steps")
+    v = _numbers(values, where, "returns")
     if s.size == 0 or s.size != v.size:
         raise ValueError(f"{where}: {s.size} steps and {v.size} returns")
     if s.size > MAX_CURVE_POINTS:
@@ -80,24 +103,29 @@ def _points(steps, values, where: str) -> dict:
             "returns": v[last].tolist()}
 
 
-def _read(path: str) -> bytes:
+def _read(path: str, run: str) -> bytes:
+    """The bytes of a run's record ``path``: a regular file reached from the run folder
+    ``run`` through no symbolic link (``eval/`` a link to another run's would show that
+    run's curve)."""
     from .policy_files import read_checked
 
-    return read_checked(path, MAX_CURVE_BYTES)
+    return read_checked(path, MAX_CURVE_BYTES, root=run)
 
 
 def _sb3_curve(path: str) -> dict:
+    from .policy_files import read_npz
+
     where = os.path.join(path, "eval", "evaluations.npz")
-    data = _read(where)
-    try:  # the archive's members checked before numpy reads them (no pickles, no bomb)
-        with zipfile.ZipFile(io.BytesIO(data)) as z:
-            if any(i.file_size > MAX_CURVE_BYTES for i in z.infolist()):
-                raise ValueError("a member larger than the record limit")
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            steps, results = npz["timesteps"], npz["results"]
-    except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        raise ValueError(f"{where}: not an EvalCallback record ({type(exc).__name__}: "
-                         f"{exc})") from None
+    # members read as data (no pickles, no header claiming more than the member holds),
+    # numbers only (not dates, not complex; EvalCallback's successes are bools)
+    arrays = read_npz(_read(where, path), where, "biuf", MAX_CURVE_BYTES)
+    if "timesteps" not in arrays or "results" not in arrays:
+        raise ValueError(f"{where}: not an EvalCallback record (no timesteps and results "
+                         "arrays)")
+    steps, results = arrays["timesteps"], arrays["results"]
+    for key, a in (("timesteps", steps), ("results", results)):
+        if a.dtype.kind not in "iuf":
+            raise ValueError(f"{where}: {key} of dtype {a.dtype}: not real numbers")
     results = np.asarray(results, dtype=float)
     if results.ndim != 2 or results.shape[0] != np.size(steps) or results.shape[1] == 0:
         raise ValueError(f"{where}: results of shape {results.shape} for {np.size(steps)} "
@@ -108,15 +136,15 @@ def _sb3_curve(path: str) -> dict:
 def _rllib_curve(path: str) -> dict:
     where = os.path.join(path, "progress.jsonl")
     steps, values = [], []
-    for line in _read(where).decode("utf-8", errors="replace").splitlines():
+    for line in _read(where, path).decode("utf-8", errors="replace").splitlines():
         try:
             row = json.loads(line)
         except ValueError:
             continue  # a line cut by an interruption
         s, v = (row.get("env_steps"), row.get("episode_return_mean")) if isinstance(row, dict) \
             else (None, None)
-        if isinstance(s, int | float) and isinstance(v, int | float) and \
-                not isinstance(s, bool) and not isinstance(v, bool):
+        # numbers only (a JSON integer of 400 digits is no float: not one)
+        if finite_number(s) is not None and finite_number(v) is not None:
             steps.append(s)
             values.append(v)
     return _points(steps, values, where)
@@ -145,18 +173,30 @@ def learning_curve(path: str, meta: dict, kind: str) -> dict:
         else:
             raise ValueError(f"kind {kind!r}: no record known")
     except (ValueError, OSError) as exc:
-        return {"source": None, "why": str(exc)}
+        why = " ".join(str(exc).split())
+        return {"source": None, "why": why if len(why) <= MAX_WHY_CHARS else
+                f"{why[:MAX_WHY_CHARS]}... ({len(why)} characters)"}
     return {"source": CURVE_SOURCES[kind], "record": CURVE_RECORDS[kind], **curve}
 
 
 def normalized_curves(entry: dict, references: dict) -> list[tuple[list, list]]:
     """An entry's learning curves, normalized as its scores are (0 the random policy, 1 the
     CMA-ES drive, by their mean returns on the held-out episodes), one (steps, scores) pair
-    a seed that has a record."""
+    a seed that has a record and can be drawn: a curve whose normalized scores are not
+    finite or leave +-``MAX_CURVE_SCORE`` (returns of 1e308 in a record) is left out, so
+    that the band over the seeds stays finite and the legend, which counts these pairs,
+    counts the curves drawn."""
     lo = references["random"]["mean_return"]
     hi = references["cmaes"]["mean_return"]
-    return [(c["env_steps"], ((np.asarray(c["returns"]) - lo) / (hi - lo)).tolist())
-            for c in entry.get("curves") or [] if c.get("source")]
+    out = []
+    for c in entry.get("curves") or []:
+        if not c.get("source"):
+            continue
+        with np.errstate(over="ignore", invalid="ignore"):
+            score = (np.asarray(c["returns"], dtype=float) - lo) / (hi - lo)
+        if np.all(np.isfinite(score)) and np.all(np.abs(score) <= MAX_CURVE_SCORE):
+            out.append((c["env_steps"], score.tolist()))
+    return out
 
 
 # -- drawing --------------------------------------------------------------------------------
@@ -183,6 +223,15 @@ def _colors(table: dict) -> dict:
     cycle = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
              "tab:pink", "tab:gray", "tab:olive", "tab:cyan"]
     return {label: cycle[i % len(cycle)] for i, label in enumerate(labels)}
+
+
+def _suptitle(fig, text: str, fontsize: float = 10) -> None:
+    """The figure's title, wrapped to its width (a one-panel figure cut a long title at both
+    edges)."""
+    import textwrap
+
+    width = fig.get_figwidth() * 72 / (CHAR_WIDTH * fontsize)  # characters a line holds
+    fig.suptitle(textwrap.fill(text, max(int(width), 20)), fontsize=fontsize)
 
 
 def _empty(ax, text: str) -> None:
@@ -262,8 +311,7 @@ def _profile_figure(table: dict, path: str, colors: dict) -> None:
             ax.set_title(f"at most {budget:,} steps", fontsize=9)
             ax.legend(fontsize=6.5, loc="lower left")
             ax.grid(alpha=0.3)
-    fig.suptitle(f"Performance profiles over the tasks, {p['ci']:.0%} bootstrap bands",
-                 fontsize=10)
+    _suptitle(fig, f"Performance profiles over the tasks, {p['ci']:.0%} bootstrap bands")
     fig.tight_layout()
     _save(fig, path)
 
@@ -307,8 +355,8 @@ def _curves_figure(table: dict, path: str, colors: dict) -> None:
             ax.set_ylabel("normalized return (IQM over seeds)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=6, loc="best")
-    fig.suptitle(f"Learning curves: each run's own record, IQM over seeds with a "
-                 f"{p['ci']:.0%} bootstrap band; star: the held-out score", fontsize=10)
+    _suptitle(fig, f"Learning curves: each run's own record, IQM over seeds with a "
+                   f"{p['ci']:.0%} bootstrap band; star: the held-out score")
     fig.tight_layout()
     _save(fig, path)
 

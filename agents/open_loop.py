@@ -29,6 +29,7 @@ import numpy as np
 
 from micropump_env.adjoint import episode_return_and_gradient
 from micropump_env.provenance import run_provenance
+from micropump_env.registration import BASE_ID
 from solvers.io import save_figure_atomic, write_atomic
 
 from .baselines import SinusoidalWave, rollout
@@ -39,7 +40,7 @@ from .ratios import improvement, over_baseline
 __all__ = ["optimize_open_loop"]
 
 
-def optimize_open_loop(out: str, env_id: str = "PeristalticPump-v0",
+def optimize_open_loop(out: str, env_id: str = BASE_ID,
                        env_kwargs: dict | None = None, intervals: int = 64, budget: int = 20,
                        seed: int = 0, initial: str = "wave", device: str = "cpu",
                        progress: bool = True, dtype: str = "float64",

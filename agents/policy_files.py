@@ -41,11 +41,12 @@ import numpy as np
 
 from solvers.io import read_regular_file, write_json_atomic
 
-__all__ = ["MAX_NET_WIDTH", "MAX_POLICY_FILE_BYTES", "MAX_RECORD_BYTES",
-           "MAX_STATS_FILE_BYTES", "POLICY_KWARGS", "SB3_ALGORITHMS", "SB3_CONTRIB_ALGORITHMS",
-           "STATS_FORMAT", "ObsNormalizer", "SB3RunFiles", "algorithm_class", "load_policy",
-           "load_run_policy", "read_checked", "read_json_checked", "read_statistics",
-           "sb3_algorithms", "save_record_path", "sb3_run_files", "statistics_path",
+__all__ = ["MAX_NET_WIDTH", "MAX_NPZ_ARRAYS", "MAX_POLICY_FILE_BYTES", "MAX_RECORD_BYTES",
+           "MAX_SHOWN_CHARS", "MAX_STATS_FILE_BYTES", "NPZ_KINDS", "POLICY_KWARGS",
+           "SB3_ALGORITHMS", "SB3_CONTRIB_ALGORITHMS", "STATS_FORMAT", "ObsNormalizer",
+           "SB3RunFiles", "algorithm_class", "finite_number", "load_policy", "load_run_policy",
+           "read_checked", "read_json_checked", "read_npz", "read_statistics",
+           "save_record_path", "sb3_algorithms", "sb3_run_files", "shown", "statistics_path",
            "statistics_record", "vec_normalize", "write_statistics"]
 
 # the largest file read whole into memory: a model archive (the largest shipped, SAC with
@@ -80,14 +81,99 @@ MAX_CRITICS = 8
 MAX_QUANTILES = 1024  # TQC's default is 25 a critic, QR-DQN's 200
 MAX_LSTM_LAYERS = 8
 MAX_WARMUP_STEPS = 10**9
+MAX_NPZ_ARRAYS = 4096  # members of an .npz archive read as data (an MLP has two a layer)
+# what a dtype kind string of ``read_npz`` reads as, in its refusals
+NPZ_KINDS = {"biuf": "numeric arrays", "iuf": "real numbers"}
+# a value from a handed-in file shown in a refusal: at most this many characters (a policy
+# config of 3,000 layers made a line of 18 kB)
+MAX_SHOWN_CHARS = 200
 
 
 # -- files ----------------------------------------------------------------------------------
 def read_checked(path: str, limit: int, sha256: str | None = None,
-                 record: str | None = None) -> bytes:
-    """The bytes of ``path``, a regular file of at most ``limit`` bytes and, with ``sha256``,
-    the one ``record`` lists (``solvers.io.read_regular_file``)."""
-    return read_regular_file(path, limit, sha256, record)
+                 record: str | None = None, root: str | None = None) -> bytes:
+    """The bytes of ``path``, a regular file of at most ``limit`` bytes, with ``root`` (a run
+    folder) reached from it through no symbolic link and, with ``sha256``, the one ``record``
+    lists (``solvers.io.read_regular_file``)."""
+    return read_regular_file(path, limit, sha256, record, root=root)
+
+
+def finite_number(v) -> float | None:
+    """``v`` as a float where it is a finite JSON number (an int or a float, not a bool),
+    else None: an integer too large for a float (JSON allows 10**400) is not one."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
+
+
+def shown(value, limit: int = MAX_SHOWN_CHARS) -> str:
+    """``repr(value)`` cut to ``limit`` characters (with the length it had): a value from a
+    handed-in file in a refusal, which stays one readable line however large the value."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def read_npz(data: bytes, path: str, kinds: str, limit: int = MAX_POLICY_FILE_BYTES,
+             max_arrays: int = MAX_NPZ_ARRAYS) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz`` archive (its bytes ``data``, checked by ``read_checked``),
+    read as data: at most ``max_arrays`` members, each a ``.npy`` of at most ``limit`` bytes
+    uncompressed whose header (``numpy.lib.format``, versions 1 and 2) is read first: a dtype
+    of a kind in ``kinds`` (``numpy.dtype.kind``: "biuf" for numbers, "iuf" without bools) and
+    no objects, and a shape whose elements the member's bytes hold. numpy allocates an array
+    by its header's shape, so a member of a few bytes claiming 10**13 elements is refused here
+    before anything is allocated. Read-only arrays {name without .npy: array}; ValueError of
+    one line naming ``path``."""
+    from numpy.lib import format as npy
+
+    def refuse(why: str) -> ValueError:
+        return ValueError(f"{path!r}: not an npz archive of {NPZ_KINDS.get(kinds, kinds)} "
+                          f"({why})")
+
+    out: dict[str, np.ndarray] = {}
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            infos = z.infolist()
+            if len(infos) > max_arrays:
+                raise refuse(f"{len(infos)} members, over the limit of {max_arrays}")
+            if sum(i.file_size for i in infos) > limit:
+                raise refuse(f"over {limit} bytes uncompressed")
+            for info in infos:
+                name = info.filename
+                if not name.endswith(".npy") or name[:-4] in out:
+                    raise refuse(f"member {shown(name)}: not one .npy array")
+                member = _member(z, name, limit, path)
+                f = io.BytesIO(member)
+                version = npy.read_magic(f)
+                if version == (1, 0):
+                    shape, fortran, dtype = npy.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    shape, fortran, dtype = npy.read_array_header_2_0(f)
+                else:
+                    raise refuse(f"array {shown(name[:-4])}: .npy format {version}")
+                if dtype.hasobject or dtype.kind not in kinds or dtype.fields is not None:
+                    raise refuse(f"array {shown(name[:-4])} of dtype {dtype}")
+                need = math.prod(shape) * dtype.itemsize  # Python ints: no overflow
+                held = len(member) - f.tell()
+                if need > held:
+                    raise refuse(f"array {shown(name[:-4])}: its header claims shape "
+                                 f"{shown(shape)} ({need} bytes), the member holds {held}")
+                f.seek(0)  # read_array reads the header again
+                a = npy.read_array(f, allow_pickle=False)
+                a.flags.writeable = False  # the B policies of an evaluation share them
+                out[name[:-4]] = a
+    except (zipfile.BadZipFile, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
+        raise refuse(f"{type(exc).__name__}: "
+                     f"{str(exc).splitlines()[0][:MAX_SHOWN_CHARS] if str(exc) else ''}"
+                     ) from None
+    except ValueError as exc:
+        if str(exc).startswith(repr(path)):
+            raise
+        raise refuse(f"ValueError: {str(exc).splitlines()[0][:MAX_SHOWN_CHARS]}") from None
+    return out
 
 
 def _loads(data: bytes, path: str):
@@ -156,8 +242,7 @@ def write_statistics(venv, path: str) -> None:
 
 
 def _number(v, path: str, key: str, positive: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
-            (positive and v <= 0):
+    if finite_number(v) is None or (positive and v <= 0):
         raise ValueError(f"{path!r}: {key}={v!r}: must be a finite"
                          f"{' positive' if positive else ''} number")
     return float(v)
@@ -309,7 +394,7 @@ def _widths(arch, path: str) -> list[list[int]]:
     for L in lists:
         if not isinstance(L, list) or not all(isinstance(w, int) and not isinstance(w, bool)
                                               and 0 < w <= MAX_NET_WIDTH for w in L):
-            raise ValueError(f"{path!r}: policy_kwargs net_arch={arch!r}: must be a list of "
+            raise ValueError(f"{path!r}: policy_kwargs net_arch={shown(arch)}: must be a list of "
                              f"layer widths (1 to {MAX_NET_WIDTH}) or a dict of such lists")
     return lists
 
@@ -321,14 +406,14 @@ def _kwarg_ok(kind: str | None, v, path: str) -> bool:
         _widths(v, path)  # refuses a bad one with its own message
         return True
     if kind == "number":
-        return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+        return finite_number(v) is not None
     if kind == "bool":
         return isinstance(v, bool)
     if kind == "count":
         return isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= MAX_CRITICS
     if kind == "numbers":
         return isinstance(v, dict) and all(
-            isinstance(x, (int, float)) and math.isfinite(x) for x in v.values())
+            finite_number(x) is not None for x in v.values())
     bounds = {"quantiles": MAX_QUANTILES, "width": MAX_NET_WIDTH, "layers": MAX_LSTM_LAYERS,
               "steps": MAX_WARMUP_STEPS}
     if kind in bounds:
@@ -361,8 +446,9 @@ def _policy_kwargs(data: dict, policy_cls, path: str) -> dict:
         kw = {k: v for k, v in kw.items() if k not in (":type:", ":serialized:")}
         known = _activation_classes()
         if "activation_fn" in kw:
-            if kw["activation_fn"] not in known:
-                raise ValueError(f"{path!r}: policy_kwargs activation_fn={kw['activation_fn']!r}"
+            fn = kw["activation_fn"]
+            if not isinstance(fn, str) or fn not in known:  # (a list is not hashable)
+                raise ValueError(f"{path!r}: policy_kwargs activation_fn={shown(fn)}"
                                  f": not one of the activations built from data ("
                                  f"{', '.join(c.__name__ for c in known.values())})")
             classes["activation_fn"] = known[kw.pop("activation_fn")]
@@ -379,8 +465,9 @@ def _policy_kwargs(data: dict, policy_cls, path: str) -> dict:
     kw = dict(kw)
     for key, v in kw.items():
         if not _kwarg_ok(POLICY_KWARGS.get(key), v, path):
-            raise ValueError(f"{path!r}: policy_kwargs {key}={v!r}: not loaded as data "
-                             f"(the keys loaded: {', '.join(sorted(POLICY_KWARGS))})")
+            raise ValueError(f"{path!r}: policy_kwargs {key[:MAX_SHOWN_CHARS]}={shown(v)}: not "
+                             f"loaded as data (the keys loaded: "
+                             f"{', '.join(sorted(POLICY_KWARGS))})")
     params = inspect.signature(policy_cls.__init__).parameters
     # the on-policy algorithms pass use_sde beside policy_kwargs (SAC puts it inside)
     if "use_sde" in params and "use_sde" not in kw and isinstance(data.get("use_sde"), bool):
@@ -436,7 +523,7 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     for L in _widths(kw.get("net_arch", []), path):
         need = sum(a * b for a, b in zip([n_obs, *L], L))
         if need > held:
-            raise ValueError(f"{path!r}: policy_kwargs net_arch {kw['net_arch']} needs "
+            raise ValueError(f"{path!r}: policy_kwargs net_arch {shown(kw['net_arch'])} needs "
                              f"{need} weights, but policy.pth holds {held}: not this model")
     if "lstm_hidden_size" in kw:  # an LSTM's four gates, its input and recurrent weights
         h = kw["lstm_hidden_size"]

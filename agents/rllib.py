@@ -51,7 +51,7 @@ from solvers.io import (
     write_json_atomic,
 )
 
-from .evaluators import check_env_id, check_env_kwargs, check_seed
+from .evaluators import check_env_id, check_env_kwargs, check_seed, current_id
 
 __all__ = ["ADDRESS_TIMEOUT_SECONDS", "BACKENDS", "CHECKPOINT", "DEFAULT_RUNNERS",
            "LOCAL_ADDRESSES", "MANIFEST", "MAX_FILE_BYTES", "MAX_META_BYTES", "MODULE_PATH",
@@ -597,7 +597,7 @@ def _module_spaces(meta: dict):
     env_id = meta.get("env_id")
     check_env_id(env_id)
     kw = check_env_kwargs(env_id, meta.get("env_kwargs") or {}, "meta.json env_kwargs")
-    env = gym.make(env_id, **kw)
+    env = gym.make(current_id(env_id), **kw)  # a v0 run's spaces: no deprecated id made
     try:
         return env.observation_space, env.action_space
     finally:

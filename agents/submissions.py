@@ -14,19 +14,25 @@ which kind it is (``kind_of``):
 - ``"rllib"``: an RLlib checkpoint, its module's weights read as data (``agents.rllib``).
 - ``algo: "apg"``: a folder of ``micropump train apg`` (``agents.apg``): ``policy.pt`` read by
   ``torch.load(weights_only=True)`` (tensors and plain containers) into the project's MLP;
-  the record in it must be of the same training as meta.json (its run id).
+  the record in it must be of the same training as meta.json (its run id), and the file the
+  one meta.json ``saved.files`` lists; a run from before that record (no ``saved``) is
+  scored with a note that its weights have no record (``unrecorded_weights``).
 - ``"callable"``: a plain policy, ``module:function`` (meta.json ``callable``), a factory
   ``function(weights, observation_space, action_space, **policy_kwargs) -> policy`` with
   ``policy(obs) -> action`` for one environment (and an optional ``reset()`` called at the
   start of each episode), ``weights`` the arrays of the folder's ``weights.npz`` (read with
-  ``allow_pickle=False``; {} without one), ``policy_kwargs`` meta.json's (JSON). The safe
-  rule (``resolve_callable``): the module is imported only when the person who runs the
-  leaderboard names the same ``module:function`` (``micropump leaderboard --callable``) or it
-  is one of the project's (``BUILTIN_CALLABLES``: ``agents.submissions:mlp_policy``, a plain
-  MLP from its weights); it must be importable from the installed environment, and a module
-  whose file lies in a handed-in folder is refused before anything of it runs (its top-level
-  package is located first, without importing it). A name is ``package.module:function``,
-  never a path. ``save_callable_run`` writes such a folder.
+  ``allow_pickle=False``, each array no larger than its header claims; {} without one),
+  ``policy_kwargs`` meta.json's (JSON). The safe rule (``resolve_callable``): the module is
+  imported only when the person who runs the leaderboard names the same ``module:function``
+  (``micropump leaderboard --callable``) or it is one of the project's
+  (``BUILTIN_CALLABLES``: ``agents.submissions:mlp_policy``, a plain MLP from its weights);
+  it must come from the installed environment: every part of its dotted name (each parent
+  package and the module) is located without importing anything, and one whose file lies in
+  a handed-in folder, beside one (in the folder that holds it) or in the current directory
+  (which python puts on ``sys.path``) is refused before anything of it runs, granted or not
+  (no grant is offered for it). A name is ``package.module:function``, never a path. Once
+  imported, the module must be the file located; its errors (``SystemExit`` too) refuse its
+  run. ``save_callable_run`` writes such a folder.
 - ``"torchscript"``: refused (``TORCHSCRIPT_REFUSAL``). A TorchScript file is a program:
   ``torch.jit.load`` runs its code, which may call any operator registered with torch
   (reading files among them), and PyTorch's own security policy asks that a model file be
@@ -52,10 +58,9 @@ import importlib
 import importlib.util
 import io
 import json
-import math
 import os
 import re
-import zipfile
+import sys
 
 import numpy as np
 
@@ -64,7 +69,11 @@ from solvers.io import replace_atomic, sha256_file, write_json_atomic
 from .policy_files import (
     MAX_NET_WIDTH,
     MAX_POLICY_FILE_BYTES,
+    MAX_SHOWN_CHARS,
+    finite_number,
     read_checked,
+    read_npz,
+    shown,
     write_statistics,
 )
 
@@ -72,7 +81,7 @@ __all__ = ["ALGO_NAME", "APG_RECIPE_KEYS", "BUILTIN_CALLABLES", "CALLABLE_WEIGHT
            "MAX_WEIGHT_ARRAYS", "TORCHSCRIPT_REFUSAL", "ResolvedCallable", "apg_identity",
            "callable_identity", "check_algo_name", "interaction", "kind_of", "load_apg",
            "load_callable", "mlp_policy", "read_weights", "resolve_callable", "save_callable_run",
-           "save_sb3_run"]
+           "save_sb3_run", "unrecorded_weights"]
 
 KINDS = ("sb3", "rllib", "apg", "callable")
 # the project's own factories: imported without being named on the command line
@@ -106,14 +115,14 @@ def kind_of(meta: dict) -> str:
         return "apg"
     if backend in ("sb3", "rllib", "callable"):
         return backend
-    raise ValueError(f"meta.json backend {backend!r}: must be one of sb3 (also sb3-contrib), "
+    raise ValueError(f"meta.json backend {shown(backend)}: must be one of sb3 (also sb3-contrib), "
                      "rllib or callable (an APG run: algo apg)")
 
 
 def check_algo_name(algo) -> str:
     """``algo`` if it is a name the table can show (``ALGO_NAME``), else ValueError."""
     if not isinstance(algo, str) or not ALGO_NAME.fullmatch(algo):
-        raise ValueError(f"meta.json algo={algo!r}: must be a name of 1 to 40 letters, digits "
+        raise ValueError(f"meta.json algo={shown(algo)}: must be a name of 1 to 40 letters, digits "
                          "and - _ . + (the agent's name on the table)")
     return algo
 
@@ -133,9 +142,8 @@ def interaction(meta: dict, kind: str) -> dict:
         backward = 0  # model-free: the simulator is never differentiated
     else:
         backward = _count(meta, "backward_passes")
-    wall = meta.get("wall_s")
-    wall = float(wall) if isinstance(wall, int | float) and not isinstance(wall, bool) and \
-        math.isfinite(wall) and wall >= 0 else None
+    wall = finite_number(meta.get("wall_s"))  # (an int of 400 digits is no float)
+    wall = wall if wall is not None and wall >= 0 else None
     return {"env_steps": _count(meta, "steps_done"), "backward_passes": backward,
             "wall_s": wall}
 
@@ -163,22 +171,49 @@ def _apg_record(path: str, meta: dict) -> tuple[dict, str]:
 
     file = os.path.join(path, "policy.pt")
     meta_path = os.path.join(path, "meta.json")
-    data = read_checked(file, MAX_POLICY_FILE_BYTES, _listed_sha(meta, "policy.pt", meta_path),
-                        meta_path)
+    digest = _listed_sha(meta, "policy.pt", meta_path)
+    if digest is None and "saved" in meta:
+        # a run of the record (micropump train apg lists policy.pt in saved.files) must list
+        # its policy: only runs from before the record, which have no saved at all, go without
+        raise ValueError(f"{meta_path!r}: saved={shown(meta['saved'])} lists no SHA-256 of "
+                         "policy.pt (saved.files): the weights cannot be told from another "
+                         "run's")
+    data = read_checked(file, MAX_POLICY_FILE_BYTES, digest, meta_path)
     try:
         rec = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # the restricted unpickler refuses anything but tensors
         raise ValueError(f"{file!r}: not weights only ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     if not isinstance(rec, dict) or rec.get("format") != APG_POLICY_FORMAT:
-        raise ValueError(f"{file!r}: not an APG policy (format "
-                         f"{rec.get('format') if isinstance(rec, dict) else type(rec).__name__!r}"
-                         f", not {APG_POLICY_FORMAT})")
+        got = shown(rec.get("format")) if isinstance(rec, dict) else type(rec).__name__
+        raise ValueError(f"{file!r}: not an APG policy (format {got}, not "
+                         f"{APG_POLICY_FORMAT})")
     for key in ("run_id", "env_id", "env_kwargs"):
-        if json.dumps(rec.get(key), sort_keys=True) != json.dumps(meta.get(key), sort_keys=True):
-            raise ValueError(f"{file!r}: of another training (its {key} {rec.get(key)!r}, "
-                             f"meta.json's {meta.get(key)!r})")
+        if not _same_json(rec.get(key), meta.get(key)):
+            raise ValueError(f"{file!r}: of another training (its {key} {shown(rec.get(key))}, "
+                             f"meta.json's {shown(meta.get(key))})")
     return rec, hashlib.sha256(data).hexdigest()
+
+
+def _same_json(a, b) -> bool:
+    """Whether ``a`` and ``b`` are the same JSON value (False where either is not JSON: a
+    record may hold a tensor where meta.json has a string)."""
+    try:
+        return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    except (TypeError, ValueError):
+        return False
+
+
+def unrecorded_weights(meta: dict, kind: str) -> str | None:
+    """A note for a run scored without a record of its weights (None for the others): an
+    APG run of ``micropump train apg`` from before it listed the SHA-256 of ``policy.pt`` in
+    meta.json ``saved.files`` (the shipped ones among them); its policy.pt is checked to be of
+    its training (the run id inside it) but an edit of its weights cannot be seen."""
+    if kind == "apg" and "saved" not in meta:
+        return ("no record of its weights: meta.json lists no SHA-256 of policy.pt (a run "
+                "from before micropump train apg recorded one); policy.pt is of its training "
+                "by its run id, but an edit of its weights cannot be told")
+    return None
 
 
 def apg_identity(path: str, meta: dict) -> str:
@@ -206,10 +241,10 @@ def load_apg(path: str, meta: dict, observation_space, action_space):
             not isinstance(hidden, list) or not all(
                 isinstance(h, int) and not isinstance(h, bool) and 0 < h <= MAX_NET_WIDTH
                 for h in hidden) or dtype not in ("float32", "float64"):
-        raise ValueError(f"{file!r}: its policy_config {cfg!r} is not an MLP of this "
+        raise ValueError(f"{file!r}: its policy_config {shown(cfg)} is not an MLP of this "
                          f"environment ({n_obs} observations, {n_act} actions)")
     if policy_bytes(n_obs, n_act, hidden, dtype) > MAX_POLICY_BYTES:
-        raise ValueError(f"{file!r}: hidden={hidden}: over the size of an APG policy")
+        raise ValueError(f"{file!r}: hidden={shown(hidden)}: over the size of an APG policy")
     module = make_policy(n_obs, n_act, hidden, cfg["normalize"], dtype=dtype)
     state = rec.get("policy")
     try:
@@ -238,95 +273,140 @@ class ResolvedCallable:
 
 
 def _inside(path: str, folder: str) -> bool:
+    """Whether ``path`` is ``folder`` or lies in it (both resolved: links followed)."""
     rel = os.path.relpath(os.path.realpath(path), os.path.realpath(folder))
     return rel != os.pardir and not rel.startswith(os.pardir + os.sep)
 
 
-def _spec_files(spec) -> list[str]:
-    files = [spec.origin] if spec.origin and os.path.isabs(spec.origin) else []
-    return files + list(spec.submodule_search_locations or [])
+def _find_spec(name: str, path: list[str] | None):
+    """The spec of ``name`` as the import system finds it, without importing anything: a
+    top-level name (``path`` None) by ``importlib.util.find_spec``, which imports nothing for
+    one; a submodule by asking each finder of ``sys.meta_path`` with the search locations
+    ``path`` of its parent, as importlib does once it has imported the parent (here the parent
+    is only located: ``importlib.util.find_spec("a.b.c")`` would import ``a`` and ``a.b``,
+    running their ``__init__.py``)."""
+    if path is None:
+        return importlib.util.find_spec(name)
+    for finder in sys.meta_path:
+        find = getattr(finder, "find_spec", None)
+        spec = find(name, path, None) if find is not None else None
+        if spec is not None:
+            return spec
+    return None
+
+
+def _locate(module: str) -> list:
+    """The spec of each dotted prefix of ``module``, parents first, located without running
+    any of them (a module imported already: its own spec); None last where a prefix is not
+    found (or is not a module of that name: ``__main__`` is the running program)."""
+    parts = module.split(".")
+    specs: list = []
+    path = None
+    for i in range(len(parts)):
+        name = ".".join(parts[:i + 1])
+        loaded = sys.modules.get(name)
+        if loaded is not None:
+            spec = getattr(loaded, "__spec__", None)
+        elif i > 0 and path is None:  # the parent is not a package: it has no submodules
+            spec = None
+        else:
+            spec = _find_spec(name, path)
+        if spec is None or spec.name != name:
+            return [*specs, None]
+        specs.append(spec)
+        where = getattr(loaded, "__path__", None) if loaded is not None else \
+            spec.submodule_search_locations
+        path = None if where is None else list(where)
+    return specs
+
+
+def _refused_place(spec, depth: int, untrusted) -> str | None:
+    """Why the module ``spec`` (at ``depth`` in its dotted name: 0 the top-level package) may
+    not be imported, or None: its file lies in a handed-in folder, beside one (in the folder
+    that holds it: files handed in with it), or in the current directory (which python puts
+    on ``sys.path``: it is not the installed environment). A namespace package has no file
+    and runs nothing; its submodules are checked themselves."""
+    origin = spec.origin
+    if not spec.has_location or not origin or not os.path.isabs(origin):
+        return None
+    for folder in untrusted:
+        if _inside(origin, folder):
+            return f"in the handed-in folder {folder}"
+    for folder in untrusted:
+        holder = os.path.dirname(os.path.realpath(folder))
+        if _inside(origin, holder):
+            return f"beside the handed-in folder {folder} (in {holder}, which holds it)"
+    # the sys.path entry it was found in: above the file by its depth (a package's origin is
+    # its __init__.py, one level further down)
+    entry = origin
+    for _ in range(depth + 1 + (spec.submodule_search_locations is not None)):
+        entry = os.path.dirname(entry)
+    try:
+        cwd = os.path.realpath(os.getcwd())
+    except OSError:  # (a current directory removed: nothing is found in it)
+        cwd = None
+    if os.path.realpath(entry) == cwd:
+        return (f"in the current directory {entry} (python puts it on sys.path; it is not "
+                "the installed environment)")
+    return None
 
 
 def resolve_callable(name, granted=(), untrusted=()) -> ResolvedCallable:
     """Locate the callable ``name`` a run's meta.json names, by the safe rule of the module
-    docstring: ``name`` is ``package.module:function``; it is one of ``BUILTIN_CALLABLES``
-    or among ``granted`` (the names the person running the leaderboard gave); its top-level
-    package is located without being imported and, like the module itself, must not lie in
-    any folder of ``untrusted`` (the handed-in run folders). Nothing of a module is run
-    before these checks pass (importing the parents of a dotted name runs installed code
-    only). ValueError of one line saying which check failed."""
+    docstring: ``name`` is ``package.module:function``; each of its dotted parts is located
+    without being imported (``importlib``'s finders, nothing of it run) and none may lie in a
+    folder of ``untrusted`` (the handed-in run folders), beside one (in the folder holding
+    it), or in the current directory; the module has a source file; and the name is one of
+    ``BUILTIN_CALLABLES`` (the project's own, exempt from the place rules: imported with
+    the project) or among ``granted`` (the names the person running the leaderboard gave; a
+    name refused for its place is refused whether granted or not, and no grant is offered
+    for it). ValueError of one line saying which check failed."""
     if not isinstance(name, str) or not _CALLABLE_NAME.fullmatch(name):
-        raise ValueError(f"callable {name!r}: not a module:function name (package.module:"
+        raise ValueError(f"callable {shown(name)}: not a module:function name (package.module:"
                          "function; a file path is not one: code in a handed-in folder is "
                          "never imported)")
-    if name not in BUILTIN_CALLABLES and name not in set(granted):
-        raise ValueError(f"callable {name}: named by the run's meta.json; code a folder names "
-                         f"is imported only when you name it too (micropump leaderboard "
-                         f"--callable {name})")
     module, function = _CALLABLE_NAME.fullmatch(name).groups()
-    top = module.split(".")[0]
+    if name in BUILTIN_CALLABLES:  # this package's: imported already with the project
+        origin = importlib.import_module(module).__file__
+        return ResolvedCallable(name, module, function, origin,
+                                hashlib.sha256(read_checked(origin, MAX_POLICY_FILE_BYTES))
+                                .hexdigest())
     try:
-        found = [importlib.util.find_spec(top)]  # a top-level name: located, not imported
-        if found[0] is not None:
-            for folder in untrusted:
-                for f in _spec_files(found[0]):
-                    if _inside(f, folder):
-                        raise ValueError(f"callable {name}: module {top!r} is {f}, in the "
-                                         f"handed-in folder {folder}: code from a submitted "
-                                         "folder is never imported")
-            if module != top:
-                found.append(importlib.util.find_spec(module))
-    except (ImportError, ValueError) as exc:
-        if str(exc).startswith(f"callable {name}:"):
-            raise
+        specs = _locate(module)
+    except (ImportError, ValueError, OSError, AttributeError, TypeError) as exc:  # a finder
         raise ValueError(f"callable {name}: module {module!r} is not importable "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
-    spec = found[-1]
+                         f"({type(exc).__name__}: {str(exc).splitlines()[0][:200]})") from None
+    for depth, spec in enumerate(specs):
+        where = None if spec is None else _refused_place(spec, depth, untrusted)
+        if where is not None:
+            raise ValueError(f"callable {name}: module {spec.name!r} is {spec.origin}, {where}: "
+                             "code handed in with a run is never imported (install the "
+                             "package that holds it; docs/leaderboard.md, How to submit)")
+    spec = specs[-1]
     if spec is None:
         raise ValueError(f"callable {name}: module {module!r} is not importable from the "
                          "installed environment")
     origin = spec.origin
-    if not origin or not os.path.isabs(origin) or not os.path.isfile(origin):
+    if not spec.has_location or not origin or not os.path.isabs(origin) or \
+            not os.path.isfile(origin):
         raise ValueError(f"callable {name}: module {module!r} has no source file "
                          f"({origin!r}): a callable is a function of an installed module")
-    for folder in untrusted:
-        if _inside(origin, folder):
-            raise ValueError(f"callable {name}: module {module!r} is {origin}, in the "
-                             f"handed-in folder {folder}: code from a submitted folder is "
-                             "never imported")
+    if name not in set(granted):
+        raise ValueError(f"callable {name}: named by the run's meta.json; code a folder names "
+                         f"is imported only when you name it too (micropump leaderboard "
+                         f"--callable {name})")
     return ResolvedCallable(name, module, function, origin,
                             hashlib.sha256(read_checked(origin, MAX_POLICY_FILE_BYTES))
                             .hexdigest())
 
 
 def read_weights(data: bytes, path: str) -> dict[str, np.ndarray]:
-    """The arrays of a ``weights.npz`` (its bytes ``data``, checked already): numeric arrays
-    only (``allow_pickle=False``), at most ``MAX_WEIGHT_ARRAYS`` of them and, uncompressed,
-    at most ``MAX_POLICY_FILE_BYTES`` in all (a compressed archive could expand without
-    bound). Read-only: the B policies of an evaluation share them."""
-    try:
-        with zipfile.ZipFile(io.BytesIO(data)) as z:
-            infos = z.infolist()
-    except (zipfile.BadZipFile, EOFError, OSError) as exc:
-        raise ValueError(f"{path!r}: not an npz archive ({type(exc).__name__}: {exc})") from None
-    if len(infos) > MAX_WEIGHT_ARRAYS:
-        raise ValueError(f"{path!r}: {len(infos)} arrays, over the limit of "
-                         f"{MAX_WEIGHT_ARRAYS}: refused")
-    if sum(i.file_size for i in infos) > MAX_POLICY_FILE_BYTES:
-        raise ValueError(f"{path!r}: over {MAX_POLICY_FILE_BYTES} bytes uncompressed: refused")
-    out = {}
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            for key in npz.files:
-                a = npz[key]
-                if a.dtype.kind not in "biuf":
-                    raise ValueError(f"array {key!r} of dtype {a.dtype}: not numeric")
-                a.flags.writeable = False
-                out[key] = a
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-        raise ValueError(f"{path!r}: not an npz archive of numeric arrays "
-                         f"({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
-    return out
+    """The arrays of a ``weights.npz`` (its bytes ``data``, checked already), read as data
+    (``policy_files.read_npz``): numeric arrays only (no pickles, no objects), at most
+    ``MAX_WEIGHT_ARRAYS`` of them, at most ``MAX_POLICY_FILE_BYTES`` uncompressed in all (a
+    compressed archive could expand without bound) and each no larger than its header says
+    (a header may claim any shape). Read-only: the B policies of an evaluation share them."""
+    return read_npz(data, path, "biuf", MAX_POLICY_FILE_BYTES, MAX_WEIGHT_ARRAYS)
 
 
 def _callable_weights(path: str, meta: dict) -> tuple[bytes | None, str | None]:
@@ -346,8 +426,8 @@ def _policy_kwargs(meta: dict) -> dict:
     kw = meta.get("policy_kwargs") or {}
     if not isinstance(kw, dict) or not all(isinstance(k, str) and k.isidentifier()
                                            for k in kw):
-        raise ValueError(f"meta.json policy_kwargs={kw!r}: must be a JSON object of keyword "
-                         "arguments")
+        raise ValueError(f"meta.json policy_kwargs={shown(kw)}: must be a JSON object of "
+                         "keyword arguments")
     return kw
 
 
@@ -372,20 +452,32 @@ def load_callable(path: str, meta: dict, resolved: ResolvedCallable, observation
     name = resolved.name
     n_act = int(np.prod(action_space.shape))
 
-    def fail(exc: Exception) -> ValueError:
+    def fail(exc: BaseException) -> ValueError:
         first = str(exc).splitlines()[0] if str(exc) else ""
-        return ValueError(f"callable {name}: {type(exc).__name__}: {first[:300]}")
+        return ValueError(f"callable {name}: {type(exc).__name__}: {first[:MAX_SHOWN_CHARS]}")
 
+    # the callable's own errors, SystemExit among them (a granted module calling sys.exit
+    # would otherwise end the leaderboard with no table), are refusals of its run; an
+    # interruption by the user is not caught
     try:
-        fn = getattr(importlib.import_module(resolved.module), resolved.function, None)
-    except Exception as exc:  # an installed module that does not import
+        mod = importlib.import_module(resolved.module)
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # an installed module that does not import
         raise fail(exc) from None
+    file = getattr(mod, "__file__", None)
+    if not file or os.path.realpath(file) != os.path.realpath(resolved.origin):
+        raise ValueError(f"callable {name}: module {resolved.module!r} was imported from "
+                         f"{file!r}, not {resolved.origin!r} where it was located: refused")
+    fn = getattr(mod, resolved.function, None)
     if not callable(fn):
         raise ValueError(f"callable {name}: module {resolved.module!r} has no function "
                          f"{resolved.function!r}")
     try:
         policies = [fn(weights, observation_space, action_space, **kw) for _ in range(batch)]
-    except Exception as exc:
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:
         raise fail(exc) from None
     if not all(callable(p) for p in policies):
         raise ValueError(f"callable {name}: returned {type(policies[0]).__name__}, not a "
@@ -395,13 +487,17 @@ def load_callable(path: str, meta: dict, resolved: ResolvedCallable, observation
         while len(policies) < len(obs):  # a larger batch than announced: one policy each
             try:
                 policies.append(fn(weights, observation_space, action_space, **kw))
-            except Exception as exc:
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:
                 raise fail(exc) from None
         out = np.empty((len(obs), n_act))
         for k, p in enumerate(policies[:len(obs)]):
             try:
                 a = np.asarray(p(obs[k]), dtype=np.float64)
-            except Exception as exc:
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:
                 raise fail(exc) from None
             if a.shape not in ((n_act,), (1, n_act)) or not np.isfinite(a).all():
                 raise ValueError(f"callable {name}: an action of shape {a.shape} "
@@ -415,7 +511,9 @@ def load_callable(path: str, meta: dict, resolved: ResolvedCallable, observation
             if callable(getattr(p, "reset", None)):
                 try:
                     p.reset()
-                except Exception as exc:
+                except KeyboardInterrupt:
+                    raise
+                except BaseException as exc:
                     raise fail(exc) from None
 
     return act, reset

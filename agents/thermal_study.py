@@ -16,6 +16,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import stats
 
+from micropump_env.registration import BASE_ID
+
 from .cmaes import load_drive
 from .waveforms import OpenLoopPolicy, WaveDrive
 
@@ -46,7 +48,7 @@ def play(env_kwargs: dict, drives: dict, seeds: Sequence[int], periods: int) -> 
 
     names = list(drives)
     B = len(names) * len(seeds)
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=B, max_episode_steps=None,
+    venv = gym.make_vec(BASE_ID, num_envs=B, max_episode_steps=None,
                         **env_kwargs)
     per = int(round(venv.unwrapped.period / venv.unwrapped.control_interval))
     policies = [OpenLoopPolicy(venv, *drives[n]) for n in names for _ in seeds]
@@ -97,7 +99,7 @@ def flux_vs_peclet(case: str, peclets: Sequence[float], seeds: Sequence[int],
             raise ValueError(f"peclets: {pe}: Peclet numbers must be > 0 (inf: no noise)")
     wave = WaveDrive(n=6, K=3)
     table = {n: (wave, wave.baseline() if p is None else
-                 load_drive(p, "PeristalticPump-v0", {"case": case}, K=3, space="wave")[1])
+                 load_drive(p, BASE_ID, {"case": case}, K=3, space="wave")[1])
              for n, p in drives.items()}
     kw = {**(env_kwargs or {}), "case": case, "preset": preset}
     if steps_per_period is not None:

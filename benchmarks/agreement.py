@@ -18,9 +18,9 @@ from _common import emit, machine
 
 import micropump_env  # noqa: F401
 
-CASES = {"thermal_V": ("PeristalticPump-v0", {"case": "V", "peclet": 30.0}),
-         "thermal_II": ("PeristalticPump-v0", {"case": "II", "peclet": 30.0}),
-         "gear": ("GearPump-v0", {})}
+CASES = {"thermal_V": ("PeristalticPump-v1", {"case": "V", "peclet": 30.0}),
+         "thermal_II": ("PeristalticPump-v1", {"case": "II", "peclet": 30.0}),
+         "gear": ("GearPump-v1", {})}
 INTERVALS, SEED = 64, 3
 
 

@@ -3,8 +3,8 @@ box (each channel +-1, held for ``HOLD`` control steps) on full episodes of a pu
 episodes as one batched vector env; prints JSON: terminations (with their reasons), the
 sub-steps the fluid took, and the wall time.
 
-    python benchmarks/bang_bang.py --env PeristalticPump-v0 --episodes 64
-    python benchmarks/bang_bang.py --env GearPump-v0 --episodes 64
+    python benchmarks/bang_bang.py --env PeristalticPump-v1 --episodes 64
+    python benchmarks/bang_bang.py --env GearPump-v1 --episodes 64
     python benchmarks/bang_bang.py --accuracy --episodes 4   # sub-stepped intervals' error
 
 ``--accuracy``: episodes of the same action streams played alone at the env's steps per
@@ -113,7 +113,7 @@ def interval_accuracy(env_id: str, episodes: int, seed: int = 0, steps: int | No
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", default="PeristalticPump-v0")
+    p.add_argument("--env", default="PeristalticPump-v1")
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, help="control steps (default: the env's horizon)")

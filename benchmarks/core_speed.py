@@ -1,10 +1,11 @@
 """Speed of the core at the sizes issue 30 names, through interfaces every commit since the
 batched core has (so that ``ab.py --same-script`` times the same script against an older
-checkout): env steps per second of the single ``PeristalticPump-v0`` env (cases II and V) and
-of ``GearPump-v0``, of the native batched env at B = 32, and the bare fluid step (unsteady
-Stokes in a 24 x 6 x 4 duct, 12 x 3 x 2 elements, N = 4, nu = 1, dt = 0.01, BDF1, no
-convection; the projection and the coupled scheme). Medians and best over ``--repeats``;
-random actions from a seeded action space; compile and set-up excluded.
+checkout): env steps per second of the single ``PeristalticPump-v1`` env (cases II and V) and
+of ``GearPump-v1`` (v0 at the commits before the v1 ids), of the native batched env at
+B = 32, and the bare fluid step (unsteady Stokes in a 24 x 6 x 4 duct, 12 x 3 x 2 elements,
+N = 4, nu = 1, dt = 0.01, BDF1, no convection; the projection and the coupled scheme).
+Medians and best over ``--repeats``; random actions from a seeded action space; compile and
+set-up excluded.
 
     python benchmarks/core_speed.py [--steps 24] [--repeats 5] [--fluid-steps 40]
                                     [--parts single batch fluid] [--out FILE.json]
@@ -23,9 +24,16 @@ import micropump_env  # noqa: F401
 from solvers.sem import box_mesh
 from solvers.sem.navier_stokes import NavierStokes
 
-SINGLE = {"II": ("PeristalticPump-v0", {"case": "II"}),
-          "V": ("PeristalticPump-v0", {"case": "V"}),
-          "gear": ("GearPump-v0", {})}
+
+def _current(name: str) -> str:
+    """The v1 id where this checkout registers it, else v0 (the same dynamics at the commits
+    this script is timed against: ``ab.py --same-script`` runs it from older checkouts)."""
+    return f"{name}-v1" if f"{name}-v1" in gym.registry else f"{name}-v0"
+
+
+SINGLE = {"II": (_current("PeristalticPump"), {"case": "II"}),
+          "V": (_current("PeristalticPump"), {"case": "V"}),
+          "gear": (_current("GearPump"), {})}
 BATCH = 32
 DUCT = ((24.0, 6.0, 4.0), (12, 3, 2), 4)  # lengths (um), elements, N
 

@@ -1,4 +1,4 @@
-"""Environment throughput: steps per second of PeristalticPump-v0 (case II) and GearPump-v0
+"""Environment throughput: steps per second of PeristalticPump-v1 (case II) and GearPump-v1
 at the reduced preset (control interval T/16), one environment and several in parallel
 (gymnasium AsyncVectorEnv, one process each), and the first and later reset times.
 
@@ -65,7 +65,7 @@ def main() -> None:
     res = {"machine": machine(),
            "preset": "reduced", "control_interval": "T/16", "steps": args.steps,
            "repeats": args.repeats}
-    for env_id, key in (("PeristalticPump-v0", "peristaltic"), ("GearPump-v0", "gear")):
+    for env_id, key in (("PeristalticPump-v1", "peristaltic"), ("GearPump-v1", "gear")):
         res[key] = one_env(env_id, args.steps, args.repeats)
         res[key]["parallel"] = vector_env(env_id, args.parallel, args.steps // 2,
                                           max(1, args.repeats // 2))

@@ -49,10 +49,10 @@ from solvers.sem.fast_diag import ModeSolver
 from solvers.sem.navier_stokes import DEFAULT_THREADS
 from solvers.sem.operators import Operators
 
-CASES = {"II": ("PeristalticPump-v0", {"case": "II"},
+CASES = {"II": ("PeristalticPump-v1", {"case": "II"},
                 "II (projection scheme with convection, reduced)"),
-         "V": ("PeristalticPump-v0", {"case": "V"}, "V (quasi-steady Stokes, direct solve)"),
-         "gear": ("GearPump-v0", {}, "gear (lobed channel, projection scheme)")}
+         "V": ("PeristalticPump-v1", {"case": "V"}, "V (quasi-steady Stokes, direct solve)"),
+         "gear": ("GearPump-v1", {}, "gear (lobed channel, projection scheme)")}
 NOT_COUNTED = ("elementwise work (BDF sums, envelopes, traps, the convection kernel's pointwise "
                "products, reductions) is not counted: only the matrix products "
                "(FlopCounterMode) and the triangular solves")

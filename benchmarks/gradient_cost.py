@@ -21,8 +21,8 @@ from _common import emit, machine
 import micropump_env  # noqa: F401
 from micropump_env.adjoint import episode_return_and_gradient
 
-CASES = {"II": ("PeristalticPump-v0", {"case": "II"}), "V": ("PeristalticPump-v0", {"case": "V"}),
-         "gear": ("GearPump-v0", {})}
+CASES = {"II": ("PeristalticPump-v1", {"case": "II"}), "V": ("PeristalticPump-v1", {"case": "V"}),
+         "gear": ("GearPump-v1", {})}
 
 
 class SavedBytes:

@@ -15,8 +15,8 @@ import numpy as np
 
 import micropump_env  # noqa: F401
 
-CASES = {"II": ("PeristalticPump-v0", {"case": "II"}), "V": ("PeristalticPump-v0", {"case": "V"}),
-         "gear": ("GearPump-v0", {})}
+CASES = {"II": ("PeristalticPump-v1", {"case": "II"}), "V": ("PeristalticPump-v1", {"case": "V"}),
+         "gear": ("GearPump-v1", {})}
 
 
 def main() -> None:

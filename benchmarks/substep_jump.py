@@ -59,7 +59,7 @@ class Line:
     on a numpy env and a torch env of the same configuration."""
 
     def __init__(self, kwargs: dict, n: int, seed: int = 0, shape: str = "sine") -> None:
-        self.envs = {bk: gym.make("PeristalticPump-v0", backend=bk, **kwargs).unwrapped
+        self.envs = {bk: gym.make("PeristalticPump-v1", backend=bk, **kwargs).unwrapped
                      for bk in ("numpy", "torch")}
         self.n, self.seed = int(n), int(seed)
         self.base = wave(self.envs["numpy"], self.n, shape)
@@ -193,7 +193,7 @@ def main() -> None:
     rel = [sw["relative_jump"] for sw in switches]
     jumps = [sw["jump"] for sw in switches]
     emit({"machine": {**machine(), "torch": torch.__version__, "torch_threads": 1},
-          "env": "PeristalticPump-v0", "env_kwargs": kwargs, "intervals": args.intervals,
+          "env": "PeristalticPump-v1", "env_kwargs": kwargs, "intervals": args.intervals,
           "n_sub": line.n_sub, "reset_seed": line.seed,
           "actions": ("s * sin(omega t_k - (i-1) pi/2)" if args.shape == "sine" else
                       "s * sign(sin(omega t_k - (i-1) pi/2))") + ", t_k the interval's midpoint",

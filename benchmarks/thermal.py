@@ -23,9 +23,9 @@ import micropump_env  # noqa: F401
 from micropump_env.env import FAILURES
 from solvers.sem.fluctuations import stochastic_stress
 
-CASES = {"V": ("PeristalticPump-v0", {"case": "V"}),
-         "II": ("PeristalticPump-v0", {"case": "II"}),
-         "gear": ("GearPump-v0", {})}
+CASES = {"V": ("PeristalticPump-v1", {"case": "V"}),
+         "II": ("PeristalticPump-v1", {"case": "II"}),
+         "gear": ("GearPump-v1", {})}
 PECLET = 30.0
 
 
@@ -82,7 +82,7 @@ def case(name: str, steps: int, repeats: int, fluid_steps: int) -> dict:
 
 
 def noise_draw(repeats: int) -> dict:
-    env = gym.make("PeristalticPump-v0", case="V")
+    env = gym.make("PeristalticPump-v1", case="V")
     s = stochastic_stress(env.unwrapped.pump.ops)
     rng = np.random.default_rng(0)
     times = []

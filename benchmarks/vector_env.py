@@ -24,9 +24,9 @@ import micropump_env  # noqa: F401
 from solvers.sem import StokesSolver, box_mesh
 from solvers.sem.operators import Operators
 
-CASES = {"II": ("PeristalticPump-v0", {"case": "II"}),
-         "V": ("PeristalticPump-v0", {"case": "V"}),
-         "gear": ("GearPump-v0", {})}
+CASES = {"II": ("PeristalticPump-v1", {"case": "II"}),
+         "V": ("PeristalticPump-v1", {"case": "V"}),
+         "gear": ("GearPump-v1", {})}
 
 
 def _timed(step, n: int) -> float:

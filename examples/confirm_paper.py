@@ -34,7 +34,7 @@ def main() -> None:
     cfg = load_checkpoint(os.path.join(args.run, "checkpoint.pkl"))["config"]
     K = args.K or int(cfg.get("K", 1))
     space = args.space or cfg.get("space", "fourier")
-    env_id = cfg.get("env", "PeristalticPump-v0")
+    env_id = cfg.get("env", "PeristalticPump-v1")
     out = {"env": env_id}
     for preset in ("reduced", "paper"):
         obj = DriveObjective(env_id, {"preset": preset}, K=K,

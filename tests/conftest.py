@@ -58,7 +58,7 @@ def no_ray_left_running(request):
         ray.shutdown()
 
 
-# The cheapest configuration of PeristalticPump-v0 (case II) that the tests train on: spectral
+# The cheapest configuration of PeristalticPump-v1 (case II) that the tests train on: spectral
 # order N = 2 and 32 fluid steps per period instead of the reduced preset's N = 4 and 192. An
 # episode of 64 control intervals took 0.15-0.2 s against 1.4-2.2 s (no episode of 30 under
 # random actions ended early); P = 306.3 um^4/s^2 is the drive amplitude calibrated at this
@@ -103,6 +103,6 @@ def tiny_ppo_run(tmp_path_factory, tiny_env_kwargs):
     from agents.rl import train
 
     out = tmp_path_factory.mktemp("tiny_ppo") / "ppo"
-    train("ppo", "PeristalticPump-v0", 64, str(out), n_envs=1, vec_env="dummy",
+    train("ppo", "PeristalticPump-v1", 64, str(out), n_envs=1, vec_env="dummy",
           env_kwargs=tiny_env_kwargs, eval_freq=32, n_eval=1)
     return out

@@ -16,9 +16,9 @@ from solvers.backend import to_numpy  # noqa: E402
 
 
 @pytest.mark.parametrize("env_id,kwargs,n", [
-    ("PeristalticPump-v0", {"case": "II"}, 4),
-    ("PeristalticPump-v0", {"case": "V", "peclet": 30.0}, 4),
-    ("GearPump-v0", {}, 2)])
+    ("PeristalticPump-v1", {"case": "II"}, 4),
+    ("PeristalticPump-v1", {"case": "V", "peclet": 30.0}, 4),
+    ("GearPump-v1", {}, 2)])
 def test_checkpointed_gradient_equals_the_full_graph(env_id, kwargs, n):
     env = gym.make(env_id, backend="torch", **kwargs).unwrapped
     A = torch.tensor(np.random.default_rng(0).uniform(-0.8, 0.8,
@@ -38,7 +38,7 @@ def test_checkpointed_gradient_equals_the_full_graph(env_id, kwargs, n):
 
 
 def test_weights_are_checked():
-    env = gym.make("PeristalticPump-v0", case="V", backend="torch").unwrapped
+    env = gym.make("PeristalticPump-v1", case="V", backend="torch").unwrapped
     env.reset(seed=0)
     with pytest.raises(ValueError, match="weights"):
         episode_return_and_gradient(env.control, lambda p, k: p[k][None],

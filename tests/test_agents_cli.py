@@ -13,7 +13,7 @@ from micropump_env.cli import main
 
 def test_optimize_cmaes_json_and_no_overwrite(tmp_path, capsys):
     out = tmp_path / "run"
-    argv = ["optimize", "cmaes", "--env", "PeristalticPump-v0", "--budget", "4", "--popsize",
+    argv = ["optimize", "cmaes", "--env", "PeristalticPump-v1", "--budget", "4", "--popsize",
             "4", "--out", str(out), "--json"]
     assert main(argv) == 0
     res = json.loads(capsys.readouterr().out)
@@ -39,9 +39,10 @@ def test_optimize_cmaes_power_budget_and_fourier_space(tmp_path, capsys):
     # the printed ratio is that of the true flux of the reported drive
     best = json.loads(Path(out / "best.json").read_text())
     assert res["best_Q_over_a3omega"] == best["reported_evaluation"]["Q_over_a3omega"]
-    # best.json records its space, so evaluations rebuild the drive without being told it
-    assert best["search"] == {"env": "PeristalticPump-v0", "K": 1, "space": "fourier"}
-    assert np.isfinite(drive_returns("PeristalticPump-v0", {}, str(out / "best.json"), [0])[0])
+    # best.json records its space, so evaluations rebuild the drive without being told it;
+    # no --env: the default is the current id, PeristalticPump-v1 (never a deprecated one)
+    assert best["search"] == {"env": "PeristalticPump-v1", "K": 1, "space": "fourier"}
+    assert np.isfinite(drive_returns("PeristalticPump-v1", {}, str(out / "best.json"), [0])[0])
 
 
 def test_shipped_drives_match_their_recorded_space():
@@ -60,7 +61,7 @@ def test_shipped_drives_match_their_recorded_space():
     (["optimize", "cmaes", "--env", "Nope-v0", "--budget", "4"], "valid ids"),
     (["optimize", "cmaes", "--budget", "0"], "--budget 0"),
     (["optimize", "cmaes", "--budget", "4", "--power-budget", "-1"], "--power-budget -1"),
-    (["optimize", "cmaes", "--env", "GearPump-v0", "--space", "wave"], "--space 'wave'"),
+    (["optimize", "cmaes", "--env", "GearPump-v1", "--space", "wave"], "--space 'wave'"),
     (["sweep", "--grid", "W3"], "expected NAME=v1"),
 ])
 def test_bad_agent_inputs(argv, match, capsys, tmp_path):

@@ -28,6 +28,8 @@ from agents.apg import (  # noqa: E402
     run_from_args,
     train_apg,
 )
+from agents.submissions import apg_identity  # noqa: E402
+from solvers.io import sha256_file  # noqa: E402
 
 TINY = {"case": "V", "steps_per_period": 32, "P": 4.0e5}  # P given: no calibration
 OBS, ACT = 39, 6
@@ -35,7 +37,7 @@ OBS, ACT = 39, 6
 
 @pytest.fixture(scope="module")
 def venv():
-    env = gym.make_vec("PeristalticPump-v0", num_envs=2, backend="torch",
+    env = gym.make_vec("PeristalticPump-v1", num_envs=2, backend="torch",
                        max_episode_steps=8, **TINY)
     yield env
     env.close()
@@ -149,11 +151,16 @@ def test_training_writes_a_run_whose_policy_loads(tiny_run):
         assert np.isclose(fe["improvement_over_abs_baseline"], (R - base) / abs(base))
     # the numpy env's evaluation of the saved policy is the torch evaluation's (float32 obs)
     assert np.isclose(fe["mean_return"], meta["last_eval"]["mean_return"], rtol=1e-4)
+    # the policy file's record, as an SB3 run's (the leaderboard checks the file against it)
+    assert meta["saved"] == {"run_id": meta["run_id"], "steps": 16,
+                             "files": {"policy.pt": sha256_file(out / "policy.pt")}}
+    assert meta["provenance"]["env_spec"]["id"] == meta["env_id"]
+    assert "resumed_provenance" not in meta  # not resumed
     rows = [json.loads(r) for r in (out / "progress.jsonl").read_text().splitlines()]
     assert [r["env_steps"] for r in rows] == [8, 16]
     assert [h["env_steps"] for h in meta["history"]] == [0, 8, 16]
     actor = load_apg_policy(str(out))
-    env = gym.make("PeristalticPump-v0", **actor.env_kwargs)
+    env = gym.make("PeristalticPump-v1", **actor.env_kwargs)
     obs, _ = env.reset(seed=3)
     a = actor(obs)
     assert a.shape == (ACT,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
@@ -170,8 +177,19 @@ def test_training_writes_a_run_whose_policy_loads(tiny_run):
 def test_resume_continues_to_the_state_of_an_uninterrupted_run(tmp_path):
     straight = _train(tmp_path / "a", 24)
     _train(tmp_path / "b", 8)
+    early = (tmp_path / "b" / "policy.pt").read_bytes()  # the policy at 8 steps
     resumed = train_apg(str(tmp_path / "b"), steps=24, resume=True, progress=False)
     assert resumed["resumed_from"] == [8] and resumed["steps_done"] == 24
+    # each resume records the code it ran, as SB3 and RLlib resumes do
+    meta = json.loads((tmp_path / "b" / "meta.json").read_text())
+    (again,) = meta["resumed_provenance"]
+    assert again["env_spec"]["id"] == meta["env_id"] and {"version", "commit"} <= set(again)
+    assert meta["saved"]["steps"] == 24 and meta["saved"]["files"]["policy.pt"] == \
+        sha256_file(tmp_path / "b" / "policy.pt")
+    # the run's own earlier policy put back (the same run id): refused by its SHA-256
+    (tmp_path / "b" / "policy.pt").write_bytes(early)
+    with pytest.raises(ValueError, match="SHA-256 differs"):
+        apg_identity(str(tmp_path / "b"), meta)
     pa = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=True)
     pb = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)
     for k, v in pa["policy"].items():

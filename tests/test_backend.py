@@ -138,7 +138,7 @@ def test_env_on_torch_agrees_and_its_return_is_differentiable_in_the_actions():
 
     rng = np.random.default_rng(4)
     acts = rng.uniform(-0.9, 0.9, (3, 6))
-    envs = {bk: gym.make("PeristalticPump-v0", case="V", backend=bk).unwrapped
+    envs = {bk: gym.make("PeristalticPump-v1", case="V", backend=bk).unwrapped
             for bk in ("numpy", "torch")}
     obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
     assert np.array_equal(obs["numpy"], obs["torch"])
@@ -170,7 +170,7 @@ def test_a_full_env_episode_on_torch_agrees_with_numpy(case):
 
     import micropump_env  # noqa: F401
 
-    envs = {bk: gym.make("PeristalticPump-v0", case=case, backend=bk) for bk in ("numpy", "torch")}
+    envs = {bk: gym.make("PeristalticPump-v1", case=case, backend=bk) for bk in ("numpy", "torch")}
     first = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
     assert np.array_equal(first["numpy"], first["torch"])
     actions = np.random.default_rng(0).uniform(-1, 1, (64, 6)).astype(np.float32)
@@ -198,7 +198,7 @@ def test_thermal_noise_on_torch_is_the_same_draws(case):
     actions = np.random.default_rng(0).uniform(-1, 1, (8, 6)).astype(np.float32)
     runs = {}
     for bk in ("numpy", "torch"):
-        env = gym.make("PeristalticPump-v0", case=case, peclet=30.0, backend=bk)
+        env = gym.make("PeristalticPump-v1", case=case, peclet=30.0, backend=bk)
         env.reset(seed=3)
         runs[bk] = [env.step(a) for a in actions]
     rn = np.array([s[1] for s in runs["numpy"]])
@@ -233,7 +233,7 @@ def test_optimize_gradient_cli_writes_a_best_json_that_evaluate_reads(tmp_path):
     assert [r["periods_forward"] for r in log] == [2, 4]
     from agents.cmaes import load_drive
 
-    drive, x = load_drive(str(out / "best.json"), "PeristalticPump-v0")
+    drive, x = load_drive(str(out / "best.json"), "PeristalticPump-v1")
     assert len(x) == drive.dim
 
 
@@ -328,7 +328,7 @@ def test_snapshots_and_warm_starts_on_torch():
             pump.sim.step()
         Y.append(to_numpy(pump.sim.Y).copy())
     assert np.array_equal(Y[0], Y[1])
-    envs = {bk: gym.make("PeristalticPump-v0", case="V", backend=bk, warm_start=True)
+    envs = {bk: gym.make("PeristalticPump-v1", case="V", backend=bk, warm_start=True)
             for bk in ("numpy", "torch")}
     obs = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
     assert np.array_equal(obs["numpy"], obs["torch"])

@@ -214,7 +214,7 @@ def projection_on_torch(gear):
 
 
 def test_gear_env_on_torch_agrees_with_numpy(gear, projection_on_torch):
-    """gym.make("GearPump-v0", backend="torch") steps as the numpy env (positions, fluxes,
+    """gym.make("GearPump-v1", backend="torch") steps as the numpy env (positions, fluxes,
     rewards to 1e-10 relative); its return through ``control.step`` is differentiable in the
     actions (the spin rates), against central differences of the numpy env."""
     import gymnasium as gym
@@ -222,7 +222,7 @@ def test_gear_env_on_torch_agrees_with_numpy(gear, projection_on_torch):
     import micropump_env  # noqa: F401
 
     interval = ENV_INTERVAL_STEPS * gear.dt
-    envs = {bk: gym.make("GearPump-v0", backend=bk, control_interval=interval).unwrapped
+    envs = {bk: gym.make("GearPump-v1", backend=bk, control_interval=interval).unwrapped
             for bk in ("numpy", "torch")}
     obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
     assert np.array_equal(obs["numpy"], obs["torch"])

@@ -55,7 +55,7 @@ def test_every_env_command_takes_backend_device_and_dtype_with_help(path):
 def test_numpy_defaults_add_nothing():
     base = dict(QUICK_V)
     for flags in ((None, None, None), ("numpy", None, None), ("numpy", "cpu", "float64")):
-        assert options.backend_env_kwargs("PeristalticPump-v0", base, *flags) == QUICK_V
+        assert options.backend_env_kwargs("PeristalticPump-v1", base, *flags) == QUICK_V
     assert base == QUICK_V  # a copy
 
 
@@ -98,7 +98,7 @@ def test_train_backend_values(tmp_path, capsys):
     assert "--library sb3 and rllib: give one" in err
     assert not (tmp_path / "rl").exists()
     with run_folder(out, "sb3", ["meta.json"]):
-        write_json_atomic(f"{out}/meta.json", {"algo": "ppo", "env_id": "PeristalticPump-v0",
+        write_json_atomic(f"{out}/meta.json", {"algo": "ppo", "env_id": "PeristalticPump-v1",
                                                "env_kwargs": {}, "seed": 0})
     assert main(["train", "ppo", "--resume", out, "--backend", "torch"]) == 2
     assert "--backend and --resume: a resumed run keeps the options" in one_line_err(capsys)
@@ -210,7 +210,7 @@ def unsupported_on_torch() -> dict:
     for extra in ({"peclet": 30.0}, {"dipole": "stresslet"}, {"hold": "penalty"}):
         kw = {**QUICK_V, **extra}
         try:
-            gym.make("PeristalticPump-v0", backend="torch", **kw).close()
+            gym.make("PeristalticPump-v1", backend="torch", **kw).close()
         except ValueError as exc:
             if "torch backend" in str(exc):
                 return kw

@@ -157,17 +157,17 @@ def test_sweep_unknown_name_lists_the_valid_ones(tmp_path, capsys):
     out = tmp_path / "sw"
     assert main(["sweep", "--grid", "foo=1", "--out", str(out)]) == 2
     err = one_line_err(capsys)
-    assert "grid name 'foo': not a parameter of PeristalticPump-v0; valid names:" in err
+    assert "grid name 'foo': not a parameter of PeristalticPump-v1; valid names:" in err
     valid = err.split("valid names: ")[1].split(", ")
     assert {"W3", "nu", "trap_k", "steps_per_period"} <= set(valid)
     assert not out.exists()
 
 
 def test_sweep_unknown_name_of_the_gear(tmp_path, capsys):
-    assert main(["sweep", "--env", "GearPump-v0", "--grid", "trap_k=1", "--out",
+    assert main(["sweep", "--env", "GearPump-v1", "--grid", "trap_k=1", "--out",
                  str(tmp_path / "g")]) == 2
     err = one_line_err(capsys)
-    assert "not a parameter of GearPump-v0" in err
+    assert "not a parameter of GearPump-v1" in err
     assert "phase_offset" in err.split("valid names: ")[1].split(", ")
 
 

@@ -60,7 +60,7 @@ def test_existing_results_not_overwritten_and_bad_checkpoints(tmp_path):
 
 
 def test_dask_and_serial_agree():
-    obj = DriveObjective("PeristalticPump-v0", {}, K=1, periods=2)
+    obj = DriveObjective("PeristalticPump-v1", {}, K=1, periods=2)
     d = obj.drive()
     xs = [d.baseline(), np.clip(d.baseline() + 0.1, *d.bounds())]
     serial = SerialEvaluator().map(obj, xs)
@@ -88,7 +88,7 @@ def test_fourier_drive_respects_bound_and_reproduces_baseline():
 
 
 def test_cmaes_end_to_end_on_env(tmp_path):
-    obj = DriveObjective("PeristalticPump-v0", {}, K=1, periods=2)
+    obj = DriveObjective("PeristalticPump-v1", {}, K=1, periods=2)
     d = obj.drive()
     r = CMAESRun(obj, d.baseline(), 0.1, d.bounds(), 8, str(tmp_path), seed=1, popsize=4)
     res = r.run(SerialEvaluator(), progress=False)
@@ -96,7 +96,7 @@ def test_cmaes_end_to_end_on_env(tmp_path):
 
 
 def test_constant_part_gives_gear_baseline():
-    obj = DriveObjective("GearPump-v0", {}, K=1, periods=2)
+    obj = DriveObjective("GearPump-v1", {}, K=1, periods=2)
     x = obj.baseline()
     d = obj.drive()
     a = d.actions(x, np.linspace(0, 2 * np.pi, 9))
@@ -266,16 +266,16 @@ def test_ctrl_c_then_resume_continues_identically(tmp_path):
 def test_power_budget_penalizes_score_not_flux():
     """A budget far below the drive's power: the true flux is kept, the score is penalized;
     a generous budget leaves the score equal to the flux."""
-    base = DriveObjective("PeristalticPump-v0", {}, K=1, periods=2)
+    base = DriveObjective("PeristalticPump-v1", {}, K=1, periods=2)
     x = base.baseline()
     free = base(x)
-    tight = DriveObjective("PeristalticPump-v0", {}, K=1, periods=2,
+    tight = DriveObjective("PeristalticPump-v1", {}, K=1, periods=2,
                            power_budget=0.5 * free["mean_power"])(x)
     assert tight["Q_over_a3omega"] == free["Q_over_a3omega"]
     assert tight["within_power_budget"] is False
     # p / budget - 1 = 1: score = Q - 10 |Q|
     assert tight["score"] == pytest.approx(-9 * free["Q_over_a3omega"])
-    loose = DriveObjective("PeristalticPump-v0", {}, K=1, periods=2,
+    loose = DriveObjective("PeristalticPump-v1", {}, K=1, periods=2,
                            power_budget=2 * free["mean_power"])(x)
     assert loose["within_power_budget"] is True and loose["score"] == free["Q_over_a3omega"]
     with pytest.raises(ValueError, match="power_budget"):
@@ -346,11 +346,11 @@ def test_search_resume_of_its_own_run_folder(tmp_path):
 
     out = tmp_path / "run"
     kw = {"K": 1, "periods": 2, "popsize": 2, "progress": False}
-    search_drive("PeristalticPump-v0", str(out), SerialEvaluator(), budget=2, **kw)
+    search_drive("PeristalticPump-v1", str(out), SerialEvaluator(), budget=2, **kw)
     record = json.loads((out / "checkpoint.json").read_text())
     assert record["evaluations"] == 2 and record["sha256"] == hashlib.sha256(
         (out / "checkpoint.pkl").read_bytes()).hexdigest()
-    res = search_drive("PeristalticPump-v0", str(out), SerialEvaluator(), budget=4,
+    res = search_drive("PeristalticPump-v1", str(out), SerialEvaluator(), budget=4,
                        resume=True, **kw)
     assert res["evaluations"] == 4
     assert len(json.loads((out / "log.json").read_text())) == 4

@@ -193,7 +193,7 @@ def test_resume_with_conflicting_options_is_refused_by_name(words, tmp_path, cap
         pytest.skip(f"{' '.join(words)}: options checked against checkpoint.json by the "
                     "library (tests/test_cmaes.py)")
     out = tmp_path / "run"
-    meta = {"algo": words[-1], "env_id": "PeristalticPump-v0", "env_kwargs": {"case": "II"},
+    meta = {"algo": words[-1], "env_id": "PeristalticPump-v1", "env_kwargs": {"case": "II"},
             "seed": 0, "n_envs": 2, "vec_env": "batched", "lr": 0.003, "num_envs": 8}
     with run_folder(str(out), spec.kind, ["meta.json"]):
         write_json_atomic(str(out / "meta.json"), meta)
@@ -210,7 +210,7 @@ def test_resume_of_another_algorithm_is_refused(tmp_path, capsys):
     out = tmp_path / "run"
     with run_folder(str(out), "sb3", ["meta.json"]):
         write_json_atomic(str(out / "meta.json"), {"algo": "ppo", "env_id":
-                                                   "PeristalticPump-v0", "seed": 0})
+                                                   "PeristalticPump-v1", "seed": 0})
     assert main(["train", "sac", "--resume", str(out)]) == 2
     assert "the run in" in refused(capsys)
 
@@ -304,8 +304,8 @@ def compiled_kernels():
     from solvers.sem import box_mesh
     from solvers.sem.navier_stokes import NavierStokes
 
-    for env_id, kw in (("PeristalticPump-v0", {"case": "II"}),
-                       ("PeristalticPump-v0", {"case": "V"}), ("GearPump-v0", {})):
+    for env_id, kw in (("PeristalticPump-v1", {"case": "II"}),
+                       ("PeristalticPump-v1", {"case": "V"}), ("GearPump-v1", {})):
         env = gym.make(env_id, **kw)
         env.reset(seed=0)
         env.step(env.action_space.sample())

@@ -5,7 +5,7 @@ import pytest
 import micropump_env  # noqa: F401
 from agents.baselines import CounterRotation, SinusoidalWave, rollout
 
-IDS = ["PeristalticPump-v0", "GearPump-v0"]
+IDS = ["PeristalticPump-v1", "GearPump-v1"]
 
 
 @pytest.fixture(scope="module", params=IDS)
@@ -63,7 +63,7 @@ def test_actions_nan_raise_and_out_of_range_clipped(env):
     assert info["positions"].shape[1] == 3
 
 
-@pytest.mark.parametrize("env_id", ["PeristalticPump-v0", "GearPump-v0"])
+@pytest.mark.parametrize("env_id", ["PeristalticPump-v1", "GearPump-v1"])
 def test_render_rgb_array(env_id):
     import warnings
 
@@ -77,34 +77,34 @@ def test_render_rgb_array(env_id):
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and img.std() > 0
     assert img.shape == first.shape and not np.array_equal(img, first)
     pump = e.unwrapped.pump
-    if env_id == "PeristalticPump-v0":  # the drawn drive force is the applied one
+    if env_id == "PeristalticPump-v1":  # the drawn drive force is the applied one
         assert np.allclose(pump.drive_forces()[:, 1], e.unwrapped.force_bound)
 
 
 def test_unknown_case_lists_valid_ones():
     with pytest.raises(ValueError, match="valid cases: I, II, III, IV, V"):
-        gym.make("PeristalticPump-v0", case="VI")
+        gym.make("PeristalticPump-v1", case="VI")
 
 
 def test_make_without_import_and_horizon_truncates():
-    e = gym.make("micropump_env:PeristalticPump-v0", max_episode_steps=3)
+    e = gym.make("micropump_env:PeristalticPump-v1", max_episode_steps=3)
     e.reset(seed=0)
     flags = [e.step(e.action_space.sample())[3] for _ in range(3)]
     assert flags == [False, False, True]
 
 
 def test_baseline_pumps_in_wave_direction():
-    e = gym.make("PeristalticPump-v0")
+    e = gym.make("PeristalticPump-v1")
     r = rollout(e, SinusoidalWave(e), 32, seed=0)
     # second period: positive reward = net flow toward -x1 (the direction of the wave)
     assert sum(r["rewards"][16:32]) > 0.2
-    g = gym.make("GearPump-v0")
+    g = gym.make("GearPump-v1")
     r = rollout(g, CounterRotation(g), 16, seed=0)
     assert r["return"] > 0.2
 
 
 def test_vector_env():
-    venv = gym.vector.SyncVectorEnv([lambda: gym.make("PeristalticPump-v0")] * 2)
+    venv = gym.vector.SyncVectorEnv([lambda: gym.make("PeristalticPump-v1")] * 2)
     obs, _ = venv.reset(seed=[0, 1])
     assert obs.shape == (2, 39)
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
@@ -118,12 +118,12 @@ def test_spec_kwargs_show_the_defaults_and_reset_options():
     from micropump_env.gear import GearPumpEnv
     from micropump_env.peristaltic import PeristalticPumpEnv
 
-    for env_id, cls in (("PeristalticPump-v0", PeristalticPumpEnv),
-                        ("GearPump-v0", GearPumpEnv)):
+    for env_id, cls in (("PeristalticPump-v1", PeristalticPumpEnv),
+                        ("GearPump-v1", GearPumpEnv)):
         sig = inspect.signature(cls.__init__).parameters
         kw = gym.spec(env_id).kwargs
         assert kw and all(sig[k].default == v for k, v in kw.items())
-    env = gym.make("PeristalticPump-v0", P=376.6)
+    env = gym.make("PeristalticPump-v1", P=376.6)
     _, info = env.reset(seed=1, options={"start_jitter": 0.0})
     Y0 = env.unwrapped.pump.initial_positions()
     assert np.array_equal(info["positions"], Y0)
@@ -136,14 +136,14 @@ def test_spec_kwargs_show_the_defaults_and_reset_options():
                        ({"positions": Y + [0.0, 5.0, 0.0]}, "outside the fluid")):
         with pytest.raises(ValueError, match=match):
             env.reset(options=bad)
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, P=376.6)
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, P=376.6)
     _, info = venv.reset(seed=0, options={"start_jitter": 0.0})
     assert np.array_equal(info["positions"][1], Y0)
 
 
 def test_record_video_writes_an_episode(tmp_path):
     pytest.importorskip("moviepy")  # the rl extra
-    e = gym.make("PeristalticPump-v0", render_mode="rgb_array", max_episode_steps=3, P=376.6)
+    e = gym.make("PeristalticPump-v1", render_mode="rgb_array", max_episode_steps=3, P=376.6)
     e = gym.wrappers.RecordVideo(e, str(tmp_path / "videos"), episode_trigger=lambda i: True,
                                  disable_logger=True)
     e.reset(seed=0)
@@ -156,12 +156,12 @@ def test_record_video_writes_an_episode(tmp_path):
 
 def test_warm_start_begins_settled_in_single_and_vector_envs():
     kw = {"case": "II", "P": 376.6, "warm_start": True}
-    env = gym.make("PeristalticPump-v0", **kw)
+    env = gym.make("PeristalticPump-v1", **kw)
     obs, info = env.reset(seed=3)
     pump = env.unwrapped.pump
     assert pump.t == pytest.approx(pump.period)  # one period of the paper's wave
     assert np.any(obs[:-3] != 0) and pump.sim.ns.flux() != 0  # moving, not at rest
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **kw)
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, **kw)
     vobs, _ = venv.reset(seed=2)
     assert np.array_equal(vobs[1], obs)  # sub-env 1 is seeded 2 + 1
     a = np.full((2, 6), 0.5, dtype=np.float32)
@@ -170,4 +170,4 @@ def test_warm_start_begins_settled_in_single_and_vector_envs():
     with pytest.raises(ValueError, match="warm_start"):
         env.reset(options={"positions": pump.initial_positions()})
     with pytest.raises(ValueError, match="warm_start="):
-        gym.make("PeristalticPump-v0", P=376.6, warm_start="yes")
+        gym.make("PeristalticPump-v1", P=376.6, warm_start="yes")

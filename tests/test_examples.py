@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import micropump_env  # noqa: F401
+import micropump_env
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHIPPED_RLLIB = os.path.join(ROOT, "results", "rl", "rllib-ppo_caseII_98k_s0")
@@ -40,17 +40,19 @@ def test_plain_sb3_on_the_batched_env_then_loaded_with_sb3(tmp_path, capsys, mon
 @pytest.mark.skipif(not os.path.isdir(SHIPPED_RLLIB), reason="the shipped RLlib run")
 def test_shipped_rllib_checkpoint_loads_with_plain_rllib(tmp_path, capsys, monkeypatch):
     pytest.importorskip("ray")
-    played = _run("load_rllib_checkpoint.py", SHIPPED_RLLIB, cwd=tmp_path, capsys=capsys,
-                  monkeypatch=monkeypatch)
+    # trained on the v0 id (its meta.json): played on it, which warns that it is deprecated
+    with pytest.warns(micropump_env.DeprecatedTaskWarning, match="PeristalticPump-v0 is dep"):
+        played = _run("load_rllib_checkpoint.py", SHIPPED_RLLIB, cwd=tmp_path, capsys=capsys,
+                      monkeypatch=monkeypatch)
     assert played["over_paper_drive"] > 1.5  # the shipped policy pumps about 2.1x the wave
 
 
 def test_vector_env_options_through_gymnasium():
     # the native vector env takes its options as make_vec's keyword arguments (Gymnasium
     # refuses vector_kwargs for vector entry points); the sync route takes vector_kwargs
-    native = gym.make_vec("PeristalticPump-v0", num_envs=2, autoreset_mode="SameStep")
+    native = gym.make_vec("PeristalticPump-v1", num_envs=2, autoreset_mode="SameStep")
     assert native.metadata["autoreset_mode"].value == "SameStep"
-    sync = gym.make_vec("PeristalticPump-v0", num_envs=2, vectorization_mode="sync",
+    sync = gym.make_vec("PeristalticPump-v1", num_envs=2, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": "SameStep"})
     assert sync.metadata["autoreset_mode"].value == "SameStep"
     a = np.full((2, 6), 0.3, dtype=np.float32)

@@ -64,9 +64,9 @@ def test_a_torch_pump_step_syncs_the_host_once(kind):
     assert h.count == 1
 
 
-@pytest.mark.parametrize("env_id, kw", [("PeristalticPump-v0", {"case": "II"}),
-                                        ("PeristalticPump-v0", {"case": "V"}),
-                                        ("GearPump-v0", {})])
+@pytest.mark.parametrize("env_id, kw", [("PeristalticPump-v1", {"case": "II"}),
+                                        ("PeristalticPump-v1", {"case": "V"}),
+                                        ("GearPump-v1", {})])
 def test_the_control_loop_adds_no_sync_between_fluid_steps(env_id, kw):
     """A control interval of the torch control loop (``control.step``, differentiable) costs
     at most one host copy per fluid step plus the interval's own results."""

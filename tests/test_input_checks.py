@@ -63,7 +63,7 @@ def test_peristaltic_config_refuses_bad_values(kw, match):
 ])
 def test_peristaltic_env_refuses_the_same_values(kw, match):
     with pytest.raises(ValueError, match=match):
-        gym.make("PeristalticPump-v0", **kw)
+        gym.make("PeristalticPump-v1", **kw)
 
 
 def test_cli_refuses_a_negative_drive_amplitude(capsys):
@@ -91,7 +91,7 @@ def test_gear_config_refuses_bad_values(kw, match):
 # -- 2. env actions and snapshots ------------------------------------------------------------
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("PeristalticPump-v0", P=P)
+    e = gym.make("PeristalticPump-v1", P=P)
     yield e
     e.close()
 
@@ -134,7 +134,7 @@ def _mark(env):
 
 
 def test_snapshot_of_another_configuration_is_refused(env):
-    other = gym.make("PeristalticPump-v0", P=P, nu=2.0)
+    other = gym.make("PeristalticPump-v1", P=P, nu=2.0)
     other.reset(seed=3)
     other.step(np.zeros(6))
     snap = other.unwrapped.get_state()
@@ -147,12 +147,12 @@ def test_snapshot_of_another_configuration_is_refused(env):
 
 
 def test_snapshot_of_another_pump_or_control_interval_is_refused(env):
-    gear = gym.make("GearPump-v0")
+    gear = gym.make("GearPump-v1")
     gear.reset(seed=0)
     with pytest.raises(ValueError, match=r"config\.pump is 'GearPump' in the snapshot but "
                                          r"'PeristalticPump' in this env"):
         env.unwrapped.set_state(gear.unwrapped.get_state())
-    slow = gym.make("PeristalticPump-v0", P=P, control_interval=env.unwrapped.period / 8)
+    slow = gym.make("PeristalticPump-v1", P=P, control_interval=env.unwrapped.period / 8)
     slow.reset(seed=0)
     with pytest.raises(ValueError, match=r"config\.n_sub is 24 in the snapshot but 12 in this"):
         env.unwrapped.set_state(slow.unwrapped.get_state())

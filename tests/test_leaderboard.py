@@ -27,11 +27,30 @@ def test_runs_map_to_tasks_by_their_arguments():
     import micropump_env
 
     R = micropump_env.RANDOMIZED
-    assert lb.task_of("PeristalticPump-v0", {"case": "V", "randomize": R}) == \
+    assert lb.task_of("PeristalticPump-v1", {"case": "V", "randomize": R}) == \
         "PeristalticPumpRandomizedCaseV-v0"
     assert lb.task_of("PeristalticPumpRandomized-v0", {}) == "PeristalticPumpRandomized-v0"
-    assert lb.task_of("PeristalticPump-v0", {}) is None  # nominal conditions: not a task
-    assert lb.task_of("PeristalticPump-v0", {"randomize": {**R, "positions": 0.4}}) is None
+    assert lb.task_of("PeristalticPump-v1", {}) is None  # nominal conditions: not a task
+    assert lb.task_of("PeristalticPump-v1", {"randomize": {**R, "positions": 0.4}}) is None
+
+
+def test_a_v1_id_and_its_v0_id_share_their_reference_evaluations(tmp_path):
+    """PeristalticPump-v1 and its deprecated v0 id make the same environment: their reference
+    returns (the task pages') are one evaluation, played on v1 (no deprecation warning, which
+    pyproject.toml makes an error) and stored under the v0 id's name and key, where the v0
+    ids' evaluations were stored before v1 existed, so that those are reused."""
+    v0, v1 = "PeristalticPump-v0", "PeristalticPump-v1"
+    assert lb.reference_ids(v1) == lb.reference_ids(v0) == (v1, v0)
+    assert lb.reference_ids("PeristalticPumpCaseV-v0") == ("PeristalticPumpCaseV-v0",) * 2
+    assert lb.VARIANT_DRIVES[v1] == lb.VARIANT_DRIVES[v0]
+    cache = tmp_path / "evaluations"
+    refs = lb.variant_references([v1], TINY, str(cache))
+    assert sorted(os.listdir(cache)) == sorted(f"reference_{v0}_{n}.json" for n in lb.REFERENCES)
+    assert set(refs[v1]) == {lb.REFERENCE_LABELS[n] for n in lb.REFERENCES}  # the CMA-ES drive too
+    stamp = {p: p.stat().st_mtime_ns for p in cache.iterdir()}
+    both = lb.variant_references([v0, v1], TINY, str(cache))
+    assert both[v0] == both[v1] == refs[v1]
+    assert {p: p.stat().st_mtime_ns for p in cache.iterdir()} == stamp  # nothing replayed
 
 
 def test_recipe_is_the_hyperparameters_without_the_budget():
@@ -55,14 +74,16 @@ def _untrained_run(folder, seed: int, steps: int = 128, target: int | None = Non
 
     kwargs = {"case": "II", "randomize": micropump_env.RANDOMIZED}
     os.makedirs(folder)
-    venv = VecNormalize(DummyVecEnv([lambda: gym.make("PeristalticPump-v0", **kwargs)]))
-    PPO("MlpPolicy", venv, n_steps=n_steps, seed=seed).save(os.path.join(folder, "model.zip"))
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("PeristalticPump-v1", **kwargs)]))
+    model = PPO("MlpPolicy", venv, n_steps=n_steps, seed=seed)
+    model.num_timesteps = steps  # the leaderboard checks steps_done against the model's
+    model.save(os.path.join(folder, "model.zip"))
     venv.save(os.path.join(folder, "vecnormalize.pkl"))
     write_statistics(venv, os.path.join(folder, "vecnormalize.json"))
     saved = {"files": {n: sha256_file(os.path.join(folder, n))  # the record training writes
                        for n in ("model.zip", "vecnormalize.pkl", "vecnormalize.json")}}
     with open(os.path.join(folder, "meta.json"), "w") as f:
-        json.dump({"algo": "ppo", "env_id": "PeristalticPump-v0", "env_kwargs": kwargs,
+        json.dump({"algo": "ppo", "env_id": "PeristalticPump-v1", "env_kwargs": kwargs,
                    "seed": seed, "steps_done": steps, "steps": target or steps,
                    "hyperparams": {"policy": "MlpPolicy"}, "saved": saved}, f)
     venv.close()

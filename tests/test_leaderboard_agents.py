@@ -98,11 +98,12 @@ def runs(tmp_path_factory, site) -> dict:
     save_sb3_run(td3, str(base / "td3_s0"), CASE_II, venv=venv,
                  wall_s=time.perf_counter() - t0)
     out["td3"] = base / "td3_s0"
-    # an untrained PPO of 2,048 steps (its meta.json says so) and one over every budget
+    # an untrained PPO of 2,048 steps (its model and meta.json say so: the leaderboard checks
+    # the one against the other) and one over every budget
     for name, seed, steps in (("ppo_2k", 5, 2048), ("ppo_over", 6, 100_000)):
-        save_sb3_run(PPO("MlpPolicy", venv, n_steps=64, seed=seed, device="cpu"),
-                     str(base / name), CASE_II, venv=venv)
-        _set_meta(base / name, steps_done=steps, steps=steps)
+        model = PPO("MlpPolicy", venv, n_steps=64, seed=seed, device="cpu")
+        model.num_timesteps = steps
+        save_sb3_run(model, str(base / name), CASE_II, venv=venv)
         out[name] = base / name
     venv.close()
 
@@ -162,8 +163,9 @@ def _hostile(base, runs: dict, marker) -> dict:
     (f / "submitted_pkg" / "__init__.py").write_text(HOSTILE.format(marker=str(marker)))
     (f / "submitted_pkg" / "policy.py").write_text(HOSTILE.format(marker=str(marker)))
     out["a package in the folder"] = (f, "module 'submitted_pkg' is")
-    out["not named by the user"] = (callable_folder("h_os", "os:system"),
+    out["not named by the user"] = (callable_folder("h_json", "json:dumps"),
                                     "imported only when you name it too")
+    out["no source file"] = (callable_folder("h_os", "os:system"), "has no source file")
     out["a path"] = (callable_folder("h_path", "./submitted_policy.py:make"),
                      "not a module:function name")
     f = callable_folder("h_weights", "mp_test_policies:linear")
@@ -294,11 +296,11 @@ def _untrained_ppo(folder, seed: int, steps: int = 128) -> str:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     venv = VecNormalize(DummyVecEnv([lambda: gym.make(CASE_II)]))
-    save_sb3_run(PPO("MlpPolicy", venv, n_steps=64, seed=seed, device="cpu"), str(folder),
-                 CASE_II, venv=venv)
+    model = PPO("MlpPolicy", venv, n_steps=64, seed=seed, device="cpu")
+    model.num_timesteps = steps  # (meta.json's steps_done is checked against it)
+    save_sb3_run(model, str(folder), CASE_II, venv=venv)
     venv.save(str(folder / "vecnormalize.pkl"))
     venv.close()
-    _set_meta(folder, steps_done=steps, steps=steps)
     return str(folder)
 
 

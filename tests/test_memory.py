@@ -51,7 +51,7 @@ def assert_refusal(msg: str, mesh: str) -> None:
 def test_gym_make_refuses_huge_mesh_quickly():
     t0 = time.perf_counter()
     with pytest.raises(MeshTooLargeError) as info:
-        gym.make("PeristalticPump-v0", elements=HUGE)
+        gym.make("PeristalticPump-v1", elements=HUGE)
     assert time.perf_counter() - t0 < 5.0
     exc = info.value
     assert isinstance(exc, ValueError) and isinstance(exc, MemoryError)
@@ -206,7 +206,7 @@ def test_estimate_matches_measured_peak(config):
 
 # -- (c) normal meshes still build ---------------------------------------------------------------
 def test_reduced_preset_env_builds():
-    env = gym.make("PeristalticPump-v0", case="II")
+    env = gym.make("PeristalticPump-v1", case="II")
     obs, _ = env.reset(seed=0)
     assert np.all(np.isfinite(obs))
     env.close()
@@ -228,5 +228,5 @@ def test_error_pickles_whole():
 
 def test_vector_env_refuses_huge_batch():
     with pytest.raises(MeshTooLargeError, match=r"^1000000 flows on the mesh 12 x 3 x 2"):
-        gym.make_vec("PeristalticPump-v0", num_envs=10**6,
+        gym.make_vec("PeristalticPump-v1", num_envs=10**6,
                      vectorization_mode="vector_entry_point")

@@ -43,7 +43,7 @@ def no_episodes(monkeypatch):
 
 
 def _control(**kwargs):
-    return gym.make("PeristalticPump-v0", **kwargs).unwrapped.control
+    return gym.make("PeristalticPump-v1", **kwargs).unwrapped.control
 
 
 def test_the_graph_estimate_is_per_interval_times_intervals_and_pumps():
@@ -52,7 +52,7 @@ def test_the_graph_estimate_is_per_interval_times_intervals_and_pumps():
     per = (many - one) / 2000
     # conservative against the measured growth, not far above it
     assert MEASURED_CASE_II_MIB <= per / MIB <= 1.5 * MEASURED_CASE_II_MIB
-    batch = gym.make_vec("PeristalticPump-v0", num_envs=3,
+    batch = gym.make_vec("PeristalticPump-v1", num_envs=3,
                          vectorization_mode="vector_entry_point").unwrapped.control
     assert gradient_memory_terms(batch, 10, False)["graph"] == pytest.approx(
         3 * gradient_memory_terms(c, 10, False)["graph"], rel=1e-9)
@@ -85,17 +85,17 @@ def test_absurd_lengths_are_refused(monkeypatch, tmp_path, no_episodes):
         optimize_open_loop(str(tmp_path / "b"), intervals=10**9, budget=2, progress=False,
                            checkpoint=True)
     with pytest.raises(ValueError, match=r"periods=1000000.*at most .* \(lower periods\)"):
-        search_gradient("PeristalticPump-v0", str(tmp_path / "c"), budget=2, periods=10**6,
+        search_gradient("PeristalticPump-v1", str(tmp_path / "c"), budget=2, periods=10**6,
                         env_kwargs={"case": "V"}, progress=False, checkpoint=True)
     monkeypatch.setenv(MEMORY_LIMIT_ENV, "2G")
     with pytest.raises(MeshTooLargeError, match=r"periods=200.*checkpoint=True"):
-        search_gradient("PeristalticPump-v0", str(tmp_path / "d"), budget=2, periods=200,
+        search_gradient("PeristalticPump-v1", str(tmp_path / "d"), budget=2, periods=200,
                         env_kwargs={"case": "V"}, progress=False)
     with pytest.raises(MeshTooLargeError, match=r"lower budget"):  # the log of 10**9
-        search_gradient("PeristalticPump-v0", str(tmp_path / "e"), budget=10**9,
+        search_gradient("PeristalticPump-v1", str(tmp_path / "e"), budget=10**9,
                         env_kwargs={"case": "V"}, progress=False)
     with pytest.raises(_PlayedError):  # a length that fits goes on
-        search_gradient("PeristalticPump-v0", str(tmp_path / "f"), budget=2,
+        search_gradient("PeristalticPump-v1", str(tmp_path / "f"), budget=2,
                         env_kwargs={"case": "V"}, progress=False)
 
 
@@ -139,7 +139,7 @@ def test_open_loop_against_a_negative_baseline(tmp_path):
 
 
 def test_gradient_search_against_a_negative_baseline(tmp_path):
-    res = search_gradient("PeristalticPump-v0", str(tmp_path / "g"), budget=2, K=1,
+    res = search_gradient("PeristalticPump-v1", str(tmp_path / "g"), budget=2, K=1,
                           env_kwargs={"case": "V", "direction": 1}, progress=False)
     q0 = res["baseline_Q_over_a3omega"]
     assert q0 < 0 and res["best_over_baseline"] is None
@@ -151,7 +151,7 @@ def test_episode_report_against_a_negative_baseline():
     from agents.rl import episode_report
 
     kw = {"case": "V", "direction": 1}
-    res = episode_report("PeristalticPump-v0", kw, [0], [0.5])
+    res = episode_report("PeristalticPump-v1", kw, [0], [0.5])
     base = res["baseline_return"]
     assert base < 0 and res["over_baseline"] is None
     assert res["improvement_over_abs_baseline"] == pytest.approx((0.5 - base) / abs(base))

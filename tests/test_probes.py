@@ -107,7 +107,7 @@ def test_probe_resume_takes_the_killed_run_not_another(killed_run, tmp_path):
     assert out["steps_done"] >= 384 and out["env_kwargs"]["case"] == "II"
     # a checkpoint of another training copied into the folder: refused, naming it
     other = tmp_path / "other"
-    train("ppo", "PeristalticPump-v0", 64, str(other), n_envs=1, vec_env="dummy",
+    train("ppo", "PeristalticPump-v1", 64, str(other), n_envs=1, vec_env="dummy",
           env_kwargs={"case": "V", "P": 4.17e5, "N": 2}, eval_freq=64)
     stray = [p for p in os.listdir(other / "checkpoints") if "64_steps" in p]
     assert len(stray) == 4  # model, statistics (pickle and data), record
@@ -313,10 +313,13 @@ def test_probe_env_kwargs_unknown_name_train(tmp_path, capsys):
     assert main(["train", "ppo", "--env-kwargs", '{"foo": 1}', "--out",
                  str(tmp_path / "o")]) == 2
     err = one_line_err(capsys)
-    assert "--env-kwargs: 'foo': not a parameter of PeristalticPump-v0; valid names: A," in err
+    assert "--env-kwargs: 'foo': not a parameter of PeristalticPump-v1; valid names: A," in err
     assert not (tmp_path / "o").exists()
 
 
+# TRAINED is a shipped run of the v0 id, whose env `evaluate` makes before it reads --drive:
+# its deprecation warning is not what this probe is about
+@pytest.mark.filterwarnings("ignore::micropump_env.DeprecatedTaskWarning")
 @pytest.mark.parametrize("content", ["[0.1, 0.2]", "{\"best_x\": \"abc\"}", "not json"])
 def test_probe_best_json_that_is_no_object(content, tmp_path, capsys):
     bad = tmp_path / "best.json"

@@ -12,7 +12,7 @@ BATCHABLE = {"positions": 0.5, "trap_k": (0.5, 2.0), "force_bound": (0.7, 1.3)}
 
 
 def test_draws_are_seeded_in_range_and_applied():
-    env = gym.make("PeristalticPump-v0", randomize={**BATCHABLE, "nu": (0.5, 2.0),
+    env = gym.make("PeristalticPump-v1", randomize={**BATCHABLE, "nu": (0.5, 2.0),
                                                     "omega": (0.8, 1.25)})
     base = env.unwrapped
     nominal = base.control.nominal["cfg"]
@@ -48,9 +48,9 @@ def test_draws_are_seeded_in_range_and_applied():
 
 
 def test_batched_randomized_env_equals_single_envs():
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=3, randomize=BATCHABLE)
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=3, randomize=BATCHABLE)
     obs, _ = venv.reset(seed=10)
-    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(3)]
+    singles = [gym.make("PeristalticPump-v1", randomize=BATCHABLE) for _ in range(3)]
     so = np.stack([e.reset(seed=10 + i)[0] for i, e in enumerate(singles)])
     np.testing.assert_array_equal(obs, so)
     rng = np.random.default_rng(1)
@@ -67,10 +67,10 @@ def test_batched_randomized_env_equals_single_envs():
 def test_vector_reset_info_says_what_each_episode_drew():
     """``info["randomized"]`` of the vector env's reset (and of an autoreset) holds, per key,
     every sub-environment's draws, those of the single env with the same seed."""
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, randomize=BATCHABLE,
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, randomize=BATCHABLE,
                         max_episode_steps=1)
     _, info = venv.reset(seed=20)
-    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(2)]
+    singles = [gym.make("PeristalticPump-v1", randomize=BATCHABLE) for _ in range(2)]
     drawn = [e.reset(seed=20 + i)[1]["randomized"] for i, e in enumerate(singles)]
     assert info["_randomized"].tolist() == [True, True]
     for k in BATCHABLE:
@@ -99,20 +99,20 @@ def test_bad_ranges(spec, match):
 
 def test_operator_keys_need_single_envs_and_warm_start_rules():
     with pytest.raises(ValueError, match="vectorization_mode"):
-        gym.make_vec("PeristalticPump-v0", num_envs=2, randomize={"nu": (0.5, 2)})
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, randomize={"nu": (0.5, 2)},
+        gym.make_vec("PeristalticPump-v1", num_envs=2, randomize={"nu": (0.5, 2)})
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, randomize={"nu": (0.5, 2)},
                         vectorization_mode="sync")
     venv.reset(seed=0)
     venv.step(np.zeros((2, 6), dtype=np.float32))
     with pytest.raises(ValueError, match="warm_start"):
-        gym.make("PeristalticPump-v0", warm_start=True, randomize={"trap_k": (0.5, 2)})
-    gym.make("PeristalticPump-v0", warm_start=True, randomize={"force_bound": (0.5, 2)})
+        gym.make("PeristalticPump-v1", warm_start=True, randomize={"trap_k": (0.5, 2)})
+    gym.make("PeristalticPump-v1", warm_start=True, randomize={"force_bound": (0.5, 2)})
     assert draw(np.random.default_rng(0), {}, 6) == {}
 
 
 def test_gear_refuses_randomize():
     with pytest.raises(ValueError, match="PeristalticPump-v1"):
-        gym.make("GearPump-v0", randomize={"trap_k": (0.5, 2.0)})
+        gym.make("GearPump-v1", randomize={"trap_k": (0.5, 2.0)})
 
 
 def test_snapshot_of_a_randomized_env_carries_its_drawn_conditions():
@@ -120,8 +120,8 @@ def test_snapshot_of_a_randomized_env_carries_its_drawn_conditions():
     another seed, so with another drawn force bound and trap stiffness) continues as the
     original: the next rewards equal to 1e-12, the drawn conditions restored (issue 29: the
     force bound stayed the other env's)."""
-    a = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
-    b = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
+    a = gym.make("PeristalticPump-v1", randomize=BATCHABLE).unwrapped
+    b = gym.make("PeristalticPump-v1", randomize=BATCHABLE).unwrapped
     a.reset(seed=1)
     b.reset(seed=2)
     assert a.force_bound != pytest.approx(b.force_bound)  # two different draws
@@ -142,7 +142,7 @@ def test_snapshot_of_a_randomized_env_carries_its_drawn_conditions():
 
 
 def test_snapshot_without_its_conditions_is_refused():
-    env = gym.make("PeristalticPump-v0", randomize=BATCHABLE).unwrapped
+    env = gym.make("PeristalticPump-v1", randomize=BATCHABLE).unwrapped
     env.reset(seed=3)
     snap = env.get_state()
     with pytest.raises(ValueError, match="lacks the keys 'control'"):
@@ -159,10 +159,10 @@ def test_sb3_batched_vec_env_takes_the_randomized_info_apart():
     pytest.importorskip("stable_baselines3")
     from agents.vec_env import make_batched_vec_env
 
-    vec = make_batched_vec_env("PeristalticPump-v0", 2, seed=20,
+    vec = make_batched_vec_env("PeristalticPump-v1", 2, seed=20,
                                env_kwargs={"randomize": BATCHABLE, "max_episode_steps": 2})
     vec.reset()
-    singles = [gym.make("PeristalticPump-v0", randomize=BATCHABLE) for _ in range(2)]
+    singles = [gym.make("PeristalticPump-v1", randomize=BATCHABLE) for _ in range(2)]
     for i, (env, info) in enumerate(zip(singles, vec.venv.reset_infos)):  # under VecMonitor
         drawn = env.reset(seed=20 + i)[1]["randomized"]
         assert set(info["randomized"]) == set(BATCHABLE)

@@ -7,7 +7,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import micropump_env  # noqa: F401
+import micropump_env
 from agents.residual import ResidualDrive, ResidualDriveVector, drive_from_spec, drive_spec
 from agents.rl import drive_returns
 
@@ -18,18 +18,18 @@ BEST = str(FIXTURES / "cmaes" / "wave-K3_caseII_400ev" / "best.json")
 
 @pytest.fixture(scope="module")
 def spec():
-    return drive_spec(BEST, "PeristalticPump-v0", {})
+    return drive_spec(BEST, "PeristalticPump-v1", {})
 
 
 def test_zero_residual_plays_the_drive_and_the_total_stays_bounded(spec):
-    env = ResidualDrive(gym.make("PeristalticPump-v0"), spec)
+    env = ResidualDrive(gym.make("PeristalticPump-v1"), spec)
     env.reset(seed=5)
     total, done = 0.0, False
     while not done:
         _, r, term, trunc, _ = env.step(np.zeros(6, dtype=np.float32))
         total += r
         done = term or trunc
-    assert total == pytest.approx(drive_returns("PeristalticPump-v0", {}, BEST, [5])[0],
+    assert total == pytest.approx(drive_returns("PeristalticPump-v1", {}, BEST, [5])[0],
                                   rel=1e-12)
     env.reset(seed=0)
     for a in (np.ones(6), -np.ones(6), np.full(6, 0.5)):
@@ -42,9 +42,9 @@ def test_zero_residual_plays_the_drive_and_the_total_stays_bounded(spec):
 
 
 def test_vector_residual_equals_single(spec):
-    venv = ResidualDriveVector(gym.make_vec("PeristalticPump-v0", num_envs=2), spec)
+    venv = ResidualDriveVector(gym.make_vec("PeristalticPump-v1", num_envs=2), spec)
     obs, _ = venv.reset(seed=3)
-    singles = [ResidualDrive(gym.make("PeristalticPump-v0"), spec) for _ in range(2)]
+    singles = [ResidualDrive(gym.make("PeristalticPump-v1"), spec) for _ in range(2)]
     sobs = [e.reset(seed=3 + i)[0] for i, e in enumerate(singles)]
     np.testing.assert_allclose(obs, np.stack(sobs), rtol=0, atol=1e-6)
     rng = np.random.default_rng(0)
@@ -57,17 +57,17 @@ def test_vector_residual_equals_single(spec):
 
 def test_drive_spec_errors(tmp_path, spec):
     with pytest.raises(ValueError, match="no such file"):
-        drive_spec(str(tmp_path / "none.json"), "PeristalticPump-v0")
+        drive_spec(str(tmp_path / "none.json"), "PeristalticPump-v1")
     bad = tmp_path / "best.json"
     bad.write_text(json.dumps({"best_x": [1.0, 0.25]}))
     with pytest.raises(ValueError, match="2 parameters"):
-        drive_spec(str(bad), "PeristalticPump-v0")
+        drive_spec(str(bad), "PeristalticPump-v1")
     with pytest.raises(ValueError, match="scale"):
-        drive_spec(BEST, "PeristalticPump-v0", scale=0)
+        drive_spec(BEST, "PeristalticPump-v1", scale=0)
     with pytest.raises(ValueError, match="malformed"):
         drive_from_spec({**spec, "K": "three"})
     with pytest.raises(ValueError, match="channels"):
-        ResidualDrive(gym.make("PeristalticPump-v0", n_particles=4), spec)
+        ResidualDrive(gym.make("PeristalticPump-v1", n_particles=4), spec)
 
 
 @pytest.mark.slow
@@ -76,7 +76,7 @@ def test_train_and_evaluate_with_a_residual(tmp_path, spec):
     from agents.rl import evaluate, train
 
     out = tmp_path / "res"
-    meta = train("ppo", "PeristalticPump-v0", 128, str(out), n_envs=2, residual=spec)
+    meta = train("ppo", "PeristalticPump-v1", 128, str(out), n_envs=2, residual=spec)
     assert meta["residual"]["x"] == spec["x"]
     res = evaluate(str(out), episodes=1)
     assert res["residual_drive"] == BEST
@@ -91,6 +91,8 @@ def test_shipped_residual_model_keeps_the_drives_lead(capsys):
     from micropump_env.cli import main
 
     model = FIXTURES / "rl" / "ppo-residual_caseII_32k_s0"
-    assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
+    # trained on the v0 id (its meta.json): played on it, which warns that it is deprecated
+    with pytest.warns(micropump_env.DeprecatedTaskWarning, match="PeristalticPump-v0 is dep"):
+        assert main(["evaluate", str(model), "--episodes", "1", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["training_steps"] == 32768 and res["over_baseline"] >= 1.8

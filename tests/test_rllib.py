@@ -12,6 +12,8 @@ import pytest
 pytest.importorskip("ray.rllib")
 pytest.importorskip("stable_baselines3")
 
+import micropump_env  # noqa: E402
+
 
 @pytest.fixture
 def local_ray(tmp_path, monkeypatch):
@@ -42,7 +44,7 @@ def test_rllib_trains_resumes_and_evaluates(tmp_path, local_ray):
     )
 
     out = tmp_path / "rllib"
-    meta = train_rllib("PeristalticPump-v0", 64, str(out), n_envs=2, num_env_runners=1,
+    meta = train_rllib("PeristalticPump-v1", 64, str(out), n_envs=2, num_env_runners=1,
                        hyperparams={"algo_kwargs": {"n_steps": 32, "batch_size": 32,
                                                     "n_epochs": 1}},
                        progress=False)
@@ -82,11 +84,11 @@ def test_rllib_cli_options_and_errors(tmp_path):
                       ({"num_env_runners": -1}, "num_env_runners=-1")):
         args = {"steps": 64, "n_envs": 2, **kw}
         with pytest.raises(ValueError, match=match):
-            train_rllib("PeristalticPump-v0", args.pop("steps"), str(tmp_path / "z"),
+            train_rllib("PeristalticPump-v1", args.pop("steps"), str(tmp_path / "z"),
                         args.pop("n_envs"), **args)
 
     with pytest.raises(ValueError, match="not mapped onto RLlib"):
-        ppo_config("PeristalticPump-v0", {}, 2, 0, hyperparams={"algo_kwargs": {"vf_coef": 1}})
+        ppo_config("PeristalticPump-v1", {}, 2, 0, hyperparams={"algo_kwargs": {"vf_coef": 1}})
 
 
 def test_shipped_rllib_model_reaches_the_cmaes_level(capsys):
@@ -97,7 +99,9 @@ def test_shipped_rllib_model_reaches_the_cmaes_level(capsys):
     from micropump_env.cli import main
 
     model = Path(__file__).resolve().parent / "fixtures" / "rl" / "rllib-ppo_caseII_98k_s0"
-    assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
+    # trained on the v0 id (its meta.json): played on it, which warns that it is deprecated
+    with pytest.warns(micropump_env.DeprecatedTaskWarning, match="PeristalticPump-v0 is dep"):
+        assert main(["evaluate", str(model), "--episodes", "3", "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["backend"] == "rllib" and res["training_steps"] == 98304
     assert res["over_baseline"] >= 1.8

@@ -88,7 +88,7 @@ def test_unreachable_ray_address_on_resume(tmp_path, capsys):
     from solvers.io import run_folder
 
     d = tmp_path / "rl"
-    meta = {"algo": "ppo", "backend": "rllib", "env_id": "PeristalticPump-v0", "steps": 64,
+    meta = {"algo": "ppo", "backend": "rllib", "env_id": "PeristalticPump-v1", "steps": 64,
             "steps_done": 0, "address": None}
     with run_folder(str(d), "rllib", ["meta.json"]):  # a run folder the training marked
         (d / "meta.json").write_text(json.dumps(meta))

@@ -17,7 +17,7 @@ from bang_bang import HOLD, bang_bang  # noqa: E402
 def test_probe_bang_bang_actions_end_no_episode():
     # the probe: random +-1 actions held 4 steps ended 6 of 16 case-II episodes after 5-33
     # steps with a CFLError; here 8 episodes of 36 steps (docs/solver.md: 64 full episodes)
-    res = bang_bang("PeristalticPump-v0", 8, seed=0, steps=36, case="II")
+    res = bang_bang("PeristalticPump-v1", 8, seed=0, steps=36, case="II")
     assert res["terminations"] == 0, res["reasons"]
     assert res["control_steps_sub_stepped"] > 0  # the probe does reach the limit
     assert res["fluid_steps_taken_max"] > res["fluid_steps_nominal"]
@@ -27,8 +27,8 @@ def test_sub_stepped_episode_is_the_same_alone_and_in_a_batch():
     # episode 2 of the bang-bang stream: in a batch of 4 and alone, to 1e-12
     steps, b = 24, 2
     rngs = [np.random.default_rng(b0) for b0 in range(4)]
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=4, vectorization_mode="vector_entry_point")
-    env = gym.make("PeristalticPump-v0")
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=4, vectorization_mode="vector_entry_point")
+    env = gym.make("PeristalticPump-v1")
     venv.reset(seed=0)
     env.reset(seed=b)
     shape = env.action_space.shape

@@ -100,9 +100,9 @@ CASE_II = {"case": "II", "P": 376.6}
 
 
 @pytest.mark.parametrize("env_id, kw, steps", [
-    ("PeristalticPump-v0", {**CASE_V, "peclet": 30.0}, 6),  # Brownian midpoint scheme
-    ("PeristalticPump-v0", {**CASE_II, "peclet": 30.0}, 4),  # linearized fluctuating NS
-    ("GearPump-v0", {"peclet": 100.0}, 1),
+    ("PeristalticPump-v1", {**CASE_V, "peclet": 30.0}, 6),  # Brownian midpoint scheme
+    ("PeristalticPump-v1", {**CASE_II, "peclet": 30.0}, 4),  # linearized fluctuating NS
+    ("GearPump-v1", {"peclet": 100.0}, 1),
 ], ids=["V", "II", "gear"])
 def test_thermal_vector_env_agrees_with_single_envs(env_id, kw, steps):
     import gymnasium as gym
@@ -134,7 +134,7 @@ def test_thermal_env_is_seeded_and_snapshots_continue_identically():
 
     import micropump_env  # noqa: F401
 
-    env = gym.make("PeristalticPump-v0", **CASE_V, peclet=30.0)
+    env = gym.make("PeristalticPump-v1", **CASE_V, peclet=30.0)
     a = np.full(6, 0.3, dtype=np.float32)
 
     def run(seed):

@@ -110,8 +110,14 @@ def weights_payload(folder, marker, tmp_path) -> None:
 
 @pytest.fixture
 def run(tmp_path):
+    """A copy of the shipped run ``RUN`` as a run of the current id: trained on
+    PeristalticPump-v0, which makes the same environment as -v1 (these tests are of hostile
+    files, not of the deprecated id, whose warning would be a second line on stderr)."""
     out = tmp_path / "run"
     shutil.copytree(RUN, out)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["env_id"] == "PeristalticPump-v0"
+    (out / "meta.json").write_text(json.dumps({**meta, "env_id": "PeristalticPump-v1"}))
     return out
 
 
@@ -330,7 +336,7 @@ def test_run_policy_imports_no_module_named_by_meta_json(run, tmp_path, monkeypa
         f"import pathlib\npathlib.Path({str(marker)!r}).touch()\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     meta = json.loads((run / "meta.json").read_text())
-    meta["env_id"] = "mp_hostile_module:PeristalticPump-v0"
+    meta["env_id"] = "mp_hostile_module:PeristalticPump-v1"
     with pytest.raises(ValueError, match="unknown; valid ids"):
         lb.run_policy(str(run), meta)
     assert not marker.exists()

@@ -48,8 +48,16 @@ class Shared:
 
 
 def _copy(src: Path, tmp_path: Path, name: str = "run") -> Path:
+    """A copy of the run ``src``. The shipped ``FIXTURE`` is made a run of the current id
+    (trained on PeristalticPump-v0, the same environment as -v1: these tests are of hostile
+    files, not of the deprecated id, which evaluating would warn about); a leaderboard run
+    keeps its v0 id (the leaderboard reads it under v1 and makes no deprecated id)."""
     dst = tmp_path / name
     shutil.copytree(src, dst)
+    if src == FIXTURE:
+        meta = json.loads((dst / "meta.json").read_text())
+        assert meta["env_id"] == "PeristalticPump-v0"
+        (dst / "meta.json").write_text(json.dumps({**meta, "env_id": "PeristalticPump-v1"}))
     return dst
 
 

@@ -11,7 +11,7 @@ import micropump_env  # noqa: F401
 from micropump_env.vector import INFO_KEYS
 
 # drive amplitudes given, so no test waits for a calibration
-KW = {"PeristalticPump-v0": {"case": "II", "P": 376.6}, "GearPump-v0": {}}
+KW = {"PeristalticPump-v1": {"case": "II", "P": 376.6}, "GearPump-v1": {}}
 
 
 def _run_pair(env_id: str, kw: dict, B: int, steps: int, seed: int = 3):
@@ -41,9 +41,9 @@ def _rel(pairs):
 
 
 @pytest.mark.parametrize("env_id, kw, steps", [
-    ("PeristalticPump-v0", KW["PeristalticPump-v0"], 64),  # a full episode
-    ("PeristalticPump-v0", {"case": "V", "P": 4.0e5}, 24),  # quasi-steady Stokes
-    ("GearPump-v0", KW["GearPump-v0"], 16),
+    ("PeristalticPump-v1", KW["PeristalticPump-v1"], 64),  # a full episode
+    ("PeristalticPump-v1", {"case": "V", "P": 4.0e5}, 24),  # quasi-steady Stokes
+    ("GearPump-v1", KW["GearPump-v1"], 16),
 ])
 def test_batched_agrees_with_single_envs(env_id, kw, steps, backend):
     """B pumps in lockstep are B single pumps, on every backend (torch: a quarter of the
@@ -58,9 +58,9 @@ def test_batched_agrees_with_single_envs(env_id, kw, steps, backend):
 
 def test_vector_conventions_spaces_seeding_infos_autoreset():
     B = 4
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=B, max_episode_steps=3,
-                        **KW["PeristalticPump-v0"])
-    single = gym.make("PeristalticPump-v0", **KW["PeristalticPump-v0"])
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=B, max_episode_steps=3,
+                        **KW["PeristalticPump-v1"])
+    single = gym.make("PeristalticPump-v1", **KW["PeristalticPump-v1"])
     assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert venv.single_action_space == single.action_space
     assert venv.action_space == batch_space(single.action_space, B)
@@ -87,7 +87,7 @@ def test_vector_conventions_spaces_seeding_infos_autoreset():
 
 
 def test_reset_mask_resets_only_those_envs():
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **KW["PeristalticPump-v0"])
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, **KW["PeristalticPump-v1"])
     venv.reset(seed=0)
     obs, *_ = venv.step(np.zeros(venv.action_space.shape, np.float32))
     obs2, info = venv.reset(options={"reset_mask": np.array([True, False])})
@@ -98,8 +98,8 @@ def test_reset_mask_resets_only_those_envs():
 
 
 def test_same_step_autoreset_gives_final_obs():
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, max_episode_steps=2,
-                        autoreset_mode="SameStep", **KW["PeristalticPump-v0"])
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, max_episode_steps=2,
+                        autoreset_mode="SameStep", **KW["PeristalticPump-v1"])
     assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     venv.reset(seed=0)
     a = np.zeros(venv.action_space.shape, np.float32)
@@ -112,9 +112,9 @@ def test_same_step_autoreset_gives_final_obs():
 def test_one_failing_pump_ends_only_its_episode(backend):
     """A drive far beyond the force bound slams env 0's particles into the wall (CFL limit):
     env 0 terminates with the reason, env 1 runs on unchanged, on every backend."""
-    kw = dict(KW["PeristalticPump-v0"], force_bound=376.6 * 60, **backend["kwargs"])
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, **kw)
-    ref = gym.make("PeristalticPump-v0", **kw)
+    kw = dict(KW["PeristalticPump-v1"], force_bound=376.6 * 60, **backend["kwargs"])
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, **kw)
+    ref = gym.make("PeristalticPump-v1", **kw)
     venv.reset(seed=0)
     ref.reset(seed=1)
     calm = np.zeros(6, np.float32)
@@ -131,8 +131,8 @@ def test_one_failing_pump_ends_only_its_episode(backend):
 
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_sync_and_async_still_work(mode):
-    venv = gym.make_vec("PeristalticPump-v0", num_envs=2, vectorization_mode=mode,
-                        **KW["PeristalticPump-v0"])
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, vectorization_mode=mode,
+                        **KW["PeristalticPump-v1"])
     venv.reset(seed=0)
     obs, rew, term, trunc, info = venv.step(venv.action_space.sample())
     assert obs.shape == (2, 39) and rew.shape == (2,)
@@ -142,7 +142,7 @@ def test_sync_and_async_still_work(mode):
 def test_batched_cmaes_evaluator_matches_serial():
     from agents.evaluators import BatchedEvaluator, DriveObjective, SerialEvaluator
 
-    obj = DriveObjective("PeristalticPump-v0", {"P": 376.6}, K=1, periods=2, space="wave")
+    obj = DriveObjective("PeristalticPump-v1", {"P": 376.6}, K=1, periods=2, space="wave")
     x0 = obj.baseline()
     lo, hi = obj.drive().bounds()
     rng = np.random.default_rng(0)
@@ -162,7 +162,7 @@ def test_sb3_ppo_smoke_on_the_batched_env(tmp_path):
 
     from agents.vec_env import make_batched_vec_env
 
-    vec = VecNormalize(make_batched_vec_env("PeristalticPump-v0", 4, seed=0,
+    vec = VecNormalize(make_batched_vec_env("PeristalticPump-v1", 4, seed=0,
                                             env_kwargs={"P": 376.6, "max_episode_steps": 8}))
     model = PPO("MlpPolicy", vec, n_steps=16, batch_size=32, n_epochs=1, seed=0)
     model.learn(total_timesteps=128)
@@ -178,7 +178,7 @@ def test_sb3_ppo_smoke_on_the_batched_env(tmp_path):
 def test_gear_failure_mid_interval_stacks(mode):
     """A gear env reset with seed 7 under random actions from an action space seeded 7 meets a
     CFL failure near step 61; its info still stacks (one Q entry per fluid step)."""
-    venv = gym.make_vec("GearPump-v0", num_envs=2, vectorization_mode=mode)
+    venv = gym.make_vec("GearPump-v1", num_envs=2, vectorization_mode=mode)
     venv.reset(seed=7)
     venv.action_space.seed(7)
     n_sub = 32

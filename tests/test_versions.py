@@ -144,10 +144,52 @@ def test_a_search_records_its_provenance(tmp_path):
 def test_records_written_before_provenance_still_load():
     """A shipped leaderboard run's meta.json from before provenance existed (trained on the v0
     id, sub-stepping) loads as before and is still matched to its task."""
-    from agents.leaderboard import read_run, task_of
+    from agents.leaderboard import Protocol, inspect_run, read_run, task_of
 
     runs = sorted((ROOT / "results" / "runs").glob("lb32k_caseV_sac_s*"))
     assert runs, "the shipped leaderboard runs"
     meta = read_run(str(runs[0]))
     assert PROVENANCE_KEY not in meta and meta["env_id"] == "PeristalticPump-v0"
-    assert task_of(meta["env_id"], meta["env_kwargs"]) == "PeristalticPumpRandomizedCaseV-v0"
+    # the leaderboard reads a v0 run under the current id (and plays its task's id): it makes
+    # no deprecated id, not even Gymnasium's "out of date" lookup
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        assert task_of(meta["env_id"], meta["env_kwargs"]) == \
+            "PeristalticPumpRandomizedCaseV-v0"
+        inspected = inspect_run(str(runs[0]), Protocol())
+    assert "skipped" not in inspected and inspected["budget"] == 32768
+
+
+def test_nothing_defaults_to_a_deprecated_id():
+    """Nothing in the project makes a deprecated id unless asked: the ``--env`` default of
+    every subcommand, and the default of every ``env_id`` parameter of the agents' public
+    functions and classes, is a current id (PeristalticPump-v1, ...)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    import agents
+    from micropump_env.cli import commands
+
+    found = {}
+    for words, leaf in commands().items():
+        for action in leaf.options:
+            if "--env" in action.option_strings:
+                found["micropump " + " ".join(words)] = action.default
+    assert {"micropump train ppo", "micropump train apg", "micropump sweep"} <= set(found)
+    for info in pkgutil.iter_modules(agents.__path__):
+        mod = importlib.import_module(f"agents.{info.name}")
+        for name in getattr(mod, "__all__", ()):
+            obj = getattr(mod, name)
+            if not callable(obj):
+                continue
+            try:
+                params = inspect.signature(obj).parameters
+            except (TypeError, ValueError):  # a builtin or an object without a signature
+                continue
+            if "env_id" in params and isinstance(params["env_id"].default, str):
+                found[f"agents.{info.name}.{name}"] = params["env_id"].default
+    assert {"agents.apg.train_apg", "agents.evaluators.DriveObjective"} <= set(found)
+    registered = set(_ids())
+    for where, env_id in found.items():
+        assert env_id in registered and env_id not in micropump_env.DEPRECATED, (where, env_id)

@@ -50,14 +50,16 @@ def _untrained_run(folder: Path, seed: int, steps: int) -> Path:
 
     kwargs = {"case": "II", "randomize": micropump_env.RANDOMIZED}
     folder.mkdir()
-    venv = VecNormalize(DummyVecEnv([lambda: gym.make("PeristalticPump-v0", **kwargs)]))
-    PPO("MlpPolicy", venv, n_steps=64, seed=seed).save(folder / "model.zip")
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("PeristalticPump-v1", **kwargs)]))
+    model = PPO("MlpPolicy", venv, n_steps=64, seed=seed)
+    model.num_timesteps = steps  # the leaderboard checks steps_done against the model's
+    model.save(folder / "model.zip")
     venv.save(str(folder / "vecnormalize.pkl"))
     write_statistics(venv, str(folder / "vecnormalize.json"))
     venv.close()
     names = ("model.zip", "vecnormalize.pkl", "vecnormalize.json")
     (folder / "meta.json").write_text(json.dumps({
-        "algo": "ppo", "env_id": "PeristalticPump-v0", "env_kwargs": kwargs, "seed": seed,
+        "algo": "ppo", "env_id": "PeristalticPump-v1", "env_kwargs": kwargs, "seed": seed,
         "steps_done": steps, "steps": steps, "hyperparams": {"policy": "MlpPolicy"},
         "saved": {"files": {n: sha256_file(str(folder / n)) for n in names}}}))
     return folder

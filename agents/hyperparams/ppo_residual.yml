@@ -2,7 +2,10 @@
 # corrections to an open-loop CMA-ES drive, agents/residual.py). RL Baselines3 Zoo format.
 # The project's PPO file with a smaller initial exploration: log_std_init -1 (std 0.37 of
 # the force bound instead of 1), so that early rollouts stay near the drive being corrected.
-PeristalticPump-v0:
+# Entries are keyed by env id: PeristalticPump-v1 and GearPump-v1, and their deprecated v0
+# ids (the same environments) with the same values (YAML aliases), so that a command or an
+# rl_zoo3 run of a v0 id still finds its entry.
+PeristalticPump-v1: &peristaltic
   n_envs: 16
   n_timesteps: !!float 32768
   policy: 'MlpPolicy'
@@ -16,7 +19,7 @@ PeristalticPump-v0:
   clip_range: 0.2
   ent_coef: 0.0
   policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
-GearPump-v0:
+GearPump-v1: &gear
   n_envs: 8
   n_timesteps: !!float 16384
   policy: 'MlpPolicy'
@@ -30,3 +33,5 @@ GearPump-v0:
   clip_range: 0.2
   ent_coef: 0.0
   policy_kwargs: "dict(net_arch=[64, 64], log_std_init=-1.0)"
+PeristalticPump-v0: *peristaltic
+GearPump-v0: *gear

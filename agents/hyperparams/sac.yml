@@ -5,8 +5,11 @@
 # (gradient_steps: -1 = as many as the batched envs collected in the step) after a
 # random-action warm-up of two episodes per env. On case II this reached 1.68x the paper's
 # drive after 32,768 steps (3 seeds) where SAC without gSDE (Gaussian noise, lr 3e-4,
-# tau 0.005) reached 0.89x (docs/rl.md). The GearPump-v0 entry takes the same values untried.
-PeristalticPump-v0:
+# tau 0.005) reached 0.89x (docs/rl.md). The GearPump entry takes the same values untried.
+# Entries are keyed by env id: PeristalticPump-v1 and GearPump-v1, and their deprecated v0
+# ids (the same environments) with the same values (YAML aliases), so that a command or an
+# rl_zoo3 run of a v0 id still finds its entry.
+PeristalticPump-v1: &peristaltic
   n_envs: 8
   n_timesteps: !!float 32768
   policy: 'MlpPolicy'
@@ -21,7 +24,7 @@ PeristalticPump-v0:
   gradient_steps: -1
   use_sde: true
   policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
-GearPump-v0:
+GearPump-v1: &gear
   n_envs: 8
   n_timesteps: !!float 16384
   policy: 'MlpPolicy'
@@ -36,3 +39,5 @@ GearPump-v0:
   gradient_steps: -1
   use_sde: true
   policy_kwargs: "dict(log_std_init=-3, net_arch=[256, 256])"
+PeristalticPump-v0: *peristaltic
+GearPump-v0: *gear

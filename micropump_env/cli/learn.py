@@ -8,6 +8,7 @@ import glob
 import os
 import sys
 
+from ..registration import BASE_ID
 from .contract import Command, Length, RunFolder, print_json
 from .options import (
     ARRAY_BACKENDS,
@@ -41,7 +42,7 @@ N_EVAL = Length(MAX_EPISODES, "each a full simulated episode")
 
 
 def _train_args(tr: argparse.ArgumentParser) -> None:
-    tr.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    tr.add_argument("--env", default=BASE_ID, help=f"environment id (default {BASE_ID})")
     tr.add_argument("--steps", type=int, help="environment steps (default: the "
                     "hyperparameter file's n_timesteps, else 4096; with --resume the new total)")
     tr.add_argument("--n-envs", type=int, help="parallel environments (default: the "
@@ -136,10 +137,12 @@ def _leaderboard_args(lb: argparse.ArgumentParser) -> None:
     lb.add_argument("--callable", action="append", default=[], dest="callables",
                     metavar="MODULE:FUNCTION", help="allow runs whose meta.json names this "
                     "installed policy factory to be scored (repeatable; code a folder names is "
-                    "imported only when named here; agents.submissions:mlp_policy needs no "
-                    "--callable)")
+                    "imported only when named here, and never from a handed-in folder, beside "
+                    "one or from the current directory; agents.submissions:mlp_policy needs "
+                    "no --callable)")
     lb.add_argument("--page", help="also put the table between the leaderboard markers of "
-                    "this Markdown page and draw its figures (aggregate, performance profiles, "
+                    "this Markdown page (a file holding both markers, checked before any run "
+                    "is played) and draw its figures (aggregate, performance profiles, "
                     "learning curves) into figures/ beside it (leaderboard_*.png)")
     lb.add_argument("--variants", action="store_true", help="also the reference returns of "
                     "every registered id on its held-out episodes (OUT/references.json, what "
@@ -303,10 +306,12 @@ def cmd_leaderboard(args: argparse.Namespace) -> int:
 
         variants = env_ids()
     runs = [r for pattern in args.runs for r in sorted(glob.glob(pattern)) or [pattern]]
-    if args.page:  # the figures beside the page: refused before the work if not writable
+    if args.page:  # the page and its figures: refused before the work if not usable
+        from agents.leaderboard import check_page
         from agents.leaderboard_figures import FIGURES
         from solvers.io import check_output_file
 
+        check_page(args.page)  # a regular file (not a link) with the markers
         for name in FIGURES:
             check_output_file(os.path.join(os.path.dirname(args.page), "figures", name),
                               "page (its figures/)")

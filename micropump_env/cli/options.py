@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..registration import BASE_ID
 from .contract import LazyChoices
 
 __all__ = ["ARRAY_BACKENDS", "AUTO_SPACES", "BACKEND_DEFAULTS", "CHECKPOINT_HELP", "DTYPES",
@@ -51,7 +52,7 @@ json_object.__name__ = "JSON object"  # argparse names the type in its message
 
 def add_env_args(p: argparse.ArgumentParser, example: str) -> None:
     """``--env`` (an environment id) and ``--env-kwargs`` (its arguments, a JSON object)."""
-    p.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    p.add_argument("--env", default=BASE_ID, help=f"environment id (default {BASE_ID})")
     p.add_argument("--env-kwargs", type=json_object, default={}, metavar="JSON",
                    help=f"environment arguments, e.g. '{example}'")
 

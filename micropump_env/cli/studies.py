@@ -8,6 +8,7 @@ import json
 import os
 import sys
 
+from ..registration import BASE_ID, GEAR_ID
 from .contract import Command, Length, RunFolder, one_line, print_json, strict_json
 from .options import (
     BACKEND_DEFAULTS,
@@ -141,7 +142,7 @@ def _reproduce_args(rp: argparse.ArgumentParser) -> None:
 
 
 def _sweep_args(sw: argparse.ArgumentParser) -> None:
-    sw.add_argument("--env", default="PeristalticPump-v0", help="environment id")
+    sw.add_argument("--env", default=BASE_ID, help=f"environment id (default {BASE_ID})")
     sw.add_argument("--grid", nargs="+", required=True, metavar="NAME=v1,v2",
                     help="grid axes, e.g. nu=1,10 W3=4,8 (any pump parameter)")
     sw.add_argument("--periods", type=int, default=2, help="periods per point (default 2)")
@@ -231,8 +232,7 @@ def cmd_thermal_flux(args: argparse.Namespace) -> int:
         drives[name] = path
     if args.seeds < 1:
         raise ValueError(f"--seeds {args.seeds}: must be a positive number of episodes")
-    backend = backend_env_kwargs("PeristalticPump-v0", {}, args.backend, args.device,
-                                  args.dtype)
+    backend = backend_env_kwargs(BASE_ID, {}, args.backend, args.device, args.dtype)
     seeds = list(range(args.seed, args.seed + args.seeds))
     res = flux_vs_peclet(args.case, args.peclet, seeds, drives, periods=args.periods,
                          preset=args.preset, steps_per_period=args.steps_per_period,
@@ -302,8 +302,7 @@ def cmd_pump_peristaltic(args: argparse.Namespace) -> int:
                               ("A", args.A), ("P", args.P)) if v is not None}
     cfg = PeristalticConfig(case=args.case, preset=args.preset, hold=args.hold,
                             dipole=args.dipole, **over, **thermal_overrides(args))
-    backend = backend_env_kwargs("PeristalticPump-v0", {}, args.backend, args.device,
-                                  args.dtype)
+    backend = backend_env_kwargs(BASE_ID, {}, args.backend, args.device, args.dtype)
     _, out = run_peristaltic(cfg, args.periods, seed=args.seed, **backend)
     out.pop("seconds")
     emit(out, args.json)
@@ -313,7 +312,7 @@ def cmd_pump_peristaltic(args: argparse.Namespace) -> int:
 def cmd_pump_gear(args: argparse.Namespace) -> int:
     from micropump_env.studies import run_gear
 
-    backend = backend_env_kwargs("GearPump-v0", {}, args.backend, args.device, args.dtype)
+    backend = backend_env_kwargs(GEAR_ID, {}, args.backend, args.device, args.dtype)
     _, out = run_gear(args.preset, args.periods, seed=args.seed, **thermal_overrides(args),
                       **backend)
     for k in ("seconds", "period_means"):
