@@ -18,6 +18,11 @@ The protocol (``Protocol``, version ``PROTOCOL_VERSION``):
   registered horizon, deterministic actions; the return of a run is the mean over them;
 - normalized score: (return - random) / (CMA-ES drive - random), the random policy (uniform
   actions, seeded) and the open-loop CMA-ES drive played on the same episodes;
+- reference rows (``reference_returns``): the random policy, the zero action, the paper's
+  drive and the CMA-ES drive, and per task of ``TASKS`` the searches ``SEARCH_REFERENCES``
+  (the gradient drive search's wave; the open-loop optimum's free actions of one nominal
+  episode, replayed whatever the observation), each with the interaction of its search
+  (``reference_interaction``);
 - aggregate per entry (task, agent recipe, budget): the interquartile mean (IQM) of the
   normalized scores of its seeds and its 95 % percentile bootstrap interval (resampling
   seeds, ``bootstrap`` resamples from ``bootstrap_seed``), as rliable's
@@ -88,22 +93,35 @@ BOOTSTRAP_RESAMPLES = 2000
 MAX_REASON_CHARS = 600  # a refusal on the table: one line of at most this many characters
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # the tasks, each with the CMA-ES drive (K = 3 travelling wave, searched on the nominal case)
-# that sets the top of the normalized score: a drive shipped with the package
-# (micropump_env.reference_drives, copies of results/cmaes/NAME/best.json)
+# that sets the top of the normalized score, and the searches of its reference rows
+# ("gradient": the L-BFGS-B drive search's wave, "open_loop": the open-loop optimum's free
+# actions of one nominal episode): files shipped with the package
+# (micropump_env.reference_drives, copies of results/cmaes/NAME/best.json,
+# results/gradient/NAME/best.json and results/open_loop/NAME/actions.json)
 TASKS = {
     "PeristalticPumpRandomized-v0": {
         "title": "case II, randomized",
-        "cmaes_drive": "wave-K3_caseII_400ev"},
+        "cmaes_drive": "wave-K3_caseII_400ev",
+        "gradient": "wave-K3_caseII_lbfgs",
+        "open_loop": "actions-64x6_caseII_lbfgs-from-gradient"},
     "PeristalticPumpRandomizedCaseV-v0": {
         "title": "case V, randomized",
-        "cmaes_drive": "wave-K3_caseV_400ev"},
+        "cmaes_drive": "wave-K3_caseV_400ev",
+        "gradient": "wave-K3_caseV_lbfgs",
+        "open_loop": "actions-64x6_caseV_lbfgs-from-cmaes"},
 }
 LEADERBOARD_KIND = "leaderboard"  # the run-folder kind of an output folder (solvers.io)
 LEADERBOARD_MANIFEST = ("leaderboard.json", "leaderboard.md", "references.json", "evaluations/")
 LEADERBOARD_BEGIN, LEADERBOARD_END = "<!-- leaderboard:begin -->", "<!-- leaderboard:end -->"
 REFERENCES = ("random", "zero", "paper", "cmaes")
+# the reference rows of the leaderboard's tasks only (``TASKS``), each a search's result with
+# its steps of interaction (``reference_interaction``): beside the agents, what a search of
+# that many steps reaches
+SEARCH_REFERENCES = ("gradient", "open_loop")
 REFERENCE_LABELS = {"random": "random policy (uniform actions)", "zero": "zero action",
-                    "paper": "the paper's drive", "cmaes": "CMA-ES drive (open loop)"}
+                    "paper": "the paper's drive", "cmaes": "CMA-ES drive (open loop)",
+                    "gradient": "gradient drive search (open loop)",
+                    "open_loop": "open-loop optimum (free actions, one nominal episode)"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -402,12 +420,15 @@ class BatchPolicy:
 
 def reference_policy(name: str, venv, task: str, protocol: Protocol,
                      drive: str | None = None) -> BatchPolicy:
-    """The reference ``name`` (``REFERENCES``) for the episodes of ``venv`` (``drive``: the
-    CMA-ES best.json, default the task's)."""
+    """The reference ``name`` (``REFERENCES`` or ``SEARCH_REFERENCES``) for the episodes of
+    ``venv`` (``drive``: the CMA-ES best.json, default the task's; for a search reference its
+    file, default the task's shipped one). The open-loop optimum replays its actions
+    interval by interval whatever the observation: an episode longer than them (``horizon``)
+    is a ValueError."""
     from .baselines import CounterRotation, SinusoidalWave
     from .cmaes import load_drive
     from .evaluators import spins_pairs
-    from .waveforms import OpenLoopPolicy
+    from .waveforms import ActionSequence, OpenLoopPolicy
 
     B, n = venv.num_envs, venv.single_action_space.shape[0]
     if name == "random":
@@ -421,13 +442,23 @@ def reference_policy(name: str, venv, task: str, protocol: Protocol,
         return BatchPolicy(lambda obs: np.zeros((B, n)))
     if name == "paper":
         one = CounterRotation() if spins_pairs(task) else SinusoidalWave(_Timing(venv))
-    elif name == "cmaes":
+    elif name in ("cmaes", "gradient"):
         import gymnasium as gym
 
-        wave, x = load_drive(drive or cmaes_drive(task), task, dict(gym.spec(task).kwargs))
+        path = drive or (cmaes_drive(task) if name == "cmaes" else search_file(task, name))
+        wave, x = load_drive(path, task, dict(gym.spec(task).kwargs))
         one = OpenLoopPolicy(_Timing(venv), wave, x)
+    elif name == "open_loop":
+        import gymnasium as gym
+
+        one = ActionSequence.from_file(drive or search_file(task, name), n)
+        horizon = protocol.horizon or gym.spec(task).max_episode_steps
+        if horizon is None or horizon > one.intervals:
+            raise ValueError(f"reference {name!r}: horizon={horizon} control intervals, the "
+                             f"open-loop optimum has actions for {one.intervals}")
     else:
-        raise ValueError(f"reference {name!r}: must be one of {', '.join(REFERENCES)}")
+        raise ValueError(f"reference {name!r}: must be one of "
+                         f"{', '.join(REFERENCES + SEARCH_REFERENCES)}")
     return BatchPolicy(lambda obs: np.repeat(one()[None], B, axis=0), one.reset)
 
 
@@ -438,6 +469,89 @@ def cmaes_drive(task: str) -> str:
     from micropump_env.reference_drives import reference_drive
 
     return reference_drive(TASKS[task]["cmaes_drive"])
+
+
+def search_file(task: str, name: str) -> str:
+    """The path of the shipped file of the search reference ``name``
+    (``SEARCH_REFERENCES``) of ``task`` (a key of ``TASKS``): the gradient search's
+    best.json or the open-loop optimum's actions.json."""
+    from micropump_env.reference_drives import reference_drive
+
+    if name not in SEARCH_REFERENCES:
+        raise ValueError(f"name={name!r}: must be one of {', '.join(SEARCH_REFERENCES)}")
+    if task not in TASKS:
+        raise ValueError(f"task={task!r}: must be one of {', '.join(TASKS)}")
+    return reference_drive(TASKS[task][name])
+
+
+def _steps_per_period(task: str) -> int:
+    """Control intervals per drive period of ``task`` (the searches' episodes: the nominal
+    case of the same pump, whose period and control interval the randomization leaves)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    env = gym.make(task)
+    try:
+        base = env.unwrapped
+        return int(round(base.period / base.control_interval))
+    finally:
+        env.close()
+
+
+def _search_interaction(path: str, task: str) -> dict:
+    """The interaction of the search that wrote the shipped file ``path`` (counted as
+    ``agents.submissions.interaction`` counts a training's: every environment step it
+    simulated). A drive search's best.json: ``evaluations`` episodes of ``periods`` drive
+    periods (``config.periods``; a CMA-ES record from before it stored its configuration
+    ran the objective's default), each one backward pass for the gradient search
+    (``method`` L-BFGS-B), none for CMA-ES. An open-loop optimum's actions.json:
+    ``evaluations`` episodes of ``intervals`` intervals, a backward pass each, plus the
+    search of the drive it started from (``initial``, where that is a shipped drive). The
+    evaluations that only report (the paper's drive as a baseline, the best drive or actions
+    confirmed on the numpy env) choose nothing and are not counted. ``wall_s`` in seconds,
+    None where the record has none."""
+    import dataclasses as dc
+
+    from micropump_env.reference_drives import name_of_record, reference_drive
+
+    from .evaluators import DriveObjective
+
+    with open(path, encoding="utf-8") as f:
+        rec = json.load(f)
+    evaluations = int(rec["evaluations"])
+    wall = finite_number(rec.get("wall_s"))
+    if "actions" in rec:
+        steps, backward = evaluations * int(rec["intervals"]), evaluations
+        out = {"env_steps": steps, "backward_passes": backward, "wall_s": wall,
+               "evaluations": evaluations, "steps_per_evaluation": int(rec["intervals"])}
+        start = name_of_record(str(rec.get("initial")))
+        if start is not None:
+            first = _search_interaction(reference_drive(start), task)
+            out.update(env_steps=steps + first["env_steps"],
+                       backward_passes=backward + first["backward_passes"],
+                       wall_s=None if wall is None or first["wall_s"] is None
+                       else wall + first["wall_s"],
+                       initial={"drive": start, **first})
+        return out
+    default = next(f.default for f in dc.fields(DriveObjective) if f.name == "periods")
+    periods = int((rec.get("config") or {}).get("periods", default))
+    per = periods * _steps_per_period(task)
+    gradient = rec.get("method") == "L-BFGS-B"
+    return {"env_steps": evaluations * per, "backward_passes": evaluations if gradient else 0,
+            "wall_s": wall, "evaluations": evaluations, "steps_per_evaluation": per}
+
+
+def reference_interaction(task: str, name: str) -> dict | None:
+    """The interaction of the search behind the reference ``name`` of ``task``
+    (``_search_interaction``: ``env_steps``, ``backward_passes``, ``wall_s`` and how they
+    were counted): the CMA-ES drive's and the search references' (``SEARCH_REFERENCES``);
+    None for the references that no search found (random, zero, the paper's drive)."""
+    if name == "cmaes":
+        return _search_interaction(cmaes_drive(task), task)
+    if name in SEARCH_REFERENCES:
+        return _search_interaction(search_file(task, name), task)
+    return None
 
 
 def _spaces(path: str, meta: dict):
@@ -611,7 +725,9 @@ def _interval(ci) -> list:
 
 def reference_returns(task: str, protocol: Protocol, cache: str) -> dict:
     """Per reference policy its returns on the held-out episodes of ``task`` (the same
-    evaluations as ``variant_references``, shared through the cache)."""
+    evaluations as ``variant_references``, shared through the cache), and for a task of
+    ``TASKS`` the search references' (``SEARCH_REFERENCES``), each cached in its own file
+    under the SHA-256 of its shipped drive or actions."""
     out = {}
     for name in REFERENCES:
         fields = {"task": task, "reference": name,
@@ -621,6 +737,13 @@ def reference_returns(task: str, protocol: Protocol, cache: str) -> dict:
                             lambda n=name: play(task, lambda v: reference_policy(n, v, task,
                                                                                  protocol),
                                                 protocol), v1=fields)
+    for name in (n for n in SEARCH_REFERENCES if n in TASKS.get(task, {})):
+        fields = {"task": task, "reference": name, "drive": sha256_file(search_file(task, name))}
+        out[name] = _cached(os.path.join(cache, f"reference_{task}_{name}.json"),
+                            _evaluation_key(protocol, **fields),
+                            lambda n=name: play(task, lambda v: reference_policy(n, v, task,
+                                                                                 protocol),
+                                                protocol))
     return out
 
 
@@ -971,7 +1094,7 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
             return (r - lo) / (hi - lo)
 
         refs = {}
-        for name in REFERENCES:
+        for name in ref:  # REFERENCES, then the task's SEARCH_REFERENCES
             R = np.asarray(ref[name]["returns"])
             ci = bootstrap_interval(R, np.mean, protocol.bootstrap, protocol.ci,
                                     protocol.bootstrap_seed)
@@ -979,6 +1102,9 @@ def _table(runs: list[str], protocol: Protocol, cache: str, progress: bool,
                           "return_ci95": _interval(ci), "normalized": norm(float(R.mean())),
                           "over_paper": float(R.mean()) / paper,
                           "terminated": ref[name]["terminated"]}
+            found = reference_interaction(task, name) if task in TASKS else None
+            if found is not None:  # the steps of its search (None: no search found it)
+                refs[name]["interaction"] = found
         rows = {}
         for e in (e for e in evals if e["task"] == task):
             k = (e["recipe"]["key"], e["budget"])  # placed: at most that many steps
@@ -1142,9 +1268,11 @@ def markdown(table: dict) -> str:
                   "interaction (median of the seeds) |",
                   "|---|---|---|---|---|---|---|---|"]
         for ref in t["references"].values():
+            # a search's row: the steps, backward passes and wall time of its search
+            steps = _interaction_text([ref["interaction"]]) if ref.get("interaction") else "-"
             lines.append(f"| {ref['label']} | - | - | {ref['normalized']:.2f} | "
                          f"{ref['mean_return']:.3f} {_ci(ref['return_ci95'])} | "
-                         f"{ref['over_paper']:.2f} | {ref['terminated']} | - |")
+                         f"{ref['over_paper']:.2f} | {ref['terminated']} | {steps} |")
         for e in t["entries"]:
             seeds = f"{e['n_seeds']}" + ("" if e["enough_seeds"] else
                                          f" (of {p['min_seeds']})")
@@ -1223,9 +1351,10 @@ def _aggregate_markdown(table: dict) -> list[str]:
 __all__ = ["BOOTSTRAP_RESAMPLES", "BUDGETS", "EVALUATION_VERSION", "EVAL_EPISODES",
            "EVAL_SEED0", "LEADERBOARD_BEGIN", "LEADERBOARD_END", "LEADERBOARD_KIND",
            "LEADERBOARD_MANIFEST", "MAX_REASON_CHARS", "MIN_SEEDS", "PROTOCOL_V1",
-           "PROTOCOL_VERSION", "REFERENCES", "TASKS", "VARIANT_DRIVES", "BatchPolicy",
-           "Protocol", "aggregate", "bootstrap_interval", "build", "check_page", "cmaes_drive",
-           "evaluate_run", "fingerprint", "improvement", "inspect_run", "iqm",
+           "PROTOCOL_VERSION", "REFERENCES", "SEARCH_REFERENCES", "TASKS", "VARIANT_DRIVES",
+           "BatchPolicy", "Protocol", "aggregate", "bootstrap_interval", "build", "check_page",
+           "cmaes_drive", "evaluate_run", "fingerprint", "improvement", "inspect_run", "iqm",
            "is_leaderboard_folder", "markdown", "model_identity", "play", "read_run",
-           "recipe_of", "reference_ids", "reference_policy", "reference_returns",
-           "replace_table", "run_names", "run_policy", "task_of", "variant_references"]
+           "recipe_of", "reference_ids", "reference_interaction", "reference_policy",
+           "reference_returns", "replace_table", "run_names", "run_policy", "search_file",
+           "task_of", "variant_references"]

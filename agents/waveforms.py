@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FourierDrive", "OpenLoopPolicy", "SPACES", "WaveDrive"]
+__all__ = ["ActionSequence", "FourierDrive", "OpenLoopPolicy", "SPACES", "WaveDrive"]
 
 _TAU = np.linspace(0.0, 2 * np.pi, 256, endpoint=False)
 
@@ -232,3 +232,56 @@ class OpenLoopPolicy:
         tau = self.omega * (self.k + 0.5) * self.dt
         self.k += 1
         return self.drive.actions(self.x, np.array([tau]))[0].astype(np.float32)
+
+
+class ActionSequence:
+    """Plays fixed actions interval by interval, whatever the observation: the ``T x n``
+    actions of an open-loop optimum (``agents.open_loop``, its ``actions.json``), action k at
+    the k-th control interval after ``reset``. Asking for more than ``T`` intervals is a
+    ValueError: the actions say nothing of what comes after them."""
+
+    def __init__(self, actions) -> None:
+        a = np.asarray(actions, dtype=float)
+        if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
+            raise ValueError(f"actions: expected a T x n array (T, n >= 1), got shape "
+                             f"{a.shape}")
+        if not np.all(np.isfinite(a)) or np.abs(a).max() > 1.0:
+            raise ValueError("actions: every value must be finite and in [-1, 1] (the env's "
+                             "action box)")
+        # float32 as the env's action space (the optimum was confirmed with these values)
+        self.actions = a.astype(np.float32)
+        self.k = 0
+
+    @classmethod
+    def from_file(cls, path: str, n: int | None = None) -> ActionSequence:
+        """The actions of the ``actions.json`` at ``path`` (``micropump optimize
+        open-loop``), read as data; ``n``: the action dimension they must have."""
+        import json
+
+        try:
+            with open(path, encoding="utf-8") as f:
+                record = json.load(f)
+            actions = record["actions"]
+        except (OSError, ValueError, TypeError, KeyError) as exc:
+            raise ValueError(f"actions file {path!r}: not an actions.json of an open-loop "
+                             f"optimum ({type(exc).__name__}: {exc})") from None
+        seq = cls(actions)
+        if n is not None and seq.actions.shape[1] != n:
+            raise ValueError(f"actions file {path!r}: {seq.actions.shape[1]} actions per "
+                             f"interval, the env takes {n}")
+        return seq
+
+    @property
+    def intervals(self) -> int:
+        """T, the control intervals the actions cover."""
+        return int(self.actions.shape[0])
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def __call__(self, obs=None) -> np.ndarray:
+        if self.k >= self.intervals:
+            raise ValueError(f"actions: interval {self.k + 1} asked of {self.intervals} "
+                             "fixed actions (an episode longer than the optimum's)")
+        self.k += 1
+        return self.actions[self.k - 1]

@@ -18,6 +18,7 @@ PPO folder that ``agents.rl.train`` writes in a few seconds on it).
 
 import importlib.util
 import os
+import signal
 import sys
 import tempfile
 
@@ -106,3 +107,14 @@ def tiny_ppo_run(tmp_path_factory, tiny_env_kwargs):
     train("ppo", "PeristalticPump-v1", 64, str(out), n_envs=1, vec_env="dummy",
           env_kwargs=tiny_env_kwargs, eval_freq=32, n_eval=1)
     return out
+
+
+def pytest_configure(config) -> None:
+    """Signals deliverable in every test process: a suite started as a background job of a
+    non-interactive shell (``cmd &``, ``nohup``) inherits SIGINT ignored, and the commands keep
+    an ignored signal ignored (``micropump_env.cli.contract.StopSignals``), so the tests that
+    interrupt a command would wait for it to finish (a 5,000-evaluation search) instead."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -26,15 +26,19 @@ BUILD_TIMEOUT_S = 300  # generous on a loaded 2-core machine; a quiet run takes 
 
 
 def test_shipped_drives_are_the_recorded_ones():
-    """Each drive the package ships is byte for byte its run folder's best.json (so the two
-    cannot drift), and every drive the leaderboard and the task pages read is a shipped one."""
+    """Each drive the package ships is byte for byte its run folder's best.json (the gradient
+    searches' too) or actions.json (the open-loop optima's), so the two cannot drift, and
+    every drive the leaderboard and the task pages read is a shipped one."""
     for name in REFERENCE_DRIVES:
         shipped = Path(reference_drive(name))
         assert shipped.read_bytes() == (REPO / record_of(name)).read_bytes(), name
-    used = {t["cmaes_drive"] for t in lb.TASKS.values()} | set(lb.VARIANT_DRIVES.values())
-    assert used <= set(REFERENCE_DRIVES)
+    used = {t[k] for t in lb.TASKS.values() for k in ("cmaes_drive", *lb.SEARCH_REFERENCES)}
+    assert used | set(lb.VARIANT_DRIVES.values()) <= set(REFERENCE_DRIVES)
+    assert record_of("wave-K3_caseV_lbfgs") == "results/gradient/wave-K3_caseV_lbfgs/best.json"
     for task in lb.TASKS:
         assert Path(lb.cmaes_drive(task)).is_relative_to(REPO / "micropump_env")
+        for name in lb.SEARCH_REFERENCES:
+            assert Path(lb.search_file(task, name)).is_relative_to(REPO / "micropump_env")
     with pytest.raises(ValueError, match="not shipped with the package"):
         reference_drive("wave-K3_caseIII_400ev")
 
@@ -131,6 +135,9 @@ def test_wheel_in_a_fresh_venv_scores_a_run(tmp_path):
     meta = json.loads((elsewhere / "ppo_s0" / "meta.json").read_text())
     task = table["tasks"][lb.task_of(meta["env_id"], meta["env_kwargs"])]
     assert task["references"]["cmaes"]["normalized"] == pytest.approx(1.0)
+    # the search references from the wheel's copies, with their searches' steps
+    assert all(task["references"][n]["interaction"]["env_steps"] > 0
+               for n in lb.SEARCH_REFERENCES)
     (entry,) = task["entries"]
     assert entry["seeds"] == [0] and entry["budget"] == 128
     assert isinstance(entry["iqm"], float)
