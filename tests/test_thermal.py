@@ -194,10 +194,17 @@ def test_cli_validate_thermal_and_units(capsys):
     out = json.loads(capsys.readouterr().out)
     assert abs(out["diffusion_z"]) < 3
     assert out["mobility_covariance_rel_error"] < 0.15
-    # between walls: uniform with the Ito drift, piled up at the walls without it
-    assert out["wall_uniformity_p"] > 0.01 > 1e-3 > out["wall_uniformity_p_without_drift"]
-    assert (out["wall_uniformity_without_drift"]["near_wall_fraction"]
-            > out["wall_uniformity"]["near_wall_fraction"])
+    # between walls: uniform with the Ito drift, piled up at the walls without it. The quick
+    # run's 1,200 correlated samples are too few for the omnibus chi-squared to reject the
+    # drift-free run reliably (seeds 2-13: p from 2e-10 to 0.16; seed 2 gives 7e-6 with two BLAS
+    # threads and 3e-3 with one), so the pile-up is asserted on the wall
+    # bins' share, paired on the same noise (excess 0.012-0.087 over those seeds); the full
+    # run's p = 6e-24 is in docs/thermal.md
+    assert out["wall_uniformity_p"] > 0.01
+    near_uniform = out["wall_uniformity"]["near_wall_fraction_uniform"]
+    near_nodrift = out["wall_uniformity_without_drift"]["near_wall_fraction"]
+    assert near_nodrift > out["wall_uniformity"]["near_wall_fraction"]
+    assert near_nodrift > near_uniform
 
 
 def test_cli_thermal_flux_and_cmaes_env_kwargs(tmp_path, capsys):
