@@ -22,7 +22,7 @@ import gymnasium as gym
 
 from .registration import register_envs
 
-PACKAGE_VERSION = "0.1.0"  # micropump_env.__version__ (pyproject.toml's version)
+PACKAGE_VERSION = "0.2.0"  # micropump_env.__version__ (pyproject.toml's version)
 PROVENANCE_KEY = "provenance"
 PACKAGE = "micropump-env"
 GIT_TIMEOUT_S = 10.0  # a git call that takes longer is given up (commit None)

@@ -26,6 +26,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+# the env `micropump train` makes unless told (micropump_env.registration.BASE_ID; the script
+# runs without the package installed, and tests/test_results_manifest.py checks the two agree)
+DEFAULT_ENV_ID = "PeristalticPump-v1"
 
 # the keys of every entry, in this order
 FIELDS = ("name", "path", "kind", "env_id", "variant", "algo", "backend", "recipe", "seeds",
@@ -360,7 +363,7 @@ def variant_of(env_id: str, env_kwargs: dict) -> str:
     '-paper' for the paper preset, '-randomized' with domain randomization, '-Pe30' with
     thermal noise."""
     kw = env_kwargs or {}
-    out = "gear" if env_id == "GearPump-v0" else f"case{kw.get('case', 'II')}"
+    out = "gear" if env_id.startswith("GearPump-") else f"case{kw.get('case', 'II')}"
     if kw.get("preset", "reduced") != "reduced":
         out += f"-{kw['preset']}"
     if kw.get("randomize"):
@@ -446,7 +449,7 @@ def rl_command(meta: dict, name: str, path: str) -> tuple[str, str | None]:
         return (f"micropump train {meta['algo']} --env {meta['env_id']} --steps {meta['steps']} "
                 f"--n-envs {meta['n_envs']} --out {path}"), None
     parts = ["micropump", "train", meta["algo"]]
-    if meta["env_id"] != "PeristalticPump-v0":
+    if meta["env_id"] != DEFAULT_ENV_ID:  # the env `micropump train` makes unless told
         parts += ["--env", meta["env_id"]]
     if meta.get("backend") == "rllib":
         parts += ["--backend", "rllib"]

@@ -107,3 +107,14 @@ def test_test_fixtures_are_copies_of_the_shipped_results():
         original = RESULTS / p.relative_to(fixtures)
         assert original.is_file(), p
         assert p.read_bytes() == original.read_bytes(), p
+
+
+def test_manifest_default_env_is_the_packages(mm):
+    """The reproduce commands leave out ``--env`` for the env `micropump train` makes unless
+    told, and name every other (a v0 run's command says v0), and a gear run of any version is
+    the 'gear' variant."""
+    from micropump_env.registration import BASE_ID, GEAR_ID
+
+    assert mm.DEFAULT_ENV_ID == BASE_ID
+    assert mm.variant_of(GEAR_ID, {}) == "gear"
+    assert mm.variant_of("GearPump-v0", {}) == "gear"

@@ -193,3 +193,15 @@ def test_nothing_defaults_to_a_deprecated_id():
     registered = set(_ids())
     for where, env_id in found.items():
         assert env_id in registered and env_id not in micropump_env.DEPRECATED, (where, env_id)
+
+
+def test_package_version_is_pyprojects():
+    """The version every run records is the one the wheel is built with."""
+    import tomllib
+    from pathlib import Path
+
+    import micropump_env
+
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    with open(pyproject, "rb") as f:
+        assert tomllib.load(f)["project"]["version"] == micropump_env.__version__
