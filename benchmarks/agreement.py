@@ -2,7 +2,7 @@
 intervals of random actions from reset seed 3, on both backends, for the gear and the thermal
 cases at Peclet 30 (the same noise draws); the largest difference of the rewards, the fluxes
 of every fluid step and the positions, relative to the largest value, and of the float32
-observations. (tests/test_backend.py runs cases II and V whole; the tests keep these shorter.)
+observations. (tests/test_envs.py runs cases II and V whole; the tests keep these shorter.)
 
     python benchmarks/agreement.py [--cases gear thermal_V thermal_II] [--out FILE.json]
 """

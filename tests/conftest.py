@@ -70,19 +70,39 @@ TINY_ENV_KWARGS = {"N": 2, "steps_per_period": 32, "P": 306.3}
 
 _NEEDS_TORCH = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
                                   reason="torch is not installed")
-# the backends a number-comparing test runs on: env/pump keyword arguments, and the relative
-# tolerance of an agreement between two computations on that backend
-BACKENDS = [pytest.param({"name": "numpy", "kwargs": {}, "rtol": 1e-10}, id="numpy"),
-            pytest.param({"name": "torch", "kwargs": {"backend": "torch"}, "rtol": 1e-10},
-                         id="torch-float64", marks=_NEEDS_TORCH),
-            pytest.param({"name": "torch", "kwargs": {"backend": "torch", "dtype": "float32"},
-                          "rtol": 1e-4}, id="torch-float32", marks=_NEEDS_TORCH)]
+# the backends a number-comparing test runs on: env/pump keyword arguments, the floating-point
+# dtype, and the relative tolerance of an agreement between two computations on that backend
+BACKENDS = [pytest.param({"name": "numpy", "dtype": "float64", "kwargs": {}, "rtol": 1e-10},
+                         id="numpy"),
+            pytest.param({"name": "torch", "dtype": "float64", "kwargs": {"backend": "torch"},
+                          "rtol": 1e-10}, id="torch-float64", marks=_NEEDS_TORCH),
+            pytest.param({"name": "torch", "dtype": "float32",
+                          "kwargs": {"backend": "torch", "dtype": "float32"}, "rtol": 1e-4},
+                         id="torch-float32", marks=_NEEDS_TORCH)]
+BACKEND_IDS = [p.id for p in BACKENDS]
 
 
-@pytest.fixture(params=BACKENDS)
+def pytest_generate_tests(metafunc) -> None:
+    """A test that takes ``backend`` runs on every entry of ``BACKENDS``, or on those its
+    ``backends`` mark names: ``@pytest.mark.backends("torch-float64", "torch-float32")`` for a
+    comparison with numpy's numbers, ``@pytest.mark.backends("torch-float64")`` for a gradient
+    against finite differences (float64 only)."""
+    if "backend" not in metafunc.fixturenames:
+        return
+    mark = metafunc.definition.get_closest_marker("backends")
+    ids = BACKEND_IDS if mark is None else list(mark.args)
+    unknown = sorted(set(ids) - set(BACKEND_IDS))
+    if unknown or not ids:
+        raise pytest.UsageError(f"{metafunc.definition.nodeid}: backends{tuple(ids)}: "
+                                f"name one or more of {BACKEND_IDS}")
+    metafunc.parametrize("backend", [p for p in BACKENDS if p.id in ids], indirect=True)
+
+
+@pytest.fixture
 def backend(request) -> dict:
-    """One backend of ``BACKENDS``: its ``name``, ``kwargs`` for ``gym.make`` / the pumps,
-    and ``rtol``, the agreement to expect between two computations on it."""
+    """One backend of ``BACKENDS`` (all of them, or those the test's ``backends`` mark
+    names): its ``name``, ``dtype``, ``kwargs`` for ``gym.make`` / the pumps, and ``rtol``, the
+    agreement to expect between two computations on it."""
     return {**request.param, "kwargs": dict(request.param["kwargs"])}
 
 
@@ -110,10 +130,13 @@ def tiny_ppo_run(tmp_path_factory, tiny_env_kwargs):
 
 
 def pytest_configure(config) -> None:
-    """Signals deliverable in every test process: a suite started as a background job of a
-    non-interactive shell (``cmd &``, ``nohup``) inherits SIGINT ignored, and the commands keep
-    an ignored signal ignored (``micropump_env.cli.contract.StopSignals``), so the tests that
-    interrupt a command would wait for it to finish (a 5,000-evaluation search) instead."""
+    """Registers the ``backends`` mark (``pytest_generate_tests``). Makes signals deliverable in
+    every test process: a suite started as a background job of a non-interactive shell
+    (``cmd &``, ``nohup``) inherits SIGINT ignored, and the commands keep an ignored signal
+    ignored (``micropump_env.cli.contract.StopSignals``), so the tests that interrupt a command
+    would wait for it to finish (a 5,000-evaluation search) instead."""
+    config.addinivalue_line("markers", "backends(*ids): the entries of BACKENDS "
+                            "(tests/conftest.py) that the test's backend fixture runs on")
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     if signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:

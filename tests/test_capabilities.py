@@ -1,9 +1,12 @@
-"""The one table of what the torch backend does not step (``solvers.backend.TORCH_CANNOT``)
-drives the refusals and the documentation: each refused feature is refused with the table's
-reason, and docs/gradients.md names each one in its "What runs on torch" table."""
+"""torch is optional: the numpy core never imports it. The one table of what the torch backend
+does not step (``solvers.backend.TORCH_CANNOT``) drives the refusals and the documentation: each
+refused feature is refused with the table's reason, and docs/gradients.md names each one in its
+"What runs on torch" table."""
 
 import pathlib
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -13,6 +16,12 @@ torch = pytest.importorskip("torch")
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 REFUSED = sorted(k for k in TORCH_CANNOT if k != "threads")  # threads: not a refusal
+
+
+def test_core_imports_without_torch():
+    code = ("import sys; import solvers.backend, solvers.sem, solvers.fcm, micropump_env; "
+            "sys.exit(int('torch' in sys.modules))")
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
 def _build(feature: str):

@@ -249,3 +249,36 @@ def test_open_loop_runs_in_float32(tmp_path, capsys):
     # the gradient's returns (float32) confirmed on the numpy env (float64)
     assert res["return_torch"] == pytest.approx(res["return"], rel=1e-3)
     assert res["env_kwargs"] == QUICK_V  # the backend is not an env argument of the record
+
+
+def test_optimize_gradient_cli_writes_a_best_json_that_evaluate_reads(tmp_path):
+    pytest.importorskip("torch")
+    from agents.cmaes import load_drive
+
+    out = tmp_path / "grad"
+    rc = main(["optimize", "gradient", "--env-kwargs", '{"case": "V"}', "--K", "1",
+               "--budget", "2", "--out", str(out), "--json"])
+    assert rc == 0
+    best = json.loads((out / "best.json").read_text())
+    assert best["evaluations"] == 2 and best["search"]["space"] == "wave"
+    log = json.loads((out / "log.json").read_text())
+    assert [r["periods_forward"] for r in log] == [2, 4]
+    drive, x = load_drive(str(out / "best.json"), "PeristalticPump-v1")
+    assert len(x) == drive.dim
+
+
+def test_open_loop_cli_optimizes_free_actions(tmp_path):
+    pytest.importorskip("torch")
+    import numpy as np
+
+    out = tmp_path / "ol"
+    assert main(["optimize", "open-loop", "--env-kwargs", '{"case": "V"}', "--intervals", "3",
+                 "--budget", "2", "--out", str(out), "--json"]) == 0
+    res = json.loads((out / "actions.json").read_text())
+    assert np.asarray(res["actions"]).shape == (3, 6)
+    assert np.all(np.abs(res["actions"]) <= 1.0)
+    # the best evaluation is at least the first (float32 actions on the numpy env: 1e-6)
+    assert res["return"] >= res["initial_return"] - 1e-6 * abs(res["initial_return"])
+    assert (out / "actions.png").stat().st_size > 10_000
+    assert main(["optimize", "open-loop", "--initial", "sideways", "--out",
+                 str(tmp_path / "bad")]) == 2

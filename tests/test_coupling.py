@@ -186,3 +186,124 @@ def test_wall_free_periodic_box_in_a_batch():
                                drive=lambda t, Y, V: np.broadcast_to(push, Y.shape))
     assert not noisy.run(3).any()
     assert np.all(np.isfinite(noisy.Y)) and not np.allclose(noisy.Y[0], noisy.Y[1])
+
+
+# -- the lobed walls of the gear pump on the torch backend (tests/conftest.py: backend) -------
+@pytest.fixture(scope="module")
+def gear():
+    from micropump_env.pumps.gear import BatchGearPump
+
+    return BatchGearPump(1)
+
+
+def _channel_points(cfg, n: int, seed: int) -> np.ndarray:
+    """Points of the gear channel's bounding box (lobes included), a few outside the fluid."""
+    rng = np.random.default_rng(seed)
+    top = cfg.yc + cfg.R
+    return np.stack([rng.uniform(0, cfg.L1, n), rng.uniform(-top, top, n),
+                     rng.uniform(-cfg.W3 / 2, cfg.W3 / 2, n)], axis=1)
+
+
+@pytest.fixture
+def lobed_sims(gear, backend):
+    """A numpy FCM simulation and one on ``backend`` of two trapped, touching particle sets
+    in the gear channel (a quasi-steady fluid: only the walls and forces are used)."""
+    from solvers.fcm import BatchFCMSimulation
+    from solvers.sem.thermal_flow import batch_fluid_stepper
+
+    cfg = gear.cfg
+    Y0 = gear.target()[0][0]
+    rng = np.random.default_rng(3)
+    template = Particles(Y=Y0, a=cfg.a, stations=Y0 + rng.normal(0, 0.3, Y0.shape),
+                         trap_k=np.linspace(50.0, 80.0, 4), trap_mask=[True, True, False],
+                         contact=ContactLaw(F_c=200.0, xi=0.2), bonded=((0, 1),))
+    sims = {}
+    for bk in ("numpy", "torch"):
+        ns = batch_fluid_stepper(gear.ops, 1000.0, gear.dt, 2, scheme="quasi_steady")
+        sims[bk] = BatchFCMSimulation(ns, template, dipole="torque")
+    sims["torch"].use_backend("torch", dtype=backend["dtype"])
+    return sims
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_lobed_wall_distance_agrees_with_numpy_and_its_gradient_is_the_normal(gear, lobed_sims,
+                                                                               backend):
+    """4,000 points: distances and normals to 1e-14 in float64, the gradient to 1e-12 (measured
+    8.9e-16, 1.1e-16, 1.1e-16); to the fixture's rtol in float32 (of the largest distance; 7e-7,
+    2.4e-7, 2.4e-7)."""
+    import torch
+
+    from solvers.backend import to_numpy
+    from solvers.fcm.kernels_torch import wall_distance as wall_distance_torch
+    from solvers.sem.geometry import wall_distance
+
+    sim = lobed_sims["torch"]
+    Y = _channel_points(gear.cfg, 4000, 4)
+    Y[:50, :2] = gear.centres[0, :2]  # the lobe centre itself: a zero normal there
+    d, nrm = wall_distance(gear.mesh, Y)
+    Yt = torch.tensor(Y, dtype=getattr(torch, backend["dtype"]), requires_grad=True)
+    dt, nt = wall_distance_torch(Yt, sim._consts["planes"], sim._consts["lobes"])
+    assert dt.dtype == Yt.dtype
+    float64 = backend["dtype"] == "float64"
+    assert np.abs(to_numpy(dt) - d).max() <= (1e-14 if float64 else
+                                              backend["rtol"] * np.abs(d).max())
+    assert np.abs(to_numpy(nt) - nrm).max() <= (1e-14 if float64 else backend["rtol"])
+    assert (d < 0).any() and (d > 1.0).any()  # outside and deep inside the fluid both seen
+    # the gradient of the distance is the normal of the nearest wall; at the lobe centre the
+    # x3 walls are nearer, and the disc's distance must not spoil the gradient there (NaN)
+    (g,) = torch.autograd.grad(dt.sum(), Yt)
+    assert np.abs(g.numpy() - nrm).max() <= (1e-12 if float64 else backend["rtol"])
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_lobed_walls_and_contact_forces_agree_with_numba(gear, lobed_sims, backend):
+    """The simulations' walls and trap + contact forces at positions in the contact range of
+    the curved walls (in the lobes and on the flat part) and of each other: torch to 1e-14
+    (walls) and 1e-12 (forces) in float64, to the fixture's rtol in float32 (measured 4.4e-7,
+    7.9e-8, 4.3e-7)."""
+    import torch
+
+    from solvers.backend import to_numpy
+    from solvers.fcm.kernels import trap_and_contact_batch
+    from solvers.sem.geometry import wall_distance
+
+    cfg = gear.cfg
+    a = cfg.a
+    Y = np.array([[[cfg.L1 / 2 + 0.3, cfg.yc + cfg.R - a * 1.05, 0.2],  # near a lobe's rim
+                   [cfg.L1 / 2 - 1.0, cfg.yc - 0.9, -0.3],  # 0's bonded partner
+                   [2.0, -cfg.W2 / 2 + a * 1.1, 0.4],  # near the flat lower wall
+                   [2.0 + 2.1 * a, -cfg.W2 / 2 + a * 1.15, cfg.W3 / 2 - a * 1.1]],  # and x3
+                  [[cfg.L1 / 2, -cfg.yc - cfg.R + a * 1.02, 0.0],
+                   [cfg.L1 / 2 + 2.0 * a * 1.05, -cfg.yc - 0.5, 0.1],
+                   [15.0, cfg.W2 / 2 - a * 1.01, -cfg.W3 / 2 + a * 1.05],
+                   [15.0 - 2.1 * a, cfg.W2 / 2 - a * 1.2, 0.0]]])
+    sn, st = lobed_sims["numpy"], lobed_sims["torch"]
+    sn.Y[:] = Y
+    st.Y = torch.tensor(Y, dtype=getattr(torch, backend["dtype"]), requires_grad=True)
+    (dn, nn), (dt, nt) = sn.walls(), st.walls()
+    float64 = backend["dtype"] == "float64"
+    d_ref, n_ref = wall_distance(gear.mesh, Y.reshape(-1, 3))
+    assert np.array_equal(dn.ravel(), d_ref) and np.array_equal(nn.reshape(-1, 3), n_ref)
+    assert np.abs(to_numpy(dt) - dn).max() <= (1e-14 if float64 else
+                                               backend["rtol"] * np.abs(dn).max())
+    assert np.abs(to_numpy(nt) - nn).max() <= (1e-14 if float64 else backend["rtol"])
+    assert (dn < a * 1.2).sum() >= 6  # most in the contact range of a wall
+    t = np.full(2, 0.1)
+    Fn = sn.monopole_forces(t)
+    tp = sn.template
+    bonded = np.zeros((4, 4), dtype=bool)
+    bonded[0, 1] = bonded[1, 0] = True
+    assert np.array_equal(Fn, trap_and_contact_batch(Y, tp.a, sn.stations, sn.trap_k,
+                                                     tp.trap_mask, sn.period, True, 200.0, 0.2,
+                                                     bonded, dn, nn))
+    Ft = st.monopole_forces(t)
+    assert Ft.dtype == st.Y.dtype
+    assert float(np.abs(to_numpy(Ft) - Fn).max() / np.abs(Fn).max()) <= (
+        1e-12 if float64 else backend["rtol"])
+    # wall contacts act: the forces differ from the traps and pair contacts alone
+    no_walls = trap_and_contact_batch(Y, tp.a, sn.stations, sn.trap_k, tp.trap_mask,
+                                      sn.period, True, 200.0, 0.2, bonded,
+                                      np.full_like(dn, np.inf), nn)
+    assert np.abs(no_walls - Fn).max() > 1.0
+    Ft.sum().backward()  # differentiable in the positions through the walls
+    assert torch.isfinite(st.Y.grad).all()

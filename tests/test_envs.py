@@ -171,3 +171,107 @@ def test_warm_start_begins_settled_in_single_and_vector_envs():
         env.reset(options={"positions": pump.initial_positions()})
     with pytest.raises(ValueError, match="warm_start="):
         gym.make("PeristalticPump-v1", P=376.6, warm_start="yes")
+
+
+# -- the envs on the torch backend against numpy (tests/conftest.py: the backend fixture) ------
+def _numpy_and(backend: dict, env_id: str = "PeristalticPump-v1", **kw) -> dict:
+    """The env ``env_id`` made with ``kw`` on numpy and on ``backend``."""
+    return {"numpy": gym.make(env_id, **kw), "torch": gym.make(env_id, **kw, **backend["kwargs"])}
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_env_on_torch_agrees_with_numpy(backend):
+    """gym.make(..., backend="torch") gives the numpy env's observations and rewards over 3
+    control intervals of case V (rewards to 1e-10 relative, observations to their float32
+    rounding)."""
+    if backend["dtype"] == "float32":
+        pytest.skip("float32: the rewards differ from float64 by up to 6.3e-5 relative after 3 "
+                    "intervals (measured), too near the float32 rtol 1e-4 for a stable check")
+    acts = np.random.default_rng(4).uniform(-0.9, 0.9, (3, 6))
+    envs = {bk: env.unwrapped for bk, env in _numpy_and(backend, case="V").items()}
+    obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
+    assert np.array_equal(obs["numpy"], obs["torch"])
+    for a in acts:
+        (on, rn, *_), (ot, rt, *_) = (envs[bk].step(a.astype(np.float32))
+                                      for bk in ("numpy", "torch"))
+        assert abs(rt - rn) <= 1e-10 * abs(rn)
+        assert np.abs(ot - on).max() <= 1e-6  # float32 observations
+
+
+@pytest.mark.parametrize("case", ["II", "V"])
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_a_full_env_episode_on_torch_agrees_with_numpy(case, backend):
+    """A whole episode (64 control intervals, random actions) of gym.make(..., case) on both
+    backends, float64: rewards, fluxes and positions to 1e-10 relative, the observations to
+    their float32 rounding."""
+    if backend["dtype"] == "float32":
+        pytest.skip("float32: an interval's fluxes differ from float64 by 1.5e-4 to 2.4e-4 of "
+                    "their largest over 64 intervals (measured), beyond the float32 rtol 1e-4")
+    envs = _numpy_and(backend, case=case)
+    first = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
+    assert np.array_equal(first["numpy"], first["torch"])
+    actions = np.random.default_rng(0).uniform(-1, 1, (64, 6)).astype(np.float32)
+    runs = {bk: [env.step(a) for a in actions] for bk, env in envs.items()}
+    assert runs["numpy"][-1][3] and runs["torch"][-1][3]  # truncated: the episode's end
+    r = {bk: np.array([step[1] for step in run]) for bk, run in runs.items()}
+    assert np.abs(r["torch"] - r["numpy"]).max() <= 1e-10 * np.abs(r["numpy"]).max()
+    for sn, st in zip(runs["numpy"], runs["torch"], strict=True):
+        assert np.abs(st[0] - sn[0]).max() <= 1e-6 * max(1.0, np.abs(sn[0]).max())
+        Qn = np.asarray(sn[4]["Q"])  # the flux at every fluid step of the interval
+        assert np.abs(np.asarray(st[4]["Q"]) - Qn).max() <= 1e-10 * np.abs(Qn).max()
+        Yn = np.asarray(sn[4]["positions"])
+        assert np.abs(np.asarray(st[4]["positions"]) - Yn).max() <= 1e-10 * np.abs(Yn).max()
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_warm_started_env_on_torch_agrees_with_numpy(backend):
+    """A warm-started env (which restores a settled snapshot) on torch: the numpy env's first
+    observation (float64: bit for bit) and reward (1e-10 relative; float32: the fixture's rtol,
+    measured 3.1e-7 and 4.9e-7)."""
+    envs = _numpy_and(backend, case="V", warm_start=True)
+    obs = {bk: env.reset(seed=3)[0] for bk, env in envs.items()}
+    if backend["dtype"] == "float64":
+        assert np.array_equal(obs["numpy"], obs["torch"])
+    else:
+        assert np.abs(obs["torch"] - obs["numpy"]).max() <= backend["rtol"] * max(
+            1.0, np.abs(obs["numpy"]).max())
+    a = np.full(6, 0.5, dtype=np.float32)
+    rn, rt = (envs[bk].step(a)[1] for bk in ("numpy", "torch"))
+    assert abs(rt - rn) <= (1e-10 if backend["dtype"] == "float64" else backend["rtol"]) * abs(rn)
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_gear_env_on_torch_agrees_with_numpy(backend):
+    """gym.make("GearPump-v1", backend="torch") steps as the numpy env over 3 control intervals
+    of 4 fluid steps: positions, fluxes and rewards to 1e-10 relative, the observations to their
+    float32 rounding."""
+    from micropump_env.pumps.gear import BatchGearPump
+    from solvers.sem.thermal_flow import batch_fluid_stepper
+
+    if backend["dtype"] == "float32":
+        pytest.skip("float32: the fluxes and rewards differ from float64 by up to 7.5e-5 "
+                    "relative in 3 intervals (measured), too near the float32 rtol 1e-4 for a "
+                    "stable check")
+    gear = BatchGearPump(1)
+    ns = batch_fluid_stepper(gear.ops, gear.cfg.nu, gear.dt, 1)
+    assert ns.scheme == "projection"
+    try:
+        ns.use_backend("torch")
+    except ValueError as e:
+        if "scheme" not in str(e):
+            raise
+        pytest.skip(f"BatchNavierStokes.use_backend refuses the projection scheme: {e}")
+    envs = {bk: env.unwrapped for bk, env in _numpy_and(backend, "GearPump-v1",
+                                                       control_interval=4 * gear.dt).items()}
+    obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
+    assert np.array_equal(obs["numpy"], obs["torch"])
+    acts = np.random.default_rng(6).uniform(-0.9, 0.9, (3, 2))
+    for a in acts:
+        (on, rn, tn, _, inn), (ot, rt, tt, _, it) = (envs[bk].step(a.astype(np.float32))
+                                                     for bk in ("numpy", "torch"))
+        assert not tn and not tt
+        assert abs(rt - rn) <= 1e-10 * abs(rn)
+        assert np.abs(it["positions"] - inn["positions"]).max() <= 1e-10 * np.abs(
+            inn["positions"]).max()
+        assert np.abs(it["Q"] - inn["Q"]).max() <= 1e-10 * np.abs(inn["Q"]).max()
+        assert np.abs(ot - on).max() <= 1e-6  # float32 observations

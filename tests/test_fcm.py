@@ -99,3 +99,32 @@ def test_fused_averages_match_separate(periodic_box):
     np.testing.assert_allclose(V, fcm.velocity(env, u), rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(Om, Om2, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(E, E2, rtol=1e-12, atol=1e-14)
+
+
+def test_torque_dipole_is_half_the_levi_civita_contraction():
+    T = np.random.default_rng(3).standard_normal((5, 3))
+    eps = np.zeros((3, 3, 3))
+    eps[0, 1, 2] = eps[1, 2, 0] = eps[2, 0, 1] = 1.0
+    eps[0, 2, 1] = eps[2, 1, 0] = eps[1, 0, 2] = -1.0
+    assert np.allclose(torque_dipole(T), 0.5 * np.einsum("ijk,nk->nij", eps, T), atol=1e-15)
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_envelope_factors_on_torch_agree_with_numpy(backend):
+    """The plane and line factors of the envelopes of 12 particles of case V's batched pump
+    (2 pumps), moved at random: to 1e-12 of the largest in float64 (measured 1.1e-13, 3.0e-16),
+    to the fixture's rtol in float32 (measured 1.1e-6, 1.5e-7)."""
+    from micropump_env.pumps import PeristalticConfig
+    from micropump_env.pumps.peristaltic import BatchPeristalticPump
+    from solvers.backend import get_backend, on_backend, to_numpy
+
+    sim = BatchPeristalticPump(2, PeristalticConfig(case="V")).sim
+    bk = get_backend("torch", dtype=backend["dtype"])
+    Y = sim.Y.reshape(-1, 3) + np.random.default_rng(2).normal(0, 0.3, (2 * sim.n, 3))
+    a = np.tile(sim.a, 2)
+    A, Bc = sim.fcm.envelope_factors(Y, a)
+    At, Bt = on_backend(sim.fcm, bk).envelope_factors(bk.asarray(Y), bk.asarray(a))
+    assert str(At.dtype) == f"torch.{backend['dtype']}"
+    tol = 1e-12 if backend["dtype"] == "float64" else backend["rtol"]
+    assert np.abs(to_numpy(At) - A).max() <= tol * np.abs(A).max()
+    assert np.abs(to_numpy(Bt) - Bc).max() <= tol * np.abs(Bc).max()

@@ -1,6 +1,6 @@
 """Every bad input a clear error naming the parameter and its allowed range: pump
-configurations, env actions and snapshots, the drive objective's horizon, pool workers that
-outlive their parent, an unreachable Dask scheduler."""
+configurations and array backends, env actions and snapshots, the drive objective's horizon,
+pool workers that outlive their parent, an unreachable Dask scheduler."""
 
 import os
 import signal
@@ -86,6 +86,30 @@ def test_cli_refuses_a_negative_drive_amplitude(capsys):
 def test_gear_config_refuses_bad_values(kw, match):
     with pytest.raises(ValueError, match=match):
         GearPump(**kw)
+
+
+def test_gear_pump_takes_backend_arguments():
+    from micropump_env.pumps.gear import BatchGearPump
+
+    with pytest.raises(ValueError, match="backend='jax'"):
+        BatchGearPump(1, backend="jax")
+    with pytest.raises(ValueError, match="numpy backend"):
+        BatchGearPump(1, device="cuda")
+
+
+def test_backend_arguments_are_checked():
+    torch = pytest.importorskip("torch")
+    from solvers.backend import get_backend
+
+    with pytest.raises(ValueError, match="backend='jax'"):
+        get_backend("jax")
+    with pytest.raises(ValueError, match="dtype='float16'"):
+        get_backend("torch", dtype="float16")
+    with pytest.raises(ValueError, match="device='cuda'.*numpy backend"):
+        get_backend("numpy", device="cuda")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            get_backend("torch", device="cuda")
 
 
 # -- 2. env actions and snapshots ------------------------------------------------------------

@@ -88,3 +88,59 @@ def test_inertial_cases_average_after_the_build_up():
     assert PeristalticConfig(case="V").resolved().averaging(3) == (3, 2)
     assert PeristalticConfig(case="I").resolved().averaging(4) == (12, 8)
     assert PeristalticConfig(case="I").resolved().averaging(20) == (20, 16)
+
+
+# -- the batched pump on the torch backend (tests/conftest.py: the backend fixture) -----------
+STEPS = 12  # fluid steps of the episodes below (1/16 of a period of case V and case II)
+
+
+def _batch_episode(case: str, **backend_kwargs):
+    """Q and positions at each of STEPS fluid steps of 2 pumps of ``case`` on a backend."""
+    from micropump_env.pumps.peristaltic import BatchPeristalticPump
+    from solvers.backend import to_numpy
+
+    pump = BatchPeristalticPump(2, PeristalticConfig(case=case), **backend_kwargs)
+    Q, Y = [], []
+    for _ in range(STEPS):
+        assert not pump.sim.step().any()
+        Q.append(to_numpy(pump.sim.ns.flux()))
+        Y.append(np.array(to_numpy(pump.sim.Y)))  # a copy: numpy moves Y in place
+    return Q, Y
+
+
+@pytest.mark.parametrize("case", ["V", "II"])
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_batch_pump_episode_on_torch_agrees_with_numpy(case, backend):
+    """2 pumps, 12 fluid steps: Q (relative to the episode's largest Q: the first steps' is
+    ~0) and positions to 1e-10 in float64 (measured: case V 1.5e-15 and 1.5e-16, case II
+    6.9e-14 and 2.0e-17), to the fixture's rtol in float32 (case V: 1.4e-5 and 1.5e-7)."""
+    if backend["dtype"] == "float32" and case == "II":
+        pytest.skip("case II in float32: the projection scheme's fluxes differ from float64 by "
+                    "7.7e-4 of the episode's largest (measured), beyond the float32 rtol 1e-4")
+    Qn, Yn = _batch_episode(case)
+    Qt, Yt = _batch_episode(case, **backend["kwargs"])
+    tol = 1e-10 if backend["dtype"] == "float64" else backend["rtol"]
+    q_scale = np.abs(Qn).max()
+    for qn, qt, yn, yt in zip(Qn, Qt, Yn, Yt, strict=True):
+        assert np.abs(qt - qn).max() <= tol * q_scale
+        assert np.abs(yt - yn).max() <= tol * np.abs(yn).max()
+
+
+def test_batch_pump_snapshot_continues_identically(backend):
+    """get_state / set_state of a batched pump (on torch: host copies, set out of place): the
+    steps after a restored snapshot are the same, bit for bit, on every backend."""
+    from micropump_env.pumps.peristaltic import BatchPeristalticPump
+    from solvers.backend import to_numpy
+
+    pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), **backend["kwargs"])
+    for _ in range(3):
+        pump.sim.step()
+    snap = pump.get_state(0)
+    Y = []
+    for _ in range(2):
+        pump.set_state(0, snap)
+        for _ in range(3):
+            pump.sim.step()
+        Y.append(to_numpy(pump.sim.Y).copy())
+    assert str(Y[0].dtype) == backend["dtype"]
+    assert np.array_equal(Y[0], Y[1])

@@ -154,3 +154,56 @@ def test_quasi_steady_navier_stokes_uses_the_direct_solve(box_ops):
     ud, _ = StokesSolver(box_ops, NU, method="direct").solve(F)
     assert np.array_equal(u, ud)
     assert rel(u, up) < 1e-10
+
+
+# -- on the torch backend (tests/conftest.py: the backend fixture's torch entries) -------------
+@pytest.fixture(scope="module")
+def pump_V_ops():
+    """The operators of case V's batched pump (2 pumps), the quasi-steady direct solve's mesh."""
+    from micropump_env.pumps import PeristalticConfig
+    from micropump_env.pumps.peristaltic import BatchPeristalticPump
+
+    return BatchPeristalticPump(2, PeristalticConfig(case="V")).ops
+
+
+def _three_loads(ops, rng):
+    """The direct solver of case V's viscosity and three random loads."""
+    F = rng.standard_normal((3, 3, *ops.shape_u)) * ops.B
+    return StokesSolver(ops, NU, 0.0, method="direct"), F
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_direct_stokes_solve_on_torch_agrees_with_numpy(pump_V_ops, backend):
+    """Three random loads: u and p to 1e-12 of the largest value in float64 (measured 2.6e-15
+    and 4.1e-15), to the fixture's rtol in float32 (measured 1.4e-6, 2.1e-6)."""
+    from solvers.backend import get_backend, on_backend, to_numpy
+
+    solver, F = _three_loads(pump_V_ops, np.random.default_rng(0))
+    u, p = solver.solve(F)
+    bk = get_backend("torch", dtype=backend["dtype"])
+    ut, pt = on_backend(solver, bk).solve(bk.asarray(F))
+    assert str(ut.dtype) == f"torch.{backend['dtype']}"
+    tol = 1e-12 if backend["dtype"] == "float64" else backend["rtol"]
+    assert np.abs(to_numpy(ut) - u).max() <= tol * np.abs(u).max()
+    assert np.abs(to_numpy(pt) - p).max() <= tol * np.abs(p).max()
+
+
+@pytest.mark.backends("torch-float64")  # a gradient against finite differences: float64 only
+def test_direct_stokes_solve_is_differentiable(pump_V_ops, backend):
+    """The gradient of a scalar of the solved u in the load (the adjoint solve) against a
+    central difference of the numpy solve: relative 1e-9."""
+    from solvers.backend import get_backend, on_backend, to_numpy
+
+    rng = np.random.default_rng(0)
+    solver, F = _three_loads(pump_V_ops, rng)
+    u, _ = solver.solve(F)
+    bk = get_backend("torch", dtype=backend["dtype"])
+    Ft = bk.asarray(F).requires_grad_(True)
+    ut, _ = on_backend(solver, bk).solve(Ft)
+    c = rng.standard_normal(u.shape)
+    (bk.asarray(c) * ut).sum().backward()
+    d = rng.standard_normal(F.shape)
+    eps = 1e-3  # J is linear in F: the central difference is exact up to round-off
+    fd = (np.sum(c * solver.solve(F + eps * d)[0]) - np.sum(c * solver.solve(F - eps * d)[0])
+          ) / (2 * eps)
+    assert np.sum(to_numpy(Ft.grad) * d) == pytest.approx(fd, rel=1e-9)

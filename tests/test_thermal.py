@@ -246,3 +246,31 @@ def test_thermal_pump_snapshot_without_its_fluctuating_part_is_refused():
     with pytest.raises(ValueError, match="must be a ThermalFlowState"):
         pump.set_state(state)
     assert np.array_equal(pump.sim.ns.u, before)  # nothing half-restored
+
+
+@pytest.mark.parametrize("case", ["V", "II"])
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_thermal_noise_on_torch_is_the_same_draws(case, backend):
+    """Peclet 30: case V (Brownian particles, the random finite-difference drift) and case II
+    (the split deterministic + thermal flow) give the numpy rewards and positions to 1e-10
+    (float32: the fixture's rtol; case II measured 6.0e-6 and 2.6e-7) from the same reset seed
+    (the noise is drawn on the host from the same generators)."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    if backend["dtype"] == "float32" and case == "V":
+        pytest.skip("case V in float32: the rewards differ from float64 by 5.0e-5 relative over "
+                    "8 intervals (measured), too near the float32 rtol 1e-4 for a stable check")
+    actions = np.random.default_rng(0).uniform(-1, 1, (8, 6)).astype(np.float32)
+    runs = {}
+    for bk, kw in (("numpy", {}), ("torch", backend["kwargs"])):
+        env = gym.make("PeristalticPump-v1", case=case, peclet=30.0, **kw)
+        env.reset(seed=3)
+        runs[bk] = [env.step(a) for a in actions]
+    tol = 1e-10 if backend["dtype"] == "float64" else backend["rtol"]
+    rn = np.array([s[1] for s in runs["numpy"]])
+    rt = np.array([s[1] for s in runs["torch"]])
+    assert np.abs(rt - rn).max() <= tol * np.abs(rn).max()
+    Yn, Yt = (np.asarray(runs[bk][-1][4]["positions"]) for bk in ("numpy", "torch"))
+    assert np.abs(Yt - Yn).max() <= tol * np.abs(Yn).max()

@@ -47,3 +47,19 @@ def test_wave_drive_rejects_bad_parameters():
         d.actions(x, np.zeros(1))
     with pytest.raises(ValueError, match="K=0"):
         WaveDrive(6, K=0)
+
+
+@pytest.mark.backends("torch-float64", "torch-float32")
+def test_wave_drive_on_torch_is_the_same_drive(backend):
+    """The drive's actions from a tensor of parameters (in the backend's dtype): numpy's to
+    1e-14 in float64, to the fixture's rtol of the largest in float32 (measured 1.4e-6)."""
+    import torch
+
+    drive = WaveDrive(6, 3)
+    x = drive.baseline() + np.random.default_rng(6).normal(0, 0.1, drive.dim)
+    tau = np.linspace(0.0, 7.0, 13)
+    want = drive.actions(x, tau)
+    got = drive.actions(torch.tensor(x, dtype=getattr(torch, backend["dtype"])), tau)
+    assert got.dtype == getattr(torch, backend["dtype"])
+    tol = 1e-14 if backend["dtype"] == "float64" else backend["rtol"] * np.abs(want).max()
+    assert np.abs(got.numpy() - want).max() <= tol
