@@ -106,6 +106,24 @@ def backend(request) -> dict:
     return {**request.param, "kwargs": dict(request.param["kwargs"])}
 
 
+@pytest.fixture
+def gear_projection_on_torch() -> None:
+    """Skips a test where the fluid refuses the torch backend for the gear's projection
+    scheme (the gear's tests on torch need it)."""
+    from micropump_env.pumps.gear import BatchGearPump
+    from solvers.sem.thermal_flow import batch_fluid_stepper
+
+    gear = BatchGearPump(1)
+    ns = batch_fluid_stepper(gear.ops, gear.cfg.nu, gear.dt, 1)
+    assert ns.scheme == "projection"
+    try:
+        ns.use_backend("torch")
+    except ValueError as e:
+        if "scheme" not in str(e):
+            raise
+        pytest.skip(f"BatchNavierStokes.use_backend refuses the projection scheme: {e}")
+
+
 @pytest.fixture(scope="session")
 def tiny_env_kwargs() -> dict:
     """A copy of ``TINY_ENV_KWARGS`` (env kwargs of the cheapest case-II pump)."""

@@ -213,24 +213,8 @@ def gear():
     return BatchGearPump(1)
 
 
-@pytest.fixture
-def projection_on_torch(gear):
-    """Skips a test when the fluid refuses the torch backend for the gear's projection
-    scheme."""
-    from solvers.sem.thermal_flow import batch_fluid_stepper
-
-    ns = batch_fluid_stepper(gear.ops, gear.cfg.nu, gear.dt, 1)
-    assert ns.scheme == "projection"
-    try:
-        ns.use_backend("torch")
-    except ValueError as e:
-        if "scheme" not in str(e):
-            raise
-        pytest.skip(f"BatchNavierStokes.use_backend refuses the projection scheme: {e}")
-
-
 @FLOAT64
-def test_gear_env_return_is_differentiable_in_the_actions(gear, projection_on_torch, backend):
+def test_gear_env_return_is_differentiable_in_the_actions(gear, gear_projection_on_torch, backend):
     """The return of 3 control intervals (4 fluid steps each) of gym.make("GearPump-v1",
     backend="torch") through ``control.step`` is differentiable in the actions (the spin
     rates), against a central difference of the numpy env: relative error <= 1e-6."""
@@ -261,7 +245,7 @@ def _gear_volume(backend_kwargs: dict, offset):
 
 
 @FLOAT64
-def test_gradient_of_the_gear_volume_in_the_drive_forces(gear, projection_on_torch, backend):
+def test_gradient_of_the_gear_volume_in_the_drive_forces(gear, gear_projection_on_torch, backend):
     """d(pumped volume)/d(drive forces) by reverse mode against central differences of the
     numpy backend in three random directions: relative error <= 1e-6."""
     rng = np.random.default_rng(7)

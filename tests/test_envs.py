@@ -241,26 +241,17 @@ def test_warm_started_env_on_torch_agrees_with_numpy(backend):
 
 
 @pytest.mark.backends("torch-float64", "torch-float32")
-def test_gear_env_on_torch_agrees_with_numpy(backend):
+def test_gear_env_on_torch_agrees_with_numpy(backend, gear_projection_on_torch):
     """gym.make("GearPump-v1", backend="torch") steps as the numpy env over 3 control intervals
     of 4 fluid steps: positions, fluxes and rewards to 1e-10 relative, the observations to their
     float32 rounding."""
     from micropump_env.pumps.gear import BatchGearPump
-    from solvers.sem.thermal_flow import batch_fluid_stepper
 
     if backend["dtype"] == "float32":
         pytest.skip("float32: the fluxes and rewards differ from float64 by up to 7.5e-5 "
                     "relative in 3 intervals (measured), too near the float32 rtol 1e-4 for a "
                     "stable check")
     gear = BatchGearPump(1)
-    ns = batch_fluid_stepper(gear.ops, gear.cfg.nu, gear.dt, 1)
-    assert ns.scheme == "projection"
-    try:
-        ns.use_backend("torch")
-    except ValueError as e:
-        if "scheme" not in str(e):
-            raise
-        pytest.skip(f"BatchNavierStokes.use_backend refuses the projection scheme: {e}")
     envs = {bk: env.unwrapped for bk, env in _numpy_and(backend, "GearPump-v1",
                                                        control_interval=4 * gear.dt).items()}
     obs = {bk: env.reset(seed=5)[0] for bk, env in envs.items()}
