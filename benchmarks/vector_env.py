@@ -215,11 +215,11 @@ def main() -> None:
     ns = BatchNavierStokes(ops, 1.0, 4 / 192, B, threads=DEFAULT_THREADS)
     res["threads"] = DEFAULT_THREADS
     load = np.random.default_rng(0).standard_normal((B, 3, *ops.shape_u)) * ops.B
-    ns.step(load)
+    state = ns.step(ns.rest(), load)[0]
     ts = []
     for _ in range(args.repeats * 3):
         t0 = time.perf_counter()
-        ns.step(load)
+        state = ns.step(state, load)[0]
         ts.append(time.perf_counter() - t0)
     t = float(np.median(ts))
     flops = fluid_step_flops(ops, B)

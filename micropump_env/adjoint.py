@@ -12,10 +12,11 @@ gradient in the parameters and the adjoint of the state at the interval's start.
 interval's graph; cost: one forward without graph more than the plain pass (measured in
 docs/gradients.md).
 
-The carried state is the pumps' own value, ``BatchPump.tensors()`` (the fluid's fields, the
-particles' state, a gear's angles: what a step reads and replaces): each of its arrays is
-made a leaf at the start of an interval's re-run (``set_tensors``), so the adjoints flow
-through whatever state the next interval reads. Parameters must enter through the actions
+The carried state is the pumps' own value (``BatchPump.state``, an ``FCMBatch``: the fluid's
+fields and the particles' state, with the pump's drive state such as a gear's angles: what a
+step reads and replaces): at the start of an interval's re-run each of its arrays is replaced
+by a leaf copy (``BatchPump.map_state``, a map over the value), so the adjoints flow through
+whatever state the next interval reads. Parameters must enter through the actions
 (``actions_of(params, k)``): a physical parameter held in the state (trap stiffness,
 ``differentiate_in``) would be replaced by its snapshot; use the plain pass for those.
 """
@@ -49,10 +50,10 @@ def _restore(control, snap: dict) -> None:
 
 
 def _make_leaves(control) -> dict:
-    """The pumps' state arrays replaced by leaf copies (requiring gradients), returned."""
-    leaves = {k: v.detach().requires_grad_(True) for k, v in control.pump.tensors().items()}
-    control.pump.set_tensors(leaves)
-    return leaves
+    """The pumps' state arrays replaced by leaf copies (requiring gradients), returned by
+    name (``BatchPump.tensors``)."""
+    control.pump.map_state(lambda x: x.detach().requires_grad_(True))
+    return control.pump.tensors()
 
 
 def episode_return_and_gradient(control, actions_of: Callable, params, n_intervals: int,

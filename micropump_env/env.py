@@ -161,10 +161,9 @@ class PumpControl:
         its dtype (on torch: differentiable in the positions, the velocities and ``last_Q``).
         ``last_Q`` (B,): the last interval's mean fluxes (um^3/s), a tensor to differentiate
         through; default the control's (constants)."""
-        sim = self.pump.sim
-        bk = sim.backend
+        state, bk = self.pump.state, self.pump.sim.backend
         last_Q = self.last_Q if last_Q is None else last_Q
-        return observe(sim.Y, bk.asarray(self.reference_positions()), sim.V,
+        return observe(state.Y, bk.asarray(self.reference_positions()), state.V,
                        bk.asarray(np.asarray(self.pump.t, dtype=float)), bk.asarray(last_Q),
                        self.a, self.omega)
 
@@ -186,13 +185,13 @@ class PumpControl:
             for i in idx:
                 self.pump.set_state(int(i), settled)
             self.after_warm_start(idx)
-        sim = self.pump.sim
-        Y, stations = np.array(to_numpy(sim.Y)[idx]), np.array(to_numpy(sim.stations)[idx])
+        sim, state = self.pump.sim, self.pump.state
+        Y, stations = np.array(to_numpy(state.Y)[idx]), np.array(to_numpy(state.stations)[idx])
         for k, i in enumerate(idx):
             Y[k, :, 1] += self.rngs[i].uniform(-half, half, size=(sim.n,))
         stations[:, :, 1] = Y[:, :, 1]
-        sim.set_rows("Y", idx, Y)
-        sim.set_rows("stations", idx, stations)
+        state = sim.with_rows(state, "Y", idx, Y)
+        self.pump.state = sim.with_rows(state, "stations", idx, stations)
         self.last_Q[idx] = 0.0
         self.clipped[idx] = 0
 

@@ -128,7 +128,7 @@ class PumpVectorEnv(VectorEnv):
         self._reset_envs(np.nonzero(mask)[0], half)
         info = self._empty_info()
         info["t"] = self.pump.t.copy()
-        info["positions"] = np.array(to_numpy(self.pump.sim.Y))
+        info["positions"] = np.array(to_numpy(self.pump.state.Y))
         masks = {k: np.zeros(B, dtype=bool) for k in INFO_KEYS}
         masks["t"] = masks["positions"] = mask.copy()
         self._add_randomized(info, mask)
@@ -155,7 +155,7 @@ class PumpVectorEnv(VectorEnv):
         info = self._empty_info()
         info.update({"t": self.pump.t.copy(), "Q": out["Q"], "power": out["power"],
                      "flux_term": out["flux_term"], "power_term": out["power_term"],
-                     "positions": np.array(to_numpy(self.pump.sim.Y)),
+                     "positions": np.array(to_numpy(self.pump.state.Y)),
                      "clipped_actions": control.clipped.copy(), "substeps": out["substeps"]})
         for b in np.nonzero(terminated)[0]:
             exc = out["failures"][b]

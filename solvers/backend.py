@@ -32,11 +32,11 @@ import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["BACKENDS", "DTYPES", "TORCH_DEVICE_TYPES", "Backend", "array_namespace",
-           "array_version", "device", "freeze", "writable", "finite_rows", "same_as", "snapshot_of",
+           "array_version", "device", "freeze", "finite_rows", "same_as", "snapshot_of",
            "TORCH_CANNOT", "all_known_true", "check_scalar_tensor", "require_gradients",
            "require_support", "supports", "detached", "host_floats", "to_host",
            "get_backend", "is_numpy_array", "namespace", "is_torch_array", "on_backend",
-           "set_rows", "to_numpy"]
+           "own_copy", "replace_rows", "set_rows", "to_numpy"]
 
 BACKENDS = ("numpy", "torch")
 DTYPES = ("float64", "float32")
@@ -267,12 +267,6 @@ def freeze(x) -> None:
         x.flags.writeable = False
 
 
-def writable(x):
-    """``x`` itself, or a writable copy of a read-only numpy array (``freeze``): rows of it
-    may then be written in place, e.g. by parts of a batch in parallel threads."""
-    return x.copy() if type(x) is np.ndarray and not x.flags.writeable else x
-
-
 def array_version(x) -> int | None:
     """The in-place change counter of a tensor (torch counts every in-place operation on a
     tensor: a value kept beside it, e.g. the next step's convective load of a velocity, is
@@ -305,6 +299,19 @@ def set_rows(x, rows, value):
     if idx.size == x.shape[0] and np.array_equal(idx, np.arange(idx.size)):
         return value.clone()
     return x.index_put((torch.as_tensor(idx, device=x.device),), value)
+
+
+def replace_rows(x, rows, value):
+    """``x`` with its rows ``rows`` set to ``value``, ``x`` itself unchanged (a state is a
+    value): a copy on numpy, out of place on torch (``set_rows``: the other rows keep their
+    graphs)."""
+    return set_rows(x.copy() if isinstance(x, np.ndarray) else x, rows, value)
+
+
+def own_copy(x):
+    """An array whose rows a step may write in place: a copy of a numpy array (the state it
+    came from stays as it was), a tensor itself (torch writes rows out of place)."""
+    return x.copy() if type(x) is np.ndarray else x
 
 
 # conversions kept per object: {id(obj): (weakref or obj, {backend: copy})}

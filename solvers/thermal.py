@@ -142,17 +142,19 @@ def wall_uniformity(drift: bool = True, steps: int = 1300, batch: int = 24, seed
     init = np.random.default_rng(seed + 1).uniform(-half, half, batch)
     Y0 = np.zeros((batch, 1, 3))
     Y0[:, 0, 1] = init
-    sim.reset(np.arange(batch), Y0, Y0.copy())
+    state = sim.reset(sim.rest(), np.arange(batch), Y0, Y0.copy())
     samples = []
     for k in range(steps):
-        failed = sim.step()
+        state, failed = sim.step(state)
         if failed.any():
-            raise RuntimeError(f"wall_uniformity: step {k} failed: {sim.reasons}")
-        y = sim.Y[:, 0, 1]
+            raise RuntimeError(f"wall_uniformity: step {k} failed: {state.reasons}")
+        Y = state.Y.copy()
+        y = Y[:, 0, 1]
         y = np.where(y > half, 2 * half - y, y)  # reflect at the contact distance
-        sim.Y[:, 0, 1] = np.where(y < -half, -2 * half - y, y)
+        Y[:, 0, 1] = np.where(y < -half, -2 * half - y, y)
+        state = state.replace(Y=Y)
         if k >= burn and (k - burn) % thin == 0:
-            samples.append(sim.Y[:, 0, 1].copy())
+            samples.append(Y[:, 0, 1].copy())
     x = np.concatenate(samples)
     counts, edges = np.histogram(x, bins=bins, range=(-half, half))
     chi2, p = stats.chisquare(counts)

@@ -87,8 +87,8 @@ def _episode(backend_kwargs: dict, drive, case: str):
     pump.drive_override = drive
     Q = []
     for _ in range(STEPS):
-        assert not pump.sim.step().any()
-        Q.append(pump.sim.ns.flux())
+        assert not pump.step().any()
+        Q.append(pump.Q)
     return Q
 
 
@@ -147,14 +147,12 @@ def test_gradient_in_the_trap_stiffness_matches_finite_differences(backend):
 
     def volume(k, backend_kwargs):
         pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), **backend_kwargs)
-        if backend_kwargs:
-            pump.sim.trap_k = k.reshape(1, 1).expand(1, pump.sim.n)
-        else:
-            pump.sim.trap_k[:] = k
-        return sum(pump.sim.step() is not None and pump.sim.ns.flux().sum()
-                   for _ in range(STEPS))
+        trap_k = k.reshape(1, 1).expand(1, pump.sim.n) if backend_kwargs else np.full(
+            (1, pump.sim.n), k)
+        pump.state = pump.state.replace(trap_k=trap_k)
+        return sum(pump.step() is not None and pump.Q.sum() for _ in range(STEPS))
 
-    k0 = float(BatchPeristalticPump(1, PeristalticConfig(case="V")).sim.trap_k[0, 0])
+    k0 = float(BatchPeristalticPump(1, PeristalticConfig(case="V")).state.trap_k[0, 0])
     kt = torch.tensor(k0, requires_grad=True)
     volume(kt, backend["kwargs"]).backward()
     h = 1e-4 * k0
@@ -182,8 +180,8 @@ def test_gradient_in_viscosity_and_frequency_matches_finite_differences(case, na
             pump.differentiate_in(**{name: x})
         total = 0.0
         for _ in range(STEPS):
-            assert not pump.sim.step().any()
-            total = total + pump.sim.ns.flux().sum()
+            assert not pump.step().any()
+            total = total + pump.Q.sum()
         return total
 
     xt = torch.tensor(x0, dtype=torch.float64, requires_grad=True)
@@ -240,7 +238,7 @@ def _gear_volume(backend_kwargs: dict, offset):
     total = 0.0
     for _ in range(GEAR_STEPS):
         assert not pump.step().any()
-        total = total + pump.ns.flux().sum()
+        total = total + pump.Q.sum()
     return total
 
 

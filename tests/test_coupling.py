@@ -176,16 +176,18 @@ def test_wall_free_periodic_box_in_a_batch():
     batch = BatchFCMSimulation(BatchNavierStokes(ops, 1.0, 0.05, 2, scheme="quasi_steady"),
                                Particles(Y=[[4.0, 4.0, 4.0]], a=1.0), dipole="none",
                                drive=lambda t, Y, V: np.broadcast_to(push, Y.shape))
-    assert not batch.run(3).any()
+    state, failed = batch.run(batch.rest(), 3)
+    assert not failed.any()
     assert single.p.Y[0, 0] > 4.0 + 1e-3  # driven along x1
-    assert np.allclose(batch.Y, single.p.Y[None], rtol=0, atol=1e-12)
+    assert np.allclose(state.Y, single.p.Y[None], rtol=0, atol=1e-12)
     rngs = [np.random.default_rng(s) for s in (0, 1)]
     noisy = BatchFCMSimulation(BatchNavierStokes(ops, 1.0, 0.05, 2, scheme="quasi_steady",
                                                  kT=1.0, rngs=rngs),
                                Particles(Y=[[4.0, 4.0, 4.0]], a=1.0), dipole="none",
                                drive=lambda t, Y, V: np.broadcast_to(push, Y.shape))
-    assert not noisy.run(3).any()
-    assert np.all(np.isfinite(noisy.Y)) and not np.allclose(noisy.Y[0], noisy.Y[1])
+    state, failed = noisy.run(noisy.rest(), 3)
+    assert not failed.any()
+    assert np.all(np.isfinite(state.Y)) and not np.allclose(state.Y[0], state.Y[1])
 
 
 # -- the lobed walls of the gear pump on the torch backend (tests/conftest.py: backend) -------
@@ -278,9 +280,10 @@ def test_lobed_walls_and_contact_forces_agree_with_numba(gear, lobed_sims, backe
                    [15.0, cfg.W2 / 2 - a * 1.01, -cfg.W3 / 2 + a * 1.05],
                    [15.0 - 2.1 * a, cfg.W2 / 2 - a * 1.2, 0.0]]])
     sn, st = lobed_sims["numpy"], lobed_sims["torch"]
-    sn.Y[:] = Y
-    st.Y = torch.tensor(Y, dtype=getattr(torch, backend["dtype"]), requires_grad=True)
-    (dn, nn), (dt, nt) = sn.walls(), st.walls()
+    Yt = torch.tensor(Y, dtype=getattr(torch, backend["dtype"]), requires_grad=True)
+    state_n = sn.rest().replace(Y=Y)
+    state_t = st.convert(st.rest()).replace(Y=Yt)
+    (dn, nn), (dt, nt) = sn.walls(state_n.Y), st.walls(state_t.Y)
     float64 = backend["dtype"] == "float64"
     d_ref, n_ref = wall_distance(gear.mesh, Y.reshape(-1, 3))
     assert np.array_equal(dn.ravel(), d_ref) and np.array_equal(nn.reshape(-1, 3), n_ref)
@@ -289,21 +292,22 @@ def test_lobed_walls_and_contact_forces_agree_with_numba(gear, lobed_sims, backe
     assert np.abs(to_numpy(nt) - nn).max() <= (1e-14 if float64 else backend["rtol"])
     assert (dn < a * 1.2).sum() >= 6  # most in the contact range of a wall
     t = np.full(2, 0.1)
-    Fn = sn.monopole_forces(t)
+    Fn = sn.monopole_forces(state_n, t)
     tp = sn.template
     bonded = np.zeros((4, 4), dtype=bool)
     bonded[0, 1] = bonded[1, 0] = True
-    assert np.array_equal(Fn, trap_and_contact_batch(Y, tp.a, sn.stations, sn.trap_k,
+    assert np.array_equal(Fn, trap_and_contact_batch(Y, tp.a, state_n.stations,
+                                                     state_n.trap_k,
                                                      tp.trap_mask, sn.period, True, 200.0, 0.2,
                                                      bonded, dn, nn))
-    Ft = st.monopole_forces(t)
-    assert Ft.dtype == st.Y.dtype
+    Ft = st.monopole_forces(state_t, t)
+    assert Ft.dtype == Yt.dtype
     assert float(np.abs(to_numpy(Ft) - Fn).max() / np.abs(Fn).max()) <= (
         1e-12 if float64 else backend["rtol"])
     # wall contacts act: the forces differ from the traps and pair contacts alone
-    no_walls = trap_and_contact_batch(Y, tp.a, sn.stations, sn.trap_k, tp.trap_mask,
+    no_walls = trap_and_contact_batch(Y, tp.a, state_n.stations, state_n.trap_k, tp.trap_mask,
                                       sn.period, True, 200.0, 0.2, bonded,
                                       np.full_like(dn, np.inf), nn)
     assert np.abs(no_walls - Fn).max() > 1.0
     Ft.sum().backward()  # differentiable in the positions through the walls
-    assert torch.isfinite(st.Y.grad).all()
+    assert torch.isfinite(Yt.grad).all()

@@ -118,9 +118,10 @@ def test_envelope_factors_on_torch_agree_with_numpy(backend):
     from micropump_env.pumps.peristaltic import BatchPeristalticPump
     from solvers.backend import get_backend, on_backend, to_numpy
 
-    sim = BatchPeristalticPump(2, PeristalticConfig(case="V")).sim
+    pump = BatchPeristalticPump(2, PeristalticConfig(case="V"))
+    sim = pump.sim
     bk = get_backend("torch", dtype=backend["dtype"])
-    Y = sim.Y.reshape(-1, 3) + np.random.default_rng(2).normal(0, 0.3, (2 * sim.n, 3))
+    Y = pump.state.Y.reshape(-1, 3) + np.random.default_rng(2).normal(0, 0.3, (2 * sim.n, 3))
     a = np.tile(sim.a, 2)
     A, Bc = sim.fcm.envelope_factors(Y, a)
     At, Bt = on_backend(sim.fcm, bk).envelope_factors(bk.asarray(Y), bk.asarray(a))

@@ -102,9 +102,9 @@ def _batch_episode(case: str, **backend_kwargs):
     pump = BatchPeristalticPump(2, PeristalticConfig(case=case), **backend_kwargs)
     Q, Y = [], []
     for _ in range(STEPS):
-        assert not pump.sim.step().any()
-        Q.append(to_numpy(pump.sim.ns.flux()))
-        Y.append(np.array(to_numpy(pump.sim.Y)))  # a copy: numpy moves Y in place
+        assert not pump.step().any()
+        Q.append(to_numpy(pump.Q))
+        Y.append(np.array(to_numpy(pump.state.Y)))
     return Q, Y
 
 
@@ -134,13 +134,19 @@ def test_batch_pump_snapshot_continues_identically(backend):
 
     pump = BatchPeristalticPump(1, PeristalticConfig(case="V"), **backend["kwargs"])
     for _ in range(3):
-        pump.sim.step()
-    snap = pump.get_state(0)
+        pump.step()
+    snap, value = pump.get_state(0), pump.state
     Y = []
     for _ in range(2):
         pump.set_state(0, snap)
         for _ in range(3):
-            pump.sim.step()
-        Y.append(to_numpy(pump.sim.Y).copy())
+            pump.step()
+        Y.append(to_numpy(pump.state.Y).copy())
+    # the state itself is a value: the steps leave it as it was, and the pump continues
+    # from it as from the snapshot
+    pump.state = value
+    for _ in range(3):
+        pump.step()
+    Y.append(to_numpy(pump.state.Y).copy())
     assert str(Y[0].dtype) == backend["dtype"]
-    assert np.array_equal(Y[0], Y[1])
+    assert np.array_equal(Y[0], Y[1]) and np.array_equal(Y[0], Y[2])

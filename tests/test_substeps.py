@@ -75,14 +75,22 @@ def test_cut_steps_in_thread_parts_keep_every_part():
 
     mesh = box_mesh((4.0, 2.0, 2.0), (2, 2, 2), 4)
     rng = np.random.default_rng(0)
-    load = rng.standard_normal((4, 3, *BatchNavierStokes(mesh, 1.0, 0.01).u.shape[2:])) * 0.2
+    load = rng.standard_normal((4, *BatchNavierStokes(mesh, 1.0, 0.01).shape_u)) * 0.2
     runs = []
     for threads in (1, 2):
         flows = BatchNavierStokes(mesh, nu=1.0, dt=0.01, batch=4, threads=threads)
+        state = flows.rest()
         for _ in range(3):  # the one-pass path: whole steps (CFL about 0.05)
-            assert not flows.step(load=load).any()
+            state, failed = flows.step(state, load=load)
+            assert not failed.any()
         flows.cfl_max = 0.01  # every flow must now cut its step: the general path
-        assert not flows.step(load=load).any()
-        assert (flows.substeps > 1).all()
-        runs.append(flows.u.copy())
+        before = state
+        u_before = np.array(before.u)
+        state, failed = flows.step(state, load=load)
+        assert not failed.any()
+        assert (state.substeps > 1).all()
+        # the state the step started from is a value: left as it was
+        np.testing.assert_array_equal(before.u, u_before)
+        assert (before.substeps == 1).all()
+        runs.append(state.u.copy())
     np.testing.assert_array_equal(runs[0], runs[1])

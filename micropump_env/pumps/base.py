@@ -19,8 +19,8 @@ import numpy as np
 
 from solvers.backend import detached, host_floats, namespace, to_numpy
 from solvers.delegate import delegate
-from solvers.fcm import BatchFCMSimulation, FCMSimulation, Particles
-from solvers.sem import CFLError, ExtrudedMesh, Operators, check_order
+from solvers.fcm import BatchFCMSimulation, FCMBatch, FCMSimulation, Particles
+from solvers.sem import CFLError, ExtrudedMesh, Holder, Operators, check_order
 
 from ..arguments import check_field
 
@@ -181,10 +181,31 @@ class BatchPump:
     on_step: Callable[[np.ndarray], None] | None = None  # called after every step (B = 1 view)
     Q = None  # (B,) the flux after the last step (um^3/s), set by ``step``
 
+    holder: Holder  # the current state of the pumps' simulation (``state``)
+
+    @property
+    def state(self) -> FCMBatch:
+        """The current state of the pumps' simulation (``FCMBatch``: fluid and particles), a
+        value that every step replaces."""
+        return self.holder.value
+
+    @state.setter
+    def state(self, value: FCMBatch) -> None:
+        if getattr(self, "holder", None) is None:
+            self.holder = Holder(value)
+        else:
+            self.holder.value = value
+
     @property
     def ns(self):
-        """The batched flows (``BatchNavierStokes`` or ``BatchThermalFlow``)."""
+        """The batched flows' stepper (``BatchNavierStokes`` or ``BatchThermalFlow``)."""
         return self.sim.ns
+
+    def _use_backend(self, backend: str, device: str | None, dtype: str) -> None:
+        """The simulation on ``backend`` (``BatchFCMSimulation.use_backend``), the state
+        converted."""
+        self.sim.use_backend(backend, device, dtype)
+        self.state = self.sim.convert(self.state)
 
     @property
     def force_scale(self) -> float:
@@ -218,7 +239,7 @@ class BatchPump:
     @property
     def t(self) -> np.ndarray:
         """Simulated time of each pump (B,), s."""
-        return self.ns.t
+        return self.state.fluid.t
 
     @property
     def transient_periods(self) -> int:
@@ -227,22 +248,20 @@ class BatchPump:
         return 1
 
     def tensors(self) -> dict:
-        """The pumps' state as the backend's arrays by name: the simulation's
-        (``BatchFCMSimulation.tensors``, as "sim.NAME") and the pump's own drive state
-        (``_own_tensors``): on torch, what carries gradients from one step to the next."""
-        out = {f"sim.{k}": v for k, v in self.sim.tensors().items()}
+        """The pumps' state as the backend's arrays by name, read only: the simulation's
+        (``FCMBatch.arrays``, as "sim.NAME") and the pump's own drive state
+        (``_own_tensors``): on torch, what carries gradients from one step to the next. The
+        order is that in which ``map_state`` visits them."""
+        out = {f"sim.{k}": v for k, v in self.state.arrays().items()}
         out.update(self._own_tensors())
         return out
 
-    def set_tensors(self, values: dict) -> None:
-        """Replace parts of the state by ``values`` (names of ``tensors``)."""
-        self.sim.set_tensors({k[4:]: v for k, v in values.items() if k.startswith("sim.")})
-        own = {k: v for k, v in values.items() if not k.startswith("sim.")}
-        unknown = sorted(set(own) - set(self._own_tensors()))
-        if unknown:
-            raise ValueError(f"{unknown}: not part of the pumps' state")
-        for name, value in own.items():
-            setattr(self, name, value)
+    def map_state(self, fn: Callable) -> None:
+        """Replace every array of the pumps' state by ``fn`` of it (the simulation's value
+        through ``FCMBatch.map``, then the pump's own drive state), e.g. ``detached``."""
+        self.state = self.state.map(fn)
+        for name, value in self._own_tensors().items():
+            setattr(self, name, fn(value))
 
     def _own_tensors(self) -> dict:
         """The pump's own arrays beside the simulation's: the last flux (and in subclasses
@@ -254,7 +273,7 @@ class BatchPump:
         every array of ``tensors`` replaced by its detached value, so that the pumps go on
         from the same state and a new graph starts there (truncated backpropagation through
         time). Nothing changes on numpy."""
-        self.set_tensors({k: detached(v) for k, v in self.tensors().items()})
+        self.map_state(detached)
 
     def differentiate_in(self, nu=None, omega=None) -> None:
         """Make the pumps' steps differentiable (torch backend) in the viscosity ``nu``
@@ -287,9 +306,9 @@ class BatchPump:
         (B,): the fluid steps each pump took (1 where none was cut); ``Q`` (B,): the flux of
         each pump after the step (um^3/s; a tensor on torch)."""
         self._before_step()
-        bad = self.sim.step()
-        self.substeps = self.ns.substeps.copy()
-        self.Q = self.ns.flux()
+        self.state, bad = self.sim.step(self.state)
+        self.substeps = self.state.fluid.substeps.copy()
+        self.Q = self.ns.flux(self.state.fluid)
         self._after_step()
         if self.on_step is not None:
             self.on_step(bad)
@@ -298,7 +317,7 @@ class BatchPump:
     def failure(self, b: int) -> Exception:
         """The exception of pump ``b``'s failure in the last step (a CFL failure completed
         with the ``steps_per_period`` that would pass it)."""
-        exc = self.sim.failures[b]
+        exc = self.state.failures[b]
         if isinstance(exc, CFLError):
             exc = with_steps_advice(exc, self.steps_per_period)
         return exc
@@ -319,7 +338,7 @@ class BatchPump:
             bad = self.step()
             total += self.substeps
             Q.append(self.Q)
-            power.append(self.sim.power)
+            power.append(self.state.power)
             if not bad.any():
                 continue
             for b in np.nonzero(bad & (failed_at < 0))[0]:
@@ -348,7 +367,7 @@ class BatchPump:
         here or in a single pump or another batch of this configuration: the simulation (an
         ``FCMState``), the pump's drive state and the configuration they belong to (the flux
         history is the single pump's: empty here)."""
-        return {"config": self.config_record(), "sim": self.sim.get_state(i), "t_hist": [],
+        return {"config": self.config_record(), "sim": self.state.row(i), "t_hist": [],
                 "Q_hist": [], "extra": copy.deepcopy(self._extra_state(i))}
 
     def check_state(self, state) -> None:
@@ -365,7 +384,7 @@ class BatchPump:
         """Continue pump ``i`` from a ``get_state`` snapshot of this configuration (of a pump
         of a batch or of a single pump); refused (``check_state``) before anything changes."""
         self.check_state(state)
-        self.sim.set_state(i, state["sim"])
+        self.state = self.sim.set_state(self.state, i, state["sim"])
         self._set_extra_state(i, copy.deepcopy(state["extra"]))
 
     def _extra_state(self, i: int) -> dict:
@@ -394,7 +413,7 @@ class BatchPump:
                 if warm.step()[0]:
                     raise warm.failure(0)
                 t_hist.append(float(warm.t[0]))
-                Q_hist.append(float(warm.ns.flux()[0]))
+                Q_hist.append(float(to_numpy(warm.Q)[0]))
             state = warm.get_state(0)
             state["t_hist"], state["Q_hist"] = t_hist, Q_hist
             _SETTLED[key] = state
@@ -432,13 +451,13 @@ class Pump:
     @property
     def Q(self) -> float:
         """The flux now, Q = (1/L1) int u1 dV (um^3/s)."""
-        return float(to_numpy(self.batch.ns.flux())[0])
+        return float(to_numpy(self.batch.ns.flux(self.batch.state.fluid))[0])
 
     def _bind(self) -> None:
         """The single simulation over the batch's row, and empty histories."""
         sim = self.batch.sim
         self.particles = sim.template
-        self.sim = FCMSimulation.view(sim, self.particles)
+        self.sim = FCMSimulation.view(sim, self.particles, self.batch.holder)
         self.batch.on_step = self._record
         self.reset_histories()
 
@@ -483,7 +502,7 @@ class Pump:
     def drive_forces(self) -> np.ndarray:
         """The drive force on each particle now (Np, 3; um^4/s^2)."""
         b = self.batch
-        return b.drive(b.t, b.sim.Y, b.sim.V)[0]
+        return b.drive(b.t, b.state.Y, b.state.V)[0]
 
     # -- running ---------------------------------------------------------------------------
     def _after_step(self) -> None:

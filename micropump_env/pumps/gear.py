@@ -177,8 +177,9 @@ class BatchGearPump(BatchPump):
                              bonded=((0, 1), (2, 3)))
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
+        self.state = self.sim.rest()
         self.reset()
-        self.sim.use_backend(backend, device, dtype)
+        self._use_backend(backend, device, dtype)
         bk = self.sim.backend  # the angles on the backend (tensor spin rates: differentiable)
         self.theta, self.spin = bk.asarray(self.theta), bk.asarray(self.spin)
         self.deviation = bk.asarray(self.deviation)
@@ -218,7 +219,7 @@ class BatchGearPump(BatchPump):
         idx = np.arange(self.B) if which is None else np.atleast_1d(which)
         self._start_angles(idx)
         Y0, _ = self.target()
-        self.sim.reset(idx, Y0[idx], Y0[idx])
+        self.state = self.sim.reset(self.state, idx, Y0[idx], Y0[idx])
         self.deviation = set_rows(self.deviation, idx, 0.0)
 
     def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
@@ -244,7 +245,8 @@ class BatchGearPump(BatchPump):
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
-        xp, dY = namespace(self.sim.Y), self.sim.Y - Yt
+        Y = self.state.Y
+        xp, dY = namespace(Y), Y - Yt
         self.deviation = xp.max(xp.sqrt(xp.sum(dY * dY, axis=2)), axis=1)  # on the backend
 
 

@@ -301,8 +301,9 @@ class BatchPeristalticPump(BatchPump):
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
                                  threads=threads, kT=self.kT)
         self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
+        self.state = self.sim.rest()
         self.reset()
-        self.sim.use_backend(backend, device, dtype)
+        self._use_backend(backend, device, dtype)
 
     def initial_positions(self, offsets: np.ndarray | None = None) -> np.ndarray:
         """Stations, displaced in x2 to the target wave at t = 0 (Y2 = A sin phi_i), plus
@@ -327,9 +328,9 @@ class BatchPeristalticPump(BatchPump):
              else np.array(Y0, dtype=float).reshape(k, -1, 3))
         stations = np.repeat(self.stations[None], k, axis=0)
         stations[..., 1] = Y[..., 1]
-        self.sim.set_rows("trap_k", idx, self.cfg.trap_k if trap_k is None
-                          else np.asarray(trap_k, dtype=float).reshape(k, 1))
-        self.sim.reset(idx, Y, stations)
+        state = self.sim.with_rows(self.state, "trap_k", idx, self.cfg.trap_k if trap_k is None
+                                   else np.asarray(trap_k, dtype=float).reshape(k, 1))
+        self.state = self.sim.reset(state, idx, Y, stations)
 
     @property
     def force_scale(self) -> float:

@@ -7,10 +7,17 @@ velocities averaged with the same quadrature.
 ``kernels`` (numba). Units: um, s, rho = 1.
 """
 
-from .coupling import DIPOLES, BatchFCMSimulation, FCMSimulation, FCMState, StepTimings
+from .coupling import (
+    DIPOLES,
+    BatchFCMSimulation,
+    FCMBatch,
+    FCMSimulation,
+    FCMState,
+    StepTimings,
+)
 from .envelopes import FCM, SIGMA1_OVER_A, SIGMA2_OVER_A, Envelopes, sigmas, torque_dipole
 from .forces import ContactLaw, ParticleError, Particles
 
-__all__ = ["DIPOLES", "FCM", "SIGMA1_OVER_A", "SIGMA2_OVER_A",
-           "BatchFCMSimulation", "ContactLaw", "Envelopes", "FCMSimulation", "FCMState",
-           "ParticleError", "Particles", "StepTimings", "sigmas", "torque_dipole"]
+__all__ = ["BatchFCMSimulation", "ContactLaw", "DIPOLES", "Envelopes", "FCM", "FCMBatch",
+           "FCMSimulation", "FCMState", "ParticleError", "Particles", "SIGMA1_OVER_A",
+           "SIGMA2_OVER_A", "StepTimings", "sigmas", "torque_dipole"]

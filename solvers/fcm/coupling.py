@@ -31,6 +31,7 @@ simulation that fails (its flow fails, or a particle leaves the fluid) is report
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,20 +45,21 @@ from ..backend import (
     get_backend,
     namespace,
     on_backend,
+    replace_rows,
     require_support,
     same_as,
-    set_rows,
     snapshot_of,
     to_host,
     to_numpy,
 )
 from ..delegate import delegate
 from ..sem.geometry import is_lobed, plane_walls
-from ..sem.navier_stokes import FlowView
+from ..sem.navier_stokes import FlowView, Holder
 from ..sem.thermal_flow import flow_view
 from .envelopes import FCM, EPS_9x3, torque_dipole
 from .forces import ParticleError, Particles
 from .kernels import pair_distances, trap_and_contact, wall_distances
+from .state import PARTICLE_FIELDS, FCMBatch, FCMState
 
 DIPOLES = ("none", "torque", "stresslet")
 # Random finite difference displacement, in particle radii: the drift's bias is O(delta), its
@@ -80,50 +82,11 @@ class StepTimings:
     stresslet_iterations: int = 0
 
 
-@dataclass
-class FCMState:
-    """A snapshot of one simulation (copies): its fluid (a ``FlowState`` or
-    ``ThermalFlowState``), the particles' positions, trap stations and restoring force and
-    torque (Np, 3), their trap stiffnesses (Np,; um^3/s^2), the averaged V, Omega (Np, 3),
-    E and the stresslet S (Np, 3, 3), and the previous V of the AB2 step (None before the
-    first). ``check`` says whether it fits a
-    simulation."""
-
-    fluid: object
-    Y: np.ndarray
-    stations: np.ndarray
-    F_restore: np.ndarray
-    T_restore: np.ndarray
-    trap_k: np.ndarray
-    V: np.ndarray
-    Omega: np.ndarray
-    E: np.ndarray
-    S: np.ndarray
-    V_prev: np.ndarray | None
-
-    def check(self, sim: BatchFCMSimulation) -> None:
-        """ValueError naming the first entry that does not fit ``sim`` (its fluid's snapshot
-        checks itself; the particle arrays must have the shapes of ``sim``'s particles and
-        be finite)."""
-        sim.ns.check_state(self.fluid)
-        n = sim.n
-        need = {"Y": (n, 3), "stations": (n, 3), "F_restore": (n, 3), "T_restore": (n, 3),
-                "trap_k": (n,), "V": (n, 3), "Omega": (n, 3), "E": (n, 3, 3), "S": (n, 3, 3)}
-        if self.V_prev is not None:
-            need["V_prev"] = (n, 3)
-        for name, shape in need.items():
-            val = getattr(self, name)
-            if np.shape(val) != shape:
-                raise ValueError(f"snapshot: particles' {name} has shape {np.shape(val)}, this "
-                                 f"simulation needs {shape}")
-            if not np.all(np.isfinite(val)):
-                raise ValueError(f"snapshot: particles' {name} holds NaN or infinite values")
-
-
 class BatchFCMSimulation:
     """B copies of the FCM particles ``template`` (radii, traps, holds and contact law shared;
     positions, stations, trap stiffnesses, restoring forces and averages per copy) on the flows
-    of ``ns`` (B of them).
+    of ``ns`` (B of them): the configuration; the simulations' state is a value, an
+    ``FCMBatch`` (``rest()``), that ``step(state) -> (state, failed)`` advances.
 
     ``drive``: the external force, a callable ``f(t, Y, V) -> (B, Np, 3)`` with t (B,) the new
     time level (s), Y and V (B, Np, 3); ``None``: the template's ``external`` (an array, or a
@@ -160,16 +123,6 @@ class BatchFCMSimulation:
         self.mu = ns.nu  # rho = 1
         self.a = template.a
         self._a_all = np.tile(template.a, B)
-        rep = lambda x: np.repeat(np.asarray(x, dtype=float)[None], B, axis=0)  # noqa: E731
-        self.Y, self.stations = rep(template.Y), rep(template.stations)
-        self.trap_k = rep(template.trap_k)  # (B, Np): each simulation's trap stiffness
-        self.F_restore, self.T_restore = rep(template.F_restore), rep(template.T_restore)
-        self.V, self.Omega = np.zeros((B, n, 3)), np.zeros((B, n, 3))
-        self.E, self.S = np.zeros((B, n, 3, 3)), np.zeros((B, n, 3, 3))
-        self._V_prev = np.zeros((B, n, 3))
-        self._first = np.ones(B, dtype=bool)  # no AB2 history yet
-        self.power = np.zeros(B)
-        self.last_forces = np.zeros((B, n, 3))
         m2 = self.mesh.mesh2d
         self.period = np.array([self.mesh.L1 if m2.periodic[0] else 0.0,
                                 float(m2.Y.max() - m2.Y.min()) if m2.periodic[1] else 0.0,
@@ -183,25 +136,40 @@ class BatchFCMSimulation:
                      float(law.xi) if law else 0.0)
         self._held_any = bool(template.hold_mask.any() or template.hold_rotation.any())
         self._torque_free = self.torque is None and not self._held_any  # torques stay 0
-        self.failures: list[Exception | None] = [None] * B
         self.timings = StepTimings()
         self._wall_cache: tuple | None = None
         self.backend = get_backend("numpy")
         self._free = ~template.hold_mask
         self._consts = self._constants(self.backend)
-        self.check_configuration(at_setup=True)
+        self.check_configuration(self.rest(), at_setup=True)
 
-    # the state held in the backend's arrays (the rest is bookkeeping, numpy)
-    STATE_ARRAYS = ("Y", "stations", "trap_k", "F_restore", "T_restore", "V", "Omega", "E",
-                    "S", "_V_prev", "power", "last_forces")
+    STATE_ARRAYS = PARTICLE_FIELDS  # the particles' state held in the backend's arrays
+
+    def rest(self) -> FCMBatch:
+        """The state of every simulation with the template's particles, its fluid at rest."""
+        B, n, bk, tp = self.B, self.n, self.backend, self.template
+        rep = lambda x: bk.asarray(np.repeat(np.asarray(x, dtype=float)[None], B, axis=0))  # noqa: E731
+        zeros = lambda *shape: bk.asarray(np.zeros((B, *shape)))  # noqa: E731
+        return FCMBatch(self.ns.rest(), rep(tp.Y), rep(tp.stations), rep(tp.trap_k),
+                        rep(tp.F_restore), rep(tp.T_restore), zeros(n, 3), zeros(n, 3),
+                        zeros(n, 3, 3), zeros(n, 3, 3), zeros(n, 3), zeros(), zeros(n, 3),
+                        first=np.ones(B, dtype=bool), failures=(None,) * B)
+
+    def convert(self, state: FCMBatch) -> FCMBatch:
+        """``state`` in this simulation's backend's arrays (after ``use_backend``)."""
+        bk = self.backend
+        return dataclasses.replace(
+            state, fluid=self.ns.convert(state.fluid),
+            **{name: bk.asarray(to_numpy(getattr(state, name))) for name in PARTICLE_FIELDS})
 
     def use_backend(self, backend: str | Backend, device: str | None = None,
                     dtype: str = "float64") -> None:
-        """Hold the particles' state and the fluid in ``backend``'s arrays from now on
-        (``solvers.backend``); on torch a step is differentiable in the drive forces, the
-        positions, the trap stiffness and stations. Torch steps monopoles and torque dipoles on
-        plane and lobed walls, with traps, contacts and Brownian motion (ValueError for the
-        stresslet iteration and the penalty hold, which are numpy only)."""
+        """Step in ``backend``'s arrays (``solvers.backend``), the fluid too, from now on
+        (states made before: ``convert``); on torch a step is differentiable in the drive
+        forces, the positions, the trap stiffness and stations. Torch steps monopoles and
+        torque dipoles on plane and lobed walls, with traps, contacts and Brownian motion
+        (ValueError for the stresslet iteration and the penalty hold, which are numpy
+        only)."""
         bk = get_backend(backend, device, dtype)
         if self.dipole == "stresslet":
             require_support(bk, "stresslet")
@@ -209,30 +177,8 @@ class BatchFCMSimulation:
             require_support(bk, "penalty")
         self.ns.use_backend(bk)
         self.backend = bk
-        for name in self.STATE_ARRAYS:
-            setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
         self.fcm = on_backend(self.fcm, bk)
         self._consts = self._constants(bk)
-        self._wall_cache = None
-
-    def tensors(self) -> dict:
-        """The state the steps carry (``STATE_ARRAYS``, and the flows' as "ns.NAME") by name:
-        the backend's arrays (on torch what carries gradients from one step to the next)."""
-        out = {name: getattr(self, name) for name in self.STATE_ARRAYS}
-        out.update({f"ns.{k}": v for k, v in self.ns.tensors().items()})
-        return out
-
-    def set_tensors(self, values: dict) -> None:
-        """Replace parts of the state by ``values`` (names of ``tensors``)."""
-        fluid = {k[3:]: v for k, v in values.items() if k.startswith("ns.")}
-        for name, value in values.items():
-            if name.startswith("ns."):
-                continue
-            if name not in self.STATE_ARRAYS:
-                raise ValueError(f"{name!r}: not part of the simulations' state")
-            setattr(self, name, value)
-        if fluid:
-            self.ns.set_tensors(fluid)
         self._wall_cache = None
 
     def _constants(self, bk: Backend) -> dict:
@@ -269,88 +215,79 @@ class BatchFCMSimulation:
 
         return law
 
-    @property
-    def reasons(self) -> list[str | None]:
-        """Why each simulation failed in the last step: "ExceptionName: message", or None."""
-        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
-
     # -- state ----------------------------------------------------------------------------
-    def reset(self, which: np.ndarray, Y: np.ndarray, stations: np.ndarray) -> None:
-        """Restart the simulations ``which`` (indices) with particles at ``Y`` and trap
-        stations ``stations`` (len(which), Np, 3); their flows restart from rest."""
+    def reset(self, state: FCMBatch, which: np.ndarray, Y: np.ndarray, stations: np.ndarray
+              ) -> FCMBatch:
+        """``state`` with the simulations ``which`` (indices) restarted with particles at
+        ``Y`` and trap stations ``stations`` (len(which), Np, 3) and their flows from rest;
+        the other rows keep their values (and on torch their graphs)."""
         idx = np.asarray(which)
-        self.ns.reset(idx)  # the other rows keep their graphs (torch)
-        self.set_rows("Y", idx, Y)
-        self.set_rows("stations", idx, stations)
-        for name in ("F_restore", "T_restore", "V", "Omega", "E", "S", "_V_prev",
+        new = {"Y": replace_rows(state.Y, idx, Y),
+               "stations": replace_rows(state.stations, idx, stations)}
+        for name in ("F_restore", "T_restore", "V", "Omega", "E", "S", "V_prev",
                      "last_forces", "power"):
-            self.set_rows(name, idx, 0.0)
-        self._first[idx] = True
-        self.check_configuration(at_setup=True, which=idx)
+            new[name] = replace_rows(getattr(state, name), idx, 0.0)
+        first = state.first.copy()
+        first[idx] = True
+        out = state.replace(fluid=self.ns.reset(state.fluid, idx), first=first, **new)
+        self.check_configuration(out, at_setup=True, which=idx)
+        return out
 
-    def set_rows(self, name: str, idx, value) -> None:
-        """Rows ``idx`` of the state array ``name`` (one of ``STATE_ARRAYS``) set to ``value``:
-        in place on numpy (the single pump's objects view the rows), out of place on torch
-        (the values before may be saved for a backward pass)."""
-        setattr(self, name, set_rows(getattr(self, name), idx, value))
+    def with_rows(self, state: FCMBatch, name: str, idx, value) -> FCMBatch:
+        """``state`` with rows ``idx`` of its array ``name`` (one of ``PARTICLE_FIELDS``) set
+        to ``value`` (out of place: the other rows keep their graphs on torch)."""
+        if name not in PARTICLE_FIELDS:
+            raise ValueError(f"{name!r}: not a particle field of the state {PARTICLE_FIELDS}")
+        return state.replace(**{name: replace_rows(getattr(state, name), idx, value)})
 
-    def get_state(self, i: int) -> FCMState:
-        """A snapshot (copies) of simulation ``i``; ``set_state`` continues from it
-        identically, in this batch or another of the same configuration (with thermal noise:
-        given the same generator state)."""
-        def copy(x):  # on the host (a tensor detached)
-            return np.array(to_numpy(x[i]))
-
-        return FCMState(self.ns.get_state(i), copy(self.Y), copy(self.stations),
-                        copy(self.F_restore), copy(self.T_restore), copy(self.trap_k),
-                        copy(self.V), copy(self.Omega), copy(self.E), copy(self.S),
-                        None if self._first[i] else copy(self._V_prev))
-
-    def check_state(self, state) -> None:
-        """ValueError unless ``state`` is an ``FCMState`` that fits these simulations."""
-        if not isinstance(state, FCMState):
+    def check_state(self, snapshot) -> None:
+        """ValueError unless ``snapshot`` is an ``FCMState`` that fits these simulations."""
+        if not isinstance(snapshot, FCMState):
             raise ValueError(f"snapshot: the simulation must be an FCMState (the get_state of "
-                             f"an FCM simulation), got {type(state).__name__}")
-        state.check(self)
+                             f"an FCM simulation), got {type(snapshot).__name__}")
+        snapshot.check(self)
 
-    def set_state(self, i: int, state: FCMState) -> None:
-        """Continue simulation ``i`` from a ``get_state`` snapshot (refused, ValueError,
-        unless it fits)."""
-        self.check_state(state)
-        self.ns.set_state(i, state.fluid)
-        first = state.V_prev is None
-        for name, value in (("Y", state.Y), ("stations", state.stations),
-                            ("F_restore", state.F_restore), ("T_restore", state.T_restore),
-                            ("trap_k", state.trap_k), ("V", state.V), ("Omega", state.Omega),
-                            ("E", state.E), ("S", state.S),
-                            ("_V_prev", 0.0 if first else state.V_prev)):
-            self.set_rows(name, i, value)
-        self._first[i] = first
-        self._wall_cache = None
+    def set_state(self, state: FCMBatch, i: int, snapshot: FCMState) -> FCMBatch:
+        """``state`` with simulation ``i`` continued from the ``FCMState`` ``snapshot``
+        (refused, ValueError, unless it fits); from it a step continues identically, in this
+        batch or another of the same configuration (with thermal noise: given the same
+        generator state)."""
+        self.check_state(snapshot)
+        first = snapshot.V_prev is None
+        new = {name: replace_rows(getattr(state, name), [i], value) for name, value in (
+            ("Y", snapshot.Y), ("stations", snapshot.stations),
+            ("F_restore", snapshot.F_restore), ("T_restore", snapshot.T_restore),
+            ("trap_k", snapshot.trap_k), ("V", snapshot.V), ("Omega", snapshot.Omega),
+            ("E", snapshot.E), ("S", snapshot.S),
+            ("V_prev", 0.0 if first else snapshot.V_prev))}
+        flags = state.first.copy()
+        flags[i] = first
+        return state.replace(fluid=self.ns.set_state(state.fluid, i, snapshot.fluid),
+                             first=flags, **new)
 
     # -- configuration ----------------------------------------------------------------------
-    def walls(self) -> tuple[np.ndarray, np.ndarray]:
-        """Distance of every particle centre to the nearest wall (B, Np; inf without walls)
-        and the inward normal (B, Np, 3). The check after a move and the contact forces of the
-        next step see the same Y: computed once for it (positions changed in place, e.g. by a
-        reset, are noticed)."""
+    def walls(self, Y) -> tuple[np.ndarray, np.ndarray]:
+        """Distance of every particle centre at ``Y`` (B, Np, 3) to the nearest wall (B, Np;
+        inf without walls) and the inward normal (B, Np, 3). The check after a move and the
+        contact forces of the next step see the same Y: computed once for it."""
         cache = self._wall_cache
-        if cache is not None and same_as(cache[0], self.Y):
+        if cache is not None and same_as(cache[0], Y):
             return cache[1], cache[2]
         c = self._consts
-        d, nrm = wall_distances(self.Y, c["planes"], c["lobes"], self.mesh)
-        self._wall_cache = (snapshot_of(self.Y), d, nrm)
+        d, nrm = wall_distances(Y, c["planes"], c["lobes"], self.mesh)
+        self._wall_cache = (snapshot_of(Y), d, nrm)
         return d, nrm
 
-    def check_configuration(self, at_setup: bool = False, which: np.ndarray | None = None
-                            ) -> None:
-        """ParticleError naming the first particle of the first simulation (of ``which``,
-        default all) that is outside the fluid (during a run) or, at set-up, that overlaps a
-        wall or another particle."""
-        d, Y = to_numpy(self.walls()[0]), to_numpy(self.Y)
+    def check_configuration(self, state: FCMBatch, at_setup: bool = False,
+                            which: np.ndarray | None = None) -> None:
+        """ParticleError naming the first particle of the first simulation of ``state`` (of
+        ``which``, default all) that is outside the fluid (during a run) or, at set-up, that
+        overlaps a wall or another particle."""
+        d, Y = to_numpy(self.walls(state.Y)[0]), to_numpy(state.Y)
+        nstep, t = state.fluid.nstep, state.fluid.t
         for b in (range(self.B) if which is None else np.atleast_1d(which)):
             where = ("at set-up" if at_setup else
-                     f"at step {int(self.ns.nstep[b])} (t={float(self.ns.t[b]):.4g})")
+                     f"at step {int(nstep[b])} (t={float(t[b]):.4g})")
             bad = d[b] < (self.a if at_setup else 0.0)
             if bad.any():
                 k = int(np.nonzero(bad)[0][0])
@@ -379,27 +316,26 @@ class BatchFCMSimulation:
         return xp.where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
 
     # -- forces ----------------------------------------------------------------------------
-    def monopole_forces(self, t: np.ndarray) -> np.ndarray:
-        """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,)."""
+    def monopole_forces(self, state: FCMBatch, t: np.ndarray) -> np.ndarray:
+        """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,) on the
+        particles of ``state``."""
         c, bk = self._consts, self.backend
-        d, nrm = self.walls()
-        F = trap_and_contact(self.Y, c["a"], self.stations, self.trap_k, c["trap_mask"],
+        d, nrm = self.walls(state.Y)
+        F = trap_and_contact(state.Y, c["a"], state.stations, state.trap_k, c["trap_mask"],
                              c["period"], *self._law, c["bonded"], d, nrm)
         if self.drive is not None:
-            F = bk.asarray(self.drive(t, self.Y, self.V)) + F
-        return F + self.F_restore
+            F = bk.asarray(self.drive(t, state.Y, state.V)) + F
+        return F + state.F_restore
 
-    def _torques(self, t: np.ndarray) -> np.ndarray:
+    def _torques(self, state: FCMBatch, t: np.ndarray) -> np.ndarray:
         if self.torque is None:
-            return self.T_restore
-        return self.backend.asarray(self.torque(t, self.Y, self.V)) + self.T_restore
+            return state.T_restore
+        return self.backend.asarray(self.torque(t, state.Y, state.V)) + state.T_restore
 
-    def _envelopes(self, Y: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def _envelopes(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per simulation the plane (B, n2, 4 Np) and line (B, 4 Np, nz) envelope factors of
-        particles at Y (B, Np, 3; default the current positions), in the column layout of
-        ``FCM.spread``."""
+        particles at Y (B, Np, 3), in the column layout of ``FCM.spread``."""
         B, n = self.B, self.n
-        Y = self.Y if Y is None else Y
         A, Bc = self.fcm.envelope_factors(Y.reshape(-1, 3), self._consts["a_all"])
         n2, nz = A.shape[0], Bc.shape[1]
         xp = namespace(A)
@@ -436,25 +372,27 @@ class BatchFCMSimulation:
         E = -0.5 * (xp.matrix_transpose(Wd) + Wd)
         return V, Omega, E
 
-    def _dipoles(self, torque: np.ndarray) -> np.ndarray | None:
+    def _dipoles(self, torque: np.ndarray, S) -> np.ndarray | None:
         # no torque law and no penalty hold: the torques, so their dipoles, stay 0
         if self.dipole == "none" or (self.dipole == "torque" and self._torque_free):
             return None
         G = torque_dipole(torque.reshape(-1, 3)).reshape(self.B, self.n, 3, 3)
-        return G + self.S if self.dipole == "stresslet" else G
+        return G + S if self.dipole == "stresslet" else G
 
     # -- one step -------------------------------------------------------------------------
-    def step(self) -> np.ndarray:
-        """Advance every simulation by one time step; returns the mask (B,) of those that
-        failed in it (``failures`` says why). A failed simulation's particles are left where
-        they were; its owner restarts it (``reset``)."""
+    def step(self, state: FCMBatch) -> tuple[FCMBatch, np.ndarray]:
+        """Advance every simulation of ``state`` by one time step; returns the new state and
+        the mask (B,) of those that failed in it (the new state's ``failures`` say why).
+        ``state`` itself is not changed. A failed simulation's particles are left where they
+        were; its owner restarts it (``reset``)."""
         ns, tp, T = self.ns, self.template, self.timings
+        fluid = state.fluid
         t0 = time.perf_counter()
-        t_new = ns.t + ns.dt
-        F = self.monopole_forces(t_new)
-        torque = self._torques(t_new)
-        A, Bl = self._envelopes()
-        G = self._dipoles(torque)
+        t_new = fluid.t + ns.dt
+        F = self.monopole_forces(state, t_new)
+        torque = self._torques(state, t_new)
+        A, Bl = self._envelopes(state.Y)
+        G = self._dipoles(torque, state.S)
         free = self._consts["free"]
         xp = namespace(F)
         drift = self.brownian and self.thermal_drift
@@ -464,68 +402,73 @@ class BatchFCMSimulation:
             W = self.backend.asarray(W) * free
             delta = RFD_DELTA * a[:, None]
             c = (ns.kT / delta) * W
-            Ar, Br = self._envelopes(self.Y + delta * W)
+            Ar, Br = self._envelopes(state.Y + delta * W)
             load = self._spread(A, Bl, F - c, G) + self._spread(Ar, Br, c, None)
         else:
             load = self._spread(A, Bl, F, G)
         t1 = time.perf_counter()
-        snap = self._fluid_rows() if self.dipole == "stresslet" else None
         # the fluid's checks come to the host with the particles' below, in one transfer (a
         # failed flow's particles move with its non-finite velocity, then go back); the
         # stresslet iteration needs the fluid's failures before it
         deferred = self.dipole != "stresslet"
-        failed = ns.step(load=load, defer=deferred)
-        failures = None if deferred else list(ns.failures)
+        if deferred:
+            pending = ns.begin(fluid, load)
+            u = pending.u
+        else:
+            new_fluid, failed = ns.step(fluid, load)
+            failures, u = list(new_fluid.failures), new_fluid.u
         t2 = time.perf_counter()
         if drift:  # the velocity at the midpoint
-            V0 = self._averages(A, Bl, ns.u)[0]
-            Y_mid = self._wrap(self.Y + 0.5 * ns.time_step * V0 * free)
+            V0 = self._averages(A, Bl, u)[0]
+            Y_mid = self._wrap(state.Y + 0.5 * ns.time_step * V0 * free)
             A, Bl = self._envelopes(Y_mid)
-        V, Omega, E = self._averages(A, Bl, ns.u)
+        V, Omega, E = self._averages(A, Bl, u)
         t3 = time.perf_counter()
+        S = state.S
         if self.dipole == "stresslet":
-            E = self._stresslet_iteration(A, Bl, F, torque, snap, V, E, failed, failures)
-            V, Omega, _ = self._averages(A, Bl, ns.u)
+            new_fluid, S, E = self._stresslet_iteration(fluid, new_fluid, A, Bl, F, torque,
+                                                        S, V, E, failed, failures)
+            V, Omega, _ = self._averages(A, Bl, new_fluid.u)
         t4 = time.perf_counter()
-        self.power = xp.sum(F * V, axis=(1, 2))
+        power = xp.sum(F * V, axis=(1, 2))
         if not self._torque_free:
-            self.power = self.power + xp.sum(torque * Omega, axis=(1, 2))
-        self.last_forces = F
-        self.V, self.Omega, self.E = V, Omega, E
+            power = power + xp.sum(torque * Omega, axis=(1, 2))
+        F_restore, T_restore = state.F_restore, state.T_restore
         if self._held_any:
             kF = 6 * np.pi * self.mu * tp.a[:, None] / tp.tau_restore
             kT = 8 * np.pi * self.mu * tp.a[:, None] ** 3 / tp.tau_restore
-            self.F_restore -= ns.dt * kF * V * tp.hold_mask
-            self.T_restore -= ns.dt * kT * Omega * tp.hold_rotation[:, None]
+            F_restore = F_restore - ns.dt * kF * V * tp.hold_mask
+            T_restore = T_restore - ns.dt * kT * Omega * tp.hold_rotation[:, None]
         bk = self.backend
         if self.brownian:  # Euler-Maruyama (at the midpoint velocity with the drift)
             Vm = V
         else:
-            Vm = 1.5 * V - 0.5 * self._V_prev  # AB2; Euler where there is no history yet
-            if self._first.any():
-                Vm = xp.where(bk.asarray(self._first)[:, None, None], V, Vm)
-        Y_old = self.Y  # a new array replaces it: kept for a failure and the backward pass
-        self.Y = self._wrap(self.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
-        self._V_prev, self._first = V, np.zeros(self.B, dtype=bool)
+            Vm = 1.5 * V - 0.5 * state.V_prev  # AB2; Euler where there is no history yet
+            if state.first.any():
+                Vm = xp.where(bk.asarray(state.first)[:, None, None], V, Vm)
+        Y = self._wrap(state.Y + ns.time_step * Vm * free)  # dt: maybe a tensor
         if deferred:
-            *checks, finite, d = to_host(*ns.pending, finite_rows(self.Y, (1, 2)),
-                                         self.walls()[0])
-            failed = ns.settle(checks)
-            failures = list(ns.failures)
+            *checks, finite, d = to_host(*pending.checks, finite_rows(Y, (1, 2)),
+                                         self.walls(Y)[0])
+            new_fluid, failed = ns.settle(pending, checks)
+            failures = list(new_fluid.failures)
             finite = finite > 0
         else:  # numpy (the stresslet iteration)
-            finite, d = finite_rows(self.Y, (1, 2)), self.walls()[0]
+            finite, d = finite_rows(Y, (1, 2)), self.walls(Y)[0]
         outside = ~finite | ~(d >= 0).all(axis=1)  # a NaN distance is outside
+        nstep, t_now = new_fluid.nstep, new_fluid.t
         for b in np.nonzero(outside & ~failed)[0] if outside.any() else ():
             k = int(np.argmin(np.where(np.isnan(d[b]), -np.inf, d[b])))
-            failures[b] = (ParticleError(f"particle {k} at {to_numpy(self.Y[b, k])} is outside "
-                                         f"the fluid at step {ns.nstep[b]} (t={ns.t[b]:.4g})")
+            failures[b] = (ParticleError(f"particle {k} at {to_numpy(Y[b, k])} is outside "
+                                         f"the fluid at step {nstep[b]} (t={t_now[b]:.4g})")
                            if finite[b] else FloatingPointError(
-                               f"particle positions blew up at step {ns.nstep[b]}"))
+                               f"particle positions blew up at step {nstep[b]}"))
         failed = failed | outside
-        if failed.any():
-            self.Y = xp.where(bk.asarray(failed)[:, None, None], Y_old, self.Y)
-        self.failures = failures
+        if failed.any():  # back where they were
+            Y = xp.where(bk.asarray(failed)[:, None, None], state.Y, Y)
+        new = FCMBatch(new_fluid, Y, state.stations, state.trap_k, F_restore, T_restore, V,
+                       Omega, E, S, V, power, F, first=np.zeros(self.B, dtype=bool),
+                       failures=tuple(failures))
         t5 = time.perf_counter()
         T.spread += t1 - t0
         T.fluid += t2 - t1
@@ -533,20 +476,18 @@ class BatchFCMSimulation:
         T.stresslet_fluid += t4 - t3
         T.other += t5 - t4
         T.steps += 1
-        return failed
+        return new, failed
 
-    def _fluid_rows(self) -> list:
-        return [self.ns.get_state(b) for b in range(self.B)]
-
-    def _stresslet_iteration(self, A, Bl, F, torque, snap, V, E, failed, failures
-                             ) -> np.ndarray:
+    def _stresslet_iteration(self, before, fluid, A, Bl, F, torque, S, V, E, failed,
+                             failures) -> tuple:
         """The stresslets S that make every particle's strain rate vanish (to the tolerance):
-        re-steps of the simulations not yet converged, from their fluid before the step."""
+        re-steps of the simulations not yet converged from ``before``, their fluid before the
+        step (``fluid`` after it). Returns the fluid, S and E after the last re-step."""
         ns, a = self.ns, self.a
         # tolerance scale |V|/a; a held particle has V -> 0, so the scale never drops below
         # velocity_floor / a (default: VELOCITY_FLOOR_FRACTION of the largest fluid speed)
         floor = (np.full(self.B, float(self.velocity_floor)) if self.velocity_floor is not None
-                 else VELOCITY_FLOOR_FRACTION * np.abs(ns.u).max(axis=(1, 2, 3)))
+                 else VELOCITY_FLOOR_FRACTION * np.abs(fluid.u).max(axis=(1, 2, 3)))
         scale = np.maximum(np.linalg.norm(V, axis=2), floor[:, None]) / a
         c = np.full((self.B, self.n), -3.0 / (20 * np.pi * self.mu) / a**3)  # dE/dS, Batchelor
         S_prev, E_prev = None, None
@@ -557,31 +498,34 @@ class BatchFCMSimulation:
             if not todo.any():
                 break
             if S_prev is not None:  # per-particle secant on the response E(S)
-                dS = (self.S - S_prev).reshape(self.B, self.n, -1)
+                dS = (S - S_prev).reshape(self.B, self.n, -1)
                 dE = (E - E_prev).reshape(self.B, self.n, -1)
                 den = np.sum(dS * dS, axis=2)
                 est = np.where(den > 0, np.sum(dE * dS, axis=2) / np.maximum(den, 1e-300), c)
                 c = np.where(todo[:, None] & (est < 0), est, c)
-            S_prev, E_prev = self.S.copy(), E.copy()
-            S = self.S - E / c[:, :, None, None]
-            S = 0.5 * (S + np.swapaxes(S, 2, 3))
-            S -= (np.trace(S, axis1=2, axis2=3) / 3)[:, :, None, None] * np.eye(3)
-            self.S = np.where(todo[:, None, None, None], S, self.S)
-            for b in np.nonzero(todo)[0]:
-                ns.set_state(b, snap[b])
-            bad = ns.step(load=self._spread(A, Bl, F, Gt + self.S), which=todo)
+            S_prev, E_prev = S, E
+            S_new = S - E / c[:, :, None, None]
+            S_new = 0.5 * (S_new + np.swapaxes(S_new, 2, 3))
+            S_new = S_new - (np.trace(S_new, axis1=2, axis2=3) / 3)[:, :, None, None] * np.eye(3)
+            S = np.where(todo[:, None, None, None], S_new, S)
+            # the simulations to re-step from their fluid before the step, the others as
+            # they are
+            fluid, bad = ns.step(ns.select(todo, before, fluid),
+                                 load=self._spread(A, Bl, F, Gt + S), which=todo)
             for b in np.nonzero(bad)[0]:
-                failures[b] = ns.failures[b]
+                failures[b] = fluid.failures[b]
             failed |= bad
             self.timings.stresslet_iterations += int(todo.sum())
-            Vn, _, En = self._averages(A, Bl, ns.u)
+            Vn, _, En = self._averages(A, Bl, fluid.u)
             E = np.where(todo[:, None, None, None], En, E)
             V = np.where(todo[:, None, None], Vn, V)
             scale = np.maximum(np.linalg.norm(V, axis=2), floor[:, None]) / a
-        return E
+        return fluid, S, E
 
-    def run(self, n_steps: int, progress: bool = False) -> np.ndarray:
-        """``n_steps`` steps; returns the mask of simulations that failed in any of them."""
+    def run(self, state: FCMBatch, n_steps: int, progress: bool = False
+            ) -> tuple[FCMBatch, np.ndarray]:
+        """``n_steps`` steps from ``state``; returns the state after them and the mask of
+        simulations that failed in any of them."""
         it = range(int(n_steps))
         if progress:
             from tqdm import tqdm
@@ -589,27 +533,41 @@ class BatchFCMSimulation:
             it = tqdm(it, desc="FCM steps", leave=False)
         failed = np.zeros(self.B, dtype=bool)
         for _ in it:
-            failed |= self.step()
-        return failed
+            state, bad = self.step(state)
+            failed |= bad
+        return state, failed
+
+
+def _fluid_of(state: FCMBatch):
+    return state.fluid
+
+
+def _with_fluid(state: FCMBatch, fluid) -> FCMBatch:
+    return state.replace(fluid=fluid)
 
 
 def _row_field(name: str) -> property:
-    def get(self):  # numpy: a view of the row; torch: a host copy
-        return to_numpy(getattr(self.batch, name)[0])
+    def get(self):  # the row of the current state (read-only on numpy: a value's)
+        row = to_numpy(getattr(self.holder.value, name)[0])
+        if row.flags.writeable:
+            row = row.view()
+            row.flags.writeable = False
+        return row
 
     def put(self, value) -> None:
-        self.batch.set_rows(name, [0], value)
+        self.holder.value = self.batch.with_rows(self.holder.value, name, [0], value)
 
-    return property(get, put, doc=f"``{name}`` of the batch's row (Particles)")
+    return property(get, put, doc=f"``{name}`` of the current state's row (Particles)")
 
 
 class RowParticles(Particles):
-    """The ``Particles`` of a B = 1 batch (``FCMSimulation.view``): the positions, stations,
-    restoring forces and trap stiffness are the batch's row, read when asked: a view of the
-    row on numpy (every step moves it in place), a host copy on torch made when read (no copy
-    at every step: the steps stay on the device)."""
+    """The ``Particles`` of a B = 1 simulation (``FCMSimulation``): the positions, stations,
+    restoring forces and trap stiffness are the row of the state its ``holder`` holds, read
+    when asked (read-only: assign a new array to change them), a host copy on torch made
+    when read (no copy at every step: the steps stay on the device)."""
 
     batch: BatchFCMSimulation  # the batch of one whose row these are
+    holder: Holder
     Y = _row_field("Y")
     stations = _row_field("stations")
     F_restore = _row_field("F_restore")
@@ -617,87 +575,122 @@ class RowParticles(Particles):
     trap_k = _row_field("trap_k")
 
 
-@delegate("batch", ("F_restore", "T_restore", "Y", "a", "backend", "brownian",
-                    "check_configuration", "dipole", "drive", "fcm", "maxiter", "mesh", "mu",
-                    "n", "period", "stations", "template", "thermal_drift", "timings", "tol",
-                    "torque", "trap_k", "use_backend", "velocity_floor", "walls"))
+@delegate("batch", ("a", "backend", "brownian", "dipole", "drive", "fcm", "maxiter", "mesh",
+                    "mu", "n", "period", "template", "thermal_drift", "timings", "tol",
+                    "torque", "velocity_floor"))
 class FCMSimulation:
     """Fluid (a ``NavierStokes`` or ``ThermalFlow``: one flow) plus FCM ``Particles`` on its
-    mesh: ``BatchFCMSimulation`` with B = 1. ``particles`` stays the simulation's own: its
-    positions, stations and restoring forces are views of the batch's row, updated in place
-    by every step. ``step`` raises what fails (``ParticleError``, ``CFLError``, ...)."""
+    mesh: ``BatchFCMSimulation`` with B = 1 and the current state (``state``, an ``FCMBatch``
+    of one simulation, held in ``holder``: its own, or its pump's). ``particles`` stays the
+    simulation's own: its positions, stations and restoring forces are the state's row.
+    ``step`` raises what fails (``ParticleError``, ``CFLError``, ...)."""
 
     def __init__(self, ns: FlowView, particles: Particles, dipole: str = "stresslet",
                  stresslet_tol: float = 0.01, stresslet_maxiter: int = 8,
                  velocity_floor: float | None = None, thermal_drift: bool = True) -> None:
         """``dipole``: "none" (monopoles only), "torque" (plus the antisymmetric dipole), or
         "stresslet" (plus the stresslet iteration to |E| < stresslet_tol |V|/a).
-        ``thermal_drift``: see ``BatchFCMSimulation``."""
-        self.ns, self.p = ns, particles
-        self.batch = BatchFCMSimulation(ns.flows, particles, dipole,
-                                        stresslet_tol=stresslet_tol,
-                                        stresslet_maxiter=stresslet_maxiter,
-                                        velocity_floor=velocity_floor,
-                                        thermal_drift=thermal_drift)
-        self.bind()
+        ``thermal_drift``: see ``BatchFCMSimulation``. The flow ``ns`` continues from its
+        state now."""
+        batch = BatchFCMSimulation(ns.flows, particles, dipole, stresslet_tol=stresslet_tol,
+                                   stresslet_maxiter=stresslet_maxiter,
+                                   velocity_floor=velocity_floor, thermal_drift=thermal_drift)
+        holder = Holder(batch.rest().replace(fluid=ns.state))
+        self._bind(batch, particles, holder)
+        ns.holder = self.ns.holder  # the flow object given reads the simulation's fluid
 
     @classmethod
-    def view(cls, batch: BatchFCMSimulation, particles: Particles) -> FCMSimulation:
-        """The one simulation of the B = 1 ``batch`` as an ``FCMSimulation``; ``particles``
-        (the batch's template) then views its row."""
+    def view(cls, batch: BatchFCMSimulation, particles: Particles, holder: Holder
+             ) -> FCMSimulation:
+        """The one simulation of the B = 1 ``batch`` whose state ``holder`` holds;
+        ``particles`` (the batch's template) then reads its row."""
         if batch.B != 1:
             raise ValueError(f"batch: a view needs a batch of one simulation, got B={batch.B}")
         self = cls.__new__(cls)
-        self.ns, self.p, self.batch = flow_view(batch.ns), particles, batch
-        self.bind()
+        self._bind(batch, particles, holder)
         return self
 
-    def bind(self) -> None:
-        """Make the particles read the batch's row (``RowParticles``)."""
-        self.p.__class__ = RowParticles
-        self.p.batch = self.batch
+    def _bind(self, batch: BatchFCMSimulation, particles: Particles, holder: Holder) -> None:
+        """The flow view and the particles over the state ``holder`` holds."""
+        self.batch, self.holder, self.p = batch, holder, particles
+        self.ns = flow_view(batch.ns, Holder.part(holder, _fluid_of, _with_fluid))
+        particles.__class__ = RowParticles
+        particles.batch, particles.holder = batch, holder
+
+    @property
+    def state(self) -> FCMBatch:
+        """The current state (an ``FCMBatch`` of one simulation)."""
+        return self.holder.value
+
+    @state.setter
+    def state(self, value: FCMBatch) -> None:
+        self.holder.value = value
+
+    Y = property(lambda self: self.p.Y)
+    stations = property(lambda self: self.p.stations)
+    trap_k = property(lambda self: self.p.trap_k)
+    F_restore = property(lambda self: self.p.F_restore)
+    T_restore = property(lambda self: self.p.T_restore)
 
     @property
     def V(self) -> np.ndarray:
-        return self.batch.V[0]
+        return self.state.V[0]
 
     @property
     def Omega(self) -> np.ndarray:
-        return self.batch.Omega[0]
+        return self.state.Omega[0]
 
     @property
     def E(self) -> np.ndarray:
-        return self.batch.E[0]
+        return self.state.E[0]
 
     @property
     def S(self) -> np.ndarray:
-        return self.batch.S[0]
+        return self.state.S[0]
 
     @property
     def power(self) -> float:
-        return float(self.batch.power[0])
+        return float(self.state.power[0])
 
     @property
     def last_forces(self) -> np.ndarray:
-        return self.batch.last_forces[0]
+        return self.state.last_forces[0]
+
+    @property
+    def failures(self) -> tuple:
+        return self.state.failures
+
+    def use_backend(self, backend: str | Backend, device: str | None = None,
+                    dtype: str = "float64") -> None:
+        """``BatchFCMSimulation.use_backend``, the state converted."""
+        self.batch.use_backend(backend, device, dtype)
+        self.state = self.batch.convert(self.state)
+
+    def walls(self) -> tuple[np.ndarray, np.ndarray]:
+        """``BatchFCMSimulation.walls`` of the current positions."""
+        return self.batch.walls(self.state.Y)
+
+    def check_configuration(self, at_setup: bool = False) -> None:
+        self.batch.check_configuration(self.state, at_setup)
 
     def monopole_forces(self, t: float) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (Np, 3) at time t (s)."""
-        return self.batch.monopole_forces(np.array([float(t)]))[0]
+        return self.batch.monopole_forces(self.state, np.array([float(t)]))[0]
 
     def get_state(self) -> FCMState:
         """A snapshot (copies) of fluid, particles and the particle averages, from which
         ``set_state`` continues identically (with thermal noise, given the same state of the
-        fluid's ``rng``, which is not part of it); the same as a batch's ``get_state(i)``."""
-        return self.batch.get_state(0)
+        fluid's ``rng``, which is not part of it); the same as a batch state's ``row(i)``."""
+        return self.state.row(0)
 
     def set_state(self, state: FCMState) -> None:
         """Continue from a ``get_state`` snapshot of a simulation of the same configuration."""
-        self.batch.set_state(0, state)
+        self.state = self.batch.set_state(self.state, 0, state)
 
     def step(self) -> None:
-        if self.batch.step()[0]:
-            raise self.batch.failures[0]
+        self.state, bad = self.batch.step(self.state)
+        if bad[0]:
+            raise self.state.failures[0]
 
     def run(self, n_steps: int, progress: bool = False) -> None:
         it = range(int(n_steps))
@@ -709,5 +702,5 @@ class FCMSimulation:
             self.step()
 
 
-__all__ = ["DIPOLES", "RFD_DELTA", "BatchFCMSimulation", "FCMSimulation", "FCMState",
-           "RowParticles", "StepTimings"]
+__all__ = ["DIPOLES", "RFD_DELTA", "BatchFCMSimulation", "FCMBatch", "FCMSimulation",
+           "FCMState", "RowParticles", "StepTimings"]

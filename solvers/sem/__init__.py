@@ -18,9 +18,12 @@ from .navier_stokes import (
     SCHEMES,
     BatchNavierStokes,
     CFLError,
+    FlowBatch,
     FlowState,
     FlowView,
+    Holder,
     NavierStokes,
+    PendingStep,
     SimulationBlowUpError,
     bdf_ext,
     solve_stokes,
@@ -30,10 +33,10 @@ from .quadrature import check_order, element_basis, gauss, gll
 from .stokes import StokesConvergenceError, StokesSolver
 
 __all__ = ["BatchNavierStokes", "CFLError", "Cavity", "DEFAULT_THREADS", "ExtrudedMesh",
-           "FlowState", "FlowView", "IMPLEMENTATIONS", "MAX_SUBSTEP_LEVEL", "Mesh1D", "Mesh2D",
-           "MeshTooLargeError", "NavierStokes", "Operators", "SCHEMES", "SimulationBlowUpError",
-           "StokesConvergenceError", "StokesSolver", "available_bytes", "bdf_ext", "box_mesh",
-           "check_memory", "check_order", "clear_cache", "element_basis", "estimate_bytes",
-           "gauss", "gll", "graded_breakpoints", "helmholtz_solver", "is_lobed", "lobed_area",
-           "lobed_mesh", "memory_terms", "plane_walls", "pressure_solver", "solve_stokes",
-           "structured_mesh2d", "wall_distance"]
+           "FlowBatch", "FlowState", "FlowView", "Holder", "IMPLEMENTATIONS", "MAX_SUBSTEP_LEVEL",
+           "Mesh1D", "Mesh2D", "MeshTooLargeError", "NavierStokes", "Operators", "PendingStep",
+           "SCHEMES", "SimulationBlowUpError", "StokesConvergenceError", "StokesSolver",
+           "available_bytes", "bdf_ext", "box_mesh", "check_memory", "check_order", "clear_cache",
+           "element_basis", "estimate_bytes", "gauss", "gll", "graded_breakpoints",
+           "helmholtz_solver", "is_lobed", "lobed_area", "lobed_mesh", "memory_terms",
+           "plane_walls", "pressure_solver", "solve_stokes", "structured_mesh2d", "wall_distance"]

@@ -63,16 +63,18 @@ from ..backend import (
     get_backend,
     namespace,
     on_backend,
+    own_copy,
+    replace_rows,
     require_gradients,
     require_support,
     set_rows,
     supports,
     to_host,
     to_numpy,
-    writable,
 )
 from ..delegate import delegate
 from .fast_diag import helmholtz_solver, pressure_solver
+from .flow_state import FLOW_FIELDS, FlowBatch, FlowState
 from .fluctuations import check_kT, noise_scale, stochastic_stress
 from .kernels import step_kernels
 from .memory import check_memory
@@ -81,9 +83,9 @@ from .operators import Operators
 from .quadrature import element_basis
 from .stokes import StokesSolver
 
-__all__ = ["BatchNavierStokes", "CFLError", "DEFAULT_THREADS", "FlowState", "FlowView",
-           "MAX_SUBSTEP_LEVEL", "NavierStokes", "SCHEMES", "SimulationBlowUpError", "bdf_ext",
-           "cfl_message", "operators_for", "solve_stokes"]
+__all__ = ["BatchNavierStokes", "CFLError", "DEFAULT_THREADS", "FlowBatch", "FlowState",
+           "FlowView", "Holder", "MAX_SUBSTEP_LEVEL", "NavierStokes", "PendingStep", "SCHEMES",
+           "SimulationBlowUpError", "bdf_ext", "cfl_message", "operators_for", "solve_stokes"]
 
 SCHEMES = ("projection", "coupled", "quasi_steady")
 MAX_SUBSTEP_LEVEL = 6  # a step is cut into at most 2^6 = 64 sub-steps before a flow fails
@@ -154,11 +156,6 @@ def _check_positive(name: str, value: float, unit: str) -> float:
     return float(value)
 
 
-def _host_copy(x) -> np.ndarray:
-    """A numpy copy of ``x`` (a numpy array, or a tensor: detached, on the host)."""
-    return np.array(to_numpy(x))
-
-
 def _rows(idx: np.ndarray) -> slice | np.ndarray:
     """The rows ``idx`` (sorted indices) as a slice where they are contiguous: views of the
     batch arrays instead of copies."""
@@ -177,45 +174,30 @@ def _blas_controller():
 
 
 @dataclass
-class FlowState:
-    """A snapshot of one flow (copies), from which ``set_state`` continues identically (with
-    thermal noise: given the same generator state, which is not part of it). ``u_prev``,
-    ``n_prev``: the velocity and convective load of the step before (the BDF/EXT history,
-    ``n_hist`` of its levels held: 0 after a restart), ``h_prev`` that step's length (s);
-    ``gp`` the pressure's load D^T p (the projection scheme keeps it across steps: D^T is
-    linear, so D^T p^{n+1} = D^T p^n + D^T dp costs no product; None in a snapshot of an older
-    version: then computed from ``p``)."""
+class PendingStep:
+    """A step begun (``BatchNavierStokes.begin``) whose checks have not reached the host yet:
+    ``state`` the new state so far (its own, written by the step), ``checks`` the step's
+    checks on the backend (each (B,): the load finite, the result finite and, with
+    convection, the next step's largest speeds), ``act`` the flows stepped, ``over`` those
+    the CFL limit failed (host), ``conv`` the next step's convective load and the velocity
+    it is of (its speeds are ``checks[2]``)."""
 
-    u: np.ndarray
-    p: np.ndarray
-    t: float
-    nstep: int
-    u_prev: np.ndarray
-    n_prev: np.ndarray
-    n_hist: int
-    h_prev: float
-    gp: np.ndarray | None = None  # D^T p, the pressure's load (None: computed from p)
+    state: FlowBatch
+    checks: tuple
+    act: np.ndarray
+    over: np.ndarray
+    conv: tuple | None = None
 
-    def check(self, flows: BatchNavierStokes) -> None:
-        """ValueError naming the first entry that does not fit ``flows`` (shapes, values)."""
-        need = {"u": flows.u.shape[1:], "p": flows.p.shape[1:], "u_prev": flows.u.shape[1:],
-                "n_prev": flows.u.shape[1:]}
-        if self.gp is not None:
-            need["gp"] = flows.u.shape[1:]
-        for name, shape in need.items():
-            if np.shape(getattr(self, name)) != shape:
-                raise ValueError(f"snapshot: fluid {name} has shape "
-                                 f"{np.shape(getattr(self, name))}, this flow needs {shape}")
-        if not (0 <= int(self.n_hist) < flows.order and np.isfinite(self.t)
-                and int(self.nstep) >= 0 and self.h_prev >= 0):
-            raise ValueError(f"snapshot: fluid history (n_hist {self.n_hist}, t {self.t}, "
-                             f"nstep {self.nstep}, h_prev {self.h_prev}) is not of this flow")
+    @property
+    def u(self):
+        """The new velocity (before the checks: non-finite where a flow blew up)."""
+        return self.state.u
 
 
 class BatchNavierStokes:
-    """B flows, BDF/EXT time stepping in lockstep (module docstring). ``u`` (B, 3, n2, nz) on
-    the free velocity nodes (um/s), ``p`` (B, np2, npz) on the Gauss points (um^2/s^2,
-    rho = 1); ``t`` (B,) s; ``substeps`` (B,) the sub-steps of each flow's last step."""
+    """B flows, BDF/EXT time stepping in lockstep (module docstring): the configuration (mesh,
+    nu, dt, scheme, the backend) and the factorizations; the flows' state is a value, a
+    ``FlowBatch`` (``rest()``), that ``step(state, load) -> (state, failed)`` advances."""
 
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int = 1,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
@@ -261,21 +243,7 @@ class BatchNavierStokes:
             [np.random.default_rng() for _ in range(self.B)] if self.kT else None)
         self.noise = stochastic_stress(ops) if self.kT else None
         self._executor = None
-        B = self.B
-        self.u = np.zeros((B, 3, *ops.shape_u))
-        self.p = np.zeros((B, *ops.shape_p))
-        self.t = np.zeros(B)
-        self.nstep = np.zeros(B, dtype=np.int64)
-        self.cfl = np.zeros(B)
-        self.substeps = np.ones(B, dtype=np.int64)
-        self.failures: list[Exception | None] = [None] * B
-        self._u_prev = np.zeros_like(self.u)
-        self._n_prev = np.zeros_like(self.u)
-        self._gp = np.zeros_like(self.u)  # D^T p (FlowState.gp)
-        self._next = None  # torch: the next step's convective load (``_convection_now``)
         self._coef: dict = {}  # the uniform step's coefficients per (order, backend)
-        self._n_hist = np.zeros(B, dtype=np.int64)  # history levels held (0 after a restart)
-        self._h_prev = np.zeros(B)
         self._stokes: dict[float, StokesSolver] = {}
         self.backend = get_backend("numpy")
         self._ops_bk = ops  # the operators on the backend
@@ -286,26 +254,44 @@ class BatchNavierStokes:
         # schemes without thermal noise and without a differentiable dt
         self._uniform = self.scheme != "quasi_steady" and not self.kT
 
-    FIELDS = ("u", "p", "_u_prev", "_n_prev", "_gp")  # the state held in backend arrays
+    FIELDS = FLOW_FIELDS  # the state held in backend arrays
+
+    @property
+    def shape_u(self) -> tuple:
+        """The shape of one flow's velocity (3, n2, nz)."""
+        return (3, *self.ops.shape_u)
+
+    def rest(self) -> FlowBatch:
+        """The state of every flow at rest at t = 0, in the backend's arrays."""
+        B, bk = self.B, self.backend
+        zero_u = np.zeros((B, *self.shape_u))
+        u, u_prev, n_prev, gp = (bk.asarray(zero_u) for _ in range(4))
+        return FlowBatch(u, bk.asarray(np.zeros((B, *self.ops.shape_p))), u_prev, n_prev, gp,
+                         t=np.zeros(B), nstep=np.zeros(B, dtype=np.int64),
+                         n_hist=np.zeros(B, dtype=np.int64), h_prev=np.zeros(B),
+                         cfl=np.zeros(B), substeps=np.ones(B, dtype=np.int64),
+                         failures=(None,) * B)
+
+    def convert(self, state: FlowBatch) -> FlowBatch:
+        """``state`` in this stepper's backend's arrays (after ``use_backend``)."""
+        bk = self.backend
+        return state.map(lambda x: bk.asarray(to_numpy(x))).replace(conv=None)
 
     def use_backend(self, backend: str | Backend, device: str | None = None,
                     dtype: str = "float64") -> None:
-        """Hold the fields in ``backend``'s arrays (``solvers.backend``: "numpy", or "torch"
-        on ``device`` in ``dtype``) from now on; the step is then differentiable in the loads.
-        The torch backend steps the projection scheme (the torch convection kernel and the
-        fast-diagonalisation solves) and the quasi-steady one (the direct Stokes solve);
-        ValueError for the coupled scheme, which is numpy only."""
+        """Step in ``backend``'s arrays (``solvers.backend``: "numpy", or "torch" on
+        ``device`` in ``dtype``) from now on (states made before: ``convert``); the step is
+        then differentiable in the loads. The torch backend steps the projection scheme (the
+        torch convection kernel and the fast-diagonalisation solves) and the quasi-steady one
+        (the direct Stokes solve); ValueError for the coupled scheme, which is numpy only."""
         bk = get_backend(backend, device, dtype)
         if self.scheme == "coupled":
             require_support(bk, "coupled")
         self.backend = bk
-        for name in self.FIELDS:
-            setattr(self, name, bk.asarray(to_numpy(getattr(self, name))))
         self._F0 = bk.asarray(self.ops.B[None] * self.forcing[:, None, None])
         self._B_bk = bk.asarray(self.ops.B)
         self._ops_bk = on_backend(self.ops, bk)
         self._stokes = {}
-        self._next = None
 
     def differentiate_in(self, nu=None, dt=None) -> None:
         """Make the steps differentiable in the viscosity and/or the time step: ``nu``
@@ -326,7 +312,7 @@ class BatchNavierStokes:
             if abs(held - own) > 1e-12 * own:
                 raise ValueError(f"{name}={held!r}: must hold the flows' {name} ({own!r}); "
                                  "build the flows at the value to differentiate at")
-            setattr(self, f"_{name}_t", value.to(dtype=self.u.dtype, device=self.u.device))
+            setattr(self, f"_{name}_t", self.backend.asarray(value))
         if self._dt_t is not None:  # the coefficients carry the tensor dt: the general path
             self._uniform = False
         if self._nu_t is not None and self.scheme != "quasi_steady" \
@@ -339,78 +325,69 @@ class BatchNavierStokes:
         """``dt`` (s), as the differentiable tensor where ``differentiate_in`` gave one."""
         return self.dt if self._dt_t is None else self._dt_t
 
-    @property
-    def reasons(self) -> list[str | None]:
-        """Why each flow failed in the last step: "ExceptionName: message", None if not."""
-        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
-
-    # -- state ------------------------------------------------------------------------------
-    def reset(self, which: np.ndarray | None = None) -> None:
-        """Restart the flows ``which`` (a boolean mask or indices; default all) from rest."""
+    # -- states -----------------------------------------------------------------------------
+    def reset(self, state: FlowBatch, which: np.ndarray | None = None) -> FlowBatch:
+        """``state`` with the flows ``which`` (a boolean mask or indices; default all)
+        restarted from rest; the other rows keep their values (and on torch their graphs)."""
         idx = np.arange(self.B) if which is None else np.asarray(which)
         if idx.dtype == bool:
             idx = np.nonzero(idx)[0]
-        self._next = None
-        for name in self.FIELDS:  # the other rows keep their graphs
-            setattr(self, name, set_rows(getattr(self, name), idx, 0.0))
-        self.t[idx] = 0.0
-        self.nstep[idx] = 0
-        self.cfl[idx] = 0.0
-        self._n_hist[idx] = 0
-        self._h_prev[idx] = 0.0
+        new = {name: replace_rows(getattr(state, name), idx, 0.0) for name in FLOW_FIELDS}
+        host = {}
+        for name in ("t", "nstep", "cfl", "n_hist", "h_prev"):
+            x = getattr(state, name).copy()
+            x[idx] = 0
+            host[name] = x
+        return state.replace(conv=None, **new, **host)
 
-    def tensors(self) -> dict:
-        """The fields of the state (``FIELDS``: velocity, pressure, the BDF/EXT history, the
-        pressure load) by name: the backend's arrays a step reads and replaces (on torch
-        what carries gradients from one step to the next)."""
-        return {name: getattr(self, name) for name in self.FIELDS}
-
-    def set_tensors(self, values: dict) -> None:
-        """Replace fields of the state by ``values`` (names of ``tensors``; same shapes)."""
-        for name, value in values.items():
-            if name not in self.FIELDS:
-                raise ValueError(f"{name!r}: not a field of the flows' state {self.FIELDS}")
-            setattr(self, name, value)
-        self._next = None
-
-    def start_from(self, i: int, u, p=None, t: float = 0.0) -> None:
-        """Restart flow ``i`` from the velocity ``u`` (3, n2, nz) and pressure ``p``
-        (default 0) at time ``t`` (s); its BDF history restarts."""
-        self.reset([i])
-        self.u = set_rows(self.u, [i], u)
+    def start_from(self, state: FlowBatch, i: int, u, p=None, t: float = 0.0) -> FlowBatch:
+        """``state`` with flow ``i`` restarted from the velocity ``u`` (3, n2, nz) and
+        pressure ``p`` (default 0) at time ``t`` (s); its BDF history restarts."""
+        state = self.reset(state, [i])
+        changes = {"u": set_rows(state.u, [i], u)}  # the reset's own arrays
         if p is not None:
             p = np.asarray(p, dtype=float)
-            self.p = set_rows(self.p, [i], p)
-            self._gp = set_rows(self._gp, [i], self.ops.divergence_T(p))
-        self.t[i] = float(t)
+            changes["p"] = set_rows(state.p, [i], p)
+            changes["gp"] = set_rows(state.gp, [i], self.ops.divergence_T(p))
+        state.t[i] = float(t)
+        return state.replace(**changes)
 
-    def get_state(self, i: int) -> FlowState:
-        """A snapshot (copies, on the host) of flow ``i``, from which ``set_state(i, ...)``
-        continues."""
-        return FlowState(_host_copy(self.u[i]), _host_copy(self.p[i]), float(self.t[i]),
-                         int(self.nstep[i]), _host_copy(self._u_prev[i]),
-                         _host_copy(self._n_prev[i]), int(self._n_hist[i]),
-                         float(self._h_prev[i]), _host_copy(self._gp[i]))
-
-    def check_state(self, state) -> None:
-        """ValueError unless ``state`` is a ``FlowState`` that fits these flows."""
-        if not isinstance(state, FlowState):
+    def check_state(self, snapshot) -> None:
+        """ValueError unless ``snapshot`` is a ``FlowState`` that fits these flows."""
+        if not isinstance(snapshot, FlowState):
             raise ValueError(f"snapshot: the fluid must be a FlowState (the get_state of a "
-                             f"flow), got {type(state).__name__}")
-        state.check(self)
+                             f"flow), got {type(snapshot).__name__}")
+        snapshot.check(self)
 
-    def set_state(self, i: int, state: FlowState) -> None:
-        """Continue flow ``i`` from a ``get_state`` snapshot (refused, ValueError, unless it
-        fits these flows)."""
-        self.check_state(state)
-        self._next = None
-        gp = (self.ops.divergence_T(np.asarray(state.p, dtype=float)) if state.gp is None
-              else state.gp)
-        for name, value in (("u", state.u), ("p", state.p), ("_u_prev", state.u_prev),
-                            ("_n_prev", state.n_prev), ("_gp", gp)):
-            setattr(self, name, set_rows(getattr(self, name), [i], value))
-        self.t[i], self.nstep[i] = state.t, state.nstep
-        self._n_hist[i], self._h_prev[i] = state.n_hist, state.h_prev
+    def set_state(self, state: FlowBatch, i: int, snapshot: FlowState) -> FlowBatch:
+        """``state`` with flow ``i`` continued from the ``FlowState`` ``snapshot`` (refused,
+        ValueError, unless it fits these flows)."""
+        self.check_state(snapshot)
+        gp = (self.ops.divergence_T(np.asarray(snapshot.p, dtype=float)) if snapshot.gp is None
+              else snapshot.gp)
+        new = {name: replace_rows(getattr(state, name), [i], value) for name, value in (
+            ("u", snapshot.u), ("p", snapshot.p), ("u_prev", snapshot.u_prev),
+            ("n_prev", snapshot.n_prev), ("gp", gp))}
+        out = state.copy_host().replace(conv=None, **new)
+        out.t[i], out.nstep[i] = snapshot.t, snapshot.nstep
+        out.n_hist[i], out.h_prev[i] = snapshot.n_hist, snapshot.h_prev
+        return out
+
+    def select(self, mask: np.ndarray, state: FlowBatch, other: FlowBatch) -> FlowBatch:
+        """The rows ``mask`` (B,) of ``state``, the others of ``other``."""
+        rows = np.nonzero(mask)[0]
+        new = {name: replace_rows(getattr(other, name), rows, getattr(state, name)[
+            self._index(rows)]) for name in FLOW_FIELDS}
+        host = {name: np.where(mask, getattr(state, name), getattr(other, name))
+                for name in ("t", "nstep", "n_hist", "h_prev", "cfl", "substeps")}
+        failures = tuple(a if m else b for m, a, b in zip(mask, state.failures, other.failures,
+                                                           strict=True))
+        return other.replace(conv=None, failures=failures, **new, **host)
+
+    def flux(self, state: FlowBatch) -> np.ndarray:
+        """Q = (1/L1) int u1 dV of every flow of ``state`` (B,), um^3/s."""
+        return namespace(state.u).sum(self._B_bk * state.u[:, 0], axis=(-2, -1)) \
+            / self.ops.mesh.L1
 
     # -- stepping ---------------------------------------------------------------------------
     def _stokes_solver(self, h2: float) -> StokesSolver:
@@ -422,138 +399,130 @@ class BatchNavierStokes:
             self._stokes[h2] = s
         return s
 
-    def _fail(self, bad: np.ndarray, error) -> None:
+    @staticmethod
+    def _fail(failures: list, bad: np.ndarray, error) -> None:
         for i in np.nonzero(bad)[0]:
-            if self.failures[i] is None:
-                self.failures[i] = error(i)
+            if failures[i] is None:
+                failures[i] = error(i)
 
     def cfl_number(self, u: np.ndarray) -> np.ndarray:
         """dt * max(|u . grad r| + |u . grad s| + |u . grad t|) / dr_min over all GLL points
         of each flow of ``u`` (B, 3, n2, nz) (Nek5000's definition: reference coordinates,
         dr_min the closest GLL spacing)."""
-        u = np.asarray(u, dtype=float).reshape(-1, *self.u.shape[1:])
+        u = np.asarray(u, dtype=float).reshape(-1, *self.shape_u)
         return np.array([self.dt * self.ops.advection_local(self.ops.to_local(v))[1].max()
                          / self.dr_min for v in u])
 
-    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None,
-             defer: bool = False) -> np.ndarray | None:
-        """Advance the flows ``which`` (a boolean mask (B,); default all) one time step of
-        ``dt`` (sub-stepped where the CFL limit asks) with the assembled loads ``load``
-        (B, 3, n2, nz), acting at the new time level; the others are left as they are.
-        Returns the mask (B,) of flows that failed in this step (``failures`` says why); they
-        are restarted from rest. With ``threads`` > 1 the batch is split into that many
-        contiguous parts advanced in parallel threads (the products and kernels release the
-        interpreter lock).
+    def step(self, state: FlowBatch, load=None, which: np.ndarray | None = None
+             ) -> tuple[FlowBatch, np.ndarray]:
+        """Advance the flows ``which`` (a boolean mask (B,); default all) of ``state`` one time
+        step of ``dt`` (sub-stepped where the CFL limit asks) with the assembled loads
+        ``load`` (B, 3, n2, nz), acting at the new time level; the others are left as they
+        are. Returns the new state and the mask (B,) of flows that failed in this step (the
+        new state's ``failures`` say why; they are restarted from rest). ``state`` itself is
+        not changed. With ``threads`` > 1 the batch is split into that many contiguous parts
+        advanced in parallel threads (the products and kernels release the interpreter
+        lock). ``begin`` and ``settle`` are its two halves."""
+        pending = self.begin(state, load, which)
+        return self.settle(pending, to_host(*pending.checks))
 
-        The step's checks (finite load, finite result and, on torch, the next step's CFL
-        speeds) end as the arrays ``pending`` (each (B,)) on the backend: with ``defer`` the
-        step stops there and returns None, so that a caller brings ``pending`` to the host
-        together
-        with its own checks in one transfer and finishes with ``settle(host copy)``, which
-        returns the mask (a step on torch then costs one host synchronisation)."""
-        self._begin(load, which)
-        return None if defer else self.settle(to_host(*self.pending))
-
-    def _begin(self, load, which) -> None:
-        """The arithmetic of ``step``; leaves ``pending`` (the checks, on the backend),
-        ``_act`` (the flows stepped) and ``_over`` (those the CFL limit failed, on the
-        host)."""
+    def begin(self, state: FlowBatch, load=None, which: np.ndarray | None = None
+              ) -> PendingStep:
+        """The arithmetic of ``step``, up to its checks: they end as the arrays
+        ``checks`` (each (B,)) on the backend, so that a caller brings them to the host
+        together with its own checks in one transfer and finishes with ``settle(pending,
+        host copy)`` (a step on torch then costs one host synchronisation)."""
         B = self.B
         act = np.ones(B, dtype=bool) if which is None else np.asarray(which, dtype=bool)
-        self.failures = [None] * B
-        self._act, self._over = act, np.zeros(B, dtype=bool)
+        w = state.copy_host()  # the new state: its own bookkeeping, arrays rebound below
+        w.failures, w.conv = [None] * B, None
         F = self._F0 if load is None else self._F0 + load
         xp = namespace(F)
-        if F.shape != self.u.shape:
-            F = xp.broadcast_to(F, self.u.shape)
+        if F.shape != state.u.shape:
+            F = xp.broadcast_to(F, state.u.shape)
         F_ok = finite_rows(F, (1, 2, 3))
         if not all_known_true(F_ok):  # a non-finite load steps as 0, then fails
             F = xp.where(F_ok[:, None, None, None], F, 0.0)
-        kept = self._kept_convection()
-        if which is None and self._uniform and self._uniform_history():
+        kept = state.kept_convection()
+        over = np.zeros(B, dtype=bool)
+        if which is None and self._uniform and self._uniform_history(w):
             # no convection: no CFL limit (the step is implicit in everything it has)
-            Nc, smax = (kept or self._convection_now()) if self.convection else (
+            Nc, smax = (kept or self._convection_now(w.u)) if self.convection else (
                 None, np.zeros(B))
             cfl = self.dt * smax / self.dr_min
             if (cfl <= self.cfl_max).all():  # else a cut (or a NaN speed): the general path
-                self._advance_uniform(F, Nc, second=self.order == 2 and self._n_hist[0] > 0)
-                self._n_hist = np.minimum(self._n_hist + 1, self.order - 1)
-                self._h_prev = np.full(B, self.dt)
-                self.t = self.t + self.dt
-                self.cfl, self.substeps = cfl, np.ones(B, dtype=np.int64)
-                return self._end(F_ok)
+                self._advance_uniform(w, F, Nc, second=self.order == 2 and w.n_hist[0] > 0)
+                w.n_hist = np.minimum(w.n_hist + 1, self.order - 1)
+                w.h_prev = np.full(B, self.dt)
+                w.t = w.t + self.dt
+                w.cfl, w.substeps = cfl, np.ones(B, dtype=np.int64)
+                return self._end(w, F_ok, act, over)
         idx = np.nonzero(act)[0]
-        self.substeps[idx] = 1
+        w.substeps[idx] = 1
         # the general path writes rows in place, parts of the batch in parallel threads: the
-        # fields writable first (once, here), or each part's write would copy the whole array
-        for name in self.FIELDS:
-            setattr(self, name, writable(getattr(self, name)))
+        # step's own copies of the fields first (once, here; the state it started from stays
+        # as it was; torch writes out of place anyway)
+        for name in FLOW_FIELDS:
+            setattr(w, name, own_copy(getattr(w, name)))
         if idx.size and self.scheme == "quasi_steady":
-            self._stokes_step(F, idx)
+            self._stokes_step(w, F, idx)
         elif idx.size:
-            self._over = self._march(F, idx, kept if self.convection else None)
-        self._end(F_ok)
+            over = self._march(w, F, idx, kept if self.convection else None)
+        return self._end(w, F_ok, act, over)
 
-    def _uniform_history(self) -> bool:
+    def _uniform_history(self, w: FlowBatch) -> bool:
         """Whether every flow holds the same BDF history, its last step one of ``dt``."""
-        n_hist = self._n_hist
+        n_hist = w.n_hist
         held = n_hist[0]
-        return not ((n_hist != held).any() or (held and (self._h_prev != self.dt).any()))
+        return not ((n_hist != held).any() or (held and (w.h_prev != self.dt).any()))
 
-    def _kept_convection(self) -> tuple | None:
-        """The convective load of the current velocity and each flow's largest speed (on the
-        host), as the previous step computed them with its checks (``pending``: on torch the
-        sub-step decision then costs no transfer of its own), while the velocity is that
-        step's (the same array, not changed in place); None otherwise."""
-        nxt = self._next
-        if (nxt is not None and nxt[3] is not None and nxt[0] is self.u
-                and nxt[1] == array_version(self.u)):
-            return nxt[2], nxt[3]
-        return None
+    def _convection_now(self, u) -> tuple:
+        """The convective load of the velocity ``u`` and each flow's largest speed."""
+        Nc, smax = self._ops_bk.convective_load(u)
+        return Nc, np.asarray(to_numpy(smax), dtype=float)  # as the kept ones: host floats
 
-    def _convection_now(self) -> tuple:
-        """The convective load of the current velocity and each flow's largest speed."""
-        Nc, smax = self._ops_bk.convective_load(self.u)
-        return Nc, to_numpy(smax)
-
-    def _end(self, F_ok) -> None:
-        """The checks of the step just taken as ``pending`` (arrays (B,)): the load finite, the
-        velocity and pressure finite, and, with convection, the next step's largest speeds
-        (its convective load kept for it, ``_kept_convection``)."""
-        up_ok = finite_rows(self.u, (1, 2, 3)) & finite_rows(self.p, (1, 2))
-        self._next = None
+    def _end(self, w: FlowBatch, F_ok, act: np.ndarray, over: np.ndarray) -> PendingStep:
+        """The checks of the step just taken (arrays (B,)): the load finite, the velocity and
+        pressure finite, and, with convection, the next step's largest speeds (its convective
+        load kept for it in the new state)."""
+        up_ok = finite_rows(w.u, (1, 2, 3)) & finite_rows(w.p, (1, 2))
         checks = [F_ok, up_ok]
+        conv = None
         if self.convection and self._uniform:
-            Nc, smax = self._ops_bk.convective_load(self.u)
-            self._next = [self.u, array_version(self.u), Nc, None]
+            Nc, smax = self._ops_bk.convective_load(w.u)
+            conv = (Nc, w.u)
             checks.append(smax)
             # the velocity is not written in place from now on (the load kept for it would
             # no longer be its own): a numpy array is made read-only, a tensor counts changes
-            freeze(self.u)
-        self.pending = tuple(checks)
+            freeze(w.u)
+        return PendingStep(w, tuple(checks), act, over, conv)
 
-    def settle(self, checks: tuple) -> np.ndarray:
-        """Finish the step whose ``pending`` checks ``checks`` are (their host copy): the
-        failures named, the failed flows restarted; returns the mask (B,) of failed flows."""
-        act, over = self._act, self._over
+    def settle(self, pending: PendingStep, checks: tuple) -> tuple[FlowBatch, np.ndarray]:
+        """Finish the step ``pending`` from ``checks``, the host copy of its checks: the
+        failures named, the failed flows restarted; returns the new state and the mask (B,)
+        of failed flows."""
+        w, act, over = pending.state, pending.act, pending.over
+        failures = w.failures
         bad = act & ~(checks[0] > 0)
-        self._fail(bad, lambda i: ValueError(f"step {self.nstep[i] + 1}: body force contains "
-                                             "NaN or infinite values"))
-        if self._next is not None:
-            self._next[3] = np.asarray(checks[2], dtype=float)
-        self.nstep += act
+        self._fail(failures, bad, lambda i: ValueError(
+            f"step {w.nstep[i] + 1}: body force contains NaN or infinite values"))
+        if pending.conv is not None:
+            Nc, u = pending.conv
+            w.conv = (Nc, np.asarray(checks[2], dtype=float), u, array_version(u))
+        w.nstep += act
         if self.scheme == "quasi_steady":
-            self.t += np.where(act, self.dt, 0.0)
+            w.t += np.where(act, self.dt, 0.0)
         blown = act & ~(checks[1] > 0)
-        self._fail(blown & ~bad & ~over, lambda i: SimulationBlowUpError(
-            f"the flow blew up at step {self.nstep[i]} (t={self.t[i]:.4g}): non-finite "
-            f"velocity or pressure (last CFL {self.cfl[i]:.3g}); reduce dt or the forcing"))
+        self._fail(failures, blown & ~bad & ~over, lambda i: SimulationBlowUpError(
+            f"the flow blew up at step {w.nstep[i]} (t={w.t[i]:.4g}): non-finite "
+            f"velocity or pressure (last CFL {w.cfl[i]:.3g}); reduce dt or the forcing"))
+        w.failures = tuple(failures)
         bad = bad | over | blown
         if bad.any():
-            self.reset(bad)
-        return bad
+            w = self.reset(w, bad)
+        return w, bad
 
-    def _stokes_step(self, F, idx: np.ndarray) -> None:
+    def _stokes_step(self, w: FlowBatch, F, idx: np.ndarray) -> None:
         """The quasi-steady step of the flows ``idx``: steady Stokes with the load ``F``."""
         rows = _rows(idx)
         Fq = F[rows]
@@ -561,17 +530,18 @@ class BatchNavierStokes:
             Fq = Fq + self.backend.asarray(self.noise.sample(
                 [self.rngs[i] for i in idx], noise_scale(self.kT, self.nu, self.dt))
             ) * self._noise_factor()
-        # the load is finite here (``_begin``): no check of its own; the parts in threads
+        # the load is finite here (``begin``): no check of its own; the parts in threads
+        p_rows = w.p[rows]
         u, p = self._run_parts(np.arange(idx.size), lambda k: self._stokes_solver(0.0).solve(
-            Fq[_rows(k)], p0=self.p[rows][_rows(k)], check=False))
+            Fq[_rows(k)], p0=p_rows[_rows(k)], check=False))
         if self._nu_t is not None:  # Stokes: u scales as 1 / nu, p does not
             u = u * (self.nu / self._nu_t)
         if idx.size == self.B:
-            self.u, self.p = u, p
+            w.u, w.p = u, p
         else:  # torch: out of place, the fields before may be saved for the backward pass
-            self.u, self.p = set_rows(self.u, rows, u), set_rows(self.p, rows, p)
+            w.u, w.p = set_rows(w.u, rows, u), set_rows(w.p, rows, p)
 
-    def _advance_uniform(self, F, Nc, second: bool) -> None:
+    def _advance_uniform(self, w: FlowBatch, F, Nc, second: bool) -> None:
         """``_advance`` of every flow by one step of ``dt`` with the coefficients of BDF2/EXT2
         (``second``) or BDF1/EXT1 (kept per batch: no per-step arithmetic of its own)."""
         ops = self._ops_bk
@@ -586,21 +556,20 @@ class BatchNavierStokes:
                                                                 b0 / self.dt))
             self._coef[key] = coef = (*coef, b0 / self.dt)
         b1, b2, h, e1, e2, h2_rows, h2 = coef
-        K = step_kernels(self.u)
-        u, p = self.u, self.p
-        rhs = K.bdf_rhs(F, ops.B, u, self._u_prev, Nc if self.convection else self._n_prev,
-                        self._n_prev, self._gp, b1, b2, h, e1, e2)
+        u, p = w.u, w.p
+        K = step_kernels(u)
+        rhs = K.bdf_rhs(F, ops.B, u, w.u_prev, Nc if self.convection else w.n_prev,
+                        w.n_prev, w.gp, b1, b2, h, e1, e2)
         if self.scheme == "coupled":
             u_new, p_new = self._stokes_solver(h2).solve(rhs, p0=p)
         else:
             u_star = self._helmholtz(h2).solve(rhs, *self._coefficients(h2))
             dp = self._pressure().solve(-h2 * ops.divergence(u_star))
-            u_new, self._gp = K.projected(u_star, ops.divergence_T(dp), h2_rows, ops.B,
-                                          self._gp)
+            u_new, w.gp = K.projected(u_star, ops.divergence_T(dp), h2_rows, ops.B, w.gp)
             p_new = p + dp
-        self._u_prev, self.u, self.p = u, u_new, p_new
+        w.u_prev, w.u, w.p = u, u_new, p_new
         if self.convection:
-            self._n_prev = Nc
+            w.n_prev = Nc
 
     def _run_parts(self, idx: np.ndarray, fn) -> tuple:
         """``fn(part)`` of the index array ``idx`` split into ``threads`` parts (in parallel
@@ -613,25 +582,26 @@ class BatchNavierStokes:
             results = list(self._pool().map(fn, parts))
         return tuple(np.concatenate([r[k] for r in results]) for k in range(len(results[0])))
 
-    def _march(self, F: np.ndarray, idx: np.ndarray, kept: tuple | None = None) -> np.ndarray:
+    def _march(self, w: FlowBatch, F, idx: np.ndarray, kept: tuple | None = None
+               ) -> np.ndarray:
         """The step of the unsteady schemes for the flows ``idx``: sub-steps of dt / 2^k until
         each has advanced dt (module docstring), the parts in parallel threads; returns the
         mask of flows the CFL limit failed."""
         over = np.zeros(self.B, dtype=bool)
-        self._run_parts(idx, lambda part: self._march_part(part, F, over, kept))
+        self._run_parts(idx, lambda part: self._march_part(w, part, F, over, kept))
         return over
 
-    def _march_part(self, idx: np.ndarray, F: np.ndarray, over: np.ndarray,
+    def _march_part(self, w: FlowBatch, idx: np.ndarray, F, over: np.ndarray,
                     kept: tuple | None = None) -> tuple:
-        """``_march`` of the flows ``idx`` (only their rows of this object's arrays are
-        written); ``kept``: the convective load and speeds of the step's start, all rows
-        (``_kept_convection``), for its first sub-step."""
+        """``_march`` of the flows ``idx`` (only their rows of ``w``'s arrays are written);
+        ``kept``: the convective load and speeds of the step's start, all rows (the state's
+        ``kept_convection``), for its first sub-step."""
         if not idx.size:
             return ()
         ticks = 2 ** MAX_SUBSTEP_LEVEL  # the step in units of its finest sub-step
         left = np.full(self.B, 0, dtype=np.int64)
         left[idx] = ticks
-        t0 = self.t.copy()
+        t0 = w.t.copy()
         floor_level = np.zeros(self.B, dtype=np.int64)
         first = True
         while True:
@@ -642,8 +612,8 @@ class BatchNavierStokes:
             if first and kept is not None:  # the load the last step computed for this start
                 Nc, smax = kept[0][rows], kept[1][idx]
             else:
-                Nc, smax = (self._ops_bk.convective_load(self.u[rows]) if self.convection
-                            else (self._n_prev[rows], np.zeros(idx.size)))
+                Nc, smax = (self._ops_bk.convective_load(w.u[rows]) if self.convection
+                            else (w.n_prev[rows], np.zeros(idx.size)))
                 smax = to_numpy(smax)
             cfl = self.dt * smax / self.dr_min  # of a whole step
             level = np.maximum(np.ceil(np.log2(np.maximum(cfl / self.cfl_max, 1.0)) - 1e-12),
@@ -654,8 +624,8 @@ class BatchNavierStokes:
                 cfl_now[idx] = cfl
                 over[idx[cut]] = True
                 left[idx[cut]] = 0
-                self._fail(over & (cfl_now > 0), lambda i, c=cfl_now: CFLError(
-                    cfl_message(self.dt, self.nstep[i] + 1, self.t[i], c[i], self.cfl_max)
+                self._fail(w.failures, over & (cfl_now > 0), lambda i, c=cfl_now: CFLError(
+                    cfl_message(self.dt, w.nstep[i] + 1, w.t[i], c[i], self.cfl_max)
                     + f", and {ticks} sub-steps would not", float(c[i]), self.cfl_max))
                 keep = ~cut
                 idx, Nc, smax, level = idx[keep], Nc[keep], smax[keep], level[keep]
@@ -665,24 +635,23 @@ class BatchNavierStokes:
             # BDF2 is zero-stable for ratios below 1 + sqrt 2), and within a step never longer
             # than its first sub-step (so the step's end is met exactly)
             if first:
-                held = self._n_hist[idx] > 0
-                h_last = np.where(held & (self._h_prev[idx] > 0), self._h_prev[idx], self.dt)
+                held = w.n_hist[idx] > 0
+                h_last = np.where(held & (w.h_prev[idx] > 0), w.h_prev[idx], self.dt)
                 last = np.round(np.log2(self.dt / h_last)).astype(np.int64)
                 floor_level[idx] = np.where(held, np.maximum(level, last - 1), level)
             level = np.maximum(level, floor_level[idx])
             n = ticks >> level
             h = self.dt * n / ticks
             if first:
-                self.cfl[idx] = h * smax / self.dr_min
-                self.substeps[idx] = 0
+                w.cfl[idx] = h * smax / self.dr_min
+                w.substeps[idx] = 0
                 first = False
-            self._advance(_rows(idx), F[self._index(_rows(idx))], h, Nc)
-            self.substeps[idx] += 1
+            self._advance(w, _rows(idx), F[self._index(_rows(idx))], h, Nc)
+            w.substeps[idx] += 1
             left[idx] -= n
-            self.t[idx] = t0[idx] + self.dt * (ticks - left[idx]) / ticks
+            w.t[idx] = t0[idx] + self.dt * (ticks - left[idx]) / ticks
 
-    def _advance(self, idx: slice | np.ndarray, F: np.ndarray, h: np.ndarray, Nc: np.ndarray
-                 ) -> None:
+    def _advance(self, w: FlowBatch, idx: slice | np.ndarray, F, h: np.ndarray, Nc) -> None:
         """One sub-step of length ``h`` (s, per flow) of the flows ``idx`` (rows), their convective
         loads ``Nc``: BDF2/EXT2 with the step ratio's coefficients (BDF1/EXT1 after a
         restart)."""
@@ -691,9 +660,9 @@ class BatchNavierStokes:
             scale = np.sqrt(2.0 * self.kT * self.nu / h)
             F = F + bk.asarray(scale[:, None, None, None] * self.noise.sample(
                 [self.rngs[i] for i in np.arange(self.B)[idx]], 1.0)) * self._noise_factor()
-        second = (self.order == 2) & (self._n_hist[idx] > 0)
-        w = np.where(second, h / np.where(self._h_prev[idx] > 0, self._h_prev[idx], 1.0), 1.0)
-        b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w)
+        second = (self.order == 2) & (w.n_hist[idx] > 0)
+        w_ratio = np.where(second, h / np.where(w.h_prev[idx] > 0, w.h_prev[idx], 1.0), 1.0)
+        b0, b1, b2, e1, e2 = bdf_ext(np.where(second, 2, 1), w_ratio)
         h2 = b0 / h
         h_host, h2_host = h, h2
         # the per-flow coefficients as the backend's arrays (host arithmetic above)
@@ -702,13 +671,13 @@ class BatchNavierStokes:
             rate = self._dt_t / self.dt
             h, h2 = h * rate, h2 / rate
         rows = self._index(idx)
-        u, up, n_prev, gp = self.u[rows], self._u_prev[rows], self._n_prev[rows], self._gp[rows]
+        u, up, n_prev, gp = w.u[rows], w.u_prev[rows], w.n_prev[rows], w.gp[rows]
         if not self.convection:
             e1, e2 = 0.0 * e1, 0.0 * e2
         K = step_kernels(u)
         rhs = K.bdf_rhs(F, ops.B, u, up, Nc if self.convection else n_prev, n_prev,
                         gp if self.scheme != "coupled" else 0.0 * gp, b1, b2, h, e1, e2)
-        p = self.p[rows]
+        p = w.p[rows]
         # one solver per BDF coefficient over step: a few at most
         groups = np.unique(h2_host)
         if self.scheme == "coupled":
@@ -730,28 +699,28 @@ class BatchNavierStokes:
             dp = self._pressure().solve(-h2[:, None, None] * ops.divergence(u_new))
             u_new, gp = K.projected(u_new, ops.divergence_T(dp), h2, ops.B, gp)
             p_new = p + dp
-        self._store(idx, u, Nc, u_new, p_new, gp)
-        self._n_hist[idx] = np.minimum(self._n_hist[idx] + 1, self.order - 1)
-        self._h_prev[idx] = h_host
+        self._store(w, idx, u, Nc, u_new, p_new, gp)
+        w.n_hist[idx] = np.minimum(w.n_hist[idx] + 1, self.order - 1)
+        w.h_prev[idx] = h_host
 
-    def _store(self, idx, u, Nc, u_new, p_new, gp) -> None:
-        """The sub-step's results in rows ``idx`` (a slice or indices): the new velocity,
-        pressure and its load ``gp`` (None: not kept, the coupled scheme), and the history
-        (``u`` and ``Nc`` of the step's start); the whole batch is rebound."""
+    def _store(self, w: FlowBatch, idx, u, Nc, u_new, p_new, gp) -> None:
+        """The sub-step's results in rows ``idx`` (a slice or indices) of ``w``: the new
+        velocity, pressure and its load ``gp`` (None: not kept, the coupled scheme), and the
+        history (``u`` and ``Nc`` of the step's start); the whole batch is rebound."""
         if isinstance(idx, slice) and idx == slice(0, self.B):
-            self._u_prev, self.u, self.p = u, u_new, p_new
+            w.u_prev, w.u, w.p = u, u_new, p_new
             if gp is not None:
-                self._gp = gp
+                w.gp = gp
             if self.convection:
-                self._n_prev = Nc
+                w.n_prev = Nc
             return
-        values = [("_u_prev", u), ("u", u_new), ("p", p_new)]
+        values = [("u_prev", u), ("u", u_new), ("p", p_new)]
         if gp is not None:
-            values.append(("_gp", gp))
+            values.append(("gp", gp))
         if self.convection:
-            values.append(("_n_prev", Nc))
-        for name, value in values:  # torch: out of place (the backward pass may need them)
-            setattr(self, name, set_rows(getattr(self, name), idx, value))
+            values.append(("n_prev", Nc))
+        for name, value in values:  # the step's own copies (numpy); torch: out of place
+            setattr(w, name, set_rows(getattr(w, name), idx, value))
 
     def _index(self, idx):
         """Rows ``idx`` (a slice or indices) as an index of the backend's arrays."""
@@ -788,46 +757,93 @@ class BatchNavierStokes:
             self._executor = ThreadPoolExecutor(max_workers=self.threads)
         return self._executor
 
-    def flux(self) -> np.ndarray:
-        """Q = (1/L1) int u1 dV of every flow (B,), um^3/s."""
-        return namespace(self.u).sum(self._B_bk * self.u[:, 0], axis=(-2, -1)) \
-            / self.ops.mesh.L1
+
+class Holder:
+    """Where a single object's current state lives: its own value (``Holder(value)``), or a
+    part of another holder's (``Holder.part(source, get, put)``: the fluid of a simulation,
+    the simulation of a pump), read and replaced through it. ``value`` is the state."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value=None) -> None:
+        self.value = value
+
+    @staticmethod
+    def part(source: Holder, get, put) -> PartHolder:
+        """The part ``get(value)`` of ``source``'s value, replaced by ``put(value, part)``."""
+        return PartHolder(source, get, put)
+
+
+class PartHolder:
+    """A part of another holder's state (``Holder.part``)."""
+
+    __slots__ = ("get", "put", "source")
+
+    def __init__(self, source: Holder, get, put) -> None:
+        self.source, self.get, self.put = source, get, put
+
+    @property
+    def value(self):
+        return self.get(self.source.value)
+
+    @value.setter
+    def value(self, part) -> None:
+        self.source.value = self.put(self.source.value, part)
 
 
 @delegate("flows", ("backend", "cfl_max", "convection", "differentiate_in", "dr_min", "dt",
-                    "forcing", "kT", "noise", "nu", "ops", "order", "scheme", "time_step",
-                    "use_backend"))
+                    "forcing", "kT", "noise", "nu", "ops", "order", "scheme", "time_step"))
 class FlowView:
     """One flow of a batched stepper ``flows`` (its B = 1 case) with the interface of a
-    single flow: ``u``, ``p``, ``t``, ``nstep``, ``cfl``, ``substeps`` of that flow, and
-    ``step`` raising the flow's failure instead of reporting it; the configuration
+    single flow: ``state`` the current ``FlowBatch`` of one flow (held in ``holder``: its
+    own, or its simulation's), ``u``, ``p``, ``t``, ``nstep``, ``cfl``, ``substeps`` of that
+    flow, and ``step`` raising the flow's failure instead of reporting it; the configuration
     (``DELEGATED``: ``ops``, ``nu``, ``dt``, ``scheme``, ``kT``, ...) is that of ``flows``."""
 
     flows: BatchNavierStokes
+    holder: Holder
+
+    @classmethod
+    def over(cls, flows, holder: Holder) -> FlowView:
+        """The single flow of the B = 1 stepper ``flows`` whose state ``holder`` holds."""
+        if flows.B != 1:
+            raise ValueError(f"flows: a view needs one flow, got B={flows.B}")
+        view = cls.__new__(cls)  # not __init__: the view takes these flows, it builds none
+        view.flows, view.holder = flows, holder
+        return view
+
+    @property
+    def state(self):
+        """The flow's state (a ``FlowBatch`` of one flow, or its thermal split's)."""
+        return self.holder.value
+
+    @state.setter
+    def state(self, value) -> None:
+        self.holder.value = value
 
     @property
     def u(self) -> np.ndarray:
-        return self.flows.u[0]
+        return self.state.u[0]
 
     @property
     def p(self) -> np.ndarray:
-        return self.flows.p[0]
+        return self.state.p[0]
 
     @property
     def t(self) -> float:
-        return float(self.flows.t[0])
+        return float(self.state.t[0])
 
     @property
     def nstep(self) -> int:
-        return int(self.flows.nstep[0])
+        return int(self.state.nstep[0])
 
     @property
     def cfl(self) -> float:
-        return float(self.flows.cfl[0])
+        return float(self.state.cfl[0])
 
     @property
     def substeps(self) -> int:
-        return int(self.flows.substeps[0])
+        return int(self.state.substeps[0])
 
     @property
     def rng(self) -> np.random.Generator | None:
@@ -837,9 +853,15 @@ class FlowView:
     def rng(self, value: np.random.Generator) -> None:
         self.flows.rngs = [value]
 
+    def use_backend(self, backend: str | Backend, device: str | None = None,
+                    dtype: str = "float64") -> None:
+        """``BatchNavierStokes.use_backend``, the flow's state converted."""
+        self.flows.use_backend(backend, device, dtype)
+        self.state = self.flows.convert(self.state)
+
     def get_state(self):
         """A snapshot (copies) from which ``set_state`` continues identically."""
-        return self.flows.get_state(0)
+        return self.state.row(0)
 
     def check_state(self, state) -> None:
         self.flows.check_state(state)
@@ -847,7 +869,7 @@ class FlowView:
     def set_state(self, state) -> None:
         """Continue from a ``get_state`` snapshot (of this flow, or of a flow of a batch of
         the same configuration)."""
-        self.flows.set_state(0, state)
+        self.state = self.flows.set_state(self.state, 0, state)
 
     def step(self, body_force: np.ndarray | None = None, load: np.ndarray | None = None
              ) -> np.ndarray:
@@ -859,8 +881,9 @@ class FlowView:
         if body_force is not None:
             bf = self.ops.assemble(np.asarray(body_force, dtype=float))
             F = bf if F is None else F + bf
-        if self.flows.step(load=None if F is None else F[None])[0]:
-            raise self.flows.failures[0]
+        self.state, bad = self.flows.step(self.state, None if F is None else F[None])
+        if bad[0]:
+            raise self.state.failures[0]
         return self.u
 
     def run(self, n_steps: int) -> np.ndarray:
@@ -870,12 +893,13 @@ class FlowView:
 
     def flux(self) -> float:
         """Q = (1/L1) int u1 dV (um^3/s)."""
-        return float(to_numpy(self.flows.flux())[0])
+        return float(to_numpy(self.flows.flux(self.state))[0])
 
 
 class NavierStokes(FlowView):
-    """One flow: ``BatchNavierStokes`` with B = 1 (``FlowView``). ``u`` is (3, n2, nz) on the
-    free velocity nodes (um/s), ``p`` is on the Gauss points (um^2/s^2, rho = 1)."""
+    """One flow: ``BatchNavierStokes`` with B = 1 (``FlowView``) holding its own state. ``u``
+    is (3, n2, nz) on the free velocity nodes (um/s), ``p`` is on the Gauss points
+    (um^2/s^2, rho = 1)."""
 
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
@@ -885,6 +909,7 @@ class NavierStokes(FlowView):
         ``rng``: the generator of the thermal noise (default: a fresh unseeded one)."""
         self.flows = BatchNavierStokes(mesh, nu, dt, 1, forcing, scheme, order, convection,
                                        cfl_max, kT=kT, rngs=None if rng is None else [rng])
+        self.holder = Holder(self.flows.rest())
 
     def set_initial_condition(self, u: np.ndarray, p: np.ndarray | None = None,
                               t: float = 0.0) -> None:
@@ -892,7 +917,7 @@ class NavierStokes(FlowView):
         u = np.asarray(u, dtype=float)
         if u.shape != self.u.shape:
             raise ValueError(f"u: shape {u.shape}, expected {self.u.shape}")
-        self.flows.start_from(0, u, p, t)
+        self.state = self.flows.start_from(self.state, 0, u, p, t)
 
     def cfl_number(self, u: np.ndarray | None = None) -> float:
         """The CFL number of a step of dt at velocity ``u`` (default the flow's)."""

@@ -22,18 +22,19 @@ noise or in the quasi-steady scheme, the split one otherwise. Both have the inte
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..backend import Backend, to_host
+from .flow_state import FlowBatch, FlowState
 from .mesh import ExtrudedMesh
-from .navier_stokes import BatchNavierStokes, FlowState, FlowView, NavierStokes
+from .navier_stokes import BatchNavierStokes, FlowView, Holder, NavierStokes, PendingStep
 from .operators import Operators
 
-__all__ = ["BatchThermalFlow", "ThermalFlow", "ThermalFlowState", "batch_fluid_stepper",
-           "flow_view", "fluid_stepper"]
+__all__ = ["BatchThermalFlow", "ThermalFlow", "ThermalFlowBatch", "ThermalFlowState",
+           "batch_fluid_stepper", "flow_view", "fluid_stepper"]
 
 
 @dataclass
@@ -48,11 +49,73 @@ class ThermalFlowState:
         self.thermal.check(flows.th)
 
 
+@dataclass
+class ThermalFlowBatch:
+    """The state of B flows u = u_det + u_th, a value: the ``FlowBatch`` of each part,
+    ``flow`` (u_det) and ``thermal`` (u_th), and ``u`` their sum; ``t``, ``nstep``, ``cfl``
+    and ``substeps`` are those of u_det (the advecting velocity), ``failures`` either
+    part's."""
+
+    flow: FlowBatch
+    thermal: FlowBatch
+    u: object = None
+    failures: tuple = ()
+
+    def __post_init__(self) -> None:
+        if self.u is None:
+            self.u = self.flow.u + self.thermal.u
+        if not self.failures:
+            self.failures = tuple(e if e is not None else et for e, et in zip(
+                self.flow.failures, self.thermal.failures, strict=True))
+
+    B = property(lambda self: self.flow.B)
+    p = property(lambda self: self.flow.p + self.thermal.p)
+    t = property(lambda self: self.flow.t)
+    nstep = property(lambda self: self.flow.nstep)
+    cfl = property(lambda self: self.flow.cfl)
+    substeps = property(lambda self: self.flow.substeps)
+    reasons = FlowBatch.reasons
+
+    def arrays(self) -> dict:
+        """Both parts' backend arrays, as "flow.NAME" and "thermal.NAME"."""
+        return {f"{part}.{k}": v for part in ("flow", "thermal")
+                for k, v in getattr(self, part).arrays().items()}
+
+    def map(self, fn: Callable) -> ThermalFlowBatch:
+        """``FlowBatch.map`` of both parts."""
+        return ThermalFlowBatch(self.flow.map(fn), self.thermal.map(fn))
+
+    def replace(self, **changes) -> ThermalFlowBatch:
+        """A new state with ``changes`` (``flow``, ``thermal``; ``conv=None`` forgets the
+        kept convective load of u_det)."""
+        if "conv" in changes:
+            changes.setdefault("flow", self.flow.replace(conv=changes.pop("conv")))
+        return ThermalFlowBatch(changes.get("flow", self.flow),
+                                changes.get("thermal", self.thermal))
+
+    def row(self, i: int) -> ThermalFlowState:
+        return ThermalFlowState(self.flow.row(i), self.thermal.row(i))
+
+
+@dataclass
+class _ThermalPending:
+    det: PendingStep
+    th: PendingStep
+
+    @property
+    def checks(self) -> tuple:
+        return (*self.det.checks, *self.th.checks)
+
+    @property
+    def u(self):
+        """The new total velocity (``PendingStep.u``)."""
+        return self.det.state.u + self.th.state.u
+
+
 class BatchThermalFlow:
     """u = u_det + u_th for B flows in lockstep (``BatchNavierStokes`` twice; module
-    docstring); ``u``, ``p`` the totals, ``cfl`` and ``substeps`` those of u_det (the advecting
-    velocity; u_th, not advected, never needs sub-steps). A flow fails when its deterministic
-    part does (or its thermal part blows up) and both restart."""
+    docstring), their state a ``ThermalFlowBatch``. A flow fails when its deterministic part
+    does (or its thermal part blows up) and both restart."""
 
     def __init__(self, mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int = 1,
                  forcing: Sequence[float] = (0.0, 0.0, 0.0), scheme: str = "projection",
@@ -64,12 +127,6 @@ class BatchThermalFlow:
                                     order, False, cfl_max, threads=threads, kT=kT, rngs=rngs)
         self.ops, self.nu, self.dt, self.B = self.det.ops, self.det.nu, self.det.dt, batch
         self.scheme, self.kT = scheme, self.th.kT
-        self.u = self.det.u + self.th.u
-        self.failures: list[Exception | None] = [None] * batch
-
-    @property
-    def reasons(self) -> list[str | None]:
-        return [None if e is None else f"{type(e).__name__}: {e}" for e in self.failures]
 
     @property
     def backend(self) -> Backend:
@@ -81,7 +138,6 @@ class BatchThermalFlow:
         on the host from the same generators, so the backends see the same draws."""
         self.det.use_backend(backend, device, dtype)
         self.th.use_backend(self.det.backend)
-        self.u = self.det.u + self.th.u
 
     @property
     def rngs(self) -> list:
@@ -92,28 +148,16 @@ class BatchThermalFlow:
         self.th.rngs = value
 
     @property
-    def p(self) -> np.ndarray:
-        return self.det.p + self.th.p
-
-    @property
-    def t(self) -> np.ndarray:
-        return self.det.t
-
-    @property
-    def nstep(self) -> np.ndarray:
-        return self.det.nstep
-
-    @property
-    def cfl(self) -> np.ndarray:
-        return self.det.cfl
-
-    @property
     def cfl_max(self) -> float:
         return self.det.cfl_max
 
     @property
-    def substeps(self) -> np.ndarray:
-        return self.det.substeps
+    def shape_u(self) -> tuple:
+        return self.det.shape_u
+
+    @property
+    def order(self) -> int:
+        return self.det.order
 
     @property
     def time_step(self):
@@ -124,56 +168,52 @@ class BatchThermalFlow:
         self.det.differentiate_in(nu, dt)
         self.th.differentiate_in(nu, dt)
 
-    def tensors(self) -> dict:
-        """Both parts' fields (``BatchNavierStokes.tensors``), as "det.NAME" and "th.NAME"."""
-        return {f"{part}.{k}": v for part in ("det", "th")
-                for k, v in getattr(self, part).tensors().items()}
+    def rest(self) -> ThermalFlowBatch:
+        return ThermalFlowBatch(self.det.rest(), self.th.rest())
 
-    def set_tensors(self, values: dict) -> None:
-        """Replace fields of either part (names of ``tensors``)."""
-        for part in ("det", "th"):
-            own = {k.split(".", 1)[1]: v for k, v in values.items() if k.startswith(part + ".")}
-            if own:
-                getattr(self, part).set_tensors(own)
-        self.u = self.det.u + self.th.u
+    def convert(self, state: ThermalFlowBatch) -> ThermalFlowBatch:
+        return ThermalFlowBatch(self.det.convert(state.flow), self.th.convert(state.thermal))
 
-    def reset(self, which: np.ndarray | None = None) -> None:
-        self.det.reset(which)
-        self.th.reset(which)
-        self.u = self.det.u + self.th.u
+    def reset(self, state: ThermalFlowBatch, which: np.ndarray | None = None
+              ) -> ThermalFlowBatch:
+        return ThermalFlowBatch(self.det.reset(state.flow, which),
+                                self.th.reset(state.thermal, which), failures=state.failures)
 
-    def step(self, load: np.ndarray | None = None, which: np.ndarray | None = None,
-             defer: bool = False) -> np.ndarray | None:
-        """Advance the flows ``which`` (default all); returns the mask of those that failed
-        (``failures``). ``defer``: as ``BatchNavierStokes.step`` (``pending`` holds both
-        parts' checks, ``settle`` finishes)."""
-        self.det.step(load=load, which=which, defer=True)
-        self.th.step(which=which, defer=True)
-        self.u = self.det.u + self.th.u
-        self._split = len(self.det.pending)
-        self.pending = (*self.det.pending, *self.th.pending)
-        return None if defer else self.settle(to_host(*self.pending))
+    def select(self, mask: np.ndarray, state: ThermalFlowBatch, other: ThermalFlowBatch
+               ) -> ThermalFlowBatch:
+        return ThermalFlowBatch(self.det.select(mask, state.flow, other.flow),
+                                self.th.select(mask, state.thermal, other.thermal))
 
-    def settle(self, checks: np.ndarray) -> np.ndarray:
-        """Finish the step of both parts from the host copy of ``pending``; returns the mask
-        of the flows that failed in either (both parts restart them)."""
-        k = self._split
-        bad, bad_th = self.det.settle(checks[:k]), self.th.settle(checks[k:])
-        self.failures = [e if e is not None else et
-                         for e, et in zip(self.det.failures, self.th.failures)]
+    def step(self, state: ThermalFlowBatch, load=None, which: np.ndarray | None = None
+             ) -> tuple[ThermalFlowBatch, np.ndarray]:
+        """Advance the flows ``which`` (default all) of ``state``; returns the new state and
+        the mask of those that failed (its ``failures`` say why). ``begin`` and ``settle``
+        are its halves (``BatchNavierStokes.step``)."""
+        pending = self.begin(state, load, which)
+        return self.settle(pending, to_host(*pending.checks))
+
+    def begin(self, state: ThermalFlowBatch, load=None, which: np.ndarray | None = None
+              ) -> _ThermalPending:
+        return _ThermalPending(self.det.begin(state.flow, load, which),
+                               self.th.begin(state.thermal, None, which))
+
+    def settle(self, pending: _ThermalPending, checks: tuple
+               ) -> tuple[ThermalFlowBatch, np.ndarray]:
+        """Finish the step of both parts from the host copy of its checks; returns the new
+        state and the mask of the flows that failed in either (both parts restart them)."""
+        k = len(pending.det.checks)
+        (flow, bad), (thermal, bad_th) = (self.det.settle(pending.det, checks[:k]),
+                                          self.th.settle(pending.th, checks[k:]))
+        failures = tuple(e if e is not None else et
+                         for e, et in zip(flow.failures, thermal.failures, strict=True))
         either = bad | bad_th
         if either.any():
-            self.det.reset(either)
-            self.th.reset(either)
-            self.u = self.det.u + self.th.u
-        return either
+            flow, thermal = self.det.reset(flow, either), self.th.reset(thermal, either)
+        return ThermalFlowBatch(flow, thermal, failures=failures), either
 
-    def flux(self) -> np.ndarray:
+    def flux(self, state: ThermalFlowBatch) -> np.ndarray:
         """Q of every flow's total velocity (B,), um^3/s."""
-        return self.det.flux() + self.th.flux()
-
-    def get_state(self, i: int) -> ThermalFlowState:
-        return ThermalFlowState(self.det.get_state(i), self.th.get_state(i))
+        return self.det.flux(state.flow) + self.th.flux(state.thermal)
 
     def check_state(self, state) -> None:
         """ValueError unless ``state`` is a ``ThermalFlowState`` that fits these flows."""
@@ -183,11 +223,11 @@ class BatchThermalFlow:
                              f"{type(state).__name__}")
         state.check(self)
 
-    def set_state(self, i: int, state: ThermalFlowState) -> None:
-        self.check_state(state)
-        self.det.set_state(i, state.flow)
-        self.th.set_state(i, state.thermal)
-        self.u = self.det.u + self.th.u
+    def set_state(self, state: ThermalFlowBatch, i: int, snapshot: ThermalFlowState
+                  ) -> ThermalFlowBatch:
+        self.check_state(snapshot)
+        return ThermalFlowBatch(self.det.set_state(state.flow, i, snapshot.flow),
+                                self.th.set_state(state.thermal, i, snapshot.thermal))
 
 
 class ThermalFlow(FlowView):
@@ -199,6 +239,7 @@ class ThermalFlow(FlowView):
                  kT: float = 0.0, rng: np.random.Generator | None = None) -> None:
         self.flows = BatchThermalFlow(mesh, nu, dt, 1, forcing, scheme, order, convection,
                                       cfl_max, kT=kT, rngs=None if rng is None else [rng])
+        self.holder = Holder(self.flows.rest())
 
 
 def fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float,
@@ -212,15 +253,12 @@ def fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float,
     return NavierStokes(mesh, nu, dt, scheme=scheme, kT=kT, rng=rng, **kwargs)
 
 
-def flow_view(flows: BatchNavierStokes | BatchThermalFlow) -> NavierStokes | ThermalFlow:
-    """The single flow of the B = 1 stepper ``flows`` (``NavierStokes`` or ``ThermalFlow``,
-    sharing its arrays)."""
-    if flows.B != 1:
-        raise ValueError(f"flows: a view needs one flow, got B={flows.B}")
+def flow_view(flows: BatchNavierStokes | BatchThermalFlow, holder: Holder
+              ) -> NavierStokes | ThermalFlow:
+    """The single flow of the B = 1 stepper ``flows`` (``NavierStokes`` or ``ThermalFlow``)
+    whose state ``holder`` holds."""
     cls = ThermalFlow if isinstance(flows, BatchThermalFlow) else NavierStokes
-    view = cls.__new__(cls)  # not __init__: the view takes these flows, it builds none
-    view.flows = flows
-    return view
+    return cls.over(flows, holder)
 
 
 def batch_fluid_stepper(mesh: ExtrudedMesh | Operators, nu: float, dt: float, batch: int,
