@@ -255,6 +255,19 @@ FILES = {
                 "core_speed.py --parts batch",
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of c9ec9b5; AFTER: 886340d"),
+    "benchmarks/ab_value_6a0d00d.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_value_6a0d00d.json -- "
+                "core_speed.py --parts single batch fluid",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of 6a0d00d; AFTER: a556232 (the state as a value)"),
+    "benchmarks/ab_value_6a0d00d_rerun.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_value_6a0d00d_rerun.json -- "
+                "core_speed.py --parts batch fluid",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of 6a0d00d; AFTER: a556232; 5 more rounds of the "
+             "batched env and the bare fluid step"),
     "benchmarks/bang_bang_caseII.json": dict(
         command="python benchmarks/bang_bang.py --env PeristalticPump-v0 --episodes 64 "
                 "> results/benchmarks/bang_bang_caseII.json",
