@@ -3,9 +3,10 @@ interval: checkpointing at control intervals.
 
 Reverse mode through a whole episode keeps every step's saved tensors until the backward pass
 (about 98 MiB per pump per period on case V). ``episode_return_and_gradient`` instead runs the
-episode forward without a graph, keeping a snapshot of every pump and of the control loop at
-the start of each control interval (host copies: a few hundred kB per pump), then sweeps the
-intervals backwards: it restores interval k's snapshot, re-runs that interval with the graph
+episode forward without a graph, keeping the state of the pumps and of the control loop at
+the start of each control interval (the pumps' state is a value, kept as it is on the device:
+a few hundred kB per pump), then sweeps the
+intervals backwards: it restores interval k's state, re-runs that interval with the graph
 from leaf copies of the state tensors, and back-propagates the interval's reward plus the
 adjoint of its end state (the gradient arriving from the intervals after it), which yields the
 gradient in the parameters and the adjoint of the state at the interval's start. Memory: one
@@ -34,16 +35,15 @@ __all__ = ["episode_return_and_gradient"]
 
 
 def _snapshot(control) -> dict:
-    pump = control.pump
-    return {"pumps": [pump.get_state(i) for i in range(pump.B)],
+    """The start of an interval: the pumps' state, a value (``BatchPump.checkpoint``: the
+    arrays themselves, on the device, no copies), and the control loop's."""
+    return {"pumps": control.pump.checkpoint(),
             "last_Q": control.last_Q.copy(), "clipped": control.clipped.copy(),
             "rngs": [copy.deepcopy(r.bit_generator.state) for r in control.rngs]}
 
 
 def _restore(control, snap: dict) -> None:
-    control.pump.detach()  # end the graphs
-    for i, state in enumerate(snap["pumps"]):
-        control.pump.set_state(i, state)
+    control.pump.restore(snap["pumps"])  # the forward pass's values: no graph
     control.last_Q, control.clipped = snap["last_Q"].copy(), snap["clipped"].copy()
     for r, state in zip(control.rngs, snap["rngs"], strict=True):
         r.bit_generator.state = copy.deepcopy(state)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.backend import detached, host_floats, namespace, to_numpy
+from solvers.backend import detached, host_floats, namespace, own_copy, to_numpy
 from solvers.delegate import delegate
 from solvers.fcm import BatchFCMSimulation, FCMBatch, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Holder, Operators, check_order
@@ -267,6 +267,21 @@ class BatchPump:
         """The pump's own arrays beside the simulation's: the last flux (and in subclasses
         the drive's state)."""
         return {} if self.Q is None else {"Q": self.Q}
+
+    def checkpoint(self) -> tuple:
+        """The pumps' state as a value, from which ``restore`` continues: the simulation's
+        (``state``, which no step changes) and the drive's own arrays (``_own_tensors``; on
+        numpy copies, since a reset writes their rows in place)."""
+        return self.state, {k: own_copy(v) for k, v in self._own_tensors().items()}
+
+    def restore(self, checkpoint: tuple) -> None:
+        """Continue from a ``checkpoint`` of these pumps (the same objects: no copies on
+        torch, nothing checked)."""
+        state, own = checkpoint
+        self.state = state
+        bk = self.sim.backend  # the drive's arrays as the backend's (an env's zeros: numpy)
+        for name, value in own.items():
+            setattr(self, name, own_copy(bk.asarray(value)))
 
     def detach(self) -> None:
         """Cut the autograd graph of the pumps' state (torch backend), values unchanged:
