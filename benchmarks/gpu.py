@@ -289,6 +289,8 @@ def _profile_regions() -> list:
     from solvers.sem.navier_stokes import BatchNavierStokes
 
     return [(BatchNavierStokes, "step", "fluid step"),
+            (BatchNavierStokes, "begin", "fluid step (arithmetic)"),
+            (BatchNavierStokes, "settle", "fluid step (checks)"),
             (kt, "convective_load", "convection (kernels_torch)"),
             (HelmholtzSolver, "solve", "Helmholtz solves"),
             (PressureSolver, "solve", "pressure solves"),

@@ -233,8 +233,8 @@ def _gear_volume(backend_kwargs: dict, offset):
     """The pumped volume (sum of Q) over GEAR_STEPS fluid steps of a gear pump whose drive
     forces have ``offset`` (1, 4, 3) added."""
     pump = BatchGearPump(1, **backend_kwargs)
-    law = pump.sim.drive
-    pump.sim.drive = lambda t, Y, V: law(t, Y, V) + offset
+    law = pump.drive_law
+    pump.drive_law = lambda drive, t, Y, V: law(drive, t, Y, V) + offset
     total = 0.0
     for _ in range(GEAR_STEPS):
         assert not pump.step().any()

@@ -21,9 +21,13 @@ B = 3
 def _host(state) -> dict:
     """Host copies of every array of a state (and of its bookkeeping)."""
     out = {k: np.array(to_numpy(v)) for k, v in state.arrays().items()}
-    for name in ("t", "nstep", "cfl", "substeps"):
-        out[name] = np.array(getattr(state, name) if hasattr(state, name)
-                             else getattr(state.fluid, name))
+    fluid = getattr(state, "fluid", state)
+    fluid = getattr(fluid, "flow", fluid)  # the thermal split: its advecting part
+    for name in ("t", "nstep", "cfl", "substeps", "n_hist", "h_prev"):
+        out[name] = np.array(getattr(fluid, name))
+    if hasattr(state, "first"):
+        out["first"] = np.array(state.first)
+    out["failures"] = np.array([repr(e) for e in state.failures])
     return out
 
 
@@ -123,3 +127,66 @@ def test_fcm_step_leaves_its_state_and_repeats_bit_for_bit(dipole):
     assert not np.array_equal(to_numpy(one.Y), before["Y"])
     if dipole == "stresslet":
         assert sim.timings.stresslet_iterations > 0
+
+
+@pytest.mark.parametrize("kind", ["peristaltic", "gear"])
+def test_pump_step_is_a_function_of_the_pump_state(kind):
+    """``BatchPump.step_state(value) -> (value, failed)``: the drive's own arrays (an action
+    drive, a gear's angles) are part of the value; stepping twice from one value gives the
+    same value, the value unchanged, and the held pumps step to the same numbers."""
+    from micropump_env.pumps import PeristalticConfig
+    from micropump_env.pumps.gear import BatchGearPump
+    from micropump_env.pumps.peristaltic import BatchPeristalticPump
+
+    if kind == "gear":
+        pump = BatchGearPump(2)
+    else:
+        pump = BatchPeristalticPump(2, PeristalticConfig(case="V"))
+        pump.drive_override = np.random.default_rng(0).uniform(-1, 1, (2, 6)) * pump.P
+    for _ in range(2):
+        assert not pump.step().any()
+    value = pump.value
+    before = {k: np.array(to_numpy(v)) for k, v in value.arrays().items()}
+    one, two = pump.step_state(value)[0], pump.step_state(value)[0]
+    assert {k: np.array(to_numpy(v)) for k, v in value.arrays().items()}.keys() == before.keys()
+    assert all(np.array_equal(to_numpy(v), before[k]) for k, v in value.arrays().items())
+    for k, v in one.arrays().items():
+        assert np.array_equal(to_numpy(v), to_numpy(two.arrays()[k])), k
+    assert not pump.step().any()
+    assert all(np.array_equal(to_numpy(v), to_numpy(one.arrays()[k]))
+               for k, v in pump.value.arrays().items())
+    if kind == "gear":  # the angles advanced by the step, in the value
+        assert np.allclose(to_numpy(one.drive["theta"]),
+                           before["theta"] + before["spin"] * pump.dt, rtol=0, atol=1e-15)
+
+
+def test_rest_fields_are_their_own_arrays_and_a_step_settles_once():
+    """The fields of a state at rest are separate arrays (writing one leaves the others), and
+    a begun step is settled once: a second ``settle`` is refused instead of changing the
+    state the first returned."""
+    flows = BatchNavierStokes(MESH, nu=1.0, dt=0.01, batch=B)
+    rest = flows.rest()
+    fields = list(rest.arrays().values())
+    assert len({id(x) for x in fields}) == len(fields)
+    assert not any(np.shares_memory(a, b) for i, a in enumerate(fields) for b in fields[i + 1:])
+    pending = flows.begin(rest, _load(flows))
+    state, _ = flows.settle(pending, pending.checks)
+    assert (state.nstep == 1).all()
+    with pytest.raises(ValueError, match="settled already"):
+        flows.settle(pending, pending.checks)
+    assert (state.nstep == 1).all()
+
+
+def test_stresslet_step_keeps_the_fluid_failure_in_the_fluid_state():
+    """A flow that fails in the stresslet iteration's first fluid step (a non-finite drive
+    force) is named in the fluid's own state too, not only in the simulation's."""
+    template = Particles(Y=[[1.0, 0.0, 0.0]], a=0.4)
+    bad = np.zeros((B, 1, 3))
+    bad[1, 0, 1] = np.nan
+    sim = BatchFCMSimulation(BatchNavierStokes(MESH, nu=1.0, dt=0.02, batch=B), template,
+                             dipole="stresslet", drive=lambda t, Y, V: bad)
+    state, failed = sim.step(sim.rest())
+    assert failed.tolist() == [False, True, False]
+    assert isinstance(state.failures[1], ValueError)
+    assert state.fluid.failures[1] is state.failures[1]
+    assert state.fluid.failures[0] is None and state.fluid.failures[2] is None

@@ -17,12 +17,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from solvers.backend import detached, host_floats, namespace, own_copy, to_numpy
+from solvers.backend import detached, host_floats, namespace, to_numpy
 from solvers.delegate import delegate
 from solvers.fcm import BatchFCMSimulation, FCMBatch, FCMSimulation, Particles
 from solvers.sem import CFLError, ExtrudedMesh, Holder, Operators, check_order
 
 from ..arguments import check_field
+from .state import PumpBatch
 
 _OPERATORS: dict = {}
 _SETTLED: dict = {}
@@ -161,14 +162,40 @@ def flushed(record: tuple[list, list]) -> list[float]:
     return done
 
 
+def _sim_of(value: PumpBatch):
+    return value.sim
+
+
+def _with_sim(value: PumpBatch, sim) -> PumpBatch:
+    return value.replace(sim=sim)
+
+
+def drive_field(name: str, doc: str) -> property:
+    """A drive array of the pumps' state (``PumpBatch.drive[name]``) as a property: read from
+    the current state, set by replacing it (the backend's array)."""
+    def get(self):
+        return self.holder.value.drive[name]
+
+    def put(self, value) -> None:
+        self.value = self.value.replace(**{name: self._as_drive(value)})
+
+    return property(get, put, doc=doc)
+
+
 class BatchPump:
     """B pumps of one configuration advanced in lockstep. Each pump has its own drive, particle
     state and time; a pump that fails in a step (blow-up, a particle leaving the fluid) is
     reported with its exception and the others go on. Subclasses set ``cfg``, ``ops``,
     ``dt``, ``steps_per_period``, ``kT``, ``B`` and ``sim`` (a ``BatchFCMSimulation``),
-    define ``reset``, ``force_scale`` and the drive, and may hook ``_before_step`` /
+    define ``reset``, ``force_scale`` and the drive law (``drive_law``, with the drive's own
+    arrays ``DRIVE_FIELDS`` in the state and ``_drive_step`` advancing them), and may hook
     ``_after_step`` and add per-pump drive state to snapshots (``_extra_state`` /
-    ``_set_extra_state``). ``KIND`` names the pump in snapshots (the single pump's class)."""
+    ``_set_extra_state``). ``KIND`` names the pump in snapshots (the single pump's class).
+
+    The pumps' state is a value, a ``PumpBatch`` (``value``): ``step_state(value) -> (value,
+    failed)`` is the step as a function; the pumps hold the current value (``holder``), which
+    ``step`` advances, and show its parts: ``state`` (the simulations'), the drive's arrays
+    by name, ``Q``."""
 
     KIND = "Pump"
     B: int
@@ -179,22 +206,44 @@ class BatchPump:
     sim: BatchFCMSimulation
     kT: float = 0.0  # thermal energy per unit density (um^5/s^2); 0: deterministic
     on_step: Callable[[np.ndarray], None] | None = None  # called after every step (B = 1 view)
-    Q = None  # (B,) the flux after the last step (um^3/s), set by ``step``
+    DRIVE_FIELDS: tuple[str, ...] = ()  # the drive's own arrays in the state
+    holder: Holder  # the current ``PumpBatch``
 
-    holder: Holder  # the current state of the pumps' simulation (``state``)
+    def _init_state(self) -> None:
+        """The holder of the current state, before anything is set (subclasses call it
+        first)."""
+        self.holder = Holder(PumpBatch(None, dict.fromkeys(self.DRIVE_FIELDS)))
+
+    @property
+    def value(self) -> PumpBatch:
+        """The pumps' current state (``PumpBatch``), a value every step replaces."""
+        return self.holder.value
+
+    @value.setter
+    def value(self, value: PumpBatch) -> None:
+        self.holder.value = value
 
     @property
     def state(self) -> FCMBatch:
-        """The current state of the pumps' simulation (``FCMBatch``: fluid and particles), a
-        value that every step replaces."""
-        return self.holder.value
+        """The current state of the pumps' simulations (``FCMBatch``: fluid and particles)."""
+        return self.holder.value.sim
 
     @state.setter
-    def state(self, value: FCMBatch) -> None:
-        if getattr(self, "holder", None) is None:
-            self.holder = Holder(value)
-        else:
-            self.holder.value = value
+    def state(self, sim: FCMBatch) -> None:
+        self.holder.value = self.holder.value.replace(sim=sim)
+
+    @property
+    def Q(self):
+        """(B,) the flux after the last step (um^3/s; a tensor on torch; None before the
+        first)."""
+        return self.holder.value.Q
+
+    def _as_drive(self, value):
+        """A drive array as the simulation's backend's (numpy before it is built)."""
+        if value is None:
+            return None
+        sim = getattr(self, "sim", None)
+        return np.asarray(value, dtype=float) if sim is None else sim.backend.asarray(value)
 
     @property
     def ns(self):
@@ -248,40 +297,24 @@ class BatchPump:
         return 1
 
     def tensors(self) -> dict:
-        """The pumps' state as the backend's arrays by name, read only: the simulation's
-        (``FCMBatch.arrays``, as "sim.NAME") and the pump's own drive state
-        (``_own_tensors``): on torch, what carries gradients from one step to the next. The
-        order is that in which ``map_state`` visits them."""
-        out = {f"sim.{k}": v for k, v in self.state.arrays().items()}
-        out.update(self._own_tensors())
-        return out
+        """The pumps' state as the backend's arrays by name, read only (``PumpBatch.arrays``:
+        the simulations' as "sim.NAME", "Q", the drive's): on torch, what carries gradients
+        from one step to the next. The order is that in which ``map_state`` visits them."""
+        return self.value.arrays()
 
     def map_state(self, fn: Callable) -> None:
-        """Replace every array of the pumps' state by ``fn`` of it (the simulation's value
-        through ``FCMBatch.map``, then the pump's own drive state), e.g. ``detached``."""
-        self.state = self.state.map(fn)
-        for name, value in self._own_tensors().items():
-            setattr(self, name, fn(value))
+        """Replace every array of the pumps' state by ``fn`` of it (``PumpBatch.map``), e.g.
+        ``detached``."""
+        self.value = self.value.map(fn)
 
-    def _own_tensors(self) -> dict:
-        """The pump's own arrays beside the simulation's: the last flux (and in subclasses
-        the drive's state)."""
-        return {} if self.Q is None else {"Q": self.Q}
+    def checkpoint(self) -> PumpBatch:
+        """The pumps' state, a value from which ``restore`` continues (the arrays themselves:
+        no step or reset changes them)."""
+        return self.value
 
-    def checkpoint(self) -> tuple:
-        """The pumps' state as a value, from which ``restore`` continues: the simulation's
-        (``state``, which no step changes) and the drive's own arrays (``_own_tensors``; on
-        numpy copies, since a reset writes their rows in place)."""
-        return self.state, {k: own_copy(v) for k, v in self._own_tensors().items()}
-
-    def restore(self, checkpoint: tuple) -> None:
-        """Continue from a ``checkpoint`` of these pumps (the same objects: no copies on
-        torch, nothing checked)."""
-        state, own = checkpoint
-        self.state = state
-        bk = self.sim.backend  # the drive's arrays as the backend's (an env's zeros: numpy)
-        for name, value in own.items():
-            setattr(self, name, own_copy(bk.asarray(value)))
+    def restore(self, checkpoint: PumpBatch) -> None:
+        """Continue from a ``checkpoint`` of these pumps (nothing checked)."""
+        self.value = checkpoint
 
     def detach(self) -> None:
         """Cut the autograd graph of the pumps' state (torch backend), values unchanged:
@@ -309,21 +342,41 @@ class BatchPump:
         raise NotImplementedError
 
     # -- running ---------------------------------------------------------------------------
-    def _before_step(self) -> None:
-        pass
+    def drive_law(self, drive: dict, t: np.ndarray, Y, V):
+        """The drive force (B, Np, 3; um^4/s^2) at times t (B,) on particles at Y with
+        velocities V (B, Np, 3), of the drive's arrays ``drive`` (``DRIVE_FIELDS``)."""
+        raise NotImplementedError
+
+    def drive(self, t: np.ndarray, Y, V):
+        """``drive_law`` of the current drive state."""
+        return self.drive_law(self.value.drive, t, Y, V)
+
+    def _drive_step(self, drive: dict) -> dict:
+        """The drive's arrays at the new time level of a step (a gear's angles advanced)."""
+        return drive
 
     def _after_step(self) -> None:
         pass
 
+    def step_state(self, value: PumpBatch) -> tuple[PumpBatch, np.ndarray]:
+        """One fluid step of every pump from ``value``: returns the new state and the mask
+        (B,) of the pumps that failed in it (the new state's ``sim.failures`` say why; their
+        particles are where the step found them, their flows at rest). ``value`` itself is
+        not changed."""
+        drive = self._drive_step(value.drive)
+        sim = value.sim
+        F = self.drive_law(drive, sim.fluid.t + self.dt, sim.Y, sim.V)  # at the new level
+        sim, bad = self.sim.step(sim, external=F)
+        return PumpBatch(sim, drive, self.ns.flux(sim.fluid)), bad
+
     def step(self) -> np.ndarray:
-        """One fluid step of every pump; returns the mask (B,) of the pumps that failed in it
-        (``failure(b)`` says why; their state is what the failed step left). ``substeps``
-        (B,): the fluid steps each pump took (1 where none was cut); ``Q`` (B,): the flux of
-        each pump after the step (um^3/s; a tensor on torch)."""
-        self._before_step()
-        self.state, bad = self.sim.step(self.state)
+        """One fluid step of every pump (``step_state`` of the current state); returns the
+        mask (B,) of the pumps that failed in it (``failure(b)`` says why; their state is
+        what the failed step left). ``substeps`` (B,): the fluid steps each pump took (1
+        where none was cut); ``Q`` (B,): the flux of each pump after the step (um^3/s; a
+        tensor on torch)."""
+        self.value, bad = self.step_state(self.value)
         self.substeps = self.state.fluid.substeps.copy()
-        self.Q = self.ns.flux(self.state.fluid)
         self._after_step()
         if self.on_step is not None:
             self.on_step(bad)
@@ -472,7 +525,8 @@ class Pump:
         """The single simulation over the batch's row, and empty histories."""
         sim = self.batch.sim
         self.particles = sim.template
-        self.sim = FCMSimulation.view(sim, self.particles, self.batch.holder)
+        self.sim = FCMSimulation.view(sim, self.particles,
+                                      Holder.part(self.batch.holder, _sim_of, _with_sim))
         self.batch.on_step = self._record
         self.reset_histories()
 
@@ -597,6 +651,6 @@ class Pump:
         return self.batch.settled_state()
 
 
-__all__ = ["WARM_START_SEED", "BatchPump", "Pump", "check_choice", "check_int", "check_keys",
-           "check_real", "check_thermal", "first_difference", "flushed", "foreign_snapshot",
-           "plain", "shared_operators", "thermal_energy", "with_steps_advice"]
+__all__ = ["BatchPump", "Pump", "WARM_START_SEED", "check_choice", "check_int", "check_keys",
+           "check_real", "check_thermal", "drive_field", "first_difference", "flushed",
+           "foreign_snapshot", "plain", "shared_operators", "thermal_energy", "with_steps_advice"]

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from solvers.backend import detached, device, namespace, set_rows, to_numpy
+from solvers.backend import detached, device, namespace, replace_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, lobed_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -27,6 +27,7 @@ from .base import (
     Pump,
     check_real,
     check_thermal,
+    drive_field,
     flushed,
     shared_operators,
     thermal_energy,
@@ -137,6 +138,9 @@ class BatchGearPump(BatchPump):
     prescribed orbit position after the last step (um)."""
 
     KIND = "GearPump"
+    DRIVE_FIELDS = ("theta", "spin")
+    theta = drive_field("theta", "(B, 2) the pair angles (rad)")
+    spin = drive_field("spin", "(B, 2) the pair spin rates (rad/s)")
 
     def __init__(self, batch: int, config: GearConfig | None = None,
                  threads: int = DEFAULT_THREADS, backend: str = "numpy",
@@ -149,6 +153,7 @@ class BatchGearPump(BatchPump):
         if isinstance(batch, bool) or int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
         self.B = int(batch)
+        self._init_state()
         cfg = config or GearConfig()
         if overrides:
             cfg = GearConfig(**{**asdict(cfg), **overrides})
@@ -176,7 +181,7 @@ class BatchGearPump(BatchPump):
                              contact=ContactLaw(F_c=self.drag * GEAR_CONTACT_FACTOR * cfg.omega),
                              bonded=((0, 1), (2, 3)))
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, threads=threads, kT=self.kT)
-        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
+        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole)  # drive: step_state
         self.state = self.sim.rest()
         self.reset()
         self._use_backend(backend, device, dtype)
@@ -192,16 +197,20 @@ class BatchGearPump(BatchPump):
     def _start_angles(self, idx: np.ndarray | slice = slice(None)) -> None:
         cfg = self.cfg
         # torch angles (tensor spin rates): out of place, the other pumps keep their graphs
-        self.theta = set_rows(self.theta, idx, (0.0, cfg.phase_offset))
-        self.spin = set_rows(self.spin, idx, np.asarray(cfg.directions, dtype=float) * cfg.omega)
+        self.theta = replace_rows(self.theta, idx, (0.0, cfg.phase_offset))
+        self.spin = replace_rows(self.spin, idx,
+                                 np.asarray(cfg.directions, dtype=float) * cfg.omega)
 
-    def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def target(self, theta: np.ndarray | None = None, spin: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Prescribed positions and velocities (B, 4, 3) of every pump's particles for the
-        pair angles ``theta`` (B, 2; rad; default the current ones): pair k sits at angle
-        theta_k about its lobe centre (its two members opposite) and spins at ``spin[k]``."""
+        pair angles ``theta`` (B, 2; rad) and spin rates ``spin`` (B, 2; rad/s; default the
+        current ones): pair k sits at angle theta_k about its lobe centre (its two members
+        opposite) and spins at ``spin[k]``."""
         arm = self.cfg.arm
         theta = self.theta if theta is None else theta
-        spin, xp = self.spin, namespace(theta)
+        spin = self.spin if spin is None else spin
+        xp = namespace(theta)
         at = {"dtype": theta.dtype, "device": device(theta)}
         cen, pair = xp.asarray(self.centres, **at), xp.asarray(np.array([0.0, np.pi]), **at)
         th = theta[:, :, None] + pair
@@ -220,28 +229,25 @@ class BatchGearPump(BatchPump):
         self._start_angles(idx)
         Y0, _ = self.target()
         self.state = self.sim.reset(self.state, idx, Y0[idx], Y0[idx])
-        self.deviation = set_rows(self.deviation, idx, 0.0)
+        self.deviation = replace_rows(self.deviation, idx, 0.0)
 
-    def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """The drive force (B, Np, 3; um^4/s^2): a stiff spring toward the target position
-        plus the feed-forward Stokes drag of the target velocity (called once per step at the
-        new time level, the target angles already advanced)."""
-        Yt, Vt = self.target()
+    def drive_law(self, drive: dict, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """The drive force (B, Np, 3; um^4/s^2): a stiff spring toward the target position of
+        the state's angles plus the feed-forward Stokes drag of the target velocity (at the
+        new time level of a step: the angles already advanced, ``_drive_step``)."""
+        Yt, Vt = self.target(drive["theta"], drive["spin"])
         return self.spring * (Yt - Y) + self.drag * Vt
+
+    def _drive_step(self, drive: dict) -> dict:
+        return {**drive, "theta": drive["theta"] + drive["spin"] * self.dt}
 
     def _extra_state(self, i: int) -> dict:
         return {"theta": np.array(to_numpy(self.theta[i])),
                 "spin": np.array(to_numpy(self.spin[i]))}
 
     def _set_extra_state(self, i: int, extra: dict) -> None:
-        for name in ("theta", "spin"):  # a tensor: out of place (``set_rows``)
-            setattr(self, name, set_rows(getattr(self, name), [i], extra[name]))
-
-    def _own_tensors(self) -> dict:
-        return {**super()._own_tensors(), "theta": self.theta, "spin": self.spin}
-
-    def _before_step(self) -> None:
-        self.theta = self.theta + self.spin * self.dt
+        for name in ("theta", "spin"):  # a tensor: out of place (``replace_rows``)
+            setattr(self, name, replace_rows(getattr(self, name), [i], extra[name]))
 
     def _after_step(self) -> None:
         Yt, _ = self.target()
@@ -265,7 +271,7 @@ class GearPump(Pump):
 
     @theta.setter
     def theta(self, value) -> None:
-        self.batch.theta[0] = value
+        self.batch.theta = replace_rows(self.batch.theta, [0], value)
 
     @property
     def spin(self) -> np.ndarray:
@@ -274,7 +280,7 @@ class GearPump(Pump):
 
     @spin.setter
     def spin(self, value) -> None:
-        self.batch.spin[0] = value
+        self.batch.spin = replace_rows(self.batch.spin, [0], value)
 
     def target(self, theta: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Prescribed positions and velocities (4, 3) for the pair angles ``theta`` (2,; rad;

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from solvers.backend import set_rows, to_numpy
+from solvers.backend import replace_rows, to_numpy
 from solvers.fcm import DIPOLES, BatchFCMSimulation, ContactLaw, Particles
 from solvers.sem import DEFAULT_THREADS, SCHEMES, box_mesh
 from solvers.sem.thermal_flow import batch_fluid_stepper
@@ -29,6 +29,7 @@ from .base import (
     check_int,
     check_real,
     check_thermal,
+    drive_field,
     shared_operators,
     thermal_energy,
 )
@@ -256,18 +257,22 @@ class BatchPeristalticPump(BatchPump):
     for the paper's sinusoidal drive F2 = -P sin(omega t + phi_i)."""
 
     KIND = "PeristalticPump"
+    DRIVE_FIELDS = ("drive_override",)
+    drive_override = drive_field("drive_override", "(B, Np) the transverse drive forces "
+                                 "(um^4/s^2) of every pump, or None for the paper's drive")
 
     def __init__(self, batch: int, config: PeristalticConfig | None = None,
                  threads: int = DEFAULT_THREADS, backend: str = "numpy",
                  device: str | None = None, dtype: str = "float64", **overrides) -> None:
         """``overrides``: fields of ``PeristalticConfig`` replacing those of ``config``;
-        ``threads``: parts of the batch whose fluid steps run in parallel (the results do not
-        depend on it); ``backend``, ``device``, ``dtype``: where the batch's state lives
-        (``solvers.backend``: "numpy", or "torch" on a device, differentiable; every case,
-        with the torque dipole and traps)."""
+        ``threads``: parts of the batch whose fluid steps run in parallel (the results agree
+        to round-off, ``BatchNavierStokes``); ``backend``, ``device``, ``dtype``: where the
+        batch's state lives (``solvers.backend``: "numpy", or "torch" on a device,
+        differentiable; every case, with the torque dipole and traps)."""
         if isinstance(batch, bool) or int(batch) != batch or batch < 1:
             raise ValueError(f"batch={batch!r}: must be an integer >= 1 (pumps)")
         self.B = int(batch)
+        self._init_state()
         cfg = (config or PeristalticConfig())
         if overrides:
             cfg = PeristalticConfig(**{**asdict(cfg), **overrides})
@@ -285,7 +290,6 @@ class BatchPeristalticPump(BatchPump):
         self.P = cfg.P if cfg.P is not None else load_or_calibrate_P(
             replace(cfg, kT=0.0, peclet=None), PeristalticPump)
         self.kT = thermal_energy(cfg.kT, cfg.peclet, self.P, cfg.a)
-        self.drive_override: np.ndarray | None = None
         n = cfg.n_particles
         hold = np.zeros((n, 3), dtype=bool)
         trap = np.zeros((n, 3), dtype=bool)
@@ -300,7 +304,7 @@ class BatchPeristalticPump(BatchPump):
                              tau_restore=self.dt * TAU_RESTORE_STEPS)
         ns = batch_fluid_stepper(self.ops, cfg.nu, self.dt, self.B, scheme=cfg.scheme,
                                  threads=threads, kT=self.kT)
-        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole, drive=self.drive)
+        self.sim = BatchFCMSimulation(ns, template, dipole=cfg.dipole)  # drive: step_state
         self.state = self.sim.rest()
         self.reset()
         self._use_backend(backend, device, dtype)
@@ -343,23 +347,18 @@ class BatchPeristalticPump(BatchPump):
         run, last = self.cfg.averaging(2)
         return int(run - last)
 
-    def drive(self, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
-        """The drive force (B, Np, 3; um^4/s^2) at times t (B,): F2 of ``drive_override``, or
-        the paper's -P sin(omega t + phi_i)."""
+    def drive_law(self, drive: dict, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:
+        """The drive force (B, Np, 3; um^4/s^2) at times t (B,): F2 of the state's
+        ``drive_override``, or the paper's -P sin(omega t + phi_i)."""
         bk = self.sim.backend  # on the backend's arrays (torch: differentiable)
-        F2 = (self.drive_override if self.drive_override is not None else
+        override = drive["drive_override"]
+        F2 = (override if override is not None else
               -self.P * bk.xp.sin(self.cfg.omega * bk.asarray(t)[:, None]
                                   + bk.asarray(self.phases)))
         F = bk.xp.zeros((self.B, self.cfg.n_particles, 3), dtype=getattr(
             bk.xp, bk.dtype), device=bk.device)
         F[..., 1] = F2  # torch: a copy into a fresh tensor, differentiable in F2
         return F
-
-    def _own_tensors(self) -> dict:
-        own = super()._own_tensors()
-        if self.drive_override is not None:  # the actions' drive (replaced every interval)
-            own["drive_override"] = self.drive_override
-        return own
 
     def _extra_state(self, i: int) -> dict:
         ov = self.drive_override
@@ -374,7 +373,7 @@ class BatchPeristalticPump(BatchPump):
         if self.drive_override is None:
             self.drive_override = np.zeros((self.B, self.cfg.n_particles))
         # a tensor (torch actions): out of place, the other pumps keep their graphs
-        self.drive_override = set_rows(self.drive_override, [i], ov)
+        self.drive_override = replace_rows(self.drive_override, [i], ov)
 
 
 class PeristalticPump(Pump):

@@ -316,14 +316,17 @@ class BatchFCMSimulation:
         return xp.where(c["period"] > 0, c["lo"] + (Y - c["lo"]) % L, Y)
 
     # -- forces ----------------------------------------------------------------------------
-    def monopole_forces(self, state: FCMBatch, t: np.ndarray) -> np.ndarray:
+    def monopole_forces(self, state: FCMBatch, t: np.ndarray, external=None) -> np.ndarray:
         """Drive + traps + contacts + penalty restoring force (B, Np, 3) at time t (B,) on the
-        particles of ``state``."""
+        particles of ``state``; the drive is ``external`` (B, Np, 3) where given, else the
+        ``drive`` law's."""
         c, bk = self._consts, self.backend
         d, nrm = self.walls(state.Y)
         F = trap_and_contact(state.Y, c["a"], state.stations, state.trap_k, c["trap_mask"],
                              c["period"], *self._law, c["bonded"], d, nrm)
-        if self.drive is not None:
+        if external is not None:
+            F = bk.asarray(external) + F
+        elif self.drive is not None:
             F = bk.asarray(self.drive(t, state.Y, state.V)) + F
         return F + state.F_restore
 
@@ -380,16 +383,18 @@ class BatchFCMSimulation:
         return G + S if self.dipole == "stresslet" else G
 
     # -- one step -------------------------------------------------------------------------
-    def step(self, state: FCMBatch) -> tuple[FCMBatch, np.ndarray]:
-        """Advance every simulation of ``state`` by one time step; returns the new state and
-        the mask (B,) of those that failed in it (the new state's ``failures`` say why).
+    def step(self, state: FCMBatch, external=None) -> tuple[FCMBatch, np.ndarray]:
+        """Advance every simulation of ``state`` by one time step, driven by the external
+        forces ``external`` (B, Np, 3; um^4/s^2, at the new time level; default the ``drive``
+        law's); returns the new state and the mask (B,) of those that failed in it (the new
+        state's ``failures`` say why).
         ``state`` itself is not changed. A failed simulation's particles are left where they
         were; its owner restarts it (``reset``)."""
         ns, tp, T = self.ns, self.template, self.timings
         fluid = state.fluid
         t0 = time.perf_counter()
         t_new = fluid.t + ns.dt
-        F = self.monopole_forces(state, t_new)
+        F = self.monopole_forces(state, t_new, external)
         torque = self._torques(state, t_new)
         A, Bl = self._envelopes(state.Y)
         G = self._dipoles(torque, state.S)
@@ -520,7 +525,9 @@ class BatchFCMSimulation:
             E = np.where(todo[:, None, None, None], En, E)
             V = np.where(todo[:, None, None], Vn, V)
             scale = np.maximum(np.linalg.norm(V, axis=2), floor[:, None]) / a
-        return fluid, S, E
+        # the fluid's failures of the step and of every re-step (a re-step's own record
+        # starts empty)
+        return fluid.replace(failures=tuple(failures)), S, E
 
     def run(self, state: FCMBatch, n_steps: int, progress: bool = False
             ) -> tuple[FCMBatch, np.ndarray]:

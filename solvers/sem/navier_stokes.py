@@ -204,7 +204,8 @@ class BatchNavierStokes:
                  order: int = 2, convection: bool = True, cfl_max: float = 0.5,
                  threads: int = 1, kT: float = 0.0, rngs: list | None = None) -> None:
         """``threads``: parts of the batch advanced in parallel (``DEFAULT_THREADS`` is the
-        machine's core count, at most 4); the results do not depend on it. ``kT``: thermal
+        machine's core count, at most 4); the results agree to round-off (the parts' products
+        are of other sizes: 6.7e-16 measured on a 4-flow batch with sub-steps). ``kT``: thermal
         energy per unit density (um^5/s^2; 0: deterministic), ``rngs``: one generator per flow
         for its thermal noise (a list the owner may replace entries of; default fresh
         unseeded ones)."""
@@ -264,8 +265,8 @@ class BatchNavierStokes:
     def rest(self) -> FlowBatch:
         """The state of every flow at rest at t = 0, in the backend's arrays."""
         B, bk = self.B, self.backend
-        zero_u = np.zeros((B, *self.shape_u))
-        u, u_prev, n_prev, gp = (bk.asarray(zero_u) for _ in range(4))
+        # an array each (asarray does not copy: the fields must not share memory)
+        u, u_prev, n_prev, gp = (bk.asarray(np.zeros((B, *self.shape_u))) for _ in range(4))
         return FlowBatch(u, bk.asarray(np.zeros((B, *self.ops.shape_p))), u_prev, n_prev, gp,
                          t=np.zeros(B), nstep=np.zeros(B, dtype=np.int64),
                          n_hist=np.zeros(B, dtype=np.int64), h_prev=np.zeros(B),
@@ -500,8 +501,11 @@ class BatchNavierStokes:
     def settle(self, pending: PendingStep, checks: tuple) -> tuple[FlowBatch, np.ndarray]:
         """Finish the step ``pending`` from ``checks``, the host copy of its checks: the
         failures named, the failed flows restarted; returns the new state and the mask (B,)
-        of failed flows."""
+        of failed flows. A pending step is settled once (its state becomes the result)."""
         w, act, over = pending.state, pending.act, pending.over
+        if w is None:
+            raise ValueError("pending: this step was settled already")
+        pending.state = None
         failures = w.failures
         bad = act & ~(checks[0] > 0)
         self._fail(failures, bad, lambda i: ValueError(
