@@ -139,10 +139,11 @@ class FlowBatch:
     def copy_host(self) -> FlowBatch:
         """A state sharing the backend's arrays, with its own copies of the host bookkeeping
         (what a step then writes into: the state it started from stays as it was)."""
-        return dataclasses.replace(
-            self, t=self.t.copy(), nstep=self.nstep.copy(), n_hist=self.n_hist.copy(),
-            h_prev=self.h_prev.copy(), cfl=self.cfl.copy(), substeps=self.substeps.copy(),
-            failures=tuple(self.failures))
+        # the constructor itself (not dataclasses.replace): once per step, its cost shows
+        return FlowBatch(self.u, self.p, self.u_prev, self.n_prev, self.gp, self.t.copy(),
+                         self.nstep.copy(), self.n_hist.copy(), self.h_prev.copy(),
+                         self.cfl.copy(), self.substeps.copy(), tuple(self.failures),
+                         self.conv)
 
     def row(self, i: int) -> FlowState:
         """The snapshot (copies, on the host) of flow ``i``."""
