@@ -261,6 +261,13 @@ FILES = {
                 "core_speed.py --parts single batch fluid",
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of 6a0d00d; AFTER: a556232 (the state as a value)"),
+    "benchmarks/ab_value_6a0d00d_final.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 7 "
+                "--same-script --out results/benchmarks/ab_value_6a0d00d_final.json -- "
+                "core_speed.py --parts single batch",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of 6a0d00d; AFTER: 2f33b21 (the pumps' state a value "
+             "too)"),
     "benchmarks/ab_value_6a0d00d_rerun.json": dict(
         command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
                 "--same-script --out results/benchmarks/ab_value_6a0d00d_rerun.json -- "
