@@ -143,8 +143,6 @@ class BatchFCMSimulation:
         self._consts = self._constants(self.backend)
         self.check_configuration(self.rest(), at_setup=True)
 
-    STATE_ARRAYS = PARTICLE_FIELDS  # the particles' state held in the backend's arrays
-
     def rest(self) -> FCMBatch:
         """The state of every simulation with the template's particles, its fluid at rest."""
         B, n, bk, tp = self.B, self.n, self.backend, self.template

@@ -255,8 +255,6 @@ class BatchNavierStokes:
         # schemes without thermal noise and without a differentiable dt
         self._uniform = self.scheme != "quasi_steady" and not self.kT
 
-    FIELDS = FLOW_FIELDS  # the state held in backend arrays
-
     @property
     def shape_u(self) -> tuple:
         """The shape of one flow's velocity (3, n2, nz)."""
