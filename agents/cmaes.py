@@ -433,8 +433,11 @@ class CMAESRun:
 
     @staticmethod
     def _snapshot(es, noise, log: list, restart: int, rs: dict) -> dict:
-        """The state at a generation boundary, which a resume starts from."""
-        return {"es": es.pickle_dumps(), "noise": pickle.dumps(noise) if noise else None,
+        """The state at a generation boundary, which a resume starts from. The strategy is
+        pickled directly, not by ``es.pickle_dumps()``: that one's bare ``except`` turns a
+        KeyboardInterrupt arriving during the pickling into an AttributeError (the ask/tell
+        loop never sets the objective function it works around)."""
+        return {"es": pickle.dumps(es), "noise": pickle.dumps(noise) if noise else None,
                 "restart": restart, "restart_state": dict(rs), "complete": len(log)}
 
     def _save(self, snap: dict, log: list) -> None:

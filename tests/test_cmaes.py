@@ -263,6 +263,24 @@ def test_ctrl_c_then_resume_continues_identically(tmp_path):
     assert [e["x"] for e in log_full] == [e["x"] for e in log_res]
 
 
+def test_ctrl_c_while_the_checkpoint_is_pickled_stays_a_keyboard_interrupt(tmp_path,
+                                                                         monkeypatch):
+    """A Ctrl-C that lands while the strategy is pickled for a checkpoint stops the run as a
+    KeyboardInterrupt (exit 130 in the commands), not as an AttributeError from pycma's
+    ``pickle_dumps`` (whose bare ``except`` caught it and then failed; seen in CI on the
+    contract test's signal, which fires at a fixed time)."""
+    real = pickle.dumps
+
+    def interrupted(obj, *args, **kwargs):
+        if type(obj).__name__ == "CMAEvolutionStrategy":
+            raise KeyboardInterrupt
+        return real(obj, *args, **kwargs)
+
+    monkeypatch.setattr(pickle, "dumps", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _run(tmp_path / "a", 40)
+
+
 def test_power_budget_penalizes_score_not_flux():
     """A budget far below the drive's power: the true flux is kept, the score is penalized;
     a generous budget leaves the score equal to the flux."""
