@@ -22,6 +22,7 @@ from .arguments import Range
 from .control import check_actions, control_attributes, observe, reward_terms
 from .pumps import BatchPump, Pump
 from .pumps.base import check_keys, first_difference, foreign_snapshot, plain
+from .pumps.state import PumpBatch
 from .registration import TaskSpec
 
 FAILURES = (CFLError, SimulationBlowUpError, ParticleError, StokesConvergenceError,
@@ -121,7 +122,12 @@ class PumpControl:
 
     # -- what subclasses define -------------------------------------------------------------
     def apply_actions(self, act: np.ndarray) -> None:
-        """Drive the pumps with the clipped actions ``act`` (B, n_actions)."""
+        """Drive the held pumps with the clipped actions ``act`` (B, n_actions)."""
+        self.pump.value = self.with_actions(self.pump.value, act)
+
+    def with_actions(self, value: PumpBatch, act) -> PumpBatch:
+        """The pumps' state ``value`` driven by the clipped actions ``act`` (B, n_actions):
+        the drive's arrays set from them (on torch differentiable in them)."""
         raise NotImplementedError
 
     def reference_positions(self) -> np.ndarray:
@@ -205,8 +211,20 @@ class PumpControl:
         flux ``Q_mean`` and power ``power`` over its valid steps, the reward and its terms,
         ``Q`` (B, n_sub; NaN from a failure on), ``terminated`` and the failures' exceptions
         (``failures``, None where none), ``substeps``."""
-        self.apply_actions(act)
-        Q, power, failed_at, failures = self.pump.advance(self.n_sub)
+        pump = self.pump
+        pump.value, out = self.advance(pump.value, act, each=pump.record_step)
+        pump.substeps = out["substeps"]
+        self.last_Q = np.array(to_numpy(out["Q_mean"]), dtype=float)
+        return out
+
+    def advance(self, value: PumpBatch, act, each=None) -> tuple[PumpBatch, dict]:
+        """One control interval from the pumps' state ``value`` with the clipped actions
+        ``act``, a function of them: returns the state after its ``n_sub`` fluid steps
+        (``BatchPump.advance_state``; ``each`` sees every step's) and the result ``step``
+        returns."""
+        value, res = self.pump.advance_state(self.with_actions(value, act), self.n_sub, each)
+        Q, power, failed_at, failures = res["Q"], res["power"], res["failed_at"], \
+            res["failures"]
         n = self.n_sub
         count = np.where(failed_at < 0, n, failed_at)
         valid = np.arange(n)[None, :] < count[:, None]
@@ -218,16 +236,16 @@ class PumpControl:
         QT, PT = Q.T, power.T
         Qm = xp.sum(xp.where(mask, QT, 0.0), axis=1) / c
         Pm = xp.sum(xp.where(mask, PT, 0.0), axis=1) / c
-        self.last_Q = np.array(to_numpy(Qm), dtype=float)
         flux, pw = reward_terms(Qm, Pm, self.direction, self.a**3 * self.omega,
                                 self.control_interval / self.period, self.power_cost,
                                 self.power_scale)
         reward = flux - pw
         if terminated.any():  # a failed interval's reward: 0 where it is not finite
             reward = xp.where(bk.asarray(terminated) & ~xp.isfinite(reward), 0.0, reward)
-        return {"reward": reward, "flux_term": flux, "power_term": pw, "Q_mean": Qm,
-                "power": Pm, "Q": np.where(valid, to_numpy(QT), np.nan), "terminated": terminated,
-                "failures": failures, "substeps": self.pump.substeps.copy()}
+        return value, {"reward": reward, "flux_term": flux, "power_term": pw, "Q_mean": Qm,
+                       "power": Pm, "Q": np.where(valid, to_numpy(QT), np.nan),
+                       "terminated": terminated, "failures": failures,
+                       "substeps": res["substeps"].copy()}
 
 
 def host_arrays(out: dict) -> dict:

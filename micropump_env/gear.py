@@ -29,8 +29,8 @@ class GearControl(PumpControl):
         super().__init__(pump, 2, pump.drag * (cfg.a * cfg.omega) ** 2, control_interval,
                          direction, power_cost, start_jitter, warm_start)
 
-    def apply_actions(self, act: np.ndarray) -> None:
-        self.pump.spin = self.pump.sim.backend.asarray(act) * self.omega
+    def with_actions(self, value, act):
+        return value.replace(spin=self.pump.sim.backend.asarray(act) * self.omega)
 
     def reference_positions(self) -> np.ndarray:
         """The lobe centres, one per particle (um)."""

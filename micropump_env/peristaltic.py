@@ -45,9 +45,10 @@ class PeristalticControl(PumpControl):
         self.rebuild = None
         pump.drive_override = np.zeros((pump.B, cfg.n_particles))
 
-    def apply_actions(self, act: np.ndarray) -> None:
+    def with_actions(self, value, act):
         bk = self.pump.sim.backend  # torch actions: the drive keeps their gradient
-        self.pump.drive_override = bk.asarray(act) * bk.asarray(self.force_bound[:, None])
+        return value.replace(drive_override=bk.asarray(act)
+                             * bk.asarray(self.force_bound[:, None]))
 
     def reference_positions(self) -> np.ndarray:
         """The stations (um)."""

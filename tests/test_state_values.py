@@ -190,3 +190,29 @@ def test_stresslet_step_keeps_the_fluid_failure_in_the_fluid_state():
     assert isinstance(state.failures[1], ValueError)
     assert state.fluid.failures[1] is state.failures[1]
     assert state.fluid.failures[0] is None and state.fluid.failures[2] is None
+
+
+def test_control_interval_is_a_function_of_the_pump_state_and_the_actions():
+    """``PumpControl.advance(value, actions) -> (value, out)``: one control interval of the
+    vector env's pumps from a kept state, twice, gives the same rewards and state, the state
+    unchanged; the held env's ``step`` with the same actions gives the same numbers."""
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401
+
+    venv = gym.make_vec("PeristalticPump-v1", num_envs=2, vectorization_mode="vector_entry_point",
+                        case="V")
+    venv.reset(seed=0)
+    control = venv.unwrapped.control
+    act = np.random.default_rng(1).uniform(-1, 1, (2, control.action_space.shape[0]))
+    venv.step(act)
+    value = control.pump.value
+    before = {k: np.array(to_numpy(v)) for k, v in value.arrays().items()}
+    (one, a), (two, b) = control.advance(value, act), control.advance(value, act)
+    assert all(np.array_equal(to_numpy(v), before[k]) for k, v in value.arrays().items())
+    assert np.array_equal(to_numpy(a["reward"]), to_numpy(b["reward"]))
+    assert all(np.array_equal(to_numpy(v), to_numpy(two.arrays()[k]))
+               for k, v in one.arrays().items())
+    _, reward, *_ = venv.step(act)
+    assert np.array_equal(reward, to_numpy(a["reward"]))
+    venv.close()

@@ -338,8 +338,21 @@ class BatchPump:
         dt = None if omega is None else 2 * np.pi / (omega * self.steps_per_period)
         self.ns.differentiate_in(nu=nu, dt=dt)
 
-    def reset(self, which: np.ndarray | None = None) -> None:
+    def reset(self, which: np.ndarray | None = None, **conditions) -> None:
+        """Restart the held pumps ``which`` (default all; ``reset_state``)."""
+        self.value = self.reset_state(self.value, which, **conditions)
+        self._after_reset(np.arange(self.B) if which is None else np.atleast_1d(which))
+
+    def reset_state(self, value: PumpBatch, which: np.ndarray | None = None, **conditions
+                    ) -> PumpBatch:
+        """``value`` with the pumps ``which`` (default all) restarted: fluid at rest, the
+        particles and the drive's arrays at their start (``conditions``: what a subclass
+        takes, e.g. start positions); the other rows as they were."""
         raise NotImplementedError
+
+    def _after_reset(self, idx: np.ndarray) -> None:
+        """What a reset of the held pumps ``idx`` clears beside the state (per-step
+        outputs)."""
 
     # -- running ---------------------------------------------------------------------------
     def drive_law(self, drive: dict, t: np.ndarray, Y, V):
@@ -382,10 +395,11 @@ class BatchPump:
             self.on_step(bad)
         return bad
 
-    def failure(self, b: int) -> Exception:
-        """The exception of pump ``b``'s failure in the last step (a CFL failure completed
-        with the ``steps_per_period`` that would pass it)."""
-        exc = self.state.failures[b]
+    def failure(self, b: int, value: PumpBatch | None = None) -> Exception:
+        """The exception of pump ``b``'s failure in the step that made ``value`` (default the
+        current state; a CFL failure completed with the ``steps_per_period`` that would pass
+        it)."""
+        exc = (self.value if value is None else value).sim.failures[b]
         if isinstance(exc, CFLError):
             exc = with_steps_advice(exc, self.steps_per_period)
         return exc
@@ -397,28 +411,53 @@ class BatchPump:
         taken, n_steps where none was cut. A failed pump keeps running from rest (its later
         samples are meaningless) until its owner resets it; when every pump has failed the
         steps stop there, each left as its failed step left it."""
+        self.value, out = self.advance_state(self.value, n_steps, each=self.record_step)
+        self.substeps = out["substeps"]
+        return out["Q"], out["power"], out["failed_at"], out["failures"]
+
+    def record_step(self, value: PumpBatch, bad: np.ndarray) -> None:
+        """The held pumps' per-step hooks of a step that made ``value`` (``advance_state``'s
+        ``each``): the value held, ``substeps``, ``_after_step``, ``on_step``."""
+        self.value = value
+        self.substeps = value.sim.fluid.substeps.copy()
+        self._after_step()
+        if self.on_step is not None:
+            self.on_step(bad)
+
+    def advance_state(self, value: PumpBatch, n_steps: int,
+                      each: Callable[[PumpBatch, np.ndarray], None] | None = None
+                      ) -> tuple[PumpBatch, dict]:
+        """``n_steps`` fluid steps of every pump from ``value`` (``step_state``), a function
+        of it: returns the state after them and ``out``: the flux ``Q`` and ``power``
+        (n_steps, B) of each step, the step at which each pump failed ``failed_at`` (B,; -1 if
+        it did not), the exceptions ``failures`` (a list, None where none) and ``substeps``
+        (B,), the fluid steps taken. A failed pump is restarted (``reset_state``) and keeps
+        running from rest (its later samples are meaningless); when every pump has failed the
+        steps stop there. ``each(value, failed)``, where given, sees every step's state."""
         n = int(n_steps)
         Q, power = [], []  # the backend's arrays (on torch: differentiable)
         failed_at = np.full(self.B, -1, dtype=np.int64)
         failures: list = [None] * self.B
         total = np.zeros(self.B, dtype=np.int64)
         for k in range(n):
-            bad = self.step()
-            total += self.substeps
-            Q.append(self.Q)
-            power.append(self.state.power)
+            value, bad = self.step_state(value)
+            if each is not None:
+                each(value, bad)
+            total += value.sim.fluid.substeps
+            Q.append(value.Q)
+            power.append(value.sim.power)
             if not bad.any():
                 continue
             for b in np.nonzero(bad & (failed_at < 0))[0]:
-                failures[b] = self.failure(b)
+                failures[b] = self.failure(b, value)
                 failed_at[b] = k
             if (failed_at >= 0).all():
                 break
-            self.reset(np.nonzero(bad)[0])  # keep failed pumps finite until their owner resets
-        self.substeps = total
+            value = self.reset_state(value, np.nonzero(bad)[0])  # kept finite meanwhile
         xp = namespace(Q[0])  # the steps not taken (all pumps failed: never read) as NaN
         pad = [xp.full_like(Q[0], float("nan"))] * (n - len(Q))
-        return xp.stack(Q + pad), xp.stack(power + pad), failed_at, failures
+        return value, {"Q": xp.stack(Q + pad), "power": xp.stack(power + pad),
+                       "failed_at": failed_at, "failures": failures, "substeps": total}
 
     # -- snapshots -------------------------------------------------------------------------
     STATE_KEYS = ("config", "sim", "t_hist", "Q_hist", "extra")

@@ -32,6 +32,7 @@ from .base import (
     shared_operators,
     thermal_energy,
 )
+from .state import PumpBatch
 
 GEAR_PRESETS = {
     "reduced": {"N": 4, "h1": 2.0, "lobe_columns": 4, "layers": 4, "layers_x3": 2,
@@ -195,11 +196,16 @@ class BatchGearPump(BatchPump):
         return float(self.drag * self.cfg.arm * self.cfg.omega)
 
     def _start_angles(self, idx: np.ndarray | slice = slice(None)) -> None:
-        cfg = self.cfg
-        # torch angles (tensor spin rates): out of place, the other pumps keep their graphs
-        self.theta = replace_rows(self.theta, idx, (0.0, cfg.phase_offset))
-        self.spin = replace_rows(self.spin, idx,
-                                 np.asarray(cfg.directions, dtype=float) * cfg.omega)
+        self.value = self._started(self.value, idx)
+
+    def _started(self, value: PumpBatch, idx) -> PumpBatch:
+        """``value`` with the pairs of pumps ``idx`` at their starting angles and spin rates
+        (torch: out of place, the other pumps keep their graphs)."""
+        cfg, drive = self.cfg, value.drive
+        theta = replace_rows(self._as_drive(drive["theta"]), idx, (0.0, cfg.phase_offset))
+        spin = replace_rows(self._as_drive(drive["spin"]), idx,
+                            np.asarray(cfg.directions, dtype=float) * cfg.omega)
+        return value.replace(theta=theta, spin=spin)
 
     def target(self, theta: np.ndarray | None = None, spin: np.ndarray | None = None
                ) -> tuple[np.ndarray, np.ndarray]:
@@ -222,13 +228,15 @@ class BatchGearPump(BatchPump):
         V = xp.stack([-w * s, w * c, zero], axis=-1)
         return Y.reshape(th.shape[0], 4, 3), V.reshape(th.shape[0], 4, 3)
 
-    def reset(self, which: np.ndarray | None = None) -> None:
-        """Restart pumps ``which`` (default all): fluid at rest, pairs at their starting
-        angles spinning at the baseline rates."""
+    def reset_state(self, value: PumpBatch, which: np.ndarray | None = None) -> PumpBatch:
+        """``value`` with pumps ``which`` (default all) restarted: fluid at rest, pairs at
+        their starting angles spinning at the baseline rates."""
         idx = np.arange(self.B) if which is None else np.atleast_1d(which)
-        self._start_angles(idx)
-        Y0, _ = self.target()
-        self.state = self.sim.reset(self.state, idx, Y0[idx], Y0[idx])
+        value = self._started(value, idx)
+        Y0, _ = self.target(value.drive["theta"], value.drive["spin"])
+        return value.replace(sim=self.sim.reset(value.sim, idx, Y0[idx], Y0[idx]))
+
+    def _after_reset(self, idx: np.ndarray) -> None:
         self.deviation = replace_rows(self.deviation, idx, 0.0)
 
     def drive_law(self, drive: dict, t: np.ndarray, Y: np.ndarray, V: np.ndarray) -> np.ndarray:

@@ -34,6 +34,7 @@ from .base import (
     thermal_energy,
 )
 from .calibration import load_or_calibrate_P
+from .state import PumpBatch
 
 PERISTALTIC_CASES = {
     "I": {"omega": 4 * np.pi, "nu": 1.0},
@@ -320,11 +321,12 @@ class BatchPeristalticPump(BatchPump):
             Y[:, 1] = np.clip(Y[:, 1] + offsets, -lim, lim)
         return Y
 
-    def reset(self, which: np.ndarray | None = None, Y0: np.ndarray | None = None,
-              trap_k: np.ndarray | None = None) -> None:
-        """Restart pumps ``which`` (default all) with fluid at rest and particles at ``Y0``
-        (k, Np, 3; default ``initial_positions``; checked inside the fluid and free of
-        overlaps), their trap stations at the same x2, with the trap stiffness ``trap_k``
+    def reset_state(self, value: PumpBatch, which: np.ndarray | None = None,
+                    Y0: np.ndarray | None = None, trap_k: np.ndarray | None = None
+                    ) -> PumpBatch:
+        """``value`` with pumps ``which`` (default all) restarted: fluid at rest and particles
+        at ``Y0`` (k, Np, 3; default ``initial_positions``; checked inside the fluid and free
+        of overlaps), their trap stations at the same x2, with the trap stiffness ``trap_k``
         (k,) (um^3/s^2; default the configuration's)."""
         idx = np.arange(self.B) if which is None else np.atleast_1d(which)
         k = idx.size
@@ -332,9 +334,9 @@ class BatchPeristalticPump(BatchPump):
              else np.array(Y0, dtype=float).reshape(k, -1, 3))
         stations = np.repeat(self.stations[None], k, axis=0)
         stations[..., 1] = Y[..., 1]
-        state = self.sim.with_rows(self.state, "trap_k", idx, self.cfg.trap_k if trap_k is None
+        state = self.sim.with_rows(value.sim, "trap_k", idx, self.cfg.trap_k if trap_k is None
                                    else np.asarray(trap_k, dtype=float).reshape(k, 1))
-        self.state = self.sim.reset(state, idx, Y, stations)
+        return value.replace(sim=self.sim.reset(state, idx, Y, stations))
 
     @property
     def force_scale(self) -> float:
