@@ -268,6 +268,13 @@ FILES = {
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of 6a0d00d; AFTER: 2f33b21 (the pumps' state a value "
              "too)"),
+    "benchmarks/ab_value_6a0d00d_control.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_value_6a0d00d_control.json -- "
+                "core_speed.py --parts single batch",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of 6a0d00d; AFTER: 06fae22 (the control interval a "
+             "function of the state too)"),
     "benchmarks/ab_value_6a0d00d_rerun.json": dict(
         command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
                 "--same-script --out results/benchmarks/ab_value_6a0d00d_rerun.json -- "
