@@ -275,6 +275,19 @@ FILES = {
         command_source="docs/performance.md",
         note="BEFORE: a git worktree of 6a0d00d; AFTER: 06fae22 (the control interval a "
              "function of the state too)"),
+    "benchmarks/ab_value_d8b99d4.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_value_d8b99d4.json -- "
+                "core_speed.py --parts single",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of d8b99d4 (before the one core); AFTER: 002e3d4 (the "
+             "state a value at every level); a training ran on the other core"),
+    "benchmarks/ab_value_c9ec9b5.json": dict(
+        command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
+                "--same-script --out results/benchmarks/ab_value_c9ec9b5.json -- "
+                "core_speed.py --parts batch",
+        command_source="docs/performance.md",
+        note="BEFORE: a git worktree of c9ec9b5; AFTER: 002e3d4"),
     "benchmarks/ab_value_6a0d00d_rerun.json": dict(
         command="OMP_NUM_THREADS=1 python benchmarks/ab.py --before BEFORE --rounds 5 "
                 "--same-script --out results/benchmarks/ab_value_6a0d00d_rerun.json -- "
