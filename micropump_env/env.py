@@ -56,7 +56,7 @@ RENDER_MODE = Range(choices=("rgb_array",), none="no rendering")
 class PumpControl:
     """The control loop of B pump environments over one ``BatchPump``: each environment has
     its own random stream (``rngs``: start jitter, drawn conditions, thermal noise), last
-    flux and clip count. Subclasses map actions to drives (``apply_actions``), say what the
+    flux and clip count. Subclasses map actions to drives (``with_actions``), say what the
     observed particle offsets are measured from (``reference_positions``) and may draw
     per-episode conditions (``draw_conditions``)."""
 
@@ -121,10 +121,6 @@ class PumpControl:
         self.rngs[i] = rng  # the same list as the pump's noise streams
 
     # -- what subclasses define -------------------------------------------------------------
-    def apply_actions(self, act: np.ndarray) -> None:
-        """Drive the held pumps with the clipped actions ``act`` (B, n_actions)."""
-        self.pump.value = self.with_actions(self.pump.value, act)
-
     def with_actions(self, value: PumpBatch, act) -> PumpBatch:
         """The pumps' state ``value`` driven by the clipped actions ``act`` (B, n_actions):
         the drive's arrays set from them (on torch differentiable in them)."""
