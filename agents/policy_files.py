@@ -41,13 +41,14 @@ import numpy as np
 
 from solvers.io import read_regular_file, write_json_atomic
 
-__all__ = ["MAX_NET_WIDTH", "MAX_NPZ_ARRAYS", "MAX_POLICY_FILE_BYTES", "MAX_RECORD_BYTES",
-           "MAX_SHOWN_CHARS", "MAX_STATS_FILE_BYTES", "NPZ_KINDS", "POLICY_KWARGS",
-           "SB3_ALGORITHMS", "SB3_CONTRIB_ALGORITHMS", "STATS_FORMAT", "ObsNormalizer",
-           "SB3RunFiles", "algorithm_class", "finite_number", "load_policy", "load_run_policy",
+__all__ = ["ACTING_ENTRIES", "MAX_NET_WIDTH", "MAX_NPZ_ARRAYS", "MAX_POLICY_FILE_BYTES",
+           "MAX_RECORD_BYTES", "MAX_SHOWN_CHARS", "MAX_STATS_FILE_BYTES", "NPZ_KINDS",
+           "ObsNormalizer", "POLICY_KWARGS", "SB3RunFiles", "SB3_ALGORITHMS",
+           "SB3_CONTRIB_ALGORITHMS", "STATS_FORMAT", "acting_archive",
+           "algorithm_class", "finite_number", "load_policy", "load_run_policy",
            "read_checked", "read_json_checked", "read_npz", "read_statistics",
-           "save_record_path", "sb3_algorithms", "sb3_run_files", "shown", "statistics_path",
-           "statistics_record", "vec_normalize", "write_statistics"]
+           "save_record_path", "sb3_algorithms", "sb3_run_files", "shown",
+           "statistics_path", "statistics_record", "vec_normalize", "write_statistics"]
 
 # the largest file read whole into memory: a model archive (the largest shipped, SAC with
 # 256x256 actor and critics, is 3.5 MB; a policy that needs more is not a pump controller)
@@ -56,6 +57,11 @@ MAX_STATS_FILE_BYTES = 4 * 2**20  # vecnormalize.json (39 observations: 2 kB)
 MAX_RECORD_BYTES = 4 * 2**20  # meta.json, a save record, model.zip's data entry (26 kB)
 MAX_NET_WIDTH = 1 << 16  # a layer of net_arch wider than this is refused before it is built
 STATS_FORMAT = "micropump-vecnormalize-v1"
+# what ``acting_archive`` keeps of a model archive, and the key prefix of an actor-critic
+# policy's actor (stable-baselines3's off-policy policies); its entries' fixed date
+ACTING_ENTRIES = ("data", "policy.pth", "_stable_baselines3_version", "system_info.txt")
+ACTOR_PREFIX = "actor."
+FIXED_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 # stable-baselines3's algorithms and sb3-contrib's (an optional package), by the name
 # meta.json records (the class name in lower case); ``sb3_algorithms()`` lists the installed
 # ones, read from the packages themselves
@@ -538,7 +544,13 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     try:
         with torch.no_grad():
             pol = policy_cls(observation_space, action_space, *args, **kw)
-            pol.load_state_dict(state, strict=True)
+            actor = _actor_state(state)
+            if actor is not None and hasattr(pol, "actor"):
+                # an archive of the acting weights (``acting_archive``): the actor's, all of
+                # them; the critics, unused when acting, stay as built
+                pol.actor.load_state_dict(actor, strict=True)
+            else:
+                pol.load_state_dict(state, strict=True)
     except Exception as exc:
         raise ValueError(f"{path!r}: not {what} of this environment ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
@@ -547,6 +559,60 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     if kw.get("use_sde"):
         pol.reset_noise()  # as SB3's load does (the exploration matrix; unused when deterministic)
     return pol
+
+
+def _actor_state(state: dict) -> dict | None:
+    """The actor's weights (without the ``actor.`` prefix) where ``state`` holds those and
+    nothing else (an archive of the acting weights of an actor-critic policy: SAC, TD3, DDPG,
+    TQC, CrossQ); else None (a whole policy's state dict)."""
+    if state and all(k.startswith(ACTOR_PREFIX) for k in state):
+        return {k[len(ACTOR_PREFIX):]: v for k, v in state.items()}
+    return None
+
+
+def acting_archive(archive: bytes, path: str) -> tuple[bytes, list[str]]:
+    """(an archive of what acting needs of the stable-baselines3 model archive ``archive``,
+    the names of the entries left out): ``data`` (the JSON of the policy's construction, the
+    seed, ``num_timesteps``), SB3's version and system records, and ``policy.pth``, of an
+    actor-critic policy its actor's weights only (``actor.*``: the critics and their targets
+    only train). The optimizers' states and the training variables (SAC's entropy
+    coefficient) are left out, so the archive evaluates (``load_policy``) but does not resume
+    a training, nor load with SB3's own ``load``. Entries are written in the original's order
+    with fixed dates: the same archive gives the same bytes. ValueError for an archive that
+    is not a stable-baselines3 model."""
+    import torch
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(archive)) as z:
+            infos = z.infolist()
+            names = [i.filename for i in infos]
+            for need in ("data", "policy.pth"):
+                if need not in names:
+                    raise ValueError(f"{path!r}: no {need!r} in it: not a stable-baselines3 "
+                                     "model archive")
+            entries = {i.filename: (i, _member(z, i.filename, MAX_POLICY_FILE_BYTES, path))
+                       for i in infos if i.filename in ACTING_ENTRIES}
+    except (zipfile.BadZipFile, EOFError, OSError) as exc:
+        raise ValueError(f"{path!r}: not a readable model archive ({type(exc).__name__})") \
+            from None
+    state = torch.load(io.BytesIO(entries["policy.pth"][1]), map_location="cpu",
+                       weights_only=True)
+    if not isinstance(state, dict):
+        raise ValueError(f"{path!r}: policy.pth is not a state dict of tensors")
+    actor = {k: v for k, v in state.items() if k.startswith(ACTOR_PREFIX)}
+    if actor and len(actor) < len(state):
+        buf = io.BytesIO()
+        torch.save(actor, buf)
+        entries["policy.pth"] = (entries["policy.pth"][0], buf.getvalue())
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as z:
+        for name in names:
+            if name in entries:
+                info, data = entries[name]
+                fixed = zipfile.ZipInfo(name, date_time=FIXED_ZIP_DATE)
+                fixed.compress_type = info.compress_type
+                z.writestr(fixed, data)
+    return out.getvalue(), [n for n in names if n not in entries]
 
 
 # -- a run folder ---------------------------------------------------------------------------

@@ -190,7 +190,9 @@ def resume(out: str, steps: int | None = None, verbose: int = 0) -> dict:
                           stacklevel=2)
         if save is None:
             raise ValueError(f"resume={out}: no intact checkpoint or model to continue from"
-                             + (f" ({len(skipped)} damaged or incomplete)" if skipped else ""))
+                             + (f" ({len(skipped)} skipped: " + "; ".join(
+                                 f"{name}: {why}" for name, why in skipped[:3]) + ")"
+                                if skipped else ""))
         if steps is not None:
             meta["steps"] = check_steps(steps)
         if save["steps"] >= meta["steps"]:
@@ -298,6 +300,11 @@ def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None
                 out: str) -> str | None:
     """Why ``save`` cannot be resumed from (None: it can); ValueError for a save that
     another run wrote."""
+    if isinstance(record, dict) and record.get("acting_only"):
+        # a shipped run: its archive keeps the weights that act (policy_files.acting_archive)
+        return ("holds the acting weights only (no optimizer state, results/slim_models.py): "
+                "it evaluates but does not resume; its full save, where kept, is "
+                "checkpoints/ALGO_N_steps.zip")
     if run_id is None:  # a run from before save records: the files must at least open
         if not os.path.isfile(save["stats"]):
             return "no normalization statistics beside it"

@@ -2,7 +2,11 @@
 `SAC.load`) and play one deterministic episode beside the paper's drive: what a folder of
 `micropump train` (or of examples/sb3_batched.py) holds is an ordinary SB3 model.
 
-    python examples/load_sb3_model.py results/rl/RUN_FOLDER [--seed 123]
+    python examples/load_sb3_model.py results/rl/ppo_caseII_65k_s0 [--seed 123]
+
+It needs a whole SB3 save: a folder `micropump train` wrote, or a shipped PPO folder of
+results/rl/. The shipped SAC and leaderboard models are acting archives (results/README.md),
+which SB3's `load` does not take; `micropump evaluate FOLDER` plays those.
 """
 
 from __future__ import annotations

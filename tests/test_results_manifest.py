@@ -118,3 +118,19 @@ def test_manifest_default_env_is_the_packages(mm):
     assert mm.DEFAULT_ENV_ID == BASE_ID
     assert mm.variant_of(GEAR_ID, {}) == "gear"
     assert mm.variant_of("GearPump-v0", {}) == "gear"
+
+
+RESULTS_LIMIT_BYTES = 25 * 10**6  # what results/ may hold in git (results/README.md)
+
+
+def test_the_results_store_stays_small():
+    """What git holds under results/ (results/README.md: acting archives, no resume state,
+    no TensorBoard logs) stays under 25 MB: a run that ships its optimizers or its logs
+    fails here. Outside a git checkout (an sdist) there is nothing to measure."""
+    r = subprocess.run(["git", "-C", str(ROOT), "ls-files", "-z", "results"],
+                       capture_output=True)
+    if r.returncode != 0 or not r.stdout:
+        pytest.skip("not a git checkout")
+    files = [ROOT / p for p in r.stdout.decode().split("\0") if p]
+    total = sum(p.stat().st_size for p in files if p.is_file())
+    assert total < RESULTS_LIMIT_BYTES, f"results/ holds {total / 1e6:.1f} MB in git"

@@ -1,0 +1,180 @@
+#!/usr/bin/env python3
+"""Keep in the results store what scoring a stable-baselines3 run needs: its ``model.zip``
+becomes the archive of the acting weights (``agents.policy_files.acting_archive``: the
+policy's construction record and, of an actor-critic policy such as SAC's, the actor's
+weights; no optimizer states, no critics), the run's record says so, and the full training
+save stays on this disk, outside git, as the run's checkpoint.
+
+For each finished SB3 run folder given (default: those under results/runs/ and results/rl/):
+
+1. ``model.zip`` is checked against the SHA-256 its meta.json ``saved.files`` lists;
+2. the full save is kept for a resume here: copied to ``checkpoints/ALGO_N_steps.zip`` with
+   the statistics (``ALGO_vecnormalize_N_steps.pkl`` and ``.json``) and the save record
+   ``ALGO_N_steps.json`` that a training's checkpoints have (checkpoints/ is git-ignored),
+   or, where the training checkpointed its last step itself, beside that checkpoint as
+   ``ALGO_final_N_steps.zip``;
+3. the acting archive is built, and loaded beside the full one (both as data,
+   ``agents.policy_files.load_policy``): their deterministic actions on 256 random
+   observations must be equal bit for bit, or the folder is left as it was;
+4. ``model.zip`` is replaced by it and meta.json ``saved`` records its SHA-256 and
+   ``acting_only`` (the full archive's SHA-256 and the entries left out), which a resume
+   reads as "evaluates, does not resume" (``agents.rl``). Every file is written atomically.
+
+A folder already slimmed, a run still under way (steps_done below its steps) and a folder
+of another kind (RLlib, APG, a callable) are left as they are, so it can be run again.
+Only for the project's own folders: the copies it keeps are its own training state.
+
+    python results/slim_models.py               # the project's SB3 run folders
+    python results/slim_models.py FOLDER...     # these folders
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import warnings
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+DEFAULT_ROOTS = ("results/runs", "results/rl")
+BY = "results/slim_models.py"
+N_CHECK_OBS = 256  # random observations the two archives' actions are compared on
+CHECK_SEED = 0
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _meta(folder: Path) -> dict | None:
+    """meta.json of a finished SB3 run folder with a model.zip, else None."""
+    path = folder / "meta.json"
+    if not path.is_file() or not (folder / "model.zip").is_file():
+        return None
+    meta = json.loads(path.read_text())
+    if meta.get("backend", "sb3") != "sb3" or "algo" not in meta:
+        return None
+    if int(meta.get("steps_done", 0)) < int(meta.get("steps", 1)):
+        return None
+    return meta
+
+
+def _spaces(meta: dict):
+    import gymnasium as gym
+
+    import micropump_env  # noqa: F401  (registers the environments)
+
+    with warnings.catch_warnings():  # a v0 id's deprecation: the run's own id, as trained
+        warnings.simplefilter("ignore")
+        env = gym.make(meta["env_id"], **(meta.get("env_kwargs") or {}))
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
+def _same_actions(full: bytes, slim: bytes, meta: dict, name: str) -> None:
+    """ValueError unless the two archives act alike, bit for bit."""
+    import numpy as np
+
+    from agents.policy_files import load_policy
+
+    obs_space, act_space = _spaces(meta)
+    policy = (meta.get("hyperparams") or {}).get("policy")
+    a, b = (load_policy(x, name, meta["algo"], obs_space, act_space, policy)
+            for x in (full, slim))
+    obs = np.random.default_rng(CHECK_SEED).normal(
+        size=(N_CHECK_OBS, *obs_space.shape)).astype(np.float32)
+    if not np.array_equal(a.predict(obs, deterministic=True)[0],
+                          b.predict(obs, deterministic=True)[0]):
+        raise ValueError(f"{name}: the acting archive does not act as the full one")
+
+
+def _keep_full_save(folder: Path, meta: dict, full_sha: str) -> Path:
+    """Keep the full save on this disk, in checkpoints/ (git-ignored): as a training's
+    checkpoint of its steps (``ALGO_N_steps.zip`` with its statistics and record), which a
+    resume continues from, unless the training left one of those steps itself (a run that
+    checkpointed at its last step), which is kept as it is and the full final save goes
+    beside it as ``ALGO_final_N_steps.zip``. Returns the full archive's path there."""
+    from solvers.io import write_atomic, write_json_atomic
+
+    algo, n = meta["algo"], int(meta["steps_done"])
+    ck = folder / "checkpoints"
+    ck.mkdir(exist_ok=True)
+    model = ck / f"{algo}_{n}_steps.zip"
+    if model.exists() and _sha(model.read_bytes()) != full_sha:  # the training's own
+        final = ck / f"{algo}_final_{n}_steps.zip"
+        write_atomic(str(final), (folder / "model.zip").read_bytes())
+        return final
+    pairs = [(folder / "model.zip", model)]
+    for ext in ("pkl", "json"):
+        src = folder / f"vecnormalize.{ext}"
+        if src.is_file():
+            pairs.append((src, ck / f"{algo}_vecnormalize_{n}_steps.{ext}"))
+    for _src, dst in pairs[1:]:
+        if dst.exists() and _sha(dst.read_bytes()) != _sha(_src.read_bytes()):
+            raise ValueError(f"{dst}: statistics of {n} steps that are not the run's final "
+                             "ones, with no checkpoint of those steps: left as it is")
+    files = {}
+    for src, dst in pairs:
+        data = src.read_bytes()
+        if not (dst.is_file() and _sha(dst.read_bytes()) == _sha(data)):
+            write_atomic(str(dst), data)
+        files[dst.name] = _sha(data)
+    write_json_atomic(str(ck / f"{algo}_{n}_steps.json"),
+                      {"run_id": meta.get("run_id"), "steps": n, "files": files,
+                       "recorded_by": BY})
+    return model
+
+
+def slim(folder: Path) -> str:
+    """Slim one folder (the module's steps); returns what was done, in words."""
+    from agents.policy_files import acting_archive
+    from solvers.io import write_atomic, write_json_atomic
+
+    meta = _meta(folder)
+    if meta is None:
+        return "skipped (not a finished SB3 run folder)"
+    saved = meta.get("saved")
+    files = saved.get("files") if isinstance(saved, dict) else None
+    if not isinstance(files, dict) or "model.zip" not in files:
+        return "skipped (meta.json lists no SHA-256 of model.zip)"
+    if saved.get("acting_only"):
+        return "already slimmed"
+    full = (folder / "model.zip").read_bytes()
+    if _sha(full) != files["model.zip"]:
+        raise ValueError(f"{folder}/model.zip: not the file its meta.json records")
+    slim_bytes, dropped = acting_archive(full, str(folder / "model.zip"))
+    _same_actions(full, slim_bytes, meta, str(folder / "model.zip"))
+    kept = _keep_full_save(folder, meta, files["model.zip"])
+
+    write_atomic(str(folder / "model.zip"), slim_bytes)
+    saved["files"] = {**files, "model.zip": _sha(slim_bytes)}
+    saved["acting_only"] = {"full_sha256": files["model.zip"], "left_out": dropped,
+                            "full_save": str(kept.relative_to(folder)), "by": BY}
+    write_json_atomic(str(folder / "meta.json"), meta)
+    return f"{len(full):,} -> {len(slim_bytes):,} bytes (left out: {', '.join(dropped)})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("folders", nargs="*", help="SB3 run folders (default: the project's)")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+    folders = [Path(f) for f in args.folders] or sorted(
+        p for r in DEFAULT_ROOTS for p in (ROOT / r).iterdir() if p.is_dir())
+    failed = 0
+    for folder in folders:
+        try:
+            print(f"{folder}: {slim(folder)}")
+        except (OSError, ValueError) as exc:
+            print(f"{folder}: refused ({exc})", file=sys.stderr)
+            failed += 1
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

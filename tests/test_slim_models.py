@@ -1,0 +1,161 @@
+"""The results store's acting archives (results/slim_models.py, agents.policy_files
+.acting_archive): a slimmed SB3 run acts as its full save bit for bit, is scored and
+evaluated as before, keeps its full save in checkpoints/ (a resume continues from it), and
+without that save refuses to resume, saying why; the loader takes an actor's weights only
+when they are all there."""
+
+import hashlib
+import importlib.util
+import io
+import json
+import shutil
+import sys
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+import agents.leaderboard as lb  # noqa: E402
+from agents.policy_files import acting_archive  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def slim_models():
+    spec = importlib.util.spec_from_file_location("slim_models",
+                                                  ROOT / "results" / "slim_models.py")
+    mod = importlib.util.module_from_spec(spec)
+    dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no results/__pycache__
+    try:
+        spec.loader.exec_module(mod)
+    finally:
+        sys.dont_write_bytecode = dont_write
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_sac_run(tmp_path_factory, tiny_env_kwargs):
+    """A real SAC folder of ``agents.rl.train``: 64 steps, 2 envs, a checkpoint every 16."""
+    from agents.rl import train
+
+    out = tmp_path_factory.mktemp("tiny_sac") / "sac"
+    train("sac", "PeristalticPump-v1", 64, str(out), n_envs=2, eval_freq=16,
+          env_kwargs=tiny_env_kwargs)
+    return out
+
+
+def _policy(folder):
+    return lb.run_policy(str(folder), json.loads((folder / "meta.json").read_text()))
+
+
+def _obs(n=32):
+    return np.random.default_rng(1).normal(size=(n, 39)).astype(np.float32)
+
+
+def _members(folder):
+    with zipfile.ZipFile(folder / "model.zip") as z:
+        return z.namelist(), z.read("policy.pth")
+
+
+def test_a_slimmed_sac_run_acts_as_its_full_save_and_resumes_from_it(tiny_sac_run, tmp_path,
+                                                                      slim_models):
+    import torch
+
+    from agents.rl import ResumeWarning, resume
+
+    full = tmp_path / "full"
+    shutil.copytree(tiny_sac_run, full)
+    shutil.rmtree(full / "checkpoints")  # as a shipped 32k SAC run: its final save only
+    run = tmp_path / "slim"
+    shutil.copytree(full, run)
+    before = (run / "model.zip").stat().st_size
+    assert "->" in slim_models.slim(run)
+    names, weights = _members(run)
+    assert not any(n.endswith("optimizer.pth") for n in names)
+    assert "pytorch_variables.pth" not in names
+    state = torch.load(io.BytesIO(weights), weights_only=True)
+    assert state and all(k.startswith("actor.") for k in state)  # no critics
+    assert (run / "model.zip").stat().st_size < before / 5
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["saved"]["acting_only"]["full_sha256"] == \
+        json.loads((full / "meta.json").read_text())["saved"]["files"]["model.zip"]
+    # the same actions, bit for bit, as the full save (the leaderboard's loader)
+    assert np.array_equal(_policy(run)(_obs()), _policy(full)(_obs()))
+    assert slim_models.slim(run) == "already slimmed"
+    # the full save kept as the run's checkpoint: a resume continues from it
+    assert (run / "checkpoints" / "sac_64_steps.zip").read_bytes() == \
+        (full / "model.zip").read_bytes()
+    cont = tmp_path / "cont"
+    shutil.copytree(run, cont)
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        out = resume(str(cont), steps=80)
+    assert out["steps_done"] == 80 and out["resumed_from"] == [64]
+    assert any("acting weights only" in str(w.message) for w in seen)
+    assert "acting_only" not in out["saved"]  # the new save is a full one
+    # without the kept save, the acting archive does not resume, and says why
+    bare = tmp_path / "bare"
+    shutil.copytree(run, bare, ignore=shutil.ignore_patterns("checkpoints"))
+    with pytest.raises(ValueError, match="no intact checkpoint.*acting weights only"), \
+            pytest.warns(ResumeWarning, match="acting weights only"):
+        resume(str(bare), steps=80)
+
+
+def test_a_slimmed_ppo_run_keeps_the_trainings_own_checkpoint(tiny_ppo_run, tmp_path,
+                                                              slim_models):
+    run = tmp_path / "ppo"
+    shutil.copytree(tiny_ppo_run, run)
+    own = (run / "checkpoints" / "ppo_64_steps.zip").read_bytes()
+    full = (run / "model.zip").read_bytes()
+    expected = _policy(run)(_obs())
+    slim_models.slim(run)
+    assert (run / "checkpoints" / "ppo_64_steps.zip").read_bytes() == own  # untouched
+    if own != full:
+        assert (run / "checkpoints" / "ppo_final_64_steps.zip").read_bytes() == full
+    names, _ = _members(run)
+    assert "policy.optimizer.pth" not in names
+    assert np.array_equal(_policy(run)(_obs()), expected)
+
+
+def test_the_acting_archive_is_the_same_bytes_each_time(tiny_sac_run):
+    data = (tiny_sac_run / "model.zip").read_bytes()
+    a, left_out = acting_archive(data, "model.zip")
+    assert acting_archive(data, "model.zip")[0] == a
+    assert "actor.optimizer.pth" in left_out and "critic.optimizer.pth" in left_out
+    with pytest.raises(ValueError, match="not a readable model archive"):
+        acting_archive(b"not a zip", "x.zip")
+
+
+def test_an_actor_with_a_weight_missing_is_refused(tiny_sac_run, tmp_path):
+    """The actor's weights are taken only all together (strict), and a state that mixes an
+    actor's weights with other keys is a whole policy's, loaded strictly: refused."""
+    import torch
+
+    def rewrite(folder, edit) -> None:
+        data, _ = acting_archive((folder / "model.zip").read_bytes(), "model.zip")
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            entries = {n: z.read(n) for n in z.namelist()}
+        state = torch.load(io.BytesIO(entries["policy.pth"]), weights_only=True)
+        buf = io.BytesIO()
+        torch.save(edit(state), buf)
+        entries["policy.pth"] = buf.getvalue()
+        out = io.BytesIO()
+        with zipfile.ZipFile(out, "w") as z:
+            for n, b in entries.items():
+                z.writestr(n, b)
+        (folder / "model.zip").write_bytes(out.getvalue())
+        meta = json.loads((folder / "meta.json").read_text())
+        meta["saved"]["files"]["model.zip"] = hashlib.sha256(out.getvalue()).hexdigest()
+        (folder / "meta.json").write_text(json.dumps(meta))
+
+    for name, edit in [("missing", lambda s: dict(list(s.items())[:-1])),
+                       ("mixed", lambda s: {**s, "critic.qf0.0.bias": torch.zeros(3)})]:
+        folder = tmp_path / name
+        shutil.copytree(tiny_sac_run, folder)
+        rewrite(folder, edit)
+        with pytest.raises(ValueError, match="not a SAC model of this environment"):
+            _policy(folder)
