@@ -114,3 +114,19 @@ def test_snapshot_restore_continues_identically():
     a = ns.run(4).copy()
     ns.set_state(snap)
     np.testing.assert_array_equal(ns.run(4), a)
+
+
+def test_a_cut_in_a_later_sub_step_names_the_step_by_its_start(tg_ops):
+    """A flow that passes its first sub-step and then speeds up past 64 sub-steps (a huge
+    body force) fails naming its step by the step's start time, and says how far into the
+    step it got, not a mid-step time as the step's."""
+    u0, _ = taylor_green(*tg_ops.free_coordinates(), 0.0, 0.1)
+    dr_min = NavierStokes(tg_ops, 0.1, 1.0).flows.dr_min
+    dt = 1.5 * 0.5 * dr_min  # the whole step's CFL number 0.75: two sub-steps at the start
+    ns = NavierStokes(tg_ops, 0.1, dt, cfl_max=0.5)
+    ns.set_initial_condition(u0)
+    force = np.zeros((3, *tg_ops.mass_local.shape))
+    force[0] = 1e3  # um/s^2: the first sub-step leaves the flow ~20x faster
+    with pytest.raises(CFLError, match=r"at step 1 \(t=0\): .* 64 sub-steps would not "
+                                       r"\(after \d+/64 of the step, at t=0\.0\d+\)"):
+        ns.step(body_force=force)

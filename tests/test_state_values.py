@@ -216,3 +216,21 @@ def test_control_interval_is_a_function_of_the_pump_state_and_the_actions():
     _, reward, *_ = venv.step(act)
     assert np.array_equal(reward, to_numpy(a["reward"]))
     venv.close()
+
+
+@pytest.mark.parametrize("field", ["u", "p", "u_prev", "n_prev"])
+def test_a_snapshot_with_a_non_finite_field_is_refused_by_name(field):
+    """A fluid snapshot that holds NaN (a blown-up state saved, or an edited file) is refused
+    when set, naming the field, as a particle snapshot is, instead of stepping on as NaN; the
+    state it would replace is left as it was."""
+    flows = BatchNavierStokes(MESH, nu=1.0, dt=0.01, batch=B)
+    state, _ = _stepped(flows, steps=2)
+    snap = state.row(1)
+    assert flows.set_state(state, 0, snap) is not None  # the snapshot as taken is accepted
+    bad = np.array(getattr(snap, field), dtype=float)
+    bad.flat[bad.size // 2] = np.nan
+    setattr(snap, field, bad)
+    before = _host(state)
+    with pytest.raises(ValueError, match=f"fluid {field} holds NaN or infinite values"):
+        flows.set_state(state, 0, snap)
+    assert _same(_host(state), before)

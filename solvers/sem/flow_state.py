@@ -53,15 +53,19 @@ class FlowState:
 
     def check(self, flows) -> None:
         """ValueError naming the first entry that does not fit ``flows`` (a
-        ``BatchNavierStokes``: shapes, values)."""
+        ``BatchNavierStokes``: shapes, finite values, a history of this flow)."""
         shape_u, shape_p = (3, *flows.ops.shape_u), tuple(flows.ops.shape_p)
         need = {"u": shape_u, "p": shape_p, "u_prev": shape_u, "n_prev": shape_u}
         if self.gp is not None:
             need["gp"] = shape_u
         for name, shape in need.items():
-            if np.shape(getattr(self, name)) != shape:
+            val = getattr(self, name)
+            if np.shape(val) != shape:
                 raise ValueError(f"snapshot: fluid {name} has shape "
-                                 f"{np.shape(getattr(self, name))}, this flow needs {shape}")
+                                 f"{np.shape(val)}, this flow needs {shape}")
+            # a blown-up state would step on as NaN (the particles' check does the same)
+            if not np.all(np.isfinite(val)):
+                raise ValueError(f"snapshot: fluid {name} holds NaN or infinite values")
         if not (0 <= int(self.n_hist) < flows.order and np.isfinite(self.t)
                 and int(self.nstep) >= 0 and self.h_prev >= 0):
             raise ValueError(f"snapshot: fluid history (n_hist {self.n_hist}, t {self.t}, "

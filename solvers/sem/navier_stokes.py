@@ -127,6 +127,14 @@ def cfl_message(dt: float, step: int, t: float, cfl: float, cfl_max: float) -> s
             f"{dt * cfl_max / cfl:.3g} would pass")
 
 
+def _within_step(done: int, ticks: int, t: float) -> str:
+    """Where in its step a sub-step failed: nothing for the step's start, else the part of
+    the step done and the time reached."""
+    if done <= 0:
+        return ""
+    return f" (after {done}/{ticks} of the step, at t={t:.4g})"
+
+
 class SimulationBlowUpError(FloatingPointError):
     """The solution became non-finite."""
 
@@ -624,11 +632,18 @@ class BatchNavierStokes:
             if cut.any():
                 cfl_now = np.zeros(self.B)
                 cfl_now[idx] = cfl
+                left_at_cut = left.copy()
                 over[idx[cut]] = True
                 left[idx[cut]] = 0
-                self._fail(w.failures, over & (cfl_now > 0), lambda i, c=cfl_now: CFLError(
-                    cfl_message(self.dt, w.nstep[i] + 1, w.t[i], c[i], self.cfl_max)
-                    + f", and {ticks} sub-steps would not", float(c[i]), self.cfl_max))
+                # the step is named by its start (t0); a later sub-step says how far it got
+                def cut_error(i, c=cfl_now, d=left_at_cut):
+                    return CFLError(
+                        cfl_message(self.dt, w.nstep[i] + 1, t0[i], c[i], self.cfl_max)
+                        + f", and {ticks} sub-steps would not"
+                        + _within_step(ticks - int(d[i]), ticks, w.t[i]),
+                        float(c[i]), self.cfl_max)
+
+                self._fail(w.failures, over & (cfl_now > 0), cut_error)
                 keep = ~cut
                 idx, Nc, smax, level = idx[keep], Nc[keep], smax[keep], level[keep]
                 if not idx.size:
