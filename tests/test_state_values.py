@@ -234,3 +234,19 @@ def test_a_snapshot_with_a_non_finite_field_is_refused_by_name(field):
     with pytest.raises(ValueError, match=f"fluid {field} holds NaN or infinite values"):
         flows.set_state(state, 0, snap)
     assert _same(_host(state), before)
+
+
+def test_a_stepper_that_used_its_thread_pool_pickles_and_steps_alike():
+    """A batch stepper with threads > 1 that has stepped (so holds a thread pool) pickles; the
+    copy makes its own pool and steps to the same numbers bit for bit."""
+    import pickle
+
+    flows = BatchNavierStokes(MESH, nu=1.0, dt=0.01, batch=B, threads=2)
+    state, load = _stepped(flows)
+    flows.cfl_max = 0.01  # the sub-stepping march: its parts run in the pool
+    state, _ = flows.step(state, load)
+    assert flows._executor is not None  # the pool this is about
+    copy = pickle.loads(pickle.dumps(flows))
+    a, _ = flows.step(state, load)
+    b, _ = copy.step(state, load)
+    assert _same(_host(a), _host(b))

@@ -767,6 +767,11 @@ class BatchNavierStokes:
         """The factorized pressure operator E^-1 on this backend."""
         return on_backend(pressure_solver(self.ops), self.backend)
 
+    def __getstate__(self) -> dict:
+        # a thread pool does not pickle: a copy (pickle, deepcopy, a worker process) makes its
+        # own when it first needs one
+        return {**self.__dict__, "_executor": None}
+
     def _pool(self):
         if self._executor is None:
             from concurrent.futures import ThreadPoolExecutor
