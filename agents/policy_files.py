@@ -526,7 +526,11 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     # it before building it (a JSON net_arch could ask for gigabytes)
     held = sum(int(v.numel()) for v in state.values())
     n_obs = int(np.prod(observation_space.shape))
-    for L in _widths(kw.get("net_arch", []), path):
+    lists = _widths(kw.get("net_arch", []), path)
+    arch = kw.get("net_arch")
+    if _actor_state(state) is not None and isinstance(arch, dict):
+        lists = [arch.get("pi", [])]  # an actor's weights: its own layers, not the critics'
+    for L in lists:
         need = sum(a * b for a, b in zip([n_obs, *L], L))
         if need > held:
             raise ValueError(f"{path!r}: policy_kwargs net_arch {shown(kw['net_arch'])} needs "

@@ -159,3 +159,26 @@ def test_an_actor_with_a_weight_missing_is_refused(tiny_sac_run, tmp_path):
         rewrite(folder, edit)
         with pytest.raises(ValueError, match="not a SAC model of this environment"):
             _policy(folder)
+
+
+def test_a_td3_actor_smaller_than_its_critics_is_scored_from_its_acting_archive(
+        tmp_path, tiny_env_kwargs, slim_models):
+    """An actor-critic policy whose actor is far smaller than its critics (net_arch {"pi":
+    [8], "qf": [400, 300]}): its acting archive holds fewer weights than a critic needs, and
+    is loaded all the same (the size check counts the actor's own layers)."""
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from agents.submissions import save_sb3_run
+
+    venv = DummyVecEnv([lambda: gym.make("PeristalticPump-v1", **tiny_env_kwargs)])
+    td3 = TD3("MlpPolicy", venv, learning_starts=8, batch_size=8, buffer_size=64, seed=0,
+              policy_kwargs={"net_arch": {"pi": [8], "qf": [400, 300]}}, device="cpu")
+    td3.learn(16)
+    run = tmp_path / "td3_s0"
+    save_sb3_run(td3, str(run), "PeristalticPump-v1", env_kwargs=tiny_env_kwargs)
+    venv.close()
+    expected = _policy(run)(_obs())
+    assert "->" in slim_models.slim(run)
+    assert np.array_equal(_policy(run)(_obs()), expected)
