@@ -125,6 +125,26 @@ def gear_projection_on_torch() -> None:
 
 
 @pytest.fixture(scope="session")
+def results_script():
+    """``results_script(name)``: the module of the script ``results/NAME.py`` (the results
+    store's tools are scripts, not package modules), loaded without writing bytecode into
+    results/."""
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "results")
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, os.path.join(root, f"{name}.py"))
+        mod = importlib.util.module_from_spec(spec)
+        dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True
+        try:
+            spec.loader.exec_module(mod)
+        finally:
+            sys.dont_write_bytecode = dont_write
+        return mod
+
+    return load
+
+
+@pytest.fixture(scope="session")
 def tiny_env_kwargs() -> dict:
     """A copy of ``TINY_ENV_KWARGS`` (env kwargs of the cheapest case-II pump)."""
     return dict(TINY_ENV_KWARGS)

@@ -4,7 +4,6 @@ results/runs/, the leaderboard's trainings in progress, and results/leaderboard/
 the RL folders are named by the rule of results/README.md, and the file is what
 make_manifest.py writes."""
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -17,15 +16,8 @@ RESULTS = ROOT / "results"
 
 
 @pytest.fixture(scope="module")
-def mm():
-    spec = importlib.util.spec_from_file_location("make_manifest", RESULTS / "make_manifest.py")
-    mod = importlib.util.module_from_spec(spec)
-    dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no results/__pycache__
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.dont_write_bytecode = dont_write
-    return mod
+def mm(results_script):
+    return results_script("make_manifest")
 
 
 @pytest.fixture(scope="module")

@@ -5,14 +5,11 @@ without that save refuses to resume, saying why; the loader takes an actor's wei
 when they are all there."""
 
 import hashlib
-import importlib.util
 import io
 import json
 import shutil
-import sys
 import warnings
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,20 +18,10 @@ pytest.importorskip("stable_baselines3")
 import agents.leaderboard as lb  # noqa: E402
 from agents.policy_files import acting_archive  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 @pytest.fixture(scope="module")
-def slim_models():
-    spec = importlib.util.spec_from_file_location("slim_models",
-                                                  ROOT / "results" / "slim_models.py")
-    mod = importlib.util.module_from_spec(spec)
-    dont_write, sys.dont_write_bytecode = sys.dont_write_bytecode, True  # no results/__pycache__
-    try:
-        spec.loader.exec_module(mod)
-    finally:
-        sys.dont_write_bytecode = dont_write
-    return mod
+def slim_models(results_script):
+    return results_script("slim_models")
 
 
 @pytest.fixture(scope="module")
