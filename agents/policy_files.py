@@ -513,6 +513,14 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
                          f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path!r}: its data is not a JSON object")
+    recorded = data.get("policy_class")
+    module = recorded.get("__module__") if isinstance(recorded, dict) else None
+    if isinstance(module, str) and module != policy_cls.__module__:
+        # SB3 writes the policy class's module as text beside its pickle: a model of another
+        # algorithm (a SAC acting archive called TQC) is told by it; not proof, a label check
+        raise ValueError(f"{path!r}: its policy is of {shown(module)}, not of "
+                         f"{policy_cls.__module__} ({cls.__name__}'s {policy}): not "
+                         f"a {algo.upper()} model")
     kw = _policy_kwargs(data, policy_cls, path)
     try:
         state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
@@ -522,14 +530,24 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
                                               for k, v in state.items()):
         raise ValueError(f"{path!r}: policy.pth is not a state dict of tensors")
+    for k, v in state.items():  # an expanded view (stride 0) holds few numbers, counts many
+        if v.numel() * v.element_size() > v.untyped_storage().nbytes():
+            raise ValueError(f"{path!r}: policy.pth tensor {shown(k)} views more numbers than "
+                             "it stores (an expanded tensor): not weights")
     # a net_arch that needs more numbers than policy.pth holds cannot be this model: refuse
     # it before building it (a JSON net_arch could ask for gigabytes)
-    held = sum(int(v.numel()) for v in state.values())
+    held = _numbers_stored(state)
     n_obs = int(np.prod(observation_space.shape))
     lists = _widths(kw.get("net_arch", []), path)
     arch = kw.get("net_arch")
-    if _actor_state(state) is not None and isinstance(arch, dict):
-        lists = [arch.get("pi", [])]  # an actor's weights: its own layers, not the critics'
+    # an acting archive of an actor-critic policy (the classes that make an actor): the
+    # actor's weights only
+    actor = _actor_state(state) if hasattr(policy_cls, "make_actor") else None
+    if actor is not None and isinstance(arch, dict):
+        lists = [arch.get("pi", [])]  # the actor's own layers are what the file must hold;
+        # the critics, never loaded from it nor used to act, are built smallest, so that
+        # their widths (which the file cannot bound) allocate nothing
+        kw["net_arch"] = {**arch, "qf": []}
     for L in lists:
         need = sum(a * b for a, b in zip([n_obs, *L], L))
         if need > held:
@@ -548,8 +566,7 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     try:
         with torch.no_grad():
             pol = policy_cls(observation_space, action_space, *args, **kw)
-            actor = _actor_state(state)
-            if actor is not None and hasattr(pol, "actor"):
+            if actor is not None:
                 # an archive of the acting weights (``acting_archive``): the actor's, all of
                 # them; the critics, unused when acting, stay as built
                 pol.actor.load_state_dict(actor, strict=True)
@@ -563,6 +580,16 @@ def load_policy(archive: bytes, path: str, algo: str, observation_space, action_
     if kw.get("use_sde"):
         pol.reset_noise()  # as SB3's load does (the exploration matrix; unused when deterministic)
     return pol
+
+
+def _numbers_stored(state: dict) -> int:
+    """How many numbers the tensors of ``state`` store: each storage counted once (tensors
+    that view one storage hold its numbers once, however many of them there are)."""
+    seen: dict = {}
+    for v in state.values():
+        storage = v.untyped_storage()
+        seen.setdefault(storage.data_ptr(), storage.nbytes() // max(v.element_size(), 1))
+    return int(sum(seen.values()))
 
 
 def _actor_state(state: dict) -> dict | None:

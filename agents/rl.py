@@ -244,6 +244,15 @@ def _zip_readable(path: str) -> bool:
         return False
 
 
+def _has_optimizer(path: str) -> bool:
+    """A model archive with an optimizer's state (SB3's ``*optimizer.pth`` entries), which
+    its own ``load`` needs to resume."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        return any(n.endswith("optimizer.pth") for n in z.namelist())
+
+
 def latest_save(out: str, meta: dict, report: bool = False):
     """The newest intact state of a training folder: {"steps", "model", "stats", "buffer"} of
     the checkpoint with the most steps, or of ``model.zip`` if it is newer (``steps_done``).
@@ -300,15 +309,21 @@ def _check_save(save: dict, folder: str, record: dict | None, run_id: str | None
                 out: str) -> str | None:
     """Why ``save`` cannot be resumed from (None: it can); ValueError for a save that
     another run wrote."""
-    if isinstance(record, dict) and record.get("acting_only"):
+    acting = record.get("acting_only") if isinstance(record, dict) else None
+    if acting:
         # a shipped run: its archive keeps the weights that act (policy_files.acting_archive)
+        kept = acting.get("full_save") if isinstance(acting, dict) else None
         return ("holds the acting weights only (no optimizer state, results/slim_models.py): "
-                "it evaluates but does not resume; its full save, where kept, is "
-                "checkpoints/ALGO_N_steps.zip")
+                "it evaluates but does not resume"
+                + (f"; its full save was kept on the disk that trained it as {kept}"
+                   if isinstance(kept, str) else ""))
     if run_id is None:  # a run from before save records: the files must at least open
         if not os.path.isfile(save["stats"]):
             return "no normalization statistics beside it"
-        return None if _zip_readable(save["model"]) else "not a readable model archive"
+        if not _zip_readable(save["model"]):
+            return "not a readable model archive"
+        return None if _has_optimizer(save["model"]) else (
+            "holds no optimizer state (an acting archive): it evaluates but does not resume")
     if record is None:
         return "no save record: the save was cut short"
     if record.get("run_id") != run_id:

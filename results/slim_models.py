@@ -20,8 +20,12 @@ For each finished SB3 run folder given (default: those under results/runs/ and r
    ``acting_only`` (the full archive's SHA-256 and the entries left out), which a resume
    reads as "evaluates, does not resume" (``agents.rl``). Every file is written atomically.
 
-A folder already slimmed, a run still under way (steps_done below its steps) and a folder
-of another kind (RLlib, APG, a callable) are left as they are, so it can be run again.
+Each folder is slimmed under its lock (``solvers.io.exclusive_folder``, the one a training
+holds): a folder in use is skipped. A folder already slimmed, a run still under way
+(steps_done below its steps) and a folder of another kind (RLlib, APG, a callable) are left
+as they are, so it can be run again; a slim cut between replacing model.zip and writing
+meta.json is finished by the rerun (where the kept full save is the recorded model and
+model.zip its acting archive).
 Only for the project's own folders: the copies it keeps are its own training state.
 
     python results/slim_models.py               # the project's SB3 run folders
@@ -93,47 +97,79 @@ def _same_actions(full: bytes, slim: bytes, meta: dict, name: str) -> None:
         raise ValueError(f"{name}: the acting archive does not act as the full one")
 
 
-def _keep_full_save(folder: Path, meta: dict, full_sha: str) -> Path:
-    """Keep the full save on this disk, in checkpoints/ (git-ignored): as a training's
-    checkpoint of its steps (``ALGO_N_steps.zip`` with its statistics and record), which a
-    resume continues from, unless the training left one of those steps itself (a run that
-    checkpointed at its last step), which is kept as it is and the full final save goes
-    beside it as ``ALGO_final_N_steps.zip``. Returns the full archive's path there."""
+def _kept_path(folder: Path, meta: dict, final: bool = False) -> Path:
+    algo, n = meta["algo"], int(meta["steps_done"])
+    return folder / "checkpoints" / (f"{algo}_final_{n}_steps.zip" if final
+                                     else f"{algo}_{n}_steps.zip")
+
+
+def _keep_full_save(folder: Path, meta: dict, full: bytes) -> Path:
+    """Keep the full save ``full`` (model.zip's bytes, as checked) on this disk, in
+    checkpoints/ (git-ignored): as a training's checkpoint of its steps (``ALGO_N_steps.zip``
+    with its statistics and record), which a resume continues from, unless the training left
+    one of those steps itself (a run that checkpointed at its last step), which is kept as it
+    is and the full final save goes beside it as ``ALGO_final_N_steps.zip``. Returns the
+    full archive's path there."""
     from solvers.io import write_atomic, write_json_atomic
 
     algo, n = meta["algo"], int(meta["steps_done"])
-    ck = folder / "checkpoints"
-    ck.mkdir(exist_ok=True)
-    model = ck / f"{algo}_{n}_steps.zip"
-    if model.exists() and _sha(model.read_bytes()) != full_sha:  # the training's own
-        final = ck / f"{algo}_final_{n}_steps.zip"
-        write_atomic(str(final), (folder / "model.zip").read_bytes())
+    (folder / "checkpoints").mkdir(exist_ok=True)
+    model = _kept_path(folder, meta)
+    if model.exists() and _sha(model.read_bytes()) != _sha(full):  # the training's own
+        final = _kept_path(folder, meta, final=True)
+        write_atomic(str(final), full)
         return final
-    pairs = [(folder / "model.zip", model)]
+    pairs = []
     for ext in ("pkl", "json"):
         src = folder / f"vecnormalize.{ext}"
         if src.is_file():
-            pairs.append((src, ck / f"{algo}_vecnormalize_{n}_steps.{ext}"))
-    for _src, dst in pairs[1:]:
-        if dst.exists() and _sha(dst.read_bytes()) != _sha(_src.read_bytes()):
+            pairs.append((src.read_bytes(), model.parent / f"{algo}_vecnormalize_{n}_steps.{ext}"))
+    for data, dst in pairs:
+        if dst.exists() and _sha(dst.read_bytes()) != _sha(data):
             raise ValueError(f"{dst}: statistics of {n} steps that are not the run's final "
                              "ones, with no checkpoint of those steps: left as it is")
     files = {}
-    for src, dst in pairs:
-        data = src.read_bytes()
+    for data, dst in [(full, model), *pairs]:
         if not (dst.is_file() and _sha(dst.read_bytes()) == _sha(data)):
             write_atomic(str(dst), data)
         files[dst.name] = _sha(data)
-    write_json_atomic(str(ck / f"{algo}_{n}_steps.json"),
+    write_json_atomic(str(model.with_suffix(".json")),
                       {"run_id": meta.get("run_id"), "steps": n, "files": files,
                        "recorded_by": BY})
     return model
 
 
-def slim(folder: Path) -> str:
-    """Slim one folder (the module's steps); returns what was done, in words."""
+def _record(folder: Path, meta: dict, full_sha: str, slim_bytes: bytes, dropped: list,
+            kept: Path) -> None:
+    """meta.json ``saved`` of the acting archive: its SHA-256 and ``acting_only``."""
+    from solvers.io import write_json_atomic
+
+    saved = meta["saved"]
+    saved["files"] = {**saved["files"], "model.zip": _sha(slim_bytes)}
+    saved["acting_only"] = {"full_sha256": full_sha, "left_out": dropped,
+                            "full_save": str(kept.relative_to(folder)), "by": BY}
+    write_json_atomic(str(folder / "meta.json"), meta)
+
+
+def _finish_cut(folder: Path, meta: dict, held: bytes, full_sha: str) -> str | None:
+    """A slim cut between its two writes (model.zip replaced, meta.json not yet): where the
+    kept full save is the recorded model and ``held`` is its acting archive, write the record
+    and say so; else None."""
     from agents.policy_files import acting_archive
-    from solvers.io import write_atomic, write_json_atomic
+
+    for final in (False, True):
+        kept = _kept_path(folder, meta, final)
+        if kept.is_file() and _sha(full := kept.read_bytes()) == full_sha:
+            slim_bytes, dropped = acting_archive(full, str(kept))
+            if slim_bytes == held:
+                _record(folder, meta, full_sha, slim_bytes, dropped, kept)
+                return "finished (a slim cut before its record was written)"
+    return None
+
+
+def _slim_held(folder: Path) -> str:
+    from agents.policy_files import acting_archive
+    from solvers.io import write_atomic
 
     meta = _meta(folder)
     if meta is None:
@@ -146,17 +182,32 @@ def slim(folder: Path) -> str:
         return "already slimmed"
     full = (folder / "model.zip").read_bytes()
     if _sha(full) != files["model.zip"]:
+        done = _finish_cut(folder, meta, full, files["model.zip"])
+        if done:
+            return done
         raise ValueError(f"{folder}/model.zip: not the file its meta.json records")
     slim_bytes, dropped = acting_archive(full, str(folder / "model.zip"))
     _same_actions(full, slim_bytes, meta, str(folder / "model.zip"))
-    kept = _keep_full_save(folder, meta, files["model.zip"])
-
+    kept = _keep_full_save(folder, meta, full)
+    # the archive first, then its record: a cut between the two is finished by a rerun
     write_atomic(str(folder / "model.zip"), slim_bytes)
-    saved["files"] = {**files, "model.zip": _sha(slim_bytes)}
-    saved["acting_only"] = {"full_sha256": files["model.zip"], "left_out": dropped,
-                            "full_save": str(kept.relative_to(folder)), "by": BY}
-    write_json_atomic(str(folder / "meta.json"), meta)
+    _record(folder, meta, files["model.zip"], slim_bytes, dropped, kept)
     return f"{len(full):,} -> {len(slim_bytes):,} bytes (left out: {', '.join(dropped)})"
+
+
+def slim(folder: Path) -> str:
+    """Slim one folder (the module's steps) under its lock (``solvers.io.exclusive_folder``,
+    the lock a training holds: a folder in use is skipped); returns what was done, in
+    words."""
+    from solvers.io import FolderLockedError, exclusive_folder
+
+    if not (folder / "meta.json").is_file():
+        return "skipped (not a finished SB3 run folder)"
+    try:
+        with exclusive_folder(str(folder)):
+            return _slim_held(folder)
+    except FolderLockedError:
+        return "skipped (in use: a training holds its lock)"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -218,8 +218,9 @@ def test_control_interval_is_a_function_of_the_pump_state_and_the_actions():
     venv.close()
 
 
-@pytest.mark.parametrize("field", ["u", "p", "u_prev", "n_prev"])
-def test_a_snapshot_with_a_non_finite_field_is_refused_by_name(field):
+@pytest.mark.parametrize("field,bad_value", [("u", np.nan), ("p", np.nan), ("u_prev", np.inf),
+                                             ("n_prev", -np.inf)])
+def test_a_snapshot_with_a_non_finite_field_is_refused_by_name(field, bad_value):
     """A fluid snapshot that holds NaN (a blown-up state saved, or an edited file) is refused
     when set, naming the field, as a particle snapshot is, instead of stepping on as NaN; the
     state it would replace is left as it was."""
@@ -228,7 +229,7 @@ def test_a_snapshot_with_a_non_finite_field_is_refused_by_name(field):
     snap = state.row(1)
     assert flows.set_state(state, 0, snap) is not None  # the snapshot as taken is accepted
     bad = np.array(getattr(snap, field), dtype=float)
-    bad.flat[bad.size // 2] = np.nan
+    bad.flat[bad.size // 2] = bad_value
     setattr(snap, field, bad)
     before = _host(state)
     with pytest.raises(ValueError, match=f"fluid {field} holds NaN or infinite values"):
