@@ -211,7 +211,11 @@ def slim(folder: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        description="Slim finished SB3 run folders: model.zip becomes its acting archive (the "
+                    "weights that act, the same actions bit for bit), the full save kept in "
+                    "the folder's checkpoints/.",
+        epilog=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("folders", nargs="*", help="SB3 run folders (default: the project's)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
