@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -53,12 +52,23 @@ def _sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def _read(path: Path) -> bytes:
+    """A regular file of plausible size (not a link to a device: ``read_checked``)."""
+    from agents.policy_files import MAX_POLICY_FILE_BYTES, read_checked
+
+    return read_checked(str(path), MAX_POLICY_FILE_BYTES)
+
+
 def _meta(folder: Path) -> dict | None:
     """meta.json of a finished SB3 run folder with a model.zip, else None."""
     path = folder / "meta.json"
     if not path.is_file() or not (folder / "model.zip").is_file():
         return None
-    meta = json.loads(path.read_text())
+    from agents.policy_files import read_json_checked
+
+    meta = read_json_checked(str(path))
+    if not isinstance(meta, dict):
+        return None
     if meta.get("backend", "sb3") != "sb3" or "algo" not in meta:
         return None
     if int(meta.get("steps_done", 0)) < int(meta.get("steps", 1)):
@@ -71,9 +81,14 @@ def _spaces(meta: dict):
 
     import micropump_env  # noqa: F401  (registers the environments)
 
+    env_id = meta.get("env_id")
+    spec = gym.registry.get(env_id) if isinstance(env_id, str) else None
+    # only the package's own environments: an id "module:Env" would import the module
+    if spec is None or not str(spec.entry_point).startswith("micropump_env."):
+        raise ValueError(f"meta.json env_id {env_id!r}: not an environment of micropump_env")
     with warnings.catch_warnings():  # a v0 id's deprecation: the run's own id, as trained
         warnings.simplefilter("ignore")
-        env = gym.make(meta["env_id"], **(meta.get("env_kwargs") or {}))
+        env = gym.make(env_id, **(meta.get("env_kwargs") or {}))
     try:
         return env.observation_space, env.action_space
     finally:
@@ -115,7 +130,7 @@ def _keep_full_save(folder: Path, meta: dict, full: bytes) -> Path:
     algo, n = meta["algo"], int(meta["steps_done"])
     (folder / "checkpoints").mkdir(exist_ok=True)
     model = _kept_path(folder, meta)
-    if model.exists() and _sha(model.read_bytes()) != _sha(full):  # the training's own
+    if model.exists() and _sha(_read(model)) != _sha(full):  # the training's own
         final = _kept_path(folder, meta, final=True)
         write_atomic(str(final), full)
         return final
@@ -123,14 +138,14 @@ def _keep_full_save(folder: Path, meta: dict, full: bytes) -> Path:
     for ext in ("pkl", "json"):
         src = folder / f"vecnormalize.{ext}"
         if src.is_file():
-            pairs.append((src.read_bytes(), model.parent / f"{algo}_vecnormalize_{n}_steps.{ext}"))
+            pairs.append((_read(src), model.parent / f"{algo}_vecnormalize_{n}_steps.{ext}"))
     for data, dst in pairs:
-        if dst.exists() and _sha(dst.read_bytes()) != _sha(data):
+        if dst.exists() and _sha(_read(dst)) != _sha(data):
             raise ValueError(f"{dst}: statistics of {n} steps that are not the run's final "
                              "ones, with no checkpoint of those steps: left as it is")
     files = {}
     for data, dst in [(full, model), *pairs]:
-        if not (dst.is_file() and _sha(dst.read_bytes()) == _sha(data)):
+        if not (dst.is_file() and _sha(_read(dst)) == _sha(data)):
             write_atomic(str(dst), data)
         files[dst.name] = _sha(data)
     write_json_atomic(str(model.with_suffix(".json")),
@@ -159,7 +174,7 @@ def _finish_cut(folder: Path, meta: dict, held: bytes, full_sha: str) -> str | N
 
     for final in (False, True):
         kept = _kept_path(folder, meta, final)
-        if kept.is_file() and _sha(full := kept.read_bytes()) == full_sha:
+        if kept.is_file() and _sha(full := _read(kept)) == full_sha:
             slim_bytes, dropped = acting_archive(full, str(kept))
             if slim_bytes == held:
                 _record(folder, meta, full_sha, slim_bytes, dropped, kept)
@@ -180,7 +195,7 @@ def _slim_held(folder: Path) -> str:
         return "skipped (meta.json lists no SHA-256 of model.zip)"
     if saved.get("acting_only"):
         return "already slimmed"
-    full = (folder / "model.zip").read_bytes()
+    full = _read(folder / "model.zip")
     if _sha(full) != files["model.zip"]:
         done = _finish_cut(folder, meta, full, files["model.zip"])
         if done:

@@ -299,3 +299,21 @@ def test_a_run_without_records_does_not_resume_from_an_acting_archive(tiny_sac_r
     with pytest.raises(ValueError, match="no intact checkpoint.*holds no optimizer state"), \
             pytest.warns(ResumeWarning, match="holds no optimizer state"):
         resume(str(run), steps=80)
+
+
+def test_slim_makes_only_the_packages_environments(tiny_sac_run, tmp_path, monkeypatch,
+                                                   slim_models):
+    """meta.json's env_id is data: an id of the form "module:Env" (which gym.make would import)
+    is refused before anything of it is imported, and the folder is left as it was."""
+    marker = tmp_path / "imported"
+    (tmp_path / "probe_env_module.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    run = tmp_path / "hostile"
+    shutil.copytree(tiny_sac_run, run)
+    meta = json.loads((run / "meta.json").read_text())
+    (run / "meta.json").write_text(json.dumps({**meta, "env_id": "probe_env_module:Env-v0"}))
+    before = (run / "model.zip").read_bytes()
+    with pytest.raises(ValueError, match="not an environment of micropump_env"):
+        slim_models.slim(run)
+    assert not marker.exists()
+    assert (run / "model.zip").read_bytes() == before
