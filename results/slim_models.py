@@ -37,7 +37,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import sys
-import warnings
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -77,18 +76,20 @@ def _meta(folder: Path) -> dict | None:
 
 
 def _spaces(meta: dict):
+    """The observation and action spaces of the run's environment: a micropump id only (an
+    id "module:Env" would make gym.make import the module), read under its current id."""
     import gymnasium as gym
 
-    import micropump_env  # noqa: F401  (registers the environments)
+    from agents.evaluators import check_env_id, current_id
 
     env_id = meta.get("env_id")
-    spec = gym.registry.get(env_id) if isinstance(env_id, str) else None
-    # only the package's own environments: an id "module:Env" would import the module
-    if spec is None or not str(spec.entry_point).startswith("micropump_env."):
+    if not isinstance(env_id, str):
         raise ValueError(f"meta.json env_id {env_id!r}: not an environment of micropump_env")
-    with warnings.catch_warnings():  # a v0 id's deprecation: the run's own id, as trained
-        warnings.simplefilter("ignore")
-        env = gym.make(env_id, **(meta.get("env_kwargs") or {}))
+    try:
+        check_env_id(env_id)
+    except ValueError as exc:
+        raise ValueError(f"meta.json: {exc} (not an environment of micropump_env)") from None
+    env = gym.make(current_id(env_id), **(meta.get("env_kwargs") or {}))
     try:
         return env.observation_space, env.action_space
     finally:
